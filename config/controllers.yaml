@@ -1,0 +1,44 @@
+# Controller gains (ROS 2 params file). Units in the key names; see README "Controllers".
+/**:
+  ros__parameters:
+    controllers:
+      td:                       # third-order tracking differentiator (eq. 7-8)
+        form: cascade           # cascade (convergent) | printed (eq. 7, diverges)
+        speed_m_s2: 1.0         # r, first fhan stage
+        speed2_m_s3: 100.0      # r, second fhan stage
+        filter_factor_s: 0.001  # h
+      eso:                      # fourth-order fal ESO (eq. 9-10), forward Euler
+        bandwidth_rad_s: 600.0  # w_o: (s + w_o)^4
+        input_gain_m_s3: 2.0e5  # b0 (plant b = 2.006e5 at p_l = 0)
+        fal_alpha2: 0.5
+        fal_alpha3: 0.25
+        fal_alpha4: 0.125
+        fal_delta_m: 1.0e-3
+        fal_normalised: true
+      ntsmc_adrc:               # NTSMC law with -z4 compensation (eq. 11-12)
+        p: 5
+        q: 3
+        bandwidth_rad_s: 150.0
+        error_scale_m: 1.0e-4
+        reaching_gain_1_s: 150.0
+        switching_gain_m_s3: 0.5
+        boundary_layer_m_s2: 0.05
+        regularisation_m: 1.0e-6
+        law: derived
+      ntsmc:                    # the paper's NTSMC baseline: no z4 compensation, sgn(s)
+        p: 5
+        q: 3
+        bandwidth_rad_s: 20.0
+        error_scale_m: 1.0e-4
+        reaching_gain_1_s: 20.0
+        switching_gain_m_s3: 5.0
+        boundary_layer_m_s2: 0.0
+        regularisation_m: 1.0e-6
+        law: derived
+      pid_ff:                   # industrial baseline: P(ID) + velocity feed-forward
+        bandwidth_rad_s: 100.0
+        integral_time_s: 0.0
+        derivative_time_s: 0.0
+        derivative_filter_s: 0.002
+        velocity_gain_m_s: 0.02567
+        feedforward: true

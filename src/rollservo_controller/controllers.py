@@ -1,0 +1,225 @@
+"""Controllers on one interface: ``ntsmc_adrc``, ``ntsmc`` and ``pid_ff``.
+
+Every controller gets the same inputs, the measured position y (m) and the raw reference
+x_d (m), once per control period T, and returns the normalised valve command u in [-1, 1].
+All of them smooth x_d with the same third-order TD, so they track the same trajectory.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from rollservo_controller.errors import ControllerError
+from rollservo_controller.eso import EsoParams, ExtendedStateObserver
+from rollservo_controller.ntsmc import NtsmcLaw, NtsmcParams
+from rollservo_controller.td import TdParams, ThirdOrderTD
+from rollservo_core.params import build, spec
+
+
+@dataclass(frozen=True)
+class PidFfParams:
+    """PID on the position error plus velocity feed-forward u_ff = x_d' / K_v."""
+
+    bandwidth_rad_s: float = spec(100.0, "rad/s", low=0.0, low_open=True,
+                                  doc="loop crossover; K_p = bandwidth / K_v")
+    integral_time_s: float = spec(0.0, "s", low=0.0, doc="T_i; 0 disables the integral")
+    derivative_time_s: float = spec(0.0, "s", low=0.0, doc="T_d; 0 disables the derivative")
+    derivative_filter_s: float = spec(0.002, "s", low=0.0, low_open=True,
+                                      doc="first-order filter on the derivative")
+    velocity_gain_m_s: float = spec(0.02567, "m/s", low=0.0, low_open=True,
+                                    doc="K_v: piston speed per unit command (K_q x_v,max/A_p)")
+    feedforward: bool = spec(True, doc="add x_d' / K_v")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """All tunable parameters of every controller (the ``controllers`` config section)."""
+
+    td: TdParams = field(default_factory=TdParams)
+    eso: EsoParams = field(default_factory=EsoParams)
+    ntsmc_adrc: NtsmcParams = field(default_factory=NtsmcParams)
+    ntsmc: NtsmcParams = field(default_factory=lambda: NtsmcParams(
+        boundary_layer_m_s2=0.0, switching_gain_m_s3=5.0))
+    pid_ff: PidFfParams = field(default_factory=PidFfParams)
+
+    SECTIONS = {"td": TdParams, "eso": EsoParams, "ntsmc_adrc": NtsmcParams,
+                "ntsmc": NtsmcParams, "pid_ff": PidFfParams}
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any], *, source: str | None = None,
+                     prefix: str = "") -> ControllerConfig:
+        """Validated config from a nested mapping; errors name ``prefix`` + key and `source`."""
+        from rollservo_core.errors import ParameterError
+
+        unknown = set(values) - set(cls.SECTIONS)
+        if unknown:
+            key = sorted(unknown)[0]
+            raise ParameterError(prefix + key, "unknown key; known keys: "
+                                 + ", ".join(cls.SECTIONS), source)
+        defaults = cls()
+        parts = {}
+        for name, kind in cls.SECTIONS.items():
+            base = getattr(defaults, name).__dict__
+            parts[name] = build(kind, {**base, **dict(values.get(name, {}) or {})},
+                                source=source, prefix=f"{prefix}{name}.")
+        return cls(**parts)
+
+
+class Controller(Protocol):
+    """What the runner and the ROS node need from a controller."""
+
+    name: str
+    rejected_measurements: np.ndarray
+
+    def reset(self, position_m: float | np.ndarray = 0.0) -> None: ...
+
+    def step(self, y: np.ndarray, x_d: np.ndarray) -> np.ndarray: ...
+
+    @property
+    def reference(self) -> np.ndarray: ...
+
+    @property
+    def estimate(self) -> np.ndarray | None: ...
+
+
+class _TdController:
+    """Shared part: TD on the reference, rejection of non-finite measurements, saturation."""
+
+    name = ""
+
+    def __init__(self, config: ControllerConfig, period_s: float, batch: int) -> None:
+        if not period_s > 0.0:
+            raise ControllerError(f"control period must be > 0 s, got {period_s}")
+        self.config = config
+        self.period_s = period_s
+        self.batch = batch
+        self.td = ThirdOrderTD(config.td, batch)
+        self.u = np.zeros(batch)
+        self.rejected_measurements = np.zeros(batch, dtype=np.int64)
+        self._last_y = np.zeros(batch)
+
+    def reset(self, position_m: float | np.ndarray = 0.0) -> None:
+        """Forget all state; rest at `position_m` with u = 0."""
+        self.td.reset(position_m)
+        self.u = np.zeros(self.batch)
+        self.rejected_measurements[:] = 0
+        self._last_y = np.broadcast_to(np.asarray(position_m, float), (self.batch,)).copy()
+
+    def step(self, y: np.ndarray | float, x_d: np.ndarray | float) -> np.ndarray:
+        """One control period: measured position `y` (m), reference `x_d` (m) -> u."""
+        y = np.broadcast_to(np.asarray(y, dtype=float), (self.batch,))
+        ok = np.isfinite(y)
+        if not ok.all():
+            self.rejected_measurements += ~ok
+            y = np.where(ok, y, self._last_y)
+        self._last_y = y.copy()
+        x_d = np.asarray(x_d, dtype=float)
+        ref = self.td.step(x_d if np.isfinite(x_d).all() else self.td.output[:, 0],
+                           self.period_s)
+        self.u = np.clip(self._command(y, ref), -1.0, 1.0)
+        return self.u
+
+    def _command(self, y: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    @property
+    def reference(self) -> np.ndarray:
+        """(N, 4) TD output: x_d, x_d', x_d'', x_d''' (m, m/s, m/s^2, m/s^3)."""
+        return self.td.output
+
+    @property
+    def estimate(self) -> np.ndarray | None:
+        """(N, 4) ESO estimate z1..z4 (m, m/s, m/s^2, m/s^3), or None without an ESO."""
+        return None
+
+
+class NtsmcAdrc(_TdController):
+    """TD (eq. 7–8) + fourth-order ESO (eq. 9–10) + NTSMC (eq. 11–12) with -z4 compensation.
+
+    With ``compensate=False`` it is the paper's NTSMC baseline: the same TD and ESO supply
+    the state estimates, but z4 is not used and the law has its own gains.
+    """
+
+    def __init__(self, config: ControllerConfig, period_s: float, batch: int = 1,
+                 *, compensate: bool = True) -> None:
+        super().__init__(config, period_s, batch)
+        self.name = "ntsmc_adrc" if compensate else "ntsmc"
+        self.compensate = compensate
+        self.eso = ExtendedStateObserver(config.eso, batch)
+        law_params = config.ntsmc_adrc if compensate else config.ntsmc
+        self.law = NtsmcLaw(law_params, config.eso.input_gain_m_s3, batch)
+        self._zeros = np.zeros(batch)
+        self.surface = np.zeros(batch)
+
+    def reset(self, position_m: float | np.ndarray = 0.0) -> None:
+        super().reset(position_m)
+        self.eso.reset(position_m)
+        self.surface = np.zeros(self.batch)
+
+    def _command(self, y: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        z = self.eso.step(y, self.u, self.period_s)
+        jerk = ref[:, 2] if self.law.params.law == "printed" else ref[:, 3]
+        f_hat = z[:, 3] if self.compensate else self._zeros
+        out = self.law(z[:, 0] - ref[:, 0], z[:, 1] - ref[:, 1], z[:, 2] - ref[:, 2],
+                       jerk, f_hat)
+        self.surface = out[:, 1]
+        return out[:, 0]
+
+    @property
+    def estimate(self) -> np.ndarray:
+        return self.eso.z
+
+
+class PidFeedForward(_TdController):
+    """Industrial baseline: PID on y with velocity feed-forward and anti-windup."""
+
+    name = "pid_ff"
+
+    def __init__(self, config: ControllerConfig, period_s: float, batch: int = 1) -> None:
+        super().__init__(config, period_s, batch)
+        self.params = config.pid_ff
+        self.reset()
+
+    def reset(self, position_m: float | np.ndarray = 0.0) -> None:
+        super().reset(position_m)
+        self._integral = np.zeros(self.batch)
+        self._deriv = np.zeros(self.batch)
+        self._prev_e = np.zeros(self.batch)
+
+    def _command(self, y: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        p, dt = self.params, self.period_s
+        kp = p.bandwidth_rad_s / p.velocity_gain_m_s
+        e = ref[:, 0] - y
+        u = kp * e
+        if p.feedforward:
+            u = u + ref[:, 1] / p.velocity_gain_m_s
+        if p.derivative_time_s > 0.0:
+            a = dt / (p.derivative_filter_s + dt)
+            self._deriv += a * ((e - self._prev_e) / dt - self._deriv)
+            u = u + kp * p.derivative_time_s * self._deriv
+        self._prev_e = e
+        if p.integral_time_s > 0.0:
+            candidate = self._integral + kp * dt / p.integral_time_s * e
+            # conditional integration: do not wind up while the valve is saturated
+            self._integral = np.where(np.abs(u + candidate) <= 1.0, candidate, self._integral)
+            u = u + self._integral
+        return u
+
+
+CONTROLLERS = ("ntsmc_adrc", "ntsmc", "pid_ff")
+
+
+def make_controller(name: str, config: ControllerConfig, period_s: float,
+                    batch: int = 1) -> Controller:
+    """Build controller `name` (one of `CONTROLLERS`)."""
+    if name == "ntsmc_adrc":
+        return NtsmcAdrc(config, period_s, batch)
+    if name == "ntsmc":
+        return NtsmcAdrc(config, period_s, batch, compensate=False)
+    if name == "pid_ff":
+        return PidFeedForward(config, period_s, batch)
+    raise ControllerError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")

@@ -1,0 +1,121 @@
+"""Tracking differentiators: fhan (eq. 8) and third-order TDs (eq. 7 and a convergent one)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from rollservo_core.params import spec
+
+
+@numba.njit(cache=True)
+def fhan(x1_minus_v, x2, r, h):
+    """Han's time-optimal synthesis function, eq. 8.
+
+    Parameters
+    ----------
+    x1_minus_v : float
+        Tracking error x1 - v.
+    x2 : float
+        Rate of x1.
+    r : float
+        Speed factor (acceleration limit, units of x per s^2).
+    h : float
+        Filter factor, s.
+
+    The paper prints ``r sing(a)`` for ``|a| > d``; the standard (and stable) form, used
+    here, is ``-r sign(a)``.
+    """
+    d = r * h
+    d0 = h * d
+    y = x1_minus_v + h * x2
+    a0 = math.sqrt(d * d + 8.0 * r * abs(y))
+    if abs(y) > d0:
+        a = x2 + 0.5 * (a0 - d) * (1.0 if y > 0.0 else -1.0)
+    else:
+        a = x2 + y / h
+    if abs(a) > d:
+        return -r * (1.0 if a > 0.0 else -1.0)
+    return -r * a / d
+
+
+@numba.njit(cache=True)
+def _printed_td_step(state, v, dt, r, h, out):
+    """Eq. 7 as printed: fhan drives the third integrator; no feedback on x3 (diverges)."""
+    for i in range(state.shape[0]):
+        s = state[i]
+        u = fhan(s[0] - v[i], s[1], r, h)
+        s[0] += dt * s[1]
+        s[1] += dt * s[2]
+        s[2] += dt * u
+        out[i, 0], out[i, 1], out[i, 2], out[i, 3] = s[0], s[1], s[2], u
+
+
+@numba.njit(cache=True)
+def _cascade_td_step(state, v, dt, r, r2, h, out):
+    """Two fhan TDs in cascade: (x1, x2) tracks v; (y1, y2) tracks x2, so y2 ~ v''."""
+    for i in range(state.shape[0]):
+        s = state[i]
+        u1 = fhan(s[0] - v[i], s[1], r, h)
+        u2 = fhan(s[2] - s[1], s[3], r2, h)
+        s[0] += dt * s[1]
+        s[1] += dt * u1
+        s[2] += dt * s[3]
+        s[3] += dt * u2
+        out[i, 0], out[i, 1], out[i, 2], out[i, 3] = s[0], s[1], s[3], u2
+
+
+@dataclass(frozen=True)
+class TdParams:
+    """Third-order tracking differentiator of the reference x_d."""
+
+    form: str = spec("cascade", choices=("cascade", "printed"),
+                     doc="cascade: convergent default; printed: eq. 7 as printed")
+    speed_m_s2: float = spec(1.0, "m/s^2", low=0.0, low_open=True,
+                             doc="r of the first fhan stage (acceleration limit)")
+    speed2_m_s3: float = spec(100.0, "m/s^3", low=0.0, low_open=True,
+                              doc="r of the second fhan stage (jerk limit; cascade only)")
+    filter_factor_s: float = spec(0.002, "s", low=0.0, low_open=True, doc="h of fhan")
+
+
+class ThirdOrderTD:
+    """Third-order TD giving (v1, v2, v3, v4) ~ (v, v', v'', v''') for a batch.
+
+    ``form="printed"`` is eq. 7 with fhan(x1 - v, x2, r, h) driving x3' and no feedback on
+    x3: it diverges on a sine (kept for reproduction). ``form="cascade"`` feeds the rate of
+    a second-order fhan TD into a second one, which converges and tracks v, v', v''.
+    Discrete (forward Euler) at the step ``dt`` given to `step`, as in eq. 7.
+    """
+
+    def __init__(self, params: TdParams, batch: int = 1) -> None:
+        self.params = params
+        self.batch = batch
+        self._out = np.zeros((batch, 4))
+        self.reset()
+
+    def reset(self, value: np.ndarray | float = 0.0) -> None:
+        """Rest at `value` with zero derivatives."""
+        n = 4 if self.params.form == "cascade" else 3
+        self._state = np.zeros((self.batch, n))
+        self._state[:, 0] = value
+        self._out[:] = 0.0
+        self._out[:, 0] = value
+
+    def step(self, v: np.ndarray, dt: float) -> np.ndarray:
+        """Advance by `dt` towards input `v`; returns a view of (N, 4) outputs."""
+        p = self.params
+        v = np.broadcast_to(np.asarray(v, dtype=float), (self.batch,))
+        if p.form == "cascade":
+            _cascade_td_step(self._state, v, dt, p.speed_m_s2, p.speed2_m_s3,
+                             p.filter_factor_s, self._out)
+        else:
+            _printed_td_step(self._state, v, dt, p.speed_m_s2, p.filter_factor_s, self._out)
+        return self._out
+
+    @property
+    def output(self) -> np.ndarray:
+        """(N, 4): tracked value, first, second and third derivative."""
+        return self._out

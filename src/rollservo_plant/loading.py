@@ -1,0 +1,89 @@
+"""External loading of the cylinder: load force F_L(t), spring k(t), disturbance force F_d(t).
+
+All forces oppose extension (eq. 4: ``A_p p_l = m x'' + B_p x' + k x + F_L``). The paper's
+disturbance ``d(t)`` is a jerk (m/s^3) in the x3 equation of eq. 5; from eq. 5,
+``d = -F'/m - 4 beta_e C_t F / (m V)``, so ``d = D sin(w t)`` corresponds to the force
+``F_d = (m D / w) cos(w t)`` (the C_t term is 2.5e-7 of it and neglected in that mapping).
+Scenarios state F_d in newtons; `paper_jerk_to_force_amplitude` does the conversion.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from rollservo_core.params import spec
+
+
+@dataclass(frozen=True)
+class LoadParams:
+    """Load schedule of one scenario, SI units."""
+
+    force_n: float = spec(0.0, "N", doc="load force F_L before the step")
+    force_after_step_n: float = spec(math.nan, "N",
+                                     doc="F_L after step_time_s (nan: no step)")
+    spring_after_step_n_per_m: float = spec(math.nan, "N/m",
+                                            doc="spring k after step_time_s (nan: no change)")
+    step_time_s: float = spec(math.inf, "s", low=0.0, doc="time of the load step")
+    disturbance_amplitude_n: float = spec(0.0, "N", doc="F_d = A cos(w t + phi)")
+    disturbance_angular_frequency_rad_s: float = spec(1.0, "rad/s", low=0.0)
+    disturbance_phase_rad: float = spec(0.0, "rad")
+
+    def validate(self) -> None:  # nan is the documented 'no step' marker
+        pass
+
+
+def paper_jerk_to_force_amplitude(jerk_amplitude_m_s3: float, angular_frequency_rad_s: float,
+                                  mass_kg: float) -> float:
+    """Force amplitude (N) of ``F_d = A cos(w t)`` that produces ``d = D sin(w t)`` (m/s^3)."""
+    return mass_kg * jerk_amplitude_m_s3 / angular_frequency_rad_s
+
+
+class LoadSchedule:
+    """Evaluates F(t) = F_L(t) + F_d(t), dF/dt and k(t) for a batch of rigs.
+
+    Parameters
+    ----------
+    load : LoadParams
+        Schedule shared by all rigs of the batch.
+    spring_n_per_m : array_like
+        Spring stiffness before the step, one per rig (N/m).
+    """
+
+    def __init__(self, load: LoadParams, spring_n_per_m: np.ndarray) -> None:
+        self.load = load
+        self._spring_before = np.asarray(spring_n_per_m, dtype=float)
+        after = load.spring_after_step_n_per_m
+        self._spring_after = self._spring_before if math.isnan(after) else np.full_like(
+            self._spring_before, after)
+        self._force_after = load.force_n if math.isnan(load.force_after_step_n) else \
+            load.force_after_step_n
+
+    @property
+    def has_step(self) -> bool:
+        """True when F_L or k changes at ``step_time_s``."""
+        return math.isfinite(self.load.step_time_s) and (
+            self._force_after != self.load.force_n
+            or self._spring_after is not self._spring_before)
+
+    def load_force(self, t: float) -> float:
+        """F_L(t) in N."""
+        return self._force_after if t >= self.load.step_time_s else self.load.force_n
+
+    def disturbance_force(self, t: float) -> float:
+        """F_d(t) in N."""
+        p = self.load
+        return p.disturbance_amplitude_n * math.cos(
+            p.disturbance_angular_frequency_rad_s * t + p.disturbance_phase_rad)
+
+    def disturbance_force_rate(self, t: float) -> float:
+        """dF_d/dt in N/s."""
+        p = self.load
+        w = p.disturbance_angular_frequency_rad_s
+        return -p.disturbance_amplitude_n * w * math.sin(w * t + p.disturbance_phase_rad)
+
+    def spring(self, t: float) -> np.ndarray:
+        """k(t) per rig in N/m."""
+        return self._spring_after if t >= self.load.step_time_s else self._spring_before
