@@ -100,6 +100,7 @@ class _TdController:
         self.td = ThirdOrderTD(config.td, batch)
         self.u = np.zeros(batch)
         self.rejected_measurements = np.zeros(batch, dtype=np.int64)
+        self.recoveries = np.zeros(batch, dtype=np.int64)
         self._last_y = np.zeros(batch)
 
     def reset(self, position_m: float | np.ndarray = 0.0) -> None:
@@ -107,6 +108,7 @@ class _TdController:
         self.td.reset(position_m)
         self.u = np.zeros(self.batch)
         self.rejected_measurements[:] = 0
+        self.recoveries[:] = 0
         self._last_y = np.broadcast_to(np.asarray(position_m, float), (self.batch,)).copy()
 
     def step(self, y: np.ndarray | float, x_d: np.ndarray | float) -> np.ndarray:
@@ -120,8 +122,17 @@ class _TdController:
         x_d = np.asarray(x_d, dtype=float)
         ref = self.td.step(x_d if np.isfinite(x_d).all() else self.td.output[:, 0],
                            self.period_s)
-        self.u = np.clip(self._command(y, ref), -1.0, 1.0)
+        u = self._command(y, ref)
+        diverged = ~np.isfinite(u)
+        if diverged.any():  # never hand nan/inf to the valve: restart the estimator instead
+            self.recoveries += diverged
+            self._recover(diverged, y)
+            u = np.where(diverged, 0.0, u)
+        self.u = np.clip(u, -1.0, 1.0)
         return self.u
+
+    def _recover(self, rows: np.ndarray, y: np.ndarray) -> None:
+        """Restart the internal state of the rigs in `rows` at the measurement `y`."""
 
     def _command(self, y: np.ndarray, ref: np.ndarray) -> np.ndarray:
         raise NotImplementedError
@@ -159,6 +170,10 @@ class NtsmcAdrc(_TdController):
         super().reset(position_m)
         self.eso.reset(position_m)
         self.surface = np.zeros(self.batch)
+
+    def _recover(self, rows: np.ndarray, y: np.ndarray) -> None:
+        self.eso.z[rows] = 0.0
+        self.eso.z[rows, 0] = y[rows]
 
     def _command(self, y: np.ndarray, ref: np.ndarray) -> np.ndarray:
         z = self.eso.step(y, self.u, self.period_s)

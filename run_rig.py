@@ -1,0 +1,74 @@
+#!/usr/bin/env python3
+"""rollservo: run the hydraulic gap-control rig.
+
+``python run_rig.py`` runs the default scenario. ``--offline`` runs the same plant and
+controller code without middleware at the scenario's control period.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent / "src"))
+
+from rollservo_controller.controllers import CONTROLLERS  # noqa: E402
+from rollservo_core.errors import ConfigError, ParameterError  # noqa: E402
+from rollservo_core.scenario import DEFAULT_SCENARIO  # noqa: E402
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenario", default=DEFAULT_SCENARIO,
+                        help="name in config/scenarios/ or path to a scenario YAML "
+                             f"(default {DEFAULT_SCENARIO})")
+    parser.add_argument("--controller", default="ntsmc_adrc",
+                        help=f"one of {', '.join(CONTROLLERS)}, or 'all' (offline only)")
+    parser.add_argument("--duration", type=float, default=None, metavar="S",
+                        help="override the scenario duration, s")
+    parser.add_argument("--metrics-json", metavar="FILE", help="write the metrics as JSON")
+    parser.add_argument("--offline", action="store_true",
+                        help="run the core without ROS (simulated time, as fast as possible)")
+    parser.add_argument("--plots", metavar="DIR", help="offline: write PNG figures to DIR")
+    return parser
+
+
+def run_offline(args: argparse.Namespace) -> int:
+    from rollservo_core.metrics import compute_metrics, format_table, write_metrics_json
+    from rollservo_core.scenario import load_scenario
+    from rollservo_core.simulator import simulate
+
+    scenario = load_scenario(args.scenario)
+    names = list(CONTROLLERS) if args.controller == "all" else [args.controller]
+    series = [simulate(scenario, name, duration_s=args.duration)[0] for name in names]
+    rows = [compute_metrics(ts) for ts in series]
+    print(f"scenario {scenario.name} ({scenario.run.description}), offline, "
+          f"T = {scenario.run.control_period_s * 1e3:g} ms")
+    print(format_table(rows))
+    if args.metrics_json:
+        write_metrics_json(rows[0] if len(rows) == 1 else rows, args.metrics_json)
+    if args.plots:
+        from rollservo_core.plots import plot_comparison
+
+        for path in plot_comparison(series, args.plots):
+            print(f"wrote {path}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.controller != "all" and args.controller not in CONTROLLERS:
+        print(f"error: unknown controller {args.controller!r}; choose one of "
+              f"{', '.join(CONTROLLERS)}", file=sys.stderr)
+        return 2
+    try:
+        return run_offline(args)
+    except (ConfigError, ParameterError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,41 @@
+import numpy as np
+import pytest
+
+from rollservo_core.metrics import compute_metrics, step_response
+from rollservo_core.timeseries import TimeSeries
+
+
+def _series(x, x_d, u, **meta):
+    t = np.arange(len(x)) * 1e-3
+    return TimeSeries.from_mapping(t, {"x": x, "x_d": x_d, "u": u},
+                                   {"control_period_s": 1e-3, "settle_time_s": 0.5, **meta})
+
+
+def test_errors_after_settle_ignore_the_transient():
+    n = 1000
+    x_d = np.zeros(n)
+    x = np.where(np.arange(n) < 400, 1e-3, 1e-6)
+    m = compute_metrics(_series(x, x_d, np.zeros(n), amplitude_m=1e-3))
+    assert m["max_abs_error_m"] == pytest.approx(1e-3)
+    assert m["max_abs_error_after_settle_m"] == pytest.approx(1e-6)
+    assert m["max_abs_error_after_settle_pct"] == pytest.approx(0.1)
+
+
+def test_control_total_variation_is_per_second():
+    u = np.tile([0.0, 0.1], 500)  # 999 jumps of 0.1 in 1 s
+    m = compute_metrics(_series(np.zeros(1000), np.zeros(1000), u, amplitude_m=1.0))
+    assert m["control_tv_per_s"] == pytest.approx(99.9)
+
+
+def test_step_response_settle_time_and_overshoot():
+    t = np.arange(0, 1, 1e-3)
+    x = np.where(t < 0.1, 0.0, 1.0 + 0.1 * np.exp(-(t - 0.1) / 0.05))
+    settle, overshoot = step_response(t, x, 0.1, 0.0, 1.0)
+    assert overshoot == pytest.approx(0.1, rel=1e-3)
+    assert settle == pytest.approx(0.05 * np.log(5), abs=2e-3)  # 0.1 e^-t/tau = 0.02
+
+
+def test_step_that_never_settles_reports_nan():
+    t = np.arange(0, 1, 1e-3)
+    settle, _ = step_response(t, np.zeros_like(t), 0.1, 0.0, 1.0)
+    assert np.isnan(settle)
