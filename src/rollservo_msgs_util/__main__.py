@@ -1,0 +1,180 @@
+"""Command line: ``python -m rollservo_msgs_util record|replay|info ...``.
+
+Exit codes: 0 success (also after SIGINT/SIGTERM), 2 error (one ``error: ...`` line on
+stderr, no traceback; argparse usage errors also exit 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import warnings
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+from rollservo_msgs_util.bag.errors import BagError
+
+EXIT_OK = 0
+EXIT_ERROR = 2
+
+
+def _domain_id(text: str) -> int:
+    value = int(text)
+    if not 0 <= value <= 232:
+        raise argparse.ArgumentTypeError(f"domain id must be 0..232, got {value}")
+    return value
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m rollservo_msgs_util",
+                                     description="rosbag2-compatible MCAP bags")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    rec = sub.add_parser("record", help="record every topic of a ROS domain",
+                         description="Record every topic of the domain (also ones appearing "
+                         "later) until SIGINT/SIGTERM. Prints 'READY <bag dir>' when "
+                         "recording and 'SAVED <bag dir> <n> messages' on exit.")
+    rec.add_argument("--output", "-o", required=True, help="bag directory to create")
+    rec.add_argument("--domain-id", type=_domain_id, help="ROS domain id (default ROS_DOMAIN_ID)")
+    rec.add_argument("--exclude", metavar="REGEX", help="do not record topics matching REGEX "
+                     "(re.search)")
+    rec.add_argument("--compression", choices=["auto", "zstd", "lz4", "none"], default="auto",
+                     help="chunk compression (default: zstd if available)")
+    rec.add_argument("--summary-json", metavar="FILE", type=Path,
+                     help="on exit write bag path, per-topic counts and status to FILE")
+    rec.add_argument("--queue-depth", type=int, default=1000,
+                     help="subscription queue depth in messages (default 1000)")
+    rec.add_argument("--discovery-interval", type=float, default=0.5, metavar="S",
+                     help="graph polling period in s (default 0.5)")
+
+    play = sub.add_parser("replay", help="republish a bag",
+                          description="Republish recorded messages with recorded timing/QoS.")
+    play.add_argument("bag", help="bag directory or .mcap file")
+    play.add_argument("--rate", type=float, default=1.0, help="speed factor (default 1)")
+    play.add_argument("--loop", action="store_true", help="repeat until SIGINT")
+    play.add_argument("--topics", nargs="+", metavar="TOPIC", help="only these topics")
+    play.add_argument("--clock", action="store_true", help="publish /clock from bag time")
+    play.add_argument("--clock-hz", type=float, default=100.0, help="/clock rate (default 100)")
+    play.add_argument("--domain-id", type=_domain_id, help="ROS domain id (default ROS_DOMAIN_ID)")
+    play.add_argument("--wait-for-subscribers", action="store_true",
+                      help="start only when every replayed topic has a subscriber")
+    play.add_argument("--queue-depth", type=int, default=1000,
+                      help="publisher queue depth in messages (default 1000)")
+
+    info = sub.add_parser("info", help="summarise a bag (like ros2 bag info)")
+    info.add_argument("bag", help="bag directory or .mcap file")
+    return parser
+
+
+def _size(n: int) -> str:
+    value = float(n)
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if value < 1024 or unit == "GiB":
+            return f"{value:.0f} {unit}" if unit == "B" else f"{value:.1f} {unit}"
+        value /= 1024
+    raise AssertionError("unreachable")
+
+
+def _stamp(ns: int) -> str:
+    when = datetime.fromtimestamp(ns / 1e9)
+    return f"{when.strftime('%b %e %Y %H:%M:%S')}.{when.microsecond // 1000:03d} ({ns / 1e9:.3f})"
+
+
+def _info(args: argparse.Namespace) -> int:
+    from rollservo_msgs_util.bag.reader import BagReader
+
+    bag = BagReader(args.bag)
+    start, end = bag.start_time_ns, bag.end_time_ns
+    label = "Files:"
+    lines = []
+    for path in bag.files:
+        lines.append(f"{label:<19}{path.name}")
+        label = ""
+    lines += [
+        f"{'Bag size:':<19}{_size(bag.size_bytes)}",
+        f"{'Storage id:':<19}mcap",
+        f"{'ROS Distro:':<19}{(bag.metadata or {}).get('ros_distro', 'unknown')}",
+        f"{'Duration:':<19}{((end - start) if start is not None else 0) / 1e9:.3f}s",
+    ]
+    if start is not None:
+        lines += [f"{'Start:':<19}{_stamp(start)}", f"{'End:':<19}{_stamp(end)}"]
+    lines.append(f"{'Messages:':<19}{bag.message_count}")
+    if bag.truncated:
+        lines.append(f"{'Truncated:':<19}yes (read up to the last complete chunk)")
+    label = "Topic information:"
+    for topic in sorted(bag.topics.values(), key=lambda t: t.name):
+        lines.append(f"{label:<19}Topic: {topic.name} | Type: {topic.type} | "
+                     f"Count: {topic.message_count} | "
+                     f"Serialization Format: {topic.serialization_format}")
+        label = ""
+    if not bag.topics:
+        lines.append(label)
+    print("\n".join(lines))
+    return EXIT_OK
+
+
+def _write_summary(path: Path | None, summary: dict[str, Any]) -> None:
+    if path is None:
+        return
+    try:
+        path.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    except OSError as err:
+        print(f"error: cannot write summary {path}: {err.strerror}", file=sys.stderr)
+
+
+def _record(args: argparse.Namespace) -> int:
+    from rollservo_msgs_util.bag.recorder import Recorder
+
+    recorder = Recorder(args.output, domain_id=args.domain_id, exclude=args.exclude,
+                        compression=args.compression, queue_depth=args.queue_depth,
+                        discovery_interval_s=args.discovery_interval)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: recorder.request_stop())
+    try:
+        recorder.run(on_ready=lambda: print(f"READY {recorder.bag_dir}", flush=True))
+    except BagError as err:
+        _write_summary(args.summary_json, {**recorder.summary(), "status": "error",
+                                           "error": str(err)})
+        raise
+    summary = recorder.summary()
+    _write_summary(args.summary_json, {**summary, "status": "ok", "error": None})
+    print(f"SAVED {summary['bag']} {summary['message_count']} messages", flush=True)
+    return EXIT_OK
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from rollservo_msgs_util.bag.replay import Player
+
+    player = Player(args.bag, rate=args.rate, loop=args.loop, topics=args.topics,
+                    clock=args.clock, clock_hz=args.clock_hz, domain_id=args.domain_id,
+                    wait_for_subscribers=args.wait_for_subscribers,
+                    queue_depth=args.queue_depth)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: player.request_stop())
+    player.run()
+    print(f"REPLAYED {sum(player.published.values())} messages from {player.reader.path}",
+          flush=True)
+    return EXIT_OK
+
+
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"warning: {message}", file=sys.stderr)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the CLI; return the exit code."""
+    args = _parser().parse_args(argv)
+    warnings.showwarning = _one_line_warning
+    handlers = {"record": _record, "replay": _replay, "info": _info}
+    try:
+        return handlers[args.command](args)
+    except BagError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_ERROR
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,284 @@
+"""Record every topic of a ROS domain into a rosbag2 MCAP bag.
+
+Design (measured on this 2-core machine, see ``README_SECTION.md``):
+
+* rclpy ``SingleThreadedExecutor``; raw subscriptions (serialized bytes, never
+  deserialised or re-serialised). The EventsExecutor lost 20-40 % of a 1 kHz raw stream.
+* The ROS graph is polled every ``discovery_interval_s``; a topic is subscribed as soon as
+  it has a publisher. The subscription requests ``reliable`` only if every publisher
+  offers it, ``transient_local`` only if every publisher offers it (rosbag2's rule); if a
+  later publisher needs a weaker QoS, the subscription is recreated with it.
+* ``log_time`` = rmw ``received_timestamp``, ``publish_time`` = rmw ``source_timestamp``
+  (ns, system clock), both from the message info of the raw take.
+* On stop, messages already queued in the subscriptions are drained (until 50 ms pass
+  without one, at most 0.5 s) before the bag is closed.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+
+from rollservo_msgs_util.bag.errors import BagError
+from rollservo_msgs_util.bag.msgdefs import get_message_class, message_definition, \
+    type_description_hash
+from rollservo_msgs_util.bag.qos import QosProfile
+from rollservo_msgs_util.bag.writer import Rosbag2McapWriter
+
+NODE_NAME = "rollservo_bag_recorder"
+_DRAIN_QUIET_S = 0.05
+_DRAIN_MAX_S = 0.5
+
+
+def qos_from_rclpy(qos: QoSProfile) -> QosProfile:
+    """Convert an rclpy QoS profile (e.g. from the graph) to the bag representation."""
+    return QosProfile(
+        history=qos.history.name.lower(),
+        depth=int(qos.depth),
+        reliability=qos.reliability.name.lower(),
+        durability=qos.durability.name.lower(),
+        deadline_ns=qos.deadline.nanoseconds,
+        lifespan_ns=qos.lifespan.nanoseconds,
+        liveliness=qos.liveliness.name.lower(),
+        liveliness_lease_duration_ns=qos.liveliness_lease_duration.nanoseconds,
+        avoid_ros_namespace_conventions=bool(qos.avoid_ros_namespace_conventions),
+    )
+
+
+def request_for_offers(offers: list[QoSProfile], depth: int) -> QoSProfile:
+    """Return the subscription QoS compatible with every offered profile.
+
+    Parameters
+    ----------
+    offers : list of rclpy QoSProfile
+        Profiles of the topic's publishers (non-empty).
+    depth : int
+        Subscription queue depth in messages (KEEP_LAST).
+    """
+    reliable = all(o.reliability == ReliabilityPolicy.RELIABLE for o in offers)
+    latched = all(o.durability == DurabilityPolicy.TRANSIENT_LOCAL for o in offers)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
+    )
+
+
+@dataclass
+class _Recorded:
+    type_name: str
+    msg_class: type
+    qos: QoSProfile
+    subscription: Any
+
+
+class Recorder:
+    """Record all topics of one ROS domain into a new bag directory.
+
+    Parameters
+    ----------
+    output : str or Path
+        Bag directory to create (must not exist or be empty).
+    domain_id : int, optional
+        ROS domain id; default ``ROS_DOMAIN_ID`` (or 0).
+    exclude : str, optional
+        Regular expression; topics it matches (``re.search``) are not recorded.
+    compression : str
+        Chunk compression, see :class:`Rosbag2McapWriter`.
+    queue_depth : int
+        Subscription KEEP_LAST depth in messages; large, so bursts are not dropped.
+    discovery_interval_s : float
+        Graph polling period in s.
+    flush_interval_s : float
+        Longest time in s that recorded messages stay in memory only.
+
+    Examples
+    --------
+    >>> rec = Recorder("out/run1", domain_id=42)                         # doctest: +SKIP
+    >>> signal.signal(signal.SIGINT, lambda *_: rec.request_stop())      # doctest: +SKIP
+    >>> rec.run(on_ready=lambda: print("ready"))                          # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        output: str | os.PathLike[str],
+        *,
+        domain_id: int | None = None,
+        exclude: str | None = None,
+        compression: str = "auto",
+        queue_depth: int = 1000,
+        discovery_interval_s: float = 0.5,
+        flush_interval_s: float = 0.5,
+    ) -> None:
+        try:
+            self._exclude = re.compile(exclude) if exclude else None
+        except re.error as err:
+            raise BagError(f"invalid --exclude regular expression {exclude!r}: {err}") from None
+        self.writer = Rosbag2McapWriter(output, compression=compression,
+                                        flush_interval_s=flush_interval_s)
+        self._domain_id = domain_id
+        self._queue_depth = queue_depth
+        self._discovery_interval_s = discovery_interval_s
+        self._stop = False
+        self._recorded: dict[str, _Recorded] = {}
+        self._skipped: set[str] = set()
+        self._node: Node | None = None
+
+    @property
+    def bag_dir(self) -> Path:
+        """The bag directory (absolute)."""
+        return self.writer.bag_dir
+
+    def request_stop(self) -> None:
+        """Ask :meth:`run` to drain, close the bag and return. Safe in a signal handler."""
+        self._stop = True
+
+    def run(self, on_ready: Callable[[], None] | None = None) -> None:
+        """Record until :meth:`request_stop`; the bag is closed on return.
+
+        Parameters
+        ----------
+        on_ready : callable, optional
+            Called once the bag is open and the topics present now are subscribed.
+
+        Raises
+        ------
+        BagError
+            If the bag cannot be created or written (e.g. disk full).
+        """
+        context = Context()
+        rclpy.init(args=[], context=context, domain_id=self._domain_id,
+                   signal_handler_options=SignalHandlerOptions.NO)
+        try:
+            self.writer.open()
+            self._node = Node(NODE_NAME, context=context, start_parameter_services=False)
+            executor = SingleThreadedExecutor(context=context)
+            executor.add_node(self._node)
+            self._poll_graph()
+            if on_ready is not None:
+                on_ready()
+            next_poll = time.monotonic() + self._discovery_interval_s
+            while not self._stop:
+                executor.spin_once(timeout_sec=0.1)
+                self.writer.flush_if_due()
+                if time.monotonic() >= next_poll:
+                    self._poll_graph()
+                    next_poll = time.monotonic() + self._discovery_interval_s
+            self._drain(executor)
+            self.writer.close()
+        finally:
+            if self.writer.is_open:
+                try:
+                    self.writer.close()
+                except BagError:
+                    pass  # the error that got us here is the one to report
+            if self._node is not None:
+                self._node.destroy_node()
+            context.try_shutdown()
+
+    def summary(self) -> dict[str, Any]:
+        """Bag path and per-topic message counts (JSON-serialisable)."""
+        counts = self.writer.message_counts
+        types = self.writer.topic_types
+        return {
+            "bag": str(self.writer.bag_dir),
+            "mcap": str(self.writer.mcap_path),
+            "message_count": self.writer.message_count,
+            "topics": {name: {"type": types[name], "message_count": counts[name]}
+                       for name in counts},
+        }
+
+    # -- internals -------------------------------------------------------------------------
+
+    def _drain(self, executor: SingleThreadedExecutor) -> None:
+        deadline = time.monotonic() + _DRAIN_MAX_S
+        while time.monotonic() < deadline:
+            before = self.writer.message_count
+            executor.spin_once(timeout_sec=_DRAIN_QUIET_S)
+            if self.writer.message_count == before:
+                return
+
+    def _poll_graph(self) -> None:
+        node = self._node
+        for topic, types in node.get_topic_names_and_types():
+            if topic in self._skipped:
+                continue
+            if self._exclude is not None and self._exclude.search(topic):
+                self._skipped.add(topic)
+                continue
+            endpoints = node.get_publishers_info_by_topic(topic)
+            if not endpoints:
+                continue
+            offers = [e.qos_profile for e in endpoints]
+            recorded = self._recorded.get(topic)
+            if recorded is None:
+                self._start_topic(topic, types, endpoints)
+            else:
+                self._adapt_qos(topic, recorded, offers)
+
+    def _start_topic(self, topic: str, types: list[str], endpoints: list[Any]) -> None:
+        logger = self._node.get_logger()
+        type_name = endpoints[0].topic_type or types[0]
+        if len(set(types)) > 1:
+            logger.warning(f"topic {topic} has several types {types}; recording {type_name}")
+        try:
+            msg_class = get_message_class(type_name)
+            graph_hash = endpoints[0].topic_type_hash
+            type_hash = (str(graph_hash) if graph_hash.version >= 0
+                         else type_description_hash(type_name))
+            definition = message_definition(type_name)
+        except BagError as err:
+            logger.warning(f"not recording {topic}: {err}")
+            self._skipped.add(topic)
+            return
+        offers = [e.qos_profile for e in endpoints]
+        self.writer.add_topic(topic, type_name, [qos_from_rclpy(q) for q in offers],
+                              type_hash=type_hash, message_definition_text=definition)
+        qos = request_for_offers(offers, self._queue_depth)
+        self._recorded[topic] = _Recorded(type_name, msg_class, qos,
+                                          self._subscribe(topic, msg_class, qos))
+        logger.info(f"recording {topic} [{type_name}] {qos.reliability.name.lower()}/"
+                    f"{qos.durability.name.lower()}")
+
+    def _adapt_qos(self, topic: str, recorded: _Recorded, offers: list[QoSProfile]) -> None:
+        wanted = request_for_offers(offers, self._queue_depth)
+        weaker_reliability = (recorded.qos.reliability == ReliabilityPolicy.RELIABLE
+                              and wanted.reliability != ReliabilityPolicy.RELIABLE)
+        weaker_durability = (recorded.qos.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                             and wanted.durability != DurabilityPolicy.TRANSIENT_LOCAL)
+        if not (weaker_reliability or weaker_durability):
+            return
+        qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=self._queue_depth,
+            reliability=wanted.reliability if weaker_reliability else recorded.qos.reliability,
+            durability=wanted.durability if weaker_durability else recorded.qos.durability,
+        )
+        self._node.get_logger().warning(
+            f"a new publisher on {topic} offers weaker QoS; resubscribing "
+            f"{qos.reliability.name.lower()}/{qos.durability.name.lower()}")
+        self._node.destroy_subscription(recorded.subscription)
+        recorded.qos = qos
+        recorded.subscription = self._subscribe(topic, recorded.msg_class, qos)
+
+    def _subscribe(self, topic: str, msg_class: type, qos: QoSProfile) -> Any:
+        write = self.writer.write
+        now = time.time_ns
+
+        def on_message(data: bytes, info: dict[str, Any]) -> None:
+            received = info.get("received_timestamp") or now()
+            write(topic, data, received, info.get("source_timestamp") or received)
+
+        return self._node.create_subscription(msg_class, topic, on_message, qos, raw=True)
