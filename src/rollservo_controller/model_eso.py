@@ -1,0 +1,657 @@
+"""Model-assisted, exactly discretised ESO and a discrete-time NTSMC law for the 1 kHz loop.
+
+Why this module exists
+----------------------
+At a 1 ms control period the loop's Nyquist frequency (3142 rad/s) sits on the 445 Hz
+hydraulic resonance of the cylinder. The paper's model-free design (eq. 9 ESO, forward
+Euler, total disturbance ``f`` estimated by z4; eq. 12 continuous-time NTSMC law) then has
+to estimate the whole ``a2 x2`` term (about 7800 m/s^3 for a 1 mm, 1 rad/s sine) through a
+sampled observer whose bandwidth is limited to a fraction of the resonance, and it does not
+track (about 14 % best case, most settings unstable). Here the *known* part of eq. 5,
+
+    x''' = a1 x1 + a2 x2 + a3 x3 + b0 u + d,                                   (eq. 5)
+
+is put into the observer and into the control law, and both are designed in discrete time
+on the exact zero-order-hold (ZOH) model, so the resonance is part of the design instead of
+a disturbance:
+
+* `ModelAssistedESO` -- fourth-order ESO (eq. 9 structure: z1..z3 = x, x', x''; z4 = the
+  *residual* disturbance, i.e. everything of x''' that the a1..a3 / b0 model does not
+  explain). ZOH discretisation of the extended model, gains by Ackermann pole placement
+  at ``exp(-w_o T)``, optional fal shaping of the innovation (eq. 10), current-estimator
+  form (the estimate used at sample k already contains y(k)), the command actually
+  applied (after saturation) as input.
+* `DiscreteNtsmcLaw` -- the eq. 11 surface on the estimated errors with regularised
+  fractional powers, and an eq. 12-type law derived for the sampled system: the model
+  terms and z4 are compensated through the one-step ZOH prediction, a discrete reaching
+  law with a boundary layer replaces ``M sgn(s)``.
+* `ModelAssistedNtsmcAdrc` -- TD (eq. 7-8, the project's convergent cascade TD) ->
+  `ModelAssistedESO` -> `DiscreteNtsmcLaw`, on the same interface as the controllers of
+  `rollservo_controller.controllers` (``reset``, ``step(y, x_d)``, ``reference``,
+  ``estimate``, ``rejected_measurements``).
+
+Everything is pure numpy (no scipy): `expm` is scaling-and-squaring with a diagonal Pade
+approximant, `acker` is Ackermann's formula in time-scaled coordinates. Per-sample work
+runs in numba kernels over the batch dimension (N, ...).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+
+from rollservo_core.errors import ParameterError
+from rollservo_core.params import spec
+from rollservo_controller.td import TdParams, ThirdOrderTD
+from rollservo_plant.params import PlantParams
+
+# ----------------------------------------------------------------------------------------
+# Linear-algebra helpers (numpy only)
+# ----------------------------------------------------------------------------------------
+
+_PADE_ORDER = 8
+
+
+def expm(a: np.ndarray) -> np.ndarray:
+    """Matrix exponential by scaling and squaring with a diagonal Pade approximant.
+
+    Parameters
+    ----------
+    a : ndarray, shape (n, n)
+        Real square matrix.
+
+    Returns
+    -------
+    ndarray, shape (n, n)
+        ``exp(a)``.
+
+    Notes
+    -----
+    ``a`` is scaled by ``2**-s`` so that its 1-norm is at most 0.5, the (8, 8) Pade
+    approximant ``D(a)^-1 N(a)`` is evaluated (truncation error far below double
+    precision for that norm), and the result is squared ``s`` times. Eigen-decomposition
+    is not used because the plant matrices can be nearly defective (repeated poles).
+    """
+    a = np.asarray(a, dtype=float)
+    if a.ndim != 2 or a.shape[0] != a.shape[1]:
+        raise ValueError(f"expm needs a square matrix, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError("expm needs a finite matrix")
+    n = a.shape[0]
+    norm = np.linalg.norm(a, 1)
+    s = max(0, int(math.ceil(math.log2(norm / 0.5)))) if norm > 0.5 else 0
+    x = a / 2.0**s
+    q = _PADE_ORDER
+    c = 1.0
+    eye = np.eye(n)
+    num = eye.copy()
+    den = eye.copy()
+    power = eye.copy()
+    for k in range(1, q + 1):
+        c = c * (q - k + 1) / (k * (2 * q - k + 1))
+        power = power @ x
+        num = num + c * power
+        den = den + (-1.0) ** k * c * power
+    e = np.linalg.solve(den, num)
+    for _ in range(s):
+        e = e @ e
+    return e
+
+
+def zoh_discretise(a: np.ndarray, b: np.ndarray, period_s: float) -> tuple[np.ndarray,
+                                                                            np.ndarray]:
+    """Exact zero-order-hold discretisation ``x(k+1) = Ad x(k) + Bd u(k)``.
+
+    Uses ``expm([[A, B], [0, 0]] T) = [[Ad, Bd], [0, I]]`` (Van Loan), so ``A`` need not
+    be invertible (the extended model has a pure integrator).
+
+    Parameters
+    ----------
+    a : ndarray, shape (n, n)
+    b : ndarray, shape (n,) or (n, m)
+    period_s : float
+        Sampling period T, s.
+    """
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    vec = b.ndim == 1
+    b2 = b.reshape(a.shape[0], -1)
+    n, m = b2.shape
+    big = np.zeros((n + m, n + m))
+    big[:n, :n] = a
+    big[:n, n:] = b2
+    e = expm(big * period_s)
+    ad, bd = e[:n, :n], e[:n, n:]
+    return ad, (bd[:, 0] if vec else bd)
+
+
+def acker(a: np.ndarray, c: np.ndarray, poles: np.ndarray) -> np.ndarray:
+    """Observer gain by Ackermann's formula: eig(A - L C) = `poles` (single output).
+
+    ``L = phi(A) O^-1 e_n`` with ``O = [C; C A; ...; C A^(n-1)]`` and
+    ``phi(z) = prod(z - p_i)``.
+
+    Parameters
+    ----------
+    a : ndarray, shape (n, n)
+    c : ndarray, shape (n,)
+    poles : array_like, n values (complex ones in conjugate pairs)
+    """
+    a = np.asarray(a, dtype=float)
+    c = np.asarray(c, dtype=float)
+    n = a.shape[0]
+    coeffs = np.real(np.poly(np.asarray(poles)))
+    phi = np.zeros((n, n))
+    for co in coeffs:  # Horner: phi = (((A + c1) A + c2) A + ...)
+        phi = phi @ a + co * np.eye(n)
+    obs = np.empty((n, n))
+    row = c.copy()
+    for i in range(n):
+        obs[i] = row
+        row = row @ a
+    en = np.zeros(n)
+    en[-1] = 1.0
+    return phi @ np.linalg.solve(obs, en)
+
+
+# ----------------------------------------------------------------------------------------
+# Model-assisted ESO
+# ----------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True)
+def _fal(e, alpha, delta):
+    """Eq. 10: |e|^alpha sign(e) for |e| > delta, e / delta^(1 - alpha) inside."""
+    if abs(e) > delta:
+        return (abs(e) ** alpha) * (1.0 if e > 0.0 else -1.0)
+    return e / delta ** (1.0 - alpha)
+
+
+@numba.njit(cache=True)
+def _fal_slope(e, alpha, delta):
+    """d fal / d e (right-hand value at the knot): alpha |e|^(alpha-1), delta^(alpha-1)."""
+    if abs(e) > delta:
+        return alpha * abs(e) ** (alpha - 1.0)
+    return delta ** (alpha - 1.0)
+
+
+@numba.njit(cache=True)
+def _observer_step(z, y, u, valid_y, ad, bd, gain, alpha, delta, current, y_prev, innov):
+    """One ZOH observer update for every rig; z (N, 4) is updated in place.
+
+    current: z(k|k) = zbar + L fal(y(k) - zbar_1), zbar = Ad z(k-1|k-1) + Bd u(k-1).
+    predictor: z(k|k-1) = Ad z + Bd u + L fal(y(k-1) - z_1).
+    """
+    n = z.shape[0]
+    zbar = np.empty(4)
+    for i in range(n):
+        s = z[i]
+        if current:
+            for r in range(4):
+                acc = bd[r] * u[i]
+                for col in range(4):
+                    acc += ad[r, col] * s[col]
+                zbar[r] = acc
+            eps = y[i] - zbar[0] if valid_y[i] else 0.0
+        else:
+            eps = y_prev[i] - s[0]
+            for r in range(4):
+                acc = bd[r] * u[i]
+                for col in range(4):
+                    acc += ad[r, col] * s[col]
+                zbar[r] = acc
+        innov[i] = eps
+        for r in range(4):
+            if alpha[r] == 1.0:
+                corr = eps
+            else:  # normalised fal: equals eps for |eps| <= delta
+                corr = _fal(eps, alpha[r], delta) * delta ** (1.0 - alpha[r])
+            s[r] = zbar[r] + gain[r] * corr
+        if valid_y[i]:
+            y_prev[i] = y[i]
+
+
+@dataclass(frozen=True)
+class ModelEsoParams:
+    """Model-assisted fourth-order ESO, discretised exactly (ZOH) at the control period.
+
+    The known model terms a1..a3 and b0 come from the nominal `PlantParams` handed to the
+    observer (eq. 5); these fields only set the observer dynamics.
+    """
+
+    bandwidth_rad_s: float = spec(2000.0, "rad/s", low=0.0, low_open=True,
+                                  doc="w_o: all four observer poles at exp(-w_o T)")
+    current_estimator: bool = spec(True, doc="use y(k) in the estimate used at sample k "
+                                             "(False: one-step predictor, y(k-1))")
+    fal_alpha2: float = spec(1.0, "1", low=0.0, low_open=True, high=1.0,
+                             doc="eq. 10 exponent on the z2 innovation (1: linear)")
+    fal_alpha3: float = spec(1.0, "1", low=0.0, low_open=True, high=1.0,
+                             doc="eq. 10 exponent on the z3 innovation (1: linear)")
+    fal_alpha4: float = spec(1.0, "1", low=0.0, low_open=True, high=1.0,
+                             doc="eq. 10 exponent on the z4 innovation (1: linear)")
+    fal_delta_m: float = spec(1.0e-5, "m", low=0.0, low_open=True,
+                              doc="linear zone of fal; normalised so the observer is "
+                                  "the linear pole-placed one for |innovation| <= delta")
+    measurement_limit_m: float = spec(1.0, "m", low=0.0, low_open=True,
+                                      doc="|y| above this is treated as invalid")
+
+    def validate(self) -> None:
+        """All fields are range-checked by their specs."""
+
+
+class ModelAssistedESO:
+    """Fourth-order ESO on the known third-order model, exact ZOH discretisation.
+
+    Continuous extended model (eq. 5 with the disturbance as a fourth state, eq. 9's
+    structure)::
+
+        z1' = z2,  z2' = z3,  z3' = a1 z1 + a2 z2 + a3 z3 + z4 + b0 u,  z4' = 0
+
+    so z4 estimates only the *residual* ``d + (a-model errors) + (b(p_l) - b0) u`` instead
+    of the full total disturbance of the paper's model-free eq. 9. With ``(Ad, Bd)`` the ZOH
+    model at period T (the valve command is held over the period, which is exactly what
+    the plant does), the observer is
+
+        current (default):  zbar = Ad z(k-1) + Bd u(k-1);  z(k) = zbar + L fal(y(k) - zbar_1)
+        predictor:          z(k+1) = Ad z(k) + Bd u(k) + L fal(y(k) - z1(k))
+
+    ``L`` by Ackermann's formula (`acker`) so that the error dynamics ``Ad - Lp C`` (predictor)
+    or ``Ad - Lc C Ad`` (current; ``Lc = Ad^-1 Lp``) have all four poles at
+    ``exp(-w_o T)`` -- the exact discrete image of the bandwidth parameterisation
+    ``(s + w_o)^4`` instead of forward Euler's ``1 - w_o T``. Ackermann is evaluated in
+    time-scaled coordinates ``diag(1, T, T^2, T^3) z`` to keep the observability matrix
+    well conditioned. The current form removes the one-period measurement delay of the
+    predictor, which matters here because the loop's phase margin at the resonance is
+    small.
+
+    The optional fal shaping (eq. 10) multiplies the innovation of z_r by
+    ``fal(eps, alpha_r, delta) delta^(1 - alpha_r)``: identical to the linear observer for
+    ``|eps| <= delta``, lower gain for large innovations (outliers, start-up).
+
+    Parameters
+    ----------
+    params : ModelEsoParams
+    plant : PlantParams
+        Nominal plant; a1..a3 (`PlantParams.third_order_coefficients`) and
+        ``b0 = PlantParams.input_gain_m_per_s3`` (jerk per unit command at p_l = 0).
+    period_s : float
+        Sampling / control period T, s.
+    batch : int
+        Number of rigs N.
+
+    Attributes
+    ----------
+    z : ndarray (N, 4)
+        Estimates of x (m), x' (m/s), x'' (m/s^2) and the residual disturbance (m/s^3).
+    ad, bd, gain : ndarray
+        ZOH model (4x4, 4) and observer gain (4,) in physical units.
+    innovation : ndarray (N,)
+        Last innovation (m); 0 where the measurement was rejected.
+    rejected_measurements, rejected_commands : ndarray (N,) of int
+        Non-finite / out-of-range y (prediction only) and non-finite u (taken as 0).
+    """
+
+    def __init__(self, params: ModelEsoParams, plant: PlantParams, period_s: float,
+                 batch: int = 1) -> None:
+        if not (period_s > 0.0 and math.isfinite(period_s)):
+            raise ParameterError("period_s", f"must be finite and > 0, got {period_s}")
+        self.params = params
+        self.plant = plant
+        self.period_s = float(period_s)
+        self.batch = int(batch)
+        a1, a2, a3 = plant.third_order_coefficients()
+        self.input_gain_m_s3 = plant.input_gain_m_per_s3
+        a = np.array([[0.0, 1.0, 0.0, 0.0],
+                      [0.0, 0.0, 1.0, 0.0],
+                      [a1, a2, a3, 1.0],
+                      [0.0, 0.0, 0.0, 0.0]])
+        b = np.array([0.0, 0.0, self.input_gain_m_s3, 0.0])
+        self.a_continuous, self.b_continuous = a, b
+        self.ad, self.bd = zoh_discretise(a, b, self.period_s)
+        self.gain = self._gain()
+        self._alpha = np.array([1.0, params.fal_alpha2, params.fal_alpha3, params.fal_alpha4])
+        self.reset()
+
+    def _gain(self) -> np.ndarray:
+        t = self.period_s
+        scale = np.array([1.0, t, t * t, t**3])
+        ad_s = (self.ad * scale[:, None]) / scale[None, :]
+        pole = math.exp(-self.params.bandwidth_rad_s * t)
+        c = np.array([1.0, 0.0, 0.0, 0.0])  # C is unchanged by the scaling (scale[0] = 1)
+        lp_s = acker(ad_s, c, np.full(4, pole))
+        if self.params.current_estimator:
+            lp_s = np.linalg.solve(ad_s, lp_s)  # Lc = Ad^-1 Lp: eig(Ad - Lc C Ad) = poles
+        return lp_s / scale
+
+    def reset(self, position_m: np.ndarray | float = 0.0) -> None:
+        """Estimates at rest at `position_m`, zero residual disturbance."""
+        self.z = np.zeros((self.batch, 4))
+        self.z[:, 0] = position_m
+        self._y_prev = self.z[:, 0].copy()
+        self.innovation = np.zeros(self.batch)
+        self.rejected_measurements = np.zeros(self.batch, dtype=np.int64)
+        self.rejected_commands = np.zeros(self.batch, dtype=np.int64)
+
+    def step(self, y: np.ndarray | float, u_applied: np.ndarray | float) -> np.ndarray:
+        """Advance one period.
+
+        Parameters
+        ----------
+        y : array_like (N,)
+            Measured position at this sample, m.
+        u_applied : array_like (N,)
+            Command actually applied to the valve over the period that just ended (after
+            saturation), normalised.
+
+        Returns
+        -------
+        ndarray (N, 4)
+            ``z`` (a view; current form: estimate at this sample given y up to now;
+            predictor form: estimate at this sample given y up to the previous one).
+        """
+        y = np.broadcast_to(np.asarray(y, dtype=float), (self.batch,))
+        u = np.broadcast_to(np.asarray(u_applied, dtype=float), (self.batch,))
+        valid_y = np.isfinite(y) & (np.abs(y) <= self.params.measurement_limit_m)
+        valid_u = np.isfinite(u)
+        self.rejected_measurements += ~valid_y
+        self.rejected_commands += ~valid_u
+        y = np.where(valid_y, y, 0.0)
+        u = np.where(valid_u, u, 0.0)
+        _observer_step(self.z, y, u, valid_y, self.ad, self.bd, self.gain, self._alpha,
+                       self.params.fal_delta_m, self.params.current_estimator,
+                       self._y_prev, self.innovation)
+        return self.z
+
+    def error_poles(self) -> np.ndarray:
+        """Eigenvalues of the estimation-error dynamics (design check)."""
+        c = np.array([1.0, 0.0, 0.0, 0.0])
+        if self.params.current_estimator:
+            m = self.ad - np.outer(self.gain, c) @ self.ad
+        else:
+            m = self.ad - np.outer(self.gain, c)
+        return np.linalg.eigvals(m)
+
+
+# ----------------------------------------------------------------------------------------
+# Discrete NTSMC law
+# ----------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True)
+def _law_step(z, ref, ad, bd, t, c1, c2, a1, a2, eps1, eps2, gain_k, gain_m, phi, u_max,
+              out):
+    """Discrete eq. 11-12 law for every rig; out[:, 0] = u (saturated), out[:, 1] = s."""
+    n = z.shape[0]
+    zp = np.empty(3)
+    rp = np.empty(3)
+    for i in range(n):
+        zi = z[i]
+        r = ref[i]
+        e1 = zi[0] - r[0]
+        e2 = zi[1] - r[1]
+        e3 = zi[2] - r[2]
+        s = e3 + c2 * _fal(e2, a2, eps2) + c1 * _fal(e1, a1, eps1)          # eq. 11
+        g1 = c1 * _fal_slope(e1, a1, eps1)
+        g2 = c2 * _fal_slope(e2, a2, eps2)
+        # one-step ZOH prediction without control: known model terms (a1..a3) and z4
+        for row in range(3):
+            acc = 0.0
+            for col in range(4):
+                acc += ad[row, col] * zi[col]
+            zp[row] = acc
+        # reference one period ahead from the TD's (v, v', v'', v''') (jerk held)
+        rp[0] = r[0] + t * r[1] + 0.5 * t * t * r[2] + t * t * t / 6.0 * r[3]
+        rp[1] = r[1] + t * r[2] + 0.5 * t * t * r[3]
+        rp[2] = r[2] + t * r[3]
+        de1 = (zp[0] - rp[0]) - e1
+        de2 = (zp[1] - rp[1]) - e2
+        de3 = (zp[2] - rp[2]) - e3
+        free = g1 * de1 + g2 * de2 + de3                                    # ~ T s'_free
+        x = s / phi
+        sat = 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
+        target = -t * gain_k * s - t * gain_m * sat                         # reaching law
+        den = g1 * bd[0] + g2 * bd[1] + bd[2]
+        u = (target - free) / den
+        if not math.isfinite(u):
+            u = 0.0
+        if u > u_max:
+            u = u_max
+        elif u < -u_max:
+            u = -u_max
+        out[i, 0] = u
+        out[i, 1] = s
+
+
+def _is_positive_odd(n: int) -> bool:
+    return n > 0 and n % 2 == 1
+
+
+@dataclass(frozen=True)
+class DiscreteNtsmcParams:
+    """Eq. 11 surface and a discrete eq. 12-type law for the ZOH-sampled plant.
+
+    The surface is ``s = e3 + c2 fal(e2, alpha2, eps2) + c1 fal(e1, alpha1, eps1)``
+    (eq. 11 with the sig power regularised by a linear zone, the same function as eq. 10).
+    Inside the linear zones ``s = e3 + c2d e2 + c1d e1`` where ``(c1d, c2d)`` place the
+    discrete zeros of the u -> s transfer at ``exp(-w T)`` (double); the eq. 11 constants
+    are ``c1 = c1d eps1^(1 - alpha1)``, ``c2 = c2d eps2^(1 - alpha2)``.
+    """
+
+    p: int = spec(5, "1", low=1, doc="positive odd, 1 < p/q < 2 (eq. 11)")
+    q: int = spec(3, "1", low=1, doc="positive odd (eq. 11)")
+    bandwidth_rad_s: float = spec(2800.0, "rad/s", low=0.0, low_open=True,
+                                  doc="w: natural frequency of the surface polynomial "
+                                      "(default ~ the no-load hydraulic resonance)")
+    damping: float = spec(0.7, "1", low=0.0, low_open=True,
+                          doc="zeta of p^2 + 2 zeta w p + w^2")
+    linear_zone_m: float = spec(2.0e-5, "m", low=0.0, low_open=True,
+                                doc="eps1: |e1| below which sig^alpha1 is linear; "
+                                    "eps2 = w eps1")
+    reaching_gain_1_s: float = spec(700.0, "1/s", low=0.0,
+                                    doc="K in s(k+1) = (1 - K T) s(k) - M T sat(s/phi)")
+    switching_gain_m_s3: float = spec(0.0, "m/s^3", low=0.0, doc="M of eq. 12")
+    boundary_layer_m_s2: float = spec(0.05, "m/s^2", low=0.0, low_open=True,
+                                      doc="phi of sat(s/phi), replaces sgn(s)")
+    command_limit: float = spec(1.0, "1", low=0.0, low_open=True, high=1.0,
+                                doc="|u| limit (normalised valve command)")
+
+    def validate(self) -> None:
+        """p, q positive odd with 1 < p/q < 2."""
+        if not _is_positive_odd(self.p):
+            raise ParameterError("p", f"must be a positive odd integer, got {self.p}")
+        if not _is_positive_odd(self.q):
+            raise ParameterError("q", f"must be a positive odd integer, got {self.q}")
+        if not 1.0 < self.p / self.q < 2.0:
+            raise ParameterError("p", f"p/q must lie in (1, 2), got {self.p}/{self.q}")
+
+    @property
+    def alpha1(self) -> float:
+        """q / (2p - q)."""
+        return self.q / (2 * self.p - self.q)
+
+    @property
+    def alpha2(self) -> float:
+        """q / p."""
+        return self.q / self.p
+
+
+def discrete_surface_coefficients(ad3: np.ndarray, bd3: np.ndarray,
+                                  zeros: tuple[complex, complex]) -> tuple[float, float]:
+    """(c1d, c2d) so that ``s = c1d e1 + c2d e2 + e3`` has its u -> s zeros at `zeros`.
+
+    The numerator of ``c (zI - Ad)^-1 Bd`` is ``c adj(zI - Ad) Bd``; with Faddeev-LeVerrier
+    ``adj(zI - A) = z^2 I + z (A + p1 I) + (A^2 + p1 A + p2 I)`` (``det(zI - A) = z^3 + p1 z^2
+    + p2 z + p3``), so matching it to ``g (z - zero_1)(z - zero_2)`` is linear in
+    (c1d, c2d, g). This is the discrete counterpart of choosing ``p^2 + c2 p + c1``
+    Hurwitz in eq. 11: on s = 0 the sampled error decays like the zeros' powers.
+
+    Parameters
+    ----------
+    ad3, bd3 : ndarray
+        ZOH model of (x1, x2, x3) (3x3, 3).
+    zeros : pair of complex
+        Real pair or complex-conjugate pair inside the unit circle.
+    """
+    a = np.asarray(ad3, dtype=float)
+    b = np.asarray(bd3, dtype=float)
+    p = np.poly(a)  # [1, p1, p2, p3]
+    m2 = b
+    m1 = (a + p[1] * np.eye(3)) @ b
+    m0 = (a @ a + p[1] * a + p[2] * np.eye(3)) @ b
+    target = np.real(np.poly(np.asarray(zeros, dtype=complex)))
+    # unknowns (c1d, c2d, g): sum_i c_i m_k[i] + m_k[2] = g target_k, k over z^2, z^1, z^0
+    rows = [[mk[0], mk[1], -tk] for mk, tk in zip((m2, m1, m0), target)]
+    rhs = [-mk[2] for mk in (m2, m1, m0)]
+    sol = np.linalg.solve(np.array(rows), np.array(rhs))
+    return float(sol[0]), float(sol[1])
+
+
+def surface_zeros(bandwidth_rad_s: float, damping: float, period_s: float) -> tuple[complex,
+                                                                                   complex]:
+    """exp(T r) for the roots r of ``p^2 + 2 zeta w p + w^2`` (eq. 11's Hurwitz polynomial)."""
+    roots = np.roots([1.0, 2.0 * damping * bandwidth_rad_s, bandwidth_rad_s**2])
+    z = np.exp(roots.astype(complex) * period_s)
+    return complex(z[0]), complex(z[1])
+
+
+class DiscreteNtsmcLaw:
+    """NTSMC (eq. 11-12) for the sampled plant, using the model-assisted ESO estimates.
+
+    With errors ``e = z_(1..3) - r_(1..3)`` (estimated state minus TD reference), the
+    surface of eq. 11 is evaluated with regularised powers and its gradient
+    ``g = (c1 alpha1 |e1|^(alpha1-1), c2 alpha2 |e2|^(alpha2-1), 1)`` (eq. 12's
+    ``c1 alpha1 e1^(alpha1-1)``, ``c2 alpha2 e2^(alpha2-1)`` terms; inside the linear zones
+    the constant slopes). Eq. 12 sets ``s' = -M sgn(s)`` for ``x''' = f + b u``; its
+    sampled counterpart here sets
+
+        s(k+1) = (1 - K T) s(k) - M T sat(s(k) / phi)                  (reaching law)
+
+    with ``s(k+1) - s(k) ~ g . (e(k+1) - e(k))`` and ``e(k+1)`` from the exact ZOH model:
+
+        e(k+1) = Ad3 z_(1..3) + Ed z4 + Bd u - r(k+1)
+
+    which gives
+
+        u = [ target - g.(Ad3 z - z - (r(k+1) - r(k))) - g.Ed z4 ] / (g . Bd)
+
+    The ``Ad3 z`` term is the sampled form of the model terms ``a1 x1 + a2 x2 + a3 x3``,
+    ``-g.Ed z4 / g.Bd`` (about ``-z4 / b0``) is eq. 12's ``-z4`` compensation, and the
+    reference prediction (TD jerk held over T) is the ``x_d'''`` feed-forward. Because the
+    law inverts the ZOH model over one period, the 445 Hz resonance and the hold are
+    accounted for exactly; the closed loop (nominal, linear zone) has the reaching pole
+    ``1 - K T``, the surface zeros ``exp(-w T)`` and the observer poles. ``sgn`` is replaced
+    by a boundary layer (``M = 0`` by default: the ESO compensation makes the switching
+    term unnecessary and it only adds chattering at 1 kHz).
+
+    Parameters
+    ----------
+    params : DiscreteNtsmcParams
+    ad, bd : ndarray
+        ZOH model of the extended plant (4x4, 4), e.g. `ModelAssistedESO.ad` / ``.bd``.
+    period_s : float
+    batch : int
+    """
+
+    def __init__(self, params: DiscreteNtsmcParams, ad: np.ndarray, bd: np.ndarray,
+                 period_s: float, batch: int = 1) -> None:
+        if params.reaching_gain_1_s * period_s > 1.0:
+            raise ParameterError("reaching_gain_1_s",
+                                 f"K T must be <= 1 for the discrete reaching law, got "
+                                 f"{params.reaching_gain_1_s * period_s:g}")
+        self.params = params
+        self.period_s = float(period_s)
+        self.ad = np.ascontiguousarray(ad, dtype=float)
+        self.bd = np.ascontiguousarray(bd, dtype=float)
+        self.zeros = surface_zeros(params.bandwidth_rad_s, params.damping, period_s)
+        self.c1d, self.c2d = discrete_surface_coefficients(self.ad[:3, :3], self.bd[:3],
+                                                           self.zeros)
+        self.eps1 = params.linear_zone_m
+        self.eps2 = params.linear_zone_m * params.bandwidth_rad_s
+        self.c1 = self.c1d * self.eps1 ** (1.0 - params.alpha1)
+        self.c2 = self.c2d * self.eps2 ** (1.0 - params.alpha2)
+        self._out = np.zeros((batch, 2))
+
+    def __call__(self, z: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        """(N, 2): saturated command u and surface value s, from z (N, 4) and ref (N, 4)."""
+        p = self.params
+        _law_step(np.ascontiguousarray(z), np.ascontiguousarray(ref), self.ad, self.bd,
+                  self.period_s, self.c1, self.c2, p.alpha1, p.alpha2, self.eps1, self.eps2,
+                  p.reaching_gain_1_s, p.switching_gain_m_s3, p.boundary_layer_m_s2,
+                  p.command_limit, self._out)
+        return self._out
+
+
+# ----------------------------------------------------------------------------------------
+# Composite controller: TD -> model-assisted ESO -> discrete NTSMC
+# ----------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ModelNtsmcAdrcConfig:
+    """Parameters of `ModelAssistedNtsmcAdrc` (TD, observer, law)."""
+
+    td: TdParams = field(default_factory=TdParams)
+    eso: ModelEsoParams = field(default_factory=ModelEsoParams)
+    law: DiscreteNtsmcParams = field(default_factory=DiscreteNtsmcParams)
+
+
+class ModelAssistedNtsmcAdrc:
+    """TD (eq. 7-8) -> model-assisted ZOH ESO -> discrete NTSMC with -z4 (eq. 11-12).
+
+    Same interface as the controllers in `rollservo_controller.controllers`: once per
+    period T, ``step(y, x_d)`` takes the measured position y (m) and the raw reference x_d
+    (m) and returns the normalised valve command in [-1, 1]. The observer is fed the
+    command actually applied (the saturated one from the previous period).
+
+    Parameters
+    ----------
+    config : ModelNtsmcAdrcConfig
+    plant : PlantParams
+        Nominal plant model used by observer and law (the true plant may differ).
+    period_s : float
+    batch : int
+    """
+
+    name = "ntsmc_adrc_model"
+
+    def __init__(self, config: ModelNtsmcAdrcConfig, plant: PlantParams, period_s: float,
+                 batch: int = 1) -> None:
+        self.config = config
+        self.period_s = float(period_s)
+        self.batch = int(batch)
+        self.td = ThirdOrderTD(config.td, batch)
+        self.eso = ModelAssistedESO(config.eso, plant, period_s, batch)
+        self.law = DiscreteNtsmcLaw(config.law, self.eso.ad, self.eso.bd, period_s, batch)
+        self.reset()
+
+    def reset(self, position_m: float | np.ndarray = 0.0) -> None:
+        """Forget all state; rest at `position_m` with u = 0."""
+        self.td.reset(position_m)
+        self.eso.reset(position_m)
+        self.u = np.zeros(self.batch)
+        self.surface = np.zeros(self.batch)
+        self.rejected_measurements = self.eso.rejected_measurements
+
+    def step(self, y: np.ndarray | float, x_d: np.ndarray | float) -> np.ndarray:
+        """One control period: measured `y` (m), raw reference `x_d` (m) -> u in [-1, 1]."""
+        x_d = np.broadcast_to(np.asarray(x_d, dtype=float), (self.batch,))
+        ref = self.td.step(np.where(np.isfinite(x_d), x_d, self.td.output[:, 0]),
+                           self.period_s)
+        z = self.eso.step(y, self.u)
+        out = self.law(z, ref)
+        self.u = out[:, 0].copy()
+        self.surface = out[:, 1].copy()
+        return self.u
+
+    @property
+    def reference(self) -> np.ndarray:
+        """(N, 4) TD output: x_d, x_d', x_d'', x_d''' (m, m/s, m/s^2, m/s^3)."""
+        return self.td.output
+
+    @property
+    def estimate(self) -> np.ndarray:
+        """(N, 4) ESO estimate z1..z4 (m, m/s, m/s^2, residual m/s^3)."""
+        return self.eso.z
