@@ -13,6 +13,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from rollservo_core.batch import as_batch
+
 from rollservo_controller.errors import ControllerError
 from rollservo_controller.eso import EsoParams, ExtendedStateObserver
 from rollservo_controller.ntsmc import NtsmcLaw, NtsmcParams
@@ -113,7 +115,7 @@ class _TdController:
 
     def step(self, y: np.ndarray | float, x_d: np.ndarray | float) -> np.ndarray:
         """One control period: measured position `y` (m), reference `x_d` (m) -> u."""
-        y = np.broadcast_to(np.asarray(y, dtype=float), (self.batch,))
+        y = as_batch(y, self.batch)
         ok = np.isfinite(y)
         if not ok.all():
             self.rejected_measurements += ~ok

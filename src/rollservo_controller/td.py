@@ -8,6 +8,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from rollservo_core.batch import as_batch
+
 from rollservo_core.params import spec
 
 
@@ -107,7 +109,7 @@ class ThirdOrderTD:
     def step(self, v: np.ndarray, dt: float) -> np.ndarray:
         """Advance by `dt` towards input `v`; returns a view of (N, 4) outputs."""
         p = self.params
-        v = np.broadcast_to(np.asarray(v, dtype=float), (self.batch,))
+        v = as_batch(v, self.batch)
         if p.form == "cascade":
             _cascade_td_step(self._state, v, dt, p.speed_m_s2, p.speed2_m_s3,
                              p.filter_factor_s, self._out)

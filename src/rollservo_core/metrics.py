@@ -100,7 +100,7 @@ def write_metrics_json(metrics: dict[str, Any] | list[dict[str, Any]], path: str
 
 TABLE_COLUMNS = (
     ("controller", "controller", "{}"),
-    ("max_abs_error_after_settle_m", "max|e| after settle [um]", "{:.3g}"),
+    ("max_abs_error_after_settle_m", "max abs e after settle [um]", "{:.3g}"),
     ("max_abs_error_after_settle_pct", "[% of amp.]", "{:.3g}"),
     ("rms_error_after_settle_m", "rms e after settle [um]", "{:.3g}"),
     ("control_tv_per_s", "control TV [1/s]", "{:.3g}"),

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from rollservo_core.batch import as_batch
 from rollservo_plant.errors import PlantError
 from rollservo_plant.loading import LoadParams, LoadSchedule
 from rollservo_plant.params import PlantParams
@@ -105,6 +106,24 @@ def _integrate(variant, coeffs, state, u, t0, dt, substeps, load_force, spring,
                     s[2] = -ps
 
 
+@numba.njit(cache=True)
+def _truth(variant, coeffs, state, u, force, force_rate, spring, out):
+    """Rows of `out`: velocity, acceleration, jerk, load pressure, disturbance d (eq. 5)."""
+    deriv = np.empty(3)
+    for i in range(state.shape[0]):
+        c = coeffs[i]
+        s = state[i]
+        _derivative(variant, c, s, u[i], force, force_rate, spring[i], deriv)
+        m, bp, ap = c[0], c[1], c[4]
+        if variant == PHYSICAL:
+            out[0, i], out[1, i], out[3, i] = s[1], deriv[1], s[2]
+            out[2, i] = (ap * deriv[2] - bp * deriv[1] - spring[i] * s[1] - force_rate) / m
+        else:
+            out[0, i], out[1, i], out[2, i] = s[1], s[2], deriv[2]
+            out[3, i] = (m * s[2] + bp * s[1] + spring[i] * s[0] + force) / ap
+        out[4, i] = -force_rate / m - 4.0 * c[2] / c[3] * c[5] * force / m
+
+
 @dataclass
 class PlantTruth:
     """True plant signals after a step, one entry per rig (SI units). Analysis only."""
@@ -171,7 +190,7 @@ class ServoCylinder:
 
     def step(self, command: np.ndarray | float, dt: float) -> None:
         """Hold `command` (normalised, [-1, 1]) for `dt` seconds and integrate."""
-        u = np.broadcast_to(np.asarray(command, dtype=float), (self.batch,))
+        u = as_batch(command, self.batch)
         valid = np.isfinite(u) & (np.abs(u) <= 1.0)
         self.rejected_commands += ~valid
         self.command = np.where(valid, u, self.command)
@@ -191,24 +210,9 @@ class ServoCylinder:
         """True signals at the current time (the controller never reads these)."""
         t, sched = self.t, self.schedule
         force = sched.load_force(t) + sched.disturbance_force(t)
-        force_rate = sched.disturbance_force_rate(t)
-        spring = sched.spring(t)
-        deriv = np.empty(3)
-        n = self.batch
-        vel, acc, jerk, p_l = (np.empty(n) for _ in range(4))
-        c = self._coeffs
-        for i in range(n):
-            s = self.state[i]
-            _derivative(self._variant_id, c[i], s, self.command[i], force, force_rate,
-                        spring[i], deriv)
-            m, bp, ap = c[i, 0], c[i, 1], c[i, 4]
-            if self._variant_id == PHYSICAL:
-                vel[i], acc[i], p_l[i] = s[1], deriv[1], s[2]
-                jerk[i] = (ap * deriv[2] - bp * deriv[1] - spring[i] * s[1] - force_rate) / m
-            else:
-                vel[i], acc[i], jerk[i] = s[1], s[2], deriv[2]
-                p_l[i] = (m * s[2] + bp * s[1] + spring[i] * s[0] + force) / ap
-        k4ct = 4.0 * c[:, 2] / c[:, 3] * c[:, 5]
-        disturbance = -force_rate / c[:, 0] - k4ct * force / c[:, 0]
+        out = np.empty((5, self.batch))
+        _truth(self._variant_id, self._coeffs, self.state, self.command, force,
+               sched.disturbance_force_rate(t), sched.spring(t), out)
+        vel, acc, jerk, p_l, disturbance = out
         return PlantTruth(self.state[:, 0].copy(), vel, acc, jerk, p_l, disturbance,
                           self.command.copy())

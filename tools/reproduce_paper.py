@@ -1,0 +1,46 @@
+#!/usr/bin/env python3
+"""Regenerate the README's "Reproducing the paper" table and the figures in docs/figures/.
+
+Runs every paper scenario with every controller offline and writes the metrics table
+between the ``<!-- results:begin -->`` / ``<!-- results:end -->`` markers of README.md.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+
+from rollservo_controller.controllers import CONTROLLERS  # noqa: E402
+from rollservo_core.metrics import compute_metrics, format_table, write_metrics_json  # noqa: E402
+from rollservo_core.plots import plot_comparison  # noqa: E402
+from rollservo_core.scenario import load_scenario  # noqa: E402
+from rollservo_core.simulator import simulate  # noqa: E402
+
+SCENARIOS = ("no_load_sine", "no_load_step", "load_noise", "paper_third_order")
+BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
+
+
+def main() -> int:
+    figures = ROOT / "docs" / "figures"
+    rows = []
+    for name in SCENARIOS:
+        scenario = load_scenario(name)
+        series = [simulate(scenario, c)[0] for c in CONTROLLERS]
+        rows += [compute_metrics(ts) for ts in series]
+        plot_comparison(series, figures)
+    write_metrics_json(rows, ROOT / "docs" / "results.json")
+    table = format_table(rows, markdown=True)
+    readme = ROOT / "README.md"
+    text = readme.read_text(encoding="utf-8")
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    readme.write_text(f"{head}{BEGIN}\n{table}\n{END}{tail}", encoding="utf-8")
+    print(table)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
