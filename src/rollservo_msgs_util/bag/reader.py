@@ -38,6 +38,7 @@ from rollservo_msgs_util.bag.qos import QosProfile, parse_qos_profiles
 
 MAGIC = b"\x89MCAP0\r\n"
 _FOOTER_LEN = 1 + 8 + 20  # opcode, record length, summary_start/summary_offset_start/crc
+_KNOWN_OPCODES = frozenset(int(op) for op in Opcode)
 # What mcap's parsers and the chunk decompressors raise on malformed bytes.
 _DECODE_ERRORS = (McapError, ZstdError, struct.error, ValueError, RuntimeError, KeyError,
                   UnicodeDecodeError)
@@ -281,11 +282,16 @@ class BagReader:
         offset = len(MAGIC)
         while True:
             head = handle.read(9)
-            if len(head) < 9:
+            opcode, length = struct.unpack("<BQ", head) if len(head) == 9 else (None, 0)
+            if offset == len(MAGIC) and opcode != Opcode.HEADER:
+                raise BagError(f"corrupt MCAP file {index.path}: no header record")
+            if opcode is None:
                 if head or not index.complete:
                     self._warn_truncated(index.path, offset, size)
                 return
-            opcode, length = struct.unpack("<BQ", head)
+            if opcode not in _KNOWN_OPCODES and opcode < 0x80:
+                raise BagError(f"corrupt MCAP file {index.path}: invalid record opcode "
+                               f"{opcode:#04x} at byte {offset}")
             if offset + 9 + length > size:
                 self._warn_truncated(index.path, offset, size)
                 return
