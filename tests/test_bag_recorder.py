@@ -1,0 +1,252 @@
+"""Recorder end to end: CLI recorder and rclpy publisher as separate processes.
+
+Every test uses its own ROS domain id. Synchronisation is by discovery (the publisher
+waits for the recorder's subscription, then for all messages to be acknowledged), never
+by fixed sleeps.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import random
+import resource
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from rosbags.highlevel import AnyReader
+
+from rollservo_msgs_util.bag import BagReader, BagTruncatedWarning
+from rollservo_msgs_util.bag.msgdefs import type_description_hash
+
+PUBLISHER = r'''
+"""Publish JointState at RATE Hz for DURATION s once a subscriber matched; a topic
+/late_value (Float64, every 10th tick) appears after a third of the run."""
+import json, sys, time
+import rclpy
+from rclpy.duration import Duration
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64
+
+domain, rate, duration = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
+rclpy.init(domain_id=domain)
+node = rclpy.create_node("bag_test_publisher")
+qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+js_pub = node.create_publisher(JointState, "/joint_states", qos)
+deadline = time.monotonic() + 30
+while js_pub.get_subscription_count() == 0:
+    if time.monotonic() > deadline:
+        sys.exit("no subscriber within 30 s")
+    time.sleep(0.002)
+n = int(rate * duration)
+late_pub, late_sent = None, 0
+msg = JointState(name=["gap"], position=[0.0], velocity=[0.0], effort=[0.0])
+t0 = time.monotonic()
+for i in range(n):
+    due = t0 + i / rate
+    while (now := time.monotonic()) < due:
+        time.sleep(min(due - now, 0.0005))
+    msg.header.stamp = node.get_clock().now().to_msg()
+    msg.position[0] = float(i)
+    js_pub.publish(msg)
+    if i == n // 3:
+        late_pub = node.create_publisher(Float64, "/late_value", qos)
+    if late_pub is not None and i % 10 == 0 and (late_sent or late_pub.get_subscription_count()):
+        late_pub.publish(Float64(data=float(i)))
+        late_sent += 1
+    if i % 250 == 0:
+        print(json.dumps({"progress": i, "time_ns": time.time_ns()}), flush=True)
+acked = all(p.wait_for_all_acked(Duration(seconds=5)) for p in (js_pub, late_pub) if p)
+print(json.dumps({"sent": {"/joint_states": n, "/late_value": late_sent}, "acked": acked,
+                  "elapsed_s": time.monotonic() - t0}), flush=True)
+node.destroy_node()
+rclpy.shutdown()
+'''
+
+_used_domains: set[int] = set()
+
+
+@pytest.fixture
+def domain_id() -> int:
+    while (d := random.randint(100, 149)) in _used_domains:
+        pass
+    _used_domains.add(d)
+    return d
+
+
+class Proc:
+    """A subprocess whose stdout lines are collected by a thread."""
+
+    def __init__(self, args: list[str], **kwargs) -> None:
+        self.popen = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                      text=True, **kwargs)
+        self.lines: queue.Queue[str] = queue.Queue()
+        self.stdout: list[str] = []
+        self._thread = threading.Thread(target=self._pump, daemon=True)
+        self._thread.start()
+
+    def _pump(self) -> None:
+        for line in self.popen.stdout:
+            self.stdout.append(line.rstrip("\n"))
+            self.lines.put(line.rstrip("\n"))
+
+    def wait_line(self, predicate, timeout: float = 30.0) -> str:
+        end = time.monotonic() + timeout
+        while True:
+            try:
+                line = self.lines.get(timeout=max(0.0, end - time.monotonic()))
+            except queue.Empty:
+                raise AssertionError(f"no expected line within {timeout} s; got {self.stdout}")
+            if predicate(line):
+                return line
+
+    def finish(self, timeout: float = 30.0) -> tuple[int, str]:
+        """Wait for exit; return (exit code, stderr)."""
+        _, err = self.popen.communicate(timeout=timeout)
+        self._thread.join(timeout)
+        return self.popen.returncode, err
+
+    def kill(self) -> None:
+        if self.popen.poll() is None:
+            self.popen.kill()
+            self.popen.communicate()
+
+
+@pytest.fixture
+def procs():
+    started: list[Proc] = []
+    yield started
+    for proc in started:
+        proc.kill()
+
+
+def start_recorder(procs, bag: Path, domain: int, *extra: str, **kwargs) -> Proc:
+    """Start the CLI recorder; its summary JSON goes to ``<tmp dir>/summary.json``."""
+    summary = next(p for p in bag.parents if p.is_dir()) / "summary.json"
+    rec = Proc([sys.executable, "-m", "rollservo_msgs_util", "record", "--output", str(bag),
+                "--domain-id", str(domain), "--summary-json", str(summary), *extra], **kwargs)
+    procs.append(rec)
+    return rec
+
+
+def start_publisher(procs, tmp_path: Path, domain: int, rate: float, duration: float) -> Proc:
+    script = tmp_path / "publisher.py"
+    script.write_text(PUBLISHER)
+    pub = Proc([sys.executable, str(script), str(domain), str(rate), str(duration)])
+    procs.append(pub)
+    return pub
+
+
+def sent_counts(pub: Proc) -> dict:
+    line = pub.wait_line(lambda s: s.startswith('{"sent"'), timeout=60)
+    code, err = pub.finish()
+    assert code == 0, err
+    report = json.loads(line)
+    assert report["acked"]
+    return report["sent"]
+
+
+def test_records_every_message_of_1khz_stream_and_late_topic(tmp_path, domain_id, procs):
+    bag = tmp_path / "bag"
+    rec = start_recorder(procs, bag, domain_id)
+    assert rec.wait_line(lambda s: s.startswith("READY")) == f"READY {bag}"
+    sent = sent_counts(start_publisher(procs, tmp_path, domain_id, 1000, 3.0))
+    rec.popen.send_signal(signal.SIGINT)
+    code, err = rec.finish()
+    assert code == 0 and "Traceback" not in err, err
+    assert rec.stdout[-1].startswith(f"SAVED {bag} ")
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    recorded = {t: summary["topics"][t]["message_count"] for t in sent}
+    assert recorded == sent and sent["/joint_states"] == 3000 and sent["/late_value"] > 0
+    positions = []
+    with AnyReader([bag]) as reader:
+        for connection, _, raw in reader.messages():
+            msg = reader.deserialize(raw, connection.msgtype)
+            if connection.topic == "/joint_states":
+                positions.append(msg.position[0])
+    assert positions == [float(i) for i in range(3000)]
+
+
+def test_records_graph_type_hash_qos_and_send_time(tmp_path, domain_id, procs):
+    bag = tmp_path / "bag"
+    rec = start_recorder(procs, bag, domain_id)
+    rec.wait_line(lambda s: s.startswith("READY"))
+    sent_counts(start_publisher(procs, tmp_path, domain_id, 200, 0.5))
+    rec.popen.send_signal(signal.SIGINT)
+    assert rec.finish()[0] == 0
+    info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    topic = next(t["topic_metadata"] for t in info["topics_with_message_count"]
+                 if t["topic_metadata"]["name"] == "/joint_states")
+    assert topic["type_description_hash"] == type_description_hash("sensor_msgs/msg/JointState")
+    assert topic["offered_qos_profiles"][0]["reliability"] == "reliable"
+    messages = list(BagReader(bag).messages(["/joint_states"]))
+    assert all(0 < m.log_time_ns - m.publish_time_ns < 100_000_000 for m in messages)
+    assert [m.sequence for m in messages] == list(range(1, len(messages) + 1))
+
+
+def test_kill_9_leaves_bag_readable_to_within_1s(tmp_path, domain_id, procs):
+    bag = tmp_path / "bag"
+    rec = start_recorder(procs, bag, domain_id)
+    rec.wait_line(lambda s: s.startswith("READY"))
+    pub = start_publisher(procs, tmp_path, domain_id, 1000, 4.0)
+    pub.wait_line(lambda s: json.loads(s).get("progress", 0) >= 2000)
+    kill_ns = time.time_ns()
+    rec.popen.kill()
+    rec.finish()
+    pub.kill()
+    with pytest.warns(BagTruncatedWarning):
+        reader = BagReader(bag)
+    messages = list(reader.messages(["/joint_states"]))
+    positions = [reader.deserialize(m).position[0] for m in messages]
+    assert positions == [float(i) for i in range(len(positions))]
+    assert kill_ns - messages[-1].log_time_ns < 1_000_000_000
+    assert reader.metadata["message_count"] <= reader.message_count
+
+
+def test_sigterm_finalises_and_exclude_skips_topics(tmp_path, domain_id, procs):
+    bag = tmp_path / "bag"
+    rec = start_recorder(procs, bag, domain_id, "--exclude", "^/rosout$|late")
+    rec.wait_line(lambda s: s.startswith("READY"))
+    sent = sent_counts(start_publisher(procs, tmp_path, domain_id, 500, 1.0))
+    rec.popen.send_signal(signal.SIGTERM)
+    code, err = rec.finish()
+    assert code == 0 and "Traceback" not in err, err
+    reader = BagReader(bag)
+    assert not reader.truncated
+    assert "/rosout" not in reader.topics and "/late_value" not in reader.topics
+    assert reader.topics["/joint_states"].message_count == sent["/joint_states"]
+    assert "/parameter_events" in reader.topics
+
+
+def _limit_file_size() -> None:
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # writes past the limit then fail (EFBIG)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (64 * 1024, 64 * 1024))
+
+
+def test_write_failure_stops_with_one_line_error(tmp_path, domain_id, procs):
+    bag = tmp_path / "bag"
+    rec = start_recorder(procs, bag, domain_id, "--compression", "none",
+                         preexec_fn=_limit_file_size)
+    rec.wait_line(lambda s: s.startswith("READY"))
+    start_publisher(procs, tmp_path, domain_id, 1000, 3.0)
+    code, err = rec.finish(timeout=60)
+    assert code == 2
+    assert err.strip().splitlines()[-1] == f"error: writing bag {bag} failed: File too large"
+    assert "Traceback" not in err
+    assert json.loads((tmp_path / "summary.json").read_text())["status"] == "error"
+
+
+def test_uncreatable_bag_dir_is_one_line_error(tmp_path, domain_id, procs):
+    (tmp_path / "file").write_text("x")
+    rec = start_recorder(procs, tmp_path / "file" / "bag", domain_id)
+    code, err = rec.finish()
+    assert code == 2 and "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith(
+        f"error: cannot create bag {tmp_path / 'file' / 'bag'}: Not a directory")
