@@ -237,6 +237,9 @@ class ModelEsoParams:
                                   "the linear pole-placed one for |innovation| <= delta")
     measurement_limit_m: float = spec(1.0, "m", low=0.0, low_open=True,
                                       doc="|y| above this is treated as invalid")
+    command_limit: float = spec(1.0, "1", low=0.0, low_open=True,
+                                doc="the applied command is clipped to +/- this (the valve "
+                                    "cannot apply more; keeps the estimate bounded)")
 
     def validate(self) -> None:
         """All fields are range-checked by their specs."""
@@ -344,7 +347,7 @@ class ModelAssistedESO:
             Measured position at this sample, m.
         u_applied : array_like (N,)
             Command actually applied to the valve over the period that just ended (after
-            saturation), normalised.
+            saturation), normalised; clipped to ``command_limit``, non-finite -> 0.
 
         Returns
         -------
@@ -359,7 +362,8 @@ class ModelAssistedESO:
         self.rejected_measurements += ~valid_y
         self.rejected_commands += ~valid_u
         y = np.where(valid_y, y, 0.0)
-        u = np.where(valid_u, u, 0.0)
+        lim = self.params.command_limit
+        u = np.clip(np.where(valid_u, u, 0.0), -lim, lim)
         _observer_step(self.z, y, u, valid_y, self.ad, self.bd, self.gain, self._alpha,
                        self.params.fal_delta_m, self.params.current_estimator,
                        self._y_prev, self.innovation)
@@ -591,9 +595,15 @@ class DiscreteNtsmcLaw:
 
 @dataclass(frozen=True)
 class ModelNtsmcAdrcConfig:
-    """Parameters of `ModelAssistedNtsmcAdrc` (TD, observer, law)."""
+    """Parameters of `ModelAssistedNtsmcAdrc` (TD, observer, law).
 
-    td: TdParams = field(default_factory=TdParams)
+    The TD is the project's convergent cascade TD (eq. 7-8) with the filter factor h set
+    to the 1 ms control period (Han's usual h = T): its phase lag on a 1 rad/s sine is
+    then about 1 ms (0.1 % of the amplitude) instead of 3 ms with h = 2 ms, and this lag,
+    not the feedback loop, dominates the no-load sine error.
+    """
+
+    td: TdParams = field(default_factory=lambda: TdParams(filter_factor_s=1.0e-3))
     eso: ModelEsoParams = field(default_factory=ModelEsoParams)
     law: DiscreteNtsmcParams = field(default_factory=DiscreteNtsmcParams)
 

@@ -1,0 +1,173 @@
+"""Model-assisted ZOH ESO and discrete NTSMC law (rollservo_controller.model_eso).
+
+Closed-loop tests run the physical plant (eq. 1-4, RK4, 10 sub-steps) at a 1 ms control
+period; the controller only sees the (optionally noisy) measured position.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from rollservo_controller.model_eso import (DiscreteNtsmcLaw, DiscreteNtsmcParams,
+                                            ModelAssistedESO, ModelAssistedNtsmcAdrc,
+                                            ModelEsoParams, ModelNtsmcAdrcConfig, acker,
+                                            expm, zoh_discretise)
+from rollservo_core.errors import ParameterError
+from rollservo_plant.loading import LoadParams
+from rollservo_plant.model import ServoCylinder
+from rollservo_plant.params import PlantParams
+
+T = 1.0e-3
+NO_LOAD = PlantParams(spring_stiffness_n_per_m=0.0)
+
+
+def _closed_loop(true_plants, nominal, load, reference, duration_s, noise_m=0.0, seed=0):
+    """Run ModelAssistedNtsmcAdrc on ServoCylinder; returns t, x_d, x (N cols), u."""
+    plant = ServoCylinder(true_plants, load, substeps=10)
+    ctl = ModelAssistedNtsmcAdrc(ModelNtsmcAdrcConfig(), nominal, T, plant.batch)
+    rng = np.random.default_rng(seed)
+    n = int(round(duration_s / T))
+    t = np.arange(n) * T
+    xd = np.array([reference(tk) for tk in t])
+    x = np.empty((n, plant.batch))
+    u = np.empty((n, plant.batch))
+    for k in range(n):
+        y = plant.position_m + noise_m * rng.standard_normal(plant.batch)
+        u[k] = ctl.step(y, xd[k])
+        x[k] = plant.position_m
+        plant.step(u[k], T)
+    return t, xd, x, u
+
+
+def test_expm_matches_closed_form():
+    a = np.array([[0.0, 1.0], [-4.0, 0.0]])  # harmonic oscillator, w = 2
+    e = expm(a * 0.7)
+    c, s = math.cos(1.4), math.sin(1.4)
+    np.testing.assert_allclose(e, [[c, s / 2.0], [-2.0 * s, c]], rtol=1e-12, atol=1e-12)
+    # large norm (scaling and squaring) on a nilpotent chain: exp = I + A + A^2/2
+    n = np.diag([1.0e3, 1.0e3], k=1)
+    np.testing.assert_allclose(expm(n), np.eye(3) + n + n @ n / 2.0, rtol=1e-12)
+
+
+def test_zoh_of_triple_integrator_is_exact():
+    a = np.diag([1.0, 1.0], k=1)
+    ad, bd = zoh_discretise(a, np.array([0.0, 0.0, 1.0]), T)
+    np.testing.assert_allclose(ad, [[1, T, T * T / 2], [0, 1, T], [0, 0, 1]], rtol=1e-12)
+    np.testing.assert_allclose(bd, [T**3 / 6, T * T / 2, T], rtol=1e-12)
+
+
+def test_acker_places_observer_poles():
+    rng = np.random.default_rng(1)
+    a = rng.normal(size=(4, 4))
+    c = np.array([1.0, 0.0, 0.0, 0.0])
+    poles = np.array([0.1, 0.2, 0.3 + 0.1j, 0.3 - 0.1j])
+    gain = acker(a, c, poles)
+    got = np.sort_complex(np.linalg.eigvals(a - np.outer(gain, c)))
+    np.testing.assert_allclose(got, np.sort_complex(poles), atol=1e-8)
+
+
+@pytest.mark.parametrize("current", [True, False])
+def test_observer_error_poles_at_exp_minus_wo_t(current):
+    eso = ModelAssistedESO(ModelEsoParams(current_estimator=current), PlantParams(), T)
+    # a quadruple pole splits by ~ eps^(1/4) under rounding; 1e-3 is far below any effect
+    np.testing.assert_allclose(np.abs(eso.error_poles()), math.exp(-2000.0 * T), atol=1e-3)
+
+
+def test_observer_converges_to_states_and_disturbance_of_known_plant():
+    """Eq. 5 plant driven open loop, F_d = 75 kN cos t (d = 50 sin t), wrong initial z1.
+
+    z4 estimates the residual of the jerk not explained by the nominal a1..a3, b0 model:
+    the disturbance d plus the valve-gain change (b(p_l) - b0) u of eq. 1.
+    """
+    plant = ServoCylinder(NO_LOAD, LoadParams(disturbance_amplitude_n=75e3),
+                          variant="third_order", substeps=10)
+    eso = ModelAssistedESO(ModelEsoParams(), NO_LOAD, T)
+    a1, a2, a3 = NO_LOAD.third_order_coefficients()
+    b0 = NO_LOAD.input_gain_m_per_s3
+    eso.reset(0.5e-3)
+    u_prev = 0.0
+    errs = []
+    for k in range(1500):
+        eso.step(plant.position_m, u_prev)
+        tr = plant.truth()
+        residual = (tr.jerk_m_s3[0] - a1 * tr.position_m[0] - a2 * tr.velocity_m_s[0]
+                    - a3 * tr.acceleration_m_s2[0] - b0 * u_prev)
+        if k * T >= 0.5:
+            errs.append([eso.z[0, 1] - tr.velocity_m_s[0],
+                         eso.z[0, 2] - tr.acceleration_m_s2[0],
+                         eso.z[0, 3] - residual])
+        u_prev = 0.02 * math.sin(3.0 * k * T)
+        plant.step(u_prev, T)
+    errs = np.abs(np.array(errs)).max(axis=0)
+    # amplitudes: velocity ~5e-4 m/s, acceleration ~4e-4 m/s^2, residual ~60 m/s^3
+    assert errs[0] < 1e-6
+    assert errs[1] < 1e-4
+    assert errs[2] < 1.0
+
+
+def test_observer_and_controller_stay_finite_for_random_inputs():
+    rng = np.random.default_rng(7)
+    n = 16
+    ctl = ModelAssistedNtsmcAdrc(ModelNtsmcAdrcConfig(), PlantParams(), T, n)
+    bad = np.array([np.nan, np.inf, -np.inf, 1e300, -1e300, 0.0])
+    for _ in range(500):
+        y = rng.normal(scale=10.0 ** rng.uniform(-6, 1), size=n)
+        y[rng.integers(0, n, 3)] = rng.choice(bad, 3)
+        x_d = rng.normal(scale=1e-3, size=n)
+        x_d[rng.integers(0, n)] = np.nan
+        u = ctl.step(y, x_d)
+        assert np.all(np.isfinite(u)) and np.all(np.abs(u) <= 1.0)
+        assert np.all(np.isfinite(ctl.estimate))
+    eso = ModelAssistedESO(ModelEsoParams(), PlantParams(), T, n)
+    for _ in range(500):
+        z = eso.step(rng.choice(bad, n) * rng.random(n), rng.choice(bad, n))
+        assert np.all(np.isfinite(z))
+
+
+def test_reaching_gain_beyond_one_period_is_rejected():
+    eso = ModelAssistedESO(ModelEsoParams(), PlantParams(), T)
+    with pytest.raises(ParameterError):
+        DiscreteNtsmcLaw(DiscreteNtsmcParams(reaching_gain_1_s=1500.0), eso.ad, eso.bd, T)
+
+
+def test_no_load_sine_tracks_within_one_percent():
+    """1 mm sine, k = 0, F_d = 75 kN cos t: max |x_d - x| after 2 s <= 1 % of 1 mm."""
+    t, xd, x, _ = _closed_loop([NO_LOAD], NO_LOAD, LoadParams(disturbance_amplitude_n=75e3),
+                               lambda tk: 1e-3 * math.sin(tk), 8.0)
+    err = np.abs(xd[:, None] - x)[t >= 2.0].max()
+    assert err <= 0.01 * 1e-3
+
+
+def test_loaded_sine_with_noise_tracks_within_two_percent():
+    """0.5 mm sine, k = 2.5e9, F_L = 2 MN, F_d = 11.94 kN cos 2 pi t, 1 um noise: <= 2 %."""
+    load = LoadParams(force_n=2e6, disturbance_amplitude_n=11.94e3,
+                      disturbance_angular_frequency_rad_s=2.0 * math.pi)
+    t, xd, x, _ = _closed_loop([PlantParams()], PlantParams(), load,
+                               lambda tk: 0.5e-3 * math.sin(tk), 8.0, noise_m=1e-6, seed=3)
+    err = np.abs(xd[:, None] - x)[t >= 2.0].max()
+    assert err <= 0.02 * 0.5e-3
+
+
+def test_step_settles_within_100_ms_without_overshoot():
+    t, xd, x, _ = _closed_loop([NO_LOAD], NO_LOAD, LoadParams(), lambda tk: 1e-3, 0.3)
+    x = x[:, 0]
+    outside = np.nonzero(np.abs(x - 1e-3) > 0.02e-3)[0]
+    assert t[outside[-1] + 1] <= 0.1
+    assert x.max() <= 1.05e-3
+
+
+def test_no_load_sine_robust_to_plant_parameter_errors():
+    """Observer and law use nominal parameters; the rigs have m, beta_e +/-30 %, p_s +/-10 %."""
+    changes = [dict(mass_kg=1950.0, bulk_modulus_pa=4.9e8, supply_pressure_pa=3.42e7),
+               dict(mass_kg=1050.0, bulk_modulus_pa=9.1e8, supply_pressure_pa=4.18e7),
+               dict(mass_kg=1950.0, bulk_modulus_pa=9.1e8, supply_pressure_pa=3.42e7),
+               dict(mass_kg=1050.0, bulk_modulus_pa=4.9e8, supply_pressure_pa=4.18e7)]
+    rigs = [dataclasses.replace(NO_LOAD, **c) for c in changes]
+    t, xd, x, _ = _closed_loop(rigs, NO_LOAD, LoadParams(disturbance_amplitude_n=75e3),
+                               lambda tk: 1e-3 * math.sin(tk), 8.0)
+    err = np.abs(xd[:, None] - x)[t >= 2.0].max(axis=0)
+    assert np.all(err <= 0.01 * 1e-3)
