@@ -440,8 +440,26 @@ class DiscreteNtsmcParams:
     The surface is ``s = e3 + c2 fal(e2, alpha2, eps2) + c1 fal(e1, alpha1, eps1)``
     (eq. 11 with the sig power regularised by a linear zone, the same function as eq. 10).
     Inside the linear zones ``s = e3 + c2d e2 + c1d e1`` where ``(c1d, c2d)`` place the
-    discrete zeros of the u -> s transfer at ``exp(-w T)`` (double); the eq. 11 constants
-    are ``c1 = c1d eps1^(1 - alpha1)``, ``c2 = c2d eps2^(1 - alpha2)``.
+    discrete zeros of the u -> s transfer at ``exp(T r)``, ``r`` the roots of
+    ``p^2 + 2 zeta w p + w^2`` (eq. 11's Hurwitz polynomial); the eq. 11 constants are
+    ``c1 = c1d eps1^(1 - alpha1)``, ``c2 = c2d eps2^(1 - alpha2)``. Outside the linear
+    zones the fractional powers lower the surface gain (softer for large errors, e.g.
+    steps); the finite-time property of the unregularised eq. 11 near e = 0 is given up on
+    purpose: its unbounded slope at e = 0 is a sampled-loop instability at 1 kHz.
+
+    Why ``w`` ~ the hydraulic resonance (2800 rad/s) and ``zeta = 0.7``: on s = 0 the
+    error follows the surface polynomial, so a slow surface (``w`` of a few hundred rad/s)
+    forces the closed loop to *replace* the lightly damped 445 Hz pole pair, which needs
+    cancelling most of ``a2 x2`` through the model; that loop had a gain margin of about
+    +/-10 % in b (z-plane spectral radius > 1 for b/b0 = 0.8 or 1.2, and the loaded valve
+    gain ``b(p_l)/b0`` is 0.76 or 1.19 depending on the sign of u at F_L = 2 MN). With
+    the surface zeros at the resonance frequency, damped to 0.7, the law keeps the
+    plant's own stiffness and only adds damping; the reaching pole ``1 - K T`` is then
+    the position bandwidth (in the continuous limit, with ``s = x'' - a3 x' - a2 x``,
+    ``s' = b u`` and ``s' = -K s`` is P control with bandwidth K, as ``-a2 / b = 1 / K_v``).
+    Linear closed-loop analysis (true ZOH plant + observer + law) with these defaults:
+    spectral radius <= 0.77 for b/b0 in [0.7, 1.3] and m, beta_e +/-30 %, loaded and
+    unloaded; stable for b/b0 in [0.5, 1.8] (no load) and [0.5, 2] (loaded).
     """
 
     p: int = spec(5, "1", low=1, doc="positive odd, 1 < p/q < 2 (eq. 11)")
@@ -546,7 +564,7 @@ class DiscreteNtsmcLaw:
     reference prediction (TD jerk held over T) is the ``x_d'''`` feed-forward. Because the
     law inverts the ZOH model over one period, the 445 Hz resonance and the hold are
     accounted for exactly; the closed loop (nominal, linear zone) has the reaching pole
-    ``1 - K T``, the surface zeros ``exp(-w T)`` and the observer poles. ``sgn`` is replaced
+    ``1 - K T``, the two surface zeros and the four observer poles. ``sgn`` is replaced
     by a boundary layer (``M = 0`` by default: the ESO compensation makes the switching
     term unnecessary and it only adds chattering at 1 kHz).
 
