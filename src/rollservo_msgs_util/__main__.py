@@ -60,7 +60,7 @@ def _parser() -> argparse.ArgumentParser:
     play.add_argument("--clock-hz", type=float, default=100.0, help="/clock rate (default 100)")
     play.add_argument("--domain-id", type=_domain_id, help="ROS domain id (default ROS_DOMAIN_ID)")
     play.add_argument("--wait-for-subscribers", action="store_true",
-                      help="start only when every replayed topic has a subscriber")
+                      help="start only when every replayed topic (and /clock) has a subscriber")
     play.add_argument("--queue-depth", type=int, default=1000,
                       help="publisher queue depth in messages (default 1000)")
 

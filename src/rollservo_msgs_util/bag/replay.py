@@ -102,7 +102,8 @@ class Player:
     domain_id : int, optional
         ROS domain id; default ``ROS_DOMAIN_ID`` (or 0).
     wait_for_subscribers : bool
-        Before the first message, wait until every replayed topic has a subscriber.
+        Before the first message, wait until every replayed topic (and ``/clock``) has a
+        subscriber.
     queue_depth : int
         Publisher KEEP_LAST depth in messages.
 
@@ -173,8 +174,8 @@ class Player:
             if self._clock_period_s is not None:
                 clock_pub = node.create_publisher(Clock, "/clock", QoSProfile(depth=1))
             if self._wait:
-                while not self._stop and any(p.get_subscription_count() == 0
-                                             for p in publishers.values()):
+                waited = list(publishers.values()) + ([clock_pub] if clock_pub else [])
+                while not self._stop and any(p.get_subscription_count() == 0 for p in waited):
                     time.sleep(0.01)
             if on_ready is not None:
                 on_ready()

@@ -1,0 +1,172 @@
+"""Replay CLI: timing, payload bytes, topic selection, /clock, QoS choice.
+
+The replay runs as a CLI subprocess with ``--wait-for-subscribers``; the subscriber is
+an rclpy node in this process on the test's own domain id, timestamps are the rmw
+receive times of a raw subscription.
+"""
+
+from __future__ import annotations
+
+import random
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Float64
+
+from rollservo_msgs_util.bag import QosProfile as BagQos
+from rollservo_msgs_util.bag import Rosbag2McapWriter
+from rollservo_msgs_util.bag.replay import publisher_qos
+
+T0 = 1_700_000_000_000_000_000  # ns
+N = 1500
+PERIOD_NS = 1_000_000  # 1 kHz
+
+_used_domains: set[int] = set()
+
+
+@pytest.fixture
+def domain_id() -> int:
+    while (d := random.randint(150, 200)) in _used_domains:
+        pass
+    _used_domains.add(d)
+    return d
+
+
+def payload(i: int) -> bytes:
+    return b"\x00\x01\x00\x00" + struct.pack("<d", i * 0.001)
+
+
+@pytest.fixture
+def bag(tmp_path) -> Path:
+    """/a at 1 kHz for 1.5 s, /b every 10th tick."""
+    with Rosbag2McapWriter(tmp_path / "bag") as writer:
+        writer.add_topic("/a", "std_msgs/msg/Float64", [BagQos(history="unknown", depth=0)])
+        writer.add_topic("/b", "std_msgs/msg/Float64", [BagQos(history="unknown", depth=0)])
+        for i in range(N):
+            writer.write("/a", payload(i), log_time_ns=T0 + i * PERIOD_NS)
+            if i % 10 == 0:
+                writer.write("/b", payload(-i), log_time_ns=T0 + i * PERIOD_NS + 1)
+    return tmp_path / "bag"
+
+
+class Subscriber:
+    """Raw subscriptions collecting (data, rmw receive time ns) per topic."""
+
+    def __init__(self, domain: int, topics: dict[str, type]) -> None:
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain)
+        self.node = rclpy.create_node("bag_test_subscriber", context=self.context)
+        self.got: dict[str, list[tuple[bytes, int]]] = {t: [] for t in topics}
+        qos = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE)
+        for topic, cls in topics.items():
+            self.node.create_subscription(
+                cls, topic, lambda data, info, t=topic: self.got[t].append(
+                    (data, info["received_timestamp"])), qos, raw=True)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._stop = False
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        while not self._stop:
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def wait_count(self, topic: str, n: int, timeout: float = 10.0) -> None:
+        end = time.monotonic() + timeout
+        while len(self.got[topic]) < n and time.monotonic() < end:
+            time.sleep(0.01)
+
+    def close(self) -> None:
+        self._stop = True
+        self._thread.join(5)
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+
+@pytest.fixture
+def subscriber_factory():
+    made: list[Subscriber] = []
+
+    def make(domain: int, topics: dict[str, type]) -> Subscriber:
+        made.append(Subscriber(domain, topics))
+        return made[-1]
+
+    yield make
+    for sub in made:
+        sub.close()
+
+
+def replay(bag: Path, domain: int, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "rollservo_msgs_util", "replay", str(bag), "--domain-id",
+         str(domain), "--wait-for-subscribers", *extra],
+        capture_output=True, text=True, timeout=60)
+
+
+@pytest.mark.parametrize("rate", [1.0, 2.0])
+def test_replay_keeps_recorded_rate_and_bytes(bag, domain_id, subscriber_factory, rate):
+    sub = subscriber_factory(domain_id, {"/a": Float64})
+    proc = replay(bag, domain_id, "--rate", str(rate), "--topics", "/a")
+    assert proc.returncode == 0, proc.stderr
+    sub.wait_count("/a", N)
+    data = [d for d, _ in sub.got["/a"]]
+    assert data == [payload(i) for i in range(N)]
+    times = [t for _, t in sub.got["/a"]]
+    measured_hz = (N - 1) / ((times[-1] - times[0]) / 1e9)
+    assert measured_hz == pytest.approx(rate * 1e9 / PERIOD_NS, rel=0.05)
+
+
+def test_topics_option_replays_only_selected(bag, domain_id, subscriber_factory):
+    sub = subscriber_factory(domain_id, {"/b": Float64, "/a": Float64})
+    proc = replay(bag, domain_id, "--rate", "4", "--topics", "/b")
+    assert proc.returncode == 0, proc.stderr
+    sub.wait_count("/b", N // 10)
+    assert [d for d, _ in sub.got["/b"]] == [payload(-i) for i in range(0, N, 10)]
+    assert sub.got["/a"] == []
+    assert proc.stdout.strip() == f"REPLAYED {N // 10} messages from {bag}"
+
+
+def test_clock_follows_bag_time(bag, domain_id, subscriber_factory):
+    sub = subscriber_factory(domain_id, {"/a": Float64, "/clock": Clock})
+    proc = replay(bag, domain_id, "--clock", "--topics", "/a")
+    assert proc.returncode == 0, proc.stderr
+    sub.wait_count("/a", N)
+    from rclpy.serialization import deserialize_message
+
+    clocks = [deserialize_message(d, Clock).clock for d, _ in sub.got["/clock"]]
+    stamps = [c.sec * 10**9 + c.nanosec for c in clocks]
+    assert stamps == sorted(stamps)
+    assert T0 <= stamps[0] and stamps[-1] <= T0 + N * PERIOD_NS
+    assert len(stamps) == pytest.approx(100 * N * PERIOD_NS / 1e9, rel=0.2)  # 100 Hz
+
+
+def test_missing_topic_is_one_line_error(bag, domain_id):
+    proc = replay(bag, domain_id, "--topics", "/nope")
+    assert proc.returncode == 2
+    assert proc.stderr.startswith("error: topic '/nope' is not in bag") and \
+        proc.stderr.count("\n") == 1
+
+
+def test_publisher_qos_uses_agreeing_offers():
+    offer = BagQos(history="unknown", depth=0, reliability="best_effort",
+                   durability="transient_local")
+    qos = publisher_qos([offer, offer], queue_depth=7)
+    assert (qos.reliability, qos.durability, qos.depth) == \
+        (ReliabilityPolicy.BEST_EFFORT, DurabilityPolicy.TRANSIENT_LOCAL, 7)
+
+
+def test_publisher_qos_falls_back_to_default_when_offers_differ():
+    qos = publisher_qos([BagQos(reliability="best_effort"), BagQos()], queue_depth=7)
+    assert (qos.reliability, qos.durability) == \
+        (ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
