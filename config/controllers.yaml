@@ -7,7 +7,26 @@
         speed_m_s2: 1.0         # r, first fhan stage
         speed2_m_s3: 100.0      # r, second fhan stage
         filter_factor_s: 0.001  # h
-      eso:                      # fourth-order fal ESO (eq. 9-10), forward Euler
+      model_eso:                  # model-assisted ZOH ESO (ntsmc_adrc)
+        bandwidth_rad_s: 2000.0
+        current_estimator: true
+        fal_alpha2: 1.0
+        fal_alpha3: 1.0
+        fal_alpha4: 1.0
+        fal_delta_m: 1.0e-5
+        measurement_limit_m: 1.0
+        command_limit: 1.0
+      discrete_ntsmc:             # discrete NTSMC law with -z4 (ntsmc_adrc)
+        p: 5
+        q: 3
+        bandwidth_rad_s: 2800.0
+        damping: 0.7
+        linear_zone_m: 2.0e-5
+        reaching_gain_1_s: 700.0
+        switching_gain_m_s3: 0.0
+        boundary_layer_m_s2: 0.05
+        command_limit: 1.0
+      eso:                      # ntsmc_adrc_paper and ntsmc: fourth-order fal ESO (eq. 9-10), Euler
         bandwidth_rad_s: 600.0  # w_o: (s + w_o)^4
         input_gain_m_s3: 2.0e5  # b0 (plant b = 2.006e5 at p_l = 0)
         fal_alpha2: 0.5
@@ -15,7 +34,7 @@
         fal_alpha4: 0.125
         fal_delta_m: 1.0e-3
         fal_normalised: true
-      ntsmc_adrc:               # NTSMC law with -z4 compensation (eq. 11-12)
+      ntsmc_adrc:               # ntsmc_adrc_paper: NTSMC law with -z4 compensation (eq. 11-12)
         p: 5
         q: 3
         bandwidth_rad_s: 150.0

@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from rollservo_controller.controllers import CONTROLLERS
 from rollservo_core.metrics import compute_metrics
 from rollservo_core.scenario import load_scenario
 from rollservo_core.simulator import simulate
@@ -19,8 +20,7 @@ REQUIRED_KEYS = {"scenario", "controller", "samples", "max_abs_error_m", "rms_er
 @pytest.fixture(scope="module")
 def no_load_sine():
     scenario = load_scenario("no_load_sine")
-    return {name: compute_metrics(simulate(scenario, name)[0])
-            for name in ("ntsmc_adrc", "ntsmc", "pid_ff")}
+    return {name: compute_metrics(simulate(scenario, name)[0]) for name in CONTROLLERS}
 
 
 def test_run_rig_offline_writes_the_metrics_json(tmp_path):
@@ -65,6 +65,16 @@ def test_industrial_baseline_tracks_the_no_load_sine(no_load_sine):
 
 def test_ntsmc_adrc_beats_ntsmc_on_max_error_after_settle(no_load_sine):
     assert (no_load_sine["ntsmc_adrc"]["max_abs_error_after_settle_m"]
+            < no_load_sine["ntsmc"]["max_abs_error_after_settle_m"])
+
+
+def test_ntsmc_adrc_max_error_after_settle_is_within_3_percent(no_load_sine):
+    m = no_load_sine["ntsmc_adrc"]
+    assert m["max_abs_error_after_settle_m"] <= 0.03 * m["amplitude_m"]
+
+
+def test_paper_form_ntsmc_adrc_also_beats_ntsmc(no_load_sine):
+    assert (no_load_sine["ntsmc_adrc_paper"]["max_abs_error_after_settle_m"]
             < no_load_sine["ntsmc"]["max_abs_error_after_settle_m"])
 
 

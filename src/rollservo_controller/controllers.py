@@ -1,4 +1,4 @@
-"""Controllers on one interface: ``ntsmc_adrc``, ``ntsmc`` and ``pid_ff``.
+"""Controllers on one interface: ``ntsmc_adrc``, ``ntsmc_adrc_paper``, ``ntsmc``, ``pid_ff``.
 
 Every controller gets the same inputs, the measured position y (m) and the raw reference
 x_d (m), once per control period T, and returns the normalised valve command u in [-1, 1].
@@ -17,9 +17,12 @@ from rollservo_core.batch import as_batch
 
 from rollservo_controller.errors import ControllerError
 from rollservo_controller.eso import EsoParams, ExtendedStateObserver
+from rollservo_controller.model_eso import (DiscreteNtsmcParams, ModelAssistedNtsmcAdrc,
+                                            ModelEsoParams, ModelNtsmcAdrcConfig)
 from rollservo_controller.ntsmc import NtsmcLaw, NtsmcParams
 from rollservo_controller.td import TdParams, ThirdOrderTD
 from rollservo_core.params import build, spec
+from rollservo_plant.params import PlantParams
 
 
 @dataclass(frozen=True)
@@ -42,13 +45,17 @@ class ControllerConfig:
     """All tunable parameters of every controller (the ``controllers`` config section)."""
 
     td: TdParams = field(default_factory=TdParams)
+    model_eso: ModelEsoParams = field(default_factory=ModelEsoParams)
+    discrete_ntsmc: DiscreteNtsmcParams = field(default_factory=DiscreteNtsmcParams)
     eso: EsoParams = field(default_factory=EsoParams)
     ntsmc_adrc: NtsmcParams = field(default_factory=NtsmcParams)
     ntsmc: NtsmcParams = field(default_factory=lambda: NtsmcParams(
         boundary_layer_m_s2=0.0, switching_gain_m_s3=5.0))
     pid_ff: PidFfParams = field(default_factory=PidFfParams)
 
-    SECTIONS = {"td": TdParams, "eso": EsoParams, "ntsmc_adrc": NtsmcParams,
+    SECTIONS = {"td": TdParams, "model_eso": ModelEsoParams,
+                "discrete_ntsmc": DiscreteNtsmcParams, "eso": EsoParams,
+                "ntsmc_adrc": NtsmcParams,
                 "ntsmc": NtsmcParams, "pid_ff": PidFfParams}
 
     @classmethod
@@ -151,7 +158,11 @@ class _TdController:
 
 
 class NtsmcAdrc(_TdController):
-    """TD (eq. 7–8) + fourth-order ESO (eq. 9–10) + NTSMC (eq. 11–12) with -z4 compensation.
+    """Paper form: TD (eq. 7–8) + fal ESO (eq. 9–10, Euler) + NTSMC (eq. 11–12) with -z4.
+
+    Registered as ``ntsmc_adrc_paper``; at a 1 ms period on the physical plant it does not
+    track (README, "Honest result"). ``ntsmc_adrc`` is the model-assisted form in
+    `rollservo_controller.model_eso`.
 
     With ``compensate=False`` it is the paper's NTSMC baseline: the same TD and ESO supply
     the state estimates, but z4 is not used and the law has its own gains.
@@ -160,13 +171,14 @@ class NtsmcAdrc(_TdController):
     def __init__(self, config: ControllerConfig, period_s: float, batch: int = 1,
                  *, compensate: bool = True) -> None:
         super().__init__(config, period_s, batch)
-        self.name = "ntsmc_adrc" if compensate else "ntsmc"
+        self.name = "ntsmc_adrc_paper" if compensate else "ntsmc"
         self.compensate = compensate
         self.eso = ExtendedStateObserver(config.eso, batch)
         law_params = config.ntsmc_adrc if compensate else config.ntsmc
         self.law = NtsmcLaw(law_params, config.eso.input_gain_m_s3, batch)
         self._zeros = np.zeros(batch)
         self.surface = np.zeros(batch)
+        self.known_model = (0.0, 0.0, 0.0, config.eso.input_gain_m_s3)
 
     def reset(self, position_m: float | np.ndarray = 0.0) -> None:
         super().reset(position_m)
@@ -227,13 +239,21 @@ class PidFeedForward(_TdController):
         return u
 
 
-CONTROLLERS = ("ntsmc_adrc", "ntsmc", "pid_ff")
+CONTROLLERS = ("ntsmc_adrc", "ntsmc_adrc_paper", "ntsmc", "pid_ff")
 
 
-def make_controller(name: str, config: ControllerConfig, period_s: float,
-                    batch: int = 1) -> Controller:
-    """Build controller `name` (one of `CONTROLLERS`)."""
+def make_controller(name: str, config: ControllerConfig, period_s: float, batch: int = 1,
+                    *, plant: PlantParams | None = None) -> Controller:
+    """Build controller `name` (one of `CONTROLLERS`).
+
+    `plant` is the nominal model from which ``ntsmc_adrc`` builds its observer and law
+    (pass the scenario's plant; default Table 1).
+    """
     if name == "ntsmc_adrc":
+        model = ModelNtsmcAdrcConfig(td=config.td, eso=config.model_eso,
+                                     law=config.discrete_ntsmc)
+        return ModelAssistedNtsmcAdrc(model, plant or PlantParams(), period_s, batch)
+    if name == "ntsmc_adrc_paper":
         return NtsmcAdrc(config, period_s, batch)
     if name == "ntsmc":
         return NtsmcAdrc(config, period_s, batch, compensate=False)

@@ -643,7 +643,7 @@ class ModelAssistedNtsmcAdrc:
     batch : int
     """
 
-    name = "ntsmc_adrc_model"
+    name = "ntsmc_adrc"
 
     def __init__(self, config: ModelNtsmcAdrcConfig, plant: PlantParams, period_s: float,
                  batch: int = 1) -> None:
@@ -653,6 +653,8 @@ class ModelAssistedNtsmcAdrc:
         self.td = ThirdOrderTD(config.td, batch)
         self.eso = ModelAssistedESO(config.eso, plant, period_s, batch)
         self.law = DiscreteNtsmcLaw(config.law, self.eso.ad, self.eso.bd, period_s, batch)
+        a1, a2, a3 = plant.third_order_coefficients()
+        self.known_model = (a1, a2, a3, self.eso.input_gain_m_s3)
         self.reset()
 
     def reset(self, position_m: float | np.ndarray = 0.0) -> None:

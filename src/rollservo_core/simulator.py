@@ -31,7 +31,7 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
     plant = ServoCylinder(params, scenario.load, variant=run.plant_model,
                           substeps=run.plant_substeps)
     sensor = PositionSensor(scenario.sensor, run.seed)
-    ctrl = make_controller(controller, scenario.controllers, T, batch)
+    ctrl = make_controller(controller, scenario.controllers, T, batch, plant=scenario.plant)
     x0 = reference_position(scenario.reference, 0.0) if scenario.reference.kind != "step" \
         else scenario.reference.offset_m
     plant.reset(position_m=x0)
@@ -41,7 +41,7 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
     if has_eso:
         names += ["z1", "z2", "z3", "z4", "f"]
     out = {name: np.empty((n, batch)) for name in names}
-    b0 = scenario.controllers.eso.input_gain_m_s3
+    a1, a2, a3, b0 = getattr(ctrl, "known_model", (0.0, 0.0, 0.0, 0.0))
     t = np.arange(n) * T
     for k in range(n):
         x_d = reference_position(scenario.reference, t[k])
@@ -61,7 +61,9 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
             for j in range(4):
                 out[f"z{j + 1}"][k] = z[:, j]
             # what z4 estimates: x''' - b0 u, with u the command held since t_{k-1}
-            out["f"][k] = truth.jerk_m_s3 - b0 * truth.command
+            # minus the model terms the controller knows (z4 is the residual beyond them)
+            out["f"][k] = (truth.jerk_m_s3 - b0 * truth.command - a1 * truth.position_m
+                           - a2 * truth.velocity_m_s - a3 * truth.acceleration_m_s2)
         plant.step(u, T)
     meta = {"scenario": scenario.name, "controller": controller, "source": "offline",
             "settle_time_s": run.settle_time_s, "control_period_s": T,
