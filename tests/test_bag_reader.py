@@ -138,3 +138,15 @@ def test_info_on_truncated_bag_warns_in_one_line(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr.startswith("warning: ") and proc.stderr.count("\n") == 1
     assert "Truncated:         yes" in proc.stdout
+
+
+def test_mcap_of_other_profile_is_refused(tmp_path):
+    from mcap.writer import Writer
+
+    path = tmp_path / "proto.mcap"
+    with open(path, "wb") as f:
+        writer = Writer(f)
+        writer.start(profile="", library="test")
+        writer.finish()
+    with pytest.raises(BagError, match="not of profile ros2"):
+        BagReader(path)

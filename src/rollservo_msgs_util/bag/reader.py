@@ -23,7 +23,7 @@ from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Chunk, Footer, Header, Message, Metadata, Schema
+from mcap.records import Channel, Chunk, Footer, Header, Message, Schema
 from mcap.stream_reader import breakup_chunk
 
 try:
@@ -132,6 +132,8 @@ class BagReader:
         ``rosbag2_bagfile_information`` from ``metadata.yaml``, if present.
     truncated : bool
         True if a file ended inside a record (see :class:`BagTruncatedWarning`).
+    topics : dict of str to TopicInfo
+        The bag's topics, with readable message counts.
 
     Raises
     ------
@@ -182,7 +184,7 @@ class BagReader:
         Raises
         ------
         BagError
-            If a requested topic is not in the bag, or a file is corrupt.
+            On iteration: if a requested topic is not in the bag, or a file is corrupt.
         """
         wanted = None
         if topics is not None:
@@ -244,7 +246,10 @@ class BagReader:
                     complete = handle.read(len(MAGIC)) == MAGIC
                 if complete:
                     handle.seek(0)
-                    summary = SeekingReader(handle).get_summary()
+                    seeking = SeekingReader(handle)
+                    if seeking.get_header().profile != "ros2":
+                        raise BagError(f"{path} is an MCAP file but not of profile ros2")
+                    summary = seeking.get_summary()
                     if summary is not None and summary.statistics is not None:
                         stats = summary.statistics
                         has = stats.message_count > 0
@@ -273,7 +278,7 @@ class BagReader:
         return index
 
     def _records(self, index: _FileIndex, handle: io.BufferedReader, size: int) -> Iterator[Any]:
-        """Yield Schema/Channel/Message/Metadata records in file order, chunks expanded.
+        """Yield Schema/Channel/Message records in file order, chunks expanded.
 
         Schemas and channels are also stored into ``index``. Stops at the footer, or
         with a warning at a record that the file ends inside of.
@@ -313,8 +318,6 @@ class BagReader:
                 inner = [Channel.read(stream)]
             elif opcode == Opcode.MESSAGE:
                 inner = [Message.read(stream, length)]
-            elif opcode == Opcode.METADATA:
-                inner = [Metadata.read(stream)]
             else:
                 continue
             for record in inner:

@@ -152,8 +152,10 @@ class Rosbag2McapWriter:
             write_metadata_yaml(self.bag_dir, self._metadata())
         except OSError as err:
             self._fail()
-            raise BagError(f"cannot create bag {self.bag_dir}: "
-                           f"{err.strerror or err} ({err.filename or self.bag_dir})") from None
+            where = f" ({err.filename})" if err.filename and Path(err.filename) != self.bag_dir \
+                else ""
+            raise BagError(f"cannot create bag {self.bag_dir}: {err.strerror or err}{where}") \
+                from None
         self._last_flush = time.monotonic()
         return self
 
