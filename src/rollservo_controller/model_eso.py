@@ -45,6 +45,8 @@ import numpy as np
 
 from rollservo_core.errors import ParameterError
 from rollservo_core.params import spec
+from rollservo_controller.eso import fal
+from rollservo_controller.ntsmc import TerminalExponents
 from rollservo_controller.td import TdParams, ThirdOrderTD
 from rollservo_plant.params import PlantParams
 
@@ -163,14 +165,6 @@ def acker(a: np.ndarray, c: np.ndarray, poles: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True)
-def _fal(e, alpha, delta):
-    """Eq. 10: |e|^alpha sign(e) for |e| > delta, e / delta^(1 - alpha) inside."""
-    if abs(e) > delta:
-        return (abs(e) ** alpha) * (1.0 if e > 0.0 else -1.0)
-    return e / delta ** (1.0 - alpha)
-
-
-@numba.njit(cache=True)
 def _fal_slope(e, alpha, delta):
     """d fal / d e (right-hand value at the knot): alpha |e|^(alpha-1), delta^(alpha-1)."""
     if abs(e) > delta:
@@ -208,7 +202,7 @@ def _observer_step(z, y, u, valid_y, ad, bd, gain, alpha, delta, current, y_prev
             if alpha[r] == 1.0:
                 corr = eps
             else:  # normalised fal: equals eps for |eps| <= delta
-                corr = _fal(eps, alpha[r], delta) * delta ** (1.0 - alpha[r])
+                corr = fal(eps, alpha[r], delta) * delta ** (1.0 - alpha[r])
             s[r] = zbar[r] + gain[r] * corr
         if valid_y[i]:
             y_prev[i] = y[i]
@@ -397,7 +391,7 @@ def _law_step(z, ref, ad, bd, t, c1, c2, a1, a2, eps1, eps2, gain_k, gain_m, phi
         e1 = zi[0] - r[0]
         e2 = zi[1] - r[1]
         e3 = zi[2] - r[2]
-        s = e3 + c2 * _fal(e2, a2, eps2) + c1 * _fal(e1, a1, eps1)          # eq. 11
+        s = e3 + c2 * fal(e2, a2, eps2) + c1 * fal(e1, a1, eps1)          # eq. 11
         g1 = c1 * _fal_slope(e1, a1, eps1)
         g2 = c2 * _fal_slope(e2, a2, eps2)
         # one-step ZOH prediction without control: known model terms (a1..a3) and z4
@@ -429,12 +423,8 @@ def _law_step(z, ref, ad, bd, t, c1, c2, a1, a2, eps1, eps2, gain_k, gain_m, phi
         out[i, 1] = s
 
 
-def _is_positive_odd(n: int) -> bool:
-    return n > 0 and n % 2 == 1
-
-
 @dataclass(frozen=True)
-class DiscreteNtsmcParams:
+class DiscreteNtsmcParams(TerminalExponents):
     """Eq. 11 surface and a discrete eq. 12-type law for the ZOH-sampled plant.
 
     The surface is ``s = e3 + c2 fal(e2, alpha2, eps2) + c1 fal(e1, alpha1, eps1)``
@@ -462,8 +452,6 @@ class DiscreteNtsmcParams:
     unloaded; stable for b/b0 in [0.5, 1.8] (no load) and [0.5, 2] (loaded).
     """
 
-    p: int = spec(5, "1", low=1, doc="positive odd, 1 < p/q < 2 (eq. 11)")
-    q: int = spec(3, "1", low=1, doc="positive odd (eq. 11)")
     bandwidth_rad_s: float = spec(2800.0, "rad/s", low=0.0, low_open=True,
                                   doc="w: natural frequency of the surface polynomial "
                                       "(default ~ the no-load hydraulic resonance)")
@@ -479,25 +467,6 @@ class DiscreteNtsmcParams:
                                       doc="phi of sat(s/phi), replaces sgn(s)")
     command_limit: float = spec(1.0, "1", low=0.0, low_open=True, high=1.0,
                                 doc="|u| limit (normalised valve command)")
-
-    def validate(self) -> None:
-        """p, q positive odd with 1 < p/q < 2."""
-        if not _is_positive_odd(self.p):
-            raise ParameterError("p", f"must be a positive odd integer, got {self.p}")
-        if not _is_positive_odd(self.q):
-            raise ParameterError("q", f"must be a positive odd integer, got {self.q}")
-        if not 1.0 < self.p / self.q < 2.0:
-            raise ParameterError("p", f"p/q must lie in (1, 2), got {self.p}/{self.q}")
-
-    @property
-    def alpha1(self) -> float:
-        """q / (2p - q)."""
-        return self.q / (2 * self.p - self.q)
-
-    @property
-    def alpha2(self) -> float:
-        """q / p."""
-        return self.q / self.p
 
 
 def discrete_surface_coefficients(ad3: np.ndarray, bd3: np.ndarray,

@@ -62,26 +62,11 @@ def _is_positive_odd(n: int) -> bool:
 
 
 @dataclass(frozen=True)
-class NtsmcParams:
-    """NTSMC surface s = e3 + c2 sig(e2)^alpha2 + c1 sig(e1)^alpha1 and law (eq. 11–12).
-
-    ``c1``, ``c2`` follow from a bandwidth ``w`` and an error scale ``L``: at |e1| = L and
-    |e2| = w L the surface equals the linear e3 + 2 w e2 + w^2 e1 (double root at -w),
-    i.e. c1 = w^2 L^(1 - alpha1), c2 = 2 w (w L)^(1 - alpha2).
-    """
+class TerminalExponents:
+    """p, q of eq. 11: positive odd with 1 < p/q < 2; alpha1 = q/(2p - q), alpha2 = q/p."""
 
     p: int = spec(5, "1", low=1, doc="positive odd, 1 < p/q < 2")
     q: int = spec(3, "1", low=1, doc="positive odd")
-    bandwidth_rad_s: float = spec(60.0, "rad/s", low=0.0, low_open=True, doc="w")
-    error_scale_m: float = spec(1.0e-4, "m", low=0.0, low_open=True, doc="L")
-    reaching_gain_1_s: float = spec(60.0, "1/s", low=0.0, doc="K in s' = -K s - M sw(s)")
-    switching_gain_m_s3: float = spec(0.5, "m/s^3", low=0.0, doc="M of eq. 12")
-    boundary_layer_m_s2: float = spec(0.05, "m/s^2", low=0.0,
-                                      doc="phi of sat(s/phi); 0 uses sgn(s) as printed")
-    regularisation_m: float = spec(1.0e-6, "m", low=0.0, low_open=True,
-                                   doc="|e| floor in e^(alpha-1); e2 uses w times it")
-    law: str = spec("derived", choices=("derived", "printed"),
-                    doc="derived: sign-consistent with eq. 14; printed: eq. 12 as printed")
 
     def validate(self) -> None:
         """p, q positive odd with 1 < p/q < 2."""
@@ -101,6 +86,27 @@ class NtsmcParams:
     def alpha2(self) -> float:
         """q / p."""
         return self.q / self.p
+
+
+@dataclass(frozen=True)
+class NtsmcParams(TerminalExponents):
+    """NTSMC surface s = e3 + c2 sig(e2)^alpha2 + c1 sig(e1)^alpha1 and law (eq. 11–12).
+
+    ``c1``, ``c2`` follow from a bandwidth ``w`` and an error scale ``L``: at |e1| = L and
+    |e2| = w L the surface equals the linear e3 + 2 w e2 + w^2 e1 (double root at -w),
+    i.e. c1 = w^2 L^(1 - alpha1), c2 = 2 w (w L)^(1 - alpha2).
+    """
+
+    bandwidth_rad_s: float = spec(60.0, "rad/s", low=0.0, low_open=True, doc="w")
+    error_scale_m: float = spec(1.0e-4, "m", low=0.0, low_open=True, doc="L")
+    reaching_gain_1_s: float = spec(60.0, "1/s", low=0.0, doc="K in s' = -K s - M sw(s)")
+    switching_gain_m_s3: float = spec(0.5, "m/s^3", low=0.0, doc="M of eq. 12")
+    boundary_layer_m_s2: float = spec(0.05, "m/s^2", low=0.0,
+                                      doc="phi of sat(s/phi); 0 uses sgn(s) as printed")
+    regularisation_m: float = spec(1.0e-6, "m", low=0.0, low_open=True,
+                                   doc="|e| floor in e^(alpha-1); e2 uses w times it")
+    law: str = spec("derived", choices=("derived", "printed"),
+                    doc="derived: sign-consistent with eq. 14; printed: eq. 12 as printed")
 
 
 class NtsmcLaw:
