@@ -30,7 +30,8 @@ import rclpy
 from rclpy.duration import Duration
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
-domain, k, rate, duration = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4])
+domain, k = int(sys.argv[1]), int(sys.argv[2])
+rate, duration = float(sys.argv[3]), float(sys.argv[4])
 rclpy.init(domain_id=domain)
 node = rclpy.create_node("bag_bench_publisher")
 qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
@@ -87,7 +88,8 @@ def bench_record(tmp: Path, domain: int, k: int, rate: float, duration: float) -
         got = summary["topics"][f"/bench_{j}"]["message_count"]
         print(f"  /bench_{j}: sent {sent}, recorded {got}, lost {sent - got}")
     print(f"  recorder CPU {100 * (cpu1 - cpu0) / (wall1 - wall0):.0f} % of one core "
-          f"while publishing ({wall1 - wall0:.2f} s); bag {os.path.getsize(summary['mcap']) / 1024:.0f} KiB")
+          f"while publishing ({wall1 - wall0:.2f} s); "
+          f"bag {os.path.getsize(summary['mcap']) / 1024:.0f} KiB")
     return bag
 
 

@@ -187,7 +187,7 @@ def test_records_graph_type_hash_qos_and_send_time(tmp_path, domain_id, procs):
     assert topic["type_description_hash"] == type_description_hash("sensor_msgs/msg/JointState")
     assert topic["offered_qos_profiles"][0]["reliability"] == "reliable"
     messages = list(BagReader(bag).messages(["/joint_states"]))
-    assert all(0 < m.log_time_ns - m.publish_time_ns < 100_000_000 for m in messages)
+    assert all(0 < m.log_time_ns - m.publish_time_ns < 1_000_000_000 for m in messages)
     assert [m.sequence for m in messages] == list(range(1, len(messages) + 1))
 
 

@@ -170,3 +170,23 @@ def test_publisher_qos_falls_back_to_default_when_offers_differ():
     qos = publisher_qos([BagQos(reliability="best_effort"), BagQos()], queue_depth=7)
     assert (qos.reliability, qos.durability) == \
         (ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
+
+
+def test_loop_repeats_until_sigint(bag, domain_id, subscriber_factory):
+    import signal
+
+    sub = subscriber_factory(domain_id, {"/b": Float64})
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "rollservo_msgs_util", "replay", str(bag), "--domain-id",
+         str(domain_id), "--wait-for-subscribers", "--topics", "/b", "--rate", "10", "--loop"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        sub.wait_count("/b", 3 * N // 10, timeout=30)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0 and "Traceback" not in err, err
+    one_pass = [payload(-i) for i in range(0, N, 10)]
+    assert [d for d, _ in sub.got["/b"][:3 * N // 10]] == 3 * one_pass
+    assert int(out.split()[1]) >= 3 * N // 10

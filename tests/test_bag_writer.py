@@ -162,7 +162,8 @@ def test_metadata_yaml_counts_equal_mcap_statistics(tmp_path):
     assert yaml_counts == by_topic == {t: n for t, (_, _, n) in TOPICS.items()}
     assert info["message_count"] == summary.statistics.message_count == 87
     assert info["files"][0]["message_count"] == 87
-    assert info["starting_time"]["nanoseconds_since_epoch"] == summary.statistics.message_start_time
+    start = summary.statistics.message_start_time
+    assert info["starting_time"]["nanoseconds_since_epoch"] == start
     assert info["duration"]["nanoseconds"] == (summary.statistics.message_end_time
                                                - summary.statistics.message_start_time)
 
