@@ -1,0 +1,16 @@
+"""``python -m rollservo_controller [--executor events|single] --ros-args --params-file ...``"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    from rollservo_controller.node import ControllerNode
+    from rollservo_msgs_util.node_main import run_node
+    return run_node("rollservo_controller", ControllerNode, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,229 @@
+"""ROS 2 shell of the controllers: one control step per position sample (event driven).
+
+On every sample (stamp t_k, measured y_k) the node computes x_d(t_k) from the scenario
+reference generator — driven by the sample stamp, i.e. simulated time, never the wall clock
+— or holds the user setpoint from the setpoint topic, runs ``Controller.step(y_k, x_d)`` and
+publishes the valve command stamped t_k, the reference (x_d, TD outputs) and the ESO
+estimates.
+
+Every gain and scenario value is a ROS parameter (same dotted names as ``config/``);
+``ros2 param set`` is validated by the core and, when accepted, rebuilds the controller
+bumplessly: the new one starts from the last measured position with u = 0 and its TD
+re-converges to the reference, so the position never jumps. ``controller`` switches between
+ntsmc_adrc, ntsmc and pid_ff the same way.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.node import Node
+
+from rollservo_controller.controllers import CONTROLLERS, make_controller
+from rollservo_controller.reference import reference_position
+from rollservo_core.errors import ParameterError
+from rollservo_msgs_util import topics
+from rollservo_msgs_util.convert import joint_state, ns_from_stamp
+from rollservo_msgs_util.diagnostics import OK, WARN, LoopStats, Samples, array, status
+from rollservo_msgs_util.ros_params import (CONTROLLER_SECTIONS, SectionParameters,
+                                            rejection, scenario_from)
+from rollservo_controller.reference import ReferenceParams
+from rollservo_core.scenario import RunParams
+
+
+class ControllerNode(Node):
+    """Node ``rollservo_controller``: see the module docstring."""
+
+    def __init__(self) -> None:
+        super().__init__(topics.CONTROLLER_NODE)
+        sections = {"scenario.": RunParams, "scenario.reference.": ReferenceParams,
+                    **CONTROLLER_SECTIONS}
+        self.sections = SectionParameters(self, sections)
+        self.declare_parameter("controller", "ntsmc_adrc", ParameterDescriptor(
+            description=f"control law: {', '.join(CONTROLLERS)} (live switch, bumpless)"))
+        self.declare_parameter("resync_gap_s", 0.1, ParameterDescriptor(
+            description="a sample gap longer than this (or time going back) resets the "
+                        "controller at the measured position [s]"))
+        name = self.get_parameter("controller").value
+        if name not in CONTROLLERS:
+            raise ParameterError("controller", f"must be one of {', '.join(CONTROLLERS)}, "
+                                 f"got {name!r}")
+        self.controller_name = name
+        self._gap_ns = int(self.get_parameter("resync_gap_s").value * 1e9)
+        self._pending: dict | None = None
+        self.add_on_set_parameters_callback(self._check_params)
+        self.add_post_set_parameters_callback(self._apply_params)
+
+        self.scenario = scenario_from(self.sections.values, "ros parameters")
+        self._warm_up()
+        self._build_controller(0.0)
+        self._last_stamp_ns: int | None = None
+        self._last_y = 0.0
+        self.setpoint: float | None = None
+        self.samples = 0
+        self.rejected_samples = 0
+        self.rejected_setpoints = 0
+        self.rejected_parameters = 0
+        self.missed_samples = 0
+        self.resyncs = 0
+        self.switches = 0
+        self.stats = LoopStats(self.period_s)
+        self.compute = Samples()
+
+        self.pub_command = self.create_publisher(topics.TYPES[topics.COMMAND], topics.COMMAND,
+                                                 topics.DATA_PUB_QOS)
+        self.pub_reference = self.create_publisher(topics.TYPES[topics.REFERENCE],
+                                                   topics.REFERENCE, topics.DATA_PUB_QOS)
+        self.pub_estimate = self.create_publisher(topics.TYPES[topics.ESTIMATE],
+                                                  topics.ESTIMATE, topics.DATA_PUB_QOS)
+        self.pub_diag = self.create_publisher(topics.TYPES[topics.DIAGNOSTICS],
+                                              topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
+        self.sub_position = self.create_subscription(
+            topics.TYPES[topics.POSITION], topics.POSITION, self._on_sample,
+            topics.CONTROL_SUB_QOS)
+        self.sub_setpoint = self.create_subscription(
+            topics.TYPES[topics.SETPOINT], topics.SETPOINT, self._on_setpoint,
+            topics.SETPOINT_QOS)
+        self.diag_timer = self.create_timer(1.0, self._publish_diagnostics)
+        self.get_logger().info(f"ready: controller {self.controller_name}, "
+                               f"T = {self.period_s} s, reference {self.reference.kind}")
+
+    # -- set-up -------------------------------------------------------------------------
+    def _warm_up(self) -> None:
+        """Compile/load every controller's numba kernels before announcing readiness."""
+        for name in CONTROLLERS:
+            ctrl = make_controller(name, self.scenario.controllers,
+                                   self.scenario.run.control_period_s)
+            ctrl.reset(0.0)
+            for _ in range(5):
+                ctrl.step(0.0, 1e-4)
+
+    def _build_controller(self, position_m: float) -> None:
+        run = self.scenario.run
+        self.period_s = run.control_period_s
+        self.period_ns = int(round(self.period_s * 1e9))
+        self.reference = self.scenario.reference
+        self.ctrl = make_controller(self.controller_name, self.scenario.controllers,
+                                    self.period_s)
+        self.ctrl.reset(position_m)
+
+    # -- parameters ---------------------------------------------------------------------
+    def _check_params(self, params) -> SetParametersResult:
+        try:
+            values = self.sections.candidate(params)
+            name = self.controller_name
+            gap = None
+            for p in params:
+                if p.name == "controller":
+                    if p.value not in CONTROLLERS:
+                        raise ParameterError("controller", "must be one of "
+                                             f"{', '.join(CONTROLLERS)}, got {p.value!r}")
+                    name = p.value
+                elif p.name == "resync_gap_s":
+                    if not isinstance(p.value, float) or not p.value > 0.0:
+                        raise ParameterError("resync_gap_s", f"must be a float > 0, "
+                                             f"got {p.value!r}")
+                    gap = p.value
+                elif not self.sections.owns(p.name) and p.name != "use_sim_time":
+                    raise ParameterError(p.name, "not a parameter of this node")
+            scenario = scenario_from(values, "ros parameters")
+            make_controller(name, scenario.controllers, scenario.run.control_period_s)
+        except ValueError as exc:
+            self.rejected_parameters += 1
+            return rejection(exc)
+        self._pending = {"values": values, "name": name, "gap": gap,
+                         "rebuild": any(not p.name.startswith("scenario.reference.")
+                                        and p.name != "resync_gap_s" for p in params)}
+        return SetParametersResult(successful=True)
+
+    def _apply_params(self, params) -> None:
+        pending, self._pending = self._pending, None
+        if pending is None:
+            return
+        self.sections.values = pending["values"]
+        self.scenario = scenario_from(pending["values"], "ros parameters")
+        self.reference = self.scenario.reference
+        if pending["gap"] is not None:
+            self._gap_ns = int(pending["gap"] * 1e9)
+        if pending["rebuild"]:
+            old = self.controller_name
+            self.controller_name = pending["name"]
+            self._build_controller(self._last_y)  # bumpless: start where the cylinder is
+            self.switches += 1
+            self.get_logger().info(f"controller {old} -> {self.controller_name} "
+                                   f"(rebuilt at y = {self._last_y:.6g} m)")
+
+    # -- loop ---------------------------------------------------------------------------
+    def _on_setpoint(self, msg) -> None:
+        value = float(msg.data)
+        if math.isnan(value):
+            self.setpoint = None
+            self.get_logger().info("setpoint released: back to the scenario reference")
+        elif math.isfinite(value):
+            self.setpoint = value
+        else:
+            self.rejected_setpoints += 1
+
+    def _on_sample(self, msg) -> None:
+        rx = time.monotonic_ns()
+        self.stats.tick(rx)
+        if not len(msg.position) or not math.isfinite(msg.position[0]):
+            self.rejected_samples += 1
+            return
+        y = float(msg.position[0])
+        stamp = ns_from_stamp(msg.header.stamp)
+        last = self._last_stamp_ns
+        if last is None or stamp <= last or stamp - last > self._gap_ns:
+            self.ctrl.reset(y)
+            self.resyncs += 1
+        elif stamp - last > self.period_ns:
+            self.missed_samples += (stamp - last) // self.period_ns - 1
+        self._last_stamp_ns = stamp
+        self._last_y = y
+        x_d = self.setpoint if self.setpoint is not None else \
+            reference_position(self.reference, stamp * 1e-9)
+        u = float(self.ctrl.step(y, x_d)[0])
+        cmd = joint_state((topics.VALVE_JOINT,), (u,), 0)
+        cmd.header.stamp = msg.header.stamp
+        self.pub_command.publish(cmd)
+        self.compute.add(time.monotonic_ns() - rx)
+        ref = self.ctrl.reference[0]
+        rmsg = joint_state(topics.REFERENCE_FIELDS, (x_d, ref[0], ref[1], ref[2], ref[3]), 0)
+        rmsg.header.stamp = msg.header.stamp
+        self.pub_reference.publish(rmsg)
+        z = self.ctrl.estimate
+        if z is not None:
+            emsg = joint_state(topics.ESTIMATE_FIELDS, z[0], 0)
+            emsg.header.stamp = msg.header.stamp
+            self.pub_estimate.publish(emsg)
+        self.samples += 1
+
+    # -- diagnostics --------------------------------------------------------------------
+    def _publish_diagnostics(self) -> None:
+        now = time.monotonic_ns()
+        values = self.stats.window(now)
+        values.update(self.compute.window("sample_to_command_us", 1e-3))
+        values.update({
+            "controller": self.controller_name, "samples": self.samples,
+            "setpoint_m": self.setpoint if self.setpoint is not None else "scenario",
+            "rejected_samples": self.rejected_samples,
+            "rejected_setpoints": self.rejected_setpoints,
+            "rejected_parameters": self.rejected_parameters,
+            "rejected_measurements_core": int(np.sum(self.ctrl.rejected_measurements)),
+            "missed_samples": self.missed_samples, "resyncs": self.resyncs,
+            "rebuilds": self.switches,
+            "position_writers_matched": self.sub_position.get_publisher_count(),
+            "command_readers_matched": self.pub_command.get_subscription_count(),
+        })
+        waiting = self._last_stamp_ns is None
+        level, text = (WARN, "waiting for position samples") if waiting else (OK, "running")
+        msg = array(self.get_clock().now().to_msg(),
+                    [status(f"{topics.CONTROLLER_NODE}: loop", topics.CONTROLLER_NODE, level,
+                            text, values)])
+        self.pub_diag.publish(msg)
+
+    def on_shutdown(self) -> None:
+        pass

@@ -1,0 +1,81 @@
+"""Topic names, message types and QoS of the rig, in one place.
+
+QoS choices (1 kHz loop on one host or a LAN):
+
+* 1 kHz data topics (position, command, truth, reference, estimate) are *published*
+  reliable, volatile, keep-last 10. Reliable lets a recorder or monitor that asks for
+  reliable get every sample (loss is provable from the tick counter / stamps); keep-last
+  means a slow reader never blocks the 1 kHz writer (old samples are overwritten, not
+  queued). ``ros2 topic echo`` (Jazzy) adapts its QoS to the publishers, so it matches.
+* The control loop *subscribes* best effort, keep-last 5: it only needs the newest sample
+  and must never stall on a retransmission. Best effort readers match reliable writers.
+* The setpoint subscription is reliable, volatile, depth 1: it matches ``ros2 topic pub``
+  with its defaults (reliable; transient-local or volatile writers both match a volatile
+  reader). Only the newest setpoint matters.
+* /diagnostics uses the ROS default (reliable, volatile, keep-last 10), like
+  diagnostic_updater, so ``ros2 topic echo /diagnostics`` and rqt_robot_monitor match.
+"""
+
+from __future__ import annotations
+
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64
+
+NAMESPACE = "/rollservo"
+
+POSITION = f"{NAMESPACE}/position"
+"""sensor_msgs/JointState, 1 kHz: measured cylinder position (m), name ['cylinder']."""
+COMMAND = f"{NAMESPACE}/valve_command"
+"""sensor_msgs/JointState, 1 kHz: normalised valve spool command u in [-1, 1], name
+['servo_valve']; header.stamp is the stamp of the position sample it answers."""
+TRUTH = f"{NAMESPACE}/analysis/plant_truth"
+"""sensor_msgs/JointState, 1 kHz: TRUE plant signals for analysis only (never control);
+named values (see `TRUTH_FIELDS`), header.frame_id = plant tick counter."""
+REFERENCE = f"{NAMESPACE}/reference"
+"""sensor_msgs/JointState, 1 kHz: raw x_d and TD outputs (see `REFERENCE_FIELDS`)."""
+ESTIMATE = f"{NAMESPACE}/eso_estimate"
+"""sensor_msgs/JointState, 1 kHz: ESO estimates z1..z4 (see `ESTIMATE_FIELDS`);
+not published by pid_ff (no observer)."""
+SETPOINT = f"{NAMESPACE}/setpoint"
+"""std_msgs/Float64, user driven: position setpoint in m (TD-smoothed); NaN releases it
+back to the scenario reference."""
+DIAGNOSTICS = "/diagnostics"
+"""diagnostic_msgs/DiagnosticArray, 1 Hz (and on every fault transition)."""
+
+POSITION_JOINT = "cylinder"
+VALVE_JOINT = "servo_valve"
+
+# "Named values" messages: JointState.name lists the quantities (unit in the name) and
+# JointState.position holds their values in the same order.
+TRUTH_FIELDS = ("true_position_m", "velocity_m_s", "acceleration_m_s2", "jerk_m_s3",
+                "load_pressure_pa", "disturbance_m_s3", "applied_command")
+REFERENCE_FIELDS = ("x_d_m", "r1_m", "r2_m_s", "r3_m_s2", "r4_m_s3")
+ESTIMATE_FIELDS = ("z1_m", "z2_m_s", "z3_m_s2", "z4_m_s3")
+
+TYPES = {POSITION: JointState, COMMAND: JointState, TRUTH: JointState,
+         REFERENCE: JointState, ESTIMATE: JointState, SETPOINT: Float64,
+         DIAGNOSTICS: DiagnosticArray}
+
+DATA_PUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
+"""Writers of the 1 kHz topics."""
+CONTROL_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
+                             reliability=ReliabilityPolicy.BEST_EFFORT,
+                             durability=DurabilityPolicy.VOLATILE)
+"""Control-loop readers (controller on position, plant on command)."""
+RECORD_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                            reliability=ReliabilityPolicy.RELIABLE,
+                            durability=DurabilityPolicy.VOLATILE)
+"""Monitor/recorder readers: reliable, deep queue, so nothing is lost."""
+SETPOINT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
+DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.VOLATILE)
+
+PLANT_NODE = "rollservo_plant"
+CONTROLLER_NODE = "rollservo_controller"
