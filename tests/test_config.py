@@ -21,7 +21,7 @@ def _write(tmp_path: Path, extra: str) -> Path:
 
 
 @pytest.mark.parametrize("name", ["no_load_sine", "no_load_step", "load_noise",
-                                  "paper_third_order"])
+                                  "paper_third_order", "roll_eccentricity", "strip_entry"])
 def test_shipped_scenarios_load(name):
     assert load_scenario(name).name == name
 
@@ -48,6 +48,9 @@ BAD = [
      "must be >"),
     ("    controllers: {td: {form: magic}}\n", "controllers.td.form", "one of"),
     ("    controllers: {ntsmc_adrc: {p: 5.5}}\n", "controllers.ntsmc_adrc.p", "integer"),
+    ("    plant: {end_stop_min_m: 0.01, end_stop_max_m: 0.0}\n", "plant.end_stop_min_m",
+     "below"),
+    ("    plant: {spool_stroke_limit_m: .nan}\n", "plant.spool_stroke_limit_m", "finite"),
 ]
 
 
@@ -58,6 +61,24 @@ def test_bad_parameter_names_the_key_and_the_file(tmp_path, extra, key, reason):
         load_scenario(path)
     assert info.value.key == key
     assert str(path) in str(info.value)
+
+
+LOAD_BAD = [
+    ("      load: {eccentricity_amplitudes_n: [1.0e5, .nan]}\n",
+     "scenario.load.eccentricity_amplitudes_n[1]", "finite"),
+    ("      load: {eccentricity_amplitudes_n: 5.0}\n",
+     "scenario.load.eccentricity_amplitudes_n", "list"),
+    ("      load: {eccentricity_amplitudes_n: [1.0, 2.0], eccentricity_phases_rad: [0.0]}\n",
+     "scenario.load.eccentricity_phases_rad", "one phase per"),
+    ("      sensor: {delay_samples: -1}\n", "scenario.sensor.delay_samples", ">= 0"),
+]
+
+
+@pytest.mark.parametrize("extra, key, reason", LOAD_BAD, ids=[b[1] for b in LOAD_BAD])
+def test_bad_scenario_section_names_the_key(tmp_path, extra, key, reason):
+    with pytest.raises(ParameterError, match=reason) as info:
+        load_scenario(_write(tmp_path, extra))
+    assert info.value.key == key
 
 
 def test_unknown_scenario_key_is_rejected(tmp_path):

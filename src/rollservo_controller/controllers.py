@@ -11,6 +11,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+import numba
 import numpy as np
 
 from rollservo_core.batch import as_batch
@@ -78,6 +79,33 @@ class ControllerConfig:
         return cls(**parts)
 
 
+@numba.njit(cache=True)
+def accept_measurements(y, last_y, rejected):
+    """Replace non-finite measurements by the last valid one (counted in `rejected`)."""
+    for i in range(y.shape[0]):
+        if np.isfinite(y[i]):
+            last_y[i] = y[i]
+        else:
+            rejected[i] += 1
+    return last_y
+
+
+@numba.njit(cache=True)
+def saturate(u, out, diverged):
+    """Clip `u` to [-1, 1] into `out`; non-finite entries give 0 and set `diverged`."""
+    bad = False
+    for i in range(u.shape[0]):
+        v = u[i]
+        if not np.isfinite(v):
+            diverged[i] = True
+            bad = True
+            v = 0.0
+        else:
+            diverged[i] = False
+        out[i] = 1.0 if v > 1.0 else (-1.0 if v < -1.0 else v)
+    return bad
+
+
 class Controller(Protocol):
     """What the runner and the ROS node need from a controller."""
 
@@ -111,6 +139,7 @@ class _TdController:
         self.rejected_measurements = np.zeros(batch, dtype=np.int64)
         self.recoveries = np.zeros(batch, dtype=np.int64)
         self._last_y = np.zeros(batch)
+        self._diverged = np.zeros(batch, dtype=np.bool_)
 
     def reset(self, position_m: float | np.ndarray = 0.0) -> None:
         """Forget all state; rest at `position_m` with u = 0."""
@@ -122,22 +151,13 @@ class _TdController:
 
     def step(self, y: np.ndarray | float, x_d: np.ndarray | float) -> np.ndarray:
         """One control period: measured position `y` (m), reference `x_d` (m) -> u."""
-        y = as_batch(y, self.batch)
-        ok = np.isfinite(y)
-        if not ok.all():
-            self.rejected_measurements += ~ok
-            y = np.where(ok, y, self._last_y)
-        self._last_y = y.copy()
-        x_d = np.asarray(x_d, dtype=float)
-        ref = self.td.step(x_d if np.isfinite(x_d).all() else self.td.output[:, 0],
-                           self.period_s)
-        u = self._command(y, ref)
-        diverged = ~np.isfinite(u)
-        if diverged.any():  # never hand nan/inf to the valve: restart the estimator instead
-            self.recoveries += diverged
-            self._recover(diverged, y)
-            u = np.where(diverged, 0.0, u)
-        self.u = np.clip(u, -1.0, 1.0)
+        y = accept_measurements(as_batch(y, self.batch), self._last_y,
+                                self.rejected_measurements)
+        ref = self.td.step(x_d, self.period_s)
+        if saturate(self._command(y, ref), self.u, self._diverged):
+            # never hand nan/inf to the valve: restart the estimator instead
+            self.recoveries += self._diverged
+            self._recover(self._diverged, y)
         return self.u
 
     def _recover(self, rows: np.ndarray, y: np.ndarray) -> None:

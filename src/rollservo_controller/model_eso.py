@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 import numba
 import numpy as np
 
+from rollservo_core.batch import as_batch
 from rollservo_core.errors import ParameterError
 from rollservo_core.params import spec
 from rollservo_controller.eso import fal
@@ -173,14 +174,30 @@ def _fal_slope(e, alpha, delta):
 
 
 @numba.njit(cache=True)
-def _observer_step(z, y, u, valid_y, ad, bd, gain, alpha, delta, current, y_prev, innov):
+def _observer_step(z, y_in, u_in, y_limit, u_limit, rejected_y, rejected_u, ad, bd, gain,
+                   alpha, delta, current, y_prev, innov):
     """One ZOH observer update for every rig; z (N, 4) is updated in place.
 
+    A non-finite y or |y| > y_limit is rejected (prediction only); a non-finite u counts as
+    0; u is clipped to +/- u_limit. Rejections are counted per rig.
     current: z(k|k) = zbar + L fal(y(k) - zbar_1), zbar = Ad z(k-1|k-1) + Bd u(k-1).
     predictor: z(k|k-1) = Ad z + Bd u + L fal(y(k-1) - z_1).
     """
     n = z.shape[0]
     zbar = np.empty(4)
+    u = np.empty(n)
+    y = np.empty(n)
+    valid_y = np.empty(n, dtype=np.bool_)
+    for i in range(n):
+        valid_y[i] = np.isfinite(y_in[i]) and abs(y_in[i]) <= y_limit
+        y[i] = y_in[i] if valid_y[i] else 0.0
+        if not valid_y[i]:
+            rejected_y[i] += 1
+        ui = u_in[i]
+        if not np.isfinite(ui):
+            rejected_u[i] += 1
+            ui = 0.0
+        u[i] = u_limit if ui > u_limit else (-u_limit if ui < -u_limit else ui)
     for i in range(n):
         s = z[i]
         if current:
@@ -349,18 +366,11 @@ class ModelAssistedESO:
             ``z`` (a view; current form: estimate at this sample given y up to now;
             predictor form: estimate at this sample given y up to the previous one).
         """
-        y = np.broadcast_to(np.asarray(y, dtype=float), (self.batch,))
-        u = np.broadcast_to(np.asarray(u_applied, dtype=float), (self.batch,))
-        valid_y = np.isfinite(y) & (np.abs(y) <= self.params.measurement_limit_m)
-        valid_u = np.isfinite(u)
-        self.rejected_measurements += ~valid_y
-        self.rejected_commands += ~valid_u
-        y = np.where(valid_y, y, 0.0)
-        lim = self.params.command_limit
-        u = np.clip(np.where(valid_u, u, 0.0), -lim, lim)
-        _observer_step(self.z, y, u, valid_y, self.ad, self.bd, self.gain, self._alpha,
-                       self.params.fal_delta_m, self.params.current_estimator,
-                       self._y_prev, self.innovation)
+        p = self.params
+        _observer_step(self.z, as_batch(y, self.batch), as_batch(u_applied, self.batch),
+                       p.measurement_limit_m, p.command_limit, self.rejected_measurements,
+                       self.rejected_commands, self.ad, self.bd, self.gain, self._alpha,
+                       p.fal_delta_m, p.current_estimator, self._y_prev, self.innovation)
         return self.z
 
     def error_poles(self) -> np.ndarray:
@@ -568,7 +578,7 @@ class DiscreteNtsmcLaw:
     def __call__(self, z: np.ndarray, ref: np.ndarray) -> np.ndarray:
         """(N, 2): saturated command u and surface value s, from z (N, 4) and ref (N, 4)."""
         p = self.params
-        _law_step(np.ascontiguousarray(z), np.ascontiguousarray(ref), self.ad, self.bd,
+        _law_step(z, ref, self.ad, self.bd,
                   self.period_s, self.c1, self.c2, p.alpha1, p.alpha2, self.eps1, self.eps2,
                   p.reaching_gain_1_s, p.switching_gain_m_s3, p.boundary_layer_m_s2,
                   p.command_limit, self._out)
@@ -636,13 +646,11 @@ class ModelAssistedNtsmcAdrc:
 
     def step(self, y: np.ndarray | float, x_d: np.ndarray | float) -> np.ndarray:
         """One control period: measured `y` (m), raw reference `x_d` (m) -> u in [-1, 1]."""
-        x_d = np.broadcast_to(np.asarray(x_d, dtype=float), (self.batch,))
-        ref = self.td.step(np.where(np.isfinite(x_d), x_d, self.td.output[:, 0]),
-                           self.period_s)
+        ref = self.td.step(x_d, self.period_s)
         z = self.eso.step(y, self.u)
         out = self.law(z, ref)
         self.u = out[:, 0].copy()
-        self.surface = out[:, 1].copy()
+        self.surface = out[:, 1]
         return self.u
 
     @property

@@ -49,7 +49,8 @@ def _printed_td_step(state, v, dt, r, h, out):
     """Eq. 7 as printed: fhan drives the third integrator; no feedback on x3 (diverges)."""
     for i in range(state.shape[0]):
         s = state[i]
-        u = fhan(s[0] - v[i], s[1], r, h)
+        target = v[i] if math.isfinite(v[i]) else s[0]  # hold on a bad input
+        u = fhan(s[0] - target, s[1], r, h)
         s[0] += dt * s[1]
         s[1] += dt * s[2]
         s[2] += dt * u
@@ -61,7 +62,8 @@ def _cascade_td_step(state, v, dt, r, r2, h, out):
     """Two fhan TDs in cascade: (x1, x2) tracks v; (y1, y2) tracks x2, so y2 ~ v''."""
     for i in range(state.shape[0]):
         s = state[i]
-        u1 = fhan(s[0] - v[i], s[1], r, h)
+        target = v[i] if math.isfinite(v[i]) else s[0]  # hold on a bad input
+        u1 = fhan(s[0] - target, s[1], r, h)
         u2 = fhan(s[2] - s[1], s[3], r2, h)
         s[0] += dt * s[1]
         s[1] += dt * u1
@@ -107,7 +109,7 @@ class ThirdOrderTD:
         self._out[:, 0] = value
 
     def step(self, v: np.ndarray, dt: float) -> np.ndarray:
-        """Advance by `dt` towards input `v`; returns a view of (N, 4) outputs."""
+        """Advance by `dt` towards input `v` (a non-finite v holds); returns (N, 4) outputs."""
         p = self.params
         v = as_batch(v, self.batch)
         if p.form == "cascade":

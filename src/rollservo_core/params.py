@@ -28,10 +28,16 @@ def spec(
     low_open: bool = False,
     high_open: bool = False,
     choices: tuple[str, ...] | None = None,
+    off: float | None = None,
     doc: str = "",
 ) -> Any:
-    """A dataclass field with a unit, a range or a set of choices."""
+    """A dataclass field with a unit, a range or a set of choices.
+
+    `off` is a non-finite marker value (inf or nan) accepted besides finite values, meaning
+    "this option is off".
+    """
     meta = {
+        "off": off,
         "unit": unit,
         "low": low,
         "high": high,
@@ -53,6 +59,9 @@ def _check_number(name: str, value: Any, meta: Mapping[str, Any], kind: type) ->
     else:
         value = float(value)
         if not math.isfinite(value):
+            off = meta.get("off")
+            if off is not None and (value == off or (math.isnan(off) and math.isnan(value))):
+                return value
             raise ParameterError(name, f"must be finite, got {value!r}")
     low, high = meta.get("low"), meta.get("high")
     if low is not None and (value < low or (meta.get("low_open") and value == low)):
@@ -83,6 +92,10 @@ def check_value(cls: type, name: str, value: Any) -> Any:
         if not isinstance(value, bool):
             raise ParameterError(name, f"expected true or false, got {value!r}")
         return value
+    if typing.get_origin(kind) is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ParameterError(name, f"expected a list of numbers, got {value!r}")
+        return tuple(_check_number(f"{name}[{i}]", v, meta, float) for i, v in enumerate(value))
     return _check_number(name, value, meta, int if kind is int else float)
 
 

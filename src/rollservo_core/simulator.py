@@ -37,39 +37,43 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
     plant.reset(position_m=x0)
     ctrl.reset(position_m=x0)
     has_eso = ctrl.estimate is not None
-    names = ["x_d", "x", "y", "u", "r1", "r2", "r3", "r4", "p_l"]
-    if has_eso:
-        names += ["z1", "z2", "z3", "z4", "f"]
-    out = {name: np.empty((n, batch)) for name in names}
-    a1, a2, a3, b0 = getattr(ctrl, "known_model", (0.0, 0.0, 0.0, 0.0))
     t = np.arange(n) * T
+    x_d = np.array([reference_position(scenario.reference, tk) for tk in t])
+    x_d_batch = np.repeat(x_d[:, None], batch, axis=1)
+    truth = np.empty((n, len(plant.TRUTH_ROWS), batch))
+    y_log = np.empty((n, batch))
+    u_log = np.empty((n, batch))
+    ref_log = np.empty((n, batch, 4))
+    z_log = np.empty((n, batch, 4)) if has_eso else None
     for k in range(n):
-        x_d = reference_position(scenario.reference, t[k])
+        plant.truth_array(truth[k])
         y = sensor.measure(plant.position_m)
-        truth = plant.truth()
-        u = ctrl.step(y, x_d)
-        out["x_d"][k] = x_d
-        out["x"][k] = truth.position_m
-        out["y"][k] = y
-        out["u"][k] = u
-        out["p_l"][k] = truth.load_pressure_pa
-        ref = ctrl.reference
-        for j in range(4):
-            out[f"r{j + 1}"][k] = ref[:, j]
+        u = ctrl.step(y, x_d_batch[k])
+        y_log[k] = y
+        u_log[k] = u
+        ref_log[k] = ctrl.reference
         if has_eso:
-            z = ctrl.estimate
-            for j in range(4):
-                out[f"z{j + 1}"][k] = z[:, j]
-            # what z4 estimates: x''' - b0 u, with u the command held since t_{k-1}
-            # minus the model terms the controller knows (z4 is the residual beyond them)
-            out["f"][k] = (truth.jerk_m_s3 - b0 * truth.command - a1 * truth.position_m
-                           - a2 * truth.velocity_m_s - a3 * truth.acceleration_m_s2)
+            z_log[k] = ctrl.estimate
         plant.step(u, T)
+    rows = {name: truth[:, j] for j, name in enumerate(plant.TRUTH_ROWS)}
+    out = {"x_d": x_d_batch, "x": rows["position_m"], "y": y_log,
+           "u": u_log, "p_l": rows["load_pressure_pa"]}
+    for j in range(4):
+        out[f"r{j + 1}"] = ref_log[:, :, j]
+    if has_eso:
+        for j in range(4):
+            out[f"z{j + 1}"] = z_log[:, :, j]
+        # what z4 estimates: the jerk minus b0 u (u held since t_{k-1}) and minus the model
+        # terms the controller knows (z4 is the residual beyond them)
+        a1, a2, a3, b0 = ctrl.known_model
+        out["f"] = (rows["jerk_m_s3"] - b0 * rows["command"] - a1 * rows["position_m"]
+                    - a2 * rows["velocity_m_s"] - a3 * rows["acceleration_m_s2"])
     meta = {"scenario": scenario.name, "controller": controller, "source": "offline",
             "settle_time_s": run.settle_time_s, "control_period_s": T,
             "reference_kind": scenario.reference.kind,
             "step_time_s": scenario.reference.step_time_s,
-            "amplitude_m": abs(scenario.reference.amplitude_m)}
+            "amplitude_m": 0.0 if scenario.reference.kind == "constant"
+            else abs(scenario.reference.amplitude_m)}
     return [TimeSeries(t, {k: v[:, i] for k, v in out.items()},
                        {**meta, "rig": i, "rejected_commands": int(plant.rejected_commands[i])})
             for i in range(batch)]

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rollservo_core.errors import ParameterError
 from rollservo_core.params import spec
 
 
@@ -22,17 +23,27 @@ class LoadParams:
     """Load schedule of one scenario, SI units."""
 
     force_n: float = spec(0.0, "N", doc="load force F_L before the step")
-    force_after_step_n: float = spec(math.nan, "N",
+    force_after_step_n: float = spec(math.nan, "N", off=math.nan,
                                      doc="F_L after step_time_s (nan: no step)")
-    spring_after_step_n_per_m: float = spec(math.nan, "N/m",
+    spring_after_step_n_per_m: float = spec(math.nan, "N/m", off=math.nan,
                                             doc="spring k after step_time_s (nan: no change)")
-    step_time_s: float = spec(math.inf, "s", low=0.0, doc="time of the load step")
+    step_time_s: float = spec(math.inf, "s", low=0.0, off=math.inf,
+                              doc="time of the load step")
     disturbance_amplitude_n: float = spec(0.0, "N", doc="F_d = A cos(w t + phi)")
     disturbance_angular_frequency_rad_s: float = spec(1.0, "rad/s", low=0.0)
     disturbance_phase_rad: float = spec(0.0, "rad")
+    eccentricity_frequency_hz: float = spec(0.0, "Hz", low=0.0,
+                                            doc="roll rotation frequency f_r")
+    eccentricity_amplitudes_n: tuple[float, ...] = spec(
+        (), "N", doc="A_k of F_e = sum_k A_k cos(2 pi k f_r t + phi_k), k = 1, 2, ...")
+    eccentricity_phases_rad: tuple[float, ...] = spec((), "rad", doc="phi_k (default 0)")
 
-    def validate(self) -> None:  # nan is the documented 'no step' marker
-        pass
+    def validate(self) -> None:
+        """Harmonic phases, when given, match the amplitudes (nan marks 'no step')."""
+        if self.eccentricity_phases_rad and (len(self.eccentricity_phases_rad)
+                                             != len(self.eccentricity_amplitudes_n)):
+            raise ParameterError("eccentricity_phases_rad",
+                                 "needs one phase per entry of eccentricity_amplitudes_n")
 
 
 def paper_jerk_to_force_amplitude(jerk_amplitude_m_s3: float, angular_frequency_rad_s: float,
@@ -60,6 +71,7 @@ class LoadSchedule:
             self._spring_before, after)
         self._force_after = load.force_n if math.isnan(load.force_after_step_n) else \
             load.force_after_step_n
+        self._harmonics = self.harmonics()
 
     @property
     def has_step(self) -> bool:
@@ -72,17 +84,26 @@ class LoadSchedule:
         """F_L(t) in N."""
         return self._force_after if t >= self.load.step_time_s else self.load.force_n
 
-    def disturbance_force(self, t: float) -> float:
-        """F_d(t) in N."""
+    def harmonics(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(amplitudes N, angular frequencies rad/s, phases rad) of every cosine in F_d."""
         p = self.load
-        return p.disturbance_amplitude_n * math.cos(
-            p.disturbance_angular_frequency_rad_s * t + p.disturbance_phase_rad)
+        amps = [p.disturbance_amplitude_n, *p.eccentricity_amplitudes_n]
+        w_r = 2.0 * math.pi * p.eccentricity_frequency_hz
+        omegas = [p.disturbance_angular_frequency_rad_s,
+                  *(w_r * (k + 1) for k in range(len(p.eccentricity_amplitudes_n)))]
+        phases = [p.disturbance_phase_rad, *(p.eccentricity_phases_rad
+                                             or [0.0] * len(p.eccentricity_amplitudes_n))]
+        return np.array(amps, float), np.array(omegas, float), np.array(phases, float)
+
+    def disturbance_force(self, t: float) -> float:
+        """F_d(t) in N: the paper's disturbance plus roll eccentricity."""
+        amps, omegas, phases = self._harmonics
+        return float(np.sum(amps * np.cos(omegas * t + phases)))
 
     def disturbance_force_rate(self, t: float) -> float:
         """dF_d/dt in N/s."""
-        p = self.load
-        w = p.disturbance_angular_frequency_rad_s
-        return -p.disturbance_amplitude_n * w * math.sin(w * t + p.disturbance_phase_rad)
+        amps, omegas, phases = self._harmonics
+        return float(-np.sum(amps * omegas * np.sin(omegas * t + phases)))
 
     def spring(self, t: float) -> np.ndarray:
         """k(t) per rig in N/m."""

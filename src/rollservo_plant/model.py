@@ -3,6 +3,12 @@
 Both variants are integrated with fixed-step RK4 over ``substeps`` sub-steps per control
 period, with the valve command held constant over the period (zero-order hold). Every array
 has a leading batch dimension, so N rigs with different parameters are stepped at once.
+
+State per rig: ``(x, x', p_l, x_v, x_v')`` for the physical model (``p_l`` is replaced by
+``x''`` in the third-order model). The spool states are used only with second-order valve
+dynamics (``valve_natural_frequency_rad_s > 0``); otherwise ``x_v = u x_v,max`` at once.
+Realism options of the physical model (each off by default, see `PlantParams`): valve
+dynamics, spool stroke limit, valve null leakage, cylinder end stops.
 """
 
 from __future__ import annotations
@@ -22,34 +28,48 @@ from rollservo_plant.params import PlantParams
 PHYSICAL = 0
 THIRD_ORDER = 1
 MODEL_VARIANTS = {"physical": PHYSICAL, "third_order": THIRD_ORDER}
+STATES = 5
 
 # Columns of the coefficient matrix handed to the compiled kernels.
 _COEFF_FIELDS = ("mass_kg", "viscous_damping_n_s_per_m", "bulk_modulus_pa", "volume_m3",
                  "piston_area_m2", "leakage_m5_per_n_s", "discharge_coefficient",
                  "area_gradient_m", "oil_density_kg_per_m3", "supply_pressure_pa",
-                 "spool_max_m")
+                 "spool_max_m", "valve_natural_frequency_rad_s", "valve_damping",
+                 "spool_stroke_limit_m", "valve_null_leakage_m5_per_n_s",
+                 "end_stop_min_m", "end_stop_max_m")
+_M, _BP, _BETA, _VOL, _AP, _CT, _CD, _W, _RHO, _PS, _XVMAX, _WV, _ZV, _XVLIM, _KNULL, \
+    _XMIN, _XMAX = range(len(_COEFF_FIELDS))
 
 
 @numba.njit(cache=True)
-def _load_flow(c, u, p_l):
-    """Eq. 1: Q_l = C_d w x_v sqrt((p_s - p_l sgn x_v) / rho), root argument clamped at 0."""
-    x_v = u * c[10]
+def _spool(c, s, u):
+    """Spool position x_v (m): the valve state, or u x_v,max for an ideal valve; limited."""
+    x_v = s[3] if c[_WV] > 0.0 else u * c[_XVMAX]
+    lim = c[_XVLIM]
+    return lim if x_v > lim else (-lim if x_v < -lim else x_v)
+
+
+@numba.njit(cache=True)
+def _load_flow(c, x_v, p_l):
+    """Eq. 1: Q_l = C_d w x_v sqrt((p_s - p_l sgn x_v) / rho), root argument clamped at 0,
+    minus the valve's null leakage K_null p_l."""
     sgn = 1.0 if x_v > 0.0 else (-1.0 if x_v < 0.0 else 0.0)
-    drop = c[9] - p_l * sgn
+    drop = c[_PS] - p_l * sgn
     if drop < 0.0:
         drop = 0.0
-    return c[6] * c[7] * x_v * math.sqrt(drop / c[8])
+    return c[_CD] * c[_W] * x_v * math.sqrt(drop / c[_RHO]) - c[_KNULL] * p_l
 
 
 @numba.njit(cache=True)
 def _derivative(variant, c, s, u, force, force_rate, spring, out):
-    """State derivative of one rig. Physical s = (x, x', p_l); third order s = (x1, x2, x3)."""
-    m, bp, beta, vol, ap, ct = c[0], c[1], c[2], c[3], c[4], c[5]
+    """State derivative of one rig (see the module docstring for the state)."""
+    m, bp, beta, vol, ap, ct = c[_M], c[_BP], c[_BETA], c[_VOL], c[_AP], c[_CT]
+    x_v = _spool(c, s, u)
     if variant == PHYSICAL:
         x, v, p_l = s[0], s[1], s[2]
         out[0] = v
         out[1] = (ap * p_l - bp * v - spring * x - force) / m                         # eq. 4
-        out[2] = 4.0 * beta / vol * (_load_flow(c, u, p_l) - ap * v - ct * p_l)       # eq. 2
+        out[2] = 4.0 * beta / vol * (_load_flow(c, x_v, p_l) - ap * v - ct * p_l)    # eq. 2
     else:
         x1, x2, x3 = s[0], s[1], s[2]
         k4 = 4.0 * beta / vol
@@ -60,68 +80,116 @@ def _derivative(variant, c, s, u, force, force_rate, spring, out):
         d = -force_rate / m - k4 * ct * force / m
         out[0] = x2
         out[1] = x3
-        out[2] = a1 * x1 + a2 * x2 + a3 * x3 + k4 * ap / m * _load_flow(c, u, p_l) + d  # eq. 5
+        out[2] = a1 * x1 + a2 * x2 + a3 * x3 + k4 * ap / m * _load_flow(c, x_v, p_l) + d  # eq. 5
+    wv = c[_WV]
+    if wv > 0.0:  # second-order servo valve
+        out[3] = s[4]
+        out[4] = wv * wv * (u * c[_XVMAX] - s[3]) - 2.0 * c[_ZV] * wv * s[4]
+    else:
+        out[3] = 0.0
+        out[4] = 0.0
 
 
 @numba.njit(cache=True)
-def _integrate(variant, coeffs, state, u, t0, dt, substeps, load_force, spring,
-               dist_amp, dist_w, dist_phase):
-    """Advance every rig of the batch by `dt` with RK4 sub-steps; returns nothing (in place)."""
+def _external_force(t, load_force, amps, omegas, phases):
+    """F(t) = F_L + sum_k A_k cos(w_k t + phi_k) and its rate dF/dt (N, N/s)."""
+    f = load_force
+    fr = 0.0
+    for k in range(amps.shape[0]):
+        arg = omegas[k] * t + phases[k]
+        f += amps[k] * math.cos(arg)
+        fr -= amps[k] * omegas[k] * math.sin(arg)
+    return f, fr
+
+
+@numba.njit(cache=True)
+def _constrain(variant, c, s):
+    """Projections after a sub-step: |p_l| <= p_s, spool stroke, cylinder end stops."""
+    if variant != PHYSICAL:
+        return
+    ps = c[_PS]
+    if s[2] > ps:
+        s[2] = ps
+    elif s[2] < -ps:
+        s[2] = -ps
+    lim = c[_XVLIM]
+    if s[3] > lim:
+        s[3], s[4] = lim, min(s[4], 0.0)
+    elif s[3] < -lim:
+        s[3], s[4] = -lim, max(s[4], 0.0)
+    if s[0] < c[_XMIN]:  # inelastic end stop
+        s[0], s[1] = c[_XMIN], max(s[1], 0.0)
+    elif s[0] > c[_XMAX]:
+        s[0], s[1] = c[_XMAX], min(s[1], 0.0)
+
+
+@numba.njit(cache=True)
+def _integrate(variant, coeffs, state, requested, command, rejected, t0, dt, substeps,
+               load_force, spring, amps, omegas, phases):
+    """Accept valid commands, then advance every rig by `dt` with RK4 sub-steps (in place).
+
+    A requested command that is not finite or outside [-1, 1] is counted in `rejected` and
+    the previous `command` is held.
+    """
+    n = state.shape[0]
+    for i in range(n):
+        r = requested[i]
+        if math.isfinite(r) and abs(r) <= 1.0:
+            command[i] = r
+        else:
+            rejected[i] += 1
     h = dt / substeps
-    k1 = np.empty(3)
-    k2 = np.empty(3)
-    k3 = np.empty(3)
-    k4 = np.empty(3)
-    tmp = np.empty(3)
-    for i in range(state.shape[0]):
+    # external force at the three RK4 stage times of every sub-step, shared by all rigs
+    f = np.empty((substeps, 3))
+    fr = np.empty((substeps, 3))
+    for j in range(substeps):
+        for q in range(3):
+            f[j, q], fr[j, q] = _external_force(t0 + (j + 0.5 * q) * h, load_force, amps,
+                                                omegas, phases)
+    k1 = np.empty(STATES)
+    k2 = np.empty(STATES)
+    k3 = np.empty(STATES)
+    k4 = np.empty(STATES)
+    tmp = np.empty(STATES)
+    for i in range(n):
         c = coeffs[i]
         s = state[i]
+        u = command[i]
         for j in range(substeps):
-            t = t0 + j * h
-            for stage in range(4):
-                ts = t if stage == 0 else (t + 0.5 * h if stage < 3 else t + h)
-                f = load_force + dist_amp * math.cos(dist_w * ts + dist_phase)
-                fr = -dist_amp * dist_w * math.sin(dist_w * ts + dist_phase)
-                if stage == 0:
-                    _derivative(variant, c, s, u[i], f, fr, spring[i], k1)
-                    for n in range(3):
-                        tmp[n] = s[n] + 0.5 * h * k1[n]
-                elif stage == 1:
-                    _derivative(variant, c, tmp, u[i], f, fr, spring[i], k2)
-                    for n in range(3):
-                        tmp[n] = s[n] + 0.5 * h * k2[n]
-                elif stage == 2:
-                    _derivative(variant, c, tmp, u[i], f, fr, spring[i], k3)
-                    for n in range(3):
-                        tmp[n] = s[n] + h * k3[n]
-                else:
-                    _derivative(variant, c, tmp, u[i], f, fr, spring[i], k4)
-            for n in range(3):
-                s[n] += h / 6.0 * (k1[n] + 2.0 * k2[n] + 2.0 * k3[n] + k4[n])
-            if variant == PHYSICAL:  # the load pressure cannot leave [-p_s, p_s]
-                ps = c[9]
-                if s[2] > ps:
-                    s[2] = ps
-                elif s[2] < -ps:
-                    s[2] = -ps
+            _derivative(variant, c, s, u, f[j, 0], fr[j, 0], spring[i], k1)
+            for q in range(STATES):
+                tmp[q] = s[q] + 0.5 * h * k1[q]
+            _derivative(variant, c, tmp, u, f[j, 1], fr[j, 1], spring[i], k2)
+            for q in range(STATES):
+                tmp[q] = s[q] + 0.5 * h * k2[q]
+            _derivative(variant, c, tmp, u, f[j, 1], fr[j, 1], spring[i], k3)
+            for q in range(STATES):
+                tmp[q] = s[q] + h * k3[q]
+            _derivative(variant, c, tmp, u, f[j, 2], fr[j, 2], spring[i], k4)
+            for q in range(STATES):
+                s[q] += h / 6.0 * (k1[q] + 2.0 * k2[q] + 2.0 * k3[q] + k4[q])
+            _constrain(variant, c, s)
 
 
 @numba.njit(cache=True)
 def _truth(variant, coeffs, state, u, force, force_rate, spring, out):
-    """Rows of `out`: velocity, acceleration, jerk, load pressure, disturbance d (eq. 5)."""
-    deriv = np.empty(3)
+    """Rows of `out` in `ServoCylinder.TRUTH_ROWS` order."""
+    deriv = np.empty(STATES)
     for i in range(state.shape[0]):
         c = coeffs[i]
         s = state[i]
         _derivative(variant, c, s, u[i], force, force_rate, spring[i], deriv)
-        m, bp, ap = c[0], c[1], c[4]
+        m, bp, ap = c[_M], c[_BP], c[_AP]
         if variant == PHYSICAL:
             out[0, i], out[1, i], out[3, i] = s[1], deriv[1], s[2]
             out[2, i] = (ap * deriv[2] - bp * deriv[1] - spring[i] * s[1] - force_rate) / m
         else:
             out[0, i], out[1, i], out[2, i] = s[1], s[2], deriv[2]
             out[3, i] = (m * s[2] + bp * s[1] + spring[i] * s[0] + force) / ap
-        out[4, i] = -force_rate / m - 4.0 * c[2] / c[3] * c[5] * force / m
+        out[4, i] = -force_rate / m - 4.0 * c[_BETA] / c[_VOL] * c[_CT] * force / m
+        out[5, i] = s[0]
+        out[6, i] = u[i]
+        out[7, i] = _spool(c, s, u[i])
 
 
 @dataclass
@@ -137,6 +205,8 @@ class PlantTruth:
     """External disturbance of eq. 5, d = -F'/m - 4 beta_e C_t F / (m V)."""
     command: np.ndarray
     """Valve command actually applied over the last period (after rejection), 1."""
+    spool_m: np.ndarray
+    """Spool position x_v, m."""
 
 
 class ServoCylinder:
@@ -170,35 +240,35 @@ class ServoCylinder:
         self._variant_id = MODEL_VARIANTS[variant]
         self._coeffs = np.array([[getattr(p, f) for f in _COEFF_FIELDS] for p in self.params])
         self.schedule = LoadSchedule(load, [p.spring_stiffness_n_per_m for p in self.params])
-        if variant == "third_order" and self.schedule.has_step:
-            raise PlantError("the third_order variant needs a smooth load; "
-                             "use variant physical for load steps")
+        if variant == "third_order":
+            if self.schedule.has_step:
+                raise PlantError("the third_order variant needs a smooth load; "
+                                 "use variant physical for load steps")
+            if any(p.has_realism_options for p in self.params):
+                raise PlantError("valve dynamics, stroke limit, null leakage and end stops "
+                                 "need variant physical")
+        self._harmonics = self.schedule.harmonics()
         self.batch = len(self.params)
         self.reset()
 
     def reset(self, position_m: float = 0.0, t: float = 0.0) -> None:
         """Rest at `position_m`, in force equilibrium: p_l = (F(t) + k x) / A_p."""
         self.t = t
-        self.state = np.zeros((self.batch, 3))
+        self.state = np.zeros((self.batch, STATES))
         self.state[:, 0] = position_m
         if self._variant_id == PHYSICAL:
             force = self.schedule.load_force(t) + self.schedule.disturbance_force(t)
             spring = self.schedule.spring(t)
-            self.state[:, 2] = (force + spring * position_m) / self._coeffs[:, 4]
+            self.state[:, 2] = (force + spring * position_m) / self._coeffs[:, _AP]
         self.command = np.zeros(self.batch)
         self.rejected_commands = np.zeros(self.batch, dtype=np.int64)
 
     def step(self, command: np.ndarray | float, dt: float) -> None:
         """Hold `command` (normalised, [-1, 1]) for `dt` seconds and integrate."""
-        u = as_batch(command, self.batch)
-        valid = np.isfinite(u) & (np.abs(u) <= 1.0)
-        self.rejected_commands += ~valid
-        self.command = np.where(valid, u, self.command)
-        load = self.schedule.load
-        _integrate(self._variant_id, self._coeffs, self.state, self.command, self.t, dt,
-                   self.substeps, self.schedule.load_force(self.t), self.schedule.spring(self.t),
-                   load.disturbance_amplitude_n, load.disturbance_angular_frequency_rad_s,
-                   load.disturbance_phase_rad)
+        _integrate(self._variant_id, self._coeffs, self.state, as_batch(command, self.batch),
+                   self.command, self.rejected_commands, self.t, dt, self.substeps,
+                   self.schedule.load_force(self.t), self.schedule.spring(self.t),
+                   *self._harmonics)
         self.t += dt
 
     @property
@@ -206,13 +276,20 @@ class ServoCylinder:
         """True cylinder position x per rig, m."""
         return self.state[:, 0]
 
+    TRUTH_ROWS = ("velocity_m_s", "acceleration_m_s2", "jerk_m_s3", "load_pressure_pa",
+                  "disturbance_m_s3", "position_m", "command", "spool_m")
+    """Row order of `truth_array`."""
+
+    def truth_array(self, out: np.ndarray | None = None) -> np.ndarray:
+        """True signals now as an (8, N) array in `TRUTH_ROWS` order (written into `out`)."""
+        t, sched = self.t, self.schedule
+        out = np.empty((len(self.TRUTH_ROWS), self.batch)) if out is None else out
+        _truth(self._variant_id, self._coeffs, self.state, self.command,
+               sched.load_force(t) + sched.disturbance_force(t),
+               sched.disturbance_force_rate(t), sched.spring(t), out)
+        return out
+
     def truth(self) -> PlantTruth:
         """True signals at the current time (the controller never reads these)."""
-        t, sched = self.t, self.schedule
-        force = sched.load_force(t) + sched.disturbance_force(t)
-        out = np.empty((5, self.batch))
-        _truth(self._variant_id, self._coeffs, self.state, self.command, force,
-               sched.disturbance_force_rate(t), sched.spring(t), out)
-        vel, acc, jerk, p_l, disturbance = out
-        return PlantTruth(self.state[:, 0].copy(), vel, acc, jerk, p_l, disturbance,
-                          self.command.copy())
+        rows = dict(zip(self.TRUTH_ROWS, self.truth_array()))
+        return PlantTruth(**rows)

@@ -33,11 +33,31 @@ class PlantParams:
     volume_m3: float = spec(3.768e-3, "m^3", low=0.0, low_open=True, doc="V")
     spool_max_m: float = spec(1.0e-3, "m", low=0.0, low_open=True,
                               doc="spool travel at |u| = 1 (our valve model, not in Table 1)")
+    # realism options, each off by default
+    valve_natural_frequency_rad_s: float = spec(
+        0.0, "rad/s", low=0.0, doc="second-order servo valve; 0: ideal valve x_v = u x_v,max")
+    valve_damping: float = spec(0.7, "1", low=0.0, low_open=True, doc="servo valve damping")
+    spool_stroke_limit_m: float = spec(math.inf, "m", low=0.0, low_open=True, off=math.inf,
+                                       doc="mechanical spool stroke limit |x_v|")
+    valve_null_leakage_m5_per_n_s: float = spec(
+        0.0, "m^5/(N s)", low=0.0, doc="valve leakage flow per load pressure at null")
+    end_stop_min_m: float = spec(-math.inf, "m", off=-math.inf,
+                                 doc="cylinder end stop (retracted)")
+    end_stop_max_m: float = spec(math.inf, "m", off=math.inf,
+                                 doc="cylinder end stop (extended)")
 
     def validate(self) -> None:
         """Cross-field checks (single-field ranges are checked by the field specs)."""
-        if self.hydraulic_stiffness_n_per_m <= 0.0:
-            raise ParameterError("bulk_modulus_pa", "hydraulic stiffness must be positive")
+        if not self.end_stop_min_m < self.end_stop_max_m:
+            raise ParameterError("end_stop_min_m", "must be below end_stop_max_m")
+
+    @property
+    def has_realism_options(self) -> bool:
+        """True when any option beyond eq. 1–4 is on."""
+        return (self.valve_natural_frequency_rad_s > 0.0
+                or math.isfinite(self.spool_stroke_limit_m)
+                or self.valve_null_leakage_m5_per_n_s > 0.0
+                or math.isfinite(self.end_stop_min_m) or math.isfinite(self.end_stop_max_m))
 
     @property
     def hydraulic_stiffness_n_per_m(self) -> float:
