@@ -42,9 +42,10 @@ STOP_TIMEOUT_S = 10.0
 
 
 def node_command(package: str, scenario: str | Path, *, executor: str = "events",
-                 params: dict[str, Any] | None = None) -> list[str]:
+                 params: dict[str, Any] | None = None, rt_priority: int = 0) -> list[str]:
     """argv that starts ``python -m <package>`` with the scenario's params files."""
-    argv = [sys.executable, "-m", package, "--executor", executor, "--ros-args"]
+    argv = [sys.executable, "-m", package, "--executor", executor,
+            "--rt-priority", str(rt_priority), "--ros-args"]
     for path in params_files(scenario):
         argv += ["--params-file", str(path)]
     stem = resolve_scenario_path(scenario).stem
@@ -230,7 +231,8 @@ class Rig:
     """
 
     def __init__(self, scenario: str, controller: str, domain_id: int, *,
-                 executor: str = "events", extra_commands: Sequence[Sequence[str]] = (),
+                 executor: str = "events", rt_priority: int = 0,
+                 extra_commands: Sequence[Sequence[str]] = (),
                  log_dir: str | Path | None = None,
                  plant_params: dict[str, Any] | None = None,
                  controller_params: dict[str, Any] | None = None) -> None:
@@ -239,6 +241,7 @@ class Rig:
         self.controller = controller
         self.domain_id = int(domain_id)
         self.executor = executor
+        self.rt_priority = int(rt_priority)
         self.extra_commands = [list(c) for c in extra_commands]
         self.log_dir = Path(log_dir) if log_dir else None
         self.plant_params = {"running": False, "start_min_position_subscribers": 2,
@@ -266,11 +269,12 @@ class Rig:
 
     def plant_command(self) -> list[str]:
         return node_command("rollservo_plant", self.scenario_name, executor=self.executor,
-                            params=self.plant_params)
+                            params=self.plant_params, rt_priority=self.rt_priority)
 
     def controller_command(self) -> list[str]:
         return node_command("rollservo_controller", self.scenario_name,
-                            executor=self.executor, params=self.controller_params)
+                            executor=self.executor, params=self.controller_params,
+                            rt_priority=self.rt_priority)
 
     def start(self) -> None:
         for i, argv in enumerate(self.extra_commands):
@@ -389,6 +393,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--domain-id", type=int, default=int(os.environ.get("ROS_DOMAIN_ID", 0)))
     p.add_argument("--metrics-json", default=None)
     p.add_argument("--executor", choices=("events", "single"), default="events")
+    p.add_argument("--rt-priority", type=int, default=20,
+                   help="SCHED_FIFO priority for plant and controller (0: normal scheduler; "
+                        "falls back to it with a warning when not permitted)")
     p.add_argument("--log-dir", default=None, help="node logs here instead of the terminal")
     return p
 
@@ -405,7 +412,7 @@ def run_rig(argv: Sequence[str] | None = None, *,
                 for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         rig = Rig(args.scenario, args.controller, args.domain_id, executor=args.executor,
-                  extra_commands=extra_commands, log_dir=args.log_dir)
+                  rt_priority=args.rt_priority, extra_commands=extra_commands, log_dir=args.log_dir)
     except ValueError as exc:
         print(f"run_rig.py: {exc}", file=sys.stderr)
         return 2

@@ -55,12 +55,28 @@ def parse_node_args(prog: str, args: Sequence[str] | None) -> argparse.Namespace
     argv = remove_ros_args(list(sys.argv if args is None else args))[1:]
     parser = argparse.ArgumentParser(prog=prog)
     parser.add_argument("--executor", choices=EXECUTORS, default=DEFAULT_EXECUTOR)
+    parser.add_argument("--rt-priority", type=int, default=0,
+                        help="SCHED_FIFO priority 1..99 for the whole process (needs "
+                             "CAP_SYS_NICE); 0 keeps the default scheduler")
     return parser.parse_args(argv)
+
+
+def set_realtime(priority: int, prog: str) -> None:
+    """SCHED_FIFO for this process before rclpy starts its threads (they inherit it)."""
+    if priority <= 0:
+        return
+    try:
+        import os
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:
+        print(f"{prog}: real-time priority {priority} not available ({exc}); "
+              "running with the default scheduler", file=sys.stderr)
 
 
 def run_node(prog: str, factory: Callable[[], Node], args: Sequence[str] | None) -> int:
     """Init rclpy, spin the node from `factory` until SIGINT/SIGTERM, clean up; exit code."""
     options = parse_node_args(prog, args)
+    set_realtime(options.rt_priority, prog)
     # rclpy's own handlers raise KeyboardInterrupt at arbitrary points (even inside the
     # clean-up); a flag checked between spin_once calls gives an orderly stop instead.
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)

@@ -1,0 +1,177 @@
+"""ROS 2 rig: plant and controller processes on their own random domain per test.
+
+Each test starts the real node processes through `rollservo_msgs_util.launcher.Rig`, waits
+on discovery (matched endpoints, never a fixed sleep) and checks one behaviour. Outside
+clients are separate rclpy processes.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+
+from rollservo_core.metrics import compute_metrics
+from rollservo_core.scenario import load_scenario
+from rollservo_core.simulator import simulate
+from rollservo_msgs_util import topics
+from rollservo_msgs_util.launcher import Rig
+
+RT = 20  # SCHED_FIFO priority; falls back to the normal scheduler when not permitted
+
+
+def _domain() -> int:
+    return random.randint(1, 200)
+
+
+@pytest.fixture
+def rig(tmp_path):
+    rigs = []
+
+    def factory(scenario="no_load_sine", controller="pid_ff", **kw):
+        r = Rig(scenario, controller, _domain(), rt_priority=RT, log_dir=tmp_path, **kw)
+        rigs.append(r)
+        r.start()
+        r.record(True)
+        r.wait_ready()
+        return r
+    yield factory
+    for r in rigs:
+        codes = r.stop()
+        r.close()
+        assert all(c in (0, None, -signal.SIGKILL) for c in codes.values()), codes
+
+
+def _wait_diag(r: Rig, node: str, predicate, timeout_s: float = 10.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        entry = r.monitor.diagnostics.get(node)
+        if entry is not None and predicate(entry[2]):
+            return entry
+        time.sleep(0.01)
+    raise AssertionError(f"{node} diagnostics never satisfied the condition: "
+                         f"{r.monitor.diagnostics.get(node)}")
+
+
+CLIENT = textwrap.dedent('''
+    import json, math, sys, time
+    import rclpy
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from rcl_interfaces.srv import SetParameters, GetParameters
+    from std_msgs.msg import Float64
+    from rollservo_msgs_util import topics
+
+    rclpy.init(domain_id=int(sys.argv[1]))
+    node = Node("outside_client")
+    state = {"n": 0, "y": math.nan, "x": math.nan}
+    def on_pos(msg):
+        state["n"] += 1
+        state["y"] = msg.position[0]
+    node.create_subscription(topics.TYPES[topics.POSITION], topics.POSITION, on_pos,
+                             topics.DATA_PUB_QOS)
+    pub = node.create_publisher(Float64, topics.SETPOINT, topics.SETPOINT_QOS)
+    out = {}
+    from rclpy.experimental import EventsExecutor
+    ex = EventsExecutor()  # the default executor cannot keep up with 1 kHz in Python here
+    ex.add_node(node)
+    def spin_once(timeout_sec):
+        ex.spin_once(timeout_sec=timeout_sec)
+    def spin_for(seconds):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            spin_once(0.01)
+    while node.count_publishers(topics.POSITION) < 1 or state["n"] == 0:
+        spin_once(0.05)
+    n0, t0 = state["n"], time.monotonic()
+    spin_for(2.0)
+    out["position_rate_hz"] = (state["n"] - n0) / (time.monotonic() - t0)
+    while pub.get_subscription_count() < 1:
+        spin_once(0.05)
+    target = float(sys.argv[2])
+    pub.publish(Float64(data=target))
+    end = time.monotonic() + 10.0
+    while time.monotonic() < end and abs(state["y"] - target) > 5e-6:
+        spin_once(0.01)
+    spin_for(0.5)
+    out["final_position_m"] = state["y"]
+    client = node.create_client(SetParameters, "/rollservo_controller/set_parameters")
+    client.wait_for_service(timeout_sec=10.0)
+    def set_param(name, value):
+        req = SetParameters.Request()
+        req.parameters = [Parameter(name, value=value).to_parameter_msg()]
+        fut = client.call_async(req)
+        ex.spin_until_future_complete(fut, timeout_sec=5.0)
+        r = fut.result().results[0]
+        return {"successful": r.successful, "reason": r.reason}
+    out["valid"] = set_param("controllers.pid_ff.bandwidth_rad_s", 80.0)
+    out["invalid"] = set_param("controllers.eso.bandwidth_rad_s", -5.0)
+    get = node.create_client(GetParameters, "/rollservo_controller/get_parameters")
+    get.wait_for_service(timeout_sec=10.0)
+    req = GetParameters.Request(names=["controllers.pid_ff.bandwidth_rad_s",
+                                       "controllers.eso.bandwidth_rad_s"])
+    fut = get.call_async(req)
+    ex.spin_until_future_complete(fut, timeout_sec=5.0)
+    vals = fut.result().values
+    out["after"] = [vals[0].double_value or float(vals[0].integer_value),
+                    vals[1].double_value or float(vals[1].integer_value)]
+    print(json.dumps(out))
+    ex.shutdown()
+    node.destroy_node()
+    rclpy.try_shutdown()
+''')
+
+
+def test_outside_client_sees_rate_drives_setpoint_and_sets_parameters(rig, tmp_path):
+    r = rig(controller="pid_ff")
+    script = tmp_path / "client.py"
+    script.write_text(CLIENT)
+    target = 0.4e-3
+    proc = subprocess.run([sys.executable, str(script), str(r.domain_id), str(target)],
+                          capture_output=True, text=True, timeout=60, env=r.env)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["position_rate_hz"] >= 950.0, out
+    assert out["final_position_m"] == pytest.approx(target, abs=5e-6), out
+    assert out["valid"]["successful"], out
+    assert not out["invalid"]["successful"], out
+    assert "controllers.eso.bandwidth_rad_s" in out["invalid"]["reason"], out
+    assert "> 0" in out["invalid"]["reason"], out
+    assert out["after"][0] == 80.0  # applied
+    assert out["after"][1] == load_scenario("no_load_sine").controllers.eso.bandwidth_rad_s
+
+
+def test_killing_the_controller_puts_the_plant_in_fail_safe_and_restart_resumes(rig):
+    r = rig(controller="pid_ff")
+    _wait_diag(r, topics.PLANT_NODE, lambda v: v.get("running") == "true")
+    r.procs["controller"].kill()  # no goodbye: the plant only sees commands stop
+    r.procs["controller"].wait()
+    entry = _wait_diag(r, topics.PLANT_NODE, lambda v: v.get("fail_safe") == "true")
+    values = entry[2]
+    assert entry[0] == b"\x02"  # DiagnosticStatus.ERROR
+    timeout_ms = float(values["command_timeout_ms"])
+    # detected on the first tick after the timeout expired
+    assert timeout_ms <= float(values["fail_safe_detect_age_ms"]) <= timeout_ms + 5.0, values
+    r.start_controller()
+    _wait_diag(r, topics.PLANT_NODE, lambda v: v.get("fail_safe") == "false", 30.0)
+    _wait_diag(r, topics.CONTROLLER_NODE, lambda v: int(v.get("samples", 0)) > 500, 30.0)
+
+
+@pytest.mark.parametrize("controller", ["pid_ff", "ntsmc_adrc"])
+def test_tracking_over_dds_is_close_to_offline(rig, controller):
+    duration = 4.0
+    r = rig(controller=controller)
+    r.run_for(duration)
+    ts, gaps = r.timeseries(duration)
+    rig_m = compute_metrics(ts)
+    off = compute_metrics(simulate(r.scenario, controller, duration_s=duration)[0])
+    e_rig, e_off = rig_m["max_abs_error_after_settle_m"], off["max_abs_error_after_settle_m"]
+    print(f"{controller}: rig {e_rig * 1e6:.3f} um, offline {e_off * 1e6:.3f} um, {gaps}")
+    assert gaps["samples_aligned"] >= 0.99 * duration / r.scenario.run.control_period_s
+    assert e_rig <= 1.5 * e_off + 1e-6
