@@ -165,10 +165,10 @@ class PlantNode(Node):
         self._cmd_rx_ns = rx
 
     def _tick(self) -> None:
-        now = time.monotonic_ns()
-        self.stats.tick(now)
         if not self._running:
             return
+        now = time.monotonic_ns()
+        self.stats.tick(now)
         k = self.k
         if k == 0:
             self._origin_ns = now

@@ -1,0 +1,66 @@
+"""Rig timing with both nodes running: plant period statistics and the position -> command
+round trip, measured in the plant process (``timing_dump``) over the whole run.
+
+    python bench/rig_timing.py                  # 30 s, EventsExecutor, SCHED_FIFO 20
+    python bench/rig_timing.py --duration 5 --executor single --rt-priority 0
+
+Targets: >= 99.9 % of periods within 1 ms +/- 0.2 ms, round trip p99 <= 1 ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import random
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from rollservo_msgs_util.launcher import Rig
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--duration", type=float, default=30.0, help="simulated seconds")
+    p.add_argument("--scenario", default="no_load_sine")
+    p.add_argument("--controller", default="ntsmc_adrc")
+    p.add_argument("--executor", choices=("events", "single"), default="events")
+    p.add_argument("--rt-priority", type=int, default=20)
+    p.add_argument("--domain-id", type=int, default=None)
+    args = p.parse_args(argv)
+    domain = args.domain_id if args.domain_id is not None else random.randint(1, 200)
+    with tempfile.TemporaryDirectory() as tmp:
+        dump = Path(tmp) / "timing.npz"
+        rig = Rig(args.scenario, args.controller, domain, executor=args.executor,
+                  rt_priority=args.rt_priority, log_dir=tmp,
+                  plant_params={"timing_dump": str(dump)})
+        try:
+            rig.start()
+            rig.record(True)
+            rig.wait_ready()
+            rig.run_for(args.duration)
+            counts = rig.monitor.counts()
+        finally:
+            codes = rig.stop()
+            rig.close()
+        d = np.load(dump)
+        periods = d["periods_ns"] * 1e-3
+        rtt = d["round_trip_ns"] * 1e-3
+        ticks, late, stale = int(d["ticks"]), int(d["late_ticks"]), int(d["stale_commands"])
+    band = float(np.mean(np.abs(periods - 1000.0) <= 200.0)) * 100.0
+    print(f"rig timing: {args.duration:g} s, executor {args.executor}, "
+          f"rt priority {args.rt_priority}, controller {args.controller}")
+    print(f"plant period   p50 {np.percentile(periods, 50):8.1f} us  p99 "
+          f"{np.percentile(periods, 99):8.1f} us  max {periods.max():8.1f} us")
+    print(f"within 1 ms +/- 0.2 ms: {band:.3f} % of {len(periods)} periods (target >= 99.9 %)")
+    print(f"late ticks {late} of {ticks}; commands not back before the next tick {stale} "
+          f"({100.0 * stale / max(ticks, 1):.2f} %)")
+    print(f"position -> command round trip p50 {np.percentile(rtt, 50):7.1f} us  p99 "
+          f"{np.percentile(rtt, 99):7.1f} us  max {rtt.max():7.1f} us (target p99 <= 1000 us)")
+    print(f"monitor received {counts}; exit codes {codes}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
