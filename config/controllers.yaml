@@ -26,7 +26,8 @@
         switching_gain_m_s3: 0.0
         boundary_layer_m_s2: 0.05
         command_limit: 1.0
-      eso:                      # ntsmc_adrc_paper and ntsmc: fourth-order fal ESO (eq. 9-10), Euler
+        compensate_disturbance: true
+      eso:                      # ntsmc_adrc_paper: fourth-order fal ESO (eq. 9-10), Euler
         bandwidth_rad_s: 600.0  # w_o: (s + w_o)^4
         input_gain_m_s3: 2.0e5  # b0 (plant b = 2.006e5 at p_l = 0)
         fal_alpha2: 0.5
@@ -44,16 +45,17 @@
         boundary_layer_m_s2: 0.05
         regularisation_m: 1.0e-6
         law: derived
-      ntsmc:                    # the paper's NTSMC baseline: no z4 compensation, sgn(s)
-        p: 5
+      ntsmc:                    # the paper's NTSMC baseline on the ntsmc_adrc observer and law:
+        p: 5                    # no -z4 compensation, sgn-like switching with gain M
         q: 3
-        bandwidth_rad_s: 20.0
-        error_scale_m: 1.0e-4
-        reaching_gain_1_s: 20.0
-        switching_gain_m_s3: 5.0
-        boundary_layer_m_s2: 0.0
-        regularisation_m: 1.0e-6
-        law: derived
+        bandwidth_rad_s: 2800.0
+        damping: 0.7
+        linear_zone_m: 2.0e-5
+        reaching_gain_1_s: 700.0
+        switching_gain_m_s3: 1000.0
+        boundary_layer_m_s2: 1.0e-9
+        command_limit: 1.0
+        compensate_disturbance: false
       pid_ff:                   # industrial baseline: P(ID) + velocity feed-forward
         bandwidth_rad_s: 100.0
         integral_time_s: 0.0

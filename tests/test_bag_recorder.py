@@ -89,13 +89,19 @@ class Proc:
                                       text=True, **kwargs)
         self.lines: queue.Queue[str] = queue.Queue()
         self.stdout: list[str] = []
+        self._stderr: list[str] = []
         self._thread = threading.Thread(target=self._pump, daemon=True)
+        self._err_thread = threading.Thread(target=self._pump_stderr, daemon=True)
         self._thread.start()
+        self._err_thread.start()
 
     def _pump(self) -> None:
         for line in self.popen.stdout:
             self.stdout.append(line.rstrip("\n"))
             self.lines.put(line.rstrip("\n"))
+
+    def _pump_stderr(self) -> None:
+        self._stderr.extend(self.popen.stderr)
 
     def wait_line(self, predicate, timeout: float = 30.0) -> str:
         end = time.monotonic() + timeout
@@ -108,10 +114,11 @@ class Proc:
                 return line
 
     def finish(self, timeout: float = 30.0) -> tuple[int, str]:
-        """Wait for exit; return (exit code, stderr)."""
-        _, err = self.popen.communicate(timeout=timeout)
+        """Wait for exit; return (exit code, stderr). Only the pump threads read the pipes."""
+        self.popen.wait(timeout=timeout)
         self._thread.join(timeout)
-        return self.popen.returncode, err
+        self._err_thread.join(timeout)
+        return self.popen.returncode, "".join(self._stderr)
 
     def kill(self) -> None:
         if self.popen.poll() is None:

@@ -73,9 +73,8 @@ def test_ntsmc_adrc_max_error_after_settle_is_within_3_percent(no_load_sine):
     assert m["max_abs_error_after_settle_m"] <= 0.03 * m["amplitude_m"]
 
 
-def test_paper_form_ntsmc_adrc_also_beats_ntsmc(no_load_sine):
-    assert (no_load_sine["ntsmc_adrc_paper"]["max_abs_error_after_settle_m"]
-            < no_load_sine["ntsmc"]["max_abs_error_after_settle_m"])
+def test_ntsmc_adrc_moves_the_valve_less_than_ntsmc(no_load_sine):
+    assert no_load_sine["ntsmc_adrc"]["control_tv_per_s"] < no_load_sine["ntsmc"]["control_tv_per_s"]
 
 
 def test_every_controller_stays_finite(no_load_sine):

@@ -50,14 +50,14 @@ class ControllerConfig:
     discrete_ntsmc: DiscreteNtsmcParams = field(default_factory=DiscreteNtsmcParams)
     eso: EsoParams = field(default_factory=EsoParams)
     ntsmc_adrc: NtsmcParams = field(default_factory=NtsmcParams)
-    ntsmc: NtsmcParams = field(default_factory=lambda: NtsmcParams(
-        boundary_layer_m_s2=0.0, switching_gain_m_s3=5.0))
+    ntsmc: DiscreteNtsmcParams = field(default_factory=lambda: DiscreteNtsmcParams(
+        compensate_disturbance=False, switching_gain_m_s3=1000.0, boundary_layer_m_s2=1e-9))
     pid_ff: PidFfParams = field(default_factory=PidFfParams)
 
     SECTIONS = {"td": TdParams, "model_eso": ModelEsoParams,
                 "discrete_ntsmc": DiscreteNtsmcParams, "eso": EsoParams,
                 "ntsmc_adrc": NtsmcParams,
-                "ntsmc": NtsmcParams, "pid_ff": PidFfParams}
+                "ntsmc": DiscreteNtsmcParams, "pid_ff": PidFfParams}
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any], *, source: str | None = None,
@@ -183,20 +183,14 @@ class NtsmcAdrc(_TdController):
     Registered as ``ntsmc_adrc_paper``; at a 1 ms period on the physical plant it does not
     track (README, "Honest result"). ``ntsmc_adrc`` is the model-assisted form in
     `rollservo_controller.model_eso`.
-
-    With ``compensate=False`` it is the paper's NTSMC baseline: the same TD and ESO supply
-    the state estimates, but z4 is not used and the law has its own gains.
     """
 
-    def __init__(self, config: ControllerConfig, period_s: float, batch: int = 1,
-                 *, compensate: bool = True) -> None:
+    name = "ntsmc_adrc_paper"
+
+    def __init__(self, config: ControllerConfig, period_s: float, batch: int = 1) -> None:
         super().__init__(config, period_s, batch)
-        self.name = "ntsmc_adrc_paper" if compensate else "ntsmc"
-        self.compensate = compensate
         self.eso = ExtendedStateObserver(config.eso, batch)
-        law_params = config.ntsmc_adrc if compensate else config.ntsmc
-        self.law = NtsmcLaw(law_params, config.eso.input_gain_m_s3, batch)
-        self._zeros = np.zeros(batch)
+        self.law = NtsmcLaw(config.ntsmc_adrc, config.eso.input_gain_m_s3, batch)
         self.surface = np.zeros(batch)
         self.known_model = (0.0, 0.0, 0.0, config.eso.input_gain_m_s3)
 
@@ -212,9 +206,8 @@ class NtsmcAdrc(_TdController):
     def _command(self, y: np.ndarray, ref: np.ndarray) -> np.ndarray:
         z = self.eso.step(y, self.u, self.period_s)
         jerk = ref[:, 2] if self.law.params.law == "printed" else ref[:, 3]
-        f_hat = z[:, 3] if self.compensate else self._zeros
         out = self.law(z[:, 0] - ref[:, 0], z[:, 1] - ref[:, 1], z[:, 2] - ref[:, 2],
-                       jerk, f_hat)
+                       jerk, z[:, 3])
         self.surface = out[:, 1]
         return out[:, 0]
 
@@ -266,8 +259,10 @@ def make_controller(name: str, config: ControllerConfig, period_s: float, batch:
                     *, plant: PlantParams | None = None) -> Controller:
     """Build controller `name` (one of `CONTROLLERS`).
 
-    `plant` is the nominal model from which ``ntsmc_adrc`` builds its observer and law
-    (pass the scenario's plant; default Table 1).
+    `plant` is the nominal model from which ``ntsmc_adrc`` and ``ntsmc`` build their
+    observer and law (pass the scenario's plant; default Table 1). ``ntsmc`` is the paper's
+    baseline on the same observer and law: no -z4 compensation, sgn-like switching
+    (boundary layer 1e-9 m/s^2) with a gain M that dominates the disturbance.
     """
     if name == "ntsmc_adrc":
         model = ModelNtsmcAdrcConfig(td=config.td, eso=config.model_eso,
@@ -276,7 +271,10 @@ def make_controller(name: str, config: ControllerConfig, period_s: float, batch:
     if name == "ntsmc_adrc_paper":
         return NtsmcAdrc(config, period_s, batch)
     if name == "ntsmc":
-        return NtsmcAdrc(config, period_s, batch, compensate=False)
+        model = ModelNtsmcAdrcConfig(td=config.td, eso=config.model_eso, law=config.ntsmc)
+        ctrl = ModelAssistedNtsmcAdrc(model, plant or PlantParams(), period_s, batch)
+        ctrl.name = "ntsmc"
+        return ctrl
     if name == "pid_ff":
         return PidFeedForward(config, period_s, batch)
     raise ControllerError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")

@@ -390,8 +390,12 @@ class ModelAssistedESO:
 
 @numba.njit(cache=True)
 def _law_step(z, ref, ad, bd, t, c1, c2, a1, a2, eps1, eps2, gain_k, gain_m, phi, u_max,
-              out):
-    """Discrete eq. 11-12 law for every rig; out[:, 0] = u (saturated), out[:, 1] = s."""
+              compensate, out):
+    """Discrete eq. 11-12 law for every rig; out[:, 0] = u (saturated), out[:, 1] = s.
+
+    With `compensate` false the prediction ignores z4 (no disturbance compensation).
+    """
+    n_model = 4 if compensate else 3
     n = z.shape[0]
     zp = np.empty(3)
     rp = np.empty(3)
@@ -407,7 +411,7 @@ def _law_step(z, ref, ad, bd, t, c1, c2, a1, a2, eps1, eps2, gain_k, gain_m, phi
         # one-step ZOH prediction without control: known model terms (a1..a3) and z4
         for row in range(3):
             acc = 0.0
-            for col in range(4):
+            for col in range(n_model):
                 acc += ad[row, col] * zi[col]
             zp[row] = acc
         # reference one period ahead from the TD's (v, v', v'', v''') (jerk held)
@@ -477,6 +481,8 @@ class DiscreteNtsmcParams(TerminalExponents):
                                       doc="phi of sat(s/phi), replaces sgn(s)")
     command_limit: float = spec(1.0, "1", low=0.0, low_open=True, high=1.0,
                                 doc="|u| limit (normalised valve command)")
+    compensate_disturbance: bool = spec(True, doc="use -z4 (eq. 12); false: the NTSMC "
+                                                  "baseline without compensation")
 
 
 def discrete_surface_coefficients(ad3: np.ndarray, bd3: np.ndarray,
@@ -581,7 +587,7 @@ class DiscreteNtsmcLaw:
         _law_step(z, ref, self.ad, self.bd,
                   self.period_s, self.c1, self.c2, p.alpha1, p.alpha2, self.eps1, self.eps2,
                   p.reaching_gain_1_s, p.switching_gain_m_s3, p.boundary_layer_m_s2,
-                  p.command_limit, self._out)
+                  p.command_limit, p.compensate_disturbance, self._out)
         return self._out
 
 
