@@ -74,8 +74,10 @@ CLIENT = textwrap.dedent('''
     def on_pos(msg):
         state["n"] += 1
         state["y"] = msg.position[0]
+    # reliable with a deep queue: a client at normal priority on a busy host may fall a
+    # few ms behind; it must still count every sample
     node.create_subscription(topics.TYPES[topics.POSITION], topics.POSITION, on_pos,
-                             topics.DATA_PUB_QOS)
+                             topics.RECORD_SUB_QOS)
     pub = node.create_publisher(Float64, topics.SETPOINT, topics.SETPOINT_QOS)
     out = {}
     from rclpy.experimental import EventsExecutor

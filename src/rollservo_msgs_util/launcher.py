@@ -182,10 +182,11 @@ def build_timeseries(monitor: RigMonitor, *, scenario_name: str, controller: str
         common = set(stamps.tolist()) if common is None else common & set(stamps.tolist())
     stamps = np.array(sorted(common or ()), dtype=np.int64)
     gaps = {"samples_aligned": int(len(stamps))}
-    for name in required:
-        gaps[f"missing_{name.rsplit('/', 1)[-1]}"] = int(
-            len(stamps) and (stamps[-1] // int(round(period_s * 1e9)) + 1) - len(
-                set(data[name][0].tolist())))
+    period_ns = int(round(period_s * 1e9))
+    for name in required:  # samples absent within the span [0, last aligned stamp]
+        seen = {s for s in data[name][0].tolist() if len(stamps) and s <= stamps[-1]}
+        expected = int(stamps[-1] // period_ns + 1) if len(stamps) else 0
+        gaps[f"missing_{name.rsplit('/', 1)[-1]}"] = max(0, expected - len(seen))
 
     def column(name: str, index: int) -> np.ndarray:
         st, vals = data[name]

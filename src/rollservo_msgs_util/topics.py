@@ -66,10 +66,11 @@ CONTROL_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
                              reliability=ReliabilityPolicy.BEST_EFFORT,
                              durability=DurabilityPolicy.VOLATILE)
 """Control-loop readers (controller on position, plant on command)."""
-RECORD_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+RECORD_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10000,
                             reliability=ReliabilityPolicy.RELIABLE,
                             durability=DurabilityPolicy.VOLATILE)
-"""Monitor/recorder readers: reliable, deep queue, so nothing is lost."""
+"""Monitor/recorder readers: reliable, 10 s deep, so a reader starved for a while on a busy
+host still gets every sample."""
 SETPOINT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                           reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.VOLATILE)
