@@ -1,13 +1,16 @@
 #!/usr/bin/env python3
 """rollservo: run the hydraulic gap-control rig.
 
-``python run_rig.py`` runs the default scenario. ``--offline`` runs the same plant and
-controller code without middleware at the scenario's control period.
+``python run_rig.py`` starts the ROS 2 plant and controller nodes as processes, runs the
+default scenario in real time and prints the metrics of what the nodes published.
+``--offline`` runs the same plant and controller code without middleware, in simulated
+time, as fast as possible.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -32,6 +35,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--offline", action="store_true",
                         help="run the core without ROS (simulated time, as fast as possible)")
     parser.add_argument("--plots", metavar="DIR", help="offline: write PNG figures to DIR")
+    rig = parser.add_argument_group("ROS 2 rig (without --offline)")
+    rig.add_argument("--domain-id", type=int, default=int(os.environ.get("ROS_DOMAIN_ID", 0)),
+                     help="ROS_DOMAIN_ID of the rig's processes (isolates concurrent rigs)")
+    rig.add_argument("--executor", choices=("events", "single"), default="events",
+                     help="rclpy executor of the nodes (README: why events)")
+    rig.add_argument("--rt-priority", type=int, default=20,
+                     help="SCHED_FIFO priority for plant and controller (0: normal "
+                          "scheduler; falls back to it with a warning when not permitted)")
+    rig.add_argument("--log-dir", help="write node logs here instead of the terminal")
     return parser
 
 
@@ -64,7 +76,14 @@ def main(argv: list[str] | None = None) -> int:
               f"{', '.join(CONTROLLERS)}", file=sys.stderr)
         return 2
     try:
-        return run_offline(args)
+        if args.offline:
+            return run_offline(args)
+        if args.controller == "all":
+            print("error: --controller all needs --offline", file=sys.stderr)
+            return 2
+        from rollservo_msgs_util.launcher import run_rig
+
+        return run_rig(args)
     except (ConfigError, ParameterError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -1,9 +1,7 @@
 """Process launcher of the ROS 2 rig: plant and controller as separate OS processes.
 
-`run_rig` is the entry point for ``run_rig.py`` (without ``--offline``)::
-
-    from rollservo_msgs_util.launcher import run_rig
-    sys.exit(run_rig(sys.argv[1:]))                      # or run_rig(argv, extra_commands=...)
+`run_rig(args)` is the body of ``run_rig.py`` without ``--offline`` (it takes the parsed
+arguments of ``run_rig.py``); `Rig` is the same for tests and benchmarks.
 
 Sequence: start the extra commands (e.g. the bag recorder), then plant and controller with
 ``ROS_DOMAIN_ID`` set; wait until every endpoint is matched (the in-process monitor's
@@ -383,31 +381,12 @@ class Rig:
         self.close()
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="run_rig.py", description="ROS 2 rig: plant and "
-                                "controller processes, metrics from the published topics")
-    p.add_argument("--scenario", default="no_load_sine")
-    p.add_argument("--controller", default="ntsmc_adrc",
-                   choices=("ntsmc_adrc", "ntsmc", "pid_ff"))
-    p.add_argument("--duration", type=float, default=None,
-                   help="simulated seconds (default: the scenario's duration_s)")
-    p.add_argument("--domain-id", type=int, default=int(os.environ.get("ROS_DOMAIN_ID", 0)))
-    p.add_argument("--metrics-json", default=None)
-    p.add_argument("--executor", choices=("events", "single"), default="events")
-    p.add_argument("--rt-priority", type=int, default=20,
-                   help="SCHED_FIFO priority for plant and controller (0: normal scheduler; "
-                        "falls back to it with a warning when not permitted)")
-    p.add_argument("--log-dir", default=None, help="node logs here instead of the terminal")
-    return p
-
-
-def run_rig(argv: Sequence[str] | None = None, *,
+def run_rig(args: argparse.Namespace, *,
             extra_commands: Sequence[Sequence[str]] = ()) -> int:
-    """CLI body for ``run_rig.py`` without ``--offline``; returns the exit code.
+    """``run_rig.py`` without ``--offline`` (its parsed arguments); returns the exit code.
 
     `extra_commands` (argv lists) are started before the nodes and stopped after them.
     """
-    args = build_parser().parse_args(argv)
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set())
                 for s in (signal.SIGINT, signal.SIGTERM)}
@@ -447,9 +426,5 @@ def run_rig(argv: Sequence[str] | None = None, *,
           f"{plant.get('late_ticks', '?')}, stale commands {plant.get('stale_commands', '?')}; "
           f"exit codes {codes}", file=sys.stderr)
     if args.metrics_json:
-        write_metrics_json([metrics], args.metrics_json)
+        write_metrics_json(metrics, args.metrics_json)
     return 0 if all(c == 0 for c in codes.values()) else 1
-
-
-if __name__ == "__main__":
-    sys.exit(run_rig())
