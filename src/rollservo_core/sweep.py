@@ -1,0 +1,419 @@
+"""Monte-Carlo robustness sweep: N seeded draws of plant uncertainty, batched, per controller.
+
+Every controller keeps its *nominal* gains and model (the scenario's plant); only the
+simulated rigs differ. The draws are scaled copies of the scenario's plant:
+
+=====================  ==============  ===========  ==========================================
+parameter              distribution    range        `PlantParams` field scaled
+=====================  ==============  ===========  ==========================================
+mass                   uniform         x0.7..x1.3   ``mass_kg``
+bulk modulus           uniform         x0.7..x1.3   ``bulk_modulus_pa``
+leakage                log-uniform     x0.1..x10    ``leakage_m5_per_n_s``
+supply pressure        uniform         x0.9..x1.1   ``supply_pressure_pa``
+valve gain             uniform         x0.8..x1.2   ``discharge_coefficient``
+=====================  ==============  ===========  ==========================================
+
+The valve gain is mapped to the discharge coefficient C_d: the flow gain of eq. 1,
+``K_q = C_d w sqrt(p_s / rho)``, scales with it one to one and nothing else in the model
+depends on C_d (the area gradient w would do the same in eq. 1). The supply pressure
+draw changes K_q too (by sqrt), as on a real rig.
+
+Draw i uses row i of ``default_rng(seed).random((N, 5))``, so the first M draws of a sweep
+of N > M draws are the M draws of a sweep of M (prefix property), and the same seed gives
+the same plants.
+
+A run is **stable** when every sample of the tracking error e = x - x_d and of the command u
+is finite *and* max |e| after the scenario's settle time is at most
+``stable_error_fraction`` (default 0.5) times the reference amplitude. Non-finite runs
+count with an infinite error in the percentiles (written as null in JSON).
+
+Memory: the draws are simulated in chunks of ``chunk`` rigs (one `simulate` call each) and
+only per-rig metrics are kept, so the peak is one chunk's time series (about
+14 columns x samples x chunk x 8 bytes: 56 MB for 10 s at 1 kHz and chunk = 50).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from rollservo_core.errors import ParameterError
+from rollservo_core.metrics import compute_metrics
+from rollservo_core.scenario import Scenario
+from rollservo_plant.params import PlantParams
+
+DISTRIBUTIONS = ("uniform", "log_uniform")
+
+
+@dataclass(frozen=True)
+class Uncertainty:
+    """One uncertain plant parameter: ``field`` of `PlantParams` times a random factor."""
+
+    name: str
+    field: str
+    distribution: str
+    low: float
+    high: float
+
+    def __post_init__(self) -> None:
+        if self.field not in {f.name for f in dataclasses.fields(PlantParams)}:
+            raise ParameterError(f"uncertainty.{self.name}.field",
+                                 f"not a PlantParams field: {self.field!r}")
+        if self.distribution not in DISTRIBUTIONS:
+            raise ParameterError(f"uncertainty.{self.name}.distribution",
+                                 f"must be one of {', '.join(DISTRIBUTIONS)}, "
+                                 f"got {self.distribution!r}")
+        if not (0.0 < self.low <= self.high and math.isfinite(self.high)):
+            raise ParameterError(f"uncertainty.{self.name}.low",
+                                 f"need 0 < low <= high < inf, got {self.low}, {self.high}")
+
+    def factor(self, unit_draw: np.ndarray) -> np.ndarray:
+        """Map uniform draws in [0, 1) to factors in [low, high)."""
+        if self.distribution == "uniform":
+            return self.low + (self.high - self.low) * unit_draw
+        lo, hi = math.log(self.low), math.log(self.high)
+        return np.exp(lo + (hi - lo) * unit_draw)
+
+
+DEFAULT_UNCERTAINTY = (
+    Uncertainty("mass", "mass_kg", "uniform", 0.7, 1.3),
+    Uncertainty("bulk_modulus", "bulk_modulus_pa", "uniform", 0.7, 1.3),
+    Uncertainty("leakage", "leakage_m5_per_n_s", "log_uniform", 0.1, 10.0),
+    Uncertainty("supply_pressure", "supply_pressure_pa", "uniform", 0.9, 1.1),
+    Uncertainty("valve_gain", "discharge_coefficient", "uniform", 0.8, 1.2),
+)
+"""The issue's ranges: mass +/-30 %, beta_e +/-30 %, C_t x0.1..x10, p_s +/-10 %, K_q +/-20 %."""
+
+
+def draw_factors(draws: int, seed: int,
+                 uncertainty: Sequence[Uncertainty] = DEFAULT_UNCERTAINTY) -> np.ndarray:
+    """(draws, len(uncertainty)) multiplicative factors; row i is draw i (prefix-stable)."""
+    if isinstance(draws, bool) or not isinstance(draws, (int, np.integer)) or draws < 1:
+        raise ParameterError("draws", f"must be an integer >= 1, got {draws!r}")
+    unit = np.random.default_rng(seed).random((int(draws), len(uncertainty)))
+    return np.column_stack([u.factor(unit[:, j]) for j, u in enumerate(uncertainty)])
+
+
+def perturbed_plants(nominal: PlantParams, factors: np.ndarray,
+                     uncertainty: Sequence[Uncertainty] = DEFAULT_UNCERTAINTY
+                     ) -> list[PlantParams]:
+    """One `PlantParams` per row of `factors`: the nominal fields times the factors."""
+    plants = []
+    for row in np.atleast_2d(factors):
+        changes = {u.field: getattr(nominal, u.field) * float(f)
+                   for u, f in zip(uncertainty, row)}
+        plants.append(dataclasses.replace(nominal, **changes))
+    return plants
+
+
+class ProgressBar:
+    """A one-line text progress bar (``\\r``-redrawn) on a stream, usually stderr."""
+
+    def __init__(self, total: int, stream: TextIO | None = None, width: int = 30,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
+        self.total = max(1, int(total))
+        self.stream = stream
+        self.width = width
+        self.done = 0
+        self._clock = clock
+        self._start = clock()
+
+    def update(self, n: int, label: str = "") -> None:
+        """Advance by `n` units and redraw."""
+        self.done = min(self.total, self.done + n)
+        if self.stream is None:
+            return
+        frac = self.done / self.total
+        fill = int(round(frac * self.width))
+        elapsed = self._clock() - self._start
+        self.stream.write(f"\r[{'#' * fill}{'.' * (self.width - fill)}] {self.done}/"
+                          f"{self.total} {label:<16s} {elapsed:6.1f} s")
+        if self.done >= self.total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+@dataclass
+class ControllerSweep:
+    """Per-draw results of one controller (arrays of length `draws`)."""
+
+    controller: str
+    max_abs_error_after_settle_m: np.ndarray
+    rms_error_after_settle_m: np.ndarray
+    control_tv_per_s: np.ndarray
+    finite: np.ndarray
+    stable: np.ndarray
+    wall_time_s: float
+
+
+def stability(max_abs_error_after_settle_m: np.ndarray, finite: np.ndarray,
+              amplitude_m: float, stable_error_fraction: float) -> np.ndarray:
+    """Boolean per draw: finite and max |e| after settle <= fraction * amplitude."""
+    err = np.asarray(max_abs_error_after_settle_m, dtype=float)
+    ok = np.asarray(finite, dtype=bool) & np.isfinite(err)
+    return ok & (err <= stable_error_fraction * amplitude_m)
+
+
+def _percentiles(values: np.ndarray, key: str) -> dict[str, float]:
+    v = np.where(np.isfinite(values), values, np.inf)
+    return {f"{key}_p50": float(np.percentile(v, 50)),
+            f"{key}_p95": float(np.percentile(v, 95)),
+            f"{key}_max": float(np.max(v))}
+
+
+def _rank(values: np.ndarray) -> np.ndarray:
+    order = np.argsort(values, kind="stable")
+    ranks = np.empty(len(values))
+    ranks[order] = np.arange(len(values))
+    return ranks
+
+
+@dataclass
+class SweepResult:
+    """All draws of one scenario; `summary` gives the JSON-ready dictionary."""
+
+    scenario: str
+    seed: int
+    factors: np.ndarray
+    uncertainty: tuple[Uncertainty, ...]
+    amplitude_m: float
+    duration_s: float
+    settle_time_s: float
+    stable_error_fraction: float
+    chunk: int
+    controllers: dict[str, ControllerSweep]
+    wall_time_s: float = 0.0
+
+    @property
+    def draws(self) -> int:
+        return int(self.factors.shape[0])
+
+    def controller_summary(self, name: str) -> dict[str, Any]:
+        """Keys: draws, stable_fraction, ..._p50/_p95/_max of the error (m and %), TV, time."""
+        r = self.controllers[name]
+        amp = self.amplitude_m
+        out: dict[str, Any] = {"draws": self.draws,
+                               "stable_fraction": float(np.mean(r.stable)),
+                               "finite_fraction": float(np.mean(r.finite))}
+        out.update(_percentiles(r.max_abs_error_after_settle_m,
+                                "max_abs_error_after_settle_m"))
+        if amp:
+            out.update(_percentiles(100.0 * r.max_abs_error_after_settle_m / amp,
+                                    "max_abs_error_after_settle_pct"))
+        out.update(_percentiles(r.rms_error_after_settle_m, "rms_error_after_settle_m"))
+        out.update(_percentiles(r.control_tv_per_s, "control_tv_per_s"))
+        worst = int(np.argmax(np.where(np.isfinite(r.max_abs_error_after_settle_m),
+                                       r.max_abs_error_after_settle_m, np.inf)))
+        out["worst_draw"] = {"index": worst, **{u.name: float(self.factors[worst, j])
+                                                for j, u in enumerate(self.uncertainty)}}
+        # Spearman rank correlation of each factor with the error: which uncertainty hurts
+        err = np.where(np.isfinite(r.max_abs_error_after_settle_m),
+                       r.max_abs_error_after_settle_m, np.inf)
+        if self.draws > 2 and np.ptp(_rank(err)) > 0:
+            re = _rank(err)
+            out["error_rank_correlation"] = {
+                u.name: float(np.corrcoef(_rank(self.factors[:, j]), re)[0, 1])
+                for j, u in enumerate(self.uncertainty)}
+        out["wall_time_s"] = r.wall_time_s
+        out["rig_seconds_per_wall_s"] = (self.draws * self.duration_s / r.wall_time_s
+                                         if r.wall_time_s > 0 else math.nan)
+        return out
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready summary; with one controller its keys are also at the top level."""
+        out: dict[str, Any] = {
+            "scenario": self.scenario, "draws": self.draws, "seed": self.seed,
+            "duration_s": self.duration_s, "settle_time_s": self.settle_time_s,
+            "amplitude_m": self.amplitude_m,
+            "stable_definition": (f"all e and u finite and max |e| after {self.settle_time_s:g}"
+                                  f" s <= {self.stable_error_fraction:g} x amplitude"),
+            "stable_error_fraction": self.stable_error_fraction, "chunk": self.chunk,
+            "uncertainty": [{"name": u.name, "field": u.field, "distribution": u.distribution,
+                             "low": u.low, "high": u.high} for u in self.uncertainty],
+            "wall_time_s": self.wall_time_s,
+            "controllers": {name: self.controller_summary(name) for name in self.controllers},
+        }
+        if len(self.controllers) == 1:
+            (only,) = out["controllers"].values()
+            out = {**only, **out}
+        return out
+
+
+def run_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int = 200,
+              seed: int = 0, chunk: int = 50, duration_s: float | None = None,
+              stable_error_fraction: float = 0.5,
+              uncertainty: Sequence[Uncertainty] = DEFAULT_UNCERTAINTY,
+              progress: TextIO | None = None,
+              simulate_fn: Callable[..., Any] | None = None) -> SweepResult:
+    """Simulate every controller on `draws` perturbed plants of `scenario`.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Its plant is the nominal one (controllers are built from it) and the centre of
+        the draws.
+    controllers : sequence of str
+        Controller names (`rollservo_controller.controllers.CONTROLLERS`).
+    draws, seed : int
+        Number of perturbed plants and the seed of their draw.
+    chunk : int
+        Rigs per `simulate` call (memory vs per-step overhead).
+    duration_s : float, optional
+        Override the scenario duration.
+    stable_error_fraction : float
+        Stability bound on max |e| after settle, as a fraction of the amplitude.
+    progress : text stream, optional
+        Where the progress bar goes (e.g. ``sys.stderr``); None for silence.
+    simulate_fn : callable, optional
+        Replacement for `rollservo_core.simulator.simulate` (tests).
+    """
+    if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
+        raise ParameterError("chunk", f"must be an integer >= 1, got {chunk!r}")
+    if not stable_error_fraction > 0.0:
+        raise ParameterError("stable_error_fraction",
+                             f"must be > 0, got {stable_error_fraction!r}")
+    if simulate_fn is None:
+        from rollservo_core.simulator import simulate as simulate_fn
+    uncertainty = tuple(uncertainty)
+    factors = draw_factors(draws, seed, uncertainty)
+    plants = perturbed_plants(scenario.plant, factors, uncertainty)
+    run = scenario.run
+    duration = run.duration_s if duration_s is None else float(duration_s)
+    amplitude = abs(scenario.reference.amplitude_m)
+    bar = ProgressBar(len(controllers) * draws, progress)
+    start_all = time.perf_counter()
+    results: dict[str, ControllerSweep] = {}
+    for name in controllers:
+        cols = {k: np.empty(draws) for k in ("err", "rms", "tv")}
+        finite = np.zeros(draws, dtype=bool)
+        start = time.perf_counter()
+        for lo in range(0, draws, chunk):
+            hi = min(draws, lo + chunk)
+            series = simulate_fn(scenario, name, duration_s=duration, plants=plants[lo:hi])
+            for i, ts in enumerate(series):
+                m = compute_metrics(ts)
+                finite[lo + i] = bool(m["finite"])
+                cols["err"][lo + i] = m["max_abs_error_after_settle_m"] if m["finite"] \
+                    else math.inf
+                cols["rms"][lo + i] = m["rms_error_after_settle_m"] if m["finite"] \
+                    else math.inf
+                cols["tv"][lo + i] = m["control_tv_per_s"]
+            del series
+            bar.update(hi - lo, name)
+        wall = time.perf_counter() - start
+        stable = stability(cols["err"], finite, amplitude, stable_error_fraction)
+        results[name] = ControllerSweep(name, cols["err"], cols["rms"], cols["tv"], finite,
+                                        stable, wall)
+    return SweepResult(scenario.name, seed, factors, uncertainty, amplitude, duration,
+                       run.settle_time_s, stable_error_fraction, chunk, results,
+                       time.perf_counter() - start_all)
+
+
+def format_sweep_table(result: SweepResult) -> str:
+    """Text table: stable fraction and max |e| after settle percentiles (% of amplitude)."""
+    head = ["controller", "stable", "p50 [%]", "p95 [%]", "max [%]", "TV p50 [1/s]",
+            "wall [s]"]
+    rows = [head]
+    for name in result.controllers:
+        s = result.controller_summary(name)
+
+        def pct(key: str) -> str:
+            v = s.get(f"max_abs_error_after_settle_pct_{key}", math.nan)
+            return f"{v:.3g}" if math.isfinite(v) else "inf"
+
+        rows.append([name, f"{100.0 * s['stable_fraction']:.1f} %", pct("p50"), pct("p95"),
+                     pct("max"), f"{s['control_tv_per_s_p50']:.3g}", f"{s['wall_time_s']:.1f}"])
+    widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
+    return "\n".join("  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in rows)
+
+
+def plot_sweep(result: SweepResult, out_dir: str | Path) -> list[Path]:
+    """PNG per controller (histogram of max |e| after settle, % of amplitude) and an ECDF."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    amp = result.amplitude_m or 1.0
+    bound = 100.0 * result.stable_error_fraction
+    finite_all = np.concatenate([r.max_abs_error_after_settle_m[np.isfinite(
+        r.max_abs_error_after_settle_m)] for r in result.controllers.values()])
+    pos = finite_all[finite_all > 0]
+    lo = max(1e-6, 100.0 * pos.min() / amp / 1.5) if len(pos) else 1e-3
+    hi = max(bound * 4.0, 100.0 * pos.max() / amp * 1.5) if len(pos) else bound * 4.0
+    bins = np.geomspace(lo, hi, 50)
+    for name, r in result.controllers.items():
+        err = 100.0 * r.max_abs_error_after_settle_m / amp
+        shown = np.clip(err[np.isfinite(err)], lo, hi)
+        fig, ax = plt.subplots(figsize=(7, 3.8))
+        ax.hist(shown, bins=bins, color="C0", alpha=0.8)
+        ax.axvline(bound, color="C3", ls="--", lw=1.0, label=f"stable bound {bound:g} %")
+        s = result.controller_summary(name)
+        n_inf = int(np.sum(~np.isfinite(err)))
+        title = (f"{result.scenario}, {name}: {result.draws} draws, stable "
+                 f"{100.0 * s['stable_fraction']:.1f} %"
+                 + (f", {n_inf} non-finite" if n_inf else ""))
+        ax.set(xscale="log", xlabel="max |e| after settle [% of amplitude]",
+               ylabel="draws", title=title)
+        ax.legend()
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        path = out_dir / f"{result.scenario}_sweep_{name}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, r in result.controllers.items():
+        err = np.sort(np.where(np.isfinite(r.max_abs_error_after_settle_m),
+                               100.0 * r.max_abs_error_after_settle_m / amp, hi))
+        ax.step(np.clip(err, lo, hi), np.arange(1, len(err) + 1) / len(err), where="post",
+                label=name)
+    ax.axvline(bound, color="k", ls="--", lw=0.8)
+    ax.set(xscale="log", xlabel="max |e| after settle [% of amplitude]",
+           ylabel="fraction of draws", title=f"{result.scenario}: error distribution, "
+                                              f"{result.draws} draws")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path = out_dir / f"{result.scenario}_sweep_cdf.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    paths.append(path)
+    return paths
+
+
+def main_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int, seed: int = 0,
+               chunk: int = 50, duration_s: float | None = None,
+               metrics_json: str | None = None, plots: str | None = None,
+               stream: TextIO = sys.stdout, progress: TextIO | None = sys.stderr) -> int:
+    """What ``run_rig.py --offline --sweep N`` does: run, print, write JSON and PNGs."""
+    from rollservo_core.metrics import write_metrics_json
+
+    result = run_sweep(scenario, controllers, draws=draws, seed=seed, chunk=chunk,
+                       duration_s=duration_s, progress=progress)
+    print(f"sweep {scenario.name}: {result.draws} draws (seed {seed}), "
+          f"{result.duration_s:g} s each, stable = finite and max |e| after "
+          f"{result.settle_time_s:g} s <= {100 * result.stable_error_fraction:g} % of "
+          f"amplitude", file=stream)
+    print(format_sweep_table(result), file=stream)
+    rig_s = result.draws * result.duration_s * len(controllers)
+    print(f"wall time {result.wall_time_s:.1f} s for {len(controllers)} controller(s) x "
+          f"{result.draws} draws x {result.duration_s:g} s ({rig_s / result.wall_time_s:.0f} "
+          f"rig-s per wall s)", file=stream)
+    if metrics_json:
+        write_metrics_json(result.summary(), metrics_json)
+    if plots:
+        for path in plot_sweep(result, plots):
+            print(f"wrote {path}", file=stream)
+    return 0

@@ -1,0 +1,427 @@
+"""One tuning procedure for every controller: a small seeded search over bandwidth gains.
+
+The procedure (the same for ``ntsmc_adrc``, ``ntsmc_adrc_paper``, ``ntsmc``, ``pid_ff`` and
+``ladrc``):
+
+1. **Parameters**: 1-3 bandwidth-type gains per controller (`TUNABLE`), each searched in
+   log scale between fixed bounds. Everything else keeps its configured value.
+2. **Tuning scenarios** (``config/scenarios/tuning_*.yaml``), not used for evaluation:
+   different amplitude, frequency, disturbance and noise than the paper scenarios, one
+   without and one with the mill load.
+3. **Robustness set**: each candidate runs on a batch of five rigs per tuning scenario,
+   the nominal plant and four fixed corners of the sweep's uncertainty box
+   (`ROBUST_CORNERS`: mass, bulk modulus, supply pressure, valve gain and leakage at
+   their limits); the controller keeps the nominal model, as in the sweep.
+4. **Objective** (`Objective`), worst case over scenarios and rigs:
+
+       J = max_rigs(max |e| after settle) / amplitude + tv_weight * max_rigs(control TV)
+
+   with ``tv_weight = 1e-4`` s (a control total variation of 10 /s costs as much as an error
+   of 0.1 % of the amplitude). A candidate is **feasible** only if on every rig all
+   samples are finite, max |e| after settle <= 50 % of the amplitude and |u| >= 0.99 on
+   at most 5 % of the samples after settle (no bang-bang); infeasible candidates cost
+   ``10 + error`` so the search can still rank them.
+5. **Search** (`minimise`): the configured values first, then a seeded Latin hypercube of
+   ``n_init`` points in the unit cube of the log-scaled parameters, then a compass
+   (pattern) search from the best point (step 1/4 of the box, halved on failure, down to
+   1/32), within ``max_evaluations``. Bounds are never left.
+6. **Decision**: the tuned values are written only if they are feasible and lower J than
+   the configured values by at least 1 %; `tools/tune.py` then re-runs the evaluation
+   scenarios and prints before/after, so a tuned result that is worse there is visible.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rollservo_core.errors import ParameterError
+from rollservo_core.params import replace as replace_params
+
+
+@dataclass(frozen=True)
+class TunableParameter:
+    """One searched gain: ``controllers.<section>.<key>`` in [low, high]."""
+
+    section: str
+    key: str
+    low: float
+    high: float
+    log: bool = True
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.low < self.high and math.isfinite(self.high)):
+            raise ParameterError(f"{self.section}.{self.key}",
+                                 f"bounds need 0 < low < high < inf, got {self.low}, "
+                                 f"{self.high}")
+
+    @property
+    def name(self) -> str:
+        return f"{self.section}.{self.key}"
+
+    def value(self, unit: float) -> float:
+        """Map a unit-cube coordinate in [0, 1] to the parameter value."""
+        unit = min(1.0, max(0.0, float(unit)))
+        if self.log:
+            return self.low * (self.high / self.low) ** unit
+        return self.low + (self.high - self.low) * unit
+
+    def unit(self, value: float) -> float:
+        """Inverse of `value` (clipped to [0, 1])."""
+        if self.log:
+            u = math.log(value / self.low) / math.log(self.high / self.low)
+        else:
+            u = (value - self.low) / (self.high - self.low)
+        return min(1.0, max(0.0, u))
+
+
+TUNABLE: dict[str, tuple[TunableParameter, ...]] = {
+    # model-assisted ESO bandwidth, reaching gain (position bandwidth), surface frequency
+    "ntsmc_adrc": (TunableParameter("model_eso", "bandwidth_rad_s", 400.0, 4000.0),
+                   TunableParameter("discrete_ntsmc", "reaching_gain_1_s", 50.0, 1000.0),
+                   TunableParameter("discrete_ntsmc", "bandwidth_rad_s", 800.0, 5000.0)),
+    # Euler fal ESO (w_o T < 2), surface bandwidth, reaching gain; the eso section is
+    # shared with ntsmc and tuned here (ntsmc is tuned after, with it fixed)
+    "ntsmc_adrc_paper": (TunableParameter("eso", "bandwidth_rad_s", 100.0, 1900.0),
+                         TunableParameter("ntsmc_adrc", "bandwidth_rad_s", 10.0, 600.0),
+                         TunableParameter("ntsmc_adrc", "reaching_gain_1_s", 10.0, 600.0)),
+    "ntsmc": (TunableParameter("ntsmc", "bandwidth_rad_s", 2.0, 300.0),
+              TunableParameter("ntsmc", "reaching_gain_1_s", 2.0, 300.0)),
+    "pid_ff": (TunableParameter("pid_ff", "bandwidth_rad_s", 10.0, 600.0),),
+    "ladrc": (TunableParameter("ladrc", "bandwidth_rad_s", 10.0, 600.0),
+              TunableParameter("ladrc", "observer_bandwidth_rad_s", 30.0, 3000.0)),
+}
+
+TUNING_SCENARIOS = ("tuning_no_load", "tuning_load")
+"""Tuning scenarios in ``config/scenarios/`` (never used for the evaluation tables)."""
+
+ROBUST_CORNERS = (
+    {},
+    {"mass_kg": 1.3, "bulk_modulus_pa": 0.7, "supply_pressure_pa": 0.9,
+     "discharge_coefficient": 0.8, "leakage_m5_per_n_s": 10.0},
+    {"mass_kg": 0.7, "bulk_modulus_pa": 1.3, "supply_pressure_pa": 1.1,
+     "discharge_coefficient": 1.2, "leakage_m5_per_n_s": 0.1},
+    {"mass_kg": 1.3, "bulk_modulus_pa": 1.3, "supply_pressure_pa": 1.1,
+     "discharge_coefficient": 1.2, "leakage_m5_per_n_s": 10.0},
+    {"mass_kg": 0.7, "bulk_modulus_pa": 0.7, "supply_pressure_pa": 0.9,
+     "discharge_coefficient": 0.8, "leakage_m5_per_n_s": 0.1},
+)
+"""Multiplicative factors on the scenario plant: nominal and four corners of the sweep box."""
+
+
+def robust_plants(nominal: Any, corners: Sequence[Mapping[str, float]] = ROBUST_CORNERS
+                  ) -> list[Any]:
+    """The nominal `PlantParams` scaled by each corner's factors."""
+    return [dataclasses.replace(nominal, **{k: getattr(nominal, k) * f for k, f in c.items()})
+            for c in corners]
+
+
+@dataclass(frozen=True)
+class Objective:
+    """Cost of one candidate from its per-rig results (see the module docstring)."""
+
+    tv_weight_s: float = 1.0e-4
+    stable_error_fraction: float = 0.5
+    saturation_fraction: float = 0.05
+    unstable_penalty: float = 10.0
+
+    def rig_terms(self, t: np.ndarray, e: np.ndarray, u: np.ndarray, amplitude_m: float,
+                  settle_time_s: float, period_s: float) -> tuple[float, float, bool]:
+        """(max |e| after settle / amplitude, control TV 1/s, feasible) of one rig."""
+        late = t >= t[0] + settle_time_s
+        finite = bool(np.all(np.isfinite(e)) and np.all(np.isfinite(u)))
+        if not finite or not late.any():
+            return math.inf, math.inf, False
+        err = float(np.max(np.abs(e[late]))) / amplitude_m
+        tv = float(np.sum(np.abs(np.diff(u)))) / (len(u) * period_s)
+        saturated = float(np.mean(np.abs(u[late]) >= 0.99))
+        feasible = err <= self.stable_error_fraction and saturated <= self.saturation_fraction
+        return err, tv, feasible
+
+    def cost(self, err: float, tv: float, feasible: bool) -> float:
+        """J for the worst-case error fraction and TV of a candidate."""
+        if not (math.isfinite(err) and math.isfinite(tv)):
+            return math.inf
+        j = err + self.tv_weight_s * tv
+        return j if feasible else self.unstable_penalty + min(err, 1.0e3)
+
+
+@dataclass
+class Evaluation:
+    """One evaluated candidate."""
+
+    values: dict[str, float]
+    cost: float
+    feasible: bool
+    error_fraction: float = math.nan
+    control_tv_per_s: float = math.nan
+    note: str = ""
+
+
+@dataclass
+class SearchResult:
+    """History of `minimise`; ``best`` is the lowest cost (feasible ones first)."""
+
+    evaluations: list[Evaluation] = field(default_factory=list)
+
+    @property
+    def best(self) -> Evaluation:
+        return min(self.evaluations, key=lambda ev: (not ev.feasible, ev.cost))
+
+
+def latin_hypercube(n: int, dims: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, dims) points in [0, 1): one per stratum in every dimension, centred jitter."""
+    cols = [(rng.permutation(n) + rng.uniform(0.25, 0.75, n)) / n for _ in range(dims)]
+    return np.column_stack(cols) if n else np.zeros((0, dims))
+
+
+def minimise(evaluate: Callable[[np.ndarray], Evaluation], dims: int, *,
+             start: np.ndarray | None = None, start_evaluation: Evaluation | None = None,
+             seed: int = 0, n_init: int = 6,
+             max_evaluations: int = 24, initial_step: float = 0.25,
+             min_step: float = 1.0 / 32.0,
+             callback: Callable[[int, np.ndarray, Evaluation], None] | None = None
+             ) -> SearchResult:
+    """Seeded derivative-free minimisation over the unit cube [0, 1]^dims.
+
+    `start` (the configured values) is evaluated first, then `n_init` Latin-hypercube
+    points, then a compass search from the best point so far: each coordinate +/- step,
+    move to the first improvement, halve the step when none improves, stop below
+    `min_step` or at `max_evaluations`. Points are clipped to the cube and never
+    evaluated twice; `start_evaluation`, if given, is the known result at `start` (it is
+    recorded, not re-run).
+    """
+    if dims < 1:
+        raise ParameterError("dims", f"must be >= 1, got {dims}")
+    if max_evaluations < 1:
+        raise ParameterError("max_evaluations", f"must be >= 1, got {max_evaluations}")
+    rng = np.random.default_rng(seed)
+    result = SearchResult()
+    seen: dict[tuple[float, ...], Evaluation] = {}
+
+    def key_of(x: np.ndarray) -> tuple[float, ...]:
+        return tuple(np.round(x, 9))
+
+    def run(x: np.ndarray) -> Evaluation | None:
+        x = np.clip(np.asarray(x, dtype=float), 0.0, 1.0)
+        k = key_of(x)
+        if k in seen:
+            return seen[k]
+        if len(result.evaluations) >= max_evaluations:
+            return None
+        ev = evaluate(x)
+        seen[k] = ev
+        result.evaluations.append(ev)
+        if callback is not None:
+            callback(len(result.evaluations), x, ev)
+        return ev
+
+    points = []
+    if start is not None:
+        start = np.clip(np.asarray(start, dtype=float), 0.0, 1.0)
+        if start_evaluation is not None:
+            seen[key_of(start)] = start_evaluation
+            result.evaluations.append(start_evaluation)
+        points.append(start)
+    points += list(latin_hypercube(n_init, dims, rng))
+    best_x, best_ev = None, None
+
+    def better(a: Evaluation, b: Evaluation | None) -> bool:
+        return b is None or (not a.feasible, a.cost) < (not b.feasible, b.cost)
+
+    for x in points:
+        ev = run(x)
+        if ev is not None and better(ev, best_ev):
+            best_x, best_ev = np.clip(x, 0.0, 1.0), ev
+    step = initial_step
+    while best_x is not None and step >= min_step and \
+            len(result.evaluations) < max_evaluations:
+        moved = False
+        for d in range(dims):
+            for sign in (1.0, -1.0):
+                trial = best_x.copy()
+                trial[d] = min(1.0, max(0.0, trial[d] + sign * step))
+                if np.allclose(trial, best_x):
+                    continue
+                ev = run(trial)
+                if ev is None:
+                    break
+                if better(ev, best_ev):
+                    best_x, best_ev, moved = trial, ev, True
+                    break
+            if moved:
+                break
+        if not moved:
+            step /= 2.0
+    return result
+
+
+def with_values(config: Any, values: Mapping[str, float]) -> Any:
+    """Copy of a `ControllerConfig` with ``{"section.key": value}`` applied (validated)."""
+    sections: dict[str, dict[str, float]] = {}
+    for name, value in values.items():
+        if name.startswith("_"):
+            continue
+        section, key = name.split(".", 1)
+        sections.setdefault(section, {})[key] = value
+    changes = {s: replace_params(getattr(config, s), **kv) for s, kv in sections.items()}
+    return dataclasses.replace(config, **changes)
+
+
+@dataclass
+class TuningResult:
+    """Outcome of `tune` for one controller."""
+
+    controller: str
+    parameters: tuple[TunableParameter, ...]
+    search: SearchResult
+    default: Evaluation
+    best: Evaluation
+
+    @property
+    def improved(self) -> bool:
+        """Feasible and at least 1 % lower J than the configured values."""
+        return self.best.feasible and (not self.default.feasible
+                                       or self.best.cost < 0.99 * self.default.cost)
+
+    @property
+    def tuned_values(self) -> dict[str, float]:
+        return {p.name: self.best.values[p.name] for p in self.parameters}
+
+
+def evaluate_candidate(controller: str, scenarios: Sequence[Any], values: Mapping[str, float],
+                       objective: Objective, *, corners: Sequence[Mapping[str, float]] =
+                       ROBUST_CORNERS, simulate_fn: Callable[..., Any] | None = None
+                       ) -> Evaluation:
+    """Run `controller` with `values` on every scenario x robust rig; J worst case."""
+    if simulate_fn is None:
+        from rollservo_core.simulator import simulate as simulate_fn
+    worst_err, worst_tv, feasible = 0.0, 0.0, True
+    try:
+        for scn in scenarios:
+            config = with_values(scn.controllers, values)
+            run_scn = dataclasses.replace(scn, controllers=config)
+            series = simulate_fn(run_scn, controller, plants=robust_plants(scn.plant, corners))
+            amp = abs(scn.reference.amplitude_m) or 1.0
+            for ts in series:
+                err, tv, ok = objective.rig_terms(ts.t, ts["x"] - ts["x_d"], ts["u"], amp,
+                                                  scn.run.settle_time_s,
+                                                  scn.run.control_period_s)
+                worst_err, worst_tv = max(worst_err, err), max(worst_tv, tv)
+                feasible = feasible and ok
+    except (ParameterError, ValueError) as exc:  # e.g. K T > 1 in the discrete law
+        return Evaluation(dict(values), math.inf, False, note=f"rejected: {exc}")
+    return Evaluation(dict(values), objective.cost(worst_err, worst_tv, feasible), feasible,
+                      worst_err, worst_tv)
+
+
+def tune(controller: str, scenarios: Sequence[Any], *, objective: Objective = Objective(),
+         seed: int = 0, n_init: int = 6, max_evaluations: int = 24,
+         parameters: Sequence[TunableParameter] | None = None,
+         corners: Sequence[Mapping[str, float]] = ROBUST_CORNERS,
+         callback: Callable[[int, Evaluation], None] | None = None,
+         simulate_fn: Callable[..., Any] | None = None) -> TuningResult:
+    """Tune `controller`'s `TUNABLE` gains on `scenarios` (their controller config is the
+    starting point); see the module docstring for the procedure."""
+    params = tuple(parameters if parameters is not None else TUNABLE[controller])
+    base = scenarios[0].controllers
+    current = {p.name: float(getattr(getattr(base, p.section), p.key)) for p in params}
+
+    def evaluate(x: np.ndarray) -> Evaluation:
+        values = {p.name: p.value(u) for p, u in zip(params, x)}
+        return evaluate_candidate(controller, scenarios, values, objective, corners=corners,
+                                  simulate_fn=simulate_fn)
+
+    # the configured values are evaluated as they are (even outside the search box)
+    default = evaluate_candidate(controller, scenarios, current, objective, corners=corners,
+                                 simulate_fn=simulate_fn)
+    default.note = "configured"
+    if callback is not None:
+        callback(1, default)
+    start = np.array([p.unit(current[p.name]) for p in params])
+    inside = all(p.low <= current[p.name] <= p.high for p in params)
+    search = minimise(evaluate, len(params), start=start,
+                      start_evaluation=default if inside else None, seed=seed, n_init=n_init,
+                      max_evaluations=max_evaluations,
+                      callback=None if callback is None else
+                      (lambda i, _x, ev: callback(i + (0 if inside else 1), ev)))
+    best = search.best
+    if (default.feasible, -default.cost) > (best.feasible, -best.cost):
+        best = default
+    return TuningResult(controller, params, search, default, best)
+
+
+# ----------------------------------------------------------------------------------------
+# Writing tuned values into a params file, keeping its layout and comments
+# ----------------------------------------------------------------------------------------
+
+
+def format_value(value: float) -> str:
+    """Four significant digits, always a YAML float (``150.0``, ``2.35e-05``)."""
+    text = f"{value:.4g}"
+    if "e" in text:
+        mant, exp = text.split("e")
+        if "." not in mant:
+            mant += ".0"
+        return f"{mant}e{int(exp):+03d}"
+    return text if "." in text else text + ".0"
+
+
+def update_params_text(text: str, values: Mapping[str, float], *,
+                       root: str = "controllers") -> str:
+    """Set ``root.section.key`` values in a params-file text; comments and layout kept.
+
+    A key missing from an existing section is added as its first entry; a missing section
+    raises `ParameterError` (this only edits, it does not restructure the file).
+    """
+    lines = text.splitlines(keepends=True)
+
+    def indent(line: str) -> int:
+        return len(line) - len(line.lstrip(" "))
+
+    def find_block(start: int, end: int, name: str, min_indent: int) -> tuple[int, int]:
+        pat = re.compile(rf"^(\s*){re.escape(name)}:\s*(#.*)?$")
+        for i in range(start, end):
+            m = pat.match(lines[i].rstrip("\n"))
+            if m and indent(lines[i]) >= min_indent:
+                level = indent(lines[i])
+                j = i + 1
+                while j < end and (not lines[j].strip() or lines[j].lstrip().startswith("#")
+                                   or indent(lines[j]) > level):
+                    j += 1
+                return i, j
+        raise ParameterError(name, "section not found in the params file")
+
+    root_start, root_end = find_block(0, len(lines), root, 0)
+    for name, value in values.items():
+        section, key = name.split(".", 1)
+        s_start, s_end = find_block(root_start + 1, root_end, section,
+                                    indent(lines[root_start]) + 1)
+        key_pat = re.compile(rf"^(\s*{re.escape(key)}:\s*)([^#\n]*?)(\s*#.*)?(\n?)$")
+        for i in range(s_start + 1, s_end):
+            m = key_pat.match(lines[i])
+            if m and indent(lines[i]) > indent(lines[s_start]):
+                comment = m.group(3) or ""
+                lines[i] = f"{m.group(1)}{format_value(value)}{comment}{m.group(4)}"
+                break
+        else:
+            child = indent(lines[s_start]) + 2
+            lines.insert(s_start + 1, f"{' ' * child}{key}: {format_value(value)}\n")
+            root_end += 1
+    return "".join(lines)
+
+
+def write_tuned_values(path: str | Path, values: Mapping[str, float]) -> None:
+    """Rewrite `path` with `values` (see `update_params_text`); atomic replace."""
+    path = Path(path)
+    new = update_params_text(path.read_text(encoding="utf-8"), values)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(new, encoding="utf-8")
+    tmp.replace(path)

@@ -1,0 +1,171 @@
+#!/usr/bin/env python3
+"""Tune every controller the same way and write the tuned gains into config/controllers.yaml.
+
+The procedure is `rollservo_core.tuning` (module docstring): 1-3 bandwidth-type gains per
+controller, a seeded Latin-hypercube + compass search on the tuning scenarios
+(``config/scenarios/tuning_*.yaml``, never used for evaluation), each candidate run on the
+nominal plant and four corners of the sweep's uncertainty box, objective
+``max |e| after settle / amplitude + 1e-4 s * control TV`` (worst case), constrained to
+stable runs. Gains are written only when the tuned values are feasible and lower the
+objective by >= 1 %. Afterwards the evaluation scenarios are run with the configured
+("before") and tuned ("after") gains and both are printed, so a tuned result that is
+worse on them is visible.
+
+    python tools/tune.py                       # all controllers, write config/controllers.yaml
+    python tools/tune.py --controller ladrc    # one controller
+    python tools/tune.py --dry-run             # search and report, write nothing
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+
+from rollservo_controller.controllers import CONTROLLERS  # noqa: E402
+from rollservo_core.errors import ConfigError, ParameterError  # noqa: E402
+from rollservo_core.metrics import compute_metrics, write_metrics_json  # noqa: E402
+from rollservo_core.scenario import load_scenario  # noqa: E402
+from rollservo_core.simulator import simulate  # noqa: E402
+from rollservo_core.tuning import (TUNABLE, TUNING_SCENARIOS, Objective,  # noqa: E402
+                                   format_value, tune, write_tuned_values)
+
+EVALUATION_SCENARIOS = ("no_load_sine", "no_load_step", "load_noise")
+
+
+def _fmt_values(values: dict[str, float]) -> str:
+    return "  ".join(f"{k}={format_value(v)}" for k, v in values.items())
+
+
+def _evaluate(controllers: list[str], config_file: Path) -> dict[tuple[str, str], dict]:
+    rows = {}
+    for name in EVALUATION_SCENARIOS:
+        scenario = load_scenario(name, controllers_file=config_file)
+        for c in controllers:
+            rows[(name, c)] = compute_metrics(simulate(scenario, c)[0])
+    return rows
+
+
+def _cell(m: dict, key: str, scale: float = 1.0) -> str:
+    v = m.get(key)
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return f"{v * scale:.3g}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--controller", default="all",
+                        help=f"one of {', '.join(CONTROLLERS)}, or all (default)")
+    parser.add_argument("--config", type=Path, default=ROOT / "config" / "controllers.yaml",
+                        help="controllers params file to start from and write into")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--max-evals", type=int, default=30,
+                        help="objective evaluations per controller (incl. the configured)")
+    parser.add_argument("--n-init", type=int, default=8, help="Latin-hypercube points")
+    parser.add_argument("--tv-weight", type=float, default=Objective().tv_weight_s,
+                        help="objective weight of the control TV, s (fraction of amplitude "
+                             "per 1/s)")
+    parser.add_argument("--dry-run", action="store_true", help="do not write the config")
+    parser.add_argument("--no-evaluate", action="store_true",
+                        help="skip the before/after run on the evaluation scenarios")
+    parser.add_argument("--report-json", type=Path, help="write the search history as JSON")
+    args = parser.parse_args(argv)
+    names = list(CONTROLLERS) if args.controller == "all" else [args.controller]
+    for name in names:
+        if name not in TUNABLE:
+            print(f"error: no tuning parameters for controller {name!r}; choose one of "
+                  f"{', '.join(TUNABLE)}", file=sys.stderr)
+            return 2
+    objective = Objective(tv_weight_s=args.tv_weight)
+    config_file = args.config.resolve()
+    before = Path(tempfile.mkdtemp(prefix="rollservo_tune_")) / "controllers_before.yaml"
+    shutil.copyfile(config_file, before)
+    report = []
+    start_all = time.perf_counter()
+    try:
+        for name in names:
+            scenarios = [load_scenario(s, controllers_file=config_file)
+                         for s in TUNING_SCENARIOS]
+            params = TUNABLE[name]
+            print(f"\n== {name}: " + ", ".join(
+                f"{p.name} in [{format_value(p.low)}, {format_value(p.high)}]"
+                for p in params) + f"  (tuning scenarios {', '.join(TUNING_SCENARIOS)}, "
+                f"5 rigs each, seed {args.seed})", flush=True)
+            start = time.perf_counter()
+
+            def show(i: int, ev) -> None:
+                vals = {k: v for k, v in ev.values.items() if not k.startswith("_")}
+                err = ev.error_fraction * 100.0
+                print(f"  #{i:2d}  {_fmt_values(vals)}  J = {ev.cost:.4g}  "
+                      f"(max e {err:.3g} %, TV {ev.control_tv_per_s:.3g}/s, "
+                      f"{'feasible' if ev.feasible else 'INFEASIBLE'}) {ev.note}", flush=True)
+
+            result = tune(name, scenarios, objective=objective, seed=args.seed,
+                          n_init=args.n_init, max_evaluations=args.max_evals, callback=show)
+            wall = time.perf_counter() - start
+            verdict = "improved" if result.improved else "kept configured values"
+            print(f"  -> {verdict}: J {result.default.cost:.4g} -> {result.best.cost:.4g}  "
+                  f"{_fmt_values(result.tuned_values)}  "
+                  f"({len(result.search.evaluations)} evaluations, {wall:.1f} s)")
+            if result.improved and not args.dry_run:
+                write_tuned_values(config_file, result.tuned_values)
+                print(f"  wrote {config_file}")
+            report.append({"controller": name, "improved": result.improved,
+                           "written": bool(result.improved and not args.dry_run),
+                           "configured": result.default.values,
+                           "configured_cost": result.default.cost,
+                           "tuned": result.tuned_values, "tuned_cost": result.best.cost,
+                           "tuned_feasible": result.best.feasible, "wall_time_s": wall,
+                           "history": [{"values": ev.values, "cost": ev.cost,
+                                        "feasible": ev.feasible,
+                                        "error_fraction": ev.error_fraction,
+                                        "control_tv_per_s": ev.control_tv_per_s}
+                                       for ev in result.search.evaluations]})
+        print(f"\ntuning wall time {time.perf_counter() - start_all:.1f} s")
+        if not args.no_evaluate:
+            after_file = config_file
+            if args.dry_run:  # evaluate what would have been written
+                after_file = before.with_name("controllers_tuned.yaml")
+                shutil.copyfile(before, after_file)
+                for r in report:
+                    if r["improved"]:
+                        write_tuned_values(after_file, r["tuned"])
+            old = _evaluate(names, before)
+            new = _evaluate(names, after_file)
+            print("\nevaluation scenarios, before -> after (max |e| after settle in % of "
+                  "amplitude, control TV in 1/s, step settle in s / overshoot in %):")
+            for (scn, c), m0 in old.items():
+                m1 = new[(scn, c)]
+                line = (f"  {scn:13s} {c:17s} e {_cell(m0, 'max_abs_error_after_settle_pct')}"
+                        f" -> {_cell(m1, 'max_abs_error_after_settle_pct')} %   TV "
+                        f"{_cell(m0, 'control_tv_per_s')} -> {_cell(m1, 'control_tv_per_s')}")
+                if "settle_time_s" in m0:
+                    line += (f"   settle {_cell(m0, 'settle_time_s')} -> "
+                             f"{_cell(m1, 'settle_time_s')} s, overshoot "
+                             f"{_cell(m0, 'overshoot', 100)} -> {_cell(m1, 'overshoot', 100)}"
+                             " %")
+                worse = m1["max_abs_error_after_settle_m"] > \
+                    1.05 * m0["max_abs_error_after_settle_m"]
+                print(line + ("   WORSE" if worse else ""))
+                for r in report:
+                    if r["controller"] == c:
+                        r.setdefault("evaluation", {})[scn] = {"before": m0, "after": m1}
+    except (ConfigError, ParameterError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.report_json:
+        write_metrics_json(report, args.report_json)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
