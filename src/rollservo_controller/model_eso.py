@@ -175,16 +175,18 @@ def _fal_slope(e, alpha, delta):
 
 @numba.njit(cache=True)
 def _observer_step(z, y_in, u_in, y_limit, u_limit, rejected_y, rejected_u, ad, bd, gain,
-                   alpha, delta, current, y_prev, innov):
-    """One ZOH observer update for every rig; z (N, 4) is updated in place.
+                   alpha, delta, current, y_prev, innov, meas):
+    """One ZOH observer update for every rig; z (N, n) is updated in place.
 
     A non-finite y or |y| > y_limit is rejected (prediction only); a non-finite u counts as
-    0; u is clipped to +/- u_limit. Rejections are counted per rig.
-    current: z(k|k) = zbar + L fal(y(k) - zbar_1), zbar = Ad z(k-1|k-1) + Bd u(k-1).
-    predictor: z(k|k-1) = Ad z + Bd u + L fal(y(k-1) - z_1).
+    0; u is clipped to +/- u_limit. Rejections are counted per rig. y measures z[meas]
+    (0: x1; with sensor-delay states the oldest delayed position).
+    current: z(k|k) = zbar + L fal(y(k) - zbar_meas), zbar = Ad z(k-1|k-1) + Bd u(k-1).
+    predictor: z(k|k-1) = Ad z + Bd u + L fal(y(k-1) - z_meas).
     """
     n = z.shape[0]
-    zbar = np.empty(4)
+    m = z.shape[1]
+    zbar = np.empty(m)
     u = np.empty(n)
     y = np.empty(n)
     valid_y = np.empty(n, dtype=np.bool_)
@@ -201,21 +203,21 @@ def _observer_step(z, y_in, u_in, y_limit, u_limit, rejected_y, rejected_u, ad, 
     for i in range(n):
         s = z[i]
         if current:
-            for r in range(4):
+            for r in range(m):
                 acc = bd[r] * u[i]
-                for col in range(4):
+                for col in range(m):
                     acc += ad[r, col] * s[col]
                 zbar[r] = acc
-            eps = y[i] - zbar[0] if valid_y[i] else 0.0
+            eps = y[i] - zbar[meas] if valid_y[i] else 0.0
         else:
-            eps = y_prev[i] - s[0]
-            for r in range(4):
+            eps = y_prev[i] - s[meas]
+            for r in range(m):
                 acc = bd[r] * u[i]
-                for col in range(4):
+                for col in range(m):
                     acc += ad[r, col] * s[col]
                 zbar[r] = acc
         innov[i] = eps
-        for r in range(4):
+        for r in range(m):
             if alpha[r] == 1.0:
                 corr = eps
             else:  # normalised fal: equals eps for |eps| <= delta
@@ -251,9 +253,109 @@ class ModelEsoParams:
     command_limit: float = spec(1.0, "1", low=0.0, low_open=True,
                                 doc="the applied command is clipped to +/- this (the valve "
                                     "cannot apply more; keeps the estimate bounded)")
+    valve_model: str = spec("plant", choices=("plant", "ideal", "explicit"),
+                            doc="servo-valve dynamics in the observer/law model: plant = "
+                                "the nominal PlantParams' valve_natural_frequency_rad_s / "
+                                "valve_damping (0: ideal); ideal = x_v = u x_v,max; "
+                                "explicit = the two keys below")
+    valve_natural_frequency_rad_s: float = spec(0.0, "rad/s", low=0.0,
+                                                doc="nominal valve w_v for valve_model "
+                                                    "explicit (0: ideal valve)")
+    valve_damping: float = spec(0.7, "1", low=0.0, low_open=True,
+                                doc="nominal valve zeta for valve_model explicit")
+    valve_bandwidth_rad_s: float = spec(1000.0, "rad/s", low=0.0,
+                                        doc="w_o used instead of bandwidth_rad_s with a "
+                                            "valve model (0: bandwidth_rad_s)")
+    valve_error_poles: str = spec("bandwidth", choices=("valve", "bandwidth"),
+                                  doc="estimation-error poles of the two valve states: at "
+                                      "the nominal valve's own poles exp(T p_v), or at "
+                                      "exp(-w_o T) with the others")
+    sensor_delay_samples: int = spec(0, "1", low=0, high=10,
+                                     doc="known transducer delay in periods: y(k) = "
+                                         "x(k - D); adds D delay states (error poles at 0)")
 
     def validate(self) -> None:
         """All fields are range-checked by their specs."""
+
+    def valve(self, plant: PlantParams) -> tuple[float, float]:
+        """(w_v, zeta_v) of the valve model; w_v = 0 means an ideal valve."""
+        if self.valve_model == "ideal":
+            return 0.0, self.valve_damping
+        if self.valve_model == "explicit":
+            return self.valve_natural_frequency_rad_s, self.valve_damping
+        return plant.valve_natural_frequency_rad_s, plant.valve_damping
+
+
+@dataclass(frozen=True)
+class ObserverLayout:
+    """Where things are in the observer state of `ModelAssistedESO` (and the law's model).
+
+    State order: ``x1, x2, x3, z4`` (always, so ``z[:, :4]`` is the eq. 9 estimate), then
+    the valve states ``v1 = x_v / x_v,max, v2 = v1'`` (if `valve`), then the delayed
+    positions ``w_j = x1(k - j)``, j = 1..`delay`.
+    """
+
+    coefficients: tuple[float, float, float, float]
+    """a1, a2, a3, b0 of the nominal model."""
+    valve_natural_frequency_rad_s: float = 0.0
+    valve_damping: float = 0.7
+    delay: int = 0
+
+    @property
+    def valve(self) -> bool:
+        return self.valve_natural_frequency_rad_s > 0.0
+
+    @property
+    def size(self) -> int:
+        return 4 + (2 if self.valve else 0) + self.delay
+
+    @property
+    def measured(self) -> int:
+        """Index of the state the sensor measures."""
+        return self.size - 1 if self.delay else 0
+
+    @property
+    def physical(self) -> np.ndarray:
+        """Indices of the plant states the law acts on: x1..x3 (and v1, v2)."""
+        return np.array([0, 1, 2, 4, 5] if self.valve else [0, 1, 2], dtype=np.int64)
+
+    def scale(self, period_s: float) -> np.ndarray:
+        """Time scaling that keeps Ackermann's observability matrix well conditioned."""
+        t = period_s
+        b0 = abs(self.coefficients[3]) or 1.0
+        s = [1.0, t, t * t, t**3]
+        if self.valve:
+            s += [b0 * t**3, b0 * t**4]
+        return np.array(s + [1.0] * self.delay)
+
+    def zoh(self, period_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Exact ZOH model (Ad, Bd) of the extended (valve, delay) model at period T."""
+        a1, a2, a3, b0 = self.coefficients
+        nc = 6 if self.valve else 4
+        a = np.zeros((nc, nc))
+        b = np.zeros(nc)
+        a[0, 1] = a[1, 2] = 1.0
+        a[2, :4] = [a1, a2, a3, 1.0]
+        if self.valve:
+            wv, zv = self.valve_natural_frequency_rad_s, self.valve_damping
+            a[2, 4] = b0
+            a[4, 5] = 1.0
+            a[5, 4], a[5, 5] = -wv * wv, -2.0 * zv * wv
+            b[5] = wv * wv
+        else:
+            b[2] = b0
+        adc, bdc = zoh_discretise(a, b, period_s)
+        if not self.delay:
+            return adc, bdc
+        n = self.size
+        ad = np.zeros((n, n))
+        bd = np.zeros(n)
+        ad[:nc, :nc] = adc
+        bd[:nc] = bdc
+        ad[nc, 0] = 1.0  # w1(k+1) = x1(k)
+        for j in range(1, self.delay):
+            ad[nc + j, nc + j - 1] = 1.0
+        return ad, bd
 
 
 class ModelAssistedESO:
@@ -318,33 +420,91 @@ class ModelAssistedESO:
         self.batch = int(batch)
         a1, a2, a3 = plant.third_order_coefficients()
         self.input_gain_m_s3 = plant.input_gain_m_per_s3
+        wv, zv = params.valve(plant)
+        self.layout = ObserverLayout((a1, a2, a3, self.input_gain_m_s3), wv, zv,
+                                     int(params.sensor_delay_samples))
         a = np.array([[0.0, 1.0, 0.0, 0.0],
                       [0.0, 0.0, 1.0, 0.0],
                       [a1, a2, a3, 1.0],
                       [0.0, 0.0, 0.0, 0.0]])
         b = np.array([0.0, 0.0, self.input_gain_m_s3, 0.0])
         self.a_continuous, self.b_continuous = a, b
-        self.ad, self.bd = zoh_discretise(a, b, self.period_s)
+        if self.layout.size == 4:
+            self.ad, self.bd = zoh_discretise(a, b, self.period_s)
+        else:
+            self.ad, self.bd = self.layout.zoh(self.period_s)
         self.gain = self._gain()
-        self._alpha = np.array([1.0, params.fal_alpha2, params.fal_alpha3, params.fal_alpha4])
+        n = self.layout.size
+        self._alpha = np.ones(n)
+        self._alpha[1:4] = [params.fal_alpha2, params.fal_alpha3, params.fal_alpha4]
         self.reset()
+
+    def _design_poles(self) -> np.ndarray:
+        """Estimation-error poles of the states other than the measured delay state."""
+        t = self.period_s
+        lay = self.layout
+        wo = self.params.bandwidth_rad_s
+        if lay.valve and self.params.valve_bandwidth_rad_s > 0.0:
+            wo = self.params.valve_bandwidth_rad_s
+        poles = [math.exp(-wo * t)] * 4
+        if lay.valve:
+            if self.params.valve_error_poles == "valve":
+                wv, zv = lay.valve_natural_frequency_rad_s, lay.valve_damping
+                poles += list(np.exp(np.roots([1.0, 2.0 * zv * wv, wv * wv]) * t))
+            else:
+                poles += poles[:2]
+        poles += [0.0] * max(lay.delay - 1, 0)
+        return np.array(poles)
 
     def _gain(self) -> np.ndarray:
         t = self.period_s
-        scale = np.array([1.0, t, t * t, t**3])
+        lay = self.layout
+        if lay.size == 4:
+            scale = np.array([1.0, t, t * t, t**3])
+            ad_s = (self.ad * scale[:, None]) / scale[None, :]
+            pole = math.exp(-self.params.bandwidth_rad_s * t)
+            c = np.array([1.0, 0.0, 0.0, 0.0])  # C is unchanged by the scaling
+            lp_s = acker(ad_s, c, np.full(4, pole))
+            if self.params.current_estimator:
+                lp_s = np.linalg.solve(ad_s, lp_s)  # Lc = Ad^-1 Lp: eig(Ad - Lc C Ad) = poles
+            return lp_s / scale
+        scale = lay.scale(t)
         ad_s = (self.ad * scale[:, None]) / scale[None, :]
-        pole = math.exp(-self.params.bandwidth_rad_s * t)
-        c = np.array([1.0, 0.0, 0.0, 0.0])  # C is unchanged by the scaling (scale[0] = 1)
-        lp_s = acker(ad_s, c, np.full(4, pole))
+        n = lay.size
+        c = np.zeros(n)
+        c[lay.measured] = 1.0
+        poles = self._design_poles()
+        if not lay.delay:
+            lp_s = acker(ad_s, c, poles)
+            if self.params.current_estimator:
+                lp_s = np.linalg.solve(ad_s, lp_s)
+            return lp_s / scale
+        # With delay states the oldest one, w_D = y, drives nothing (a zero column of Ad):
+        # its error mode sits at 0 whatever L is. Design the other n - 1 on the reduced
+        # model with the measurement y(k) = w_D(k) = C Ad z(k-1) (current form) or
+        # y(k) = C z(k) (predictor), and set L_wD = 1 (w_D = y after the update).
+        red = slice(0, n - 1)
+        a_r = ad_s[red, red]
         if self.params.current_estimator:
-            lp_s = np.linalg.solve(ad_s, lp_s)  # Lc = Ad^-1 Lp: eig(Ad - Lc C Ad) = poles
-        return lp_s / scale
+            c_r = (c @ ad_s)[red]   # = the row of w_(D-1) (or x1 for D = 1)
+            l_r = acker(a_r, c_r, poles)
+            gain_s = np.append(l_r, 1.0)
+        else:  # predictor: y(k) = w_D(k); w_D(k+1) = w_(D-1)(k) carries the information
+            c_r = (c @ ad_s)[red]
+            l_r = acker(a_r, c_r, poles)
+            # z(k+1) = Ad z + L (y - C z): the correction of step k acts through Ad on
+            # the next prediction; use Lp = Ad L so eig(Ad - Lp C) matches the design.
+            gain_s = ad_s @ np.append(l_r, 1.0)
+        return gain_s / scale
 
     def reset(self, position_m: np.ndarray | float = 0.0) -> None:
         """Estimates at rest at `position_m`, zero residual disturbance."""
-        self.z = np.zeros((self.batch, 4))
-        self.z[:, 0] = position_m
-        self._y_prev = self.z[:, 0].copy()
+        self.state = np.zeros((self.batch, self.layout.size))
+        self.state[:, 0] = position_m
+        if self.layout.delay:
+            self.state[:, self.layout.size - self.layout.delay:] = \
+                self.state[:, :1]
+        self._y_prev = self.state[:, 0].copy()
         self.innovation = np.zeros(self.batch)
         self.rejected_measurements = np.zeros(self.batch, dtype=np.int64)
         self.rejected_commands = np.zeros(self.batch, dtype=np.int64)
@@ -367,15 +527,22 @@ class ModelAssistedESO:
             predictor form: estimate at this sample given y up to the previous one).
         """
         p = self.params
-        _observer_step(self.z, as_batch(y, self.batch), as_batch(u_applied, self.batch),
+        _observer_step(self.state, as_batch(y, self.batch), as_batch(u_applied, self.batch),
                        p.measurement_limit_m, p.command_limit, self.rejected_measurements,
                        self.rejected_commands, self.ad, self.bd, self.gain, self._alpha,
-                       p.fal_delta_m, p.current_estimator, self._y_prev, self.innovation)
+                       p.fal_delta_m, p.current_estimator, self._y_prev, self.innovation,
+                       self.layout.measured)
         return self.z
+
+    @property
+    def z(self) -> np.ndarray:
+        """(N, 4) view of x1, x2, x3, z4 (the valve and delay states are in `state`)."""
+        return self.state[:, :4]
 
     def error_poles(self) -> np.ndarray:
         """Eigenvalues of the estimation-error dynamics (design check)."""
-        c = np.array([1.0, 0.0, 0.0, 0.0])
+        c = np.zeros(self.layout.size)
+        c[self.layout.measured] = 1.0
         if self.params.current_estimator:
             m = self.ad - np.outer(self.gain, c) @ self.ad
         else:
@@ -390,14 +557,18 @@ class ModelAssistedESO:
 
 @numba.njit(cache=True)
 def _law_step(z, ref, ad, bd, t, c1, c2, a1, a2, eps1, eps2, gain_k, gain_m, phi, u_max,
-              compensate, out):
+              compensate, out, phys, cv, model):
     """Discrete eq. 11-12 law for every rig; out[:, 0] = u (saturated), out[:, 1] = s.
 
     With `compensate` false the prediction ignores z4 (no disturbance compensation).
+    `phys` lists the plant states of z the law acts on (x1..x3, and v1, v2 with a valve
+    model); `cv` are the surface coefficients of the valve errors; `model` = a1..a3, b0
+    of the nominal model (valve reference v1_r from the model inverse).
     """
-    n_model = 4 if compensate else 3
     n = z.shape[0]
-    zp = np.empty(3)
+    m = z.shape[1]
+    npx = phys.shape[0]
+    zp = np.empty(npx)
     rp = np.empty(3)
     for i in range(n):
         zi = z[i]
@@ -409,10 +580,13 @@ def _law_step(z, ref, ad, bd, t, c1, c2, a1, a2, eps1, eps2, gain_k, gain_m, phi
         g1 = c1 * _fal_slope(e1, a1, eps1)
         g2 = c2 * _fal_slope(e2, a2, eps2)
         # one-step ZOH prediction without control: known model terms (a1..a3) and z4
-        for row in range(3):
+        for row in range(npx):
             acc = 0.0
-            for col in range(n_model):
-                acc += ad[row, col] * zi[col]
+            pr = phys[row]
+            for col in range(m):
+                if col == 3 and not compensate:
+                    continue
+                acc += ad[pr, col] * zi[col]
             zp[row] = acc
         # reference one period ahead from the TD's (v, v', v'', v''') (jerk held)
         rp[0] = r[0] + t * r[1] + 0.5 * t * t * r[2] + t * t * t / 6.0 * r[3]
@@ -422,10 +596,23 @@ def _law_step(z, ref, ad, bd, t, c1, c2, a1, a2, eps1, eps2, gain_k, gain_m, phi
         de2 = (zp[1] - rp[1]) - e2
         de3 = (zp[2] - rp[2]) - e3
         free = g1 * de1 + g2 * de2 + de3                                    # ~ T s'_free
+        den = g1 * bd[phys[0]] + g2 * bd[phys[1]] + bd[phys[2]]
+        if npx == 5:
+            # valve reference: the spool that makes the model produce the reference jerk
+            # (v1_r = (r''' - a.r - z4) / b0), its rate taken as 0
+            dist = zi[3] if compensate else 0.0
+            v1r = (r[3] - model[0] * r[0] - model[1] * r[1] - model[2] * r[2] - dist) \
+                / model[3]
+            v1rp = (r[3] - model[0] * rp[0] - model[1] * rp[1] - model[2] * rp[2]
+                    - dist) / model[3]
+            e4 = zi[4] - v1r
+            e5 = zi[5]
+            s += cv[0] * e4 + cv[1] * e5
+            free += cv[0] * ((zp[3] - v1rp) - e4) + cv[1] * (zp[4] - e5)
+            den += cv[0] * bd[phys[3]] + cv[1] * bd[phys[4]]
         x = s / phi
         sat = 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
         target = -t * gain_k * s - t * gain_m * sat                         # reaching law
-        den = g1 * bd[0] + g2 * bd[1] + bd[2]
         u = (target - free) / den
         if not math.isfinite(u):
             u = 0.0
@@ -483,6 +670,19 @@ class DiscreteNtsmcParams(TerminalExponents):
                                 doc="|u| limit (normalised valve command)")
     compensate_disturbance: bool = spec(True, doc="use -z4 (eq. 12); false: the NTSMC "
                                                   "baseline without compensation")
+    valve_surface: str = spec("plant", choices=("plant", "parameters"),
+                              doc="with a valve model: the hydraulic pair of surface zeros "
+                                  "at the nominal plant's own hydraulic poles (plant: the "
+                                  "law leaves the resonance alone) or at bandwidth_rad_s / "
+                                  "damping (parameters)")
+    valve_reaching_gain_1_s: float = spec(100.0, "1/s", low=0.0,
+                                          doc="K used instead of reaching_gain_1_s with a "
+                                              "valve model")
+    valve_zero_frequency_rad_s: float = spec(
+        2000.0, "rad/s", low=0.0, doc="with a valve model: natural frequency of the two "
+                                      "extra surface zeros (0: the nominal valve's w_v)")
+    valve_zero_damping: float = spec(0.7, "1", low=0.0,
+                                     doc="their damping (0: the nominal valve's zeta)")
 
 
 def discrete_surface_coefficients(ad3: np.ndarray, bd3: np.ndarray,
@@ -514,6 +714,54 @@ def discrete_surface_coefficients(ad3: np.ndarray, bd3: np.ndarray,
     rhs = [-mk[2] for mk in (m2, m1, m0)]
     sol = np.linalg.solve(np.array(rows), np.array(rhs))
     return float(sol[0]), float(sol[1])
+
+
+def surface_coefficients(ad: np.ndarray, bd: np.ndarray, zeros, unit_index: int = 2,
+                         scale: np.ndarray | None = None) -> np.ndarray:
+    """c with ``c[unit_index] = 1`` so that ``s = c x`` has its u -> s zeros at `zeros`.
+
+    n-state form of `discrete_surface_coefficients` (n - 1 zeros): the numerator
+    ``c adj(zI - Ad) Bd`` by Faddeev-LeVerrier, ``adj(zI - A) = sum_j z^(n-1-j) M_j``,
+    ``M_0 = I``, ``M_j = A M_(j-1) + p_j I``, matched to ``g prod(z - zero_i)``. With the
+    sliding-mode law ``s(k+1) = lambda s(k)`` the closed loop then has the poles
+    ``{lambda} + zeros`` (the equivalent control cancels the u -> s numerator), so on a
+    plant of relative degree > 1 (valve dynamics) the law must not cancel the ZOH
+    sampling zeros, which lie outside the unit circle: placing all n - 1 zeros is what
+    makes the one-period law well posed. `scale` (state scaling) conditions the solve.
+    """
+    a = np.asarray(ad, dtype=float)
+    b = np.asarray(bd, dtype=float)
+    n = a.shape[0]
+    sc = np.ones(n) if scale is None else np.asarray(scale, dtype=float)
+    a = (a * sc[:, None]) / sc[None, :]
+    b = b * sc
+    p = np.poly(a)
+    ms = []
+    mj = np.eye(n)
+    for j in range(n):
+        ms.append(mj @ b)
+        mj = a @ mj + p[j + 1] * np.eye(n)
+    target = np.real(np.poly(np.asarray(zeros, dtype=complex)))
+    free = [i for i in range(n) if i != unit_index]
+    rows = [[mk[i] for i in free] + [-tk] for mk, tk in zip(ms, target)]
+    rhs = [-mk[unit_index] for mk in ms]
+    sol = np.linalg.solve(np.array(rows), np.array(rhs))
+    c = np.empty(n)
+    c[free] = sol[:-1]
+    c[unit_index] = 1.0
+    c = c * sc  # s = c_s (x sc) = (c_s sc) x ...
+    return c / c[unit_index]
+
+
+def hydraulic_zeros(coefficients: tuple[float, float, float],
+                    period_s: float) -> tuple[complex, complex]:
+    """exp(T p) for the complex pole pair of ``s^3 - a3 s^2 - a2 s - a1`` (eq. 5's own
+    hydraulic resonance; a real pair if the model has no complex poles)."""
+    a1, a2, a3 = coefficients
+    roots = np.roots([1.0, -a3, -a2, -a1]).astype(complex)
+    pair = roots[np.argsort(-np.abs(roots))[:2]]  # the two fast ones (not the ~0 pole)
+    z = np.exp(pair * period_s)
+    return complex(z[0]), complex(z[1])
 
 
 def surface_zeros(bandwidth_rad_s: float, damping: float, period_s: float) -> tuple[complex,
@@ -563,7 +811,8 @@ class DiscreteNtsmcLaw:
     """
 
     def __init__(self, params: DiscreteNtsmcParams, ad: np.ndarray, bd: np.ndarray,
-                 period_s: float, batch: int = 1) -> None:
+                 period_s: float, batch: int = 1, *,
+                 layout: ObserverLayout | None = None) -> None:
         if params.reaching_gain_1_s * period_s > 1.0:
             raise ParameterError("reaching_gain_1_s",
                                  f"K T must be <= 1 for the discrete reaching law, got "
@@ -573,8 +822,32 @@ class DiscreteNtsmcLaw:
         self.ad = np.ascontiguousarray(ad, dtype=float)
         self.bd = np.ascontiguousarray(bd, dtype=float)
         self.zeros = surface_zeros(params.bandwidth_rad_s, params.damping, period_s)
-        self.c1d, self.c2d = discrete_surface_coefficients(self.ad[:3, :3], self.bd[:3],
-                                                           self.zeros)
+        self.layout = layout
+        self.physical = np.array([0, 1, 2], dtype=np.int64)
+        self.valve_coefficients = np.zeros(2)
+        self.model = np.zeros(4)
+        self.reaching_gain_1_s = params.reaching_gain_1_s
+        if layout is not None and layout.valve:
+            if params.valve_reaching_gain_1_s * period_s > 1.0:
+                raise ParameterError("valve_reaching_gain_1_s",
+                                     f"K T must be <= 1 for the discrete reaching law, got "
+                                     f"{params.valve_reaching_gain_1_s * period_s:g}")
+            self.reaching_gain_1_s = params.valve_reaching_gain_1_s
+            if params.valve_surface == "plant":
+                self.zeros = hydraulic_zeros(layout.coefficients[:3], period_s)
+            wv = params.valve_zero_frequency_rad_s or layout.valve_natural_frequency_rad_s
+            zv = params.valve_zero_damping or layout.valve_damping
+            self.zeros = self.zeros + surface_zeros(wv, zv, period_s)
+            self.physical = layout.physical
+            ph = self.physical
+            c = surface_coefficients(self.ad[np.ix_(ph, ph)], self.bd[ph], self.zeros,
+                                     scale=layout.scale(period_s)[ph])
+            self.c1d, self.c2d = float(c[0]), float(c[1])
+            self.valve_coefficients = np.ascontiguousarray(c[3:5])
+            self.model = np.array(layout.coefficients, dtype=float)
+        else:
+            self.c1d, self.c2d = discrete_surface_coefficients(self.ad[:3, :3], self.bd[:3],
+                                                               self.zeros)
         self.eps1 = params.linear_zone_m
         self.eps2 = params.linear_zone_m * params.bandwidth_rad_s
         self.c1 = self.c1d * self.eps1 ** (1.0 - params.alpha1)
@@ -586,8 +859,9 @@ class DiscreteNtsmcLaw:
         p = self.params
         _law_step(z, ref, self.ad, self.bd,
                   self.period_s, self.c1, self.c2, p.alpha1, p.alpha2, self.eps1, self.eps2,
-                  p.reaching_gain_1_s, p.switching_gain_m_s3, p.boundary_layer_m_s2,
-                  p.command_limit, p.compensate_disturbance, self._out)
+                  self.reaching_gain_1_s, p.switching_gain_m_s3, p.boundary_layer_m_s2,
+                  p.command_limit, p.compensate_disturbance, self._out, self.physical,
+                  self.valve_coefficients, self.model)
         return self._out
 
 
@@ -637,7 +911,8 @@ class ModelAssistedNtsmcAdrc:
         self.batch = int(batch)
         self.td = ThirdOrderTD(config.td, batch)
         self.eso = ModelAssistedESO(config.eso, plant, period_s, batch)
-        self.law = DiscreteNtsmcLaw(config.law, self.eso.ad, self.eso.bd, period_s, batch)
+        self.law = DiscreteNtsmcLaw(config.law, self.eso.ad, self.eso.bd, period_s, batch,
+                                    layout=self.eso.layout)
         a1, a2, a3 = plant.third_order_coefficients()
         self.known_model = (a1, a2, a3, self.eso.input_gain_m_s3)
         self.reset()
@@ -653,8 +928,8 @@ class ModelAssistedNtsmcAdrc:
     def step(self, y: np.ndarray | float, x_d: np.ndarray | float) -> np.ndarray:
         """One control period: measured `y` (m), raw reference `x_d` (m) -> u in [-1, 1]."""
         ref = self.td.step(x_d, self.period_s)
-        z = self.eso.step(y, self.u)
-        out = self.law(z, ref)
+        self.eso.step(y, self.u)
+        out = self.law(self.eso.state, ref)
         self.u = out[:, 0].copy()
         self.surface = out[:, 1]
         return self.u
