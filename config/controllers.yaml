@@ -16,6 +16,14 @@
         fal_delta_m: 1.0e-5
         measurement_limit_m: 1.0
         command_limit: 1.0
+        valve_model: plant          # plant: the scenario plant's valve_natural_frequency_rad_s /
+                                    # valve_damping (0: ideal valve) | ideal | explicit (below)
+        valve_natural_frequency_rad_s: 0.0  # nominal w_v for valve_model explicit
+        valve_damping: 0.7
+        valve_bandwidth_rad_s: 1000.0       # w_o with a valve model (ideal valve: bandwidth_rad_s)
+        valve_error_poles: bandwidth        # valve-state error poles: bandwidth | valve (own poles)
+        sensor_delay_samples: 0     # known transducer delay (delay states); set it to the
+                                    # sensor's delay_samples where that matters (ideal valve)
       discrete_ntsmc:             # discrete NTSMC law with -z4 (ntsmc_adrc)
         p: 5
         q: 3
@@ -27,6 +35,10 @@
         boundary_layer_m_s2: 0.05
         command_limit: 1.0
         compensate_disturbance: true
+        valve_surface: plant        # with a valve model: resonance surface zeros at the plant's own
+        valve_reaching_gain_1_s: 100.0     # K with a valve model (ideal valve: reaching_gain_1_s)
+        valve_zero_frequency_rad_s: 2000.0 # extra surface-zero pair with a valve model
+        valve_zero_damping: 0.7
       eso:                      # ntsmc_adrc_paper: fourth-order fal ESO (eq. 9-10), Euler
         bandwidth_rad_s: 600.0  # w_o: (s + w_o)^4
         input_gain_m_s3: 2.0e5  # b0 (plant b = 2.006e5 at p_l = 0)
@@ -56,6 +68,10 @@
         boundary_layer_m_s2: 1.0e-9
         command_limit: 1.0
         compensate_disturbance: false
+        valve_surface: plant        # with a valve model: resonance surface zeros at the plant's own
+        valve_reaching_gain_1_s: 100.0     # K with a valve model (ideal valve: reaching_gain_1_s)
+        valve_zero_frequency_rad_s: 2000.0 # extra surface-zero pair with a valve model
+        valve_zero_damping: 0.7
       pid_ff:                   # industrial baseline: P(ID) + velocity feed-forward
         bandwidth_rad_s: 100.0
         integral_time_s: 0.0

@@ -15,7 +15,11 @@ import pytest
 from rollservo_controller.model_eso import (DiscreteNtsmcLaw, DiscreteNtsmcParams,
                                             ModelAssistedESO, ModelAssistedNtsmcAdrc,
                                             ModelEsoParams, ModelNtsmcAdrcConfig, acker,
-                                            expm, zoh_discretise)
+                                            closed_loop_matrix, expm, spectral_radius,
+                                            surface_coefficients, zoh_discretise)
+from rollservo_core.metrics import compute_metrics
+from rollservo_core.scenario import load_scenario
+from rollservo_core.simulator import simulate
 from rollservo_core.errors import ParameterError
 from rollservo_plant.loading import LoadParams
 from rollservo_plant.model import ServoCylinder
@@ -171,3 +175,114 @@ def test_no_load_sine_robust_to_plant_parameter_errors():
                                lambda tk: 1e-3 * math.sin(tk), 8.0)
     err = np.abs(xd[:, None] - x)[t >= 2.0].max(axis=0)
     assert np.all(err <= 0.01 * 1e-3)
+
+
+# ----------------------------------------------------------------------------------------
+# Servo-valve dynamics and sensor delay (valve-aware observer and law)
+# ----------------------------------------------------------------------------------------
+
+VALVE = PlantParams(valve_natural_frequency_rad_s=628.3, valve_damping=0.7)
+VALVE_NO_LOAD = dataclasses.replace(VALVE, spring_stiffness_n_per_m=0.0)
+
+
+def _valve_ctl(nominal, **eso):
+    return ModelAssistedNtsmcAdrc(ModelNtsmcAdrcConfig(eso=ModelEsoParams(**eso)), nominal, T)
+
+
+def test_valve_model_adds_valve_and_delay_states_with_designed_error_poles():
+    ideal = ModelAssistedESO(ModelEsoParams(), PlantParams(), T)
+    assert ideal.layout.size == 4  # ideal valve: the original fourth-order observer
+    eso = ModelAssistedESO(ModelEsoParams(sensor_delay_samples=2), VALVE, T)
+    assert eso.layout.size == 8 and eso.layout.measured == 7 and eso.z.shape == (1, 4)
+    got = np.sort(np.abs(eso.error_poles()))
+    want = np.sort(np.abs(np.r_[eso._design_poles(), 0.0]))
+    # six coincident poles at exp(-w_o T) split by ~eps^(1/6) under rounding
+    np.testing.assert_allclose(got, want, atol=5e-3)
+    forced = ModelAssistedESO(ModelEsoParams(valve_model="ideal"), VALVE, T)
+    assert forced.layout.size == 4
+
+
+def test_n_state_surface_places_the_u_to_s_zeros():
+    eso = ModelAssistedESO(ModelEsoParams(), VALVE, T)
+    ph = eso.layout.physical
+    a, b = eso.ad[np.ix_(ph, ph)], eso.bd[ph]
+    zeros = [0.3 + 0.2j, 0.3 - 0.2j, 0.5 + 0.1j, 0.5 - 0.1j]
+    c = surface_coefficients(a, b, zeros, scale=eso.layout.scale(T)[ph])
+    assert c[2] == 1.0
+    # the zeros of c (zI - A)^-1 b are the eigenvalues of the sliding dynamics
+    # (I - b c / (c b)) A restricted to c x = 0: all but one eigenvalue (0) are the zeros
+    proj = (np.eye(5) - np.outer(b, c) / (c @ b)) @ a
+    eig = np.linalg.eigvals(proj)
+    eig = eig[np.argsort(np.abs(eig))][1:]
+    np.testing.assert_allclose(np.sort_complex(eig), np.sort_complex(np.array(zeros)),
+                               atol=1e-6)
+
+
+@pytest.mark.parametrize("nominal, true_base, factors", [
+    (VALVE, VALVE, (0.7, 0.76, 1.0, 1.19, 1.3)),        # loaded, b(p_l)/b0 of u > 0 / u < 0
+    (VALVE_NO_LOAD, VALVE_NO_LOAD, (0.9, 1.0, 1.1)),    # no load (supply pressure +/-10 %)
+    (VALVE_NO_LOAD, VALVE, (0.76, 1.19)),               # strip entry: model unloaded
+])
+def test_valve_aware_loop_is_stable_for_valve_and_gain_errors(nominal, true_base, factors):
+    """Linear closed loop (ZOH plant + valve + 0/1-sample delay + observer + law): the
+    plant's valve at 0.7 / 1 / 1.3 times the nominal natural frequency, the valve gain
+    b/b0 as listed. The one-period law of the ideal-valve design on the same plant is
+    unstable (spectral radius 1.13 without any delay)."""
+    ctl = _valve_ctl(nominal)
+    worst = 0.0
+    for wf in (0.7, 1.0, 1.3):
+        plant = dataclasses.replace(true_base, valve_natural_frequency_rad_s=628.3 * wf)
+        for delay in (0, 1):
+            for bf in factors:
+                m = closed_loop_matrix(ctl, plant, delay_samples=delay, gain_factor=bf)
+                worst = max(worst, spectral_radius(m))
+    assert worst < 0.99
+    ideal_law = _valve_ctl(nominal, valve_model="ideal")
+    assert spectral_radius(closed_loop_matrix(ideal_law, true_base)) > 1.0
+
+
+@pytest.fixture(scope="module")
+def eccentricity():
+    """roll_eccentricity (100 Hz valve, 1 um quantisation, 1-sample delay), plant valve at
+    0.7 / 1 / 1.3 times the nominal w_v; the controllers keep the nominal 628.3 rad/s."""
+    sc = load_scenario("roll_eccentricity")
+    plants = [dataclasses.replace(sc.plant, valve_natural_frequency_rad_s=628.3 * f)
+              for f in (0.7, 1.0, 1.3)]
+    return {name: [compute_metrics(ts) for ts in simulate(sc, name, plants=plants)]
+            for name in ("ntsmc_adrc", "ntsmc", "pid_ff")}
+
+
+def test_ntsmc_adrc_holds_roll_eccentricity_with_valve_dynamics(eccentricity):
+    """Bound 1.5 um: 1.5 quantisation steps, below pid_ff's 1.9 um (measured 0.74 um
+    nominal, 0.92 um with the valve 30 % slow). TV <= 20/s: measured 4.6/s (9.6/s with the
+    slow valve); the ideal-valve law limit-cycled here at 1250/s."""
+    for m in eccentricity["ntsmc_adrc"]:
+        assert m["finite"]
+        assert m["max_abs_error_after_settle_m"] <= 1.5e-6
+        assert m["control_tv_per_s"] <= 20.0
+    for m, pid in zip(eccentricity["ntsmc_adrc"], eccentricity["pid_ff"]):
+        assert m["max_abs_error_after_settle_m"] < pid["max_abs_error_after_settle_m"]
+
+
+def test_ntsmc_holds_roll_eccentricity_with_valve_dynamics(eccentricity):
+    """Same observer and law without -z4, switching M = 1000 m/s^3: measured 1.0-1.25 um,
+    TV about 50/s (sgn-like switching); bounds 2 um and 100/s."""
+    for m in eccentricity["ntsmc"]:
+        assert m["finite"]
+        assert m["max_abs_error_after_settle_m"] <= 2.0e-6
+        assert m["control_tv_per_s"] <= 100.0
+
+
+def test_ntsmc_adrc_strip_entry_recovers_and_stays_quiet():
+    """Load step 0 -> 2 MN and k 0 -> 2.5e9 at 1 s with every realism option on. The
+    first-millisecond deflection (204 um) is the same for every controller; from 2 s on
+    |e| <= 1.5 um (measured 0.55 um) and control TV <= 20/s (measured 3.2/s; the ideal-
+    valve law limit-cycled at 157/s over the run)."""
+    sc = load_scenario("strip_entry")
+    ts = simulate(sc, "ntsmc_adrc")[0]
+    late = ts.t >= 2.0
+    e = np.abs(ts["x"] - ts["x_d"])
+    assert np.all(np.isfinite(e)) and np.all(np.isfinite(ts["u"]))
+    assert e[late].max() <= 1.5e-6
+    u = ts["u"][late]
+    assert np.abs(np.diff(u)).sum() / (u.size * T) <= 20.0
