@@ -30,6 +30,21 @@ a disturbance:
   `rollservo_controller.controllers` (``reset``, ``step(y, x_d)``, ``reference``,
   ``estimate``, ``rejected_measurements``).
 
+Servo-valve dynamics and sensor delay (``ModelEsoParams.valve_model``, default ``plant``:
+the nominal plant's ``valve_natural_frequency_rad_s`` / ``valve_damping``; 0 = ideal valve,
+which keeps the original fourth-order design bit for bit). With a second-order valve the
+one-period law of the ideal design cancels the u -> s numerator of a relative-degree-5
+plant, whose ZOH sampling zeros lie outside the unit circle: the loop limit-cycles
+(linear spectral radius 1.13 on roll_eccentricity's plant). The valve-aware form adds the
+valve states v1 = x_v / x_v,max, v2 = v1' (and optionally ``sensor_delay_samples`` delay
+states) to the ZOH model, places *all* n - 1 u -> s zeros (`surface_coefficients`): the
+hydraulic pair at the plant's own resonance (a 100 Hz valve cannot damp 445-490 Hz), a
+pair at 2000 rad/s / 0.7; reaching gain ``valve_reaching_gain_1_s`` = 100 1/s and observer
+``valve_bandwidth_rad_s`` = 1000 rad/s (measured best; 700 rad/s limit-cycles on strip
+entry, 1500 rad/s loses the +/-30 % valve margin). `closed_loop_matrix` /
+`spectral_radius` give the linear closed-loop check (true plant with its own valve,
+b/b0 and sensor delay against the nominal controller).
+
 Everything is pure numpy (no scipy): `expm` is scaling-and-squaring with a diagonal Pade
 approximant, `acker` is Ackermann's formula in time-scaled coordinates. Per-sample work
 runs in numba kernels over the batch dimension (N, ...).
