@@ -39,3 +39,13 @@ def test_step_that_never_settles_reports_nan():
     t = np.arange(0, 1, 1e-3)
     settle, _ = step_response(t, np.zeros_like(t), 0.1, 0.0, 1.0)
     assert np.isnan(settle)
+
+
+def test_load_step_dip_and_recovery_time():
+    t = np.arange(0, 1, 1e-3)
+    x = np.where(t < 0.5, 0.0, -100e-6 * np.exp(-(t - 0.5) / 0.01))
+    ts = TimeSeries.from_mapping(t, {"x": x, "x_d": np.zeros_like(t), "u": np.zeros_like(t)},
+                                 {"control_period_s": 1e-3, "load_step_time_s": 0.5})
+    m = compute_metrics(ts)
+    assert m["max_abs_error_after_load_step_m"] == pytest.approx(100e-6)
+    assert m["load_recovery_time_s"] == pytest.approx(0.01 * np.log(20), abs=2e-3)

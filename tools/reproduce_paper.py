@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
-"""Regenerate the README's "Reproducing the paper" table and the figures in docs/figures/.
+"""Regenerate the README's results table and the figures in docs/figures/.
 
-Runs every paper scenario with every controller offline and writes the metrics table
+Runs every evaluation scenario with every controller offline and writes the metrics table
 between the ``<!-- results:begin -->`` / ``<!-- results:end -->`` markers of README.md.
 """
 
@@ -19,7 +19,9 @@ from rollservo_core.plots import plot_comparison  # noqa: E402
 from rollservo_core.scenario import load_scenario  # noqa: E402
 from rollservo_core.simulator import simulate  # noqa: E402
 
-SCENARIOS = ("no_load_sine", "no_load_step", "load_noise", "paper_third_order")
+SCENARIOS = ("no_load_sine", "no_load_step", "load_noise", "paper_third_order",
+             "roll_eccentricity", "strip_entry")
+"""Paper section 4 (the first four) and the rolling-mill scenarios; not the tuning ones."""
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 
 

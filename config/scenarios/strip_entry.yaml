@@ -12,7 +12,7 @@
       plant_substeps: 10
       plant_model: physical
       seed: 1
-      settle_time_s: 1.0
+      settle_time_s: 2.0             # steady hold 1 s after entry; the dip is its own metric
       reference: {kind: constant, offset_m: 0.0}
       load:
         force_n: 0.0

@@ -16,6 +16,8 @@ from rollservo_core.timeseries import TimeSeries
 
 SETTLE_BAND = 0.02
 """Settling band for steps, as a fraction of the step height."""
+RECOVERY_BAND_M = 5e-6
+"""After a load step, the position counts as recovered once |e| stays below this, m."""
 
 
 def _rms(values: np.ndarray) -> float:
@@ -43,6 +45,16 @@ def step_response(t: np.ndarray, x: np.ndarray, step_time_s: float, start_m: flo
         settle = float(tt[outside[-1] + 1] - step_time_s)
     overshoot = max(0.0, float(np.max((xx - target) * np.sign(height_m))) / abs(height_m))
     return settle, overshoot
+
+
+def _recovery_time(t: np.ndarray, e: np.ndarray, start_s: float) -> float:
+    """Time from `start_s` until |e| stays within `RECOVERY_BAND_M` (nan if never)."""
+    outside = np.flatnonzero(np.abs(e) > RECOVERY_BAND_M)
+    if len(outside) == 0:
+        return 0.0
+    if outside[-1] == len(e) - 1:
+        return math.nan
+    return float(t[outside[-1] + 1] - start_s)
 
 
 def compute_metrics(ts: TimeSeries, *, settle_time_s: float | None = None) -> dict[str, Any]:
@@ -77,6 +89,11 @@ def compute_metrics(ts: TimeSeries, *, settle_time_s: float | None = None) -> di
     if "z4" in ts and "f" in ts:
         m["disturbance_estimate_rms_error"] = _rms((ts["z4"] - ts["f"])[late])
         m["disturbance_rms"] = _rms(ts["f"][late])
+    load_step = meta.get("load_step_time_s")
+    if load_step is not None and math.isfinite(load_step) and t[0] <= load_step <= t[-1]:
+        after = t >= load_step
+        m["max_abs_error_after_load_step_m"] = _max_abs(e[after])
+        m["load_recovery_time_s"] = _recovery_time(t[after], e[after], load_step)
     if meta.get("reference_kind") == "step":
         settle_s, overshoot = step_response(t, ts["x"], float(meta.get("step_time_s", 0.0)),
                                             float(ts["x_d"][0]), amp)
@@ -105,6 +122,8 @@ TABLE_COLUMNS = (
     ("rms_error_after_settle_m", "rms e after settle [um]", "{:.3g}"),
     ("control_tv_per_s", "control TV [1/s]", "{:.3g}"),
     ("settle_time_s", "settle [s]", "{:.3g}"),
+    ("max_abs_error_after_load_step_m", "load-step dip [um]", "{:.3g}"),
+    ("load_recovery_time_s", "recovery [s]", "{:.3g}"),
     ("overshoot", "overshoot [%]", "{:.3g}"),
 )
 

@@ -73,7 +73,9 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
             "reference_kind": scenario.reference.kind,
             "step_time_s": scenario.reference.step_time_s,
             "amplitude_m": 0.0 if scenario.reference.kind == "constant"
-            else abs(scenario.reference.amplitude_m)}
+            else abs(scenario.reference.amplitude_m),
+            "load_step_time_s": plant.schedule.load.step_time_s if plant.schedule.has_step
+            else None}
     return [TimeSeries(t, {k: v[:, i] for k, v in out.items()},
                        {**meta, "rig": i, "rejected_commands": int(plant.rejected_commands[i])})
             for i in range(batch)]
