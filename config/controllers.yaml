@@ -27,10 +27,10 @@
       discrete_ntsmc:             # discrete NTSMC law with -z4 (ntsmc_adrc)
         p: 5
         q: 3
-        bandwidth_rad_s: 2800.0
+        bandwidth_rad_s: 4427.0
         damping: 0.7
         linear_zone_m: 2.0e-5
-        reaching_gain_1_s: 700.0
+        reaching_gain_1_s: 331.0
         switching_gain_m_s3: 0.0
         boundary_layer_m_s2: 0.05
         command_limit: 1.0
@@ -60,10 +60,10 @@
       ntsmc:                    # the paper's NTSMC baseline on the ntsmc_adrc observer and law:
         p: 5                    # no -z4 compensation, sgn-like switching with gain M
         q: 3
-        bandwidth_rad_s: 2800.0
+        bandwidth_rad_s: 2644.0
         damping: 0.7
         linear_zone_m: 2.0e-5
-        reaching_gain_1_s: 700.0
+        reaching_gain_1_s: 637.4
         switching_gain_m_s3: 1000.0
         boundary_layer_m_s2: 1.0e-9
         command_limit: 1.0
@@ -73,9 +73,18 @@
         valve_zero_frequency_rad_s: 2000.0 # extra surface-zero pair with a valve model
         valve_zero_damping: 0.7
       pid_ff:                   # industrial baseline: P(ID) + velocity feed-forward
-        bandwidth_rad_s: 100.0
+        bandwidth_rad_s: 295.3
         integral_time_s: 0.0
         derivative_time_s: 0.0
         derivative_filter_s: 0.002
         velocity_gain_m_s: 0.02567
         feedforward: true
+      ladrc:                    # linear ADRC, bandwidth-parameterised (rollservo_controller.ladrc)
+        bandwidth_rad_s: 44.29  # w_c: gains from (s + w_c)^n
+        observer_bandwidth_rad_s: 201.4  # w_o: LESO poles at exp(-w_o T)
+        order: 1                # 1: x' = K_v u + f (measured best at 1 kHz); 3: x''' = b u + f
+        model_assisted: false   # known alpha_i of the reduced eq. 5 model in LESO and law
+        discretisation: zoh     # zoh (exact) | euler
+        current_estimator: true
+        input_gain_scale: 1.0
+        command_limit: 1.0

@@ -37,7 +37,8 @@ from rollservo_core.simulator import simulate  # noqa: E402
 from rollservo_core.tuning import (TUNABLE, TUNING_SCENARIOS, Objective,  # noqa: E402
                                    format_value, tune, write_tuned_values)
 
-EVALUATION_SCENARIOS = ("no_load_sine", "no_load_step", "load_noise")
+EVALUATION_SCENARIOS = ("no_load_sine", "no_load_step", "load_noise", "roll_eccentricity",
+                        "strip_entry")
 
 
 def _fmt_values(values: dict[str, float]) -> str:
@@ -141,20 +142,24 @@ def main(argv: list[str] | None = None) -> int:
                         write_tuned_values(after_file, r["tuned"])
             old = _evaluate(names, before)
             new = _evaluate(names, after_file)
-            print("\nevaluation scenarios, before -> after (max |e| after settle in % of "
-                  "amplitude, control TV in 1/s, step settle in s / overshoot in %):")
+            print("\nevaluation scenarios, before -> after (max |e| after settle in um and % "
+                  "of amplitude, control TV in 1/s, step settle in s / overshoot in %):")
             for (scn, c), m0 in old.items():
                 m1 = new[(scn, c)]
-                line = (f"  {scn:13s} {c:17s} e {_cell(m0, 'max_abs_error_after_settle_pct')}"
-                        f" -> {_cell(m1, 'max_abs_error_after_settle_pct')} %   TV "
+                key = "max_abs_error_after_settle"
+                line = (f"  {scn:17s} {c:17s} e {_cell(m0, key + '_m', 1e6)} -> "
+                        f"{_cell(m1, key + '_m', 1e6)} um ({_cell(m0, key + '_pct')} -> "
+                        f"{_cell(m1, key + '_pct')} %)   TV "
                         f"{_cell(m0, 'control_tv_per_s')} -> {_cell(m1, 'control_tv_per_s')}")
                 if "settle_time_s" in m0:
                     line += (f"   settle {_cell(m0, 'settle_time_s')} -> "
                              f"{_cell(m1, 'settle_time_s')} s, overshoot "
                              f"{_cell(m0, 'overshoot', 100)} -> {_cell(m1, 'overshoot', 100)}"
                              " %")
-                worse = m1["max_abs_error_after_settle_m"] > \
-                    1.05 * m0["max_abs_error_after_settle_m"]
+                e0 = m0["max_abs_error_after_settle_m"]
+                e1 = m1["max_abs_error_after_settle_m"]
+                # worse: > 5 % more error and by more than 0.01 % of the amplitude
+                worse = e1 > 1.05 * e0 and e1 - e0 > 1e-4 * (m0["amplitude_m"] or 1e-3)
                 print(line + ("   WORSE" if worse else ""))
                 for r in report:
                     if r["controller"] == c:

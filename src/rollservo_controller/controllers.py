@@ -1,4 +1,5 @@
-"""Controllers on one interface: ``ntsmc_adrc``, ``ntsmc_adrc_paper``, ``ntsmc``, ``pid_ff``.
+"""Controllers on one interface: ``ntsmc_adrc``, ``ntsmc_adrc_paper``, ``ntsmc``, ``pid_ff``,
+``ladrc``.
 
 Every controller gets the same inputs, the measured position y (m) and the raw reference
 x_d (m), once per control period T, and returns the normalised valve command u in [-1, 1].
@@ -18,6 +19,7 @@ from rollservo_core.batch import as_batch
 
 from rollservo_controller.errors import ControllerError
 from rollservo_controller.eso import EsoParams, ExtendedStateObserver
+from rollservo_controller.ladrc import LadrcParams, LinearAdrc
 from rollservo_controller.model_eso import (DiscreteNtsmcParams, ModelAssistedNtsmcAdrc,
                                             ModelEsoParams, ModelNtsmcAdrcConfig)
 from rollservo_controller.ntsmc import NtsmcLaw, NtsmcParams
@@ -53,11 +55,13 @@ class ControllerConfig:
     ntsmc: DiscreteNtsmcParams = field(default_factory=lambda: DiscreteNtsmcParams(
         compensate_disturbance=False, switching_gain_m_s3=1000.0, boundary_layer_m_s2=1e-9))
     pid_ff: PidFfParams = field(default_factory=PidFfParams)
+    ladrc: LadrcParams = field(default_factory=LadrcParams)
 
     SECTIONS = {"td": TdParams, "model_eso": ModelEsoParams,
                 "discrete_ntsmc": DiscreteNtsmcParams, "eso": EsoParams,
                 "ntsmc_adrc": NtsmcParams,
-                "ntsmc": DiscreteNtsmcParams, "pid_ff": PidFfParams}
+                "ntsmc": DiscreteNtsmcParams, "pid_ff": PidFfParams,
+                "ladrc": LadrcParams}
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any], *, source: str | None = None,
@@ -252,7 +256,7 @@ class PidFeedForward(_TdController):
         return u
 
 
-CONTROLLERS = ("ntsmc_adrc", "ntsmc_adrc_paper", "ntsmc", "pid_ff")
+CONTROLLERS = ("ntsmc_adrc", "ntsmc_adrc_paper", "ntsmc", "pid_ff", "ladrc")
 
 
 def make_controller(name: str, config: ControllerConfig, period_s: float, batch: int = 1,
@@ -277,4 +281,6 @@ def make_controller(name: str, config: ControllerConfig, period_s: float, batch:
         return ctrl
     if name == "pid_ff":
         return PidFeedForward(config, period_s, batch)
+    if name == "ladrc":
+        return LinearAdrc(config.ladrc, config.td, plant or PlantParams(), period_s, batch)
     raise ControllerError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")

@@ -24,20 +24,27 @@ the same plants.
 
 A run is **stable** when every sample of the tracking error e = x - x_d and of the command u
 is finite *and* max |e| after the scenario's settle time is at most
-``stable_error_fraction`` (default 0.5) times the reference amplitude. Non-finite runs
-count with an infinite error in the percentiles (written as null in JSON).
+``stable_error_fraction`` (default 0.5) times the reference amplitude (1 mm for a constant
+reference, which has none). Non-finite runs count with an infinite error in the
+percentiles (written as null in JSON).
 
-Memory: the draws are simulated in chunks of ``chunk`` rigs (one `simulate` call each) and
-only per-rig metrics are kept, so the peak is one chunk's time series (about
-14 columns x samples x chunk x 8 bytes: 56 MB for 10 s at 1 kHz and chunk = 50).
+Memory and speed: the draws are simulated in chunks of ``chunk`` rigs (one `simulate` call
+each), spread over ``workers`` processes (default: the usable CPUs, at most 4), and only
+per-rig metrics leave a worker, so the peak is one chunk's time series per worker (about
+25 arrays x samples x chunk x 8 bytes: ~100 MB for 10 s at 1 kHz and chunk = 50). The
+time goes into the plant's RK4 kernel (10 sub-steps per period), which is single-threaded:
+two worker processes on two cores halve the wall time.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import multiprocessing
+import os
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,6 +58,8 @@ from rollservo_core.scenario import Scenario
 from rollservo_plant.params import PlantParams
 
 DISTRIBUTIONS = ("uniform", "log_uniform")
+CONSTANT_REFERENCE_SCALE_M = 1.0e-3
+"""Error scale of the stability bound when the reference has no amplitude (constant)."""
 
 
 @dataclass(frozen=True)
@@ -151,7 +160,8 @@ class ControllerSweep:
     control_tv_per_s: np.ndarray
     finite: np.ndarray
     stable: np.ndarray
-    wall_time_s: float
+    compute_time_s: float
+    """Seconds spent simulating this controller (summed over chunks and workers)."""
 
 
 def stability(max_abs_error_after_settle_m: np.ndarray, finite: np.ndarray,
@@ -191,6 +201,7 @@ class SweepResult:
     chunk: int
     controllers: dict[str, ControllerSweep]
     wall_time_s: float = 0.0
+    workers: int = 1
 
     @property
     def draws(self) -> int:
@@ -222,9 +233,9 @@ class SweepResult:
             out["error_rank_correlation"] = {
                 u.name: float(np.corrcoef(_rank(self.factors[:, j]), re)[0, 1])
                 for j, u in enumerate(self.uncertainty)}
-        out["wall_time_s"] = r.wall_time_s
-        out["rig_seconds_per_wall_s"] = (self.draws * self.duration_s / r.wall_time_s
-                                         if r.wall_time_s > 0 else math.nan)
+        out["compute_time_s"] = r.compute_time_s
+        out["rig_seconds_per_compute_s"] = (self.draws * self.duration_s / r.compute_time_s
+                                            if r.compute_time_s > 0 else math.nan)
         return out
 
     def summary(self) -> dict[str, Any]:
@@ -234,8 +245,14 @@ class SweepResult:
             "duration_s": self.duration_s, "settle_time_s": self.settle_time_s,
             "amplitude_m": self.amplitude_m,
             "stable_definition": (f"all e and u finite and max |e| after {self.settle_time_s:g}"
-                                  f" s <= {self.stable_error_fraction:g} x amplitude"),
+                                  f" s <= {self.stable_error_fraction:g} x amplitude"
+                                  + ("" if self.amplitude_m else
+                                     f" (constant reference: x {CONSTANT_REFERENCE_SCALE_M:g}"
+                                     " m)")),
+            "stable_bound_m": self.stable_error_fraction
+            * (self.amplitude_m or CONSTANT_REFERENCE_SCALE_M),
             "stable_error_fraction": self.stable_error_fraction, "chunk": self.chunk,
+            "workers": self.workers,
             "uncertainty": [{"name": u.name, "field": u.field, "distribution": u.distribution,
                              "low": u.low, "high": u.high} for u in self.uncertainty],
             "wall_time_s": self.wall_time_s,
@@ -247,11 +264,40 @@ class SweepResult:
         return out
 
 
+def _chunk_metrics(scenario: Scenario, name: str, duration: float,
+                   plants: Sequence[PlantParams], simulate_fn: Callable[..., Any] | None
+                   ) -> tuple[np.ndarray, float]:
+    """(rigs, 4) array of (max |e| after settle, rms e after settle, TV, finite) and the
+    seconds it took; only these numbers leave the worker, never the time series."""
+    if simulate_fn is None:
+        from rollservo_core.simulator import simulate as simulate_fn
+    start = time.perf_counter()
+    series = simulate_fn(scenario, name, duration_s=duration, plants=plants)
+    out = np.empty((len(series), 4))
+    for i, ts in enumerate(series):
+        m = compute_metrics(ts)
+        ok = bool(m["finite"])
+        out[i] = (m["max_abs_error_after_settle_m"] if ok else math.inf,
+                  m["rms_error_after_settle_m"] if ok else math.inf,
+                  m["control_tv_per_s"], float(ok))
+    del series
+    return out, time.perf_counter() - start
+
+
+def default_workers() -> int:
+    """Worker processes for the sweep: the CPUs this process may use, at most 4."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        n = os.cpu_count() or 1
+    return max(1, min(4, n))
+
+
 def run_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int = 200,
               seed: int = 0, chunk: int = 50, duration_s: float | None = None,
               stable_error_fraction: float = 0.5,
               uncertainty: Sequence[Uncertainty] = DEFAULT_UNCERTAINTY,
-              progress: TextIO | None = None,
+              workers: int | None = None, progress: TextIO | None = None,
               simulate_fn: Callable[..., Any] | None = None) -> SweepResult:
     """Simulate every controller on `draws` perturbed plants of `scenario`.
 
@@ -265,72 +311,96 @@ def run_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int = 20
     draws, seed : int
         Number of perturbed plants and the seed of their draw.
     chunk : int
-        Rigs per `simulate` call (memory vs per-step overhead).
+        Rigs per `simulate` call (memory vs per-step overhead). With measurement noise
+        the noise sequence of a rig depends on its chunk (one seeded sensor per call),
+        so results are reproducible for a given (seed, chunk), whatever `workers` is.
     duration_s : float, optional
         Override the scenario duration.
     stable_error_fraction : float
         Stability bound on max |e| after settle, as a fraction of the amplitude.
+    workers : int, optional
+        Processes that simulate chunks in parallel (default `default_workers`); 1 runs
+        everything in this process. The plant kernels are single-threaded, so on the
+        2-core target two workers halve the wall time.
     progress : text stream, optional
         Where the progress bar goes (e.g. ``sys.stderr``); None for silence.
     simulate_fn : callable, optional
-        Replacement for `rollservo_core.simulator.simulate` (tests).
+        Replacement for `rollservo_core.simulator.simulate` (tests; forces one worker).
     """
     if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
         raise ParameterError("chunk", f"must be an integer >= 1, got {chunk!r}")
     if not stable_error_fraction > 0.0:
         raise ParameterError("stable_error_fraction",
                              f"must be > 0, got {stable_error_fraction!r}")
-    if simulate_fn is None:
-        from rollservo_core.simulator import simulate as simulate_fn
+    workers = default_workers() if workers is None else int(workers)
+    if workers < 1:
+        raise ParameterError("workers", f"must be >= 1, got {workers}")
     uncertainty = tuple(uncertainty)
     factors = draw_factors(draws, seed, uncertainty)
     plants = perturbed_plants(scenario.plant, factors, uncertainty)
     run = scenario.run
     duration = run.duration_s if duration_s is None else float(duration_s)
-    amplitude = abs(scenario.reference.amplitude_m)
+    amplitude = 0.0 if scenario.reference.kind == "constant" else \
+        abs(scenario.reference.amplitude_m)
     bar = ProgressBar(len(controllers) * draws, progress)
+    tasks = [(name, lo, min(draws, lo + chunk)) for name in controllers
+             for lo in range(0, draws, chunk)]
+    table = {name: np.empty((draws, 4)) for name in controllers}
+    seconds = {name: 0.0 for name in controllers}
     start_all = time.perf_counter()
+
+    def store(task: tuple[str, int, int], rows: np.ndarray, took: float) -> None:
+        name, lo, hi = task
+        table[name][lo:hi] = rows
+        seconds[name] += took
+        bar.update(hi - lo, name)
+
+    used = 1 if simulate_fn is not None else min(workers, len(tasks))
+    if used == 1:
+        for task in tasks:
+            store(task, *_chunk_metrics(scenario, task[0], duration,
+                                        plants[task[1]:task[2]], simulate_fn))
+    else:
+        methods = multiprocessing.get_all_start_methods()
+        ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+        with ProcessPoolExecutor(max_workers=used, mp_context=ctx) as pool:
+            futures = {pool.submit(_chunk_metrics, scenario, t[0], duration,
+                                   plants[t[1]:t[2]], None): t for t in tasks}
+            for fut in as_completed(futures):
+                store(futures[fut], *fut.result())
     results: dict[str, ControllerSweep] = {}
     for name in controllers:
-        cols = {k: np.empty(draws) for k in ("err", "rms", "tv")}
-        finite = np.zeros(draws, dtype=bool)
-        start = time.perf_counter()
-        for lo in range(0, draws, chunk):
-            hi = min(draws, lo + chunk)
-            series = simulate_fn(scenario, name, duration_s=duration, plants=plants[lo:hi])
-            for i, ts in enumerate(series):
-                m = compute_metrics(ts)
-                finite[lo + i] = bool(m["finite"])
-                cols["err"][lo + i] = m["max_abs_error_after_settle_m"] if m["finite"] \
-                    else math.inf
-                cols["rms"][lo + i] = m["rms_error_after_settle_m"] if m["finite"] \
-                    else math.inf
-                cols["tv"][lo + i] = m["control_tv_per_s"]
-            del series
-            bar.update(hi - lo, name)
-        wall = time.perf_counter() - start
-        stable = stability(cols["err"], finite, amplitude, stable_error_fraction)
-        results[name] = ControllerSweep(name, cols["err"], cols["rms"], cols["tv"], finite,
-                                        stable, wall)
+        cols = table[name]
+        finite = cols[:, 3] > 0.5
+        stable = stability(cols[:, 0], finite, amplitude or CONSTANT_REFERENCE_SCALE_M,
+                           stable_error_fraction)
+        results[name] = ControllerSweep(name, cols[:, 0].copy(), cols[:, 1].copy(),
+                                        cols[:, 2].copy(), finite, stable, seconds[name])
     return SweepResult(scenario.name, seed, factors, uncertainty, amplitude, duration,
                        run.settle_time_s, stable_error_fraction, chunk, results,
-                       time.perf_counter() - start_all)
+                       time.perf_counter() - start_all, used)
 
 
 def format_sweep_table(result: SweepResult) -> str:
-    """Text table: stable fraction and max |e| after settle percentiles (% of amplitude)."""
-    head = ["controller", "stable", "p50 [%]", "p95 [%]", "max [%]", "TV p50 [1/s]",
-            "wall [s]"]
+    """Text table: stable fraction, max |e| after settle percentiles (um, % of amplitude)."""
+    pct = bool(result.amplitude_m)
+    head = ["controller", "stable", "p50 [um]", "p95 [um]", "max [um]"]
+    head += ["p95 [%]", "max [%]"] if pct else []
+    head += ["TV p50 [1/s]", "compute [s]"]
     rows = [head]
+
+    def fmt(v: float, scale: float = 1.0) -> str:
+        return f"{v * scale:.3g}" if math.isfinite(v) else "inf"
+
     for name in result.controllers:
         s = result.controller_summary(name)
-
-        def pct(key: str) -> str:
-            v = s.get(f"max_abs_error_after_settle_pct_{key}", math.nan)
-            return f"{v:.3g}" if math.isfinite(v) else "inf"
-
-        rows.append([name, f"{100.0 * s['stable_fraction']:.1f} %", pct("p50"), pct("p95"),
-                     pct("max"), f"{s['control_tv_per_s_p50']:.3g}", f"{s['wall_time_s']:.1f}"])
+        key = "max_abs_error_after_settle"
+        row = [name, f"{100.0 * s['stable_fraction']:.1f} %"]
+        row += [fmt(s[f"{key}_m_{q}"], 1e6) for q in ("p50", "p95", "max")]
+        if pct:
+            row += [fmt(s[f"{key}_pct_{q}"]) for q in ("p95", "max")]
+        row += [fmt(s["control_tv_per_s_p50"]), f"{s['compute_time_s']:.1f}"]
+        rows.append(row)
     widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
     return "\n".join("  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in rows)
 
@@ -345,7 +415,9 @@ def plot_sweep(result: SweepResult, out_dir: str | Path) -> list[Path]:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
-    amp = result.amplitude_m or 1.0
+    amp = result.amplitude_m or CONSTANT_REFERENCE_SCALE_M
+    unit = "% of amplitude" if result.amplitude_m else \
+        f"% of {CONSTANT_REFERENCE_SCALE_M * 1e3:g} mm"
     bound = 100.0 * result.stable_error_fraction
     finite_all = np.concatenate([r.max_abs_error_after_settle_m[np.isfinite(
         r.max_abs_error_after_settle_m)] for r in result.controllers.values()])
@@ -364,7 +436,7 @@ def plot_sweep(result: SweepResult, out_dir: str | Path) -> list[Path]:
         title = (f"{result.scenario}, {name}: {result.draws} draws, stable "
                  f"{100.0 * s['stable_fraction']:.1f} %"
                  + (f", {n_inf} non-finite" if n_inf else ""))
-        ax.set(xscale="log", xlabel="max |e| after settle [% of amplitude]",
+        ax.set(xscale="log", xlabel=f"max |e| after settle [{unit}]",
                ylabel="draws", title=title)
         ax.legend()
         ax.grid(alpha=0.3)
@@ -380,7 +452,7 @@ def plot_sweep(result: SweepResult, out_dir: str | Path) -> list[Path]:
         ax.step(np.clip(err, lo, hi), np.arange(1, len(err) + 1) / len(err), where="post",
                 label=name)
     ax.axvline(bound, color="k", ls="--", lw=0.8)
-    ax.set(xscale="log", xlabel="max |e| after settle [% of amplitude]",
+    ax.set(xscale="log", xlabel=f"max |e| after settle [{unit}]",
            ylabel="fraction of draws", title=f"{result.scenario}: error distribution, "
                                               f"{result.draws} draws")
     ax.legend()
@@ -394,25 +466,26 @@ def plot_sweep(result: SweepResult, out_dir: str | Path) -> list[Path]:
 
 
 def main_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int, seed: int = 0,
-               chunk: int = 50, duration_s: float | None = None,
+               chunk: int = 50, duration_s: float | None = None, workers: int | None = None,
                metrics_json: str | None = None, plots: str | None = None,
                stream: TextIO = sys.stdout, progress: TextIO | None = sys.stderr) -> int:
     """What ``run_rig.py --offline --sweep N`` does: run, print, write JSON and PNGs."""
     from rollservo_core.metrics import write_metrics_json
 
     result = run_sweep(scenario, controllers, draws=draws, seed=seed, chunk=chunk,
-                       duration_s=duration_s, progress=progress)
+                       duration_s=duration_s, workers=workers, progress=progress)
+    summary = result.summary()
     print(f"sweep {scenario.name}: {result.draws} draws (seed {seed}), "
-          f"{result.duration_s:g} s each, stable = finite and max |e| after "
-          f"{result.settle_time_s:g} s <= {100 * result.stable_error_fraction:g} % of "
-          f"amplitude", file=stream)
+          f"{result.duration_s:g} s each, stable = {summary['stable_definition']}",
+          file=stream)
     print(format_sweep_table(result), file=stream)
     rig_s = result.draws * result.duration_s * len(controllers)
     print(f"wall time {result.wall_time_s:.1f} s for {len(controllers)} controller(s) x "
           f"{result.draws} draws x {result.duration_s:g} s ({rig_s / result.wall_time_s:.0f} "
-          f"rig-s per wall s)", file=stream)
+          f"rig-s per wall s, {result.workers} worker process(es), chunks of {chunk})",
+          file=stream)
     if metrics_json:
-        write_metrics_json(result.summary(), metrics_json)
+        write_metrics_json(summary, metrics_json)
     if plots:
         for path in plot_sweep(result, plots):
             print(f"wrote {path}", file=stream)

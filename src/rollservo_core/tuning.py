@@ -6,16 +6,21 @@ The procedure (the same for ``ntsmc_adrc``, ``ntsmc_adrc_paper``, ``ntsmc``, ``p
 1. **Parameters**: 1-3 bandwidth-type gains per controller (`TUNABLE`), each searched in
    log scale between fixed bounds. Everything else keeps its configured value.
 2. **Tuning scenarios** (``config/scenarios/tuning_*.yaml``), not used for evaluation:
-   different amplitude, frequency, disturbance and noise than the paper scenarios, one
-   without and one with the mill load.
+   other amplitudes, frequencies, disturbances, noise and seeds than the evaluation
+   scenarios: no load (ideal valve), loaded (ideal valve), and loaded with the plant's
+   realism options on (100 Hz servo valve, 1 um quantisation, one-sample delay), so that
+   tuned gains do not rely on an ideal valve.
 3. **Robustness set**: each candidate runs on a batch of five rigs per tuning scenario,
    the nominal plant and four fixed corners of the sweep's uncertainty box
    (`ROBUST_CORNERS`: mass, bulk modulus, supply pressure, valve gain and leakage at
    their limits); the controller keeps the nominal model, as in the sweep.
-4. **Objective** (`Objective`), worst case over scenarios and rigs:
+4. **Objective** (`Objective`), worst case over the rigs, averaged over the scenarios:
 
-       J = max_rigs(max |e| after settle) / amplitude + tv_weight * max_rigs(control TV)
+       J = mean_scenarios[ max_rigs(max |e| after settle) / amplitude
+                           + tv_weight * max_rigs(control TV) ]
 
+   (a mean, not a max, over scenarios: a scenario whose error does not depend on a
+   controller's searched gains must not mask the others)
    with ``tv_weight = 1e-4`` s (a control total variation of 10 /s costs as much as an error
    of 0.1 % of the amplitude). A candidate is **feasible** only if on every rig all
    samples are finite, max |e| after settle <= 50 % of the amplitude and |u| >= 0.99 on
@@ -83,23 +88,24 @@ class TunableParameter:
 
 
 TUNABLE: dict[str, tuple[TunableParameter, ...]] = {
-    # model-assisted ESO bandwidth, reaching gain (position bandwidth), surface frequency
+    # model-assisted ESO bandwidth, reaching gain (position bandwidth), surface frequency;
+    # model_eso is shared with ntsmc, which is tuned after it with model_eso fixed
     "ntsmc_adrc": (TunableParameter("model_eso", "bandwidth_rad_s", 400.0, 4000.0),
                    TunableParameter("discrete_ntsmc", "reaching_gain_1_s", 50.0, 1000.0),
                    TunableParameter("discrete_ntsmc", "bandwidth_rad_s", 800.0, 5000.0)),
-    # Euler fal ESO (w_o T < 2), surface bandwidth, reaching gain; the eso section is
-    # shared with ntsmc and tuned here (ntsmc is tuned after, with it fixed)
+    # Euler fal ESO (w_o T < 2), surface bandwidth, reaching gain (paper form)
     "ntsmc_adrc_paper": (TunableParameter("eso", "bandwidth_rad_s", 100.0, 1900.0),
                          TunableParameter("ntsmc_adrc", "bandwidth_rad_s", 10.0, 600.0),
                          TunableParameter("ntsmc_adrc", "reaching_gain_1_s", 10.0, 600.0)),
-    "ntsmc": (TunableParameter("ntsmc", "bandwidth_rad_s", 2.0, 300.0),
-              TunableParameter("ntsmc", "reaching_gain_1_s", 2.0, 300.0)),
+    # same observer (model_eso, tuned with ntsmc_adrc) and law as ntsmc_adrc, without -z4
+    "ntsmc": (TunableParameter("ntsmc", "reaching_gain_1_s", 50.0, 1000.0),
+              TunableParameter("ntsmc", "bandwidth_rad_s", 800.0, 5000.0)),
     "pid_ff": (TunableParameter("pid_ff", "bandwidth_rad_s", 10.0, 600.0),),
     "ladrc": (TunableParameter("ladrc", "bandwidth_rad_s", 10.0, 600.0),
               TunableParameter("ladrc", "observer_bandwidth_rad_s", 30.0, 3000.0)),
 }
 
-TUNING_SCENARIOS = ("tuning_no_load", "tuning_load")
+TUNING_SCENARIOS = ("tuning_no_load", "tuning_load", "tuning_mill")
 """Tuning scenarios in ``config/scenarios/`` (never used for the evaluation tables)."""
 
 ROBUST_CORNERS = (
@@ -300,26 +306,36 @@ def evaluate_candidate(controller: str, scenarios: Sequence[Any], values: Mappin
                        objective: Objective, *, corners: Sequence[Mapping[str, float]] =
                        ROBUST_CORNERS, simulate_fn: Callable[..., Any] | None = None
                        ) -> Evaluation:
-    """Run `controller` with `values` on every scenario x robust rig; J worst case."""
+    """Run `controller` with `values` on every scenario x robust rig.
+
+    ``error_fraction`` and ``control_tv_per_s`` are the scenario means of the worst rig;
+    ``note`` lists the worst-rig error of each scenario (% of amplitude). A reference
+    without amplitude (constant) is scaled by 1 mm.
+    """
     if simulate_fn is None:
         from rollservo_core.simulator import simulate as simulate_fn
-    worst_err, worst_tv, feasible = 0.0, 0.0, True
+    errs, tvs, feasible = [], [], True
     try:
         for scn in scenarios:
             config = with_values(scn.controllers, values)
             run_scn = dataclasses.replace(scn, controllers=config)
             series = simulate_fn(run_scn, controller, plants=robust_plants(scn.plant, corners))
-            amp = abs(scn.reference.amplitude_m) or 1.0
+            amp = (abs(scn.reference.amplitude_m) if scn.reference.kind != "constant"
+                   else 0.0) or 1.0e-3
+            worst_err, worst_tv = 0.0, 0.0
             for ts in series:
                 err, tv, ok = objective.rig_terms(ts.t, ts["x"] - ts["x_d"], ts["u"], amp,
                                                   scn.run.settle_time_s,
                                                   scn.run.control_period_s)
                 worst_err, worst_tv = max(worst_err, err), max(worst_tv, tv)
                 feasible = feasible and ok
+            errs.append(worst_err)
+            tvs.append(worst_tv)
     except (ParameterError, ValueError) as exc:  # e.g. K T > 1 in the discrete law
         return Evaluation(dict(values), math.inf, False, note=f"rejected: {exc}")
-    return Evaluation(dict(values), objective.cost(worst_err, worst_tv, feasible), feasible,
-                      worst_err, worst_tv)
+    err, tv = float(np.mean(errs)), float(np.mean(tvs))
+    return Evaluation(dict(values), objective.cost(err, tv, feasible), feasible, err, tv,
+                      note=" ".join(f"{100 * e:.3g}%" for e in errs))
 
 
 def tune(controller: str, scenarios: Sequence[Any], *, objective: Objective = Objective(),
@@ -342,7 +358,7 @@ def tune(controller: str, scenarios: Sequence[Any], *, objective: Objective = Ob
     # the configured values are evaluated as they are (even outside the search box)
     default = evaluate_candidate(controller, scenarios, current, objective, corners=corners,
                                  simulate_fn=simulate_fn)
-    default.note = "configured"
+    default.note = f"configured {default.note}"
     if callback is not None:
         callback(1, default)
     start = np.array([p.unit(current[p.name]) for p in params])
