@@ -35,6 +35,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--offline", action="store_true",
                         help="run the core without ROS (simulated time, as fast as possible)")
     parser.add_argument("--plots", metavar="DIR", help="offline: write PNG figures to DIR")
+    parser.add_argument("--sweep", type=int, metavar="N",
+                        help="offline: Monte-Carlo robustness sweep over N seeded draws of "
+                             "plant uncertainty (rollservo_core.sweep); summary JSON via "
+                             "--metrics-json, error-distribution PNGs via --plots")
+    parser.add_argument("--sweep-seed", type=int, default=0, metavar="SEED",
+                        help="seed of the sweep's plant draws (default 0)")
+    parser.add_argument("--sweep-chunk", type=int, default=50, metavar="K",
+                        help="rigs simulated per batch in the sweep (memory; default 50)")
+    parser.add_argument("--sweep-workers", type=int, default=None, metavar="W",
+                        help="worker processes of the sweep (default: usable CPUs, max 4)")
     rig = parser.add_argument_group("ROS 2 rig (without --offline)")
     rig.add_argument("--domain-id", type=int, default=int(os.environ.get("ROS_DOMAIN_ID", 0)),
                      help="ROS_DOMAIN_ID of the rig's processes (isolates concurrent rigs)")
@@ -54,6 +64,13 @@ def run_offline(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(args.scenario)
     names = list(CONTROLLERS) if args.controller == "all" else [args.controller]
+    if args.sweep is not None:
+        from rollservo_core.sweep import main_sweep
+
+        return main_sweep(scenario, names, draws=args.sweep, seed=args.sweep_seed,
+                          chunk=args.sweep_chunk, duration_s=args.duration,
+                          workers=args.sweep_workers,
+                          metrics_json=args.metrics_json, plots=args.plots)
     series = [simulate(scenario, name, duration_s=args.duration)[0] for name in names]
     rows = [compute_metrics(ts) for ts in series]
     print(f"scenario {scenario.name} ({scenario.run.description}), offline, "
@@ -74,6 +91,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.controller != "all" and args.controller not in CONTROLLERS:
         print(f"error: unknown controller {args.controller!r}; choose one of "
               f"{', '.join(CONTROLLERS)}", file=sys.stderr)
+        return 2
+    if args.sweep is not None and not args.offline:
+        print("error: --sweep needs --offline", file=sys.stderr)
         return 2
     try:
         if args.offline:
