@@ -19,10 +19,12 @@ The procedure (the same for ``ntsmc_adrc``, ``ntsmc_adrc_paper``, ``ntsmc``, ``p
        J = mean_scenarios[ max_rigs(max |e| after settle) / amplitude
                            + tv_weight * max_rigs(control TV) ]
 
-   (a mean, not a max, over scenarios: a scenario whose error does not depend on a
-   controller's searched gains must not mask the others)
    with ``tv_weight = 1e-4`` s (a control total variation of 10 /s costs as much as an error
-   of 0.1 % of the amplitude). A candidate is **feasible** only if on every rig all
+   of 0.1 % of the amplitude), chosen before any run. A mean, not a max, over scenarios:
+   a scenario whose error does not depend on a controller's searched gains (e.g. the
+   valve case of ``ntsmc_adrc``, which has its own valve-case gains) must not mask the
+   others. The module defaults of `tune` (6 / 24) are for tests; ``tools/tune.py`` uses
+   ``n_init = 8``, ``max_evaluations = 30``, seed 0. A candidate is **feasible** only if on every rig all
    samples are finite, max |e| after settle <= 50 % of the amplitude and |u| >= 0.99 on
    at most 5 % of the samples after settle (no bang-bang); infeasible candidates cost
    ``10 + error`` so the search can still rank them.
