@@ -54,6 +54,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="SCHED_FIFO priority for plant and controller (0: normal "
                           "scheduler; falls back to it with a warning when not permitted)")
     rig.add_argument("--log-dir", help="write node logs here instead of the terminal")
+    rig.add_argument("--bag-dir", default="bags", metavar="DIR",
+                     help="record every topic to DIR/<scenario>-<timestamp>/ (rosbag2 MCAP; "
+                          "default bags/); a failed recording exits 3 after the metrics")
+    rig.add_argument("--no-record", action="store_true", help="do not record a bag")
     return parser
 
 

@@ -4,7 +4,12 @@ On every sample (stamp t_k, measured y_k) the node computes x_d(t_k) from the sc
 reference generator — driven by the sample stamp, i.e. simulated time, never the wall clock
 — or holds the user setpoint from the setpoint topic, runs ``Controller.step(y_k, x_d)`` and
 publishes the valve command stamped t_k, the reference (x_d, TD outputs) and the ESO
-estimates.
+estimates, each with ``header.frame_id`` = the node's step counter (loss check).
+
+``/rollservo/run_info`` (latched JSON, `rollservo_msgs_util.series.run_info`) carries the
+run metadata a report of a bag needs (scenario, controller, timing, reference, the model
+terms the controller knows); it is republished on every accepted live change, with the
+stamp of the first sample the new configuration controls.
 
 Every gain and scenario value is a ROS parameter (same dotted names as ``config/``);
 ``ros2 param set`` is validated by the core and, when accepted, rebuilds the controller
@@ -28,6 +33,7 @@ from rollservo_core.errors import ParameterError
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.convert import joint_state, ns_from_stamp
 from rollservo_msgs_util.diagnostics import OK, WARN, LoopStats, Samples, array, status
+from rollservo_msgs_util.series import run_info
 from rollservo_msgs_util.ros_params import (CONTROLLER_SECTIONS, SectionParameters,
                                             rejection, scenario_from)
 from rollservo_controller.reference import ReferenceParams
@@ -87,6 +93,10 @@ class ControllerNode(Node):
         self.sub_setpoint = self.create_subscription(
             topics.TYPES[topics.SETPOINT], topics.SETPOINT, self._on_setpoint,
             topics.SETPOINT_QOS)
+        self.pub_run_info = self.create_publisher(topics.TYPES[topics.RUN_INFO],
+                                                  topics.RUN_INFO, topics.RUN_INFO_QOS)
+        self._run_info_revision = 0
+        self._publish_run_info(0)
         self.diag_timer = self.create_timer(1.0, self._publish_diagnostics)
         self.get_logger().info(f"ready: controller {self.controller_name}, "
                                f"T = {self.period_s} s, reference {self.reference.kind}")
@@ -155,6 +165,23 @@ class ControllerNode(Node):
             self.switches += 1
             self.get_logger().info(f"controller {old} -> {self.controller_name} "
                                    f"(rebuilt at y = {self._last_y:.6g} m)")
+        self._run_info_revision += 1
+        last = self._last_stamp_ns
+        self._publish_run_info(0 if last is None else last + self.period_ns)
+
+    def _publish_run_info(self, valid_from_stamp_ns: int) -> None:
+        import json
+
+        run = self.scenario.run
+        doc = run_info(scenario=run.name, controller=self.controller_name,
+                       control_period_s=self.period_s, settle_time_s=run.settle_time_s,
+                       duration_s=run.duration_s, reference=self.reference,
+                       known_model=getattr(self.ctrl, "known_model", (0.0, 0.0, 0.0, 0.0)),
+                       valid_from_stamp_ns=valid_from_stamp_ns,
+                       revision=self._run_info_revision)
+        msg = topics.TYPES[topics.RUN_INFO]()
+        msg.data = json.dumps(doc)
+        self.pub_run_info.publish(msg)
 
     # -- loop ---------------------------------------------------------------------------
     def _on_setpoint(self, msg) -> None:
@@ -186,17 +213,19 @@ class ControllerNode(Node):
         x_d = self.setpoint if self.setpoint is not None else \
             reference_position(self.reference, stamp * 1e-9)
         u = float(self.ctrl.step(y, x_d)[0])
-        cmd = joint_state((topics.VALVE_JOINT,), (u,), 0)
+        seq = str(self.samples)
+        cmd = joint_state((topics.VALVE_JOINT,), (u,), 0, frame_id=seq)
         cmd.header.stamp = msg.header.stamp
         self.pub_command.publish(cmd)
         self.compute.add(time.monotonic_ns() - rx)
         ref = self.ctrl.reference[0]
-        rmsg = joint_state(topics.REFERENCE_FIELDS, (x_d, ref[0], ref[1], ref[2], ref[3]), 0)
+        rmsg = joint_state(topics.REFERENCE_FIELDS, (x_d, ref[0], ref[1], ref[2], ref[3]), 0,
+                           frame_id=seq)
         rmsg.header.stamp = msg.header.stamp
         self.pub_reference.publish(rmsg)
         z = self.ctrl.estimate
         if z is not None:
-            emsg = joint_state(topics.ESTIMATE_FIELDS, z[0], 0)
+            emsg = joint_state(topics.ESTIMATE_FIELDS, z[0], 0, frame_id=seq)
             emsg.header.stamp = msg.header.stamp
             self.pub_estimate.publish(emsg)
         self.samples += 1
@@ -217,6 +246,8 @@ class ControllerNode(Node):
             "rebuilds": self.switches,
             "position_writers_matched": self.sub_position.get_publisher_count(),
             "command_readers_matched": self.pub_command.get_subscription_count(),
+            "reference_readers_matched": self.pub_reference.get_subscription_count(),
+            "estimate_readers_matched": self.pub_estimate.get_subscription_count(),
         })
         waiting = self._last_stamp_ns is None
         level, text = (WARN, "waiting for position samples") if waiting else (OK, "running")
@@ -226,4 +257,7 @@ class ControllerNode(Node):
         self.pub_diag.publish(msg)
 
     def on_shutdown(self) -> None:
-        pass
+        # let reliable readers (monitor, recorder) receive the last samples first (<= 2 s)
+        from rclpy.duration import Duration
+        for pub in (self.pub_command, self.pub_reference, self.pub_estimate):
+            pub.wait_for_all_acked(Duration(seconds=2))

@@ -1,4 +1,4 @@
-"""Command line: ``python -m rollservo_msgs_util record|replay|info ...``.
+"""Command line: ``python -m rollservo_msgs_util record|replay|info|report ...``.
 
 Exit codes: 0 success (also after SIGINT/SIGTERM), 2 error (one ``error: ...`` line on
 stderr, no traceback; argparse usage errors also exit 2).
@@ -49,6 +49,10 @@ def _parser() -> argparse.ArgumentParser:
                      help="subscription queue depth in messages (default 1000)")
     rec.add_argument("--discovery-interval", type=float, default=0.5, metavar="S",
                      help="graph polling period in s (default 0.5)")
+    rec.add_argument("--flush-interval", type=float, default=0.5, metavar="S",
+                     help="longest time recorded messages stay in memory only, s "
+                          "(default 0.5; what a kill -9 can lose on top of the "
+                          "recorder's backlog)")
 
     play = sub.add_parser("replay", help="republish a bag",
                           description="Republish recorded messages with recorded timing/QoS.")
@@ -66,6 +70,19 @@ def _parser() -> argparse.ArgumentParser:
 
     info = sub.add_parser("info", help="summarise a bag (like ros2 bag info)")
     info.add_argument("bag", help="bag directory or .mcap file")
+
+    rep = sub.add_parser("report", help="metrics and figures of a recorded rig run",
+                         description="Metrics of a rig bag (the same conversion and metrics "
+                         "as run_rig.py's live output), message loss per rig topic, loop "
+                         "period and round-trip latency; optional PNG figures.")
+    rep.add_argument("bag", help="bag directory or .mcap file")
+    rep.add_argument("--plots", metavar="DIR", type=Path,
+                     help="write tracking, error, control, disturbance, loop-period and "
+                          "round-trip PNGs to DIR")
+    rep.add_argument("--metrics-json", metavar="FILE", type=Path,
+                     help="write the metrics as JSON (same keys as run_rig.py)")
+    rep.add_argument("--duration", type=float, metavar="S",
+                     help="only samples before S s (default: the run's duration from run_info)")
     return parser
 
 
@@ -130,7 +147,8 @@ def _record(args: argparse.Namespace) -> int:
 
     recorder = Recorder(args.output, domain_id=args.domain_id, exclude=args.exclude,
                         compression=args.compression, queue_depth=args.queue_depth,
-                        discovery_interval_s=args.discovery_interval)
+                        discovery_interval_s=args.discovery_interval,
+                        flush_interval_s=args.flush_interval)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: recorder.request_stop())
     try:
@@ -160,6 +178,37 @@ def _replay(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _report(args: argparse.Namespace) -> int:
+    from rollservo_core.metrics import format_table, write_metrics_json
+    from rollservo_msgs_util.report import build_report, plot_timing, summary_lines
+
+    report = build_report(args.bag, duration_s=args.duration)
+    meta = report.series.meta
+    print(f"bag {report.metrics['bag']}: scenario {meta['scenario']}, controller "
+          f"{meta['controller']}, T = {meta['control_period_s'] * 1e3:g} ms, "
+          f"{report.metrics['samples']} samples"
+          + (" (truncated bag)" if report.truncated else ""))
+    print(format_table([report.metrics]))
+    print("\n".join(summary_lines(report)))
+    if args.metrics_json:
+        try:
+            write_metrics_json(report.metrics, args.metrics_json)
+        except OSError as err:
+            raise BagError(f"cannot write {args.metrics_json}: {err.strerror}") from None
+    if args.plots:
+        from rollservo_core.plots import plot_comparison
+
+        prefix = str(meta.get("scenario") or "run")
+        try:
+            paths = plot_comparison([report.series], args.plots, prefix=prefix)
+            paths += plot_timing(report, args.plots, prefix=prefix)
+        except OSError as err:
+            raise BagError(f"cannot write plots to {args.plots}: {err.strerror}") from None
+        for path in paths:
+            print(f"wrote {path}")
+    return EXIT_OK
+
+
 def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
     print(f"warning: {message}", file=sys.stderr)
 
@@ -168,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run the CLI; return the exit code."""
     args = _parser().parse_args(argv)
     warnings.showwarning = _one_line_warning
-    handlers = {"record": _record, "replay": _replay, "info": _info}
+    handlers = {"record": _record, "replay": _replay, "info": _info, "report": _report}
     try:
         return handlers[args.command](args)
     except BagError as err:

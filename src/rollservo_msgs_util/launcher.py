@@ -3,14 +3,20 @@
 `run_rig(args)` is the body of ``run_rig.py`` without ``--offline`` (it takes the parsed
 arguments of ``run_rig.py``); `Rig` is the same for tests and benchmarks.
 
-Sequence: start the extra commands (e.g. the bag recorder), then plant and controller with
-``ROS_DOMAIN_ID`` set; wait until every endpoint is matched (the in-process monitor's
-readers see the writers, and the plant accepts ``running:=true`` only when its position
-topic has the controller and the monitor as readers and its command topic a writer); run
-the scenario for its duration in simulated time, or until Ctrl-C; stop the nodes, then the
-extra commands; build a `TimeSeries` from what the nodes published (true position from the
-truth topic, x_d from the reference topic, u from the command topic, aligned by sample
-stamp) and print the same metrics as the offline runner.
+Sequence: start the bag recorder (``python -m rollservo_msgs_util record``) and wait for its
+``READY`` line, start the extra commands, then plant and controller with ``ROS_DOMAIN_ID``
+set; wait until every endpoint is matched (the in-process monitor's readers see the
+writers; the controller reports the position writer and, with a recorder, 3 command and
+2 reference/estimate readers; the plant accepts ``running:=true`` only when its position
+topic has the controller, the monitor and the recorder as readers, its truth topic the
+monitor and the recorder, and its command topic a writer), so the recorder holds tick 0;
+run the scenario for its duration in simulated time, or until Ctrl-C; stop the nodes, then
+the extra commands, then the recorder; build a `TimeSeries` from what the nodes published
+with `rollservo_msgs_util.series` (the same conversion the bag report uses) and print the
+same metrics as the offline runner.
+
+A recorder that fails (unwritable directory, disk full) never stops the rig: the run goes
+on without it and its ``error:`` line is reported at the end.
 """
 
 from __future__ import annotations
@@ -27,16 +33,26 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 
 from rollservo_core.metrics import compute_metrics, format_table, write_metrics_json
 from rollservo_core.scenario import load_scenario, resolve_scenario_path
 from rollservo_core.timeseries import TimeSeries
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.ros_params import params_files
+from rollservo_msgs_util.series import TopicData, decode_joint_states, parse_run_info, \
+    timeseries_from_topics
 
 STOP_TIMEOUT_S = 10.0
 """How long a process gets to exit after SIGINT before it is killed."""
+RECORDER_READY_TIMEOUT_S = 30.0
+"""How long the recorder gets to print READY before the rig runs without it."""
+RECORDER_QUEUE_DEPTH = 10000
+"""Recorder subscription depth: 10 s per 1 kHz topic, so a recorder starved for a while on
+a busy host (its Python executor falls behind while DDS keeps receiving) loses nothing."""
+RECORDER_FLUSH_INTERVAL_S = 0.25
+"""Recorder flush period: a kill -9 loses at most this plus the recorder's backlog."""
+RECORDER_CATCH_UP_S = 30.0
+"""After the nodes stop: longest wait for the recorder to write what it has queued."""
 
 
 def node_command(package: str, scenario: str | Path, *, executor: str = "events",
@@ -53,12 +69,23 @@ def node_command(package: str, scenario: str | Path, *, executor: str = "events"
     return argv
 
 
+def _fifo(priority: int):
+    """preexec_fn: SCHED_FIFO `priority` for the child, normal scheduler if not permitted."""
+    def apply() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except (OSError, AttributeError):
+            pass
+    return apply
+
+
 @dataclass
 class _Stream:
     """Raw (serialised) messages of one topic, appended by the monitor's callback."""
 
     raw: list = field(default_factory=list)
     rx_ns: list = field(default_factory=list)
+    total: int = 0  # also counts messages received while not recording
 
 
 class RigMonitor:
@@ -88,6 +115,10 @@ class RigMonitor:
             self.subs[name] = self.node.create_subscription(
                 topics.TYPES[name], name, self._make_cb(self.streams[name]),
                 topics.RECORD_SUB_QOS, raw=True)
+        self.run_infos: list[dict[str, Any]] = []
+        self.sub_run_info = self.node.create_subscription(
+            topics.TYPES[topics.RUN_INFO], topics.RUN_INFO, self._on_run_info,
+            topics.RUN_INFO_QOS)
         self.diagnostics: dict[str, Any] = {}
         self.sub_diag = self.node.create_subscription(
             topics.TYPES[topics.DIAGNOSTICS], topics.DIAGNOSTICS, self._on_diag,
@@ -107,10 +138,19 @@ class RigMonitor:
         raw, rx = stream.raw, stream.rx_ns
 
         def callback(data: bytes) -> None:
+            stream.total += 1
             if self.recording:
                 raw.append(data)
                 rx.append(time.monotonic_ns())
         return callback
+
+    def _on_run_info(self, msg) -> None:
+        try:
+            doc = parse_run_info(msg.data)
+        except ValueError:
+            return
+        if doc not in self.run_infos:
+            self.run_infos.append(doc)
 
     def _on_diag(self, msg) -> None:
         from rollservo_msgs_util.diagnostics import status_values
@@ -154,62 +194,49 @@ class RigMonitor:
     def counts(self) -> dict[str, int]:
         return {name: len(s.raw) for name, s in self.streams.items()}
 
-    def decoded(self, name: str) -> tuple[np.ndarray, np.ndarray]:
-        """(stamps ns, values (n, m)) of a JointState topic; values are ``position``."""
-        from rclpy.serialization import deserialize_message
-        kind = topics.TYPES[name]
-        stamps, rows = [], []
-        for data in self.streams[name].raw:
-            msg = deserialize_message(data, kind)
-            stamps.append(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
-            rows.append(tuple(msg.position))
-        if not rows:
-            return np.zeros(0, dtype=np.int64), np.zeros((0, 0))
-        return np.asarray(stamps, dtype=np.int64), np.asarray(rows, dtype=float)
+    def topic_data(self, name: str) -> TopicData:
+        """Decoded JointStates of a monitored topic (`rollservo_msgs_util.series`)."""
+        return decode_joint_states(self.streams[name].raw)
 
 
-def build_timeseries(monitor: RigMonitor, *, scenario_name: str, controller: str,
-                     settle_time_s: float, period_s: float, reference: Any,
-                     b0: float) -> tuple[TimeSeries, dict[str, int]]:
-    """Align truth, reference, command (and position, estimate) by stamp -> TimeSeries."""
-    data = {name: monitor.decoded(name) for name in RigMonitor.TOPICS}
-    required = (topics.TRUTH, topics.REFERENCE, topics.COMMAND, topics.POSITION)
-    common = None
-    for name in required:
-        stamps = data[name][0]
-        common = set(stamps.tolist()) if common is None else common & set(stamps.tolist())
-    stamps = np.array(sorted(common or ()), dtype=np.int64)
-    gaps = {"samples_aligned": int(len(stamps))}
-    period_ns = int(round(period_s * 1e9))
-    for name in required:  # samples absent within the span [0, last aligned stamp]
-        seen = {s for s in data[name][0].tolist() if len(stamps) and s <= stamps[-1]}
-        expected = int(stamps[-1] // period_ns + 1) if len(stamps) else 0
-        gaps[f"missing_{name.rsplit('/', 1)[-1]}"] = max(0, expected - len(seen))
+def build_timeseries(monitor: RigMonitor, *, duration_s: float | None = None
+                     ) -> tuple[TimeSeries, dict[str, int]]:
+    """What the monitor received -> (TimeSeries, gaps), by `series.timeseries_from_topics`.
 
-    def column(name: str, index: int) -> np.ndarray:
-        st, vals = data[name]
-        lookup = {s: i for i, s in enumerate(st.tolist())}
-        return np.array([vals[lookup[s], index] for s in stamps.tolist()])
+    Metadata and the controller's model terms come from the ``/rollservo/run_info``
+    documents the monitor received, exactly as for a recorded bag.
+    """
+    data = {name: monitor.topic_data(name) for name in RigMonitor.TOPICS}
+    return timeseries_from_topics(data, monitor.run_infos, source="ros2_rig",
+                                  duration_s=duration_s)
 
-    tr = {f: i for i, f in enumerate(topics.TRUTH_FIELDS)}
-    cols = {
-        "x_d": column(topics.REFERENCE, 0), "x": column(topics.TRUTH, tr["true_position_m"]),
-        "y": column(topics.POSITION, 0), "u": column(topics.COMMAND, 0),
-        "p_l": column(topics.TRUTH, tr["load_pressure_pa"]),
-    }
-    for j in range(4):
-        cols[f"r{j + 1}"] = column(topics.REFERENCE, j + 1)
-    est_stamps = set(data[topics.ESTIMATE][0].tolist())
-    if est_stamps and set(stamps.tolist()) <= est_stamps:
-        for j in range(4):
-            cols[f"z{j + 1}"] = column(topics.ESTIMATE, j)
-        cols["f"] = column(topics.TRUTH, tr["jerk_m_s3"]) - b0 * column(
-            topics.TRUTH, tr["applied_command"])
-    meta = {"scenario": scenario_name, "controller": controller, "source": "ros2_rig",
-            "settle_time_s": settle_time_s, "control_period_s": period_s,
-            "reference_kind": reference.kind, "step_time_s": reference.step_time_s,
-            "amplitude_m": abs(reference.amplitude_m)}
-    return TimeSeries.from_mapping(stamps * 1e-9, cols, meta), gaps
+
+@dataclass
+class RecorderResult:
+    """Outcome of the rig's bag recorder.
+
+    Attributes
+    ----------
+    bag : Path
+        The bag directory asked for.
+    ok : bool
+        True if the recorder printed READY, exited 0 and reported status ok.
+    error : str or None
+        The recorder's ``error:`` line (or what went wrong starting it).
+    message_count : int
+        Messages in the bag (recorder summary; 0 if unknown).
+    topics : dict
+        ``{topic: {"type", "message_count"}}`` from the recorder summary.
+    returncode : int or None
+        Exit code of the recorder process.
+    """
+
+    bag: Path
+    ok: bool
+    error: str | None
+    message_count: int = 0
+    topics: dict = field(default_factory=dict)
+    returncode: int | None = None
 
 
 class Rig:
@@ -227,6 +254,13 @@ class Rig:
     log_dir : path, optional
         Write each process's stdout/stderr to ``<log_dir>/<name>.log`` instead of
         inheriting the terminal.
+    record_dir : path, optional
+        Record every topic of the domain into this (new) bag directory with
+        ``python -m rollservo_msgs_util record``; the plant starts only once the recorder
+        has matched every rig topic. A failing recorder does not stop the rig
+        (`recorder_result`).
+    duration_s : float, optional
+        Passed to the controller as ``scenario.duration_s`` (it goes into run_info).
     """
 
     def __init__(self, scenario: str, controller: str, domain_id: int, *,
@@ -234,7 +268,9 @@ class Rig:
                  extra_commands: Sequence[Sequence[str]] = (),
                  log_dir: str | Path | None = None,
                  plant_params: dict[str, Any] | None = None,
-                 controller_params: dict[str, Any] | None = None) -> None:
+                 controller_params: dict[str, Any] | None = None,
+                 record_dir: str | Path | None = None,
+                 duration_s: float | None = None) -> None:
         self.scenario_name = scenario
         self.scenario = load_scenario(scenario)
         self.controller = controller
@@ -246,23 +282,37 @@ class Rig:
         self.plant_params = {"running": False, "start_min_position_subscribers": 2,
                              **(plant_params or {})}
         self.controller_params = {"controller": controller, **(controller_params or {})}
+        if duration_s is not None:
+            self.controller_params.setdefault("scenario.duration_s", float(duration_s))
+        self.record_dir = Path(record_dir).absolute() if record_dir else None
+        self.recorder_readers = 0  # 1 while a recorder takes part in the start condition
+        self.recorder_result: RecorderResult | None = None
+        self._recorder_lines: list[str] = []
+        self._recorder_ready = threading.Event()
+        self._recorder_tmp: Path | None = None
         self.env = {**os.environ, "ROS_DOMAIN_ID": str(self.domain_id)}
         self.procs: dict[str, subprocess.Popen] = {}
         self.monitor: RigMonitor | None = None
         self._logs = []
 
     # -- processes ----------------------------------------------------------------------
-    def _spawn(self, name: str, argv: Sequence[str]) -> subprocess.Popen:
-        out = None
-        if self.log_dir is not None:
+    def _spawn(self, name: str, argv: Sequence[str], *, stdout_pipe: bool = False,
+               stderr_path: Path | None = None, rt_priority: int = 0) -> subprocess.Popen:
+        out = err = None
+        if stderr_path is not None:
+            err = open(stderr_path, "ab")  # noqa: SIM115 - closed in stop
+            self._logs.append(err)
+        if self.log_dir is not None and stderr_path is None:
             self.log_dir.mkdir(parents=True, exist_ok=True)
             out = open(self.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - closed in stop
             self._logs.append(out)
         # own session: a terminal Ctrl-C reaches only the launcher, which stops the
         # children in order (nodes first, recorder last)
-        proc = subprocess.Popen(list(argv), env=self.env, stdout=out,
-                                stderr=subprocess.STDOUT if out else None,
-                                start_new_session=True)
+        proc = subprocess.Popen(list(argv), env=self.env,
+                                stdout=subprocess.PIPE if stdout_pipe else out,
+                                stderr=err if err else (subprocess.STDOUT if out else None),
+                                start_new_session=True,
+                                preexec_fn=_fifo(rt_priority) if rt_priority else None)
         self.procs[name] = proc
         return proc
 
@@ -275,7 +325,117 @@ class Rig:
                             executor=self.executor, params=self.controller_params,
                             rt_priority=self.rt_priority)
 
+    # -- recorder -----------------------------------------------------------------------
+    def _start_recorder(self) -> None:
+        import tempfile
+        self._recorder_tmp = Path(tempfile.mkdtemp(prefix="rollservo-recorder-"))
+        log = (self.log_dir / "recorder.log") if self.log_dir else \
+            self._recorder_tmp / "recorder.log"
+        log.parent.mkdir(parents=True, exist_ok=True)
+        self._recorder_log = log
+        argv = [sys.executable, "-m", "rollservo_msgs_util", "record", "--output",
+                str(self.record_dir), "--domain-id", str(self.domain_id),
+                "--summary-json", str(self._recorder_tmp / "summary.json"),
+                "--queue-depth", str(RECORDER_QUEUE_DEPTH),
+                "--flush-interval", str(RECORDER_FLUSH_INTERVAL_S)]
+        # normal scheduler on purpose: a SCHED_FIFO recorder starved the monitor for
+        # seconds on this 2-core host
+        proc = self._spawn("recorder", argv, stdout_pipe=True, stderr_path=log)
+
+        def read() -> None:
+            for line in proc.stdout:
+                text = line.decode(errors="replace").strip()
+                self._recorder_lines.append(text)
+                if text.startswith("READY"):
+                    self._recorder_ready.set()
+            self._recorder_ready.set()  # EOF: exited (READY or not)
+        threading.Thread(target=read, name="recorder-stdout", daemon=True).start()
+        self._recorder_ready.wait(RECORDER_READY_TIMEOUT_S)
+        if any(x.startswith("READY") for x in self._recorder_lines) and proc.poll() is None:
+            self.recorder_readers = 1
+        elif proc.poll() is None:
+            self._recorder_failure = f"no READY from the recorder within " \
+                                     f"{RECORDER_READY_TIMEOUT_S:g} s"
+
+    def _recorder_error(self) -> str | None:
+        failure = getattr(self, "_recorder_failure", None)
+        try:
+            lines = self._recorder_log.read_text(errors="replace").splitlines()
+        except (OSError, AttributeError):
+            lines = []
+        errors = [x for x in lines if x.startswith("error:")]
+        return errors[-1] if errors else failure
+
+    def _recorder_lost(self) -> bool:
+        """True (and the start condition relaxed) if the recorder has exited."""
+        proc = self.procs.get("recorder")
+        if self.recorder_readers and proc is not None and proc.poll() is not None:
+            self.recorder_readers = 0
+            self.plant_params.update(self._plant_start_params())
+            return True
+        return False
+
+    def _plant_start_params(self) -> dict[str, int]:
+        return {"start_min_position_subscribers": 2 + self.recorder_readers,
+                "start_min_truth_subscribers": 1 + self.recorder_readers}
+
+    def _recorded_counts(self) -> dict[str, int]:
+        """Per-topic counts the recorder has flushed (its ``metadata.yaml``, every 0.5 s)."""
+        from rollservo_msgs_util.bag.metadata import METADATA_FILE, load_metadata_yaml
+        try:
+            info = load_metadata_yaml(self.record_dir / METADATA_FILE)
+        except Exception:  # noqa: BLE001 - absent or being replaced: nothing known yet
+            return {}
+        entries = (info or {}).get("topics_with_message_count") or []
+        return {e["topic_metadata"]["name"]: int(e["message_count"]) for e in entries}
+
+    def _wait_recorder_caught_up(self) -> None:
+        """Wait until the bag holds what the monitor received, or no progress for 2 s.
+
+        The recorder's executor can run seconds behind DDS on a loaded host (the messages
+        wait in its deep subscription queues); stopping it then would cut the bag short.
+        """
+        proc = self.procs.get("recorder")
+        if proc is None or self.monitor is None:
+            return
+        targets = {name: s.total for name, s in self.monitor.streams.items()}
+        deadline = time.monotonic() + RECORDER_CATCH_UP_S
+        last, last_change = None, time.monotonic()
+        while time.monotonic() < deadline and proc.poll() is None:
+            counts = self._recorded_counts()
+            if all(counts.get(n, 0) >= t for n, t in targets.items()):
+                return
+            if counts != last:
+                last, last_change = counts, time.monotonic()
+            elif time.monotonic() - last_change > 2.0:
+                return
+            time.sleep(0.1)
+
+    def _finish_recorder(self) -> None:
+        import json
+        proc = self.procs.get("recorder")
+        if proc is None or self.recorder_result is not None:
+            return
+        self._wait_recorder_caught_up()
+        code = self.stop_process("recorder")
+        summary: dict[str, Any] = {}
+        try:
+            summary = json.loads((self._recorder_tmp / "summary.json").read_text())
+        except (OSError, ValueError):
+            pass
+        error = self._recorder_error() or summary.get("error")
+        ok = code == 0 and summary.get("status") == "ok" and error is None
+        if not ok and error is None:
+            error = f"recorder exited with code {code}"
+        self.recorder_result = RecorderResult(
+            bag=self.record_dir, ok=ok, error=error,
+            message_count=int(summary.get("message_count", 0) or 0),
+            topics=dict(summary.get("topics", {}) or {}), returncode=code)
+
     def start(self) -> None:
+        if self.record_dir is not None:
+            self._start_recorder()
+        self.plant_params.update(self._plant_start_params())
         for i, argv in enumerate(self.extra_commands):
             self._spawn(f"extra{i}", argv)
         self.monitor = RigMonitor(self.domain_id)
@@ -307,11 +467,18 @@ class Rig:
         reason = "monitor readers not matched"
         while time.monotonic() < deadline:
             self._check_alive()
+            if self._recorder_lost():  # run on without it (reported at the end)
+                self.monitor.set_parameters(topics.PLANT_NODE, self._plant_start_params())
             ctrl = self.monitor.diagnostics.get(topics.CONTROLLER_NODE)
-            ctrl_matched = ctrl is not None and int(ctrl[2].get(
-                "position_writers_matched", 0)) >= 1
-            if not ctrl_matched:
-                reason = "controller has not matched the position writer yet"
+            values = ctrl[2] if ctrl is not None else {}
+            rec = self.recorder_readers
+            want = {"position_writers_matched": 1, "command_readers_matched": 2 + rec,
+                    "reference_readers_matched": 1 + rec,
+                    "estimate_readers_matched": 1 + rec}
+            short = [f"{k} {values.get(k, 0)}/{n}" for k, n in want.items()
+                     if int(values.get(k, 0)) < n]
+            if short:
+                reason = "controller not matched yet: " + ", ".join(short)
             elif self.monitor.readers_matched(needed):
                 result = self.monitor.set_parameters(topics.PLANT_NODE, {"running": True})
                 ok, reason = result[0]
@@ -341,16 +508,29 @@ class Rig:
                 break
             self._check_alive()
             time.sleep(0.02)
-        self.record(False)
+
+    def _wait_monitor_quiet(self, quiet_s: float = 0.3, timeout_s: float = 10.0) -> None:
+        """Until the monitor received nothing for `quiet_s` (its executor may lag DDS)."""
+        deadline = time.monotonic() + timeout_s
+        last, since = None, time.monotonic()
+        while time.monotonic() < deadline:
+            totals = [s.total for s in self.monitor.streams.values()]
+            if totals != last:
+                last, since = totals, time.monotonic()
+            elif time.monotonic() - since >= quiet_s:
+                return
+            time.sleep(0.05)
 
     def stop(self) -> dict[str, int | None]:
         codes = {}
         for name in ("plant", "controller"):
             codes[name] = self.stop_process(name)
         if self.monitor is not None:
+            self._wait_monitor_quiet()
             self.monitor.recording = False
         for name in sorted(n for n in self.procs if n.startswith("extra")):
             codes[name] = self.stop_process(name)
+        self._finish_recorder()
         for f in self._logs:
             f.close()
         self._logs.clear()
@@ -363,16 +543,9 @@ class Rig:
             self.monitor = None
 
     def timeseries(self, duration_s: float | None = None) -> tuple[TimeSeries, dict[str, int]]:
+        """What the monitor received, t < `duration_s` (default: the run_info duration)."""
         assert self.monitor is not None
-        sc = self.scenario
-        ts, gaps = build_timeseries(
-            self.monitor, scenario_name=sc.name, controller=self.controller,
-            settle_time_s=sc.run.settle_time_s, period_s=sc.run.control_period_s,
-            reference=sc.reference, b0=sc.controllers.eso.input_gain_m_s3)
-        if duration_s is not None:
-            keep = ts.t < duration_s - 0.5 * sc.run.control_period_s
-            ts = TimeSeries(ts.t[keep], {k: v[keep] for k, v in ts.columns.items()}, ts.meta)
-        return ts, gaps
+        return build_timeseries(self.monitor, duration_s=duration_s)
 
     def __enter__(self) -> Rig:
         return self
@@ -381,34 +554,64 @@ class Rig:
         self.close()
 
 
+EXIT_RECORDING_FAILED = 3
+"""run_rig.py exit code when the rig ran (metrics printed) but the bag recording failed."""
+
+
+def bag_dir_for(root: str | Path, scenario_name: str, when: float | None = None) -> Path:
+    """``<root>/<scenario>-<YYYYmmdd-HHMMSS>`` (``-2``, ``-3``, ... if that exists)."""
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(when))
+    base = Path(root) / f"{Path(scenario_name).stem}-{stamp}"
+    path, n = base, 1
+    while path.exists():
+        n += 1
+        path = base.with_name(f"{base.name}-{n}")
+    return path
+
+
 def run_rig(args: argparse.Namespace, *,
             extra_commands: Sequence[Sequence[str]] = ()) -> int:
     """``run_rig.py`` without ``--offline`` (its parsed arguments); returns the exit code.
 
     `extra_commands` (argv lists) are started before the nodes and stopped after them.
+    Unless ``args.no_record``, every topic is recorded to ``bag_dir_for(args.bag_dir)``.
+    Exit codes: 0 ok; 1 a node failed or no data; 2 bad arguments;
+    `EXIT_RECORDING_FAILED` the rig ran but the recording failed (error printed).
     """
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set())
                 for s in (signal.SIGINT, signal.SIGTERM)}
     try:
+        scenario = load_scenario(args.scenario)
+        record_dir = None
+        if not getattr(args, "no_record", False):
+            record_dir = bag_dir_for(getattr(args, "bag_dir", None) or "bags", scenario.name)
         rig = Rig(args.scenario, args.controller, args.domain_id, executor=args.executor,
-                  rt_priority=args.rt_priority, extra_commands=extra_commands, log_dir=args.log_dir)
+                  rt_priority=args.rt_priority, extra_commands=extra_commands,
+                  log_dir=args.log_dir, record_dir=record_dir, duration_s=args.duration)
     except ValueError as exc:
+        for s, h in previous.items():
+            signal.signal(s, h)
         print(f"run_rig.py: {exc}", file=sys.stderr)
         return 2
     duration = args.duration if args.duration is not None else rig.scenario.run.duration_s
     try:
         rig.start()
+        if rig.record_dir is not None and not rig.recorder_readers:
+            print(f"run_rig.py: warning: recorder did not start, running without a bag: "
+                  f"{rig._recorder_error() or 'unknown reason'}", file=sys.stderr)
         rig.record(True)
         rig.wait_ready()
         print(f"rig ready on ROS_DOMAIN_ID={args.domain_id}: scenario {rig.scenario.name}, "
-              f"controller {args.controller}, {duration} s", file=sys.stderr)
+              f"controller {args.controller}, {duration} s"
+              + (f", recording {rig.record_dir}" if rig.recorder_readers else ""),
+              file=sys.stderr)
         rig.run_for(duration, stop)
-        counts = rig.monitor.counts()
         codes = rig.stop()
+        counts = rig.monitor.counts()
         ts, gaps = rig.timeseries(duration)
         diag = dict(rig.monitor.diagnostics)
-    except (RuntimeError, TimeoutError) as exc:
+    except (RuntimeError, TimeoutError, ValueError) as exc:
         print(f"run_rig.py: {exc}", file=sys.stderr)
         rig.close()
         return 1
@@ -422,9 +625,20 @@ def run_rig(args: argparse.Namespace, *,
     metrics = compute_metrics(ts)
     print(format_table([metrics]))
     plant = diag.get(topics.PLANT_NODE, (None, "", {}))[2]
+    codes.pop("recorder", None)
     print(f"monitor received {counts}; aligned {gaps}; plant late ticks "
           f"{plant.get('late_ticks', '?')}, stale commands {plant.get('stale_commands', '?')}; "
           f"exit codes {codes}", file=sys.stderr)
     if args.metrics_json:
         write_metrics_json(metrics, args.metrics_json)
-    return 0 if all(c == 0 for c in codes.values()) else 1
+    code = 0 if all(c == 0 for c in codes.values()) else 1
+    result = rig.recorder_result
+    if result is not None:
+        if result.ok:
+            print(f"bag: {result.bag} ({result.message_count} messages)")
+        else:
+            print(f"run_rig.py: recording failed, bag {result.bag} incomplete or missing: "
+                  f"{result.error}", file=sys.stderr)
+            print(f"bag: none (recording failed: {result.error})")
+            code = code or EXIT_RECORDING_FAILED
+    return code

@@ -12,6 +12,8 @@ QoS choices (1 kHz loop on one host or a LAN):
 * The setpoint subscription is reliable, volatile, depth 1: it matches ``ros2 topic pub``
   with its defaults (reliable; transient-local or volatile writers both match a volatile
   reader). Only the newest setpoint matters.
+* /rollservo/run_info is latched (reliable, transient-local, depth 1): a recorder or
+  report that joins late still gets the configuration in force.
 * /diagnostics uses the ROS default (reliable, volatile, keep-last 10), like
   diagnostic_updater, so ``ros2 topic echo /diagnostics`` and rqt_robot_monitor match.
 """
@@ -21,7 +23,7 @@ from __future__ import annotations
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64
+from std_msgs.msg import Float64, String
 
 NAMESPACE = "/rollservo"
 
@@ -29,7 +31,8 @@ POSITION = f"{NAMESPACE}/position"
 """sensor_msgs/JointState, 1 kHz: measured cylinder position (m), name ['cylinder']."""
 COMMAND = f"{NAMESPACE}/valve_command"
 """sensor_msgs/JointState, 1 kHz: normalised valve spool command u in [-1, 1], name
-['servo_valve']; header.stamp is the stamp of the position sample it answers."""
+['servo_valve']; header.stamp is the stamp of the position sample it answers;
+header.frame_id = controller step counter (also on reference and estimate: loss check)."""
 TRUTH = f"{NAMESPACE}/analysis/plant_truth"
 """sensor_msgs/JointState, 1 kHz: TRUE plant signals for analysis only (never control);
 named values (see `TRUTH_FIELDS`), header.frame_id = plant tick counter."""
@@ -41,6 +44,11 @@ not published by pid_ff (no observer)."""
 SETPOINT = f"{NAMESPACE}/setpoint"
 """std_msgs/Float64, user driven: position setpoint in m (TD-smoothed); NaN releases it
 back to the scenario reference."""
+RUN_INFO = f"{NAMESPACE}/run_info"
+"""std_msgs/String, latched: JSON run metadata published by the controller at start and on
+every accepted live change (`rollservo_msgs_util.series.run_info`): scenario, controller,
+control period, settle time, duration, reference kind/step time/amplitude, known_model
+(a1, a2, a3, b0), valid_from_stamp_ns."""
 DIAGNOSTICS = "/diagnostics"
 """diagnostic_msgs/DiagnosticArray, 1 Hz (and on every fault transition)."""
 
@@ -56,9 +64,9 @@ ESTIMATE_FIELDS = ("z1_m", "z2_m_s", "z3_m_s2", "z4_m_s3")
 
 TYPES = {POSITION: JointState, COMMAND: JointState, TRUTH: JointState,
          REFERENCE: JointState, ESTIMATE: JointState, SETPOINT: Float64,
-         DIAGNOSTICS: DiagnosticArray}
+         RUN_INFO: String, DIAGNOSTICS: DiagnosticArray}
 
-DATA_PUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+DATA_PUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                           reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.VOLATILE)
 """Writers of the 1 kHz topics."""
@@ -74,6 +82,9 @@ host still gets every sample."""
 SETPOINT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                           reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.VOLATILE)
+RUN_INFO_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                              reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.VOLATILE)

@@ -52,6 +52,9 @@ class PlantNode(Node):
         self.declare_parameter("start_min_position_subscribers", 1, ParameterDescriptor(
             description="setting running:=true is refused until the position topic has this "
                         "many matched readers and the command topic a matched writer"))
+        self.declare_parameter("start_min_truth_subscribers", 0, ParameterDescriptor(
+            description="setting running:=true is also refused until the truth topic has "
+                        "this many matched readers (a recorder that must see tick 0)"))
         self.declare_parameter("timing_dump", "", ParameterDescriptor(
             description="if set, write tick periods and round trips (npz) here at exit"))
         self._timeout_ns = int(self.get_parameter("command_timeout_s").value * 1e9)
@@ -132,12 +135,14 @@ class PlantNode(Node):
                 return SetParametersResult(successful=False, reason="running must be a bool")
             if p.name == "running" and p.value and not self._running:
                 need = int(self.get_parameter("start_min_position_subscribers").value)
+                need_truth = int(self.get_parameter("start_min_truth_subscribers").value)
                 readers = self.pub_position.get_subscription_count()
+                truth = self.pub_truth.get_subscription_count()
                 writers = self.sub_command.get_publisher_count()
-                if readers < need or writers < 1:
+                if readers < need or truth < need_truth or writers < 1:
                     return SetParametersResult(successful=False, reason=(
                         f"not matched yet: {readers}/{need} position readers, "
-                        f"{writers}/1 command writers"))
+                        f"{truth}/{need_truth} truth readers, {writers}/1 command writers"))
         return SetParametersResult(successful=True)
 
     def _apply_params(self, params) -> None:
@@ -248,6 +253,11 @@ class PlantNode(Node):
         self.pub_diag.publish(msg)
 
     def on_shutdown(self) -> None:
+        # let reliable readers (monitor, recorder) receive the last samples before the
+        # writers go away (at most 2 s; best-effort readers are not waited for)
+        from rclpy.duration import Duration
+        for pub in (self.pub_position, self.pub_truth):
+            pub.wait_for_all_acked(Duration(seconds=2))
         if self._dump:
             np.savez(self._dump, periods_ns=self.stats.all_periods_ns(),
                      round_trip_ns=self.rtt.all_values(), late_ticks=self.late_ticks,

@@ -1,0 +1,198 @@
+"""Metrics and figures from a recorded rig bag (``python -m rollservo_msgs_util report``).
+
+The bag's rig topics go through `rollservo_msgs_util.series.timeseries_from_topics`, the
+same conversion the live monitor of ``run_rig.py`` uses, and then through
+`rollservo_core.metrics.compute_metrics`, so a report and the live run agree. Run metadata
+(scenario, controller, timing, reference, the controller's model terms) comes from the
+latched ``/rollservo/run_info`` topic that every rig bag carries.
+
+Timing figures, from the bag's own time stamps (ns, system clock of one host):
+
+* loop period: differences of the position topic's ``publish_time`` (the plant's send
+  times, rmw source timestamps);
+* round trip: for each sample stamp, the command's ``publish_time`` minus the position's
+  ``publish_time`` (plant sends y_k -> controller sends u_k), and the same on the
+  recorder's receive times (``log_time``), which adds the recorder's own delivery delay.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rollservo_core.metrics import compute_metrics
+from rollservo_core.timeseries import TimeSeries
+from rollservo_msgs_util import topics
+from rollservo_msgs_util.bag.errors import BagError
+from rollservo_msgs_util.bag.reader import BagReader
+from rollservo_msgs_util.series import (REQUIRED_TOPICS, TopicData, counter_loss,
+                                        decode_joint_states, parse_run_info,
+                                        timeseries_from_topics)
+
+COUNTED_TOPICS = (topics.TRUTH, topics.COMMAND, topics.REFERENCE, topics.ESTIMATE)
+"""Topics whose ``header.frame_id`` is the publisher's message counter."""
+
+
+@dataclass
+class BagReport:
+    """What `build_report` computed.
+
+    Attributes
+    ----------
+    series : TimeSeries
+        The aligned rig samples (same as the live monitor's for the run).
+    metrics : dict
+        `compute_metrics` of `series`, plus ``bag``.
+    gaps : dict
+        ``samples_aligned`` and ``missing_<topic>``.
+    loss : dict
+        Per counted topic: received/published/lost/duplicates (`series.counter_loss`),
+        and for the position topic ``ticks`` (truth counter) against its message count.
+    periods_ns, round_trip_publish_ns, round_trip_log_ns : ndarray
+        Loop periods and position -> command delays.
+    truncated : bool
+        The bag ended inside a chunk (recorder killed); read up to the last complete one.
+    """
+
+    series: TimeSeries
+    metrics: dict[str, Any]
+    gaps: dict[str, int]
+    loss: dict[str, dict[str, int]]
+    periods_ns: np.ndarray
+    round_trip_publish_ns: np.ndarray
+    round_trip_log_ns: np.ndarray
+    truncated: bool = False
+    info: list[dict[str, Any]] = field(default_factory=list)
+
+
+def _round_trip(pos: TopicData, pos_t: np.ndarray, cmd: TopicData,
+                cmd_t: np.ndarray) -> np.ndarray:
+    """cmd time - position time for stamps present in both (first occurrence each)."""
+    p_st, p_i = np.unique(pos.stamps_ns, return_index=True)
+    c_st, c_i = np.unique(cmd.stamps_ns, return_index=True)
+    common, pi, ci = np.intersect1d(p_st, c_st, return_indices=True)
+    return cmd_t[c_i[ci]] - pos_t[p_i[pi]]
+
+
+def build_report(bag: str | Path, *, duration_s: float | None = None) -> BagReport:
+    """Read the rig topics of `bag` and compute metrics, loss counts and timing.
+
+    Raises
+    ------
+    BagError
+        Not a bag, a corrupt file, a missing rig topic or run_info, no aligned sample.
+    """
+    reader = BagReader(bag)
+    needed = (*REQUIRED_TOPICS, topics.RUN_INFO)
+    missing = [t for t in needed if t not in reader.topics]
+    if missing:
+        raise BagError(f"topic {missing[0]!r} is not in bag {reader.path} (not a rig bag? "
+                       f"topics: {', '.join(sorted(reader.topics)) or 'none'})")
+    wanted = [*needed] + ([topics.ESTIMATE] if topics.ESTIMATE in reader.topics else [])
+    raw: dict[str, list[bytes]] = {t: [] for t in wanted}
+    publish: dict[str, list[int]] = {t: [] for t in wanted}
+    log: dict[str, list[int]] = {t: [] for t in wanted}
+    for msg in reader.messages(wanted):
+        raw[msg.topic].append(msg.data)
+        publish[msg.topic].append(msg.publish_time_ns)
+        log[msg.topic].append(msg.log_time_ns)
+    infos = []
+    for data in raw.pop(topics.RUN_INFO):
+        from rclpy.serialization import deserialize_message
+        text = deserialize_message(data, topics.TYPES[topics.RUN_INFO]).data
+        try:
+            doc = parse_run_info(text)
+        except ValueError as err:
+            raise BagError(f"bag {reader.path}: {err}") from None
+        if doc not in infos:
+            infos.append(doc)
+    data = {t: decode_joint_states(r) for t, r in raw.items()}
+    try:
+        ts, gaps = timeseries_from_topics(data, infos, source="bag", duration_s=duration_s)
+    except ValueError as err:
+        raise BagError(f"bag {reader.path}: {err}") from None
+    if len(ts) < 2:
+        raise BagError(f"bag {reader.path}: fewer than 2 aligned samples of "
+                       f"{', '.join(REQUIRED_TOPICS)}")
+    metrics = {**compute_metrics(ts), "bag": str(reader.path)}
+    loss = {t: counter_loss(data[t]) for t in COUNTED_TOPICS if t in data}
+    if topics.TRUTH in loss:  # the plant's tick counter: one position message per tick
+        ticks = loss[topics.TRUTH]["published"]
+        n_pos = len(np.unique(data[topics.POSITION].stamps_ns))
+        loss[topics.POSITION] = {"received": len(data[topics.POSITION]), "published": ticks,
+                                 "lost": ticks - n_pos,
+                                 "duplicates": len(data[topics.POSITION]) - n_pos}
+    pos_pub = np.asarray(publish[topics.POSITION], dtype=np.int64)
+    order = np.argsort(data[topics.POSITION].stamps_ns, kind="stable")
+    periods = np.diff(pos_pub[order])
+    cmd_pub = np.asarray(publish[topics.COMMAND], dtype=np.int64)
+    rt_pub = _round_trip(data[topics.POSITION], pos_pub, data[topics.COMMAND], cmd_pub)
+    rt_log = _round_trip(data[topics.POSITION], np.asarray(log[topics.POSITION], np.int64),
+                         data[topics.COMMAND], np.asarray(log[topics.COMMAND], np.int64))
+    return BagReport(ts, metrics, gaps, loss, periods, rt_pub, rt_log, reader.truncated,
+                     infos)
+
+
+def _percentiles_us(values_ns: np.ndarray) -> str:
+    if not len(values_ns):
+        return "n/a"
+    p50, p99, top = np.percentile(values_ns, [50, 99, 100]) / 1e3
+    return f"p50 {p50:.0f} / p99 {p99:.0f} / max {top:.0f} us"
+
+
+def plot_timing(report: BagReport, out_dir: str | Path, *, prefix: str) -> list[Path]:
+    """Loop-period and round-trip histograms (PNG); returns the paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    period_s = float(report.series.meta.get("control_period_s", 1e-3))
+    paths = []
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    per = report.periods_ns / 1e6
+    if len(per):
+        ax.hist(np.clip(per, 0.0, 5.0 * period_s * 1e3), bins=200, color="C0")
+    ax.axvline(period_s * 1e3, color="k", ls="--", lw=1, label=f"T = {period_s * 1e3:g} ms")
+    ax.set(xlabel="position publish period [ms] (clipped at 5 T)", ylabel="count",
+           title=f"{prefix}: loop period ({_percentiles_us(report.periods_ns)})", yscale="log")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    paths.append(out_dir / f"{prefix}_loop_period.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for values, label in ((report.round_trip_publish_ns, "controller send - plant send"),
+                          (report.round_trip_log_ns, "as received by the recorder")):
+        if len(values):
+            ax.hist(np.clip(values / 1e6, 0.0, 10.0 * period_s * 1e3), bins=200, alpha=0.6,
+                    label=f"{label} ({_percentiles_us(values)})")
+    ax.set(xlabel="position -> command round trip [ms] (clipped at 10 T)", ylabel="count",
+           title=f"{prefix}: round-trip latency", yscale="log")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    paths.append(out_dir / f"{prefix}_round_trip.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    return paths
+
+
+def summary_lines(report: BagReport) -> list[str]:
+    """Human-readable lines: loss per topic, timing percentiles."""
+    lines = []
+    for topic, c in report.loss.items():
+        lines.append(f"{topic}: {c['received']} messages, publisher count {c['published']}, "
+                     f"lost {c['lost']}, duplicates {c['duplicates']}")
+    lines.append(f"loop period: {_percentiles_us(report.periods_ns)}")
+    lines.append(f"round trip (send -> send): {_percentiles_us(report.round_trip_publish_ns)}")
+    lines.append(f"aligned: {report.gaps}")
+    return lines

@@ -1,0 +1,240 @@
+"""Recording the ROS 2 rig: ``python run_rig.py`` leaves a complete rosbag2 MCAP bag.
+
+One module-scoped 5 s ``run_rig.py`` subprocess run (its own random domain id) is shared
+by the read/replay/report tests; the kill -9 and unwritable-directory tests start their own
+rigs. Every wait is on discovery or on data, never a fixed sleep.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import subprocess
+import sys
+import threading
+import time
+import warnings
+from pathlib import Path
+
+import pytest
+import rclpy
+import yaml
+from mcap.reader import make_reader
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosbags.highlevel import AnyReader
+
+from rollservo_msgs_util import topics
+from rollservo_msgs_util.bag import BagReader, BagTruncatedWarning
+from rollservo_msgs_util.launcher import EXIT_RECORDING_FAILED, Rig
+from rollservo_msgs_util.report import build_report
+
+ROOT = Path(__file__).resolve().parents[1]
+DURATION_S = 5.0
+RIG_TOPICS = (topics.POSITION, topics.TRUTH, topics.REFERENCE, topics.COMMAND,
+              topics.ESTIMATE)
+_domains = random.sample(range(201, 233), 4)  # other rig/bag test modules use 1..200
+
+
+def _run_rig(tmp: Path, domain: int, *extra: str, duration: float = DURATION_S):
+    return subprocess.run(
+        [sys.executable, str(ROOT / "run_rig.py"), "--duration", str(duration),
+         "--domain-id", str(domain), "--log-dir", str(tmp / "logs"), *extra],
+        capture_output=True, text=True, timeout=180, cwd=tmp)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """One 5 s rig run with the default recording: (bag dir, live metrics, process)."""
+    tmp = tmp_path_factory.mktemp("rig_bag")
+    proc = _run_rig(tmp, _domains[0], "--bag-dir", str(tmp / "bags"),
+                    "--metrics-json", str(tmp / "live.json"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = [x for x in proc.stdout.splitlines() if x.startswith("bag: ")][-1]
+    bag = Path(line.split()[1])
+    assert bag.parent == tmp / "bags" and bag.name.startswith("no_load_sine-"), line
+    return bag, json.loads((tmp / "live.json").read_text()), proc
+
+
+def test_bag_opens_with_rosbags_every_message_deserialises_and_counts_match(run):
+    bag, _, _ = run
+    counts: dict[str, int] = {}
+    with AnyReader([bag]) as reader:
+        for conn, _, raw in reader.messages():
+            reader.deserialize(raw, conn.msgtype)
+            counts[conn.topic] = counts.get(conn.topic, 0) + 1
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    listed = {t["topic_metadata"]["name"]: t["message_count"]
+              for t in meta["topics_with_message_count"]}
+    with open(bag / meta["relative_file_paths"][0], "rb") as f:
+        stats = make_reader(f).get_summary().statistics
+        with open(bag / meta["relative_file_paths"][0], "rb") as g:
+            channels = make_reader(g).get_summary().channels
+    mcap_counts = {channels[cid].topic: n for cid, n in stats.channel_message_counts.items()}
+    assert listed == mcap_counts == counts
+    assert meta["message_count"] == sum(counts.values())
+    for topic in (*RIG_TOPICS, topics.RUN_INFO, topics.DIAGNOSTICS, "/rosout"):
+        assert counts.get(topic, 0) >= 1, topic
+
+
+def test_position_holds_one_message_per_plant_tick_and_no_rig_topic_loses_any(run):
+    bag, _, _ = run
+    report = build_report(bag)
+    ticks = report.loss[topics.TRUTH]["published"]  # the plant's own tick counter
+    print({t: c for t, c in report.loss.items()})
+    assert ticks >= DURATION_S / 1e-3
+    for topic in RIG_TOPICS:
+        assert report.loss[topic]["lost"] == 0, (topic, report.loss[topic])
+        assert report.loss[topic]["duplicates"] == 0, (topic, report.loss[topic])
+    assert report.loss[topics.POSITION]["received"] == ticks
+    # every plant tick is in the bag; a command is missing only where the controller's
+    # best-effort reader missed the sample (not a recording loss: its counter is complete)
+    assert report.gaps["missing_position"] == report.gaps["missing_plant_truth"] == 0
+    assert report.gaps["samples_aligned"] >= 0.99 * DURATION_S / 1e-3
+
+
+def test_bag_reads_with_mcap_reader_summary_schemas_and_channel_qos(run):
+    bag, _, _ = run
+    with open(next(bag.glob("*.mcap")), "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_header().profile == "ros2"
+        summary = reader.get_summary()
+        schemas = {s.name: s for s in summary.schemas.values()}
+        assert schemas["sensor_msgs/msg/JointState"].encoding == "ros2msg"
+        assert b"MSG: std_msgs/Header" in schemas["sensor_msgs/msg/JointState"].data
+        channels = {c.topic: c for c in summary.channels.values()}
+        for topic in (*RIG_TOPICS, topics.RUN_INFO):
+            ch = channels[topic]
+            assert ch.message_encoding == "cdr"
+            qos = yaml.safe_load(ch.metadata["offered_qos_profiles"])
+            assert qos and qos[0]["reliability"] == "reliable", (topic, qos)
+            assert ch.metadata["topic_type_hash"].startswith("RIHS01_")
+        latched = yaml.safe_load(channels[topics.RUN_INFO].metadata["offered_qos_profiles"])
+        assert latched[0]["durability"] == "transient_local"
+        n = sum(1 for _ in reader.iter_messages(topics=[topics.POSITION]))
+        assert n == summary.statistics.channel_message_counts[channels[topics.POSITION].id]
+
+
+class _Subscriber:
+    """Raw reliable subscription in this process: (bytes, rmw receive time ns)."""
+
+    def __init__(self, domain: int, topic: str, kind: type) -> None:
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain)
+        self.node = rclpy.create_node("rig_bag_test_subscriber", context=self.context)
+        self.got: list[tuple[bytes, int]] = []
+        self.node.create_subscription(
+            kind, topic, lambda data, info: self.got.append((data, info["received_timestamp"])),
+            QoSProfile(depth=10000, reliability=ReliabilityPolicy.RELIABLE), raw=True)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._stop = False
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        while not self._stop:
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def close(self) -> None:
+        self._stop = True
+        self._thread.join(5)
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+
+def test_replay_delivers_recorded_positions_at_recorded_rate_with_identical_bytes(run):
+    bag, _, _ = run
+    recorded = list(BagReader(bag).messages([topics.POSITION]))
+    rec_hz = (len(recorded) - 1) / ((recorded[-1].log_time_ns - recorded[0].log_time_ns) / 1e9)
+    sub = _Subscriber(_domains[1], topics.POSITION, topics.TYPES[topics.POSITION])
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-m", "rollservo_msgs_util", "replay", str(bag), "--domain-id",
+             str(_domains[1]), "--wait-for-subscribers", "--topics", topics.POSITION],
+            capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr
+        deadline = time.monotonic() + 10.0
+        while len(sub.got) < len(recorded) and time.monotonic() < deadline:
+            time.sleep(0.01)  # waiting on data: the Python executor may lag DDS
+    finally:
+        sub.close()
+    assert [d for d, _ in sub.got] == [m.data for m in recorded]
+    times = [t for _, t in sub.got]
+    got_hz = (len(times) - 1) / ((times[-1] - times[0]) / 1e9)
+    print(f"recorded {rec_hz:.1f} Hz, replayed {got_hz:.1f} Hz, {len(times)} messages")
+    assert got_hz == pytest.approx(rec_hz, rel=0.05)
+
+
+def test_report_metrics_match_what_run_rig_printed_within_1_percent(run, tmp_path):
+    bag, live, proc = run
+    out = subprocess.run(
+        [sys.executable, "-m", "rollservo_msgs_util", "report", str(bag), "--plots",
+         str(tmp_path / "plots"), "--metrics-json", str(tmp_path / "report.json")],
+        capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    rep = json.loads((tmp_path / "report.json").read_text())
+    compared = 0
+    for key, value in live.items():
+        if isinstance(value, float) and math.isfinite(value):
+            assert rep[key] == pytest.approx(value, rel=0.01, abs=1e-12), key
+            compared += 1
+        elif key not in ("source",):
+            assert rep[key] == value, key
+    assert compared >= 8
+    assert live["samples"] == rep["samples"] >= 0.99 * DURATION_S / 1e-3
+    assert "disturbance_estimate_rms_error" in rep  # ntsmc_adrc has an ESO
+    # the printed table (stdout of run_rig.py) is the same table the report prints
+    table = proc.stdout.splitlines()[:2]
+    assert "\n".join(table) in out.stdout
+    names = sorted(p.name for p in (tmp_path / "plots").glob("*.png"))
+    assert names == sorted(f"no_load_sine_{n}.png" for n in (
+        "tracking", "error", "control", "disturbance", "loop_period", "round_trip"))
+
+
+def test_kill_9_of_the_recorder_leaves_bag_readable_to_within_1s_and_rig_runs_on(tmp_path):
+    bag = tmp_path / "bag"
+    with Rig("no_load_sine", "pid_ff", _domains[2], rt_priority=20, log_dir=tmp_path / "logs",
+             record_dir=bag) as rig:
+        rig.start()
+        assert rig.recorder_readers == 1
+        rig.record(True)
+        rig.wait_ready()
+        truth = rig.monitor.streams[topics.TRUTH].raw
+        deadline = time.monotonic() + 30.0
+        while len(truth) < 2000 and time.monotonic() < deadline:  # 2 s of the run
+            time.sleep(0.01)
+        kill_ns = time.time_ns()
+        rig.procs["recorder"].kill()
+        rig.procs["recorder"].wait()
+        at_kill = len(truth)
+        while len(truth) < at_kill + 500 and time.monotonic() < deadline + 30:
+            time.sleep(0.01)
+        assert len(truth) >= at_kill + 500  # the rig kept running
+        rig.stop()
+        assert rig.recorder_result is not None and not rig.recorder_result.ok
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        reader = BagReader(bag)
+        messages = list(reader.messages())
+    assert any(issubclass(w.category, BagTruncatedWarning) for w in caught)
+    last = max(m.log_time_ns for m in messages)
+    gap_s = (kill_ns - last) / 1e9
+    print(f"kill -9: last recorded message {gap_s * 1e3:.0f} ms before the kill, "
+          f"{len(messages)} messages readable")
+    assert gap_s <= 1.0
+    assert all(reader.deserialize(m) is not None for m in messages[-50:])
+
+
+def test_unwritable_bag_dir_rig_still_runs_and_run_rig_reports_the_recorder_error(tmp_path):
+    (tmp_path / "file").write_text("not a directory")
+    proc = _run_rig(tmp_path, _domains[3], "--bag-dir", str(tmp_path / "file" / "bags"),
+                    "--controller", "pid_ff", duration=1.0)
+    assert proc.returncode == EXIT_RECORDING_FAILED, proc.stderr[-3000:]
+    assert "max abs e after settle" in proc.stdout  # the rig ran and printed metrics
+    assert "Traceback" not in proc.stderr
+    errors = [x for x in proc.stderr.splitlines() if "recording failed" in x]
+    assert len(errors) == 1 and "error: cannot create bag" in errors[0], proc.stderr[-2000:]
+    assert "Not a directory" in errors[0]
