@@ -1,4 +1,4 @@
-"""Linear ADRC (rollservo_controller.ladrc): gains, observer poles, tracking, robustness to bad input.
+"""Linear ADRC (rollservo_controller.ladrc): gains, observer poles, tracking, bad input.
 
 Closed-loop tests run the physical plant (eq. 1-4, RK4, 10 sub-steps) at a 1 ms control
 period; the controller only sees the measured position.

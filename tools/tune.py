@@ -4,12 +4,12 @@
 The procedure is `rollservo_core.tuning` (module docstring): 1-3 bandwidth-type gains per
 controller, a seeded Latin-hypercube + compass search on the tuning scenarios
 (``config/scenarios/tuning_*.yaml``, never used for evaluation), each candidate run on the
-nominal plant and four corners of the sweep's uncertainty box, objective
-``max |e| after settle / amplitude + 1e-4 s * control TV`` (worst rig, mean over the three
-tuning scenarios), constrained to stable runs. Gains are written only when the tuned values are feasible and lower the
-objective by >= 1 %. Afterwards the evaluation scenarios are run with the configured
-("before") and tuned ("after") gains and both are printed, so a tuned result that is
-worse on them is visible.
+nominal plant and four corners of the sweep's uncertainty box, objective ``max |e| after
+settle / amplitude + 1e-4 s * control TV`` (worst rig, mean over the three tuning
+scenarios), constrained to stable runs. Gains are written only when the tuned values are
+feasible and lower the objective by >= 1 %. Afterwards the evaluation scenarios are run with
+the configured ("before") and tuned ("after") gains and both are printed, so a tuned result
+that is worse on them is visible.
 
     python tools/tune.py                       # all controllers, write config/controllers.yaml
     python tools/tune.py --controller ladrc    # one controller

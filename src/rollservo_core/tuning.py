@@ -24,10 +24,10 @@ The procedure (the same for ``ntsmc_adrc``, ``ntsmc_adrc_paper``, ``ntsmc``, ``p
    a scenario whose error does not depend on a controller's searched gains (e.g. the
    valve case of ``ntsmc_adrc``, which has its own valve-case gains) must not mask the
    others. The module defaults of `tune` (6 / 24) are for tests; ``tools/tune.py`` uses
-   ``n_init = 8``, ``max_evaluations = 30``, seed 0. A candidate is **feasible** only if on every rig all
-   samples are finite, max |e| after settle <= 50 % of the amplitude and |u| >= 0.99 on
-   at most 5 % of the samples after settle (no bang-bang); infeasible candidates cost
-   ``10 + error`` so the search can still rank them.
+   ``n_init = 8``, ``max_evaluations = 30``, seed 0. A candidate is **feasible** only if
+   on every rig all samples are finite, max |e| after settle <= 50 % of the amplitude and
+   |u| >= 0.99 on at most 5 % of the samples after settle (no bang-bang); infeasible
+   candidates cost ``10 + error`` so the search can still rank them.
 5. **Search** (`minimise`): the configured values first, then a seeded Latin hypercube of
    ``n_init`` points in the unit cube of the log-scaled parameters, then a compass
    (pattern) search from the best point (step 1/4 of the box, halved on failure, down to
