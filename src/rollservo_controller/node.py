@@ -34,8 +34,8 @@ from rollservo_msgs_util import topics
 from rollservo_msgs_util.convert import joint_state, ns_from_stamp
 from rollservo_msgs_util.diagnostics import OK, WARN, LoopStats, Samples, array, status
 from rollservo_msgs_util.series import run_info
-from rollservo_msgs_util.ros_params import (CONTROLLER_SECTIONS, SectionParameters,
-                                            rejection, scenario_from)
+from rollservo_msgs_util.ros_params import (CONTROLLER_SECTIONS, PLANT_SECTIONS,
+                                            SectionParameters, rejection, scenario_from)
 from rollservo_controller.reference import ReferenceParams
 from rollservo_core.scenario import RunParams
 
@@ -45,8 +45,9 @@ class ControllerNode(Node):
 
     def __init__(self) -> None:
         super().__init__(topics.CONTROLLER_NODE)
+        # plant.*: the nominal model of the model-assisted controllers (the scenario's plant)
         sections = {"scenario.": RunParams, "scenario.reference.": ReferenceParams,
-                    **CONTROLLER_SECTIONS}
+                    **PLANT_SECTIONS, **CONTROLLER_SECTIONS}
         self.sections = SectionParameters(self, sections)
         self.declare_parameter("controller", "ntsmc_adrc", ParameterDescriptor(
             description=f"control law: {', '.join(CONTROLLERS)} (live switch, bumpless)"))
@@ -106,7 +107,7 @@ class ControllerNode(Node):
         """Compile/load every controller's numba kernels before announcing readiness."""
         for name in CONTROLLERS:
             ctrl = make_controller(name, self.scenario.controllers,
-                                   self.scenario.run.control_period_s)
+                                   self.scenario.run.control_period_s, plant=self.scenario.plant)
             ctrl.reset(0.0)
             for _ in range(5):
                 ctrl.step(0.0, 1e-4)
@@ -117,7 +118,7 @@ class ControllerNode(Node):
         self.period_ns = int(round(self.period_s * 1e9))
         self.reference = self.scenario.reference
         self.ctrl = make_controller(self.controller_name, self.scenario.controllers,
-                                    self.period_s)
+                                    self.period_s, plant=self.scenario.plant)
         self.ctrl.reset(position_m)
 
     # -- parameters ---------------------------------------------------------------------
@@ -140,7 +141,8 @@ class ControllerNode(Node):
                 elif not self.sections.owns(p.name) and p.name != "use_sim_time":
                     raise ParameterError(p.name, "not a parameter of this node")
             scenario = scenario_from(values, "ros parameters")
-            make_controller(name, scenario.controllers, scenario.run.control_period_s)
+            make_controller(name, scenario.controllers, scenario.run.control_period_s,
+                            plant=scenario.plant)
         except ValueError as exc:
             self.rejected_parameters += 1
             return rejection(exc)
