@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from rollservo_core.errors import ParameterError
@@ -44,6 +45,18 @@ class LoadParams:
                                              != len(self.eccentricity_amplitudes_n)):
             raise ParameterError("eccentricity_phases_rad",
                                  "needs one phase per entry of eccentricity_amplitudes_n")
+
+
+@numba.njit(cache=True)
+def external_force(t, load_force, amps, omegas, phases):
+    """F(t) = F_L + sum_k A_k cos(w_k t + phi_k) and its rate dF/dt (N, N/s)."""
+    f = load_force
+    fr = 0.0
+    for k in range(amps.shape[0]):
+        arg = omegas[k] * t + phases[k]
+        f += amps[k] * math.cos(arg)
+        fr -= amps[k] * omegas[k] * math.sin(arg)
+    return f, fr
 
 
 def paper_jerk_to_force_amplitude(jerk_amplitude_m_s3: float, angular_frequency_rad_s: float,
@@ -97,13 +110,11 @@ class LoadSchedule:
 
     def disturbance_force(self, t: float) -> float:
         """F_d(t) in N: the paper's disturbance plus roll eccentricity."""
-        amps, omegas, phases = self._harmonics
-        return float(np.sum(amps * np.cos(omegas * t + phases)))
+        return external_force(t, 0.0, *self._harmonics)[0]
 
     def disturbance_force_rate(self, t: float) -> float:
         """dF_d/dt in N/s."""
-        amps, omegas, phases = self._harmonics
-        return float(-np.sum(amps * omegas * np.sin(omegas * t + phases)))
+        return external_force(t, 0.0, *self._harmonics)[1]
 
     def spring(self, t: float) -> np.ndarray:
         """k(t) per rig in N/m."""

@@ -22,7 +22,7 @@ import numpy as np
 
 from rollservo_core.batch import as_batch
 from rollservo_plant.errors import PlantError
-from rollservo_plant.loading import LoadParams, LoadSchedule
+from rollservo_plant.loading import LoadParams, LoadSchedule, external_force
 from rollservo_plant.params import PlantParams
 
 PHYSICAL = 0
@@ -91,18 +91,6 @@ def _derivative(variant, c, s, u, force, force_rate, spring, out):
 
 
 @numba.njit(cache=True)
-def _external_force(t, load_force, amps, omegas, phases):
-    """F(t) = F_L + sum_k A_k cos(w_k t + phi_k) and its rate dF/dt (N, N/s)."""
-    f = load_force
-    fr = 0.0
-    for k in range(amps.shape[0]):
-        arg = omegas[k] * t + phases[k]
-        f += amps[k] * math.cos(arg)
-        fr -= amps[k] * omegas[k] * math.sin(arg)
-    return f, fr
-
-
-@numba.njit(cache=True)
 def _constrain(variant, c, s):
     """Projections after a sub-step: |p_l| <= p_s, spool stroke, cylinder end stops."""
     if variant != PHYSICAL:
@@ -144,7 +132,7 @@ def _integrate(variant, coeffs, state, requested, command, rejected, t0, dt, sub
     fr = np.empty((substeps, 3))
     for j in range(substeps):
         for q in range(3):
-            f[j, q], fr[j, q] = _external_force(t0 + (j + 0.5 * q) * h, load_force, amps,
+            f[j, q], fr[j, q] = external_force(t0 + (j + 0.5 * q) * h, load_force, amps,
                                                 omegas, phases)
     k1 = np.empty(STATES)
     k2 = np.empty(STATES)
@@ -284,9 +272,9 @@ class ServoCylinder:
         """True signals now as an (8, N) array in `TRUTH_ROWS` order (written into `out`)."""
         t, sched = self.t, self.schedule
         out = np.empty((len(self.TRUTH_ROWS), self.batch)) if out is None else out
-        _truth(self._variant_id, self._coeffs, self.state, self.command,
-               sched.load_force(t) + sched.disturbance_force(t),
-               sched.disturbance_force_rate(t), sched.spring(t), out)
+        force, force_rate = external_force(t, sched.load_force(t), *self._harmonics)
+        _truth(self._variant_id, self._coeffs, self.state, self.command, force, force_rate,
+               sched.spring(t), out)
         return out
 
     def truth(self) -> PlantTruth:
