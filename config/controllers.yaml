@@ -8,7 +8,7 @@
         speed2_m_s3: 100.0      # r, second fhan stage
         filter_factor_s: 0.001  # h
       model_eso:                  # model-assisted ZOH ESO (ntsmc_adrc)
-        bandwidth_rad_s: 2000.0
+        bandwidth_rad_s: 4000.0
         current_estimator: true
         fal_alpha2: 1.0
         fal_alpha3: 1.0
@@ -27,10 +27,10 @@
       discrete_ntsmc:             # discrete NTSMC law with -z4 (ntsmc_adrc)
         p: 5
         q: 3
-        bandwidth_rad_s: 4427.0
+        bandwidth_rad_s: 3556.0
         damping: 0.7
         linear_zone_m: 2.0e-5
-        reaching_gain_1_s: 331.0
+        reaching_gain_1_s: 50.0
         switching_gain_m_s3: 0.0
         boundary_layer_m_s2: 0.05
         command_limit: 1.0
@@ -60,10 +60,10 @@
       ntsmc:                    # the paper's NTSMC baseline on the ntsmc_adrc observer and law:
         p: 5                    # no -z4 compensation, sgn-like switching with gain M
         q: 3
-        bandwidth_rad_s: 2644.0
+        bandwidth_rad_s: 3415.0
         damping: 0.7
         linear_zone_m: 2.0e-5
-        reaching_gain_1_s: 637.4
+        reaching_gain_1_s: 395.3
         switching_gain_m_s3: 1000.0
         boundary_layer_m_s2: 1.0e-9
         command_limit: 1.0
@@ -73,7 +73,7 @@
         valve_zero_frequency_rad_s: 2000.0 # extra surface-zero pair with a valve model
         valve_zero_damping: 0.7
       pid_ff:                   # industrial baseline: P(ID) + velocity feed-forward
-        bandwidth_rad_s: 295.3
+        bandwidth_rad_s: 247.8
         integral_time_s: 0.0
         derivative_time_s: 0.0
         derivative_filter_s: 0.002

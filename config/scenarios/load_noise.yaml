@@ -8,6 +8,7 @@
       description: "Loaded (k = 2.5e9 N/m, F_L = 2 MN), 0.5 mm sine, 1 um noise (paper 4.2)"
       duration_s: 10.0
       control_period_s: 0.001
+      command_delay_periods: 1       # one period for transport + computation (the ROS rig)
       plant_substeps: 10
       plant_model: physical
       seed: 1

@@ -6,6 +6,7 @@
       description: "No load, 1 mm sine at 1 rad/s, 75 kN cos t disturbance (paper 4.1)"
       duration_s: 10.0
       control_period_s: 0.001
+      command_delay_periods: 1       # one period for transport + computation (the ROS rig)
       plant_substeps: 10
       plant_model: physical
       seed: 1

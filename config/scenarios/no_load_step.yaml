@@ -5,6 +5,7 @@
       description: "No load, 1 mm step at 0.5 s, 75 kN cos t disturbance (paper 4.1, Fig 8)"
       duration_s: 5.0
       control_period_s: 0.001
+      command_delay_periods: 1       # one period for transport + computation (the ROS rig)
       plant_substeps: 10
       plant_model: physical
       seed: 1

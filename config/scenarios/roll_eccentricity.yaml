@@ -9,6 +9,7 @@
       description: "Roll eccentricity 2 Hz + 2 harmonics (100/30/10 kN) against k, F_L = 2 MN"
       duration_s: 10.0
       control_period_s: 0.001
+      command_delay_periods: 1       # one period for transport + computation (the ROS rig)
       plant_substeps: 10
       plant_model: physical
       seed: 1

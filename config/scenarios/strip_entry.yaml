@@ -9,6 +9,7 @@
       description: "Strip entry at 1 s: F_L 0 -> 2 MN, k 0 -> 2.5e9 N/m, holding position"
       duration_s: 3.0
       control_period_s: 0.001
+      command_delay_periods: 1       # one period for transport + computation (the ROS rig)
       plant_substeps: 10
       plant_model: physical
       seed: 1

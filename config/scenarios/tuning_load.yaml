@@ -7,6 +7,7 @@
       description: "Tuning: loaded (k = 2.5e9 N/m, F_L = 1.5 MN), 0.3 mm sine at 3 rad/s, 15 kN at 2 Hz, 1 um noise"
       duration_s: 5.0
       control_period_s: 0.001
+      command_delay_periods: 1       # one period for transport + computation (the ROS rig)
       plant_substeps: 10
       plant_model: physical
       seed: 22

@@ -9,6 +9,7 @@
       description: "Tuning: loaded, 100 Hz valve, 1 um quantisation, 1-sample delay, 0.2 mm sine at 4 rad/s, 1.5 Hz roll force"
       duration_s: 5.0
       control_period_s: 0.001
+      command_delay_periods: 1       # one period for transport + computation (the ROS rig)
       plant_substeps: 10
       plant_model: physical
       seed: 23

@@ -7,6 +7,7 @@
       description: "Tuning: no load, 0.8 mm sine at 2 rad/s, 40 kN at 3 rad/s, 0.3 um noise"
       duration_s: 5.0
       control_period_s: 0.001
+      command_delay_periods: 1       # one period for transport + computation (the ROS rig)
       plant_substeps: 10
       plant_model: physical
       seed: 21

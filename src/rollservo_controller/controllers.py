@@ -8,6 +8,7 @@ All of them smooth x_d with the same third-order TD, so they track the same traj
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -260,14 +261,21 @@ CONTROLLERS = ("ntsmc_adrc", "ntsmc_adrc_paper", "ntsmc", "pid_ff", "ladrc")
 
 
 def make_controller(name: str, config: ControllerConfig, period_s: float, batch: int = 1,
-                    *, plant: PlantParams | None = None) -> Controller:
+                    *, plant: PlantParams | None = None,
+                    loop_delay_samples: int | None = None) -> Controller:
     """Build controller `name` (one of `CONTROLLERS`).
 
     `plant` is the nominal model from which ``ntsmc_adrc`` and ``ntsmc`` build their
-    observer and law (pass the scenario's plant; default Table 1). ``ntsmc`` is the paper's
-    baseline on the same observer and law: no -z4 compensation, sgn-like switching
-    (boundary layer 1e-9 m/s^2) with a gain M that dominates the disturbance.
+    observer and law (pass the scenario's plant; default Table 1). `loop_delay_samples`,
+    when given, is the known delay of the loop in periods (transducer delay plus command
+    delay, `Scenario.loop_delay_samples`); it replaces ``model_eso.sensor_delay_samples``.
+    ``ntsmc`` is the paper's baseline on the same observer and law: no -z4 compensation,
+    sgn-like switching (boundary layer 1e-9 m/s^2) with a gain M that dominates the
+    disturbance.
     """
+    if loop_delay_samples is not None:
+        config = dataclasses.replace(config, model_eso=dataclasses.replace(
+            config.model_eso, sensor_delay_samples=int(loop_delay_samples)))
     if name == "ntsmc_adrc":
         model = ModelNtsmcAdrcConfig(td=config.td, eso=config.model_eso,
                                      law=config.discrete_ntsmc)

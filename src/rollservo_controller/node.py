@@ -102,12 +102,19 @@ class ControllerNode(Node):
         self.get_logger().info(f"ready: controller {self.controller_name}, "
                                f"T = {self.period_s} s, reference {self.reference.kind}")
 
+    @property
+    def _aim_ahead_s(self) -> float:
+        """How far ahead of a sample its command acts (the scenario's command delay), s."""
+        run = self.scenario.run
+        return run.command_delay_periods * run.control_period_s
+
     # -- set-up -------------------------------------------------------------------------
     def _warm_up(self) -> None:
         """Compile/load every controller's numba kernels before announcing readiness."""
         for name in CONTROLLERS:
             ctrl = make_controller(name, self.scenario.controllers,
-                                   self.scenario.run.control_period_s, plant=self.scenario.plant)
+                                   self.scenario.run.control_period_s, plant=self.scenario.plant,
+                                   loop_delay_samples=self.scenario.loop_delay_samples)
             ctrl.reset(0.0)
             for _ in range(5):
                 ctrl.step(0.0, 1e-4)
@@ -118,7 +125,8 @@ class ControllerNode(Node):
         self.period_ns = int(round(self.period_s * 1e9))
         self.reference = self.scenario.reference
         self.ctrl = make_controller(self.controller_name, self.scenario.controllers,
-                                    self.period_s, plant=self.scenario.plant)
+                                    self.period_s, plant=self.scenario.plant,
+                                   loop_delay_samples=self.scenario.loop_delay_samples)
         self.ctrl.reset(position_m)
 
     # -- parameters ---------------------------------------------------------------------
@@ -142,7 +150,8 @@ class ControllerNode(Node):
                     raise ParameterError(p.name, "not a parameter of this node")
             scenario = scenario_from(values, "ros parameters")
             make_controller(name, scenario.controllers, scenario.run.control_period_s,
-                            plant=scenario.plant)
+                            plant=scenario.plant,
+                            loop_delay_samples=scenario.loop_delay_samples)
         except ValueError as exc:
             self.rejected_parameters += 1
             return rejection(exc)
@@ -212,9 +221,12 @@ class ControllerNode(Node):
             self.missed_samples += (stamp - last) // self.period_ns - 1
         self._last_stamp_ns = stamp
         self._last_y = y
-        x_d = self.setpoint if self.setpoint is not None else \
-            reference_position(self.reference, stamp * 1e-9)
-        u = float(self.ctrl.step(y, x_d)[0])
+        if self.setpoint is not None:
+            x_d = aim = self.setpoint
+        else:  # the command acts command_delay_periods later: aim at that period
+            x_d = reference_position(self.reference, stamp * 1e-9)
+            aim = reference_position(self.reference, stamp * 1e-9 + self._aim_ahead_s)
+        u = float(self.ctrl.step(y, aim)[0])
         seq = str(self.samples)
         cmd = joint_state((topics.VALVE_JOINT,), (u,), 0, frame_id=seq)
         cmd.header.stamp = msg.header.stamp

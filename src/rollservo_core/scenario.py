@@ -42,6 +42,9 @@ class RunParams:
     plant_model: str = spec("physical", choices=("physical", "third_order"))
     seed: int = spec(1, "1", low=0, doc="measurement-noise seed")
     settle_time_s: float = spec(2.0, "s", low=0.0, doc="metrics '_after_settle' start")
+    command_delay_periods: int = spec(
+        0, "1", low=0, high=10, doc="the command computed from the sample at t_k acts from "
+        "t_(k+d); d = 1 is the digital loop with one period for transport and computation")
 
 
 @dataclass(frozen=True)
@@ -59,6 +62,11 @@ class Scenario:
     @property
     def name(self) -> str:
         return self.run.name
+
+    @property
+    def loop_delay_samples(self) -> int:
+        """Delay of the loop in periods: transducer delay plus command delay."""
+        return self.sensor.delay_samples + self.run.command_delay_periods
 
 
 _SCENARIO_SECTIONS = {"reference": ReferenceParams, "load": LoadParams, "sensor": SensorParams}

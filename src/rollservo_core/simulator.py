@@ -19,9 +19,11 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
              plants: Sequence[PlantParams] | None = None) -> list[TimeSeries]:
     """Run `controller` on `scenario`; one `TimeSeries` per rig.
 
-    At sample k (t_k = k T): y_k = sensor(x(t_k)), u_k = controller(y_k, x_d(t_k)), and the
-    plant integrates [t_k, t_k + T] with u_k held. `plants` runs a batch with those
-    parameter sets (the controllers keep the nominal gains); default one nominal rig.
+    At sample k (t_k = k T): y_k = sensor(x(t_k)), u_k = controller(y_k, x_d(t_k + d T)),
+    and the plant integrates [t_k, t_k + T] with u_(k-d) held, d the scenario's
+    ``command_delay_periods`` (the controller aims at the period its command acts in;
+    u = 0 before the first command arrives). `plants` runs a batch with those parameter
+    sets (the controllers keep the nominal gains); default one nominal rig.
     """
     run = scenario.run
     T = run.control_period_s
@@ -31,7 +33,9 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
     plant = ServoCylinder(params, scenario.load, variant=run.plant_model,
                           substeps=run.plant_substeps)
     sensor = PositionSensor(scenario.sensor, run.seed)
-    ctrl = make_controller(controller, scenario.controllers, T, batch, plant=scenario.plant)
+    ctrl = make_controller(controller, scenario.controllers, T, batch, plant=scenario.plant,
+                           loop_delay_samples=scenario.loop_delay_samples)
+    delay = run.command_delay_periods
     x0 = reference_position(scenario.reference, 0.0) if scenario.reference.kind != "step" \
         else scenario.reference.offset_m
     plant.reset(position_m=x0)
@@ -40,6 +44,8 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
     t = np.arange(n) * T
     x_d = np.array([reference_position(scenario.reference, tk) for tk in t])
     x_d_batch = np.repeat(x_d[:, None], batch, axis=1)
+    aim = np.array([reference_position(scenario.reference, tk + delay * T) for tk in t])
+    aim_batch = np.repeat(aim[:, None], batch, axis=1)
     truth = np.empty((n, len(plant.TRUTH_ROWS), batch))
     y_log = np.empty((n, batch))
     u_log = np.empty((n, batch))
@@ -48,13 +54,12 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
     for k in range(n):
         plant.truth_array(truth[k])
         y = sensor.measure(plant.position_m)
-        u = ctrl.step(y, x_d_batch[k])
+        u_log[k] = ctrl.step(y, aim_batch[k])
         y_log[k] = y
-        u_log[k] = u
         ref_log[k] = ctrl.reference
         if has_eso:
             z_log[k] = ctrl.estimate
-        plant.step(u, T)
+        plant.step(u_log[k - delay] if k >= delay else np.zeros(batch), T)
     rows = {name: truth[:, j] for j, name in enumerate(plant.TRUTH_ROWS)}
     out = {"x_d": x_d_batch, "x": rows["position_m"], "y": y_log,
            "u": u_log, "p_l": rows["load_pressure_pa"]}

@@ -50,6 +50,8 @@ RECORDER_QUEUE_DEPTH = 10000
 """Recorder subscription depth: 10 s per 1 kHz topic, so a recorder starved for a while on
 a busy host (its Python executor falls behind while DDS keeps receiving) loses nothing."""
 RECORDER_FLUSH_INTERVAL_S = 0.25
+RECORDER_NICE = -20
+"""Nice value of the recorder process (needs the permission to raise priority)."""
 """Recorder flush period: a kill -9 loses at most this plus the recorder's backlog."""
 RECORDER_CATCH_UP_S = 30.0
 """After the nodes stop: longest wait for the recorder to write what it has queued."""
@@ -339,8 +341,13 @@ class Rig:
                 "--queue-depth", str(RECORDER_QUEUE_DEPTH),
                 "--flush-interval", str(RECORDER_FLUSH_INTERVAL_S)]
         # normal scheduler on purpose: a SCHED_FIFO recorder starved the monitor for
-        # seconds on this 2-core host
+        # seconds on this 2-core host; a higher nice priority than the monitor (whose reader
+        # is 10 s deep) keeps the recorder's backlog, i.e. what a kill -9 loses, short
         proc = self._spawn("recorder", argv, stdout_pipe=True, stderr_path=log)
+        try:
+            os.setpriority(os.PRIO_PROCESS, proc.pid, RECORDER_NICE)
+        except OSError:  # not permitted: stay at the launcher's priority
+            pass
 
         def read() -> None:
             for line in proc.stdout:

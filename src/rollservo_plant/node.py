@@ -2,8 +2,9 @@
 
 Tick k (simulated time t_k = k T, T = ``scenario.control_period_s``):
 
-1. take the newest valid valve command (zero-order hold) — the answer to sample k-1 when
-   the loop keeps up, exactly as the offline simulator applies u_{k-1} over [t_{k-1}, t_k];
+1. take the valve command that answers sample k-1-d (d = ``scenario.command_delay_periods``)
+   — exactly as the offline simulator applies u_(k-1-d) over [t_(k-1), t_k]; if it has not
+   arrived, hold the newest earlier one (counted as a stale command);
 2. integrate the core model over T with the scenario's sub-steps (tick 0 only resets);
 3. publish the measured position y(t_k) and the analysis truth, both stamped t_k.
 
@@ -35,6 +36,7 @@ from rollservo_plant.model import ServoCylinder
 from rollservo_plant.sensor import PositionSensor
 
 _RING = 4096  # publish wall times kept for round-trip measurement (4 s at 1 kHz)
+_CMD_RING = 16  # received commands kept by sample index (for the command delay)
 
 
 class PlantNode(Node):
@@ -121,7 +123,8 @@ class PlantNode(Node):
         self.model.reset(position_m=x0)
         self.sensor.reset()
         self._cmd_u = 0.0
-        self._cmd_stamp_ns = -1
+        self._cmd_sample = -1
+        self._cmd_by_sample: list[tuple[int, float]] = [(-1, 0.0)] * _CMD_RING
         self._cmd_rx_ns: int | None = None
         self._start_ns = time.monotonic_ns()
 
@@ -165,8 +168,7 @@ class PlantNode(Node):
         j = stamp // self.period_ns
         if self._running and 0 <= j <= self.k and self.k - j < _RING:
             self.rtt.add(rx - self._pub_wall[j % _RING])
-        self._cmd_u = u
-        self._cmd_stamp_ns = stamp
+        self._cmd_by_sample[j % _CMD_RING] = (j, u)
         self._cmd_rx_ns = rx
 
     def _tick(self) -> None:
@@ -218,7 +220,15 @@ class PlantNode(Node):
         if self.fail_safe and rx is not None and age <= self._timeout_ns:
             self.fail_safe = False
             self._publish_diagnostics()
-        if self._cmd_stamp_ns != (k - 1) * self.period_ns:
+        # the answer to sample k - 1 - d acts over [t_(k-1), t_k] (d = command delay);
+        # if it is not here yet, the newest earlier answer is held (a stale command)
+        wanted = k - 1 - self.scenario.run.command_delay_periods
+        for j in range(wanted, max(self._cmd_sample, wanted - _CMD_RING + 1, -1), -1):
+            sample, u = self._cmd_by_sample[j % _CMD_RING]
+            if sample == j:
+                self._cmd_u, self._cmd_sample = u, j
+                break
+        if self._cmd_sample != wanted and wanted >= 0:
             self.stale_commands += 1
         return self._cmd_u
 
