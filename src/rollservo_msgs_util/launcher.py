@@ -22,6 +22,7 @@ on without it and its ``error:`` line is reported at the end.
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import signal
 import subprocess
@@ -49,10 +50,10 @@ RECORDER_READY_TIMEOUT_S = 30.0
 RECORDER_QUEUE_DEPTH = 10000
 """Recorder subscription depth: 10 s per 1 kHz topic, so a recorder starved for a while on
 a busy host (its Python executor falls behind while DDS keeps receiving) loses nothing."""
-RECORDER_FLUSH_INTERVAL_S = 0.25
+RECORDER_FLUSH_INTERVAL_S = 0.1
+"""Recorder flush period: a kill -9 loses at most this plus the recorder's backlog."""
 RECORDER_NICE = -20
 """Nice value of the recorder process (needs the permission to raise priority)."""
-"""Recorder flush period: a kill -9 loses at most this plus the recorder's backlog."""
 RECORDER_CATCH_UP_S = 30.0
 """After the nodes stop: longest wait for the recorder to write what it has queued."""
 
@@ -101,6 +102,9 @@ class RigMonitor:
               topics.ESTIMATE)
 
     def __init__(self, domain_id: int) -> None:
+        # objects alive now never die during the run: keep them out of the cyclic GC, whose
+        # full collections would otherwise rescan them while 5 kHz of messages arrive
+        gc.freeze()
         import rclpy
         from rclpy.context import Context
         from rclpy.node import Node
