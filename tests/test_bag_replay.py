@@ -11,21 +11,17 @@ import random
 import struct
 import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
 
 import pytest
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64
 
 from rollservo_msgs_util.bag import QosProfile as BagQos
 from rollservo_msgs_util.bag import Rosbag2McapWriter
 from rollservo_msgs_util.bag.replay import publisher_qos
+from ros_helpers import RawSubscriber
 
 T0 = 1_700_000_000_000_000_000  # ns
 N = 1500
@@ -59,39 +55,11 @@ def bag(tmp_path) -> Path:
     return tmp_path / "bag"
 
 
-class Subscriber:
-    """Raw subscriptions collecting (data, rmw receive time ns) per topic."""
+class Subscriber(RawSubscriber):
+    """Raw reliable subscriptions of the replay tests (5000 deep)."""
 
     def __init__(self, domain: int, topics: dict[str, type]) -> None:
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain)
-        self.node = rclpy.create_node("bag_test_subscriber", context=self.context)
-        self.got: dict[str, list[tuple[bytes, int]]] = {t: [] for t in topics}
-        qos = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE)
-        for topic, cls in topics.items():
-            self.node.create_subscription(
-                cls, topic, lambda data, info, t=topic: self.got[t].append(
-                    (data, info["received_timestamp"])), qos, raw=True)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self._stop = False
-        self._thread = threading.Thread(target=self._spin, daemon=True)
-        self._thread.start()
-
-    def _spin(self) -> None:
-        while not self._stop:
-            self.executor.spin_once(timeout_sec=0.05)
-
-    def wait_count(self, topic: str, n: int, timeout: float = 10.0) -> None:
-        end = time.monotonic() + timeout
-        while len(self.got[topic]) < n and time.monotonic() < end:
-            time.sleep(0.01)
-
-    def close(self) -> None:
-        self._stop = True
-        self._thread.join(5)
-        self.node.destroy_node()
-        self.context.try_shutdown()
+        super().__init__(domain, topics, depth=5000, name="bag_test_subscriber")
 
 
 @pytest.fixture

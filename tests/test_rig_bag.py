@@ -12,24 +12,20 @@ import math
 import random
 import subprocess
 import sys
-import threading
 import time
 import warnings
 from pathlib import Path
 
 import pytest
-import rclpy
 import yaml
 from mcap.reader import make_reader
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosbags.highlevel import AnyReader
 
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.bag import BagReader, BagTruncatedWarning
 from rollservo_msgs_util.launcher import EXIT_RECORDING_FAILED, Rig
 from rollservo_msgs_util.report import build_report
+from ros_helpers import RawSubscriber
 
 ROOT = Path(__file__).resolve().parents[1]
 DURATION_S = 5.0
@@ -117,39 +113,11 @@ def test_bag_reads_with_mcap_reader_summary_schemas_and_channel_qos(run):
         assert n == summary.statistics.channel_message_counts[channels[topics.POSITION].id]
 
 
-class _Subscriber:
-    """Raw reliable subscription in this process: (bytes, rmw receive time ns)."""
-
-    def __init__(self, domain: int, topic: str, kind: type) -> None:
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain)
-        self.node = rclpy.create_node("rig_bag_test_subscriber", context=self.context)
-        self.got: list[tuple[bytes, int]] = []
-        self.node.create_subscription(
-            kind, topic, lambda data, info: self.got.append((data, info["received_timestamp"])),
-            QoSProfile(depth=10000, reliability=ReliabilityPolicy.RELIABLE), raw=True)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self._stop = False
-        self._thread = threading.Thread(target=self._spin, daemon=True)
-        self._thread.start()
-
-    def _spin(self) -> None:
-        while not self._stop:
-            self.executor.spin_once(timeout_sec=0.05)
-
-    def close(self) -> None:
-        self._stop = True
-        self._thread.join(5)
-        self.node.destroy_node()
-        self.context.try_shutdown()
-
-
 def test_replay_delivers_recorded_positions_at_recorded_rate_with_identical_bytes(run):
     bag, _, _ = run
     recorded = list(BagReader(bag).messages([topics.POSITION]))
     rec_hz = (len(recorded) - 1) / ((recorded[-1].log_time_ns - recorded[0].log_time_ns) / 1e9)
-    sub = _Subscriber(_domains[1], topics.POSITION, topics.TYPES[topics.POSITION])
+    sub = RawSubscriber(_domains[1], {topics.POSITION: topics.TYPES[topics.POSITION]})
     try:
         proc = subprocess.run(
             [sys.executable, "-m", "rollservo_msgs_util", "replay", str(bag), "--domain-id",
@@ -157,12 +125,13 @@ def test_replay_delivers_recorded_positions_at_recorded_rate_with_identical_byte
             capture_output=True, text=True, timeout=120)
         assert proc.returncode == 0, proc.stderr
         deadline = time.monotonic() + 10.0
-        while len(sub.got) < len(recorded) and time.monotonic() < deadline:
+        while len(sub.got[topics.POSITION]) < len(recorded) and time.monotonic() < deadline:
             time.sleep(0.01)  # waiting on data: the Python executor may lag DDS
     finally:
         sub.close()
-    assert [d for d, _ in sub.got] == [m.data for m in recorded]
-    times = [t for _, t in sub.got]
+    got = sub.got[topics.POSITION]
+    assert [d for d, _ in got] == [m.data for m in recorded]
+    times = [t for _, t in got]
     got_hz = (len(times) - 1) / ((times[-1] - times[0]) / 1e9)
     print(f"recorded {rec_hz:.1f} Hz, replayed {got_hz:.1f} Hz, {len(times)} messages")
     assert got_hz == pytest.approx(rec_hz, rel=0.05)
