@@ -13,6 +13,14 @@ import matplotlib.pyplot as plt  # noqa: E402
 from rollservo_core.timeseries import TimeSeries  # noqa: E402
 
 
+def save_png(fig, path: Path) -> Path:
+    """Lay out `fig`, write it to `path` as PNG, close it; returns `path`."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _label(ts: TimeSeries) -> str:
     return str(ts.meta.get("controller", "?"))
 
@@ -26,11 +34,7 @@ def plot_comparison(series: Sequence[TimeSeries], out_dir: str | Path, *,
     paths = []
 
     def save(fig, name: str) -> None:
-        path = out_dir / f"{prefix}_{name}.png"
-        fig.tight_layout()
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
+        paths.append(save_png(fig, out_dir / f"{prefix}_{name}.png"))
 
     fig, ax = plt.subplots(figsize=(8, 4))
     ax.plot(series[0].t, series[0]["x_d"] * 1e3, "k--", lw=1.2, label="x_d")

@@ -407,10 +407,7 @@ def format_sweep_table(result: SweepResult) -> str:
 
 def plot_sweep(result: SweepResult, out_dir: str | Path) -> list[Path]:
     """PNG per controller (histogram of max |e| after settle, % of amplitude) and an ECDF."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from rollservo_core.plots import plt, save_png
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -440,11 +437,7 @@ def plot_sweep(result: SweepResult, out_dir: str | Path) -> list[Path]:
                ylabel="draws", title=title)
         ax.legend()
         ax.grid(alpha=0.3)
-        fig.tight_layout()
-        path = out_dir / f"{result.scenario}_sweep_{name}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
+        paths.append(save_png(fig, out_dir / f"{result.scenario}_sweep_{name}.png"))
     fig, ax = plt.subplots(figsize=(7, 4))
     for name, r in result.controllers.items():
         err = np.sort(np.where(np.isfinite(r.max_abs_error_after_settle_m),
@@ -457,11 +450,7 @@ def plot_sweep(result: SweepResult, out_dir: str | Path) -> list[Path]:
                                               f"{result.draws} draws")
     ax.legend()
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path = out_dir / f"{result.scenario}_sweep_cdf.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    paths.append(path)
+    paths.append(save_png(fig, out_dir / f"{result.scenario}_sweep_cdf.png"))
     return paths
 
 

@@ -145,10 +145,7 @@ def _percentiles_us(values_ns: np.ndarray) -> str:
 
 def plot_timing(report: BagReport, out_dir: str | Path, *, prefix: str) -> list[Path]:
     """Loop-period and round-trip histograms (PNG); returns the paths."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from rollservo_core.plots import plt, save_png
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -164,10 +161,7 @@ def plot_timing(report: BagReport, out_dir: str | Path, *, prefix: str) -> list[
            title=f"{prefix}: loop period ({_percentiles_us(report.periods_ns)})", yscale="log")
     ax.legend()
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    paths.append(out_dir / f"{prefix}_loop_period.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    paths.append(save_png(fig, out_dir / f"{prefix}_loop_period.png"))
 
     fig, ax = plt.subplots(figsize=(8, 4))
     for values, label in ((report.round_trip_publish_ns, "controller send - plant send"),
@@ -179,10 +173,7 @@ def plot_timing(report: BagReport, out_dir: str | Path, *, prefix: str) -> list[
            title=f"{prefix}: round-trip latency", yscale="log")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    paths.append(out_dir / f"{prefix}_round_trip.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    paths.append(save_png(fig, out_dir / f"{prefix}_round_trip.png"))
     return paths
 
 
