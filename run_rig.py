@@ -50,14 +50,22 @@ def build_parser() -> argparse.ArgumentParser:
                      help="ROS_DOMAIN_ID of the rig's processes (isolates concurrent rigs)")
     rig.add_argument("--executor", choices=("events", "single"), default="events",
                      help="rclpy executor of the nodes (README: why events)")
-    rig.add_argument("--rt-priority", type=int, default=20,
-                     help="SCHED_FIFO priority for plant and controller (0: normal "
-                          "scheduler; falls back to it with a warning when not permitted)")
+    rig.add_argument("--rt-priority", type=int, default=20, choices=range(0, 99),
+                     metavar="0..98",
+                     help="SCHED_FIFO priority of the loop threads of plant and controller "
+                          "(0: normal scheduler; falls back to it with a warning when not "
+                          "permitted; a watchdog demotes a thread that spins)")
     rig.add_argument("--log-dir", help="write node logs here instead of the terminal")
     rig.add_argument("--bag-dir", default="bags", metavar="DIR",
                      help="record every topic to DIR/<scenario>-<timestamp>/ (rosbag2 MCAP; "
-                          "default bags/); a failed recording exits 3 after the metrics")
-    rig.add_argument("--no-record", action="store_true", help="do not record a bag")
+                          "default bags/); a failed recording exits 3")
+    rig.add_argument("--no-record", action="store_true",
+                     help="keep no bag (the run is recorded to a temporary directory for "
+                          "the metrics and deleted at exit)")
+    rig.add_argument("--max-loop-faults", type=float, default=1e-3, metavar="FRACTION",
+                     help="stale commands + samples the controller missed, as a fraction "
+                          "of the plant ticks, above which the run is untrustworthy "
+                          "(exit 4; default 0.001)")
     return parser
 
 

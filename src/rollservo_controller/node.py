@@ -31,7 +31,7 @@ from rollservo_controller.controllers import CONTROLLERS, make_controller
 from rollservo_controller.reference import reference_position
 from rollservo_core.errors import ParameterError
 from rollservo_msgs_util import topics
-from rollservo_msgs_util.convert import joint_state, ns_from_stamp
+from rollservo_msgs_util.convert import NamedValuesMessage, ns_from_stamp
 from rollservo_msgs_util.diagnostics import OK, WARN, LoopStats, Samples, array, status
 from rollservo_msgs_util.series import run_info
 from rollservo_msgs_util.ros_params import (CONTROLLER_SECTIONS, PLANT_SECTIONS,
@@ -61,6 +61,7 @@ class ControllerNode(Node):
         self.controller_name = name
         self._gap_ns = int(self.get_parameter("resync_gap_s").value * 1e9)
         self._pending: dict | None = None
+        self.realtime = None  # set by node_main (rt_demotions on /diagnostics)
         self.add_on_set_parameters_callback(self._check_params)
         self.add_post_set_parameters_callback(self._apply_params)
 
@@ -77,6 +78,10 @@ class ControllerNode(Node):
         self.missed_samples = 0
         self.resyncs = 0
         self.switches = 0
+        self.published_estimates = 0
+        self._msg_command = NamedValuesMessage((topics.VALVE_JOINT,))
+        self._msg_reference = NamedValuesMessage(topics.REFERENCE_FIELDS)
+        self._msg_estimate = NamedValuesMessage(topics.ESTIMATE_FIELDS)
         self.stats = LoopStats(self.period_s)
         self.compute = Samples()
 
@@ -228,24 +233,19 @@ class ControllerNode(Node):
             aim = reference_position(self.reference, stamp * 1e-9 + self._aim_ahead_s)
         u = float(self.ctrl.step(y, aim)[0])
         seq = str(self.samples)
-        cmd = joint_state((topics.VALVE_JOINT,), (u,), 0, frame_id=seq)
-        cmd.header.stamp = msg.header.stamp
-        self.pub_command.publish(cmd)
+        self.pub_command.publish(self._msg_command.fill(stamp, (u,), seq))
         self.compute.add(time.monotonic_ns() - rx)
         ref = self.ctrl.reference[0]
-        rmsg = joint_state(topics.REFERENCE_FIELDS, (x_d, ref[0], ref[1], ref[2], ref[3]), 0,
-                           frame_id=seq)
-        rmsg.header.stamp = msg.header.stamp
-        self.pub_reference.publish(rmsg)
+        self.pub_reference.publish(self._msg_reference.fill(
+            stamp, (x_d, ref[0], ref[1], ref[2], ref[3]), seq))
         z = self.ctrl.estimate
         if z is not None:
-            emsg = joint_state(topics.ESTIMATE_FIELDS, z[0], 0, frame_id=seq)
-            emsg.header.stamp = msg.header.stamp
-            self.pub_estimate.publish(emsg)
+            self.pub_estimate.publish(self._msg_estimate.fill(stamp, z[0], seq))
+            self.published_estimates += 1
         self.samples += 1
 
     # -- diagnostics --------------------------------------------------------------------
-    def _publish_diagnostics(self) -> None:
+    def _publish_diagnostics(self, final: bool = False) -> None:
         now = time.monotonic_ns()
         values = self.stats.window(now)
         values.update(self.compute.window("sample_to_command_us", 1e-3))
@@ -258,6 +258,10 @@ class ControllerNode(Node):
             "rejected_measurements_core": int(np.sum(self.ctrl.rejected_measurements)),
             "missed_samples": self.missed_samples, "resyncs": self.resyncs,
             "rebuilds": self.switches,
+            "published_command": self.samples, "published_reference": self.samples,
+            "published_estimate": self.published_estimates,
+            "rt_demotions": self.realtime.demotions if self.realtime else 0,
+            "final": final,
             "position_writers_matched": self.sub_position.get_publisher_count(),
             "command_readers_matched": self.pub_command.get_subscription_count(),
             "reference_readers_matched": self.pub_reference.get_subscription_count(),
@@ -271,7 +275,9 @@ class ControllerNode(Node):
         self.pub_diag.publish(msg)
 
     def on_shutdown(self) -> None:
-        # let reliable readers (monitor, recorder) receive the last samples first (<= 2 s)
+        # final counters, then let reliable readers (launcher, recorder) receive the last
+        # samples first (<= 2 s)
         from rclpy.duration import Duration
-        for pub in (self.pub_command, self.pub_reference, self.pub_estimate):
+        self._publish_diagnostics(final=True)
+        for pub in (self.pub_command, self.pub_reference, self.pub_estimate, self.pub_diag):
             pub.wait_for_all_acked(Duration(seconds=2))

@@ -49,6 +49,10 @@ def _parser() -> argparse.ArgumentParser:
                      help="subscription queue depth in messages (default 1000)")
     rec.add_argument("--discovery-interval", type=float, default=0.5, metavar="S",
                      help="graph polling period in s (default 0.5)")
+    rec.add_argument("--rt-priority", type=int, default=0, choices=range(0, 99),
+                     metavar="0..98",
+                     help="SCHED_FIFO priority of the Fast DDS reception threads only "
+                          "(0: normal scheduler; the Python writer thread always is)")
     rec.add_argument("--flush-interval", type=float, default=0.5, metavar="S",
                      help="longest time recorded messages stay in memory only, s "
                           "(default 0.5; what a kill -9 can lose on top of the "
@@ -148,7 +152,8 @@ def _record(args: argparse.Namespace) -> int:
     recorder = Recorder(args.output, domain_id=args.domain_id, exclude=args.exclude,
                         compression=args.compression, queue_depth=args.queue_depth,
                         discovery_interval_s=args.discovery_interval,
-                        flush_interval_s=args.flush_interval)
+                        flush_interval_s=args.flush_interval,
+                        rt_priority=args.rt_priority)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: recorder.request_stop())
     try:

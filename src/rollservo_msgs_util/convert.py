@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from array import array
 from collections.abc import Sequence
 
 from builtin_interfaces.msg import Time
@@ -10,26 +11,28 @@ from sensor_msgs.msg import JointState
 NS_PER_S = 1_000_000_000
 
 
-def stamp_from_ns(ns: int) -> Time:
-    """builtin_interfaces/Time from integer nanoseconds (simulated time)."""
-    return Time(sec=ns // NS_PER_S, nanosec=ns % NS_PER_S)
-
-
 def ns_from_stamp(stamp: Time) -> int:
     return stamp.sec * NS_PER_S + stamp.nanosec
 
 
-def joint_state(names: Sequence[str], values: Sequence[float], stamp_ns: int,
-                frame_id: str = "") -> JointState:
-    """JointState whose ``position`` carries `values` (one per name)."""
-    msg = JointState()
-    msg.header.stamp = stamp_from_ns(stamp_ns)
-    msg.header.frame_id = frame_id
-    msg.name = list(names)
-    msg.position = [float(v) for v in values]
-    return msg
+class NamedValuesMessage:
+    """One reusable named-value JointState per topic: names set once, then per publish
+    only the stamp, the values and (optionally) ``header.frame_id``.
 
+    rclpy serialises a message inside ``publish``, so reusing it is safe; the values go in
+    as ``array('d')``, which the generated setter takes without a per-element check.
+    """
 
-def named_values(msg: JointState) -> dict[str, float]:
-    """{name: value} of a named-value JointState."""
-    return dict(zip(msg.name, msg.position))
+    def __init__(self, names: Sequence[str], frame_id: str = "") -> None:
+        self.msg = JointState()
+        self.msg.name = list(names)
+        self.msg.header.frame_id = frame_id
+
+    def fill(self, stamp_ns: int, values: Sequence[float],
+             frame_id: str | None = None) -> JointState:
+        stamp = self.msg.header.stamp
+        stamp.sec, stamp.nanosec = divmod(stamp_ns, NS_PER_S)
+        if frame_id is not None:
+            self.msg.header.frame_id = frame_id
+        self.msg.position = array("d", values)
+        return self.msg

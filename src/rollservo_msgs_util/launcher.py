@@ -3,30 +3,33 @@
 `run_rig(args)` is the body of ``run_rig.py`` without ``--offline`` (it takes the parsed
 arguments of ``run_rig.py``); `Rig` is the same for tests and benchmarks.
 
-Sequence: start the bag recorder (``python -m rollservo_msgs_util record``) and wait for its
-``READY`` line, start the extra commands, then plant and controller with ``ROS_DOMAIN_ID``
-set; wait until every endpoint is matched (the in-process monitor's readers see the
-writers; the controller reports the position writer and, with a recorder, 3 command and
-2 reference/estimate readers; the plant accepts ``running:=true`` only when its position
-topic has the controller, the monitor and the recorder as readers, its truth topic the
-monitor and the recorder, and its command topic a writer), so the recorder holds tick 0;
-run the scenario for its duration in simulated time, or until Ctrl-C; stop the nodes, then
-the extra commands, then the recorder; build a `TimeSeries` from what the nodes published
-with `rollservo_msgs_util.series` (the same conversion the bag report uses) and print the
-same metrics as the offline runner.
+Sequence: the launcher's own node (`RigMonitor`: /diagnostics, graph, parameters) comes up
+and watches the graph for another rig on the domain while the bag recorder
+(``python -m rollservo_msgs_util record``) starts; the launcher refuses to go on if it finds
+one. Then the extra commands, plant and controller with ``ROS_DOMAIN_ID`` set; it waits until
+every endpoint is matched (the controller reports the position writer, 2 command readers
+(plant, recorder) and the recorder on reference and estimate; the plant accepts
+``running:=true`` only when its position topic has the controller and the recorder as
+readers, its truth topic the recorder, and its command topic a writer), so the bag holds
+tick 0. The plant runs the scenario for its duration in simulated time and stops by itself
+(or Ctrl-C / SIGTERM stops the run); then the nodes are stopped (each publishes its final
+counters on /diagnostics), the recorder once the bag holds every published message, and the
+metrics are computed from the bag by `rollservo_msgs_util.report` — the same code as
+``report`` on a recorded bag. Nothing the launcher holds grows with the run.
 
-A recorder that fails (unwritable directory, disk full) never stops the rig: the run goes
-on without it and its ``error:`` line is reported at the end.
+`rollservo_msgs_util.health.assess_run` judges the run from the final counters and the bag;
+``run_rig.py`` exits non-zero with one line per reason when it cannot be trusted.
 """
 
 from __future__ import annotations
 
 import argparse
-import gc
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Sequence
@@ -34,28 +37,35 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-
-from rollservo_core.metrics import compute_metrics, format_table, write_metrics_json
+from rollservo_core.metrics import format_table, write_metrics_json
 from rollservo_core.scenario import load_scenario, resolve_scenario_path
 from rollservo_core.timeseries import TimeSeries
 from rollservo_msgs_util import topics
+from rollservo_msgs_util.health import (EXIT_DOMAIN_IN_USE, EXIT_NODE_FAILED, EXIT_OK,
+                                        EXIT_RECORDING_FAILED, EXIT_UNTRUSTWORTHY,
+                                        EXIT_USAGE, PUBLISHED_KEYS, HealthLimits,
+                                        assess_run)
 from rollservo_msgs_util.ros_params import params_files
-from rollservo_msgs_util.series import TopicData, decode_joint_states, parse_run_info, \
-    timeseries_from_topics
 
+LAUNCHER_NODE = "rollservo_rig_launcher"
+RIG_NODE_NAMES = (topics.PLANT_NODE, topics.CONTROLLER_NODE, LAUNCHER_NODE)
+"""Nodes that belong to a rig: one of each per domain."""
+DOMAIN_CHECK_WINDOW_S = 2.0
+"""How long the graph is watched for another rig before this one starts its nodes."""
 STOP_TIMEOUT_S = 10.0
 """How long a process gets to exit after SIGINT before it is killed."""
 RECORDER_READY_TIMEOUT_S = 30.0
-"""How long the recorder gets to print READY before the rig runs without it."""
+"""How long the recorder gets to print READY."""
 RECORDER_QUEUE_DEPTH = 10000
 """Recorder subscription depth: 10 s per 1 kHz topic, so a recorder starved for a while on
 a busy host (its Python executor falls behind while DDS keeps receiving) loses nothing."""
 RECORDER_FLUSH_INTERVAL_S = 0.1
 """Recorder flush period: a kill -9 loses at most this plus the recorder's backlog."""
-RECORDER_NICE = -20
-"""Nice value of the recorder process (needs the permission to raise priority)."""
 RECORDER_CATCH_UP_S = 30.0
 """After the nodes stop: longest wait for the recorder to write what it has queued."""
+WALL_LIMIT_FACTOR, WALL_LIMIT_EXTRA_S = 1.5, 10.0
+"""A run that has not completed after factor x duration + extra s of wall time is stopped
+(and reported cut short)."""
 
 
 def node_command(package: str, scenario: str | Path, *, executor: str = "events",
@@ -72,39 +82,15 @@ def node_command(package: str, scenario: str | Path, *, executor: str = "events"
     return argv
 
 
-def _fifo(priority: int):
-    """preexec_fn: SCHED_FIFO `priority` for the child, normal scheduler if not permitted."""
-    def apply() -> None:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        except (OSError, AttributeError):
-            pass
-    return apply
-
-
-@dataclass
-class _Stream:
-    """Raw (serialised) messages of one topic, appended by the monitor's callback."""
-
-    raw: list = field(default_factory=list)
-    rx_ns: list = field(default_factory=list)
-    total: int = 0  # also counts messages received while not recording
-
-
 class RigMonitor:
-    """In-process rclpy node that collects the rig topics without deserialising them.
+    """In-process rclpy node of the launcher: /diagnostics, the ROS graph, parameters.
 
-    Raw subscriptions keep the per-message cost to a list append, so one Python thread
-    keeps up with 5 topics at 1 kHz (the counts are checked in the tests and printed).
+    It reads no 1 kHz topic (the recorder does; the metrics come from the bag), so its
+    memory and CPU do not grow with the run. It keeps the newest /diagnostics status of
+    each node and the final one a node publishes when it shuts down.
     """
 
-    TOPICS = (topics.POSITION, topics.TRUTH, topics.REFERENCE, topics.COMMAND,
-              topics.ESTIMATE)
-
     def __init__(self, domain_id: int) -> None:
-        # objects alive now never die during the run: keep them out of the cyclic GC, whose
-        # full collections would otherwise rescan them while 5 kHz of messages arrive
-        gc.freeze()
         import rclpy
         from rclpy.context import Context
         from rclpy.node import Node
@@ -113,19 +99,9 @@ class RigMonitor:
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain_id,
                    signal_handler_options=SignalHandlerOptions.NO)
-        self.node = Node("rollservo_rig_monitor", context=self.context)
-        self.streams = {name: _Stream() for name in self.TOPICS}
-        self.recording = False
-        self.subs = {}
-        for name in self.TOPICS:
-            self.subs[name] = self.node.create_subscription(
-                topics.TYPES[name], name, self._make_cb(self.streams[name]),
-                topics.RECORD_SUB_QOS, raw=True)
-        self.run_infos: list[dict[str, Any]] = []
-        self.sub_run_info = self.node.create_subscription(
-            topics.TYPES[topics.RUN_INFO], topics.RUN_INFO, self._on_run_info,
-            topics.RUN_INFO_QOS)
+        self.node = Node(LAUNCHER_NODE, context=self.context)
         self.diagnostics: dict[str, Any] = {}
+        self.final: dict[str, dict[str, str]] = {}
         self.sub_diag = self.node.create_subscription(
             topics.TYPES[topics.DIAGNOSTICS], topics.DIAGNOSTICS, self._on_diag,
             topics.DIAGNOSTICS_QOS)
@@ -134,42 +110,33 @@ class RigMonitor:
             n: self.node.create_client(SetParameters, f"/{n}/set_parameters")
             for n in (topics.PLANT_NODE, topics.CONTROLLER_NODE)}
         self._stop = threading.Event()
-        from rclpy.experimental import EventsExecutor
-        self.executor = EventsExecutor(context=self.context)
+        from rclpy.executors import SingleThreadedExecutor
+        self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self._thread = threading.Thread(target=self._spin, name="rig-monitor", daemon=True)
         self._thread.start()
 
-    def _make_cb(self, stream: _Stream):
-        raw, rx = stream.raw, stream.rx_ns
-
-        def callback(data: bytes) -> None:
-            stream.total += 1
-            if self.recording:
-                raw.append(data)
-                rx.append(time.monotonic_ns())
-        return callback
-
-    def _on_run_info(self, msg) -> None:
-        try:
-            doc = parse_run_info(msg.data)
-        except ValueError:
-            return
-        if doc not in self.run_infos:
-            self.run_infos.append(doc)
-
     def _on_diag(self, msg) -> None:
         from rollservo_msgs_util.diagnostics import status_values
         for st in msg.status:
-            self.diagnostics[st.hardware_id] = (st.level, st.message, status_values(st))
+            values = status_values(st)
+            self.diagnostics[st.hardware_id] = (st.level, st.message, values)
+            if values.get("final") == "true":
+                self.final[st.hardware_id] = values
+
+    def values(self, node_name: str) -> dict[str, str]:
+        """Newest /diagnostics values of a node ({} if none yet)."""
+        entry = self.diagnostics.get(node_name)
+        return entry[2] if entry is not None else {}
 
     def _spin(self) -> None:
         while not self._stop.is_set() and self.context.ok():
             self.executor.spin_once(timeout_sec=0.05)
 
-    # -- discovery and parameters -------------------------------------------------------
-    def readers_matched(self, names: Sequence[str]) -> bool:
-        return all(self.subs[n].get_publisher_count() >= 1 for n in names)
+    def rig_nodes(self) -> dict[str, int]:
+        """How many nodes of each rig name are in the graph (this launcher counts too)."""
+        names = [n for n, _ in self.node.get_node_names_and_namespaces()]
+        return {n: names.count(n) for n in RIG_NODE_NAMES if n in names}
 
     def set_parameters(self, node_name: str, values: dict[str, Any],
                        timeout_s: float = 2.0) -> list[tuple[bool, str]]:
@@ -196,25 +163,9 @@ class RigMonitor:
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)
 
-    # -- results ------------------------------------------------------------------------
-    def counts(self) -> dict[str, int]:
-        return {name: len(s.raw) for name, s in self.streams.items()}
 
-    def topic_data(self, name: str) -> TopicData:
-        """Decoded JointStates of a monitored topic (`rollservo_msgs_util.series`)."""
-        return decode_joint_states(self.streams[name].raw)
-
-
-def build_timeseries(monitor: RigMonitor, *, duration_s: float | None = None
-                     ) -> tuple[TimeSeries, dict[str, int]]:
-    """What the monitor received -> (TimeSeries, gaps), by `series.timeseries_from_topics`.
-
-    Metadata and the controller's model terms come from the ``/rollservo/run_info``
-    documents the monitor received, exactly as for a recorded bag.
-    """
-    data = {name: monitor.topic_data(name) for name in RigMonitor.TOPICS}
-    return timeseries_from_topics(data, monitor.run_infos, source="ros2_rig",
-                                  duration_s=duration_s)
+class DomainInUseError(RuntimeError):
+    """Another rig's nodes are on this ROS domain."""
 
 
 @dataclass
@@ -246,7 +197,7 @@ class RecorderResult:
 
 
 class Rig:
-    """Plant + controller processes, the monitor, and optional extra processes.
+    """Plant + controller processes, the bag recorder, the launcher's monitor node.
 
     Parameters
     ----------
@@ -255,18 +206,20 @@ class Rig:
     domain_id : int
         ROS_DOMAIN_ID of every process.
     extra_commands : sequence of argv lists
-        Started before the nodes and stopped after them (e.g. the bag recorder). They get
-        the same environment (ROS_DOMAIN_ID set).
+        Started before the nodes and stopped after them. They get the same environment
+        (ROS_DOMAIN_ID set).
     log_dir : path, optional
         Write each process's stdout/stderr to ``<log_dir>/<name>.log`` instead of
         inheriting the terminal.
     record_dir : path, optional
-        Record every topic of the domain into this (new) bag directory with
-        ``python -m rollservo_msgs_util record``; the plant starts only once the recorder
-        has matched every rig topic. A failing recorder does not stop the rig
-        (`recorder_result`).
+        The (new) bag directory every topic of the domain is recorded into. Without it the
+        run is recorded into a temporary directory that `close` deletes: the metrics always
+        come from a bag. The plant starts only once the recorder has matched every rig
+        topic, so the bag holds tick 0.
     duration_s : float, optional
-        Passed to the controller as ``scenario.duration_s`` (it goes into run_info).
+        Simulated run length: the plant stops by itself after it (``run_duration_s``) and
+        the controller puts it into run_info. None: the scenario's duration for run_info,
+        and the plant runs until stopped.
     """
 
     def __init__(self, scenario: str, controller: str, domain_id: int, *,
@@ -285,25 +238,34 @@ class Rig:
         self.rt_priority = int(rt_priority)
         self.extra_commands = [list(c) for c in extra_commands]
         self.log_dir = Path(log_dir) if log_dir else None
+        self.duration_s = duration_s
         self.plant_params = {"running": False, "start_min_position_subscribers": 2,
-                             **(plant_params or {})}
+                             "start_min_truth_subscribers": 1, **(plant_params or {})}
+        if duration_s is not None:
+            self.plant_params.setdefault("run_duration_s", float(duration_s))
         self.controller_params = {"controller": controller, **(controller_params or {})}
         if duration_s is not None:
             self.controller_params.setdefault("scenario.duration_s", float(duration_s))
-        self.record_dir = Path(record_dir).absolute() if record_dir else None
-        self.recorder_readers = 0  # 1 while a recorder takes part in the start condition
+        self._tmp = Path(tempfile.mkdtemp(prefix="rollservo-rig-"))
+        self.keep_bag = record_dir is not None
+        self.record_dir = Path(record_dir).absolute() if record_dir else self._tmp / "bag"
         self.recorder_result: RecorderResult | None = None
         self._recorder_lines: list[str] = []
         self._recorder_ready = threading.Event()
-        self._recorder_tmp: Path | None = None
+        self._recorder_failure: str | None = None
+        self._report = None
         self.env = {**os.environ, "ROS_DOMAIN_ID": str(self.domain_id)}
         self.procs: dict[str, subprocess.Popen] = {}
         self.monitor: RigMonitor | None = None
         self._logs = []
 
+    @property
+    def period_s(self) -> float:
+        return self.scenario.run.control_period_s
+
     # -- processes ----------------------------------------------------------------------
     def _spawn(self, name: str, argv: Sequence[str], *, stdout_pipe: bool = False,
-               stderr_path: Path | None = None, rt_priority: int = 0) -> subprocess.Popen:
+               stderr_path: Path | None = None) -> subprocess.Popen:
         out = err = None
         if stderr_path is not None:
             err = open(stderr_path, "ab")  # noqa: SIM115 - closed in stop
@@ -317,8 +279,7 @@ class Rig:
         proc = subprocess.Popen(list(argv), env=self.env,
                                 stdout=subprocess.PIPE if stdout_pipe else out,
                                 stderr=err if err else (subprocess.STDOUT if out else None),
-                                start_new_session=True,
-                                preexec_fn=_fifo(rt_priority) if rt_priority else None)
+                                start_new_session=True)
         self.procs[name] = proc
         return proc
 
@@ -333,25 +294,16 @@ class Rig:
 
     # -- recorder -----------------------------------------------------------------------
     def _start_recorder(self) -> None:
-        import tempfile
-        self._recorder_tmp = Path(tempfile.mkdtemp(prefix="rollservo-recorder-"))
-        log = (self.log_dir / "recorder.log") if self.log_dir else \
-            self._recorder_tmp / "recorder.log"
+        log = (self.log_dir / "recorder.log") if self.log_dir else self._tmp / "recorder.log"
         log.parent.mkdir(parents=True, exist_ok=True)
         self._recorder_log = log
         argv = [sys.executable, "-m", "rollservo_msgs_util", "record", "--output",
                 str(self.record_dir), "--domain-id", str(self.domain_id),
-                "--summary-json", str(self._recorder_tmp / "summary.json"),
+                "--summary-json", str(self._tmp / "summary.json"),
                 "--queue-depth", str(RECORDER_QUEUE_DEPTH),
-                "--flush-interval", str(RECORDER_FLUSH_INTERVAL_S)]
-        # normal scheduler on purpose: a SCHED_FIFO recorder starved the monitor for
-        # seconds on this 2-core host; a higher nice priority than the monitor (whose reader
-        # is 10 s deep) keeps the recorder's backlog, i.e. what a kill -9 loses, short
+                "--flush-interval", str(RECORDER_FLUSH_INTERVAL_S),
+                "--rt-priority", str(self.rt_priority)]
         proc = self._spawn("recorder", argv, stdout_pipe=True, stderr_path=log)
-        try:
-            os.setpriority(os.PRIO_PROCESS, proc.pid, RECORDER_NICE)
-        except OSError:  # not permitted: stay at the launcher's priority
-            pass
 
         def read() -> None:
             for line in proc.stdout:
@@ -361,37 +313,33 @@ class Rig:
                     self._recorder_ready.set()
             self._recorder_ready.set()  # EOF: exited (READY or not)
         threading.Thread(target=read, name="recorder-stdout", daemon=True).start()
+
+    def _wait_recorder_ready(self) -> None:
+        """Until the recorder printed READY; RecordingError if it failed or never did."""
+        proc = self.procs["recorder"]
         self._recorder_ready.wait(RECORDER_READY_TIMEOUT_S)
-        if any(x.startswith("READY") for x in self._recorder_lines) and proc.poll() is None:
-            self.recorder_readers = 1
-        elif proc.poll() is None:
-            self._recorder_failure = f"no READY from the recorder within " \
-                                     f"{RECORDER_READY_TIMEOUT_S:g} s"
+        if not any(x.startswith("READY") for x in self._recorder_lines) or \
+                proc.poll() is not None:
+            if proc.poll() is None:
+                self._recorder_failure = (f"no READY from the recorder within "
+                                          f"{RECORDER_READY_TIMEOUT_S:g} s")
+            self._finish_recorder()
+            raise RecordingError(self.recorder_result.error)
 
     def _recorder_error(self) -> str | None:
-        failure = getattr(self, "_recorder_failure", None)
         try:
             lines = self._recorder_log.read_text(errors="replace").splitlines()
         except (OSError, AttributeError):
             lines = []
         errors = [x for x in lines if x.startswith("error:")]
-        return errors[-1] if errors else failure
+        return errors[-1] if errors else self._recorder_failure
 
-    def _recorder_lost(self) -> bool:
-        """True (and the start condition relaxed) if the recorder has exited."""
+    def recorder_alive(self) -> bool:
         proc = self.procs.get("recorder")
-        if self.recorder_readers and proc is not None and proc.poll() is not None:
-            self.recorder_readers = 0
-            self.plant_params.update(self._plant_start_params())
-            return True
-        return False
-
-    def _plant_start_params(self) -> dict[str, int]:
-        return {"start_min_position_subscribers": 2 + self.recorder_readers,
-                "start_min_truth_subscribers": 1 + self.recorder_readers}
+        return proc is not None and proc.poll() is None
 
     def _recorded_counts(self) -> dict[str, int]:
-        """Per-topic counts the recorder has flushed (its ``metadata.yaml``, every 0.5 s)."""
+        """Per-topic counts the recorder has flushed (its ``metadata.yaml``)."""
         from rollservo_msgs_util.bag.metadata import METADATA_FILE, load_metadata_yaml
         try:
             info = load_metadata_yaml(self.record_dir / METADATA_FILE)
@@ -400,19 +348,25 @@ class Rig:
         entries = (info or {}).get("topics_with_message_count") or []
         return {e["topic_metadata"]["name"]: int(e["message_count"]) for e in entries}
 
+    def published_counts(self) -> dict[str, int]:
+        """Messages each rig topic's publisher reported, final if the node has stopped."""
+        out = {}
+        for topic, (node, key) in PUBLISHED_KEYS.items():
+            values = (self.monitor.final.get(node) or self.monitor.values(node)
+                      if self.monitor else {})
+            out[topic] = int(float(values.get(key, 0)))
+        return out
+
     def _wait_recorder_caught_up(self) -> None:
-        """Wait until the bag holds what the monitor received, or no progress for 2 s.
+        """Until the bag holds what the publishers published, or no progress for 2 s.
 
         The recorder's executor can run seconds behind DDS on a loaded host (the messages
         wait in its deep subscription queues); stopping it then would cut the bag short.
         """
-        proc = self.procs.get("recorder")
-        if proc is None or self.monitor is None:
-            return
-        targets = {name: s.total for name, s in self.monitor.streams.items()}
+        targets = self.published_counts()
         deadline = time.monotonic() + RECORDER_CATCH_UP_S
         last, last_change = None, time.monotonic()
-        while time.monotonic() < deadline and proc.poll() is None:
+        while time.monotonic() < deadline and self.recorder_alive():
             counts = self._recorded_counts()
             if all(counts.get(n, 0) >= t for n, t in targets.items()):
                 return
@@ -431,7 +385,7 @@ class Rig:
         code = self.stop_process("recorder")
         summary: dict[str, Any] = {}
         try:
-            summary = json.loads((self._recorder_tmp / "summary.json").read_text())
+            summary = json.loads((self._tmp / "summary.json").read_text())
         except (OSError, ValueError):
             pass
         error = self._recorder_error() or summary.get("error")
@@ -443,13 +397,44 @@ class Rig:
             message_count=int(summary.get("message_count", 0) or 0),
             topics=dict(summary.get("topics", {}) or {}), returncode=code)
 
+    # -- start --------------------------------------------------------------------------
+    def check_domain_free(self) -> None:
+        """DomainInUseError if a node of another rig is in this domain's graph."""
+        counts = self.monitor.rig_nodes()
+        ours = {LAUNCHER_NODE: 1}
+        for proc_name, node in (("plant", topics.PLANT_NODE),
+                                ("controller", topics.CONTROLLER_NODE)):
+            if proc_name in self.procs:  # a node that just exited may linger in the graph
+                ours[node] = 1
+        foreign = sorted(n for n, c in counts.items() if c > ours.get(n, 0))
+        if foreign:
+            raise DomainInUseError(
+                f"another rig is running on ROS_DOMAIN_ID={self.domain_id} (nodes "
+                f"{', '.join(foreign)}); choose another --domain-id")
+
     def start(self) -> None:
-        if self.record_dir is not None:
-            self._start_recorder()
-        self.plant_params.update(self._plant_start_params())
+        """Monitor, domain check, recorder, extra commands, then plant and controller.
+
+        Raises DomainInUseError (nothing of this rig started) or RecordingError.
+        """
+        self.monitor = RigMonitor(self.domain_id)
+        # another rig's participants answer a new one within discovery; watch the graph
+        # while the recorder starts (a fixed window: what is looked for may not exist)
+        window_end = time.monotonic() + DOMAIN_CHECK_WINDOW_S
+        self.check_domain_free()
+        self._start_recorder()
+        while time.monotonic() < window_end or not self._recorder_ready.is_set():
+            try:
+                self.check_domain_free()
+            except DomainInUseError:
+                self.stop_process("recorder")
+                shutil.rmtree(self.record_dir, ignore_errors=True)
+                raise
+            if self._recorder_ready.wait(0.05) and time.monotonic() >= window_end:
+                break
+        self._wait_recorder_ready()
         for i, argv in enumerate(self.extra_commands):
             self._spawn(f"extra{i}", argv)
-        self.monitor = RigMonitor(self.domain_id)
         self._spawn("plant", self.plant_command())
         self._spawn("controller", self.controller_command())
 
@@ -474,23 +459,17 @@ class Rig:
         """Wait for discovery and matching, then start the plant (sim time 0)."""
         assert self.monitor is not None
         deadline = time.monotonic() + timeout_s
-        needed = [topics.POSITION, topics.TRUTH, topics.REFERENCE, topics.COMMAND]
-        reason = "monitor readers not matched"
+        reason = "controller diagnostics not received yet"
         while time.monotonic() < deadline:
-            self._check_alive()
-            if self._recorder_lost():  # run on without it (reported at the end)
-                self.monitor.set_parameters(topics.PLANT_NODE, self._plant_start_params())
-            ctrl = self.monitor.diagnostics.get(topics.CONTROLLER_NODE)
-            values = ctrl[2] if ctrl is not None else {}
-            rec = self.recorder_readers
-            want = {"position_writers_matched": 1, "command_readers_matched": 2 + rec,
-                    "reference_readers_matched": 1 + rec,
-                    "estimate_readers_matched": 1 + rec}
+            self.check_running()
+            values = self.monitor.values(topics.CONTROLLER_NODE)
+            want = {"position_writers_matched": 1, "command_readers_matched": 2,
+                    "reference_readers_matched": 1, "estimate_readers_matched": 1}
             short = [f"{k} {values.get(k, 0)}/{n}" for k, n in want.items()
                      if int(values.get(k, 0)) < n]
             if short:
                 reason = "controller not matched yet: " + ", ".join(short)
-            elif self.monitor.readers_matched(needed):
+            else:
                 result = self.monitor.set_parameters(topics.PLANT_NODE, {"running": True})
                 ok, reason = result[0]
                 if ok:
@@ -498,65 +477,106 @@ class Rig:
             time.sleep(0.05)
         raise TimeoutError(f"rig not ready after {timeout_s} s: {reason}")
 
-    def _check_alive(self) -> None:
+    def check_running(self) -> None:
+        """Raise if a node died, the recorder stopped, or another rig joined the domain."""
         for name in ("plant", "controller"):
             proc = self.procs.get(name)
             if proc is not None and proc.poll() is not None:
                 raise RuntimeError(f"{name} exited early with code {proc.returncode}")
+        if not self.recorder_alive():
+            raise RecordingError(self._recorder_error() or "the recorder exited")
+        self.check_domain_free()
 
-    def record(self, on: bool = True) -> None:
+    # -- run ----------------------------------------------------------------------------
+    def run_for(self, duration_s: float | None = None,
+                stop: threading.Event | None = None) -> str | None:
+        """Until the plant has run `duration_s` of simulated time (default: its
+        ``run_duration_s``, reported complete), `stop` is set or the wall-clock limit
+        passes. Returns None, or what stopped the run early."""
         assert self.monitor is not None
-        self.monitor.recording = on
-
-    def run_for(self, duration_s: float, stop: threading.Event | None = None) -> None:
-        """Until the truth topic reached `duration_s` of simulated time (or `stop`)."""
-        assert self.monitor is not None
-        n = int(round(duration_s / self.scenario.run.control_period_s))
-        truth = self.monitor.streams[topics.TRUTH].raw
-        wall_limit = time.monotonic() + 3.0 * duration_s + 10.0
-        while len(truth) < n and time.monotonic() < wall_limit:
+        if duration_s is None:
+            duration_s = self.duration_s if self.duration_s is not None \
+                else self.scenario.run.duration_s
+        n = int(round(duration_s / self.period_s))
+        wall_limit = time.monotonic() + WALL_LIMIT_FACTOR * duration_s + WALL_LIMIT_EXTRA_S
+        while True:
+            values = self.monitor.values(topics.PLANT_NODE)
+            if values.get("complete") == "true" or int(values.get("tick", 0)) >= n:
+                return None
             if stop is not None and stop.is_set():
-                break
-            self._check_alive()
+                return getattr(stop, "reason", "a stop request")
+            if time.monotonic() > wall_limit:
+                return (f"the wall-clock limit ({WALL_LIMIT_FACTOR:g} x {duration_s:g} s + "
+                        f"{WALL_LIMIT_EXTRA_S:g} s)")
+            self.check_running()
             time.sleep(0.02)
 
-    def _wait_monitor_quiet(self, quiet_s: float = 0.3, timeout_s: float = 10.0) -> None:
-        """Until the monitor received nothing for `quiet_s` (its executor may lag DDS)."""
+    def _wait_final_diagnostics(self, timeout_s: float = 3.0) -> None:
         deadline = time.monotonic() + timeout_s
-        last, since = None, time.monotonic()
-        while time.monotonic() < deadline:
-            totals = [s.total for s in self.monitor.streams.values()]
-            if totals != last:
-                last, since = totals, time.monotonic()
-            elif time.monotonic() - since >= quiet_s:
-                return
-            time.sleep(0.05)
+        while time.monotonic() < deadline and not all(
+                n in self.monitor.final for n in (topics.PLANT_NODE, topics.CONTROLLER_NODE)):
+            time.sleep(0.02)
 
     def stop(self) -> dict[str, int | None]:
+        """Stop the nodes (controller first: the plant then reports its last commands),
+        the extra commands, then the recorder once it holds what was published."""
         codes = {}
-        for name in ("plant", "controller"):
+        for name in ("controller", "plant"):
             codes[name] = self.stop_process(name)
         if self.monitor is not None:
-            self._wait_monitor_quiet()
-            self.monitor.recording = False
+            self._wait_final_diagnostics()
         for name in sorted(n for n in self.procs if n.startswith("extra")):
             codes[name] = self.stop_process(name)
-        self._finish_recorder()
+        if self.monitor is not None:
+            self._finish_recorder()
         for f in self._logs:
             f.close()
         self._logs.clear()
         return codes
 
+    def report(self):
+        """`BagReport` of the finished run (stops the rig first if it still runs)."""
+        from rollservo_msgs_util.report import build_report
+        if self._report is None:
+            self.stop()
+            self._report = build_report(self.record_dir, duration_s=self.duration_s)
+        return self._report
+
+    def timeseries(self, duration_s: float | None = None) -> tuple[TimeSeries, dict[str, int]]:
+        """Aligned samples of the finished run from its bag, t < `duration_s`."""
+        from rollservo_msgs_util.report import build_report
+        if duration_s is None or duration_s == self.duration_s:
+            report = self.report()
+        else:
+            self.stop()
+            report = build_report(self.record_dir, duration_s=duration_s)
+        return report.series, report.gaps
+
+    def assess(self, *, stopped_by: str | None = None,
+               limits: HealthLimits = HealthLimits()) -> tuple[dict[str, Any], list[str]]:
+        """`health.assess_run` of the stopped run: (health counts, problems)."""
+        duration = self.duration_s if self.duration_s is not None \
+            else self.scenario.run.duration_s
+        result = self.recorder_result
+        bag = None if result is None or not result.topics else \
+            {t: int(v.get("message_count", 0)) for t, v in result.topics.items()}
+        return assess_run(
+            expected_ticks=int(round(duration / self.period_s)),
+            plant=self.monitor.final.get(topics.PLANT_NODE, {}),
+            controller=self.monitor.final.get(topics.CONTROLLER_NODE, {}),
+            bag_counts=bag, stopped_by=stopped_by, limits=limits)
+
     def close(self) -> None:
+        for name in list(self.procs):
+            if name not in ("recorder",):
+                self.stop_process(name)
         self.stop()
         if self.monitor is not None:
             self.monitor.close()
             self.monitor = None
-
-    def timeseries(self, duration_s: float | None = None) -> tuple[TimeSeries, dict[str, int]]:
-        """What the monitor received, t < `duration_s` (default: the run_info duration)."""
-        assert self.monitor is not None
-        return build_timeseries(self.monitor, duration_s=duration_s)
+        if not self.keep_bag:
+            shutil.rmtree(self.record_dir, ignore_errors=True)
+        shutil.rmtree(self._tmp, ignore_errors=True)
 
     def __enter__(self) -> Rig:
         return self
@@ -565,8 +585,8 @@ class Rig:
         self.close()
 
 
-EXIT_RECORDING_FAILED = 3
-"""run_rig.py exit code when the rig ran (metrics printed) but the bag recording failed."""
+class RecordingError(RuntimeError):
+    """The bag recorder failed (could not start, or exited during the run)."""
 
 
 def bag_dir_for(root: str | Path, scenario_name: str, when: float | None = None) -> Path:
@@ -580,76 +600,113 @@ def bag_dir_for(root: str | Path, scenario_name: str, when: float | None = None)
     return path
 
 
+class _StopRequest(threading.Event):
+    """Set by SIGINT/SIGTERM; remembers which signal."""
+
+    reason = "a stop request"
+
+    def handler(self, signum, _frame) -> None:
+        self.reason = signal.Signals(signum).name
+        self.set()
+
+
 def run_rig(args: argparse.Namespace, *,
             extra_commands: Sequence[Sequence[str]] = ()) -> int:
     """``run_rig.py`` without ``--offline`` (its parsed arguments); returns the exit code.
 
     `extra_commands` (argv lists) are started before the nodes and stopped after them.
-    Unless ``args.no_record``, every topic is recorded to ``bag_dir_for(args.bag_dir)``.
-    Exit codes: 0 ok; 1 a node failed or no data; 2 bad arguments;
-    `EXIT_RECORDING_FAILED` the rig ran but the recording failed (error printed).
+    Every topic is recorded to ``bag_dir_for(args.bag_dir)`` (``--no-record``: to a
+    temporary bag deleted at exit); the metrics are computed from the bag. Exit codes:
+    see `rollservo_msgs_util.health` (0 ok, 1 node failed or no data, 2 bad arguments,
+    3 recording failed, 4 run not trustworthy, 5 another rig on the domain).
     """
-    stop = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: stop.set())
-                for s in (signal.SIGINT, signal.SIGTERM)}
+    stop = _StopRequest()
+    previous = {s: signal.signal(s, stop.handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         scenario = load_scenario(args.scenario)
         record_dir = None
         if not getattr(args, "no_record", False):
             record_dir = bag_dir_for(getattr(args, "bag_dir", None) or "bags", scenario.name)
+        duration = args.duration if args.duration is not None else scenario.run.duration_s
         rig = Rig(args.scenario, args.controller, args.domain_id, executor=args.executor,
                   rt_priority=args.rt_priority, extra_commands=extra_commands,
-                  log_dir=args.log_dir, record_dir=record_dir, duration_s=args.duration)
+                  log_dir=args.log_dir, record_dir=record_dir, duration_s=duration)
     except ValueError as exc:
         for s, h in previous.items():
             signal.signal(s, h)
         print(f"run_rig.py: {exc}", file=sys.stderr)
-        return 2
-    duration = args.duration if args.duration is not None else rig.scenario.run.duration_s
+        return EXIT_USAGE
+    limits = HealthLimits(max_loop_fault_fraction=args.max_loop_faults)
+    code = EXIT_OK
+    stopped_by = None
     try:
-        rig.start()
-        if rig.record_dir is not None and not rig.recorder_readers:
-            print(f"run_rig.py: warning: recorder did not start, running without a bag: "
-                  f"{rig._recorder_error() or 'unknown reason'}", file=sys.stderr)
-        rig.record(True)
-        rig.wait_ready()
-        print(f"rig ready on ROS_DOMAIN_ID={args.domain_id}: scenario {rig.scenario.name}, "
-              f"controller {args.controller}, {duration} s"
-              + (f", recording {rig.record_dir}" if rig.recorder_readers else ""),
-              file=sys.stderr)
-        rig.run_for(duration, stop)
+        try:
+            rig.start()
+            rig.wait_ready()
+            print(f"rig ready on ROS_DOMAIN_ID={args.domain_id}: scenario "
+                  f"{rig.scenario.name}, controller {args.controller}, {duration} s"
+                  + (f", recording {rig.record_dir}" if rig.keep_bag else ""),
+                  file=sys.stderr)
+            stopped_by = rig.run_for(duration, stop)
+        except DomainInUseError as exc:
+            print(f"run_rig.py: {exc}", file=sys.stderr)
+            rig.close()
+            return EXIT_DOMAIN_IN_USE
+        except RecordingError as exc:
+            print(f"run_rig.py: recording failed, bag {rig.record_dir} incomplete or "
+                  f"missing: {exc}", file=sys.stderr)
+            code, stopped_by = EXIT_RECORDING_FAILED, "the recorder failing"
+        except (RuntimeError, TimeoutError) as exc:
+            print(f"run_rig.py: {exc}", file=sys.stderr)
+            rig.close()
+            return EXIT_NODE_FAILED
         codes = rig.stop()
-        counts = rig.monitor.counts()
-        ts, gaps = rig.timeseries(duration)
-        diag = dict(rig.monitor.diagnostics)
-    except (RuntimeError, TimeoutError, ValueError) as exc:
-        print(f"run_rig.py: {exc}", file=sys.stderr)
-        rig.close()
-        return 1
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
-    rig.close()
-    if len(ts) < 2:
-        print("run_rig.py: no data collected", file=sys.stderr)
-        return 1
-    metrics = compute_metrics(ts)
+    try:
+        report = build_report_or_none(rig)
+        health, problems = rig.assess(stopped_by=stopped_by, limits=limits)
+    finally:
+        rig.close()
+    if report is None:
+        print("run_rig.py: no data in the bag: nothing to compute metrics from",
+              file=sys.stderr)
+        return code or EXIT_NODE_FAILED
+    metrics = {**report.metrics, "health": health, "problems": problems}
+    if not rig.keep_bag:
+        metrics.pop("bag", None)
     print(format_table([metrics]))
-    plant = diag.get(topics.PLANT_NODE, (None, "", {}))[2]
-    codes.pop("recorder", None)
-    print(f"monitor received {counts}; aligned {gaps}; plant late ticks "
-          f"{plant.get('late_ticks', '?')}, stale commands {plant.get('stale_commands', '?')}; "
-          f"exit codes {codes}", file=sys.stderr)
+    print(f"plant ticks {health['ticks']}/{health['expected_ticks']}, late ticks "
+          f"{health['late_ticks']}, stale commands {health['stale_commands']}, controller "
+          f"missed samples {health['controller_missed_samples']}, fail-safe events "
+          f"{health['fail_safe_events']}, sim time behind "
+          f"{health['sim_time_behind_s'] * 1e3:.2f} ms; exit codes {codes}", file=sys.stderr)
     if args.metrics_json:
         write_metrics_json(metrics, args.metrics_json)
-    code = 0 if all(c == 0 for c in codes.values()) else 1
+    if any(c != 0 for c in codes.values()):
+        code = code or EXIT_NODE_FAILED
     result = rig.recorder_result
-    if result is not None:
-        if result.ok:
-            print(f"bag: {result.bag} ({result.message_count} messages)")
-        else:
-            print(f"run_rig.py: recording failed, bag {result.bag} incomplete or missing: "
-                  f"{result.error}", file=sys.stderr)
-            print(f"bag: none (recording failed: {result.error})")
-            code = code or EXIT_RECORDING_FAILED
+    if result is not None and not result.ok and code != EXIT_RECORDING_FAILED:
+        print(f"run_rig.py: recording failed, bag {result.bag} incomplete or missing: "
+              f"{result.error}", file=sys.stderr)
+        code = code or EXIT_RECORDING_FAILED
+    for line in problems:
+        print(f"run_rig.py: untrustworthy run: {line}", file=sys.stderr)
+    if problems:
+        code = code or EXIT_UNTRUSTWORTHY
+    if rig.keep_bag:
+        state = "complete" if result is not None and result.ok and not any(
+            p.startswith("bag incomplete") for p in problems) else "INCOMPLETE"
+        print(f"bag: {rig.record_dir} ({result.message_count if result else 0} messages, "
+              f"{state})")
     return code
+
+
+def build_report_or_none(rig: Rig):
+    """The run's `BagReport`, or None if the bag holds no aligned samples."""
+    from rollservo_msgs_util.bag.errors import BagError
+    try:
+        return rig.report()
+    except BagError:
+        return None

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import signal
 import sys
 from collections.abc import Callable, Sequence
@@ -12,6 +13,8 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
+
+from rollservo_msgs_util.realtime import LoopRealtime, thread_ids
 
 EXECUTORS = ("events", "single")
 DEFAULT_EXECUTOR = "events"
@@ -55,39 +58,36 @@ def parse_node_args(prog: str, args: Sequence[str] | None) -> argparse.Namespace
     argv = remove_ros_args(list(sys.argv if args is None else args))[1:]
     parser = argparse.ArgumentParser(prog=prog)
     parser.add_argument("--executor", choices=EXECUTORS, default=DEFAULT_EXECUTOR)
-    parser.add_argument("--rt-priority", type=int, default=0,
-                        help="SCHED_FIFO priority 1..99 for the whole process (needs "
-                             "CAP_SYS_NICE); 0 keeps the default scheduler")
+    parser.add_argument("--rt-priority", type=int, default=0, choices=range(0, 99),
+                        metavar="0..98",
+                        help="SCHED_FIFO priority of the loop threads only (the executor's; "
+                             "needs CAP_SYS_NICE; rollservo_msgs_util.realtime); 0 keeps the "
+                             "normal scheduler")
     return parser.parse_args(argv)
-
-
-def set_realtime(priority: int, prog: str) -> None:
-    """SCHED_FIFO for this process before rclpy starts its threads (they inherit it)."""
-    if priority <= 0:
-        return
-    try:
-        import os
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (OSError, AttributeError) as exc:
-        print(f"{prog}: real-time priority {priority} not available ({exc}); "
-              "running with the default scheduler", file=sys.stderr)
 
 
 def run_node(prog: str, factory: Callable[[], Node], args: Sequence[str] | None) -> int:
     """Init rclpy, spin the node from `factory` until SIGINT/SIGTERM, clean up; exit code."""
     options = parse_node_args(prog, args)
-    set_realtime(options.rt_priority, prog)
     # rclpy's own handlers raise KeyboardInterrupt at arbitrary points (even inside the
     # clean-up); a flag checked between spin_once calls gives an orderly stop instead.
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     flag = _StopFlag()
     node = None
     executor = None
+    realtime = None
     code = 0
     try:
         node = factory()
+        before = thread_ids()
         executor = make_executor(options.executor)
         executor.add_node(node)
+        executor.spin_once(timeout_sec=0.0)  # the executor's own threads exist from here
+        # everything alive now (rclpy, numba, numpy, the node) lives until exit: keep it out
+        # of the cyclic GC, whose full passes over it stalled the loop for 10-20 ms
+        gc.freeze()
+        realtime = node.realtime = LoopRealtime(options.rt_priority, prog)
+        realtime.promote_loop(before)
         spin_until_stopped(executor, flag)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -95,6 +95,8 @@ def run_node(prog: str, factory: Callable[[], Node], args: Sequence[str] | None)
         print(f"{prog}: {exc}", file=sys.stderr)
         code = 2
     finally:
+        if realtime is not None:
+            realtime.stop()
         if node is not None:
             try:
                 node.on_shutdown()

@@ -8,9 +8,17 @@ Tick k (simulated time t_k = k T, T = ``scenario.control_period_s``):
 2. integrate the core model over T with the scenario's sub-steps (tick 0 only resets);
 3. publish the measured position y(t_k) and the analysis truth, both stamped t_k.
 
-Simulated time advances exactly T per tick. When the wall clock gets more than one period
-ahead of the schedule the tick is counted late and the schedule is re-based (simulated time
-then runs behind wall time by ``wall_behind_s``; the physics stays correct).
+Simulated time advances exactly T per tick and stays on the wall clock: tick k is due at
+t_0 + k T (t_0 = wall time of tick 0); a timer callback runs every tick that is due, so after
+a stall the missed ticks run back to back (each counted late when it runs more than one
+period after its time). A stall longer than `MAX_CATCH_UP_TICKS` periods is not caught up:
+the schedule is re-based (a clock slip, counted; simulated time then stays behind wall time
+by ``sim_time_behind_s``). With ``run_duration_s`` > 0 the plant stops after that much
+simulated time and reports ``complete`` on /diagnostics.
+
+/diagnostics carries the counters a launcher needs to judge the run (published messages,
+late ticks, stale commands, fail-safe events, clock slips, real-time watchdog demotions);
+they are published once more, final, when the node shuts down.
 
 If no valid command arrived for ``command_timeout_s`` the valve is de-energised (u = 0,
 spool at null), a fault is raised on /diagnostics at once, and it clears when commands
@@ -27,7 +35,7 @@ from rclpy.node import Node
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 
 from rollservo_msgs_util import topics
-from rollservo_msgs_util.convert import joint_state, ns_from_stamp, stamp_from_ns
+from rollservo_msgs_util.convert import NamedValuesMessage, ns_from_stamp
 from rollservo_msgs_util.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
 from rollservo_msgs_util.ros_params import (PLANT_SECTIONS, SCENARIO_SECTIONS,
                                             SectionParameters, initial_position,
@@ -37,6 +45,11 @@ from rollservo_plant.sensor import PositionSensor
 
 _RING = 4096  # publish wall times kept for round-trip measurement (4 s at 1 kHz)
 _CMD_RING = 16  # received commands kept by sample index (for the command delay)
+_LATE = []
+import atexit, os as _os
+atexit.register(lambda: open(f"/tmp/late_{_os.getpid()}.txt", "w").write("\n".join(f"{a} {b} {c}" for a, b, c in _LATE)))
+MAX_CATCH_UP_TICKS = 20
+"""Longest stall (periods) made up by running the missed ticks back to back."""
 
 
 class PlantNode(Node):
@@ -59,9 +72,13 @@ class PlantNode(Node):
                         "this many matched readers (a recorder that must see tick 0)"))
         self.declare_parameter("timing_dump", "", ParameterDescriptor(
             description="if set, write tick periods and round trips (npz) here at exit"))
+        self.declare_parameter("run_duration_s", 0.0, ParameterDescriptor(
+            description="> 0: stop after this much simulated time and report complete on "
+                        "/diagnostics [s]; 0: run until stopped", read_only=True))
         self._timeout_ns = int(self.get_parameter("command_timeout_s").value * 1e9)
         self._running = bool(self.get_parameter("running").value)
         self._dump = str(self.get_parameter("timing_dump").value)
+        self.realtime = None  # set by node_main (rt_demotions on /diagnostics)
         self.add_on_set_parameters_callback(self._check_params)
         self.add_post_set_parameters_callback(self._apply_params)
 
@@ -73,13 +90,18 @@ class PlantNode(Node):
         self.sensor = PositionSensor(self.scenario.sensor, run.seed)
         self._b0 = self.scenario.controllers.eso.input_gain_m_s3
         self._tick_cost = self._warm_up()
+        duration = float(self.get_parameter("run_duration_s").value)
+        if not (math.isfinite(duration) and duration >= 0.0):
+            raise ValueError(f"run_duration_s: must be >= 0, got {duration}")
+        self.run_ticks = int(round(duration / self.period_s))
+        self._msg_position = NamedValuesMessage((topics.POSITION_JOINT,))
+        self._msg_truth = NamedValuesMessage(topics.TRUTH_FIELDS)
 
         self.stats = LoopStats(self.period_s, keep_all=bool(self._dump))
         self.rtt = Samples(keep_all=bool(self._dump))
         self.cmd_age = Samples()
         self._pub_wall = np.zeros(_RING, dtype=np.int64)
         self._reset_run()
-        self.late_ticks = 0
         self.rejected_commands = 0
         self.stale_commands = 0
         self.fail_safe_events = 0
@@ -117,8 +139,13 @@ class PlantNode(Node):
 
     def _reset_run(self) -> None:
         self.k = 0
+        self.complete = False
         self._origin_ns = 0
-        self.wall_behind_ns = 0
+        self.wall_behind_ns = 0  # clock slips, total
+        self.late_ticks = 0
+        self.clock_slips = 0
+        self.max_lateness_ns = 0
+        self._last_lateness_ns = 0
         x0 = initial_position(self.scenario.reference)
         self.model.reset(position_m=x0)
         self.sensor.reset()
@@ -176,32 +203,49 @@ class PlantNode(Node):
             return
         now = time.monotonic_ns()
         self.stats.tick(now)
-        k = self.k
-        if k == 0:
+        if self.k == 0:
             self._origin_ns = now
-        else:
-            lag = now - (self._origin_ns + k * self.period_ns)
-            if lag > self.period_ns:
+        # ticks due by now (half a period early still counts: timer jitter)
+        due = (now - self._origin_ns + self.period_ns // 2) // self.period_ns + 1
+        behind = due - self.k
+        if behind > MAX_CATCH_UP_TICKS:  # too long a stall to make up: re-base the schedule
+            slip = (behind - 1) * self.period_ns
+            self._origin_ns += slip
+            self.wall_behind_ns += slip
+            self.clock_slips += 1
+            behind = 1
+        for _ in range(behind):
+            self._advance(now)
+            if self.complete:
+                break
+
+    def _advance(self, now: int) -> None:
+        """Tick k: apply the command, integrate over T, publish y(t_k) and the truth."""
+        k = self.k
+        if k > 0:
+            lateness = now - (self._origin_ns + k * self.period_ns)
+            self._last_lateness_ns = lateness
+            self.max_lateness_ns = max(self.max_lateness_ns, lateness)
+            if lateness > self.period_ns:
                 self.late_ticks += 1
-                behind = (lag // self.period_ns) * self.period_ns
-                self._origin_ns += behind
-                self.wall_behind_ns += behind
+                _LATE.append((now, k, lateness))
             self.model.step(self._command(now, k), self.period_s)
         t_ns = k * self.period_ns
         truth = self.model.truth()
         y = float(self.sensor.measure(self.model.position_m)[0])
-        stamp = stamp_from_ns(t_ns)
-        pos = joint_state((topics.POSITION_JOINT,), (y,), 0)
-        pos.header.stamp = stamp
         values = (truth.position_m[0], truth.velocity_m_s[0], truth.acceleration_m_s2[0],
                   truth.jerk_m_s3[0], truth.load_pressure_pa[0], truth.disturbance_m_s3[0],
                   truth.command[0])
-        tr = joint_state(topics.TRUTH_FIELDS, values, 0, frame_id=str(k))
-        tr.header.stamp = stamp
         self._pub_wall[k % _RING] = time.monotonic_ns()
-        self.pub_position.publish(pos)
-        self.pub_truth.publish(tr)
+        self.pub_position.publish(self._msg_position.fill(t_ns, (y,)))
+        self.pub_truth.publish(self._msg_truth.fill(t_ns, values, str(k)))
         self.k = k + 1
+        if self.k == self.run_ticks:
+            self.complete = True
+            self._running = False
+            self.get_logger().info(f"run complete: {self.k} ticks "
+                                   f"({self.k * self.period_s:g} s simulated)")
+            self._publish_diagnostics()
 
     def _command(self, now: int, k: int) -> float:
         """Command for the period ending at tick k (watchdog and bookkeeping)."""
@@ -233,7 +277,7 @@ class PlantNode(Node):
         return self._cmd_u
 
     # -- diagnostics --------------------------------------------------------------------
-    def _publish_diagnostics(self) -> None:
+    def _publish_diagnostics(self, final: bool = False) -> None:
         now = time.monotonic_ns()
         values = self.stats.window(now)
         values.update(self.cmd_age.window("command_age_us", 1e-3))
@@ -241,18 +285,25 @@ class PlantNode(Node):
         rx = self._cmd_rx_ns
         values.update({
             "tick": self.k, "sim_time_s": self.k * self.period_s,
-            "running": self._running, "late_ticks": self.late_ticks,
-            "wall_behind_s": self.wall_behind_ns * 1e-9,
+            "running": self._running, "complete": self.complete,
+            "run_ticks": self.run_ticks,
+            "published_position": self.k, "published_truth": self.k,
+            "late_ticks": self.late_ticks, "clock_slips": self.clock_slips,
+            "sim_time_behind_s": (self.wall_behind_ns + self._last_lateness_ns) * 1e-9,
+            "max_tick_lateness_ms": self.max_lateness_ns * 1e-6,
+            "rt_demotions": self.realtime.demotions if self.realtime else 0,
             "command_age_now_ms": (now - rx) * 1e-6 if rx is not None else math.inf,
             "command_timeout_ms": self._timeout_ns * 1e-6,
             "rejected_commands": self.rejected_commands,
             "stale_commands": self.stale_commands,
             "fail_safe": self.fail_safe, "fail_safe_events": self.fail_safe_events,
             "fail_safe_detect_age_ms": self._fault_latency_ms,
-            "core_tick_us": self._tick_cost * 1e6,
+            "core_tick_us": self._tick_cost * 1e6, "final": final,
         })
         if self.fail_safe:
             level, text = ERROR, "valve commands timed out: valve de-energised (spool at null)"
+        elif self.complete:
+            level, text = OK, "complete"
         elif not self._running:
             level, text = WARN, "idle (running = false)"
         else:
@@ -263,10 +314,12 @@ class PlantNode(Node):
         self.pub_diag.publish(msg)
 
     def on_shutdown(self) -> None:
-        # let reliable readers (monitor, recorder) receive the last samples before the
-        # writers go away (at most 2 s; best-effort readers are not waited for)
+        # final counters, then let reliable readers (launcher, recorder) receive the last
+        # samples before the writers go away (at most 2 s; best-effort readers are not
+        # waited for)
         from rclpy.duration import Duration
-        for pub in (self.pub_position, self.pub_truth):
+        self._publish_diagnostics(final=True)
+        for pub in (self.pub_position, self.pub_truth, self.pub_diag):
             pub.wait_for_all_acked(Duration(seconds=2))
         if self._dump:
             np.savez(self._dump, periods_ns=self.stats.all_periods_ns(),

@@ -2,12 +2,17 @@
 
 Design (measured on this 2-core machine, see ``README_SECTION.md``):
 
-* rclpy ``SingleThreadedExecutor``; raw subscriptions (serialized bytes, never
-  deserialised or re-serialised). The EventsExecutor lost 20-40 % of a 1 kHz raw stream.
+* Raw subscriptions (serialized bytes, never deserialised or re-serialised), taken from a
+  bare rcl wait set (`Recorder._take_ready`): the rclpy executors' per-message Python
+  bookkeeping was ~80 % of the recorder's CPU, and the EventsExecutor lost 20-40 % of a
+  1 kHz raw stream.
 * The ROS graph is polled every ``discovery_interval_s``; a topic is subscribed as soon as
   it has a publisher. The subscription requests ``reliable`` only if every publisher
   offers it, ``transient_local`` only if every publisher offers it (rosbag2's rule); if a
   later publisher needs a weaker QoS, the subscription is recreated with it.
+* Every wake-up takes all that is queued on each ready topic (up to `_TAKE_BATCH`): a
+  recorder that falls its queue depth behind stops acknowledging, and its reliable writers
+  (1 s of history) then lose data for good (measured: 65 % of a run).
 * ``log_time`` = rmw ``received_timestamp``, ``publish_time`` = rmw ``source_timestamp``
   (ns, system clock), both from the message info of the raw take.
 * On stop, messages already queued in the subscriptions are drained (until 50 ms pass
@@ -26,7 +31,7 @@ from typing import Any
 
 import rclpy
 from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
@@ -36,10 +41,13 @@ from rollservo_msgs_util.bag.msgdefs import get_message_class, message_definitio
     type_description_hash
 from rollservo_msgs_util.bag.qos import QosProfile
 from rollservo_msgs_util.bag.writer import Rosbag2McapWriter
+from rollservo_msgs_util.realtime import LoopRealtime
 
 NODE_NAME = "rollservo_bag_recorder"
 _DRAIN_QUIET_S = 0.05
 _DRAIN_MAX_S = 0.5
+_TAKE_BATCH = 200
+"""Messages taken from one ready subscription per wait (so every topic is served)."""
 
 
 def qos_from_rclpy(qos: QoSProfile) -> QosProfile:
@@ -79,6 +87,7 @@ def request_for_offers(offers: list[QoSProfile], depth: int) -> QoSProfile:
 
 @dataclass
 class _Recorded:
+    topic: str
     type_name: str
     msg_class: type
     qos: QoSProfile
@@ -104,6 +113,11 @@ class Recorder:
         Graph polling period in s.
     flush_interval_s : float
         Longest time in s that recorded messages stay in memory only.
+    rt_priority : int
+        > 0: SCHED_FIFO for the Fast DDS reception and event threads only
+        (`rollservo_msgs_util.realtime`), so that DDS keeps acknowledging every sample into
+        the deep queues while the Python thread (normal scheduler) writes; with a
+        writer's history of 1 s, a starved reception thread lost seconds of data.
 
     Examples
     --------
@@ -122,6 +136,7 @@ class Recorder:
         queue_depth: int = 1000,
         discovery_interval_s: float = 0.5,
         flush_interval_s: float = 0.5,
+        rt_priority: int = 0,
     ) -> None:
         try:
             self._exclude = re.compile(exclude) if exclude else None
@@ -132,6 +147,7 @@ class Recorder:
         self._domain_id = domain_id
         self._queue_depth = queue_depth
         self._discovery_interval_s = discovery_interval_s
+        self._rt_priority = rt_priority
         self._stop = False
         self._recorded: dict[str, _Recorded] = {}
         self._skipped: set[str] = set()
@@ -165,20 +181,22 @@ class Recorder:
         try:
             self.writer.open()
             self._node = Node(NODE_NAME, context=context, start_parameter_services=False)
-            executor = SingleThreadedExecutor(context=context)
-            executor.add_node(self._node)
+            self._context = context
             self._poll_graph()
+            realtime = LoopRealtime(self._rt_priority, NODE_NAME)
+            realtime.promote(set())
             if on_ready is not None:
                 on_ready()
             next_poll = time.monotonic() + self._discovery_interval_s
             while not self._stop:
-                executor.spin_once(timeout_sec=0.1)
+                self._take_ready(0.1)
                 self.writer.flush_if_due()
                 if time.monotonic() >= next_poll:
                     self._poll_graph()
                     next_poll = time.monotonic() + self._discovery_interval_s
-            self._drain(executor)
+            self._drain()
             self.writer.close()
+            realtime.stop()
         finally:
             if self.writer.is_open:
                 try:
@@ -203,13 +221,46 @@ class Recorder:
 
     # -- internals -------------------------------------------------------------------------
 
-    def _drain(self, executor: SingleThreadedExecutor) -> None:
+    def _drain(self) -> None:
         deadline = time.monotonic() + _DRAIN_MAX_S
         while time.monotonic() < deadline:
-            before = self.writer.message_count
-            executor.spin_once(timeout_sec=_DRAIN_QUIET_S)
-            if self.writer.message_count == before:
+            if not self._take_ready(_DRAIN_QUIET_S):
                 return
+
+    def _take_ready(self, timeout_s: float) -> int:
+        """Wait (at most `timeout_s`) until a subscription has data, then take what every
+        ready one holds (up to `_TAKE_BATCH` each) into the bag; returns how many.
+
+        A bare rcl wait set instead of an rclpy executor: the executor's per-message
+        Python bookkeeping was ~80 % of the recorder's CPU (py-spy).
+        """
+        recorded = list(self._recorded.values())
+        if not recorded:
+            time.sleep(timeout_s)
+            return 0
+        with self._context.handle:
+            wait_set = _rclpy.WaitSet(len(recorded), 0, 0, 0, 0, 0, self._context.handle)
+            wait_set.clear_entities()
+            for r in recorded:
+                wait_set.add_subscription(r.subscription.handle)
+            wait_set.wait(int(timeout_s * 1e9))
+            ready = set(wait_set.get_ready_entities("subscription"))
+        taken = 0
+        for r in recorded:
+            handle = r.subscription.handle
+            if handle.pointer not in ready:
+                continue
+            with handle:
+                for _ in range(_TAKE_BATCH):
+                    message = handle.take_message(r.msg_class, True)
+                    if message is None:
+                        break
+                    data, info = message
+                    received = info.get("received_timestamp") or time.time_ns()
+                    self.writer.write(r.topic, data, received,
+                                      info.get("source_timestamp") or received)
+                    taken += 1
+        return taken
 
     def _poll_graph(self) -> None:
         node = self._node
@@ -248,7 +299,7 @@ class Recorder:
         self.writer.add_topic(topic, type_name, [qos_from_rclpy(q) for q in offers],
                               type_hash=type_hash, message_definition_text=definition)
         qos = request_for_offers(offers, self._queue_depth)
-        self._recorded[topic] = _Recorded(type_name, msg_class, qos,
+        self._recorded[topic] = _Recorded(topic, type_name, msg_class, qos,
                                           self._subscribe(topic, msg_class, qos))
         logger.info(f"recording {topic} [{type_name}] {qos.reliability.name.lower()}/"
                     f"{qos.durability.name.lower()}")
@@ -274,11 +325,6 @@ class Recorder:
         recorded.subscription = self._subscribe(topic, recorded.msg_class, qos)
 
     def _subscribe(self, topic: str, msg_class: type, qos: QoSProfile) -> Any:
-        write = self.writer.write
-        now = time.time_ns
-
-        def on_message(data: bytes, info: dict[str, Any]) -> None:
-            received = info.get("received_timestamp") or now()
-            write(topic, data, received, info.get("source_timestamp") or received)
-
-        return self._node.create_subscription(msg_class, topic, on_message, qos, raw=True)
+        # taken by `_take_ready`, never by an executor: the callback is not called
+        return self._node.create_subscription(msg_class, topic, lambda *_: None, qos,
+                                              raw=True)

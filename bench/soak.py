@@ -1,0 +1,176 @@
+"""Soak bench: ``run_rig.py`` for a long time with recording, watched from outside.
+
+    python bench/soak.py --duration 600                      # 10 min, defaults of run_rig.py
+    python bench/soak.py --duration 3600 --rt-priority 0 --interval 60
+
+Runs ``run_rig.py`` as a user would (its own domain, a bag, ``--metrics-json``) and samples
+every process of the rig (launcher, recorder, plant, controller) every ``--interval`` s from
+``/proc``: CPU (% of one core over the interval) and RSS. At the end it prints the over-time
+table, per-topic messages published vs recorded, the loop counters of the run (late ticks,
+stale commands, missed samples, fail-safe events, simulated time behind the wall clock,
+real-time demotions), the exit code and problems of ``run_rig.py``, and max |e| after settle
+against the offline simulator on the same scenario, controller and duration. Nothing else
+should run beside it: the figures are this machine's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+ROLES = {"rollservo_plant": "plant", "rollservo_controller": "controller",
+         "rollservo_msgs_util record": "recorder"}
+_TICKS = os.sysconf("SC_CLK_TCK")
+_PAGE_MB = os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{entry}/stat").read_text()
+        except OSError:
+            continue
+        if int(stat[stat.rindex(")") + 2:].split()[1]) == pid:
+            out.append(int(entry))
+    return out
+
+
+def _role(pid: int) -> str | None:
+    try:
+        cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return None
+    return next((role for key, role in ROLES.items() if key in cmd), None)
+
+
+def _cpu_rss(pid: int) -> tuple[float, float] | None:
+    """(CPU seconds, RSS MiB) of a process, None if it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text()
+        fields = fields[fields.rindex(")") + 2:].split()
+        rss_pages = int(Path(f"/proc/{pid}/statm").read_text().split()[1])
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / _TICKS, rss_pages * _PAGE_MB
+
+
+def _offline_error(scenario: str, controller: str, duration: float) -> float:
+    from rollservo_core.metrics import compute_metrics
+    from rollservo_core.scenario import load_scenario
+    from rollservo_core.simulator import simulate
+
+    ts = simulate(load_scenario(scenario), controller, duration_s=duration)[0]
+    return compute_metrics(ts)["max_abs_error_after_settle_m"]
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--duration", type=float, default=600.0, help="simulated seconds")
+    p.add_argument("--scenario", default="no_load_sine")
+    p.add_argument("--controller", default="ntsmc_adrc")
+    p.add_argument("--rt-priority", type=int, default=20)
+    p.add_argument("--interval", type=float, default=10.0, help="sampling period, s")
+    p.add_argument("--domain-id", type=int, default=None)
+    p.add_argument("--out", type=Path, default=None,
+                   help="keep the bag, logs and metrics here (default: a temporary dir)")
+    args = p.parse_args(argv)
+    domain = args.domain_id if args.domain_id is not None else random.randint(1, 200)
+    out = args.out or Path(tempfile.mkdtemp(prefix="rollservo-soak-"))
+    out.mkdir(parents=True, exist_ok=True)
+    metrics_path = out / "metrics.json"
+    argv_rig = [sys.executable, str(ROOT / "run_rig.py"), "--scenario", args.scenario,
+                "--controller", args.controller, "--duration", str(args.duration),
+                "--domain-id", str(domain), "--rt-priority", str(args.rt_priority),
+                "--bag-dir", str(out / "bags"), "--metrics-json", str(metrics_path),
+                "--log-dir", str(out / "logs")]
+    print(f"soak: {' '.join(argv_rig[1:])}", flush=True)
+    with open(out / "run_rig.stdout", "wb") as so, open(out / "run_rig.stderr", "wb") as se:
+        proc = subprocess.Popen(argv_rig, stdout=so, stderr=se)
+        pids = {"launcher": proc.pid}
+        last: dict[str, tuple[float, float]] = {}
+        rows: list[dict] = []
+        t0 = time.monotonic()
+        next_sample = t0 + args.interval
+        while proc.poll() is None:
+            time.sleep(min(0.5, max(0.0, next_sample - time.monotonic())))
+            for child in _children(proc.pid):
+                role = _role(child)
+                if role is not None and role not in pids:
+                    pids[role] = child
+            if time.monotonic() < next_sample:
+                continue
+            now = time.monotonic()
+            row = {"t_s": now - t0, "load1": os.getloadavg()[0]}
+            for role, pid in pids.items():
+                got = _cpu_rss(pid)
+                if got is None:
+                    continue
+                cpu, rss = got
+                if role in last:
+                    prev_t, prev_cpu = last[role]
+                    row[f"{role}_cpu_pct"] = 100.0 * (cpu - prev_cpu) / (now - prev_t)
+                row[f"{role}_rss_mb"] = rss
+                last[role] = (now, cpu)
+            rows.append(row)
+            next_sample += args.interval
+        code = proc.wait()
+    wall = time.monotonic() - t0
+    roles = [r for r in ("launcher", "recorder", "plant", "controller") if r in pids]
+    print(f"\nrun_rig.py exit code {code}, wall {wall:.0f} s "
+          f"(bag, logs, metrics in {out})")
+    print("\n| t [s] | load | " + " | ".join(f"{r} CPU % / RSS MB" for r in roles) + " |")
+    print("|---|---|" + "---|" * len(roles))
+    for row in rows:
+        cells = [f"{row.get(f'{r}_cpu_pct', float('nan')):.0f} / "
+                 f"{row.get(f'{r}_rss_mb', float('nan')):.0f}" for r in roles]
+        print(f"| {row['t_s']:.0f} | {row['load1']:.2f} | " + " | ".join(cells) + " |")
+    steady = [r for r in rows if r["t_s"] >= 60.0] or rows
+    print("\nafter the first minute:")
+    for role in roles:
+        cpu = [r[f"{role}_cpu_pct"] for r in steady if f"{role}_cpu_pct" in r]
+        rss = [r[f"{role}_rss_mb"] for r in steady if f"{role}_rss_mb" in r]
+        if cpu and rss:
+            print(f"  {role:10s} CPU mean {sum(cpu) / len(cpu):5.1f} % max {max(cpu):5.1f} %"
+                  f"  RSS {min(rss):6.1f} .. {max(rss):6.1f} MB (spread "
+                  f"{max(rss) - min(rss):.1f} MB)")
+    both = [r.get("plant_cpu_pct", 0.0) + r.get("controller_cpu_pct", 0.0) for r in steady
+            if "plant_cpu_pct" in r]
+    if both:
+        print(f"  plant + controller CPU mean {sum(both) / len(both):.1f} %, max "
+              f"{max(both):.1f} % of one core (budget: 100 %, half of this 2-core host)")
+    if not metrics_path.exists():
+        print("no metrics written:")
+        print((out / "run_rig.stderr").read_text()[-3000:])
+        return 1
+    m = json.loads(metrics_path.read_text())
+    h = m["health"]
+    print("\n| topic | published | recorded |\n|---|---|---|")
+    for topic, n in h["published"].items():
+        print(f"| {topic} | {n} | {(h['recorded'] or {}).get(topic, 0)} |")
+    print(f"\nticks {h['ticks']}/{h['expected_ticks']}, late ticks {h['late_ticks']}, max tick "
+          f"lateness {h['max_tick_lateness_ms']:.2f} ms, clock slips {h['clock_slips']}, "
+          f"stale commands {h['stale_commands']}, controller missed samples "
+          f"{h['controller_missed_samples']}, fail-safe events {h['fail_safe_events']}, "
+          f"sim time behind {h['sim_time_behind_s'] * 1e3:.2f} ms, rt demotions "
+          f"{h['rt_demotions']}")
+    offline = _offline_error(args.scenario, args.controller, args.duration)
+    rig = m["max_abs_error_after_settle_m"]
+    print(f"max |e| after settle: rig {rig * 1e6:.3f} um, offline {offline * 1e6:.3f} um, "
+          f"ratio {rig / offline:.2f}")
+    print("problems: " + ("; ".join(m["problems"]) if m["problems"] else "none"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

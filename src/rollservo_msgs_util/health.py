@@ -1,0 +1,147 @@
+"""Is a rig run trustworthy? Counters of the nodes and the bag -> health dict + problems.
+
+Pure Python (no ROS import), so every rule is unit-tested. `assess_run` takes the final
+/diagnostics values of the plant and the controller (strings, as received), the bag's
+per-topic message counts and what the launcher saw; it returns the counts that go into the
+metrics JSON (``health``) and one line per reason the run cannot be trusted. ``run_rig.py``
+exits `EXIT_UNTRUSTWORTHY` when there is any.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from rollservo_msgs_util import topics
+
+EXIT_OK = 0
+EXIT_NODE_FAILED = 1
+"""A node exited early or with an error, or no data was collected."""
+EXIT_USAGE = 2
+"""Bad arguments or configuration (nothing started)."""
+EXIT_RECORDING_FAILED = 3
+"""The bag could not be written (at start: nothing ran; mid-run: the run was stopped)."""
+EXIT_UNTRUSTWORTHY = 4
+"""The run completed but its data cannot be trusted (reasons printed, one per line)."""
+EXIT_DOMAIN_IN_USE = 5
+"""Another rig's nodes are on the ROS domain: refused to start (or stopped)."""
+
+PUBLISHED_KEYS = {
+    topics.POSITION: (topics.PLANT_NODE, "published_position"),
+    topics.TRUTH: (topics.PLANT_NODE, "published_truth"),
+    topics.COMMAND: (topics.CONTROLLER_NODE, "published_command"),
+    topics.REFERENCE: (topics.CONTROLLER_NODE, "published_reference"),
+    topics.ESTIMATE: (topics.CONTROLLER_NODE, "published_estimate"),
+}
+"""Rig topic -> (node, /diagnostics key of its publisher's message counter)."""
+
+
+@dataclass(frozen=True)
+class HealthLimits:
+    """Bounds of a trustworthy run.
+
+    Attributes
+    ----------
+    max_loop_fault_fraction : float
+        Stale commands (the plant held an older command) plus samples the controller
+        never saw, as a fraction of the plant ticks.
+    max_sim_time_behind_s : float
+        Simulated time behind the wall clock at the end of the run, s.
+    """
+
+    max_loop_fault_fraction: float = 1e-3
+    max_sim_time_behind_s: float = 0.010
+
+
+def _number(values: Mapping[str, Any], key: str) -> float:
+    try:
+        return float(values.get(key, "nan"))
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def _count(values: Mapping[str, Any], key: str) -> int:
+    value = _number(values, key)
+    return int(value) if math.isfinite(value) else 0
+
+
+def assess_run(*, expected_ticks: int, plant: Mapping[str, Any],
+               controller: Mapping[str, Any], bag_counts: Mapping[str, int] | None,
+               stopped_by: str | None = None, limits: HealthLimits = HealthLimits(),
+               ) -> tuple[dict[str, Any], list[str]]:
+    """Counts of one run and the reasons it is not trustworthy (empty list: it is).
+
+    Parameters
+    ----------
+    expected_ticks : int
+        Plant ticks of the full run (duration / T).
+    plant, controller : mapping
+        Final /diagnostics values of the two nodes (empty if never received).
+    bag_counts : mapping topic -> int, optional
+        Messages per topic in the bag; None if there is no bag.
+    stopped_by : str, optional
+        Why the launcher ended the run early (``"SIGINT"``, ``"the wall-clock limit"``, ...).
+    """
+    ticks = _count(plant, "tick")
+    published = {t: _count(plant if node == topics.PLANT_NODE else controller, key)
+                 for t, (node, key) in PUBLISHED_KEYS.items()}
+    health: dict[str, Any] = {
+        "expected_ticks": int(expected_ticks), "ticks": ticks,
+        "stopped_by": stopped_by,
+        "published": published,
+        "recorded": dict(bag_counts) if bag_counts is not None else None,
+        "late_ticks": _count(plant, "late_ticks"),
+        "max_tick_lateness_ms": _number(plant, "max_tick_lateness_ms"),
+        "clock_slips": _count(plant, "clock_slips"),
+        "sim_time_behind_s": _number(plant, "sim_time_behind_s"),
+        "stale_commands": _count(plant, "stale_commands"),
+        "rejected_commands": _count(plant, "rejected_commands"),
+        "fail_safe_events": _count(plant, "fail_safe_events"),
+        "controller_samples": _count(controller, "samples"),
+        "controller_missed_samples": _count(controller, "missed_samples"),
+        "controller_resyncs": _count(controller, "resyncs"),
+        "rt_demotions": _count(plant, "rt_demotions") + _count(controller, "rt_demotions"),
+    }
+    problems = []
+    if not plant:
+        problems.append("no final diagnostics from the plant: its counters are unknown")
+    if not controller:
+        problems.append("no final diagnostics from the controller: its counters are unknown")
+    if ticks < expected_ticks:
+        why = f" (stopped by {stopped_by})" if stopped_by else ""
+        problems.append(f"run cut short{why}: {ticks} of {expected_ticks} plant ticks")
+    elif stopped_by:
+        problems.append(f"run stopped by {stopped_by}")
+    if bag_counts is not None:
+        for topic, n in published.items():
+            got = int(bag_counts.get(topic, 0))
+            if got < n:
+                problems.append(f"bag incomplete: {topic} holds {got} of {n} published "
+                                f"messages ({n - got} lost)")
+    if health["fail_safe_events"]:
+        problems.append(f"{health['fail_safe_events']} fail-safe event(s): the valve was "
+                        "de-energised for lack of commands")
+    faults = health["stale_commands"] + health["controller_missed_samples"]
+    allowed = limits.max_loop_fault_fraction * max(ticks, 1)
+    if faults > allowed:
+        problems.append(
+            f"loop faults beyond the bound: {health['stale_commands']} stale commands + "
+            f"{health['controller_missed_samples']} samples the controller missed = "
+            f"{faults} > {allowed:.0f} ({limits.max_loop_fault_fraction:.2%} of {ticks} "
+            "ticks)")
+    if health["rejected_commands"]:
+        problems.append(f"{health['rejected_commands']} invalid valve command(s) rejected "
+                        "by the plant")
+    if health["clock_slips"]:
+        problems.append(f"{health['clock_slips']} clock slip(s): the plant stalled for more "
+                        "than it could catch up")
+    behind = health["sim_time_behind_s"]
+    if math.isfinite(behind) and behind > limits.max_sim_time_behind_s:
+        problems.append(f"simulated time {behind * 1e3:.1f} ms behind the wall clock "
+                        f"(bound {limits.max_sim_time_behind_s * 1e3:g} ms)")
+    if health["rt_demotions"]:
+        problems.append(f"{health['rt_demotions']} real-time thread(s) spun and were demoted "
+                        "by the watchdog (see the node logs)")
+    return health, problems
