@@ -104,10 +104,11 @@ def main(argv: list[str] | None = None) -> int:
         next_sample = t0 + args.interval
         while proc.poll() is None:
             time.sleep(min(0.5, max(0.0, next_sample - time.monotonic())))
-            for child in _children(proc.pid):
-                role = _role(child)
-                if role is not None and role not in pids:
-                    pids[role] = child
+            if len(pids) < 1 + len(ROLES):  # scanning /proc is kernel work: only until found
+                for child in _children(proc.pid):
+                    role = _role(child)
+                    if role is not None and role not in pids:
+                        pids[role] = child
             if time.monotonic() < next_sample:
                 continue
             now = time.monotonic()

@@ -6,6 +6,7 @@ import argparse
 import gc
 import signal
 import sys
+import time
 from collections.abc import Callable, Sequence
 
 import rclpy
@@ -39,9 +40,27 @@ class _StopFlag:
         self.stop = True
 
 
-def spin_until_stopped(executor, flag: _StopFlag) -> None:
+def spin_until_stopped(executor, flag: _StopFlag, node: Node) -> None:
+    """Spin until a signal; a node with ``next_deadline_ns()`` (monotonic ns or None) has
+    ``on_deadline(now_ns)`` called when it passes, from this same thread.
+
+    The plant's 1 kHz tick is such a deadline, not an rclpy timer: the EventsExecutor's
+    timer thread cost 8 % of a core at 1 kHz, and waking the loop thread from it added its
+    own wake-up latency; here the loop thread sleeps in ``spin_once`` until exactly the
+    deadline (or a message).
+    """
+    deadline_of = getattr(node, "next_deadline_ns", None)
     while not flag.stop and rclpy.ok():
-        executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+        deadline = deadline_of() if deadline_of is not None else None
+        if deadline is None:
+            executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+            continue
+        wait_ns = deadline - time.monotonic_ns()
+        if wait_ns > 0:
+            executor.spin_once(timeout_sec=min(SPIN_TIMEOUT_S, wait_ns * 1e-9))
+        now = time.monotonic_ns()
+        if now >= deadline:
+            node.on_deadline(now)
 
 
 def make_executor(kind: str):
@@ -88,7 +107,7 @@ def run_node(prog: str, factory: Callable[[], Node], args: Sequence[str] | None)
         gc.freeze()
         realtime = node.realtime = LoopRealtime(options.rt_priority, prog)
         realtime.promote_loop(before)
-        spin_until_stopped(executor, flag)
+        spin_until_stopped(executor, flag, node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ValueError as exc:  # configuration errors (ParameterError, ConfigError)

@@ -36,7 +36,7 @@ import time
 from collections import deque
 from dataclasses import dataclass
 
-WATCHDOG_INTERVAL_S = 0.25
+WATCHDOG_INTERVAL_S = 0.5
 SPIN_WINDOW_S = 2.0
 SPIN_LIMIT = 0.9
 """Share of one core over `SPIN_WINDOW_S` above which a real-time thread counts as spinning
@@ -47,6 +47,7 @@ LOOP_DDS_THREAD = re.compile(r"dds\.((shm|udp)\.\d+|ev\.\d+)")
 commands, acknowledgements) and timed events (heartbeats), which hold the writer's lock
 that ``publish`` takes; at the normal priority a preempted one stalled the loop ~6 ms."""
 
+_MCL_CURRENT, _MCL_FUTURE = 1, 2
 _CLOCK_TICKS = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
 
 
@@ -82,6 +83,25 @@ def thread_stats() -> list[ThreadStat]:
     return stats
 
 
+def lock_memory(prog: str) -> bool:
+    """``mlockall(MCL_CURRENT | MCL_FUTURE)``: no page of this process is paged out.
+
+    Without it, this VM's memory reclaim (``kdamond``, DAMON ``pageout``) dropped library
+    code pages the loop uses now and then; the next use was a major page fault of several ms
+    in a real-time thread. Returns False (and prints why) if not permitted.
+    """
+    import ctypes
+    import ctypes.util
+
+    libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+    if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
+        err = ctypes.get_errno()
+        print(f"{prog}: warning: mlockall failed ({os.strerror(err)}); pages may be paged "
+              "out under memory pressure", file=sys.stderr, flush=True)
+        return False
+    return True
+
+
 def _set_fifo(tid: int, priority: int) -> None:
     os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
 
@@ -106,6 +126,7 @@ class LoopRealtime:
         self.prog = prog
         self.promoted: set[int] = set()
         self.demotions = 0
+        self.memory_locked = False
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -129,6 +150,7 @@ class LoopRealtime:
                   "running with the normal scheduler", file=sys.stderr, flush=True)
             return False
         self.promoted = wanted
+        self.memory_locked = lock_memory(self.prog)
         self._thread = threading.Thread(target=self._watch, name="rt-watchdog", daemon=True)
         self._thread.start()
         return True

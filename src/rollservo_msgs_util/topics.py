@@ -3,12 +3,14 @@
 QoS choices (1 kHz loop on one host or a LAN):
 
 * 1 kHz data topics (position, command, truth, reference, estimate) are *published*
-  reliable, volatile, keep-last 10. Reliable lets a recorder or monitor that asks for
+  reliable, volatile, keep-last 1000. Reliable lets a recorder or monitor that asks for
   reliable get every sample (loss is provable from the tick counter / stamps); keep-last
   means a slow reader never blocks the 1 kHz writer (old samples are overwritten, not
   queued). ``ros2 topic echo`` (Jazzy) adapts its QoS to the publishers, so it matches.
-* The control loop *subscribes* best effort, keep-last 5: it only needs the newest sample
-  and must never stall on a retransmission. Best effort readers match reliable writers.
+* The control loop *subscribes* best effort, keep-last 10: it must never stall on a
+  retransmission, and 10 samples (the plant's command timeout) let a controller that was
+  held up for a few ms still step its observer through every sample. Best effort readers
+  match reliable writers.
 * The setpoint subscription is reliable, volatile, depth 1: it matches ``ros2 topic pub``
   with its defaults (reliable; transient-local or volatile writers both match a volatile
   reader). Only the newest setpoint matters.
@@ -70,15 +72,15 @@ DATA_PUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                           reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.VOLATILE)
 """Writers of the 1 kHz topics."""
-CONTROL_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
+CONTROL_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                              reliability=ReliabilityPolicy.BEST_EFFORT,
                              durability=DurabilityPolicy.VOLATILE)
 """Control-loop readers (controller on position, plant on command)."""
 RECORD_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10000,
                             reliability=ReliabilityPolicy.RELIABLE,
                             durability=DurabilityPolicy.VOLATILE)
-"""Monitor/recorder readers: reliable, 10 s deep, so a reader starved for a while on a busy
-host still gets every sample."""
+"""Analysis readers (tests' outside clients): reliable, 10 s deep, so a reader starved for
+a while on a busy host still gets every sample."""
 SETPOINT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                           reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.VOLATILE)

@@ -1,4 +1,4 @@
-"""ROS 2 shell of the servo-cylinder plant: a 1 kHz wall-clock timer around the core model.
+"""ROS 2 shell of the servo-cylinder plant: a 1 kHz wall-clock loop around the core model.
 
 Tick k (simulated time t_k = k T, T = ``scenario.control_period_s``):
 
@@ -9,8 +9,9 @@ Tick k (simulated time t_k = k T, T = ``scenario.control_period_s``):
 3. publish the measured position y(t_k) and the analysis truth, both stamped t_k.
 
 Simulated time advances exactly T per tick and stays on the wall clock: tick k is due at
-t_0 + k T (t_0 = wall time of tick 0); a timer callback runs every tick that is due, so after
-a stall the missed ticks run back to back (each counted late when it runs more than one
+t_0 + k T (t_0 = wall time of tick 0; `next_deadline_ns`, which the spin loop of
+`rollservo_msgs_util.node_main` sleeps until); every tick that is due runs, so after a
+stall the missed ticks run back to back (each counted late when it runs more than one
 period after its time). A stall longer than `MAX_CATCH_UP_TICKS` periods is not caught up:
 the schedule is re-based (a clock slip, counted; simulated time then stays behind wall time
 by ``sim_time_behind_s``). With ``run_duration_s`` > 0 the plant stops after that much
@@ -45,9 +46,6 @@ from rollservo_plant.sensor import PositionSensor
 
 _RING = 4096  # publish wall times kept for round-trip measurement (4 s at 1 kHz)
 _CMD_RING = 16  # received commands kept by sample index (for the command delay)
-_LATE = []
-import atexit, os as _os
-atexit.register(lambda: open(f"/tmp/late_{_os.getpid()}.txt", "w").write("\n".join(f"{a} {b} {c}" for a, b, c in _LATE)))
 MAX_CATCH_UP_TICKS = 20
 """Longest stall (periods) made up by running the missed ticks back to back."""
 
@@ -117,8 +115,8 @@ class PlantNode(Node):
         self.sub_command = self.create_subscription(
             topics.TYPES[topics.COMMAND], topics.COMMAND, self._on_command,
             topics.CONTROL_SUB_QOS)
-        self.timer = self.create_timer(self.period_s, self._tick)
-        self.diag_timer = self.create_timer(1.0, self._publish_diagnostics)
+        self._diagnostics_due = False
+        self.diag_timer = self.create_timer(1.0, self._on_diagnostics_timer)
         self.get_logger().info(
             f"ready: scenario {run.name!r}, model {run.plant_model}, T = {self.period_s} s, "
             f"{run.plant_substeps} sub-steps, core tick {self._tick_cost * 1e6:.0f} us, "
@@ -185,8 +183,9 @@ class PlantNode(Node):
                 self._running = bool(p.value)
 
     # -- loop ---------------------------------------------------------------------------
-    def _on_command(self, msg) -> None:
-        rx = time.monotonic_ns()
+    def _on_command(self, msg, rx: int | None = None) -> None:
+        """Keep a valid command by the sample it answers; `rx`: arrival, monotonic ns."""
+        rx = time.monotonic_ns() if rx is None else rx
         u = msg.position[0] if len(msg.position) else math.nan
         if not (math.isfinite(u) and abs(u) <= 1.0):
             self.rejected_commands += 1  # never refreshes the watchdog
@@ -198,15 +197,39 @@ class PlantNode(Node):
         self._cmd_by_sample[j % _CMD_RING] = (j, u)
         self._cmd_rx_ns = rx
 
-    def _tick(self) -> None:
+    def next_deadline_ns(self) -> int | None:
+        """Monotonic time tick k is due (`rollservo_msgs_util.node_main` waits for it)."""
         if not self._running:
-            return
-        now = time.monotonic_ns()
+            return None
+        if self.k == 0:
+            return 0  # now: tick 0 defines t_0
+        return self._origin_ns + self.k * self.period_ns
+
+    def _take_commands(self) -> None:
+        """Take every command that has arrived but not been delivered by the executor yet,
+        with its arrival time: after a stall of this thread, commands waiting in the queue
+        must count as received (no false fail-safe), and the newest must be used."""
+        offset = time.monotonic_ns() - time.time_ns()  # rmw stamps use the system clock
+        handle = self.sub_command.handle
+        with handle:
+            while (taken := handle.take_message(self.sub_command.msg_type, False)) is not None:
+                msg, info = taken
+                received = info.get("received_timestamp")
+                self._on_command(msg, received + offset if received else None)
+
+    def _on_diagnostics_timer(self) -> None:
+        if self._running:
+            self._diagnostics_due = True  # published after the next tick, in its slack
+        else:
+            self._publish_diagnostics()
+
+    def on_deadline(self, now: int) -> None:
+        """Run every tick that is due at `now` (monotonic ns)."""
+        self._take_commands()
         self.stats.tick(now)
         if self.k == 0:
             self._origin_ns = now
-        # ticks due by now (half a period early still counts: timer jitter)
-        due = (now - self._origin_ns + self.period_ns // 2) // self.period_ns + 1
+        due = (now - self._origin_ns) // self.period_ns + 1  # ticks due by now
         behind = due - self.k
         if behind > MAX_CATCH_UP_TICKS:  # too long a stall to make up: re-base the schedule
             slip = (behind - 1) * self.period_ns
@@ -218,6 +241,9 @@ class PlantNode(Node):
             self._advance(now)
             if self.complete:
                 break
+        if self._diagnostics_due:
+            self._diagnostics_due = False
+            self._publish_diagnostics()
 
     def _advance(self, now: int) -> None:
         """Tick k: apply the command, integrate over T, publish y(t_k) and the truth."""
@@ -228,7 +254,6 @@ class PlantNode(Node):
             self.max_lateness_ns = max(self.max_lateness_ns, lateness)
             if lateness > self.period_ns:
                 self.late_ticks += 1
-                _LATE.append((now, k, lateness))
             self.model.step(self._command(now, k), self.period_s)
         t_ns = k * self.period_ns
         truth = self.model.truth()
