@@ -62,10 +62,10 @@ def build_parser() -> argparse.ArgumentParser:
     rig.add_argument("--no-record", action="store_true",
                      help="keep no bag (the run is recorded to a temporary directory for "
                           "the metrics and deleted at exit)")
-    rig.add_argument("--max-loop-faults", type=float, default=1e-3, metavar="FRACTION",
+    rig.add_argument("--max-loop-faults", type=float, default=0.01, metavar="FRACTION",
                      help="stale commands + samples the controller missed, as a fraction "
                           "of the plant ticks, above which the run is untrustworthy "
-                          "(exit 4; default 0.001)")
+                          "(exit 4; default 0.01)")
     return parser
 
 

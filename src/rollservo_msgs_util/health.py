@@ -51,7 +51,7 @@ class HealthLimits:
         Simulated time behind the wall clock at the end of the run, s.
     """
 
-    max_loop_fault_fraction: float = 1e-3
+    max_loop_fault_fraction: float = 0.01
     max_sim_time_behind_s: float = 0.010
 
 

@@ -15,7 +15,7 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
-from rollservo_msgs_util.realtime import LoopRealtime, thread_ids
+from rollservo_msgs_util.realtime import LoopRealtime, lock_memory, thread_ids
 
 EXECUTORS = ("events", "single")
 DEFAULT_EXECUTOR = "events"
@@ -105,6 +105,7 @@ def run_node(prog: str, factory: Callable[[], Node], args: Sequence[str] | None)
         # everything alive now (rclpy, numba, numpy, the node) lives until exit: keep it out
         # of the cyclic GC, whose full passes over it stalled the loop for 10-20 ms
         gc.freeze()
+        lock_memory(prog)
         realtime = node.realtime = LoopRealtime(options.rt_priority, prog)
         realtime.promote_loop(before)
         spin_until_stopped(executor, flag, node)

@@ -126,7 +126,6 @@ class LoopRealtime:
         self.prog = prog
         self.promoted: set[int] = set()
         self.demotions = 0
-        self.memory_locked = False
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -150,7 +149,6 @@ class LoopRealtime:
                   "running with the normal scheduler", file=sys.stderr, flush=True)
             return False
         self.promoted = wanted
-        self.memory_locked = lock_memory(self.prog)
         self._thread = threading.Thread(target=self._watch, name="rt-watchdog", daemon=True)
         self._thread.start()
         return True

@@ -41,7 +41,7 @@ from rollservo_msgs_util.bag.msgdefs import get_message_class, message_definitio
     type_description_hash
 from rollservo_msgs_util.bag.qos import QosProfile
 from rollservo_msgs_util.bag.writer import Rosbag2McapWriter
-from rollservo_msgs_util.realtime import LoopRealtime
+from rollservo_msgs_util.realtime import LoopRealtime, lock_memory
 
 NODE_NAME = "rollservo_bag_recorder"
 _DRAIN_QUIET_S = 0.05
@@ -183,6 +183,7 @@ class Recorder:
             self._node = Node(NODE_NAME, context=context, start_parameter_services=False)
             self._context = context
             self._poll_graph()
+            lock_memory(NODE_NAME)
             realtime = LoopRealtime(self._rt_priority, NODE_NAME)
             realtime.promote(set())
             if on_ready is not None:
