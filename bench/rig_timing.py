@@ -1,5 +1,5 @@
-"""Rig timing with both nodes running: plant period statistics and the position -> command
-round trip, measured in the plant process (``timing_dump``) over the whole run.
+"""Rig timing with both nodes running (and the recorder): plant wake-up periods and the
+position -> command round trip, measured in the plant process (``timing_dump``).
 
     python bench/rig_timing.py                  # 30 s, EventsExecutor, SCHED_FIFO 20
     python bench/rig_timing.py --duration 5 --executor single --rt-priority 0
@@ -37,12 +37,11 @@ def main(argv: list[str] | None = None) -> int:
                   plant_params={"timing_dump": str(dump)})
         try:
             rig.start()
-            rig.record(True)
             rig.wait_ready()
             rig.run_for(args.duration)
-            counts = rig.monitor.counts()
         finally:
             codes = rig.stop()
+            counts = rig.published_counts()
             rig.close()
         d = np.load(dump)
         periods = d["periods_ns"] * 1e-3
@@ -54,11 +53,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"plant period   p50 {np.percentile(periods, 50):8.1f} us  p99 "
           f"{np.percentile(periods, 99):8.1f} us  max {periods.max():8.1f} us")
     print(f"within 1 ms +/- 0.2 ms: {band:.3f} % of {len(periods)} periods (target >= 99.9 %)")
-    print(f"late ticks {late} of {ticks}; commands not back before the next tick {stale} "
-          f"({100.0 * stale / max(ticks, 1):.2f} %)")
+    print(f"late ticks {late} of {ticks}; stale commands (the answer to sample k - 2 not "
+          f"back by tick k) {stale} ({100.0 * stale / max(ticks, 1):.2f} %)")
     print(f"position -> command round trip p50 {np.percentile(rtt, 50):7.1f} us  p99 "
           f"{np.percentile(rtt, 99):7.1f} us  max {rtt.max():7.1f} us (target p99 <= 1000 us)")
-    print(f"monitor received {counts}; exit codes {codes}")
+    print(f"published {counts}; exit codes {codes}")
     return 0
 
 

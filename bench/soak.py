@@ -9,8 +9,9 @@ every process of the rig (launcher, recorder, plant, controller) every ``--inter
 table, per-topic messages published vs recorded, the loop counters of the run (late ticks,
 stale commands, missed samples, fail-safe events, simulated time behind the wall clock,
 real-time demotions), the exit code and problems of ``run_rig.py``, and max |e| after settle
-against the offline simulator on the same scenario, controller and duration. Nothing else
-should run beside it: the figures are this machine's.
+against the offline simulator on the same scenario, controller and duration; also the CPU
+time the hypervisor stole (``/proc/stat``), which stalls every thread of this VM. Nothing
+else should run beside it: the figures are this machine's.
 """
 
 from __future__ import annotations
@@ -65,6 +66,12 @@ def _cpu_rss(pid: int) -> tuple[float, float] | None:
     return (int(fields[11]) + int(fields[12])) / _TICKS, rss_pages * _PAGE_MB
 
 
+def _steal_s() -> float:
+    """CPU time the hypervisor gave to other guests (all CPUs, ``/proc/stat``), s."""
+    fields = Path("/proc/stat").read_text().splitlines()[0].split()
+    return int(fields[8]) / _TICKS
+
+
 def _offline_error(scenario: str, controller: str, duration: float) -> float:
     from rollservo_core.metrics import compute_metrics
     from rollservo_core.scenario import load_scenario
@@ -101,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         last: dict[str, tuple[float, float]] = {}
         rows: list[dict] = []
         t0 = time.monotonic()
+        steal0 = last_steal = _steal_s()
         next_sample = t0 + args.interval
         while proc.poll() is None:
             time.sleep(min(0.5, max(0.0, next_sample - time.monotonic())))
@@ -112,7 +120,10 @@ def main(argv: list[str] | None = None) -> int:
             if time.monotonic() < next_sample:
                 continue
             now = time.monotonic()
-            row = {"t_s": now - t0, "load1": os.getloadavg()[0]}
+            steal = _steal_s()
+            row = {"t_s": now - t0, "load1": os.getloadavg()[0],
+                   "steal_ms_per_s": 1e3 * (steal - last_steal) / args.interval}
+            last_steal = steal
             for role, pid in pids.items():
                 got = _cpu_rss(pid)
                 if got is None:
@@ -127,15 +138,18 @@ def main(argv: list[str] | None = None) -> int:
             next_sample += args.interval
         code = proc.wait()
     wall = time.monotonic() - t0
+    steal_total = _steal_s() - steal0
     roles = [r for r in ("launcher", "recorder", "plant", "controller") if r in pids]
-    print(f"\nrun_rig.py exit code {code}, wall {wall:.0f} s "
-          f"(bag, logs, metrics in {out})")
-    print("\n| t [s] | load | " + " | ".join(f"{r} CPU % / RSS MB" for r in roles) + " |")
-    print("|---|---|" + "---|" * len(roles))
+    print(f"\nrun_rig.py exit code {code}, wall {wall:.0f} s, CPU stolen by the hypervisor "
+          f"{steal_total:.2f} s (bag, logs, metrics in {out})")
+    print("\n| t [s] | load | steal [ms/s] | "
+          + " | ".join(f"{r} CPU % / RSS MB" for r in roles) + " |")
+    print("|---|---|---|" + "---|" * len(roles))
     for row in rows:
         cells = [f"{row.get(f'{r}_cpu_pct', float('nan')):.0f} / "
                  f"{row.get(f'{r}_rss_mb', float('nan')):.0f}" for r in roles]
-        print(f"| {row['t_s']:.0f} | {row['load1']:.2f} | " + " | ".join(cells) + " |")
+        print(f"| {row['t_s']:.0f} | {row['load1']:.2f} | {row['steal_ms_per_s']:.1f} | "
+              + " | ".join(cells) + " |")
     steady = [r for r in rows if r["t_s"] >= 60.0] or rows
     print("\nafter the first minute:")
     for role in roles:

@@ -35,9 +35,11 @@ _domains = random.sample(range(201, 233), 4)  # other rig/bag test modules use 1
 
 
 def _run_rig(tmp: Path, domain: int, *extra: str, duration: float = DURATION_S):
+    # loop-timing faults of a shared CI host are not what these tests are about: bound 5 %
     return subprocess.run(
         [sys.executable, str(ROOT / "run_rig.py"), "--duration", str(duration),
-         "--domain-id", str(domain), "--log-dir", str(tmp / "logs"), *extra],
+         "--domain-id", str(domain), "--log-dir", str(tmp / "logs"),
+         "--max-loop-faults", "0.05", *extra],
         capture_output=True, text=True, timeout=180, cwd=tmp)
 
 
@@ -147,10 +149,12 @@ def test_report_metrics_match_what_run_rig_printed_within_1_percent(run, tmp_pat
     rep = json.loads((tmp_path / "report.json").read_text())
     compared = 0
     for key, value in live.items():
+        if key in ("health", "problems"):  # what run_rig.py adds: the run's counters
+            continue
         if isinstance(value, float) and math.isfinite(value):
             assert rep[key] == pytest.approx(value, rel=0.01, abs=1e-12), key
             compared += 1
-        elif key not in ("source",):
+        else:
             assert rep[key] == value, key
     assert compared >= 8
     assert live["samples"] == rep["samples"] >= 0.99 * DURATION_S / 1e-3
@@ -163,25 +167,25 @@ def test_report_metrics_match_what_run_rig_printed_within_1_percent(run, tmp_pat
         "tracking", "error", "control", "disturbance", "loop_period", "round_trip"))
 
 
+def _plant_tick(rig: Rig) -> int:
+    return int(rig.monitor.values(topics.PLANT_NODE).get("tick", 0))
+
+
 def test_kill_9_of_the_recorder_leaves_bag_readable_to_within_1s_and_rig_runs_on(tmp_path):
     bag = tmp_path / "bag"
     with Rig("no_load_sine", "pid_ff", _domains[2], rt_priority=20, log_dir=tmp_path / "logs",
              record_dir=bag) as rig:
         rig.start()
-        assert rig.recorder_readers == 1
-        rig.record(True)
         rig.wait_ready()
-        truth = rig.monitor.streams[topics.TRUTH].raw
-        deadline = time.monotonic() + 30.0
-        while len(truth) < 2000 and time.monotonic() < deadline:  # 2 s of the run
-            time.sleep(0.01)
+        rig.run_for(2.0)
         kill_ns = time.time_ns()
         rig.procs["recorder"].kill()
         rig.procs["recorder"].wait()
-        at_kill = len(truth)
-        while len(truth) < at_kill + 500 and time.monotonic() < deadline + 30:
-            time.sleep(0.01)
-        assert len(truth) >= at_kill + 500  # the rig kept running
+        at_kill = _plant_tick(rig)
+        deadline = time.monotonic() + 30.0
+        while _plant_tick(rig) < at_kill + 1000 and time.monotonic() < deadline:
+            time.sleep(0.05)  # waiting on data (the plant's 1 Hz diagnostics)
+        assert _plant_tick(rig) >= at_kill + 1000  # the loop kept running
         rig.stop()
         assert rig.recorder_result is not None and not rig.recorder_result.ok
     with warnings.catch_warnings(record=True) as caught:
@@ -197,13 +201,14 @@ def test_kill_9_of_the_recorder_leaves_bag_readable_to_within_1s_and_rig_runs_on
     assert all(reader.deserialize(m) is not None for m in messages[-50:])
 
 
-def test_unwritable_bag_dir_rig_still_runs_and_run_rig_reports_the_recorder_error(tmp_path):
+def test_unwritable_bag_dir_refuses_to_start_the_rig_with_one_error_line(tmp_path):
     (tmp_path / "file").write_text("not a directory")
     proc = _run_rig(tmp_path, _domains[3], "--bag-dir", str(tmp_path / "file" / "bags"),
                     "--controller", "pid_ff", duration=1.0)
     assert proc.returncode == EXIT_RECORDING_FAILED, proc.stderr[-3000:]
-    assert "max abs e after settle" in proc.stdout  # the rig ran and printed metrics
     assert "Traceback" not in proc.stderr
-    errors = [x for x in proc.stderr.splitlines() if "recording failed" in x]
-    assert len(errors) == 1 and "error: cannot create bag" in errors[0], proc.stderr[-2000:]
-    assert "Not a directory" in errors[0]
+    errors = [x for x in proc.stderr.splitlines() if x.startswith("run_rig.py:")]
+    assert len(errors) == 1 and "recording failed" in errors[0], proc.stderr[-2000:]
+    assert "error: cannot create bag" in errors[0] and "Not a directory" in errors[0]
+    assert "rig not started" in errors[0]
+    assert not (tmp_path / "logs" / "plant.log").exists()  # nothing ran, nothing lost

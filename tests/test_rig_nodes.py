@@ -38,7 +38,6 @@ def rig(tmp_path):
         r = Rig(scenario, controller, _domain(), rt_priority=RT, log_dir=tmp_path, **kw)
         rigs.append(r)
         r.start()
-        r.record(True)
         r.wait_ready()
         return r
     yield factory

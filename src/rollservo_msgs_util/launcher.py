@@ -314,10 +314,9 @@ class Rig:
             self._recorder_ready.set()  # EOF: exited (READY or not)
         threading.Thread(target=read, name="recorder-stdout", daemon=True).start()
 
-    def _wait_recorder_ready(self) -> None:
-        """Until the recorder printed READY; RecordingError if it failed or never did."""
+    def _check_recorder_ready(self) -> None:
+        """RecordingError if the recorder failed or never printed READY (`start` waited)."""
         proc = self.procs["recorder"]
-        self._recorder_ready.wait(RECORDER_READY_TIMEOUT_S)
         if not any(x.startswith("READY") for x in self._recorder_lines) or \
                 proc.poll() is not None:
             if proc.poll() is None:
@@ -398,15 +397,19 @@ class Rig:
             topics=dict(summary.get("topics", {}) or {}), returncode=code)
 
     # -- start --------------------------------------------------------------------------
-    def check_domain_free(self) -> None:
-        """DomainInUseError if a node of another rig is in this domain's graph."""
+    def foreign_rig_nodes(self) -> list[str]:
+        """Rig nodes in this domain's graph that are not this rig's."""
         counts = self.monitor.rig_nodes()
         ours = {LAUNCHER_NODE: 1}
         for proc_name, node in (("plant", topics.PLANT_NODE),
                                 ("controller", topics.CONTROLLER_NODE)):
             if proc_name in self.procs:  # a node that just exited may linger in the graph
                 ours[node] = 1
-        foreign = sorted(n for n, c in counts.items() if c > ours.get(n, 0))
+        return sorted(n for n, c in counts.items() if c > ours.get(n, 0))
+
+    def check_domain_free(self, seen: Sequence[str] = ()) -> None:
+        """DomainInUseError if a node of another rig is in this domain's graph."""
+        foreign = sorted(set(self.foreign_rig_nodes()) | set(seen))
         if foreign:
             raise DomainInUseError(
                 f"another rig is running on ROS_DOMAIN_ID={self.domain_id} (nodes "
@@ -418,21 +421,23 @@ class Rig:
         Raises DomainInUseError (nothing of this rig started) or RecordingError.
         """
         self.monitor = RigMonitor(self.domain_id)
-        # another rig's participants answer a new one within discovery; watch the graph
-        # while the recorder starts (a fixed window: what is looked for may not exist)
-        window_end = time.monotonic() + DOMAIN_CHECK_WINDOW_S
-        self.check_domain_free()
         self._start_recorder()
-        while time.monotonic() < window_end or not self._recorder_ready.is_set():
-            try:
-                self.check_domain_free()
-            except DomainInUseError:
-                self.stop_process("recorder")
-                shutil.rmtree(self.record_dir, ignore_errors=True)
-                raise
-            if self._recorder_ready.wait(0.05) and time.monotonic() >= window_end:
-                break
-        self._wait_recorder_ready()
+        # another rig's participants answer a new one within discovery: watch the graph for
+        # a fixed window while the recorder starts (what is looked for may not exist)
+        window_end = time.monotonic() + DOMAIN_CHECK_WINDOW_S
+        ready_by = time.monotonic() + RECORDER_READY_TIMEOUT_S
+        seen: set[str] = set()
+        while time.monotonic() < window_end or (not self._recorder_ready.is_set()
+                                                and time.monotonic() < ready_by):
+            seen.update(self.foreign_rig_nodes())
+            self._recorder_ready.wait(0.05)
+        try:
+            self.check_domain_free(sorted(seen))
+        except DomainInUseError:
+            self.stop_process("recorder")
+            shutil.rmtree(self.record_dir, ignore_errors=True)
+            raise
+        self._check_recorder_ready()
         for i, argv in enumerate(self.extra_commands):
             self._spawn(f"extra{i}", argv)
         self._spawn("plant", self.plant_command())
@@ -509,7 +514,7 @@ class Rig:
                 return (f"the wall-clock limit ({WALL_LIMIT_FACTOR:g} x {duration_s:g} s + "
                         f"{WALL_LIMIT_EXTRA_S:g} s)")
             self.check_running()
-            time.sleep(0.02)
+            time.sleep(0.1)
 
     def _wait_final_diagnostics(self, timeout_s: float = 3.0) -> None:
         deadline = time.monotonic() + timeout_s
@@ -518,10 +523,11 @@ class Rig:
             time.sleep(0.02)
 
     def stop(self) -> dict[str, int | None]:
-        """Stop the nodes (controller first: the plant then reports its last commands),
-        the extra commands, then the recorder once it holds what was published."""
+        """Stop the nodes (the plant first: a plant without a controller would go
+        fail-safe), the extra commands, then the recorder once it holds what was
+        published."""
         codes = {}
-        for name in ("controller", "plant"):
+        for name in ("plant", "controller"):
             codes[name] = self.stop_process(name)
         if self.monitor is not None:
             self._wait_final_diagnostics()
@@ -610,6 +616,36 @@ class _StopRequest(threading.Event):
         self.set()
 
 
+def _start_and_run(rig: Rig, duration: float, stop: _StopRequest
+                   ) -> tuple[int | None, str | None]:
+    """Start the rig and run it: (exit code if it must end now, what stopped it early)."""
+    try:
+        rig.start()
+    except DomainInUseError as exc:
+        print(f"run_rig.py: {exc}", file=sys.stderr)
+        return EXIT_DOMAIN_IN_USE, None
+    except RecordingError as exc:  # nothing ran: nothing lost
+        print(f"run_rig.py: recording failed, bag {rig.record_dir} not written, rig not "
+              f"started: {exc}", file=sys.stderr)
+        return EXIT_RECORDING_FAILED, None
+    try:
+        rig.wait_ready()
+        print(f"rig ready on ROS_DOMAIN_ID={rig.domain_id}: scenario {rig.scenario.name}, "
+              f"controller {rig.controller}, {duration} s"
+              + (f", recording {rig.record_dir}" if rig.keep_bag else ""), file=sys.stderr)
+        return None, rig.run_for(duration, stop)
+    except DomainInUseError as exc:
+        print(f"run_rig.py: {exc}: run stopped", file=sys.stderr)
+        return EXIT_DOMAIN_IN_USE, None
+    except RecordingError as exc:
+        print(f"run_rig.py: recording failed, bag {rig.record_dir} incomplete: {exc}",
+              file=sys.stderr)
+        return None, "the recorder failing"
+    except (RuntimeError, TimeoutError) as exc:
+        print(f"run_rig.py: {exc}", file=sys.stderr)
+        return EXIT_NODE_FAILED, None
+
+
 def run_rig(args: argparse.Namespace, *,
             extra_commands: Sequence[Sequence[str]] = ()) -> int:
     """``run_rig.py`` without ``--offline`` (its parsed arguments); returns the exit code.
@@ -620,8 +656,6 @@ def run_rig(args: argparse.Namespace, *,
     see `rollservo_msgs_util.health` (0 ok, 1 node failed or no data, 2 bad arguments,
     3 recording failed, 4 run not trustworthy, 5 another rig on the domain).
     """
-    stop = _StopRequest()
-    previous = {s: signal.signal(s, stop.handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         scenario = load_scenario(args.scenario)
         record_dir = None
@@ -632,43 +666,29 @@ def run_rig(args: argparse.Namespace, *,
                   rt_priority=args.rt_priority, extra_commands=extra_commands,
                   log_dir=args.log_dir, record_dir=record_dir, duration_s=duration)
     except ValueError as exc:
-        for s, h in previous.items():
-            signal.signal(s, h)
         print(f"run_rig.py: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    limits = HealthLimits(max_loop_fault_fraction=args.max_loop_faults)
-    code = EXIT_OK
-    stopped_by = None
+    stop = _StopRequest()
+    previous = {s: signal.signal(s, stop.handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        try:
-            rig.start()
-            rig.wait_ready()
-            print(f"rig ready on ROS_DOMAIN_ID={args.domain_id}: scenario "
-                  f"{rig.scenario.name}, controller {args.controller}, {duration} s"
-                  + (f", recording {rig.record_dir}" if rig.keep_bag else ""),
-                  file=sys.stderr)
-            stopped_by = rig.run_for(duration, stop)
-        except DomainInUseError as exc:
-            print(f"run_rig.py: {exc}", file=sys.stderr)
-            rig.close()
-            return EXIT_DOMAIN_IN_USE
-        except RecordingError as exc:
-            print(f"run_rig.py: recording failed, bag {rig.record_dir} incomplete or "
-                  f"missing: {exc}", file=sys.stderr)
-            code, stopped_by = EXIT_RECORDING_FAILED, "the recorder failing"
-        except (RuntimeError, TimeoutError) as exc:
-            print(f"run_rig.py: {exc}", file=sys.stderr)
-            rig.close()
-            return EXIT_NODE_FAILED
+        code, stopped_by = _start_and_run(rig, duration, stop)
+        if code is not None:
+            return code
         codes = rig.stop()
+        report = build_report_or_none(rig)
+        health, problems = rig.assess(
+            stopped_by=stopped_by,
+            limits=HealthLimits(max_loop_fault_fraction=args.max_loop_faults))
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
-    try:
-        report = build_report_or_none(rig)
-        health, problems = rig.assess(stopped_by=stopped_by, limits=limits)
-    finally:
         rig.close()
+    code = EXIT_OK
+    result = rig.recorder_result
+    if result is not None and not result.ok:
+        print(f"run_rig.py: recording failed, bag {result.bag} incomplete or missing: "
+              f"{result.error}", file=sys.stderr)
+        code = EXIT_RECORDING_FAILED
     if report is None:
         print("run_rig.py: no data in the bag: nothing to compute metrics from",
               file=sys.stderr)
@@ -686,20 +706,15 @@ def run_rig(args: argparse.Namespace, *,
         write_metrics_json(metrics, args.metrics_json)
     if any(c != 0 for c in codes.values()):
         code = code or EXIT_NODE_FAILED
-    result = rig.recorder_result
-    if result is not None and not result.ok and code != EXIT_RECORDING_FAILED:
-        print(f"run_rig.py: recording failed, bag {result.bag} incomplete or missing: "
-              f"{result.error}", file=sys.stderr)
-        code = code or EXIT_RECORDING_FAILED
     for line in problems:
         print(f"run_rig.py: untrustworthy run: {line}", file=sys.stderr)
     if problems:
         code = code or EXIT_UNTRUSTWORTHY
     if rig.keep_bag:
-        state = "complete" if result is not None and result.ok and not any(
-            p.startswith("bag incomplete") for p in problems) else "INCOMPLETE"
-        print(f"bag: {rig.record_dir} ({result.message_count if result else 0} messages, "
-              f"{state})")
+        complete = result is not None and result.ok and not any(
+            p.startswith("bag incomplete") for p in problems)
+        print(f"bag: {rig.record_dir} ({result.message_count if result else 0} messages"
+              f"{'' if complete else ', INCOMPLETE'})")
     return code
 
 

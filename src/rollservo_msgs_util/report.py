@@ -68,6 +68,45 @@ class BagReport:
     info: list[dict[str, Any]] = field(default_factory=list)
 
 
+class _TopicStream:
+    """One rig topic read from a bag, decoded every `CHUNK` messages (an hour of the rig is
+    18 M messages: the raw bytes are never all held at once)."""
+
+    CHUNK = 100_000
+
+    def __init__(self) -> None:
+        self._raw: list[bytes] = []
+        self._times: list[tuple[int, int]] = []
+        self._parts: list[TopicData] = []
+        self._time_parts: list[np.ndarray] = []
+
+    def add(self, msg) -> None:
+        self._raw.append(msg.data)
+        self._times.append((msg.publish_time_ns, msg.log_time_ns))
+        if len(self._raw) >= self.CHUNK:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self._raw:
+            self._parts.append(decode_joint_states(self._raw))
+            self._time_parts.append(np.asarray(self._times, dtype=np.int64))
+            self._raw, self._times = [], []
+
+    def topic_data(self) -> TopicData:
+        self._flush()
+        parts = self._parts or [decode_joint_states([])]
+        return TopicData(np.concatenate([p.stamps_ns for p in parts]),
+                         np.concatenate([p.values for p in parts]),
+                         np.concatenate([p.counters for p in parts]))
+
+    def times(self, column: int) -> np.ndarray:
+        """publish (0) or log (1) times, ns, in the order read."""
+        self._flush()
+        if not self._time_parts:
+            return np.zeros(0, dtype=np.int64)
+        return np.concatenate([t[:, column] for t in self._time_parts])
+
+
 def _round_trip(pos: TopicData, pos_t: np.ndarray, cmd: TopicData,
                 cmd_t: np.ndarray) -> np.ndarray:
     """cmd time - position time for stamps present in both (first occurrence each)."""
@@ -92,24 +131,26 @@ def build_report(bag: str | Path, *, duration_s: float | None = None) -> BagRepo
         raise BagError(f"topic {missing[0]!r} is not in bag {reader.path} (not a rig bag? "
                        f"topics: {', '.join(sorted(reader.topics)) or 'none'})")
     wanted = [*needed] + ([topics.ESTIMATE] if topics.ESTIMATE in reader.topics else [])
-    raw: dict[str, list[bytes]] = {t: [] for t in wanted}
-    publish: dict[str, list[int]] = {t: [] for t in wanted}
-    log: dict[str, list[int]] = {t: [] for t in wanted}
-    for msg in reader.messages(wanted):
-        raw[msg.topic].append(msg.data)
-        publish[msg.topic].append(msg.publish_time_ns)
-        log[msg.topic].append(msg.log_time_ns)
+    streams = {t: _TopicStream() for t in wanted if t != topics.RUN_INFO}
     infos = []
-    for data in raw.pop(topics.RUN_INFO):
+    for msg in reader.messages(wanted, log_time_order=False):
+        if msg.topic != topics.RUN_INFO:
+            streams[msg.topic].add(msg)
+            continue
         from rclpy.serialization import deserialize_message
-        text = deserialize_message(data, topics.TYPES[topics.RUN_INFO]).data
+        text = deserialize_message(msg.data, topics.TYPES[topics.RUN_INFO]).data
         try:
             doc = parse_run_info(text)
         except ValueError as err:
             raise BagError(f"bag {reader.path}: {err}") from None
         if doc not in infos:
             infos.append(doc)
-    data = {t: decode_joint_states(r) for t, r in raw.items()}
+    try:
+        data = {t: st.topic_data() for t, st in streams.items()}
+    except ValueError as err:
+        raise BagError(f"bag {reader.path}: {err}") from None
+    publish = {t: st.times(0) for t, st in streams.items()}
+    log = {t: st.times(1) for t, st in streams.items()}
     try:
         ts, gaps = timeseries_from_topics(data, infos, source="bag", duration_s=duration_s)
     except ValueError as err:
@@ -125,13 +166,13 @@ def build_report(bag: str | Path, *, duration_s: float | None = None) -> BagRepo
         loss[topics.POSITION] = {"received": len(data[topics.POSITION]), "published": ticks,
                                  "lost": ticks - n_pos,
                                  "duplicates": len(data[topics.POSITION]) - n_pos}
-    pos_pub = np.asarray(publish[topics.POSITION], dtype=np.int64)
+    pos_pub = publish[topics.POSITION]
     order = np.argsort(data[topics.POSITION].stamps_ns, kind="stable")
     periods = np.diff(pos_pub[order])
-    cmd_pub = np.asarray(publish[topics.COMMAND], dtype=np.int64)
-    rt_pub = _round_trip(data[topics.POSITION], pos_pub, data[topics.COMMAND], cmd_pub)
-    rt_log = _round_trip(data[topics.POSITION], np.asarray(log[topics.POSITION], np.int64),
-                         data[topics.COMMAND], np.asarray(log[topics.COMMAND], np.int64))
+    rt_pub = _round_trip(data[topics.POSITION], pos_pub, data[topics.COMMAND],
+                         publish[topics.COMMAND])
+    rt_log = _round_trip(data[topics.POSITION], log[topics.POSITION], data[topics.COMMAND],
+                         log[topics.COMMAND])
     return BagReport(ts, metrics, gaps, loss, periods, rt_pub, rt_log, reader.truncated,
                      infos)
 

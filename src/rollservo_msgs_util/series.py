@@ -16,11 +16,12 @@ run info in force at that stamp (a live controller switch publishes a new one).
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 from rollservo_core.timeseries import TimeSeries
 from rollservo_msgs_util import topics
@@ -41,32 +42,95 @@ class TopicData:
         ``header.stamp`` (simulated time) in ns.
     values : ndarray, shape (n, m)
         ``position[]`` of each message.
-    frame_ids : list of str
-        ``header.frame_id`` (the publisher's message counter on the rig topics).
+    counters : ndarray of int64
+        ``header.frame_id`` read as the publisher's message counter on the rig topics
+        (-1 where it is not a decimal number, e.g. empty).
     """
 
     stamps_ns: np.ndarray
     values: np.ndarray
-    frame_ids: list[str]
+    counters: np.ndarray
 
     def __len__(self) -> int:
         return len(self.stamps_ns)
 
 
-def decode_joint_states(raw: Iterable[bytes]) -> TopicData:
-    """Deserialise raw ``sensor_msgs/JointState`` CDR messages (rclpy)."""
-    from rclpy.serialization import deserialize_message
-    from sensor_msgs.msg import JointState
+@njit(cache=True)
+def _u32(buf: np.ndarray, o: int) -> int:
+    return (np.int64(buf[o]) | (np.int64(buf[o + 1]) << 8) | (np.int64(buf[o + 2]) << 16)
+            | (np.int64(buf[o + 3]) << 24))
 
-    stamps, rows, frames = [], [], []
-    for data in raw:
-        msg = deserialize_message(data, JointState)
-        stamps.append(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
-        rows.append(tuple(msg.position))
-        frames.append(msg.header.frame_id)
-    if not rows:
-        return TopicData(np.zeros(0, dtype=np.int64), np.zeros((0, 0)), [])
-    return TopicData(np.asarray(stamps, dtype=np.int64), np.asarray(rows, dtype=float), frames)
+
+@njit(cache=True)
+def _position_offset(buf: np.ndarray, start: int) -> tuple[int, int, int, int]:
+    """(stamp ns, counter, offset of position[0], len(position)) of the message at `start`."""
+    body = start + 4  # after the CDR encapsulation header; alignment is relative to it
+    sec = _u32(buf, body)
+    if sec >= 2**31:
+        sec -= 2**32
+    stamp = sec * 1_000_000_000 + _u32(buf, body + 4)
+    o = body + 8
+    size = _u32(buf, o)  # frame_id, with its NUL
+    o += 4
+    counter = 0 if size > 1 else -1
+    for j in range(size - 1):
+        digit = np.int64(buf[o + j]) - 48
+        if digit < 0 or digit > 9:
+            counter = -1
+            break
+        counter = counter * 10 + digit
+    o = body + ((o + size - body + 3) & ~3)
+    names = _u32(buf, o)
+    o += 4
+    for _ in range(names):
+        o += 4 + _u32(buf, o)
+        o = body + ((o - body + 3) & ~3)
+    count = _u32(buf, o)
+    o += 4
+    o = body + ((o - body + 7) & ~7)
+    return stamp, counter, o, count
+
+
+@njit(cache=True)
+def _decode(buf: np.ndarray, starts: np.ndarray, width: int, stamps: np.ndarray,
+            values: np.ndarray, counters: np.ndarray) -> int:
+    """Fill the arrays; returns the index of the first message whose ``position`` does not
+    have `width` values (or -1)."""
+    for i in range(len(starts)):
+        stamp, counter, o, count = _position_offset(buf, starts[i])
+        if count != width:
+            return i
+        stamps[i] = stamp
+        counters[i] = counter
+        values[i, :] = buf[o:o + 8 * width].view(np.float64)
+    return -1
+
+
+def decode_joint_states(raw: Sequence[bytes]) -> TopicData:
+    """Decode raw little-endian CDR ``sensor_msgs/JointState`` messages (as rmw publishes
+    them) into arrays, in one compiled pass: stamp, ``header.frame_id`` counter and
+    ``position[]``, which must have the same length in every message.
+
+    rclpy's ``deserialize_message`` took ~25 us a message (an hour of the rig: 18 M).
+    """
+    if not raw:
+        return TopicData(np.zeros(0, dtype=np.int64), np.zeros((0, 0)),
+                         np.zeros(0, dtype=np.int64))
+    if any(data[:2] != b"\x00\x01" for data in raw[:1]):
+        raise ValueError("JointState messages are not little-endian CDR")
+    lengths = np.fromiter(map(len, raw), dtype=np.int64, count=len(raw))
+    starts = np.zeros(len(raw), dtype=np.int64)
+    np.cumsum(lengths[:-1], out=starts[1:])
+    buf = np.frombuffer(b"".join(raw), dtype=np.uint8)
+    width = _position_offset(buf, 0)[3]
+    stamps = np.empty(len(raw), dtype=np.int64)
+    counters = np.empty(len(raw), dtype=np.int64)
+    values = np.empty((len(raw), width))
+    bad = _decode(buf, starts, width, stamps, values, counters)
+    if bad >= 0:
+        raise ValueError(f"JointState message {bad} has a position[] length other than "
+                         f"{width}")
+    return TopicData(stamps, values, counters)
 
 
 # -- run info -----------------------------------------------------------------------------
@@ -211,15 +275,10 @@ def counter_loss(data: TopicData) -> dict[str, int]:
     Returns ``received``, ``published`` (last counter + 1, the publisher's own count up to
     its last message received), ``lost`` and ``duplicates``. Non-numeric ids count as lost.
     """
-    ids = []
-    for f in data.frame_ids:
-        try:
-            ids.append(int(f))
-        except ValueError:
-            continue
-    if not ids:
+    ids = data.counters[data.counters >= 0]
+    if not len(ids):
         return {"received": len(data), "published": 0, "lost": 0, "duplicates": 0}
-    unique = len(set(ids))
-    published = max(ids) + 1
+    unique = len(np.unique(ids))
+    published = int(ids.max()) + 1
     return {"received": len(data), "published": published, "lost": published - unique,
             "duplicates": len(ids) - unique}

@@ -173,13 +173,19 @@ class BagReader:
         """Total size of the MCAP files in bytes."""
         return sum(p.stat().st_size for p in self.files)
 
-    def messages(self, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
+    def messages(self, topics: Iterable[str] | None = None, *,
+                 log_time_order: bool = True) -> Iterator[BagMessage]:
         """Iterate over the messages, file by file (log-time order within complete files).
 
         Parameters
         ----------
         topics : iterable of str, optional
             Only these topics; default all.
+        log_time_order : bool
+            False: the order in the file, read linearly chunk by chunk (about twice as
+            fast, and memory stays one chunk however long the bag: mcap's seeking reader
+            decompressed every chunk before the first message); messages of one topic
+            still come in the order they were written.
 
         Raises
         ------
@@ -194,7 +200,7 @@ class BagReader:
                 raise BagError(f"topic {missing[0]!r} is not in bag {self.path} "
                                f"(topics: {', '.join(sorted(self.topics)) or 'none'})")
         for index in self._index:
-            yield from self._file_messages(index, wanted)
+            yield from self._file_messages(index, wanted, log_time_order)
 
     def deserialize(self, message: BagMessage) -> Any:
         """Deserialise a message with rclpy into its generated Python class.
@@ -358,10 +364,11 @@ class BagReader:
 
     # -- iteration -------------------------------------------------------------------------
 
-    def _file_messages(self, index: _FileIndex, wanted: set[str] | None) -> Iterator[BagMessage]:
+    def _file_messages(self, index: _FileIndex, wanted: set[str] | None,
+                       log_time_order: bool) -> Iterator[BagMessage]:
         try:
             with open(index.path, "rb") as handle:
-                if index.indexed:
+                if index.indexed and log_time_order:
                     reader = SeekingReader(handle, validate_crcs=True)
                     for schema, channel, msg in reader.iter_messages(topics=wanted):
                         yield BagMessage(channel.topic, schema.name if schema else "",

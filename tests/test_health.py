@@ -1,0 +1,105 @@
+"""`rollservo_msgs_util.health.assess_run`: one rule per test, on the counters as the nodes
+publish them (strings from /diagnostics)."""
+
+from __future__ import annotations
+
+import pytest
+
+from rollservo_msgs_util import topics
+from rollservo_msgs_util.health import HealthLimits, assess_run
+
+TICKS = 10_000
+
+
+def _plant(**over) -> dict[str, str]:
+    values = {"tick": TICKS, "published_position": TICKS, "published_truth": TICKS,
+              "late_ticks": 3, "max_tick_lateness_ms": 1.5, "clock_slips": 0,
+              "sim_time_behind_s": 0.0004, "stale_commands": 5, "rejected_commands": 0,
+              "fail_safe_events": 0, "rt_demotions": 0, "final": "true"}
+    values.update(over)
+    return {k: str(v) for k, v in values.items()}
+
+
+def _controller(**over) -> dict[str, str]:
+    values = {"samples": TICKS, "published_command": TICKS, "published_reference": TICKS,
+              "published_estimate": TICKS, "missed_samples": 0, "resyncs": 1,
+              "rt_demotions": 0, "final": "true"}
+    values.update(over)
+    return {k: str(v) for k, v in values.items()}
+
+
+def _bag(**missing) -> dict[str, int]:
+    counts = {t: TICKS for t in (topics.POSITION, topics.TRUTH, topics.COMMAND,
+                                 topics.REFERENCE, topics.ESTIMATE)}
+    for name, n in missing.items():
+        counts[getattr(topics, name.upper())] -= n
+    return counts
+
+
+def _assess(plant=None, controller=None, bag=None, **kw):
+    return assess_run(expected_ticks=TICKS, plant=_plant() if plant is None else plant,
+                      controller=_controller() if controller is None else controller,
+                      bag_counts=_bag() if bag is None else bag, **kw)
+
+
+def test_a_clean_run_has_no_problems_and_reports_its_counts():
+    health, problems = _assess()
+    assert problems == []
+    assert health["published"][topics.POSITION] == health["recorded"][topics.POSITION] == TICKS
+    assert health["stale_commands"] == 5 and health["late_ticks"] == 3
+    assert health["sim_time_behind_s"] == pytest.approx(0.0004)
+
+
+def test_messages_missing_from_the_bag_are_named_per_topic_with_the_count():
+    _, problems = _assess(bag=_bag(position=162, command=7))
+    assert len(problems) == 2
+    assert any("/rollservo/position holds 9838 of 10000" in p and "162 lost" in p
+               for p in problems)
+    assert any("/rollservo/valve_command holds 9993 of 10000" in p for p in problems)
+
+
+def test_a_run_cut_short_says_by_what_and_how_far_it_got():
+    _, problems = _assess(plant=_plant(tick=9337, published_position=9337,
+                                       published_truth=9337),
+                          controller=_controller(samples=9337, published_command=9337,
+                                                 published_reference=9337,
+                                                 published_estimate=9337),
+                          bag=_bag(position=663, truth=663, command=663, reference=663,
+                                   estimate=663),
+                          stopped_by="SIGINT")
+    assert problems == ["run cut short (stopped by SIGINT): 9337 of 10000 plant ticks"]
+
+
+def test_fail_safe_events_make_a_run_untrustworthy():
+    _, problems = _assess(plant=_plant(fail_safe_events=2))
+    assert problems == ["2 fail-safe event(s): the valve was de-energised for lack of "
+                        "commands"]
+
+
+@pytest.mark.parametrize(("stale", "missed", "bad"), [(50, 49, False), (60, 41, True),
+                                                      (0, 101, True)])
+def test_stale_commands_and_missed_samples_count_together_against_the_bound(stale, missed,
+                                                                            bad):
+    _, problems = _assess(plant=_plant(stale_commands=stale),
+                          controller=_controller(missed_samples=missed),
+                          limits=HealthLimits(max_loop_fault_fraction=0.01))
+    assert bool(problems) is bad
+    if bad:
+        assert problems[0].startswith("loop faults beyond the bound")
+
+
+def test_simulated_time_behind_the_wall_clock_beyond_10_ms_is_reported():
+    _, problems = _assess(plant=_plant(sim_time_behind_s=0.0123, clock_slips=1))
+    assert "1 clock slip(s): the plant stalled for more than it could catch up" in problems
+    assert "simulated time 12.3 ms behind the wall clock (bound 10 ms)" in problems
+
+
+def test_a_real_time_demotion_by_the_watchdog_is_reported():
+    _, problems = _assess(controller=_controller(rt_demotions=1))
+    assert problems == ["1 real-time thread(s) spun and were demoted by the watchdog (see "
+                        "the node logs)"]
+
+
+def test_missing_final_diagnostics_mean_unknown_counters():
+    _, problems = _assess(controller={})
+    assert "no final diagnostics from the controller: its counters are unknown" in problems

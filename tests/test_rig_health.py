@@ -1,0 +1,140 @@
+"""``run_rig.py`` fails loudly: a run that cannot be trusted exits non-zero with one line
+per reason, and a second rig on a domain refuses to start.
+
+Each test runs ``run_rig.py`` as a user would (a subprocess on its own random domain) and
+disturbs it the way users do: Ctrl-C, a recorder that stops, a second rig.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from rollservo_msgs_util.health import EXIT_DOMAIN_IN_USE, EXIT_UNTRUSTWORTHY
+from rollservo_msgs_util.launcher import Rig
+
+ROOT = Path(__file__).resolve().parents[1]
+_domains = random.sample(range(150, 200), 3)
+
+
+def _start_rig(tmp: Path, domain: int, *extra: str, duration: float = 4.0):
+    return subprocess.Popen(
+        [sys.executable, str(ROOT / "run_rig.py"), "--controller", "pid_ff", "--duration",
+         str(duration), "--domain-id", str(domain), "--log-dir", str(tmp / "logs"),
+         "--bag-dir", str(tmp / "bags"), "--metrics-json", str(tmp / "m.json"), *extra],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp)
+
+
+def _wait_ready(proc: subprocess.Popen, timeout_s: float = 90.0) -> list[str]:
+    """stderr lines up to the "rig ready" line (the plant is at tick 0 then)."""
+    lines, deadline = [], time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        line = proc.stderr.readline()
+        if not line:
+            break
+        lines.append(line)
+        if line.startswith("rig ready"):
+            return lines
+    raise AssertionError("run_rig.py never got ready:\n" + "".join(lines))
+
+
+def _child(parent: int, needle: str) -> int:
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{entry}/stat").read_text()
+            cmd = Path(f"/proc/{entry}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if int(stat[stat.rindex(")") + 2:].split()[1]) == parent and needle in cmd:
+            return int(entry)
+    raise AssertionError(f"no child of {parent} runs {needle!r}")
+
+
+def _problems(proc: subprocess.Popen, before: list[str]) -> tuple[int, list[str], str]:
+    out, err = proc.communicate(timeout=180)
+    err = "".join(before) + err
+    lines = [x for x in err.splitlines() if x.startswith("run_rig.py: untrustworthy run:")]
+    return proc.returncode, lines, out + err
+
+
+def test_ctrl_c_mid_run_exits_4_and_says_the_run_was_cut_short(tmp_path):
+    proc = _start_rig(tmp_path, _domains[0], duration=30.0)
+    before = _wait_ready(proc)
+    time.sleep(2.0)  # some of the run, not all of it
+    proc.send_signal(signal.SIGINT)
+    code, lines, text = _problems(proc, before)
+    assert code == EXIT_UNTRUSTWORTHY, text[-3000:]
+    cut = [x for x in lines if "run cut short (stopped by SIGINT)" in x]
+    assert len(cut) == 1 and "of 30000 plant ticks" in cut[0], text[-3000:]
+    health = json.loads((tmp_path / "m.json").read_text())["health"]
+    assert 0 < health["ticks"] < 30000
+    assert health["stopped_by"] == "SIGINT"
+    # every message published before the stop is in the bag
+    assert health["recorded"]["/rollservo/position"] == health["published"][
+        "/rollservo/position"] == health["ticks"]
+
+
+def test_samples_missing_from_the_bag_exit_4_naming_topic_and_count(tmp_path):
+    proc = _start_rig(tmp_path, _domains[1], duration=6.0)
+    before = _wait_ready(proc)
+    recorder = _child(proc.pid, "rollservo_msgs_util record")
+    os.kill(recorder, signal.SIGSTOP)  # longer than the writers' 1 s of history
+    time.sleep(2.5)
+    os.kill(recorder, signal.SIGCONT)
+    code, lines, text = _problems(proc, before)
+    assert code == EXIT_UNTRUSTWORTHY, text[-3000:]
+    missing = [x for x in lines if "bag incomplete: /rollservo/position holds" in x]
+    assert len(missing) == 1, text[-3000:]
+    health = json.loads((tmp_path / "m.json").read_text())["health"]
+    assert health["recorded"]["/rollservo/position"] < health["published"][
+        "/rollservo/position"] == 6000
+    assert "INCOMPLETE" in text
+
+
+def test_a_second_rig_on_the_same_domain_refuses_to_start_and_the_first_runs_on(tmp_path):
+    domain = _domains[2]
+    with Rig("no_load_sine", "pid_ff", domain, rt_priority=20, log_dir=tmp_path / "first",
+             duration_s=20.0) as first:
+        first.start()
+        first.wait_ready()
+        second = subprocess.run(
+            [sys.executable, str(ROOT / "run_rig.py"), "--duration", "2", "--domain-id",
+             str(domain), "--log-dir", str(tmp_path / "second"), "--no-record"],
+            capture_output=True, text=True, timeout=120, cwd=tmp_path)
+        assert second.returncode == EXIT_DOMAIN_IN_USE, second.stderr[-3000:]
+        errors = [x for x in second.stderr.splitlines() if x.startswith("run_rig.py:")]
+        assert len(errors) == 1, second.stderr[-3000:]
+        assert f"another rig is running on ROS_DOMAIN_ID={domain}" in errors[0]
+        assert "rollservo_plant" in errors[0]
+        assert not (tmp_path / "second" / "plant.log").exists()  # no node was started
+        first.run_for(3.0)
+        first.stop()
+        health, problems = first.assess(stopped_by=None)
+        # the refused rig published nothing here: only its launcher looked at the graph
+        assert not [p for p in problems if "bag incomplete" in p or "fail-safe" in p], \
+            problems
+
+
+def test_a_complete_run_exits_0_with_every_count_in_the_metrics_json(tmp_path):
+    proc = _start_rig(tmp_path, random.randint(100, 149), "--max-loop-faults", "0.05",
+                      duration=3.0)
+    code, lines, text = _problems(proc, [])
+    assert code == 0, text[-3000:]
+    assert lines == []
+    m = json.loads((tmp_path / "m.json").read_text())
+    health = m["health"]
+    assert m["problems"] == []
+    assert health["ticks"] == health["expected_ticks"] == 3000
+    for topic, n in health["published"].items():
+        if topic != "/rollservo/eso_estimate":  # pid_ff has no observer
+            assert n > 0
+        assert health["recorded"].get(topic, 0) == n, topic
+    assert health["fail_safe_events"] == 0

@@ -1,0 +1,42 @@
+"""`series.decode_joint_states` (compiled CDR decoder) gives what rclpy deserialises."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from rclpy.serialization import serialize_message
+from sensor_msgs.msg import JointState
+
+from rollservo_msgs_util.series import counter_loss, decode_joint_states
+
+
+def _message(k: int, values, frame_id: str, names=("a", "bb", "ccc")) -> bytes:
+    msg = JointState()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(k * 1_000_000, 10**9)
+    msg.header.frame_id = frame_id
+    msg.name = list(names)
+    msg.position = [float(v) for v in values]
+    return serialize_message(msg)
+
+
+@pytest.mark.parametrize("frame_id", ["", "7", "123456789"])
+def test_stamps_values_and_counters_equal_the_messages(frame_id):
+    rng = np.random.default_rng(1)
+    values = rng.normal(size=(50, 3)) * 1e-3
+    raw = [_message(2000 + k, values[k], frame_id) for k in range(50)]
+    data = decode_joint_states(raw)
+    assert data.stamps_ns.tolist() == [(2000 + k) * 1_000_000 for k in range(50)]
+    assert np.array_equal(data.values, values)  # bit for bit
+    assert data.counters.tolist() == [int(frame_id) if frame_id else -1] * 50
+
+
+def test_counters_of_a_publisher_with_a_gap_count_as_lost():
+    raw = [_message(k, (0.0,), str(k), names=("x",)) for k in (0, 1, 2, 4, 4)]
+    assert counter_loss(decode_joint_states(raw)) == {
+        "received": 5, "published": 5, "lost": 1, "duplicates": 1}
+
+
+def test_messages_of_different_lengths_are_refused():
+    raw = [_message(0, (1.0, 2.0), "0"), _message(1, (1.0,), "1")]
+    with pytest.raises(ValueError, match="message 1 has a position"):
+        decode_joint_states(raw)
