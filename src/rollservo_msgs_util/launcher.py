@@ -50,8 +50,9 @@ from rollservo_msgs_util.ros_params import params_files
 LAUNCHER_NODE = "rollservo_rig_launcher"
 RIG_NODE_NAMES = (topics.PLANT_NODE, topics.CONTROLLER_NODE, LAUNCHER_NODE)
 """Nodes that belong to a rig: one of each per domain."""
-DOMAIN_CHECK_WINDOW_S = 2.0
-"""How long the graph is watched for another rig before this one starts its nodes."""
+DOMAIN_CHECK_WINDOW_S = 3.0
+"""How long the graph is watched for another rig before this one starts its nodes (the
+discovery bound measured here; node names arrive after their participants)."""
 STOP_TIMEOUT_S = 10.0
 """How long a process gets to exit after SIGINT before it is killed."""
 RECORDER_READY_TIMEOUT_S = 30.0
