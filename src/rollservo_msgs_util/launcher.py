@@ -169,6 +169,10 @@ class DomainInUseError(RuntimeError):
     """Another rig's nodes are on this ROS domain."""
 
 
+class RecordingError(RuntimeError):
+    """The bag recorder failed (could not start, or exited during the run)."""
+
+
 @dataclass
 class RecorderResult:
     """Outcome of the rig's bag recorder.
@@ -590,10 +594,6 @@ class Rig:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-class RecordingError(RuntimeError):
-    """The bag recorder failed (could not start, or exited during the run)."""
 
 
 def bag_dir_for(root: str | Path, scenario_name: str, when: float | None = None) -> Path:

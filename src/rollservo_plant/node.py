@@ -21,9 +21,10 @@ simulated time and reports ``complete`` on /diagnostics.
 late ticks, stale commands, fail-safe events, clock slips, real-time watchdog demotions);
 they are published once more, final, when the node shuts down.
 
-If no valid command arrived for ``command_timeout_s`` the valve is de-energised (u = 0,
-spool at null), a fault is raised on /diagnostics at once, and it clears when commands
-return.
+If no valid command arrived for ``command_timeout_s`` of the time the plant itself was
+running (a stall of this loop — the whole host frozen, say — is not counted against the
+controller) the valve is de-energised (u = 0, spool at null), a fault is raised on
+/diagnostics at once, and it clears when commands return.
 """
 
 from __future__ import annotations
@@ -144,6 +145,7 @@ class PlantNode(Node):
         self.clock_slips = 0
         self.max_lateness_ns = 0
         self._last_lateness_ns = 0
+        self._stall_ns = 0
         x0 = initial_position(self.scenario.reference)
         self.model.reset(position_m=x0)
         self.sensor.reset()
@@ -231,6 +233,9 @@ class PlantNode(Node):
             self._origin_ns = now
         due = (now - self._origin_ns) // self.period_ns + 1  # ticks due by now
         behind = due - self.k
+        # how long this loop itself was held up: the watchdog does not count that time
+        # against the controller (a stall of the whole host froze both)
+        self._stall_ns = max(0, (behind - 1) * self.period_ns)
         if behind > MAX_CATCH_UP_TICKS:  # too long a stall to make up: re-base the schedule
             slip = (behind - 1) * self.period_ns
             self._origin_ns += slip
@@ -278,7 +283,8 @@ class PlantNode(Node):
         age = math.inf if rx is None else now - rx
         if rx is not None:
             self.cmd_age.add(age)
-        timed_out = age > self._timeout_ns and now - self._start_ns > self._timeout_ns
+        timed_out = (age > self._timeout_ns + self._stall_ns
+                     and now - self._start_ns > self._timeout_ns)
         if timed_out:
             if not self.fail_safe:
                 self.fail_safe = True
