@@ -137,3 +137,26 @@ def test_a_complete_run_exits_0_exactly_when_no_problem_is_listed(tmp_path):
         if topic != "/rollservo/eso_estimate":  # pid_ff has no observer
             assert n > 0
         assert health["recorded"].get(topic, 0) == n, topic
+
+
+def test_a_frozen_host_is_caught_up_without_fail_safe_or_stale_commands(tmp_path):
+    """Both nodes frozen for 120 ms (what a VM pause does): the plant catches the missed
+    periods up paced by the controller's answers, so they see the commands they would have
+    seen on time — no fail-safe, no clock slip, no stale command from the freeze."""
+    proc = _start_rig(tmp_path, _domains[2], duration=6.0)
+    before = _wait_ready(proc)
+    nodes = [_child(proc.pid, "rollservo_plant"), _child(proc.pid, "rollservo_controller")]
+    time.sleep(2.0)
+    for pid in nodes:
+        os.kill(pid, signal.SIGSTOP)
+    time.sleep(0.12)
+    for pid in reversed(nodes):
+        os.kill(pid, signal.SIGCONT)
+    code, lines, text = _problems(proc, before)
+    health = json.loads((tmp_path / "m.json").read_text())["health"]
+    assert health["ticks"] == 6000, text[-3000:]
+    assert health["late_ticks"] >= 100  # the freeze was caught up, not skipped
+    assert health["max_tick_lateness_ms"] >= 100
+    assert health["clock_slips"] == 0
+    assert health["fail_safe_events"] == 0, text[-3000:]
+    assert health["stale_commands"] <= 10, text[-3000:]  # host jitter elsewhere in the run

@@ -10,11 +10,15 @@ Tick k (simulated time t_k = k T, T = ``scenario.control_period_s``):
 
 Simulated time advances exactly T per tick and stays on the wall clock: tick k is due at
 t_0 + k T (t_0 = wall time of tick 0; `next_deadline_ns`, which the spin loop of
-`rollservo_msgs_util.node_main` sleeps until); every tick that is due runs, so after a
-stall the missed ticks run back to back (each counted late when it runs more than one
-period after its time). A stall longer than `MAX_CATCH_UP_TICKS` periods is not caught up:
-the schedule is re-based (a clock slip, counted; simulated time then stays behind wall time
-by ``sim_time_behind_s``). With ``run_duration_s`` > 0 the plant stops after that much
+`rollservo_msgs_util.node_main` sleeps until). Every tick that is due runs: after a stall
+(the host froze this loop, or both nodes) the missed ticks are caught up *paced by the
+controller* — a tick that is already overdue runs as soon as the command it applies
+(the answer to sample k-1-d) has arrived, or `CATCH_UP_WAIT` periods after the previous
+tick if it does not come. So the caught-up periods see the same commands they would have
+seen on time (no stale commands, no false fail-safe), at about one round trip per period;
+each is counted late when it runs more than one period after its time. A stall longer than
+`MAX_CATCH_UP_TICKS` periods is not caught up: the schedule is re-based (a clock slip,
+counted; simulated time then stays behind wall time by ``sim_time_behind_s``). With ``run_duration_s`` > 0 the plant stops after that much
 simulated time and reports ``complete`` on /diagnostics.
 
 /diagnostics carries the counters a launcher needs to judge the run (published messages,
@@ -47,8 +51,10 @@ from rollservo_plant.sensor import PositionSensor
 
 _RING = 4096  # publish wall times kept for round-trip measurement (4 s at 1 kHz)
 _CMD_RING = 16  # received commands kept by sample index (for the command delay)
-MAX_CATCH_UP_TICKS = 20
-"""Longest stall (periods) made up by running the missed ticks back to back."""
+MAX_CATCH_UP_TICKS = 250
+"""Longest stall (periods) made up by catching up the missed ticks."""
+CATCH_UP_WAIT = 0.5
+"""While catching up, longest wait (periods) for a tick's command before it runs stale."""
 
 
 class PlantNode(Node):
@@ -88,6 +94,8 @@ class PlantNode(Node):
                                    variant=run.plant_model, substeps=run.plant_substeps)
         self.sensor = PositionSensor(self.scenario.sensor, run.seed)
         self._b0 = self.scenario.controllers.eso.input_gain_m_s3
+        self._delay = run.command_delay_periods
+        self._catch_up_wait_ns = int(CATCH_UP_WAIT * self.period_ns)
         self._tick_cost = self._warm_up()
         duration = float(self.get_parameter("run_duration_s").value)
         if not (math.isfinite(duration) and duration >= 0.0):
@@ -146,6 +154,7 @@ class PlantNode(Node):
         self.max_lateness_ns = 0
         self._last_lateness_ns = 0
         self._stall_ns = 0
+        self._last_tick_ns = 0
         x0 = initial_position(self.scenario.reference)
         self.model.reset(position_m=x0)
         self.sensor.reset()
@@ -203,9 +212,14 @@ class PlantNode(Node):
         """Monotonic time tick k is due (`rollservo_msgs_util.node_main` waits for it)."""
         if not self._running:
             return None
-        if self.k == 0:
+        k = self.k
+        if k == 0:
             return 0  # now: tick 0 defines t_0
-        return self._origin_ns + self.k * self.period_ns
+        due = self._origin_ns + k * self.period_ns
+        wanted = k - 1 - self._delay
+        if wanted < 0 or self._cmd_by_sample[wanted % _CMD_RING][0] == wanted:
+            return due
+        return max(due, self._last_tick_ns + self._catch_up_wait_ns)  # overdue: pace
 
     def _take_commands(self) -> None:
         """Take every command that has arrived but not been delivered by the executor yet,
@@ -226,7 +240,7 @@ class PlantNode(Node):
             self._publish_diagnostics()
 
     def on_deadline(self, now: int) -> None:
-        """Run every tick that is due at `now` (monotonic ns)."""
+        """Run tick k, due (or overdue and paced) at `now` (monotonic ns)."""
         self._take_commands()
         self.stats.tick(now)
         if self.k == 0:
@@ -241,11 +255,8 @@ class PlantNode(Node):
             self._origin_ns += slip
             self.wall_behind_ns += slip
             self.clock_slips += 1
-            behind = 1
-        for _ in range(behind):
-            self._advance(now)
-            if self.complete:
-                break
+        self._last_tick_ns = now
+        self._advance(now)
         if self._diagnostics_due:
             self._diagnostics_due = False
             self._publish_diagnostics()
@@ -297,7 +308,7 @@ class PlantNode(Node):
             self._publish_diagnostics()
         # the answer to sample k - 1 - d acts over [t_(k-1), t_k] (d = command delay);
         # if it is not here yet, the newest earlier answer is held (a stale command)
-        wanted = k - 1 - self.scenario.run.command_delay_periods
+        wanted = k - 1 - self._delay
         for j in range(wanted, max(self._cmd_sample, wanted - _CMD_RING + 1, -1), -1):
             sample, u = self._cmd_by_sample[j % _CMD_RING]
             if sample == j:
