@@ -18,7 +18,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent / "src"))
 
 from rollservo_controller.controllers import CONTROLLERS  # noqa: E402
 from rollservo_core.errors import ConfigError, ParameterError  # noqa: E402
-from rollservo_core.scenario import DEFAULT_SCENARIO  # noqa: E402
+from rollservo_core.scenario import DEFAULT_SCENARIO, MAX_DURATION_S  # noqa: E402
+
+MAX_DOMAIN_ID = 232
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -98,6 +100,19 @@ def run_offline(args: argparse.Namespace) -> int:
     return 0
 
 
+def argument_problem(args: argparse.Namespace) -> str | None:
+    """What is wrong with the numeric arguments (checked before anything starts), or None."""
+    if args.duration is not None and not 0.0 < args.duration <= MAX_DURATION_S:
+        return (f"--duration {args.duration!r}: must be a number of seconds in "
+                f"(0, {MAX_DURATION_S:g}]")
+    if not 0 <= args.domain_id <= MAX_DOMAIN_ID:
+        return (f"--domain-id {args.domain_id}: must be 0..{MAX_DOMAIN_ID} (ROS_DOMAIN_ID "
+                f"range of Fast DDS's default ports)")
+    if not 0.0 <= args.max_loop_faults <= 1.0:
+        return f"--max-loop-faults {args.max_loop_faults!r}: must be a fraction in [0, 1]"
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.controller != "all" and args.controller not in CONTROLLERS:
@@ -106,6 +121,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.sweep is not None and not args.offline:
         print("error: --sweep needs --offline", file=sys.stderr)
+        return 2
+    problem = argument_problem(args)
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
         return 2
     try:
         if args.offline:

@@ -88,3 +88,8 @@
         current_estimator: true
         input_gain_scale: 1.0
         command_limit: 1.0
+      setpoint:                 # safety envelope of /rollservo/setpoint (README "Safety")
+        min_position_m: -5.0e-3 # lowest accepted setpoint (also bounded by plant end stops)
+        max_position_m: 5.0e-3  # highest accepted setpoint
+        max_speed_m_s: 0.02     # the applied setpoint ramps no faster (valve limit 25.7 mm/s)
+        max_rate_hz: 20.0       # setpoint messages accepted at most this often

@@ -20,7 +20,7 @@ from rollservo_msgs_util.health import EXIT_DOMAIN_IN_USE, EXIT_UNTRUSTWORTHY
 from rollservo_msgs_util.launcher import Rig
 
 ROOT = Path(__file__).resolve().parents[1]
-_domains = random.sample(range(150, 200), 3)
+_domains = random.sample(range(150, 200), 4)
 
 
 def _start_rig(tmp: Path, domain: int, *extra: str, duration: float = 4.0):
@@ -143,7 +143,7 @@ def test_a_frozen_host_is_caught_up_without_fail_safe_or_stale_commands(tmp_path
     """Both nodes frozen for 120 ms (what a VM pause does): the plant catches the missed
     periods up paced by the controller's answers, so they see the commands they would have
     seen on time — no fail-safe, no clock slip, no stale command from the freeze."""
-    proc = _start_rig(tmp_path, _domains[2], duration=6.0)
+    proc = _start_rig(tmp_path, _domains[3], duration=6.0)
     before = _wait_ready(proc)
     nodes = [_child(proc.pid, "rollservo_plant"), _child(proc.pid, "rollservo_controller")]
     time.sleep(2.0)

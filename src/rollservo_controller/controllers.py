@@ -24,6 +24,7 @@ from rollservo_controller.ladrc import LadrcParams, LinearAdrc
 from rollservo_controller.model_eso import (DiscreteNtsmcParams, ModelAssistedNtsmcAdrc,
                                             ModelEsoParams, ModelNtsmcAdrcConfig)
 from rollservo_controller.ntsmc import NtsmcLaw, NtsmcParams
+from rollservo_controller.setpoint import SetpointParams
 from rollservo_controller.td import TdParams, ThirdOrderTD
 from rollservo_core.params import build, spec
 from rollservo_plant.params import PlantParams
@@ -57,12 +58,13 @@ class ControllerConfig:
         compensate_disturbance=False, switching_gain_m_s3=1000.0, boundary_layer_m_s2=1e-9))
     pid_ff: PidFfParams = field(default_factory=PidFfParams)
     ladrc: LadrcParams = field(default_factory=LadrcParams)
+    setpoint: SetpointParams = field(default_factory=SetpointParams)
 
     SECTIONS = {"td": TdParams, "model_eso": ModelEsoParams,
                 "discrete_ntsmc": DiscreteNtsmcParams, "eso": EsoParams,
                 "ntsmc_adrc": NtsmcParams,
                 "ntsmc": DiscreteNtsmcParams, "pid_ff": PidFfParams,
-                "ladrc": LadrcParams}
+                "ladrc": LadrcParams, "setpoint": SetpointParams}
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any], *, source: str | None = None,

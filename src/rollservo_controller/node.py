@@ -2,8 +2,9 @@
 
 On every sample (stamp t_k, measured y_k) the node computes x_d(t_k) from the scenario
 reference generator — driven by the sample stamp, i.e. simulated time, never the wall clock
-— or holds the user setpoint from the setpoint topic, runs ``Controller.step(y_k, x_d)`` and
-publishes the valve command stamped t_k, the reference (x_d, TD outputs) and the ESO
+— or the user setpoint from the setpoint topic through its safety envelope
+(`rollservo_controller.setpoint`: window, rate limit, speed ramp), runs
+``Controller.step(y_k, x_d)`` and publishes the valve command stamped t_k, the reference (x_d, TD outputs) and the ESO
 estimates, each with ``header.frame_id`` = the node's step counter (loss check).
 
 ``/rollservo/run_info`` (latched JSON, `rollservo_msgs_util.series.run_info`) carries the
@@ -29,15 +30,22 @@ from rclpy.node import Node
 
 from rollservo_controller.controllers import CONTROLLERS, make_controller
 from rollservo_controller.reference import reference_position
+from rollservo_controller.setpoint import SetpointEnvelope
 from rollservo_core.errors import ParameterError
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.convert import NamedValuesMessage, ns_from_stamp
-from rollservo_msgs_util.diagnostics import OK, WARN, LoopStats, Samples, array, status
+from rollservo_msgs_util.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
+from rollservo_msgs_util.lifeline import command_token
+from rollservo_msgs_util.node_main import flush_publishers
 from rollservo_msgs_util.series import run_info
 from rollservo_msgs_util.ros_params import (CONTROLLER_SECTIONS, PLANT_SECTIONS,
                                             SectionParameters, rejection, scenario_from)
 from rollservo_controller.reference import ReferenceParams
 from rollservo_core.scenario import RunParams
+
+
+PEER_SILENCE_S = 1.0
+"""No position sample for this long after the first: /diagnostics ERROR (plant gone)."""
 
 
 class ControllerNode(Node):
@@ -69,11 +77,13 @@ class ControllerNode(Node):
         self._warm_up()
         self._build_controller(0.0)
         self._last_stamp_ns: int | None = None
+        self._last_rx_ns = 0
+        self._token = command_token()  # frame_id of the valve commands: the plant checks it
+        self._peer_gone_logged = False
+        self._flood_logged_s = -math.inf
         self._last_y = 0.0
-        self.setpoint: float | None = None
         self.samples = 0
         self.rejected_samples = 0
-        self.rejected_setpoints = 0
         self.rejected_parameters = 0
         self.missed_samples = 0
         self.resyncs = 0
@@ -133,6 +143,16 @@ class ControllerNode(Node):
                                     self.period_s, plant=self.scenario.plant,
                                    loop_delay_samples=self.scenario.loop_delay_samples)
         self.ctrl.reset(position_m)
+        plant = self.scenario.plant
+        envelope = SetpointEnvelope(self.scenario.controllers.setpoint,
+                                    (plant.end_stop_min_m, plant.end_stop_max_m))
+        old = getattr(self, "envelope", None)
+        if old is not None:  # a rebuild keeps the counts; a target outside the new window
+            envelope.accepted, envelope.rejected = old.accepted, old.rejected  # is dropped
+            if old.target is not None and \
+                    envelope.window_m[0] <= old.target <= envelope.window_m[1]:
+                envelope.target = old.target
+        self.envelope = envelope
 
     # -- parameters ---------------------------------------------------------------------
     def _check_params(self, params) -> SetParametersResult:
@@ -202,16 +222,30 @@ class ControllerNode(Node):
     # -- loop ---------------------------------------------------------------------------
     def _on_setpoint(self, msg) -> None:
         value = float(msg.data)
-        if math.isnan(value):
-            self.setpoint = None
-            self.get_logger().info("setpoint released: back to the scenario reference")
-        elif math.isfinite(value):
-            self.setpoint = value
+        envelope = self.envelope
+        now = time.monotonic()
+        reason = envelope.offer(value, now)
+        if reason == "too_frequent":  # a flood: one line per second at most, with the count
+            if now - self._flood_logged_s >= 1.0:  # (rclpy's throttled log costs ~0.1 ms)
+                self._flood_logged_s = now
+                self.get_logger().warning(
+                    f"setpoint {value!r} m rejected: more than "
+                    f"{envelope.params.max_rate_hz:g} setpoints/s "
+                    f"({envelope.rejected[reason]} so far)")
+            return
+        log = self.get_logger()
+        if reason is not None:
+            lo, hi = envelope.window_m
+            log.error(f"setpoint {value!r} m rejected ({reason.replace('_', ' ')}): the "
+                      f"accepted window is [{lo:g}, {hi:g}] m (controllers.setpoint.*)")
+        elif math.isnan(value):
+            log.info("setpoint released: back to the scenario reference")
         else:
-            self.rejected_setpoints += 1
+            log.info(f"setpoint {value:g} m accepted (ramped at "
+                     f"{envelope.params.max_speed_m_s:g} m/s)")
 
     def _on_sample(self, msg) -> None:
-        rx = time.monotonic_ns()
+        rx = self._last_rx_ns = time.monotonic_ns()
         self.stats.tick(rx)
         if not len(msg.position) or not math.isfinite(msg.position[0]):
             self.rejected_samples += 1
@@ -226,14 +260,17 @@ class ControllerNode(Node):
             self.missed_samples += (stamp - last) // self.period_ns - 1
         self._last_stamp_ns = stamp
         self._last_y = y
-        if self.setpoint is not None:
-            x_d = aim = self.setpoint
-        else:  # the command acts command_delay_periods later: aim at that period
-            x_d = reference_position(self.reference, stamp * 1e-9)
-            aim = reference_position(self.reference, stamp * 1e-9 + self._aim_ahead_s)
+        # the command acts command_delay_periods later: aim at that period
+        t_s = stamp * 1e-9
+        if self.envelope.target is not None:
+            x_d = aim = self.envelope.step(self.ctrl.reference[0][0], t_s)
+        else:
+            self.envelope.step(0.0, t_s)
+            x_d = reference_position(self.reference, t_s)
+            aim = reference_position(self.reference, t_s + self._aim_ahead_s)
         u = float(self.ctrl.step(y, aim)[0])
         seq = str(self.samples)
-        self.pub_command.publish(self._msg_command.fill(stamp, (u,), seq))
+        self.pub_command.publish(self._msg_command.fill(stamp, (u,), self._token))
         self.compute.add(time.monotonic_ns() - rx)
         ref = self.ctrl.reference[0]
         self.pub_reference.publish(self._msg_reference.fill(
@@ -251,9 +288,12 @@ class ControllerNode(Node):
         values.update(self.compute.window("sample_to_command_us", 1e-3))
         values.update({
             "controller": self.controller_name, "samples": self.samples,
-            "setpoint_m": self.setpoint if self.setpoint is not None else "scenario",
+            "setpoint_m": (self.envelope.target if self.envelope.target is not None
+                           else "scenario"),
             "rejected_samples": self.rejected_samples,
-            "rejected_setpoints": self.rejected_setpoints,
+            "accepted_setpoints": self.envelope.accepted,
+            "rejected_setpoints": sum(self.envelope.rejected.values()),
+            **{f"rejected_setpoints_{k}": v for k, v in self.envelope.rejected.items()},
             "rejected_parameters": self.rejected_parameters,
             "rejected_measurements_core": int(np.sum(self.ctrl.rejected_measurements)),
             "missed_samples": self.missed_samples, "resyncs": self.resyncs,
@@ -267,8 +307,18 @@ class ControllerNode(Node):
             "reference_readers_matched": self.pub_reference.get_subscription_count(),
             "estimate_readers_matched": self.pub_estimate.get_subscription_count(),
         })
-        waiting = self._last_stamp_ns is None
-        level, text = (WARN, "waiting for position samples") if waiting else (OK, "running")
+        silent_s = (now - self._last_rx_ns) * 1e-9
+        if self._last_stamp_ns is None:
+            level, text = WARN, "waiting for position samples"
+        elif silent_s > PEER_SILENCE_S:
+            level, text = ERROR, (f"no position sample for {silent_s:.1f} s: the plant stopped "
+                                  f"or is gone ({values['position_writers_matched']} writers "
+                                  f"matched); idle")
+        else:
+            level, text = OK, "running"
+        if level == ERROR and not self._peer_gone_logged:
+            self.get_logger().error(text)
+        self._peer_gone_logged = level == ERROR
         msg = array(self.get_clock().now().to_msg(),
                     [status(f"{topics.CONTROLLER_NODE}: loop", topics.CONTROLLER_NODE, level,
                             text, values)])
@@ -276,8 +326,7 @@ class ControllerNode(Node):
 
     def on_shutdown(self) -> None:
         # final counters, then let reliable readers (launcher, recorder) receive the last
-        # samples first (<= 2 s)
-        from rclpy.duration import Duration
+        # samples first (bounded)
         self._publish_diagnostics(final=True)
-        for pub in (self.pub_command, self.pub_reference, self.pub_estimate, self.pub_diag):
-            pub.wait_for_all_acked(Duration(seconds=2))
+        flush_publishers((self.pub_command, self.pub_reference, self.pub_estimate,
+                          self.pub_diag))

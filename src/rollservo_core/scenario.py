@@ -28,6 +28,8 @@ from rollservo_plant.sensor import SensorParams
 
 SCENARIO_DIR = CONFIG_DIR / "scenarios"
 DEFAULT_SCENARIO = "no_load_sine"
+MAX_DURATION_S = 86400.0
+"""Longest run, s (a day: longer soaks are chained runs; offline memory grows with it)."""
 
 
 @dataclass(frozen=True)
@@ -36,7 +38,7 @@ class RunParams:
 
     name: str = spec("", doc="scenario name (defaults to the file stem)")
     description: str = spec("")
-    duration_s: float = spec(10.0, "s", low=0.0, low_open=True)
+    duration_s: float = spec(10.0, "s", low=0.0, low_open=True, high=MAX_DURATION_S)
     control_period_s: float = spec(1.0e-3, "s", low=0.0, low_open=True)
     plant_substeps: int = spec(10, "1", low=1, doc="RK4 sub-steps per control period")
     plant_model: str = spec("physical", choices=("physical", "third_order"))

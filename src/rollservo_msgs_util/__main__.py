@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import warnings
@@ -16,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from rollservo_msgs_util.bag.errors import BagError
+from rollservo_msgs_util.lifeline import die_with_launcher
 
 EXIT_OK = 0
 EXIT_ERROR = 2
@@ -154,18 +156,27 @@ def _record(args: argparse.Namespace) -> int:
                         discovery_interval_s=args.discovery_interval,
                         flush_interval_s=args.flush_interval,
                         rt_priority=args.rt_priority)
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, lambda *_: recorder.request_stop())
+    die_with_launcher()  # SIGTERM (the bag is closed) when the launcher is gone
     try:
-        recorder.run(on_ready=lambda: print(f"READY {recorder.bag_dir}", flush=True))
+        recorder.run(on_ready=lambda: _say(f"READY {recorder.bag_dir}"))
     except BagError as err:
         _write_summary(args.summary_json, {**recorder.summary(), "status": "error",
                                            "error": str(err)})
         raise
     summary = recorder.summary()
     _write_summary(args.summary_json, {**summary, "status": "ok", "error": None})
-    print(f"SAVED {summary['bag']} {summary['message_count']} messages", flush=True)
+    _say(f"SAVED {summary['bag']} {summary['message_count']} messages")
     return EXIT_OK
+
+
+def _say(line: str) -> None:
+    """Print a status line for the launcher; if it is gone (closed pipe) say nothing."""
+    try:
+        print(line, flush=True)
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
 
 
 def _replay(args: argparse.Namespace) -> int:

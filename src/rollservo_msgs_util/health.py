@@ -98,6 +98,7 @@ def assess_run(*, expected_ticks: int, plant: Mapping[str, Any],
         "sim_time_behind_s": _number(plant, "sim_time_behind_s"),
         "stale_commands": _count(plant, "stale_commands"),
         "rejected_commands": _count(plant, "rejected_commands"),
+        "foreign_commands": _count(plant, "foreign_commands"),
         "fail_safe_events": _count(plant, "fail_safe_events"),
         "controller_samples": _count(controller, "samples"),
         "controller_missed_samples": _count(controller, "missed_samples"),
@@ -120,6 +121,10 @@ def assess_run(*, expected_ticks: int, plant: Mapping[str, Any],
             if got < n:
                 problems.append(f"bag incomplete: {topic} holds {got} of {n} published "
                                 f"messages ({n - got} lost)")
+    if health["foreign_commands"]:
+        problems.append(f"{health['foreign_commands']} valve command(s) from a writer other "
+                        f"than the paired controller (no run token): rejected, but someone "
+                        f"else published on {topics.COMMAND}")
     if health["fail_safe_events"]:
         problems.append(f"{health['fail_safe_events']} fail-safe event(s): the valve was "
                         "de-energised for lack of commands")

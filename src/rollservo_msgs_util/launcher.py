@@ -45,6 +45,7 @@ from rollservo_msgs_util.health import (EXIT_DOMAIN_IN_USE, EXIT_NODE_FAILED, EX
                                         EXIT_RECORDING_FAILED, EXIT_UNTRUSTWORTHY,
                                         EXIT_USAGE, PUBLISHED_KEYS, HealthLimits,
                                         assess_run)
+from rollservo_msgs_util.lifeline import launcher_env
 from rollservo_msgs_util.ros_params import params_files
 
 LAUNCHER_NODE = "rollservo_rig_launcher"
@@ -259,7 +260,8 @@ class Rig:
         self._recorder_ready = threading.Event()
         self._recorder_failure: str | None = None
         self._report = None
-        self.env = {**os.environ, "ROS_DOMAIN_ID": str(self.domain_id)}
+        # children get SIGTERM when this process ends, however it ends (lifeline)
+        self.env = launcher_env({**os.environ, "ROS_DOMAIN_ID": str(self.domain_id)})
         self.procs: dict[str, subprocess.Popen] = {}
         self.monitor: RigMonitor | None = None
         self._logs = []
@@ -608,7 +610,7 @@ def bag_dir_for(root: str | Path, scenario_name: str, when: float | None = None)
 
 
 class _StopRequest(threading.Event):
-    """Set by SIGINT/SIGTERM; remembers which signal."""
+    """Set by SIGINT/SIGTERM/SIGHUP (a closed terminal); remembers which signal."""
 
     reason = "a stop request"
 
@@ -670,7 +672,8 @@ def run_rig(args: argparse.Namespace, *,
         print(f"run_rig.py: {exc}", file=sys.stderr)
         return EXIT_USAGE
     stop = _StopRequest()
-    previous = {s: signal.signal(s, stop.handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = {s: signal.signal(s, stop.handler)
+                for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     try:
         code, stopped_by = _start_and_run(rig, duration, stop)
         if code is not None:

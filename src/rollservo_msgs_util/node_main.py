@@ -15,6 +15,7 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
+from rollservo_msgs_util.lifeline import die_with_launcher
 from rollservo_msgs_util.realtime import LoopRealtime, lock_memory, thread_ids
 
 EXECUTORS = ("events", "single")
@@ -26,18 +27,37 @@ drive it with ``spin_once(timeout)`` in `spin_until_stopped`, which idles at < 1
 
 SPIN_TIMEOUT_S = 0.05
 """Longest wait inside one ``spin_once``; bounds the reaction to SIGINT/SIGTERM."""
+SHUTDOWN_ACK_BUDGET_S = 0.5
+"""Longest wait at shutdown for reliable readers to acknowledge the last messages (all
+publishers together): a node exits within 1 s of SIGINT/SIGTERM, whoever is still reading."""
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 class _StopFlag:
-    """SIGINT/SIGTERM set this flag; the spin loop ends within `SPIN_TIMEOUT_S`."""
+    """SIGINT/SIGTERM/SIGHUP set this flag; the spin loop ends within `SPIN_TIMEOUT_S`.
+    Before the loop runs (start-up: parameters, numba kernels) a signal interrupts at once."""
 
     def __init__(self) -> None:
         self.stop = False
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        self.spinning = False
+        for sig in STOP_SIGNALS:
             signal.signal(sig, self._handler)
 
     def _handler(self, signum, frame) -> None:  # noqa: ARG002 - signal API
         self.stop = True
+        if not self.spinning:
+            raise KeyboardInterrupt
+
+
+def flush_publishers(publishers, budget_s: float = SHUTDOWN_ACK_BUDGET_S) -> None:
+    """Let reliable readers acknowledge what `publishers` sent, within one shared budget."""
+    from rclpy.duration import Duration
+    deadline = time.monotonic() + budget_s
+    for pub in publishers:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return
+        pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
 
 
 def spin_until_stopped(executor, flag: _StopFlag, node: Node) -> None:
@@ -90,6 +110,7 @@ def run_node(prog: str, factory: Callable[[], Node], args: Sequence[str] | None)
     options = parse_node_args(prog, args)
     # rclpy's own handlers raise KeyboardInterrupt at arbitrary points (even inside the
     # clean-up); a flag checked between spin_once calls gives an orderly stop instead.
+    die_with_launcher()
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     flag = _StopFlag()
     node = None
@@ -108,7 +129,9 @@ def run_node(prog: str, factory: Callable[[], Node], args: Sequence[str] | None)
         lock_memory(prog)
         realtime = node.realtime = LoopRealtime(options.rt_priority, prog)
         realtime.promote_loop(before)
-        spin_until_stopped(executor, flag, node)
+        flag.spinning = True
+        if not flag.stop:
+            spin_until_stopped(executor, flag, node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ValueError as exc:  # configuration errors (ParameterError, ConfigError)
@@ -122,7 +145,7 @@ def run_node(prog: str, factory: Callable[[], Node], args: Sequence[str] | None)
                 node.on_shutdown()
             except Exception as exc:  # noqa: BLE001 - never hide the exit behind cleanup
                 print(f"{prog}: shutdown hook failed: {exc}", file=sys.stderr)
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not break clean-up
+        flag.spinning = True  # a second signal must not break the clean-up
         if executor is not None:
             executor.shutdown()
         if node is not None:

@@ -32,8 +32,9 @@ from rollservo_msgs_util.series import (REQUIRED_TOPICS, TopicData, counter_loss
                                         decode_joint_states, parse_run_info,
                                         timeseries_from_topics)
 
-COUNTED_TOPICS = (topics.TRUTH, topics.COMMAND, topics.REFERENCE, topics.ESTIMATE)
-"""Topics whose ``header.frame_id`` is the publisher's message counter."""
+COUNTED_TOPICS = (topics.TRUTH, topics.REFERENCE, topics.ESTIMATE)
+"""Topics whose ``header.frame_id`` is the publisher's message counter (the valve command's
+carries the run's command token; it is counted against the reference, one per sample)."""
 
 
 @dataclass
@@ -160,6 +161,12 @@ def build_report(bag: str | Path, *, duration_s: float | None = None) -> BagRepo
                        f"{', '.join(REQUIRED_TOPICS)}")
     metrics = {**compute_metrics(ts), "bag": str(reader.path)}
     loss = {t: counter_loss(data[t]) for t in COUNTED_TOPICS if t in data}
+    if topics.REFERENCE in loss and topics.COMMAND in data:  # one command per reference
+        n_cmd = len(np.unique(data[topics.COMMAND].stamps_ns))
+        published = loss[topics.REFERENCE]["published"]
+        loss[topics.COMMAND] = {"received": len(data[topics.COMMAND]), "published": published,
+                                "lost": published - n_cmd,
+                                "duplicates": len(data[topics.COMMAND]) - n_cmd}
     if topics.TRUTH in loss:  # the plant's tick counter: one position message per tick
         ticks = loss[topics.TRUTH]["published"]
         n_pos = len(np.unique(data[topics.POSITION].stamps_ns))

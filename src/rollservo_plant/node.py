@@ -43,6 +43,8 @@ from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.convert import NamedValuesMessage, ns_from_stamp
 from rollservo_msgs_util.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
+from rollservo_msgs_util.lifeline import command_token
+from rollservo_msgs_util.node_main import flush_publishers
 from rollservo_msgs_util.ros_params import (PLANT_SECTIONS, SCENARIO_SECTIONS,
                                             SectionParameters, initial_position,
                                             scenario_from)
@@ -109,7 +111,9 @@ class PlantNode(Node):
         self.cmd_age = Samples()
         self._pub_wall = np.zeros(_RING, dtype=np.int64)
         self._reset_run()
+        self._token = command_token()
         self.rejected_commands = 0
+        self.foreign_commands = 0
         self.stale_commands = 0
         self.fail_safe_events = 0
         self.fail_safe = False
@@ -125,6 +129,7 @@ class PlantNode(Node):
             topics.TYPES[topics.COMMAND], topics.COMMAND, self._on_command,
             topics.CONTROL_SUB_QOS)
         self._diagnostics_due = False
+        self._foreign_reported = 0
         self.diag_timer = self.create_timer(1.0, self._on_diagnostics_timer)
         self.get_logger().info(
             f"ready: scenario {run.name!r}, model {run.plant_model}, T = {self.period_s} s, "
@@ -195,15 +200,22 @@ class PlantNode(Node):
 
     # -- loop ---------------------------------------------------------------------------
     def _on_command(self, msg, rx: int | None = None) -> None:
-        """Keep a valid command by the sample it answers; `rx`: arrival, monotonic ns."""
+        """Keep a valid command by the sample it answers; `rx`: arrival, monotonic ns.
+
+        Only a command of the paired controller (the run's token in frame_id) that answers
+        a published sample with a valve value in [-1, 1] is kept and refreshes the
+        watchdog; anything else is counted and dropped."""
+        if msg.header.frame_id != self._token:
+            self.foreign_commands += 1
+            return
         rx = time.monotonic_ns() if rx is None else rx
         u = msg.position[0] if len(msg.position) else math.nan
-        if not (math.isfinite(u) and abs(u) <= 1.0):
-            self.rejected_commands += 1  # never refreshes the watchdog
-            return
         stamp = ns_from_stamp(msg.header.stamp)
-        j = stamp // self.period_ns
-        if self._running and 0 <= j <= self.k and self.k - j < _RING:
+        j, rest = divmod(stamp, self.period_ns)
+        if not (math.isfinite(u) and abs(u) <= 1.0 and rest == 0 and 0 <= j < self.k):
+            self.rejected_commands += 1
+            return
+        if self.k - j < _RING:
             self.rtt.add(rx - self._pub_wall[j % _RING])
         self._cmd_by_sample[j % _CMD_RING] = (j, u)
         self._cmd_rx_ns = rx
@@ -337,13 +349,24 @@ class PlantNode(Node):
             "command_age_now_ms": (now - rx) * 1e-6 if rx is not None else math.inf,
             "command_timeout_ms": self._timeout_ns * 1e-6,
             "rejected_commands": self.rejected_commands,
+            "foreign_commands": self.foreign_commands,
+            "command_writers": self.sub_command.get_publisher_count(),
             "stale_commands": self.stale_commands,
             "fail_safe": self.fail_safe, "fail_safe_events": self.fail_safe_events,
             "fail_safe_detect_age_ms": self._fault_latency_ms,
             "core_tick_us": self._tick_cost * 1e6, "final": final,
         })
+        intruders = self.foreign_commands - self._foreign_reported
+        self._foreign_reported = self.foreign_commands
         if self.fail_safe:
             level, text = ERROR, "valve commands timed out: valve de-energised (spool at null)"
+        elif intruders or values["command_writers"] > 1:
+            writers = ", ".join(sorted(
+                f"{i.node_namespace.rstrip('/')}/{i.node_name}"
+                for i in self.get_publishers_info_by_topic(topics.COMMAND)))
+            level, text = ERROR, (f"{intruders} valve command(s) without this run's token "
+                                  f"rejected since the last report; command writers: "
+                                  f"{writers}")
         elif self.complete:
             level, text = OK, "complete"
         elif not self._running:
@@ -357,12 +380,9 @@ class PlantNode(Node):
 
     def on_shutdown(self) -> None:
         # final counters, then let reliable readers (launcher, recorder) receive the last
-        # samples before the writers go away (at most 2 s; best-effort readers are not
-        # waited for)
-        from rclpy.duration import Duration
+        # samples before the writers go away (bounded; best-effort readers are not waited for)
         self._publish_diagnostics(final=True)
-        for pub in (self.pub_position, self.pub_truth, self.pub_diag):
-            pub.wait_for_all_acked(Duration(seconds=2))
+        flush_publishers((self.pub_position, self.pub_truth, self.pub_diag))
         if self._dump:
             np.savez(self._dump, periods_ns=self.stats.all_periods_ns(),
                      round_trip_ns=self.rtt.all_values(), late_ticks=self.late_ticks,

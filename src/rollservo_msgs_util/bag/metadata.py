@@ -177,9 +177,13 @@ def write_metadata_yaml(bag_dir: Path, meta: BagMetadata) -> None:
     """
     target = bag_dir / METADATA_FILE
     tmp = bag_dir / (METADATA_FILE + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as handle:
-        handle.write(render_metadata_yaml(meta))
-    os.replace(tmp, target)
+    try:
+        with open(tmp, "w", encoding="utf-8") as handle:
+            handle.write(render_metadata_yaml(meta))
+        os.replace(tmp, target)
+    except OSError:
+        tmp.unlink(missing_ok=True)  # a full disk leaves no half-written file behind
+        raise
 
 
 def load_metadata_yaml(path: Path) -> dict[str, Any]:
@@ -194,6 +198,9 @@ def load_metadata_yaml(path: Path) -> dict[str, Any]:
         data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except OSError as err:
         raise BagError(f"cannot read {path}: {err.strerror}") from None
+    except UnicodeDecodeError as err:
+        raise BagError(f"{path} is not UTF-8 text (byte {err.start}: "
+                       f"{err.object[err.start:err.start + 1]!r})") from None
     except yaml.YAMLError as err:
         raise BagError(f"{path} is not YAML: {str(err).splitlines()[0]}") from None
     info = data.get("rosbag2_bagfile_information") if isinstance(data, dict) else None

@@ -1,0 +1,274 @@
+"""The rig survives its users: a killed or hung-up launcher, bad and flooding setpoints,
+a rogue valve-command publisher.
+
+Each test runs the real processes on its own random domain; outside clients are separate
+rclpy processes (the real ros2cli is not installable here).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rollservo_msgs_util import topics
+from rollservo_msgs_util.bag.reader import BagReader
+from rollservo_msgs_util.launcher import Rig
+from rollservo_msgs_util.series import decode_joint_states
+
+ROOT = Path(__file__).resolve().parents[1]
+_domains = iter(random.sample(range(201, 232), 8))
+
+
+def _descendants(pid: int) -> list[int]:
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = Path(f"/proc/{entry}/stat").read_text()
+            except OSError:
+                continue
+            ppid = int(stat[stat.rindex(")") + 2:].split()[1])
+            children.setdefault(ppid, []).append(int(entry))
+    found, todo = [], [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            found.append(child)
+            todo.append(child)
+    return found
+
+
+def _alive(pids: list[int]) -> list[str]:
+    """Those of `pids` still running (zombies count as gone), with their command lines."""
+    out = []
+    for pid in pids:
+        try:
+            stat = Path(f"/proc/{pid}/stat").read_text()
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if stat[stat.rindex(")") + 2] != "Z":
+            out.append(f"{pid}: {cmd}")
+    return out
+
+
+def _start_and_wait_ready(tmp: Path, duration: float = 60.0) -> subprocess.Popen:
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "run_rig.py"), "--controller", "pid_ff", "--duration",
+         str(duration), "--domain-id", str(next(_domains)), "--log-dir", str(tmp / "logs"),
+         "--bag-dir", str(tmp / "bags")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp)
+    lines = []
+    while line := proc.stderr.readline():
+        lines.append(line)
+        if line.startswith("rig ready"):
+            return proc
+    raise AssertionError("run_rig.py never got ready:\n" + "".join(lines))
+
+
+def _bag_dir(tmp: Path) -> Path:
+    (bag,) = (tmp / "bags").iterdir()
+    return bag
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGHUP])
+def test_no_rig_process_outlives_a_killed_or_hung_up_launcher(tmp_path, sig):
+    proc = _start_and_wait_ready(tmp_path)
+    rig = _descendants(proc.pid)
+    assert len(rig) >= 3, rig  # recorder, plant, controller
+    time.sleep(1.0)  # mid-run
+    os.kill(proc.pid, sig)
+    t0 = time.monotonic()
+    proc.wait(timeout=30)
+    time.sleep(max(0.0, 2.0 - (time.monotonic() - t0)))
+    assert _alive(rig) == [], _alive(rig)
+    # the recorder closed the bag on the way out: it reads to the end
+    reader = BagReader(_bag_dir(tmp_path))
+    assert not reader.truncated
+    assert sum(1 for _ in reader.messages([topics.POSITION])) > 500
+
+
+def test_a_closed_terminal_stops_the_run_loudly_not_silently(tmp_path):
+    proc = _start_and_wait_ready(tmp_path)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGHUP)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 4, err[-3000:]
+    assert "run cut short (stopped by SIGHUP)" in err, err[-3000:]
+    assert "Traceback" not in err, err[-3000:]
+    assert "Traceback" not in (tmp_path / "logs" / "recorder.log").read_text()
+
+
+# -- setpoints and rogue writers: an outside rclpy process beside a Rig ------------------
+
+SETPOINTS = textwrap.dedent('''
+    import json, sys, time
+    import rclpy
+    from rclpy.node import Node
+    from rollservo_msgs_util import topics
+    rclpy.init(domain_id=int(sys.argv[1]))
+    node = Node("outside_setpoints")
+    count, values = int(sys.argv[2]), json.loads(sys.argv[3])
+    pub = node.create_publisher(topics.TYPES[topics.SETPOINT], topics.SETPOINT,
+                                topics.SETPOINT_QOS)
+    end = time.monotonic() + 10.0  # the recorder subscribes too: wait for the controller
+    while time.monotonic() < end and topics.CONTROLLER_NODE not in [
+            i.node_name for i in node.get_subscriptions_info_by_topic(topics.SETPOINT)]:
+        time.sleep(0.01)
+    t0 = time.monotonic()
+    for i in range(count):  # as fast as Python publishes
+        msg = topics.TYPES[topics.SETPOINT]()
+        msg.data = values[i % len(values)]
+        pub.publish(msg)
+    print(json.dumps({"sent": count, "rate_hz": count / (time.monotonic() - t0)}))
+    time.sleep(0.5)  # let the last ones arrive
+    node.destroy_node()
+    rclpy.try_shutdown()
+''')
+
+ROGUE = textwrap.dedent('''
+    import sys, time
+    import rclpy
+    from rclpy.node import Node
+    from rollservo_msgs_util import topics
+    rclpy.init(domain_id=int(sys.argv[1]))
+    node = Node("rogue_valve")
+    pub = node.create_publisher(topics.TYPES[topics.COMMAND], topics.COMMAND,
+                                topics.DATA_PUB_QOS)
+    def answer(sample):  # u = 1 for every sample, with the sample's own stamp
+        msg = topics.TYPES[topics.COMMAND]()
+        msg.header.stamp = sample.header.stamp
+        msg.name = [topics.VALVE_JOINT]
+        msg.position = [1.0]
+        pub.publish(msg)
+    node.create_subscription(topics.TYPES[topics.POSITION], topics.POSITION, answer,
+                             topics.CONTROL_SUB_QOS)
+    from rclpy.experimental import EventsExecutor
+    ex = EventsExecutor()
+    ex.add_node(node)
+    end = time.monotonic() + float(sys.argv[2])
+    while time.monotonic() < end:
+        ex.spin_once(timeout_sec=0.05)
+    print("answered", flush=True)
+''')
+
+
+def _client(r: Rig, tmp: Path, source: str, *args: str) -> subprocess.Popen:
+    script = tmp / "client.py"
+    script.write_text(source)
+    return subprocess.Popen([sys.executable, str(script), str(r.domain_id), *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=r.env)
+
+
+def _finish(proc: subprocess.Popen) -> str:
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    return out
+
+
+@pytest.fixture
+def rig(tmp_path):
+    with Rig("no_load_sine", "pid_ff", next(_domains), rt_priority=20, log_dir=tmp_path,
+             duration_s=8.0) as r:
+        r.start()
+        r.wait_ready()
+        yield r
+
+
+def _final(r: Rig, node: str) -> dict[str, str]:
+    """Final /diagnostics values of `node` (stops the rig: they come at shutdown)."""
+    r.stop()
+    return r.monitor.final[node]
+
+
+def _applied_command(r: Rig) -> np.ndarray:
+    """The valve command the plant applied, per tick (analysis truth topic of the bag)."""
+    bag = BagReader(r.record_dir)
+    raw = [m.data for m in bag.messages([topics.TRUTH], log_time_order=False)]
+    return decode_joint_states(raw).values[:, topics.TRUTH_FIELDS.index("applied_command")]
+
+
+def test_a_1_m_setpoint_is_rejected_with_one_line_and_the_cylinder_does_not_move(rig,
+                                                                                tmp_path):
+    _finish(_client(rig, tmp_path, SETPOINTS, "1", "[1.0]"))
+    rig.run_for(8.0)
+    ts, _ = rig.timeseries()
+    ctrl = _final(rig, topics.CONTROLLER_NODE)
+    assert int(ctrl["rejected_setpoints_outside_limits"]) == 1, ctrl
+    assert int(ctrl["accepted_setpoints"]) == 0, ctrl
+    log = (tmp_path / "controller.log").read_text()
+    assert log.count("setpoint 1.0 m rejected (outside limits): the accepted window is "
+                     "[-0.005, 0.005] m") == 1, log
+    # the cylinder kept following the scenario's 1 mm sine
+    x = ts.columns["x"]
+    assert np.max(np.abs(x)) < 1.1e-3
+    assert np.max(np.abs(ts.columns["x_d"] - x)[ts.t > 2.0]) < 20e-6
+
+
+def test_a_setpoint_flood_keeps_the_loop_at_1_khz_and_the_valve_in_band(rig, tmp_path):
+    out = _finish(_client(rig, tmp_path, SETPOINTS, "20000", "[0.2e-3, -0.2e-3]"))
+    flood = json.loads(out.strip().splitlines()[-1])
+    rig.run_for(8.0)
+    plant, ctrl = _final(rig, topics.PLANT_NODE), _final(rig, topics.CONTROLLER_NODE)
+    print(f"flood: {flood}, {ctrl['accepted_setpoints']} accepted, "
+          f"{ctrl['rejected_setpoints_too_frequent']} rate-limited; stale commands "
+          f"{plant['stale_commands']}, missed samples {ctrl['missed_samples']}")
+    assert flood["rate_hz"] > 2000  # a real flood
+    seconds = 20000 / flood["rate_hz"] + 0.5
+    assert 1 <= int(ctrl["accepted_setpoints"]) <= seconds * 20 + 2  # max_rate_hz 20
+    assert int(ctrl["samples"]) == 8000 and int(ctrl["missed_samples"]) <= 8, ctrl
+    assert int(plant["stale_commands"]) <= 40, plant  # 0.5 %: the loop kept its 1 kHz
+    # each accepted change is ramped at max_speed_m_s (0.02 m/s): the valve stays within
+    # what that speed needs (K_v = 25.67 mm/s per unit command) plus the loop's margin
+    assert np.max(np.abs(_applied_command(rig))) <= 0.02 / 0.02567 + 0.15
+
+
+def _plant_diag_when(r: Rig, predicate, timeout_s: float = 20.0) -> dict[str, str]:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        entry = r.monitor.diagnostics.get(topics.PLANT_NODE)
+        if entry is not None and predicate(entry[2]):
+            return entry[2]
+        time.sleep(0.01)
+    raise AssertionError(f"plant diagnostics never met the condition: "
+                         f"{r.monitor.diagnostics.get(topics.PLANT_NODE)}")
+
+
+def test_a_rogue_valve_publisher_changes_nothing_and_is_reported(rig, tmp_path):
+    rogue = _client(rig, tmp_path, ROGUE, "6.0")
+    seen = _plant_diag_when(rig, lambda v: int(v["foreign_commands"]) > 500)
+    rogue_from_s = float(seen["sim_time_s"]) - 0.4  # it answered >= 500 samples by then
+    time.sleep(0.3)
+    controller = rig.procs["controller"]
+    before_freeze_s = float(rig.monitor.diagnostics[topics.PLANT_NODE][2]["sim_time_s"])
+    controller.send_signal(signal.SIGSTOP)  # the real writer freezes for 0.5 s: the rogue,
+    time.sleep(0.5)  # still answering every sample, must not hold the plant's watchdog
+    controller.send_signal(signal.SIGCONT)
+    _finish(rogue)
+    rig.run_for(8.0)
+    plant = _final(rig, topics.PLANT_NODE)
+    assert int(plant["foreign_commands"]) > 1000, plant
+    # the freeze tripped the watchdog (the rogue's commands did not feed it) and it did not
+    # flap while the rogue went on (before: 26 on/off in 1 s); a second event may come from
+    # the controller's catch-up after SIGCONT on a busy host
+    assert 1 <= int(plant["fail_safe_events"]) <= 2, plant
+    # while the rogue answered and the controller ran, u = 1 was never applied (after the
+    # freeze the controller itself saturates to catch up: that is its own command)
+    u = _applied_command(rig)
+    window = slice(int(rogue_from_s * 1000), int(before_freeze_s * 1000))
+    assert window.stop - window.start >= 300, (rogue_from_s, before_freeze_s)
+    assert np.max(np.abs(u[window])) < 0.2
+    _, problems = rig.assess()
+    assert [p for p in problems if "from a writer other than the paired controller" in p]
+    texts = [m.data for m in BagReader(rig.record_dir).messages([topics.DIAGNOSTICS])]
+    assert any(b"without this run's token" in t and b"rogue_valve" in t for t in texts)
