@@ -117,6 +117,7 @@ class Controller(Protocol):
     """What the runner and the ROS node need from a controller."""
 
     name: str
+    u: np.ndarray
     rejected_measurements: np.ndarray
 
     def reset(self, position_m: float | np.ndarray = 0.0) -> None: ...
@@ -128,6 +129,21 @@ class Controller(Protocol):
 
     @property
     def estimate(self) -> np.ndarray | None: ...
+
+
+def coast(ctrl: Controller, x_d: np.ndarray | float) -> None:
+    """Advance `ctrl` over a sample that never arrived: the plant held the last command.
+
+    The reference smoother steps, the observer predicts one period with the held command
+    and no measurement (the ESO's time update, eq. 9-10 without the correction), and the
+    command stays the held one; nothing is counted as a rejected measurement. The next
+    real sample then finds the observer where the plant is, not one period behind.
+    """
+    held = ctrl.u.copy()
+    rejected = ctrl.rejected_measurements.copy()
+    ctrl.step(np.full(held.shape, np.nan), x_d)
+    ctrl.u = held
+    ctrl.rejected_measurements[:] = rejected
 
 
 class _TdController:

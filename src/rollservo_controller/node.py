@@ -28,7 +28,7 @@ import numpy as np
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 
-from rollservo_controller.controllers import CONTROLLERS, make_controller
+from rollservo_controller.controllers import CONTROLLERS, coast, make_controller
 from rollservo_controller.reference import reference_position
 from rollservo_controller.setpoint import SetpointEnvelope
 from rollservo_core.errors import ParameterError
@@ -220,6 +220,14 @@ class ControllerNode(Node):
         self.pub_run_info.publish(msg)
 
     # -- loop ---------------------------------------------------------------------------
+    def _aim(self, t_s: float) -> float:
+        """What the command for the sample at `t_s` aims at: the user setpoint through its
+        envelope, or the scenario reference where the command acts (command delay later)."""
+        if self.envelope.target is not None:
+            return self.envelope.step(self.ctrl.reference[0][0], t_s)
+        self.envelope.step(0.0, t_s)
+        return reference_position(self.reference, t_s + self._aim_ahead_s)
+
     def _on_setpoint(self, msg) -> None:
         value = float(msg.data)
         envelope = self.envelope
@@ -256,18 +264,16 @@ class ControllerNode(Node):
         if last is None or stamp <= last or stamp - last > self._gap_ns:
             self.ctrl.reset(y)
             self.resyncs += 1
-        elif stamp - last > self.period_ns:
-            self.missed_samples += (stamp - last) // self.period_ns - 1
+        elif stamp - last > self.period_ns:  # samples that never came: predict across them
+            for j in range(last + self.period_ns, stamp, self.period_ns):
+                coast(self.ctrl, self._aim(j * 1e-9))
+                self.missed_samples += 1
         self._last_stamp_ns = stamp
         self._last_y = y
-        # the command acts command_delay_periods later: aim at that period
         t_s = stamp * 1e-9
-        if self.envelope.target is not None:
-            x_d = aim = self.envelope.step(self.ctrl.reference[0][0], t_s)
-        else:
-            self.envelope.step(0.0, t_s)
-            x_d = reference_position(self.reference, t_s)
-            aim = reference_position(self.reference, t_s + self._aim_ahead_s)
+        aim = self._aim(t_s)
+        x_d = aim if self.envelope.target is not None else \
+            reference_position(self.reference, t_s)
         u = float(self.ctrl.step(y, aim)[0])
         seq = str(self.samples)
         self.pub_command.publish(self._msg_command.fill(stamp, (u,), self._token))

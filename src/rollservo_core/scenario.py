@@ -21,6 +21,7 @@ from rollservo_controller.controllers import ControllerConfig
 from rollservo_controller.reference import ReferenceParams
 from rollservo_core.config import CONFIG_DIR, deep_merge, read_params_file
 from rollservo_core.errors import ConfigError, ParameterError
+from rollservo_core.faults import TimingFaultParams
 from rollservo_core.params import build, spec
 from rollservo_plant.loading import LoadParams
 from rollservo_plant.params import PlantParams
@@ -60,6 +61,7 @@ class Scenario:
     plant: PlantParams
     controllers: ControllerConfig
     source: str
+    timing: TimingFaultParams = TimingFaultParams()
 
     @property
     def name(self) -> str:
@@ -71,7 +73,8 @@ class Scenario:
         return self.sensor.delay_samples + self.run.command_delay_periods
 
 
-_SCENARIO_SECTIONS = {"reference": ReferenceParams, "load": LoadParams, "sensor": SensorParams}
+_SCENARIO_SECTIONS = {"reference": ReferenceParams, "load": LoadParams, "sensor": SensorParams,
+                      "timing": TimingFaultParams}
 
 
 def resolve_scenario_path(name_or_path: str | Path) -> Path:
@@ -130,7 +133,7 @@ def load_scenario(name_or_path: str | Path = DEFAULT_SCENARIO, *,
         merged = deep_merge(deep_merge({}, gains), gain_overrides)
         controllers = ControllerConfig.from_mapping(merged, source=src, prefix="controllers.")
     return Scenario(run, parts["reference"], parts["load"], parts["sensor"], plant,
-                    controllers, src)
+                    controllers, src, parts["timing"])
 
 
 def list_scenarios() -> list[str]:

@@ -6,8 +6,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from rollservo_controller.controllers import make_controller
+from rollservo_controller.controllers import coast, make_controller
 from rollservo_controller.reference import reference_position
+from rollservo_core.faults import draw_timing_faults, newest_arrived
 from rollservo_core.scenario import Scenario
 from rollservo_core.timeseries import TimeSeries
 from rollservo_plant.model import ServoCylinder
@@ -22,7 +23,9 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
     At sample k (t_k = k T): y_k = sensor(x(t_k)), u_k = controller(y_k, x_d(t_k + d T)),
     and the plant integrates [t_k, t_k + T] with u_(k-d) held, d the scenario's
     ``command_delay_periods`` (the controller aims at the period its command acts in;
-    u = 0 before the first command arrives). `plants` runs a batch with those parameter
+    u = 0 before the first command arrives). ``scenario.timing`` adds seeded late commands
+    and missed samples (`rollservo_core.faults`): a command not there in time is replaced
+    by the newest earlier one that is, as on the rig. `plants` runs a batch with those parameter
     sets (the controllers keep the nominal gains); default one nominal rig.
     """
     run = scenario.run
@@ -51,15 +54,27 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
     u_log = np.empty((n, batch))
     ref_log = np.empty((n, batch, 4))
     z_log = np.empty((n, batch, 4)) if has_eso else None
+    late, missed = draw_timing_faults(scenario.timing, n, run.seed)
+    applied_sample, u_applied = -1, np.zeros(batch)
     for k in range(n):
         plant.truth_array(truth[k])
         y = sensor.measure(plant.position_m)
-        u_log[k] = ctrl.step(y, aim_batch[k])
+        if missed[k]:  # the controller never sees y_k: nothing answers it; it predicts
+            coast(ctrl, aim_batch[k])  # across the gap (the plant holds the last command)
+            u_log[k] = ctrl.u
+        else:
+            u_log[k] = ctrl.step(y, aim_batch[k])
         y_log[k] = y
         ref_log[k] = ctrl.reference
         if has_eso:
             z_log[k] = ctrl.estimate
-        plant.step(u_log[k - delay] if k >= delay else np.zeros(batch), T)
+        # the plant applies the answer to sample k - d over [t_k, t_k+1]; if it is not
+        # here (late or never sent) it holds the newest earlier answer that is
+        if k >= delay:
+            j = newest_arrived(k - delay, applied_sample, late, missed)
+            if j != applied_sample:
+                applied_sample, u_applied = j, u_log[j]
+        plant.step(u_applied, T)
     rows = {name: truth[:, j] for j, name in enumerate(plant.TRUTH_ROWS)}
     out = {"x_d": x_d_batch, "x": rows["position_m"], "y": y_log,
            "u": u_log, "p_l": rows["load_pressure_pa"]}

@@ -24,6 +24,7 @@ from rclpy.parameter import Parameter
 from rollservo_controller.controllers import ControllerConfig
 from rollservo_controller.reference import ReferenceParams
 from rollservo_core.errors import ParameterError
+from rollservo_core.faults import TimingFaultParams
 from rollservo_core.params import build, check_value, describe
 from rollservo_core.scenario import RunParams, Scenario
 from rollservo_plant.loading import LoadParams
@@ -35,6 +36,7 @@ SCENARIO_SECTIONS: dict[str, type] = {
     "scenario.reference.": ReferenceParams,
     "scenario.load.": LoadParams,
     "scenario.sensor.": SensorParams,
+    "scenario.timing.": TimingFaultParams,
 }
 PLANT_SECTIONS: dict[str, type] = {"plant.": PlantParams}
 CONTROLLER_SECTIONS: dict[str, type] = {
@@ -134,7 +136,8 @@ def scenario_from(values: Mapping[str, Any], source: str) -> Scenario:
     return Scenario(values["scenario."], values["scenario.reference."],
                     values.get("scenario.load.", LoadParams()),
                     values.get("scenario.sensor.", SensorParams()),
-                    values.get("plant.", PlantParams()), controllers, source)
+                    values.get("plant.", PlantParams()), controllers, source,
+                    values.get("scenario.timing.", TimingFaultParams()))
 
 
 def initial_position(ref: ReferenceParams) -> float:

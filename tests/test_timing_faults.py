@@ -1,0 +1,75 @@
+"""Seeded timing faults offline (`rollservo_core.faults`): late commands are replaced by the
+newest earlier one, as on the rig; controllers predict across missed samples."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from rollservo_core.faults import TimingFaultParams, draw_timing_faults, newest_arrived
+from rollservo_core.metrics import compute_metrics
+from rollservo_core.scenario import load_scenario
+from rollservo_core.simulator import simulate
+
+FAULTS = TimingFaultParams(late_command_fraction=0.05, late_command_max_periods=1,
+                           missed_sample_fraction=0.01)
+
+
+def _with(scenario: str, faults: TimingFaultParams):
+    s = load_scenario(scenario)
+    return dataclasses.replace(s, timing=faults)
+
+
+def test_the_same_seed_draws_the_same_faults_and_about_the_asked_fractions():
+    late, missed = draw_timing_faults(FAULTS, 100_000, seed=3)
+    again, missed_again = draw_timing_faults(FAULTS, 100_000, seed=3)
+    assert np.array_equal(late, again) and np.array_equal(missed, missed_again)
+    assert np.mean(late > 0) == pytest.approx(0.05, abs=0.003)
+    assert np.mean(missed) == pytest.approx(0.01, abs=0.001)
+    assert set(np.unique(late)) == {0, 1}
+
+
+def test_a_late_command_is_replaced_by_the_newest_earlier_one_that_arrived():
+    late = np.array([0, 0, 1, 0, 2, 0, 0])
+    missed = np.array([False, False, False, False, False, True, False])
+    assert newest_arrived(1, held=0, late=late, missed=missed) == 1  # on time
+    assert newest_arrived(2, held=1, late=late, missed=missed) == 1  # 2 is late: hold 1
+    assert newest_arrived(3, held=1, late=late, missed=missed) == 3  # 3 on time, 2 skipped
+    assert newest_arrived(4, held=3, late=late, missed=missed) == 3  # 4 two periods late
+    assert newest_arrived(5, held=3, late=late, missed=missed) == 3  # 5 never sent
+    assert newest_arrived(6, held=3, late=late, missed=missed) == 6
+    assert newest_arrived(0, held=-1, late=np.array([1]), missed=np.array([False])) == -1
+
+
+def test_the_fault_free_loop_is_unchanged():
+    s = load_scenario("load_noise")
+    a = simulate(s, "ntsmc_adrc", duration_s=2.0)[0]
+    b = simulate(_with("load_noise", TimingFaultParams()), "ntsmc_adrc", duration_s=2.0)[0]
+    for name in a.columns:
+        assert np.array_equal(a.columns[name], b.columns[name]), name
+
+
+def _error(scenario, controller: str) -> float:
+    return compute_metrics(simulate(scenario, controller)[0])["max_abs_error_after_settle_m"]
+
+
+@pytest.mark.parametrize("controller", ["ntsmc_adrc", "ntsmc", "pid_ff", "ladrc"])
+def test_controllers_predict_across_missed_samples(controller):
+    # 1 % of samples never reach the controller; dropping them instead of predicting cost
+    # pid_ff 16x and ladrc 295x its max error here (ladrc's is 3 nm: hence the 5 nm)
+    nominal = _error(load_scenario("no_load_sine"), controller)
+    missed = _error(_with("no_load_sine", TimingFaultParams(missed_sample_fraction=0.01)),
+                    controller)
+    assert missed <= 1.3 * nominal + 5e-9, (missed, nominal)
+
+
+def test_ntsmc_adrc_keeps_its_error_with_late_commands_and_missed_samples():
+    nominal = _error(load_scenario("no_load_sine"), "ntsmc_adrc")
+    assert _error(_with("no_load_sine", FAULTS), "ntsmc_adrc") <= 1.5 * nominal
+
+
+def test_the_timing_faults_scenario_loads_with_its_faults():
+    s = load_scenario("timing_faults")
+    assert s.timing == FAULTS
