@@ -1,10 +1,12 @@
 """Rig timing with both nodes running (and the recorder): plant wake-up periods and the
 position -> command round trip, measured in the plant process (``timing_dump``).
 
-    python bench/rig_timing.py                  # 30 s, EventsExecutor, SCHED_FIFO 20
-    python bench/rig_timing.py --duration 5 --executor single --rt-priority 0
+    python bench/rig_timing.py                  # 30 s, EventsExecutor, SCHED_FIFO 20,
+                                                # recorder and one echo-like reader beside
+    python bench/rig_timing.py --duration 5 --executor single --rt-priority 0 --echo 0
 
-Targets: >= 99.9 % of periods within 1 ms +/- 0.2 ms, round trip p99 <= 1 ms.
+Targets: >= 99.9 % of periods within 1 ms +/- 0.2 ms, round trip p99 <= 500 us (the bare
+rclpy ping-pong between two processes here: p99 364 us).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rollservo_msgs_util import topics
 from rollservo_msgs_util.launcher import Rig
 
 
@@ -28,17 +31,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--executor", choices=("events", "single"), default="events")
     p.add_argument("--rt-priority", type=int, default=20)
     p.add_argument("--domain-id", type=int, default=None)
+    p.add_argument("--echo", type=int, default=1, metavar="N",
+                   help="outside readers like `ros2 topic echo` of the position topic "
+                        "(bench/echo_like.py) beside the rig")
     args = p.parse_args(argv)
     domain = args.domain_id if args.domain_id is not None else random.randint(1, 200)
+    ctrl: dict[str, str] = {}
     with tempfile.TemporaryDirectory() as tmp:
         dump = Path(tmp) / "timing.npz"
+        echo = [sys.executable, str(Path(__file__).with_name("echo_like.py")),
+                "--domain-id", str(domain), "--duration", str(args.duration + 30.0)]
         rig = Rig(args.scenario, args.controller, domain, executor=args.executor,
                   rt_priority=args.rt_priority, log_dir=tmp,
-                  plant_params={"timing_dump": str(dump)})
+                  plant_params={"timing_dump": str(dump)},
+                  extra_commands=[echo] * args.echo)
         try:
             rig.start()
             rig.wait_ready()
             rig.run_for(args.duration)
+            entry = rig.monitor.diagnostics.get(topics.CONTROLLER_NODE)
+            ctrl = entry[2] if entry else {}  # its last 1 s window while running
         finally:
             codes = rig.stop()
             counts = rig.published_counts()
@@ -49,7 +61,8 @@ def main(argv: list[str] | None = None) -> int:
         ticks, late, stale = int(d["ticks"]), int(d["late_ticks"]), int(d["stale_commands"])
     band = float(np.mean(np.abs(periods - 1000.0) <= 200.0)) * 100.0
     print(f"rig timing: {args.duration:g} s, executor {args.executor}, "
-          f"rt priority {args.rt_priority}, controller {args.controller}")
+          f"rt priority {args.rt_priority}, controller {args.controller}, recorder on, "
+          f"{args.echo} echo-like reader(s) of {topics.POSITION}")
     print(f"plant period   p50 {np.percentile(periods, 50):8.1f} us  p99 "
           f"{np.percentile(periods, 99):8.1f} us  max {periods.max():8.1f} us")
     print(f"within 1 ms +/- 0.2 ms: {band:.3f} % of {len(periods)} periods (target >= 99.9 %)")
@@ -57,6 +70,9 @@ def main(argv: list[str] | None = None) -> int:
           f"back by tick k) {stale} ({100.0 * stale / max(ticks, 1):.2f} %)")
     print(f"position -> command round trip p50 {np.percentile(rtt, 50):7.1f} us  p99 "
           f"{np.percentile(rtt, 99):7.1f} us  max {rtt.max():7.1f} us (target p99 <= 1000 us)")
+    print(f"  of which in the controller, sample received -> command published (its last "
+          f"1 s window): p50 {ctrl.get('sample_to_command_us_p50', 'n/a')} us, p99 "
+          f"{ctrl.get('sample_to_command_us_p99', 'n/a')} us")
     print(f"published {counts}; exit codes {codes}")
     return 0
 

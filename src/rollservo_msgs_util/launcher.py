@@ -309,7 +309,7 @@ class Rig:
                 "--summary-json", str(self._tmp / "summary.json"),
                 "--queue-depth", str(RECORDER_QUEUE_DEPTH),
                 "--flush-interval", str(RECORDER_FLUSH_INTERVAL_S),
-                "--rt-priority", str(self.rt_priority)]
+                "--rt-priority", str(max(self.rt_priority - 1, 0))]  # below the loop
         proc = self._spawn("recorder", argv, stdout_pipe=True, stderr_path=log)
 
         def read() -> None:
