@@ -159,4 +159,6 @@ def test_a_frozen_host_is_caught_up_without_fail_safe_or_stale_commands(tmp_path
     assert health["max_tick_lateness_ms"] >= 100
     assert health["clock_slips"] == 0
     assert health["fail_safe_events"] == 0, text[-3000:]
-    assert health["stale_commands"] <= 10, text[-3000:]  # host jitter elsewhere in the run
+    # the ~120 frozen periods got their own commands: stale ones are this host's usual
+    # few per second (a back-to-back catch-up made one per frozen period)
+    assert health["stale_commands"] <= min(60, health["late_ticks"] // 2), text[-3000:]

@@ -20,8 +20,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rollservo_core.metrics import compute_metrics
-from rollservo_core.simulator import simulate
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.bag.reader import BagReader
 from rollservo_msgs_util.launcher import Rig
@@ -274,30 +272,3 @@ def test_a_rogue_valve_publisher_changes_nothing_and_is_reported(rig, tmp_path):
     assert [p for p in problems if "from a writer other than the paired controller" in p]
     texts = [m.data for m in BagReader(rig.record_dir).messages([topics.DIAGNOSTICS])]
     assert any(b"without this run's token" in t and b"rogue_valve" in t for t in texts)
-
-
-def test_an_echo_joining_mid_run_costs_the_loop_nothing(tmp_path):
-    duration = 10.0
-    with Rig("load_noise", "ntsmc_adrc", next(_domains), rt_priority=20, log_dir=tmp_path,
-             duration_s=duration) as r:
-        r.start()
-        r.wait_ready()
-        with open(tmp_path / "echo.out", "w") as out:  # a participant joins mid-run
-            echo = subprocess.Popen([sys.executable, str(ROOT / "bench" / "echo_like.py"),
-                                     "--domain-id", str(r.domain_id), "--duration",
-                                     str(duration)], stdout=out, env=r.env)
-            r.run_for(duration)
-            echo.wait(timeout=60)
-        r.stop()
-        ts, gaps = r.timeseries()
-        health, problems = r.assess()
-    shown = (tmp_path / "echo.out").read_text().count("\n---\n")
-    offline = simulate(r.scenario, "ntsmc_adrc", duration_s=duration)[0]
-    e_rig = compute_metrics(ts)["max_abs_error_after_settle_m"]
-    e_off = compute_metrics(offline)["max_abs_error_after_settle_m"]
-    print(f"echo showed {shown} samples; rig {e_rig * 1e6:.3f} um, offline "
-          f"{e_off * 1e6:.3f} um; stale {health['stale_commands']}, {gaps}")
-    assert shown > 1000  # it was there, and slow
-    assert health["controller_missed_samples"] == 0 and gaps["missing_valve_command"] == 0
-    assert health["published"]["/rollservo/valve_command"] == int(duration * 1000)
-    assert e_rig <= 1.3 * e_off

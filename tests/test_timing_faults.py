@@ -73,3 +73,23 @@ def test_ntsmc_adrc_keeps_its_error_with_late_commands_and_missed_samples():
 def test_the_timing_faults_scenario_loads_with_its_faults():
     s = load_scenario("timing_faults")
     assert s.timing == FAULTS
+
+
+@pytest.mark.parametrize("steps", [1, 2])
+def test_the_input_correction_makes_the_observer_as_if_it_had_known_the_applied_input(steps):
+    from rollservo_controller.model_eso import ModelAssistedESO, ModelEsoParams
+    from rollservo_plant.params import PlantParams
+
+    params = ModelEsoParams(sensor_delay_samples=1)
+    truth, wrong = (ModelAssistedESO(params, PlantParams(), 1e-3) for _ in range(2))
+    rng = np.random.default_rng(0)
+    u = rng.uniform(-0.1, 0.1, 40)
+    y = np.cumsum(rng.normal(0, 1e-6, 40))
+    m = 10  # at step m the second observer assumes 0.05 more than was applied
+    for k in range(40):
+        truth.step(y[k], u[k])
+        if k == m + steps:  # told `steps` steps later: correct by the difference
+            wrong.state += -0.05 * wrong.input_correction(steps)
+        wrong.step(y[k], u[k] + (0.05 if k == m else 0.0))
+        if k >= m + steps:
+            np.testing.assert_allclose(wrong.state, truth.state, rtol=1e-9, atol=1e-15)

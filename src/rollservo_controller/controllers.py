@@ -122,7 +122,8 @@ class Controller(Protocol):
 
     def reset(self, position_m: float | np.ndarray = 0.0) -> None: ...
 
-    def step(self, y: np.ndarray, x_d: np.ndarray) -> np.ndarray: ...
+    def step(self, y: np.ndarray, x_d: np.ndarray,
+             applied: np.ndarray | None = None) -> np.ndarray: ...
 
     @property
     def reference(self) -> np.ndarray: ...
@@ -172,8 +173,10 @@ class _TdController:
         self.recoveries[:] = 0
         self._last_y = np.broadcast_to(np.asarray(position_m, float), (self.batch,)).copy()
 
-    def step(self, y: np.ndarray | float, x_d: np.ndarray | float) -> np.ndarray:
-        """One control period: measured position `y` (m), reference `x_d` (m) -> u."""
+    def step(self, y: np.ndarray | float, x_d: np.ndarray | float,
+             applied: np.ndarray | float | None = None) -> np.ndarray:
+        """One control period: measured position `y` (m), reference `x_d` (m) -> u.
+        (`applied`, the command the plant applied, is not used by these controllers.)"""
         y = accept_measurements(as_batch(y, self.batch), self._last_y,
                                 self.rejected_measurements)
         ref = self.td.step(x_d, self.period_s)
@@ -280,13 +283,16 @@ CONTROLLERS = ("ntsmc_adrc", "ntsmc_adrc_paper", "ntsmc", "pid_ff", "ladrc")
 
 def make_controller(name: str, config: ControllerConfig, period_s: float, batch: int = 1,
                     *, plant: PlantParams | None = None,
-                    loop_delay_samples: int | None = None) -> Controller:
+                    loop_delay_samples: int | None = None,
+                    command_delay_periods: int | None = None) -> Controller:
     """Build controller `name` (one of `CONTROLLERS`).
 
     `plant` is the nominal model from which ``ntsmc_adrc`` and ``ntsmc`` build their
     observer and law (pass the scenario's plant; default Table 1). `loop_delay_samples`,
     when given, is the known delay of the loop in periods (transducer delay plus command
     delay, `Scenario.loop_delay_samples`); it replaces ``model_eso.sensor_delay_samples``.
+    `command_delay_periods` (the scenario's) lets ``ntsmc_adrc`` and ``ntsmc`` use the
+    command the plant reports it applied (``step(y, x_d, applied)``); the others ignore it.
     ``ntsmc`` is the paper's baseline on the same observer and law: no -z4 compensation,
     sgn-like switching (boundary layer 1e-9 m/s^2) with a gain M that dominates the
     disturbance.
@@ -297,12 +303,14 @@ def make_controller(name: str, config: ControllerConfig, period_s: float, batch:
     if name == "ntsmc_adrc":
         model = ModelNtsmcAdrcConfig(td=config.td, eso=config.model_eso,
                                      law=config.discrete_ntsmc)
-        return ModelAssistedNtsmcAdrc(model, plant or PlantParams(), period_s, batch)
+        return ModelAssistedNtsmcAdrc(model, plant or PlantParams(), period_s, batch,
+                                      command_delay_periods=command_delay_periods)
     if name == "ntsmc_adrc_paper":
         return NtsmcAdrc(config, period_s, batch)
     if name == "ntsmc":
         model = ModelNtsmcAdrcConfig(td=config.td, eso=config.model_eso, law=config.ntsmc)
-        ctrl = ModelAssistedNtsmcAdrc(model, plant or PlantParams(), period_s, batch)
+        ctrl = ModelAssistedNtsmcAdrc(model, plant or PlantParams(), period_s, batch,
+                                      command_delay_periods=command_delay_periods)
         ctrl.name = "ntsmc"
         return ctrl
     if name == "pid_ff":

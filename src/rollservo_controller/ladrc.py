@@ -301,8 +301,11 @@ class LinearAdrc:
         self._u_out = np.zeros(self.batch)
         self._diverged = np.zeros(self.batch, dtype=np.bool_)
 
-    def step(self, y: np.ndarray | float, x_d: np.ndarray | float) -> np.ndarray:
-        """One control period: measured `y` (m), raw reference `x_d` (m) -> u in [-1, 1]."""
+    def step(self, y: np.ndarray | float, x_d: np.ndarray | float,
+             applied: np.ndarray | float | None = None) -> np.ndarray:
+        """One control period: measured `y` (m), raw reference `x_d` (m) -> u in [-1, 1].
+        (`applied`, the command the plant applied, is not used: this LESO does not model
+        the command delay, so it assumes its own last command.)"""
         y = as_batch(y, self.batch)
         valid = np.isfinite(y)
         if not valid.all():

@@ -549,6 +549,22 @@ class ModelAssistedESO:
                        self.layout.measured)
         return self.z
 
+    def input_correction(self, steps: int) -> np.ndarray:
+        """Change of the state now per unit change of the input used `steps` steps ago
+        (1: the last step) — ``M^(steps-1) N`` of the linear observer
+        ``z(k) = M z(k-1) + N u(k-1) + L y(k)``."""
+        n = self.layout.size
+        c = np.zeros(n)
+        c[self.layout.measured] = 1.0
+        if self.params.current_estimator:
+            i_lc = np.eye(n) - np.outer(self.gain, c)
+            m, vec = i_lc @ self.ad, i_lc @ self.bd
+        else:
+            m, vec = self.ad - np.outer(self.gain, c), self.bd.copy()
+        for _ in range(steps - 1):
+            vec = m @ vec
+        return vec
+
     @property
     def z(self) -> np.ndarray:
         """(N, 4) view of x1, x2, x3, z4 (the valve and delay states are in `state`)."""
@@ -920,16 +936,19 @@ class ModelAssistedNtsmcAdrc:
     name = "ntsmc_adrc"
 
     def __init__(self, config: ModelNtsmcAdrcConfig, plant: PlantParams, period_s: float,
-                 batch: int = 1) -> None:
+                 batch: int = 1, *, command_delay_periods: int | None = None) -> None:
         self.config = config
         self.period_s = float(period_s)
         self.batch = int(batch)
+        self.command_delay_periods = command_delay_periods
         self.td = ThirdOrderTD(config.td, batch)
         self.eso = ModelAssistedESO(config.eso, plant, period_s, batch)
         self.law = DiscreteNtsmcLaw(config.law, self.eso.ad, self.eso.bd, period_s, batch,
                                     layout=self.eso.layout)
         a1, a2, a3 = plant.third_order_coefficients()
         self.known_model = (a1, a2, a3, self.eso.input_gain_m_s3)
+        lag = command_delay_periods or 0
+        self._correction = self.eso.input_correction(lag) if lag else None
         self.reset()
 
     def reset(self, position_m: float | np.ndarray = 0.0) -> None:
@@ -939,10 +958,27 @@ class ModelAssistedNtsmcAdrc:
         self.u = np.zeros(self.batch)
         self.surface = np.zeros(self.batch)
         self.rejected_measurements = self.eso.rejected_measurements
+        self._inputs = [np.zeros(self.batch) for _ in range(self.command_delay_periods or 0)]
 
-    def step(self, y: np.ndarray | float, x_d: np.ndarray | float) -> np.ndarray:
-        """One control period: measured `y` (m), raw reference `x_d` (m) -> u in [-1, 1]."""
+    def step(self, y: np.ndarray | float, x_d: np.ndarray | float,
+             applied: np.ndarray | float | None = None) -> np.ndarray:
+        """One control period: measured `y` (m), raw reference `x_d` (m) -> u in [-1, 1].
+
+        `applied`: the command the plant reports it applied over the period that just ended
+        (the valve's measured spool command). With a command delay d it is the input the
+        observer assumed d steps ago; if it differs (a late or missing command: the plant
+        held an older one) the observer state is corrected by the difference, propagated
+        through the steps since (exact for the linear observer, fal exponents 1).
+        """
         ref = self.td.step(x_d, self.period_s)
+        if self._inputs:
+            if applied is not None:
+                assumed = self._inputs[0]
+                du = np.clip(as_batch(applied, self.batch), -1.0, 1.0) - assumed
+                if np.any(du != 0.0) and np.all(np.isfinite(du)):
+                    self.eso.state += np.outer(du, self._correction)
+            self._inputs.pop(0)
+            self._inputs.append(self.u.copy())
         self.eso.step(y, self.u)
         out = self.law(self.eso.state, ref)
         self.u = out[:, 0].copy()

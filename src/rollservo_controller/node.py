@@ -129,7 +129,8 @@ class ControllerNode(Node):
         for name in CONTROLLERS:
             ctrl = make_controller(name, self.scenario.controllers,
                                    self.scenario.run.control_period_s, plant=self.scenario.plant,
-                                   loop_delay_samples=self.scenario.loop_delay_samples)
+                                   loop_delay_samples=self.scenario.loop_delay_samples,
+                                   command_delay_periods=self.scenario.run.command_delay_periods)
             ctrl.reset(0.0)
             for _ in range(5):
                 ctrl.step(0.0, 1e-4)
@@ -141,7 +142,8 @@ class ControllerNode(Node):
         self.reference = self.scenario.reference
         self.ctrl = make_controller(self.controller_name, self.scenario.controllers,
                                     self.period_s, plant=self.scenario.plant,
-                                   loop_delay_samples=self.scenario.loop_delay_samples)
+                                    loop_delay_samples=self.scenario.loop_delay_samples,
+                                    command_delay_periods=run.command_delay_periods)
         self.ctrl.reset(position_m)
         plant = self.scenario.plant
         envelope = SetpointEnvelope(self.scenario.controllers.setpoint,
@@ -274,7 +276,8 @@ class ControllerNode(Node):
         aim = self._aim(t_s)
         x_d = aim if self.envelope.target is not None else \
             reference_position(self.reference, t_s)
-        u = float(self.ctrl.step(y, aim)[0])
+        applied = msg.position[1] if len(msg.position) > 1 else math.nan  # valve feedback
+        u = float(self.ctrl.step(y, aim, applied if math.isfinite(applied) else None)[0])
         seq = str(self.samples)
         self.pub_command.publish(self._msg_command.fill(stamp, (u,), self._token))
         self.compute.add(time.monotonic_ns() - rx)

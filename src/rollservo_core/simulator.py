@@ -37,7 +37,8 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
                           substeps=run.plant_substeps)
     sensor = PositionSensor(scenario.sensor, run.seed)
     ctrl = make_controller(controller, scenario.controllers, T, batch, plant=scenario.plant,
-                           loop_delay_samples=scenario.loop_delay_samples)
+                           loop_delay_samples=scenario.loop_delay_samples,
+                           command_delay_periods=run.command_delay_periods)
     delay = run.command_delay_periods
     x0 = reference_position(scenario.reference, 0.0) if scenario.reference.kind != "step" \
         else scenario.reference.offset_m
@@ -63,7 +64,7 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
             coast(ctrl, aim_batch[k])  # across the gap (the plant holds the last command)
             u_log[k] = ctrl.u
         else:
-            u_log[k] = ctrl.step(y, aim_batch[k])
+            u_log[k] = ctrl.step(y, aim_batch[k], u_applied)  # u_applied: [t_k-1, t_k]
         y_log[k] = y
         ref_log[k] = ctrl.reference
         if has_eso:

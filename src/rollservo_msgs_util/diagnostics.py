@@ -8,6 +8,10 @@ from typing import Any
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
+# numpy's percentile machinery takes ~10 ms on its first call: pay that at import, not in
+# the first diagnostics of a running loop
+np.percentile(np.stack((np.zeros(2), np.ones(2))), (50, 99), axis=1)
+
 OK = DiagnosticStatus.OK
 WARN = DiagnosticStatus.WARN
 ERROR = DiagnosticStatus.ERROR
@@ -51,14 +55,15 @@ class LoopStats:
             return {"rate_hz": 0.0, "ticks": 0}
         us = periods * 1e-3
         dev = np.abs(periods - self.nominal_ns) * 1e-3
+        # one percentile call per array: built in the plant's slack after a tick, where
+        # every 100 us counts
+        (p50, p99), (j50, j99) = np.percentile(np.stack((us, dev)), (50, 99), axis=1).T
         return {
             "rate_hz": len(periods) / span if span > 0 else 0.0,
             "ticks": int(len(periods)),
-            "period_p50_us": float(np.percentile(us, 50)),
-            "period_p99_us": float(np.percentile(us, 99)),
+            "period_p50_us": float(p50), "period_p99_us": float(p99),
             "period_max_us": float(us.max()),
-            "jitter_p50_us": float(np.percentile(dev, 50)),
-            "jitter_p99_us": float(np.percentile(dev, 99)),
+            "jitter_p50_us": float(j50), "jitter_p99_us": float(j99),
             "jitter_max_us": float(dev.max()),
         }
 
@@ -88,10 +93,9 @@ class Samples:
             self._all.append(values)
         if not len(values):
             return {}
-        values = values * scale
-        return {f"{prefix}_p50": float(np.percentile(values, 50)),
-                f"{prefix}_p99": float(np.percentile(values, 99)),
-                f"{prefix}_max": float(values.max())}
+        p50, p99 = np.percentile(values, (50, 99)) * scale
+        return {f"{prefix}_p50": float(p50), f"{prefix}_p99": float(p99),
+                f"{prefix}_max": float(values.max() * scale)}
 
     def all_values(self) -> np.ndarray:
         parts = list(self._all or []) + [self._buf[:self._n].copy()]

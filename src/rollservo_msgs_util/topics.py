@@ -30,11 +30,14 @@ from std_msgs.msg import Float64, String
 NAMESPACE = "/rollservo"
 
 POSITION = f"{NAMESPACE}/position"
-"""sensor_msgs/JointState, 1 kHz: measured cylinder position (m), name ['cylinder']."""
+"""sensor_msgs/JointState, 1 kHz: name ['cylinder', 'servo_valve'], position [measured
+cylinder position y (m), valve command the plant applied over the period that ended at the
+stamp (normalised, the spool's measurement)]."""
 COMMAND = f"{NAMESPACE}/valve_command"
 """sensor_msgs/JointState, 1 kHz: normalised valve spool command u in [-1, 1], name
 ['servo_valve']; header.stamp is the stamp of the position sample it answers;
-header.frame_id = controller step counter (also on reference and estimate: loss check)."""
+header.frame_id = the run's command token (`rollservo_msgs_util.lifeline`); reference and
+estimate carry the controller step counter there (loss check)."""
 TRUTH = f"{NAMESPACE}/analysis/plant_truth"
 """sensor_msgs/JointState, 1 kHz: TRUE plant signals for analysis only (never control);
 named values (see `TRUTH_FIELDS`), header.frame_id = plant tick counter."""
@@ -44,8 +47,8 @@ ESTIMATE = f"{NAMESPACE}/eso_estimate"
 """sensor_msgs/JointState, 1 kHz: ESO estimates z1..z4 (see `ESTIMATE_FIELDS`);
 not published by pid_ff (no observer)."""
 SETPOINT = f"{NAMESPACE}/setpoint"
-"""std_msgs/Float64, user driven: position setpoint in m (TD-smoothed); NaN releases it
-back to the scenario reference."""
+"""std_msgs/Float64, user driven: position setpoint in m, through the safety envelope
+(`rollservo_controller.setpoint`), TD-smoothed; NaN releases it to the scenario reference."""
 RUN_INFO = f"{NAMESPACE}/run_info"
 """std_msgs/String, latched: JSON run metadata published by the controller at start and on
 every accepted live change (`rollservo_msgs_util.series.run_info`): scenario, controller,

@@ -6,7 +6,8 @@ Tick k (simulated time t_k = k T, T = ``scenario.control_period_s``):
    — exactly as the offline simulator applies u_(k-1-d) over [t_(k-1), t_k]; if it has not
    arrived, hold the newest earlier one (counted as a stale command);
 2. integrate the core model over T with the scenario's sub-steps (tick 0 only resets);
-3. publish the measured position y(t_k) and the analysis truth, both stamped t_k.
+3. publish the measured position y(t_k) with the command it applied over [t_(k-1), t_k]
+   (what a servo valve's spool feedback reports), and the analysis truth, both stamped t_k.
 
 Simulated time advances exactly T per tick and stays on the wall clock: tick k is due at
 t_0 + k T (t_0 = wall time of tick 0; `next_deadline_ns`, which the spin loop of
@@ -103,7 +104,7 @@ class PlantNode(Node):
         if not (math.isfinite(duration) and duration >= 0.0):
             raise ValueError(f"run_duration_s: must be >= 0, got {duration}")
         self.run_ticks = int(round(duration / self.period_s))
-        self._msg_position = NamedValuesMessage((topics.POSITION_JOINT,))
+        self._msg_position = NamedValuesMessage((topics.POSITION_JOINT, topics.VALVE_JOINT))
         self._msg_truth = NamedValuesMessage(topics.TRUTH_FIELDS)
 
         self.stats = LoopStats(self.period_s, keep_all=bool(self._dump))
@@ -290,7 +291,7 @@ class PlantNode(Node):
                   truth.jerk_m_s3[0], truth.load_pressure_pa[0], truth.disturbance_m_s3[0],
                   truth.command[0])
         self._pub_wall[k % _RING] = time.monotonic_ns()
-        self.pub_position.publish(self._msg_position.fill(t_ns, (y,)))
+        self.pub_position.publish(self._msg_position.fill(t_ns, (y, values[6])))
         self.pub_truth.publish(self._msg_truth.fill(t_ns, values, str(k)))
         self.k = k + 1
         if self.k == self.run_ticks:
