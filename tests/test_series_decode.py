@@ -40,3 +40,14 @@ def test_messages_of_different_lengths_are_refused():
     raw = [_message(0, (1.0, 2.0), "0"), _message(1, (1.0,), "1")]
     with pytest.raises(ValueError, match="message 1 has a position"):
         decode_joint_states(raw)
+
+
+@pytest.mark.parametrize("value", [0.0004, -1.0, float("inf")])
+def test_float64_from_cdr_reads_what_rclpy_serialised(value):
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import Float64
+
+    from rollservo_msgs_util.convert import float64_from_cdr
+
+    assert float64_from_cdr(serialize_message(Float64(data=value))) == value
+    assert float64_from_cdr(b"\x00\x01\x00\x00") == float("inf")  # truncated: rejected

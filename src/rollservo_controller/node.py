@@ -33,7 +33,7 @@ from rollservo_controller.reference import reference_position
 from rollservo_controller.setpoint import SetpointEnvelope
 from rollservo_core.errors import ParameterError
 from rollservo_msgs_util import topics
-from rollservo_msgs_util.convert import NamedValuesMessage, ns_from_stamp
+from rollservo_msgs_util.convert import NamedValuesMessage, float64_from_cdr, ns_from_stamp
 from rollservo_msgs_util.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
 from rollservo_msgs_util.lifeline import command_token
 from rollservo_msgs_util.node_main import flush_publishers
@@ -106,9 +106,11 @@ class ControllerNode(Node):
         self.sub_position = self.create_subscription(
             topics.TYPES[topics.POSITION], topics.POSITION, self._on_sample,
             topics.CONTROL_SUB_QOS)
+        # raw: a setpoint flood costs the loop's thread a byte read per message, no
+        # deserialisation (the rate limit rejects most of them anyway)
         self.sub_setpoint = self.create_subscription(
             topics.TYPES[topics.SETPOINT], topics.SETPOINT, self._on_setpoint,
-            topics.SETPOINT_QOS)
+            topics.SETPOINT_QOS, raw=True)
         self.pub_run_info = self.create_publisher(topics.TYPES[topics.RUN_INFO],
                                                   topics.RUN_INFO, topics.RUN_INFO_QOS)
         self._run_info_revision = 0
@@ -230,8 +232,8 @@ class ControllerNode(Node):
         self.envelope.step(0.0, t_s)
         return reference_position(self.reference, t_s + self._aim_ahead_s)
 
-    def _on_setpoint(self, msg) -> None:
-        value = float(msg.data)
+    def _on_setpoint(self, data: bytes) -> None:
+        value = float64_from_cdr(data)
         envelope = self.envelope
         now = time.monotonic()
         reason = envelope.offer(value, now)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import struct
 from array import array
 from collections.abc import Sequence
 
@@ -36,3 +38,11 @@ class NamedValuesMessage:
             self.msg.header.frame_id = frame_id
         self.msg.position = array("d", values)
         return self.msg
+
+
+def float64_from_cdr(data: bytes) -> float:
+    """``std_msgs/Float64.data`` of a serialised message (CDR, either byte order); inf (a
+    rejected value, never the NaN "release") if the message is too short to hold one."""
+    if len(data) < 12:
+        return math.inf
+    return struct.unpack_from("<d" if data[1] == 1 else ">d", data, 4)[0]
