@@ -124,6 +124,12 @@ SETPOINTS = textwrap.dedent('''
     while time.monotonic() < end and topics.CONTROLLER_NODE not in [
             i.node_name for i in node.get_subscriptions_info_by_topic(topics.SETPOINT)]:
         time.sleep(0.01)
+    running = []  # joined before the run: act once it runs (its first position sample)
+    node.create_subscription(topics.TYPES[topics.POSITION], topics.POSITION,
+                             running.append, topics.CONTROL_SUB_QOS)
+    while not running and time.monotonic() < end + 60.0:
+        rclpy.spin_once(node, timeout_sec=0.05)
+    time.sleep(0.5)  # half a second into the run
     t0 = time.monotonic()
     for i in range(count):  # as fast as Python publishes
         msg = topics.TYPES[topics.SETPOINT]()
@@ -162,12 +168,22 @@ ROGUE = textwrap.dedent('''
 ''')
 
 
-def _client(r: Rig, tmp: Path, source: str, *args: str) -> subprocess.Popen:
+def _client(r: Rig, tmp: Path, source: str, node_name: str, *args: str
+            ) -> subprocess.Popen:
+    """Start an outside client and the run once the rig has discovered it: a participant
+    joining mid-run still disturbs the loop in about half the runs here (README,
+    `bench/echo_join.py`) — that is measured there, not what these tests are about."""
     script = tmp / "client.py"
     script.write_text(source)
-    return subprocess.Popen([sys.executable, str(script), str(r.domain_id), *args],
+    proc = subprocess.Popen([sys.executable, str(script), str(r.domain_id), *args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=r.env)
+    deadline = time.monotonic() + 30.0
+    while node_name not in r.monitor.node.get_node_names() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert proc.poll() is None, proc.communicate()[1]
+    r.wait_ready()
+    return proc
 
 
 def _finish(proc: subprocess.Popen) -> str:
@@ -180,8 +196,7 @@ def _finish(proc: subprocess.Popen) -> str:
 def rig(tmp_path):
     with Rig("no_load_sine", "pid_ff", next(_domains), rt_priority=20, log_dir=tmp_path,
              duration_s=8.0) as r:
-        r.start()
-        r.wait_ready()
+        r.start()  # the run itself starts in `_client`, once the client is discovered
         yield r
 
 
@@ -200,7 +215,7 @@ def _applied_command(r: Rig) -> np.ndarray:
 
 def test_a_1_m_setpoint_is_rejected_with_one_line_and_the_cylinder_does_not_move(rig,
                                                                                 tmp_path):
-    _finish(_client(rig, tmp_path, SETPOINTS, "1", "[1.0]"))
+    _finish(_client(rig, tmp_path, SETPOINTS, "outside_setpoints", "1", "[1.0]"))
     rig.run_for(8.0)
     ts, _ = rig.timeseries()
     ctrl = _final(rig, topics.CONTROLLER_NODE)
@@ -216,7 +231,8 @@ def test_a_1_m_setpoint_is_rejected_with_one_line_and_the_cylinder_does_not_move
 
 
 def test_a_setpoint_flood_is_rate_limited_and_keeps_the_valve_in_band(rig, tmp_path):
-    out = _finish(_client(rig, tmp_path, SETPOINTS, "20000", "[0.2e-3, -0.2e-3]"))
+    out = _finish(_client(rig, tmp_path, SETPOINTS, "outside_setpoints", "20000",
+                          "[0.2e-3, -0.2e-3]"))
     flood = json.loads(out.strip().splitlines()[-1])
     rig.run_for(8.0)
     plant, ctrl = _final(rig, topics.PLANT_NODE), _final(rig, topics.CONTROLLER_NODE)
@@ -248,7 +264,7 @@ def _plant_diag_when(r: Rig, predicate, timeout_s: float = 20.0) -> dict[str, st
 
 
 def test_a_rogue_valve_publisher_changes_nothing_and_is_reported(rig, tmp_path):
-    rogue = _client(rig, tmp_path, ROGUE, "6.0")
+    rogue = _client(rig, tmp_path, ROGUE, "rogue_valve", "8.0")
     seen = _plant_diag_when(rig, lambda v: int(v["foreign_commands"]) > 500)
     rogue_from_s = float(seen["sim_time_s"]) - 0.4  # it answered >= 500 samples by then
     time.sleep(0.3)
