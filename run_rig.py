@@ -19,8 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent / "src"))
 from rollservo_controller.controllers import CONTROLLERS  # noqa: E402
 from rollservo_core.errors import ConfigError, ParameterError  # noqa: E402
 from rollservo_core.scenario import DEFAULT_SCENARIO, MAX_DURATION_S  # noqa: E402
-
-MAX_DOMAIN_ID = 232
+from rollservo_msgs_util import MAX_DOMAIN_ID  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:

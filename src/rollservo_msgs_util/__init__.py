@@ -1,0 +1,4 @@
+"""ROS-facing side of rollservo: topics, nodes' main, launcher, bags, reports."""
+
+MAX_DOMAIN_ID = 232
+"""Highest ROS_DOMAIN_ID Fast DDS's default port mapping allows (7400 + 250 d + ...)."""

@@ -16,6 +16,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+from rollservo_msgs_util import MAX_DOMAIN_ID
 from rollservo_msgs_util.bag.errors import BagError
 from rollservo_msgs_util.lifeline import die_with_launcher
 
@@ -25,8 +26,8 @@ EXIT_ERROR = 2
 
 def _domain_id(text: str) -> int:
     value = int(text)
-    if not 0 <= value <= 232:
-        raise argparse.ArgumentTypeError(f"domain id must be 0..232, got {value}")
+    if not 0 <= value <= MAX_DOMAIN_ID:
+        raise argparse.ArgumentTypeError(f"domain id must be 0..{MAX_DOMAIN_ID}, got {value}")
     return value
 
 
