@@ -17,6 +17,7 @@ import tempfile
 from pathlib import Path
 
 from rollservo_core.metrics import compute_metrics
+from rollservo_core.scenario import load_scenario
 from rollservo_core.simulator import simulate
 from rollservo_msgs_util.launcher import Rig
 
@@ -54,7 +55,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--controller", default="ntsmc_adrc")
     p.add_argument("--no-echo", action="store_true", help="the same trials without it")
     args = p.parse_args(argv)
-    from rollservo_core.scenario import load_scenario
     offline = compute_metrics(simulate(load_scenario(args.scenario), args.controller,
                                        duration_s=args.duration)[0])
     e_off = offline["max_abs_error_after_settle_m"]

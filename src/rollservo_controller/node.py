@@ -4,8 +4,11 @@ On every sample (stamp t_k, measured y_k) the node computes x_d(t_k) from the sc
 reference generator — driven by the sample stamp, i.e. simulated time, never the wall clock
 — or the user setpoint from the setpoint topic through its safety envelope
 (`rollservo_controller.setpoint`: window, rate limit, speed ramp), runs
-``Controller.step(y_k, x_d)`` and publishes the valve command stamped t_k, the reference (x_d, TD outputs) and the ESO
-estimates, each with ``header.frame_id`` = the node's step counter (loss check).
+``Controller.step(y_k, x_d, applied)`` (applied: the command the plant reports it applied
+over the period that ended at t_k) and publishes the valve command stamped t_k with the
+run's command token in ``header.frame_id``, the reference (x_d, TD outputs) and the ESO
+estimates, both with ``header.frame_id`` = the node's step counter (loss check). Samples
+that never came are predicted across (`rollservo_controller.controllers.coast`).
 
 ``/rollservo/run_info`` (latched JSON, `rollservo_msgs_util.series.run_info`) carries the
 run metadata a report of a bag needs (scenario, controller, timing, reference, the model

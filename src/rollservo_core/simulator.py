@@ -25,8 +25,8 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
     ``command_delay_periods`` (the controller aims at the period its command acts in;
     u = 0 before the first command arrives). ``scenario.timing`` adds seeded late commands
     and missed samples (`rollservo_core.faults`): a command not there in time is replaced
-    by the newest earlier one that is, as on the rig. `plants` runs a batch with those parameter
-    sets (the controllers keep the nominal gains); default one nominal rig.
+    by the newest earlier one that is, as on the rig. `plants` runs a batch with those
+    parameter sets (the controllers keep the nominal gains); default one nominal rig.
     """
     run = scenario.run
     T = run.control_period_s

@@ -16,10 +16,11 @@ t_0 + k T (t_0 = wall time of tick 0; `next_deadline_ns`, which the spin loop of
 controller* — a tick that is already overdue runs as soon as the command it applies
 (the answer to sample k-1-d) has arrived, or `CATCH_UP_WAIT` periods after the previous
 tick if it does not come. So the caught-up periods see the same commands they would have
-seen on time (no stale commands, no false fail-safe), at about one round trip per period;
-each is counted late when it runs more than one period after its time. A stall longer than
-`MAX_CATCH_UP_TICKS` periods is not caught up: the schedule is re-based (a clock slip,
-counted; simulated time then stays behind wall time by ``sim_time_behind_s``). With ``run_duration_s`` > 0 the plant stops after that much
+seen on time (no stale commands, no false fail-safe), at about half a round trip per period
+with a one-period command delay; each is counted late when it runs more than one period
+after its time. A stall longer than `MAX_CATCH_UP_TICKS` periods is not caught up: the
+schedule is re-based (a clock slip, counted; simulated time then stays behind wall time by
+``sim_time_behind_s``). With ``run_duration_s`` > 0 the plant stops after that much
 simulated time and reports ``complete`` on /diagnostics.
 
 /diagnostics carries the counters a launcher needs to judge the run (published messages,
