@@ -43,12 +43,24 @@ def test_a_late_command_is_replaced_by_the_newest_earlier_one_that_arrived():
     assert newest_arrived(0, held=-1, late=np.array([1]), missed=np.array([False])) == -1
 
 
-def test_the_fault_free_loop_is_unchanged():
+def test_reporting_the_command_that_was_assumed_changes_nothing():
+    # with a one-period command delay the plant applies u(k-2) over [t_k-1, t_k] and says
+    # so with sample k: the observer assumed exactly that, so no correction (bit-equal)
+    from rollservo_controller.controllers import make_controller
+
     s = load_scenario("load_noise")
-    a = simulate(s, "ntsmc_adrc", duration_s=2.0)[0]
-    b = simulate(_with("load_noise", TimingFaultParams()), "ntsmc_adrc", duration_s=2.0)[0]
-    for name in a.columns:
-        assert np.array_equal(a.columns[name], b.columns[name]), name
+    told, not_told = (make_controller("ntsmc_adrc", s.controllers, 1e-3, plant=s.plant,
+                                      loop_delay_samples=s.loop_delay_samples,
+                                      command_delay_periods=1) for _ in range(2))
+    rng = np.random.default_rng(1)
+    u_told, u_not = [], []
+    for k in range(300):
+        y, x_d = 1e-4 * np.sin(k * 1e-2) + rng.normal(0, 1e-6), 1e-4 * np.sin(k * 1e-2)
+        applied = u_told[k - 2] if k >= 2 else 0.0
+        u_told.append(float(told.step(y, x_d, applied)[0]))
+        u_not.append(float(not_told.step(y, x_d)[0]))
+    assert u_told == u_not
+    assert max(map(abs, u_told)) > 1e-3  # the loop did something
 
 
 def _error(scenario, controller: str) -> float:
