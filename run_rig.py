@@ -49,6 +49,10 @@ def build_parser() -> argparse.ArgumentParser:
     rig = parser.add_argument_group("ROS 2 rig (without --offline)")
     rig.add_argument("--domain-id", type=int, default=int(os.environ.get("ROS_DOMAIN_ID", 0)),
                      help="ROS_DOMAIN_ID of the rig's processes (isolates concurrent rigs)")
+    rig.add_argument("--lockstep", action="store_true",
+                     help="simulated time over ROS: the plant waits for each answer, /clock "
+                          "and use_sim_time on every node; as fast as the loop allows, and "
+                          "the metrics equal --offline")
     rig.add_argument("--executor", choices=("events", "single"), default="events",
                      help="rclpy executor of the nodes (README: why events)")
     rig.add_argument("--rt-priority", type=int, default=20, choices=range(0, 99),
@@ -117,6 +121,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.controller != "all" and args.controller not in CONTROLLERS:
         print(f"error: unknown controller {args.controller!r}; choose one of "
               f"{', '.join(CONTROLLERS)}", file=sys.stderr)
+        return 2
+    if args.lockstep and args.offline:
+        print("error: --lockstep runs the ROS rig; it does not go with --offline",
+              file=sys.stderr)
         return 2
     if args.sweep is not None and not args.offline:
         print("error: --sweep needs --offline", file=sys.stderr)

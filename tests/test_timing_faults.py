@@ -8,7 +8,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from rollservo_core.faults import TimingFaultParams, draw_timing_faults, newest_arrived
+from rollservo_core.faults import TimingFaultParams, TimingFaults
+from rollservo_core.loop import PlantLoop
 from rollservo_core.metrics import compute_metrics
 from rollservo_core.scenario import load_scenario
 from rollservo_core.simulator import simulate
@@ -23,24 +24,46 @@ def _with(scenario: str, faults: TimingFaultParams):
 
 
 def test_the_same_seed_draws_the_same_faults_and_about_the_asked_fractions():
-    late, missed = draw_timing_faults(FAULTS, 100_000, seed=3)
-    again, missed_again = draw_timing_faults(FAULTS, 100_000, seed=3)
-    assert np.array_equal(late, again) and np.array_equal(missed, missed_again)
+    n = 100_000
+    draw = TimingFaults(FAULTS, seed=3)
+    late = np.array([draw.late(k) for k in range(n)])
+    missed = np.array([draw.missed(k) for k in range(n)])
+    again = TimingFaults(FAULTS, seed=3)
+    backwards = [again.missed(k) for k in range(n - 1, -1, -1)]  # any order of asking
+    assert backwards[::-1] == list(missed)
+    assert [again.late(k) for k in range(n)] == list(late)
     assert np.mean(late > 0) == pytest.approx(0.05, abs=0.003)
     assert np.mean(missed) == pytest.approx(0.01, abs=0.001)
     assert set(np.unique(late)) == {0, 1}
+    assert not missed[0]
+
+
+class _Faults:
+    """Fixed faults by sample index (the table of a test)."""
+
+    def __init__(self, late, missed):
+        self._late, self._missed = late, missed
+
+    def late(self, k):
+        return self._late[k]
+
+    def missed(self, k):
+        return k >= 0 and self._missed[k]
 
 
 def test_a_late_command_is_replaced_by_the_newest_earlier_one_that_arrived():
-    late = np.array([0, 0, 1, 0, 2, 0, 0])
-    missed = np.array([False, False, False, False, False, True, False])
-    assert newest_arrived(1, held=0, late=late, missed=missed) == 1  # on time
-    assert newest_arrived(2, held=1, late=late, missed=missed) == 1  # 2 is late: hold 1
-    assert newest_arrived(3, held=1, late=late, missed=missed) == 3  # 3 on time, 2 skipped
-    assert newest_arrived(4, held=3, late=late, missed=missed) == 3  # 4 two periods late
-    assert newest_arrived(5, held=3, late=late, missed=missed) == 3  # 5 never sent
-    assert newest_arrived(6, held=3, late=late, missed=missed) == 6
-    assert newest_arrived(0, held=-1, late=np.array([1]), missed=np.array([False])) == -1
+    s = dataclasses.replace(load_scenario("no_load_sine"), run=dataclasses.replace(
+        load_scenario("no_load_sine").run, command_delay_periods=0))
+    plant = PlantLoop(s)
+    plant.faults = _Faults(late=[0, 0, 1, 0, 2, 0, 0, 0], missed=[0, 0, 0, 0, 0, 1, 0, 0])
+    applied = []
+    for k in range(7):
+        plant.deliver(k, float(k))  # the answer to sample 5 never comes: refused
+        plant.advance()
+        applied.append(plant.held_sample)
+    # 2 is late (hold 1), 3 on time, 4 two periods late (hold 3), 5 never sent, 6 on time
+    assert applied == [0, 1, 1, 3, 3, 3, 6]
+    assert plant.stale_commands == 3
 
 
 def test_reporting_the_command_that_was_assumed_changes_nothing():

@@ -1,14 +1,18 @@
-"""ROS 2 shell of the controllers: one control step per position sample (event driven).
+"""ROS 2 shell of the controllers: the controller half of `rollservo_core.loop`, one
+control step per position sample (event driven).
 
-On every sample (stamp t_k, measured y_k) the node computes x_d(t_k) from the scenario
-reference generator — driven by the sample stamp, i.e. simulated time, never the wall clock
-— or the user setpoint from the setpoint topic through its safety envelope
-(`rollservo_controller.setpoint`: window, rate limit, speed ramp), runs
-``Controller.step(y_k, x_d, applied)`` (applied: the command the plant reports it applied
-over the period that ended at t_k) and publishes the valve command stamped t_k with the
-run's command token in ``header.frame_id``, the reference (x_d, TD outputs) and the ESO
+On every sample (stamp t_k, measured y_k) the node runs `ControllerLoop.answer` — the
+offline simulator's step: it aims at the scenario reference where the command acts,
+driven by the sample stamp (simulated time, never the wall clock), or at the user setpoint
+from the setpoint topic through its safety envelope (`rollservo_controller.setpoint`:
+window, rate limit, speed ramp); `applied` is the command the plant reports it applied over
+the period that ended at t_k. It publishes the valve command stamped t_k with the run's
+command token in ``header.frame_id``, the reference (x_d(t_k), TD outputs) and the ESO
 estimates, both with ``header.frame_id`` = the node's step counter (loss check). Samples
-that never came are predicted across (`rollservo_controller.controllers.coast`).
+that never came are predicted across (`ControllerLoop.coast`): their reference and
+estimate are published with an empty ``frame_id`` and no command answers them. A sample
+stamped 0 starts a run: the controller restarts at the scenario's start position, as the
+plant does.
 
 ``/rollservo/run_info`` (latched JSON, `rollservo_msgs_util.series.run_info`) carries the
 run metadata a report of a bag needs (scenario, controller, timing, reference, the model
@@ -31,9 +35,9 @@ import numpy as np
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 
-from rollservo_controller.controllers import CONTROLLERS, coast, make_controller
-from rollservo_controller.reference import reference_position
+from rollservo_controller.controllers import CONTROLLERS, make_controller
 from rollservo_controller.setpoint import SetpointEnvelope
+from rollservo_core.loop import ControllerLoop, run_metadata, sample_time
 from rollservo_core.errors import ParameterError
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.convert import NamedValuesMessage, float64_from_cdr, ns_from_stamp
@@ -42,9 +46,8 @@ from rollservo_msgs_util.lifeline import command_token
 from rollservo_msgs_util.node_main import flush_publishers
 from rollservo_msgs_util.series import run_info
 from rollservo_msgs_util.ros_params import (CONTROLLER_SECTIONS, PLANT_SECTIONS,
+                                            SCENARIO_SECTIONS,
                                             SectionParameters, rejection, scenario_from)
-from rollservo_controller.reference import ReferenceParams
-from rollservo_core.scenario import RunParams
 
 
 PEER_SILENCE_S = 1.0
@@ -57,8 +60,8 @@ class ControllerNode(Node):
     def __init__(self) -> None:
         super().__init__(topics.CONTROLLER_NODE)
         # plant.*: the nominal model of the model-assisted controllers (the scenario's plant)
-        sections = {"scenario.": RunParams, "scenario.reference.": ReferenceParams,
-                    **PLANT_SECTIONS, **CONTROLLER_SECTIONS}
+        # scenario.*: timing, reference, the sensor's delay and the faults (as the plant's)
+        sections = {**SCENARIO_SECTIONS, **PLANT_SECTIONS, **CONTROLLER_SECTIONS}
         self.sections = SectionParameters(self, sections)
         self.declare_parameter("controller", "ntsmc_adrc", ParameterDescriptor(
             description=f"control law: {', '.join(CONTROLLERS)} (live switch, bumpless)"))
@@ -92,6 +95,7 @@ class ControllerNode(Node):
         self.resyncs = 0
         self.switches = 0
         self.published_estimates = 0
+        self.published_references = 0
         self._msg_command = NamedValuesMessage((topics.VALVE_JOINT,))
         self._msg_reference = NamedValuesMessage(topics.REFERENCE_FIELDS)
         self._msg_estimate = NamedValuesMessage(topics.ESTIMATE_FIELDS)
@@ -118,15 +122,10 @@ class ControllerNode(Node):
                                                   topics.RUN_INFO, topics.RUN_INFO_QOS)
         self._run_info_revision = 0
         self._publish_run_info(0)
-        self.diag_timer = self.create_timer(1.0, self._publish_diagnostics)
+        self.diag_timer = self.create_timer(1.0, self._publish_diagnostics,
+                                            clock=topics.wall_clock())
         self.get_logger().info(f"ready: controller {self.controller_name}, "
-                               f"T = {self.period_s} s, reference {self.reference.kind}")
-
-    @property
-    def _aim_ahead_s(self) -> float:
-        """How far ahead of a sample its command acts (the scenario's command delay), s."""
-        run = self.scenario.run
-        return run.command_delay_periods * run.control_period_s
+                               f"T = {self.period_s} s, reference {self.scenario.reference.kind}")
 
     # -- set-up -------------------------------------------------------------------------
     def _warm_up(self) -> None:
@@ -144,12 +143,9 @@ class ControllerNode(Node):
         run = self.scenario.run
         self.period_s = run.control_period_s
         self.period_ns = int(round(self.period_s * 1e9))
-        self.reference = self.scenario.reference
-        self.ctrl = make_controller(self.controller_name, self.scenario.controllers,
-                                    self.period_s, plant=self.scenario.plant,
-                                    loop_delay_samples=self.scenario.loop_delay_samples,
-                                    command_delay_periods=run.command_delay_periods)
-        self.ctrl.reset(position_m)
+        self.loop = ControllerLoop(self.scenario, self.controller_name)
+        self.loop.reset(position_m)
+        self.ctrl = self.loop.ctrl
         plant = self.scenario.plant
         envelope = SetpointEnvelope(self.scenario.controllers.setpoint,
                                     (plant.end_stop_min_m, plant.end_stop_max_m))
@@ -198,7 +194,7 @@ class ControllerNode(Node):
             return
         self.sections.values = pending["values"]
         self.scenario = scenario_from(pending["values"], "ros parameters")
-        self.reference = self.scenario.reference
+        self.loop.scenario = self.scenario  # a new reference (a rebuild replaces the loop)
         if pending["gap"] is not None:
             self._gap_ns = int(pending["gap"] * 1e9)
         if pending["rebuild"]:
@@ -215,10 +211,7 @@ class ControllerNode(Node):
     def _publish_run_info(self, valid_from_stamp_ns: int) -> None:
         import json
 
-        run = self.scenario.run
-        doc = run_info(scenario=run.name, controller=self.controller_name,
-                       control_period_s=self.period_s, settle_time_s=run.settle_time_s,
-                       duration_s=run.duration_s, reference=self.reference,
+        doc = run_info(run_metadata(self.scenario, self.controller_name),
                        known_model=getattr(self.ctrl, "known_model", (0.0, 0.0, 0.0, 0.0)),
                        valid_from_stamp_ns=valid_from_stamp_ns,
                        revision=self._run_info_revision)
@@ -227,13 +220,14 @@ class ControllerNode(Node):
         self.pub_run_info.publish(msg)
 
     # -- loop ---------------------------------------------------------------------------
-    def _aim(self, t_s: float) -> float:
-        """What the command for the sample at `t_s` aims at: the user setpoint through its
-        envelope, or the scenario reference where the command acts (command delay later)."""
+    def _aim(self, k: int) -> float:
+        """What the answer to sample k aims at: the user setpoint through its envelope, or
+        the scenario reference where the command acts (`ControllerLoop.aim`)."""
+        t_s = sample_time(k, self.period_s)
         if self.envelope.target is not None:
             return self.envelope.step(self.ctrl.reference[0][0], t_s)
         self.envelope.step(0.0, t_s)
-        return reference_position(self.reference, t_s + self._aim_ahead_s)
+        return self.loop.aim(k)
 
     def _on_setpoint(self, data: bytes) -> None:
         value = float64_from_cdr(data)
@@ -262,38 +256,53 @@ class ControllerNode(Node):
     def _on_sample(self, msg) -> None:
         rx = self._last_rx_ns = time.monotonic_ns()
         self.stats.tick(rx)
-        if not len(msg.position) or not math.isfinite(msg.position[0]):
+        stamp = ns_from_stamp(msg.header.stamp)
+        k, rest = divmod(stamp, self.period_ns)
+        if not len(msg.position) or not math.isfinite(msg.position[0]) or rest:
             self.rejected_samples += 1
             return
         y = float(msg.position[0])
-        stamp = ns_from_stamp(msg.header.stamp)
         last = self._last_stamp_ns
-        if last is None or stamp <= last or stamp - last > self._gap_ns:
-            self.ctrl.reset(y)
+        if k == 0:  # a run starts: at rest at the start position, as the plant
+            self.loop.reset()
             self.resyncs += 1
-        elif stamp - last > self.period_ns:  # samples that never came: predict across them
-            for j in range(last + self.period_ns, stamp, self.period_ns):
-                coast(self.ctrl, self._aim(j * 1e-9))
+        elif last is None or stamp <= last or stamp - last > self._gap_ns:
+            self.loop.reset(y)
+            self.resyncs += 1
+        else:  # samples that never came: predict across them
+            for j in range(last // self.period_ns + 1, k):
+                aim = self._aim(j)
+                self.loop.coast(aim)
+                self._publish_logs(j, aim, "")
                 self.missed_samples += 1
         self._last_stamp_ns = stamp
         self._last_y = y
-        t_s = stamp * 1e-9
-        aim = self._aim(t_s)
-        x_d = aim if self.envelope.target is not None else \
-            reference_position(self.reference, t_s)
+        aim = self._aim(k)
         applied = msg.position[1] if len(msg.position) > 1 else math.nan  # valve feedback
-        u = float(self.ctrl.step(y, aim, applied if math.isfinite(applied) else None)[0])
+        u = self.loop.answer(k, y, applied if math.isfinite(applied) else None, aim)
+        if u is None:  # a sample the scenario's timing faults take from the controller
+            self._publish_logs(k, aim, "")
+            self.missed_samples += 1
+            return
         seq = str(self.samples)
-        self.pub_command.publish(self._msg_command.fill(stamp, (u,), self._token))
+        self.pub_command.publish(self._msg_command.fill(stamp, (float(u[0]),), self._token))
         self.compute.add(time.monotonic_ns() - rx)
+        self._publish_logs(k, aim, seq)
+        self.samples += 1
+
+    def _publish_logs(self, k: int, aim: float, seq: str) -> None:
+        """Reference (x_d(t_k) and the TD outputs) and estimate of sample k; `seq` is the
+        frame_id (the step counter, or empty on a sample predicted across)."""
+        stamp = k * self.period_ns
+        x_d = aim if self.envelope.target is not None else self.loop.reference(k)
         ref = self.ctrl.reference[0]
         self.pub_reference.publish(self._msg_reference.fill(
             stamp, (x_d, ref[0], ref[1], ref[2], ref[3]), seq))
+        self.published_references += 1
         z = self.ctrl.estimate
         if z is not None:
             self.pub_estimate.publish(self._msg_estimate.fill(stamp, z[0], seq))
             self.published_estimates += 1
-        self.samples += 1
 
     # -- diagnostics --------------------------------------------------------------------
     def _publish_diagnostics(self, final: bool = False) -> None:
@@ -312,7 +321,8 @@ class ControllerNode(Node):
             "rejected_measurements_core": int(np.sum(self.ctrl.rejected_measurements)),
             "missed_samples": self.missed_samples, "resyncs": self.resyncs,
             "rebuilds": self.switches,
-            "published_command": self.samples, "published_reference": self.samples,
+            "published_command": self.samples,
+            "published_reference": self.published_references,
             "published_estimate": self.published_estimates,
             "rt_demotions": self.realtime.demotions if self.realtime else 0,
             "final": final,

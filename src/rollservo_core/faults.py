@@ -1,9 +1,9 @@
-"""Seeded timing faults of the loop for the offline simulator (``scenario.timing``).
+"""Seeded timing faults of the loop (``scenario.timing``), the same under every clock.
 
 What a loaded host or network does to the rig, reproducibly and without one: a command that
-arrives one or more periods late (the plant holds the newest earlier command meanwhile, as
-`rollservo_plant.node` does), and a position sample that never reaches the controller (no
-command answers it). Only `rollservo_core.simulator` applies them; the ROS rig has its own.
+arrives one or more periods late (the plant holds the newest earlier command meanwhile),
+and a position sample that never reaches the controller (no command answers it). The
+closed loop (`rollservo_core.loop`) applies them offline, in lockstep and in real time.
 """
 
 from __future__ import annotations
@@ -31,23 +31,45 @@ class TimingFaultParams:
         return self.late_command_fraction > 0.0 or self.missed_sample_fraction > 0.0
 
 
-def draw_timing_faults(params: TimingFaultParams, n: int, seed: int
-                       ) -> tuple[np.ndarray, np.ndarray]:
-    """(lateness in periods per sample (int, 0 = on time), missed-sample mask) for `n`
-    samples; the same `seed` gives the same faults (a stream of its own, not the noise's)."""
-    rng = np.random.default_rng([seed, 0x7173])
-    late = np.where(rng.random(n) < params.late_command_fraction,
-                    rng.integers(1, params.late_command_max_periods + 1, n), 0)
-    missed = rng.random(n) < params.missed_sample_fraction
-    missed[0] = False  # the first sample starts the controller
-    return late.astype(np.int64), missed
+class TimingFaults:
+    """The faults of each sample index for `params` and `seed`, drawn in blocks of `BLOCK`
+    samples (a stream of their own, not the noise's), so a run of any length sees the same
+    faults for the same seed and sample. Sample 0 is never missed (it starts the controller).
+    """
 
+    BLOCK = 4096
 
-def newest_arrived(wanted: int, held: int, late: np.ndarray, missed: np.ndarray) -> int:
-    """Sample whose answer the plant applies when it wants the answer to `wanted` and holds
-    the answer to `held`: the newest answer in (held, wanted] that has arrived by then (a
-    late answer to j arrives ``late[j]`` periods after its time), else `held` (-1: none)."""
-    for j in range(wanted, held, -1):
-        if not missed[j] and j + late[j] <= wanted:
-            return j
-    return held
+    def __init__(self, params: TimingFaultParams, seed: int) -> None:
+        self.params = params
+        self.seed = int(seed)
+        self._block = -1
+        self._late = np.zeros(0, dtype=np.int64)
+        self._missed = np.zeros(0, dtype=np.bool_)
+
+    def _load(self, k: int) -> int:
+        block, i = divmod(k, self.BLOCK)
+        if block != self._block:
+            p = self.params
+            rng = np.random.default_rng([self.seed, 0x7173, block])
+            late = rng.random(self.BLOCK) < p.late_command_fraction
+            self._late = np.where(late, rng.integers(1, p.late_command_max_periods + 1,
+                                                     self.BLOCK), 0)
+            self._missed = rng.random(self.BLOCK) < p.missed_sample_fraction
+            if block == 0:
+                self._missed[0] = False
+            self._block = block
+        return i
+
+    def late(self, k: int) -> int:
+        """Periods the answer to sample `k` arrives after its time (0: on time)."""
+        if not self.params.late_command_fraction:
+            return 0
+        i = self._load(k)  # (loads the block: index after)
+        return int(self._late[i])
+
+    def missed(self, k: int) -> bool:
+        """True if sample `k` never reaches the controller."""
+        if not self.params.missed_sample_fraction or k < 0:
+            return False
+        i = self._load(k)
+        return bool(self._missed[i])

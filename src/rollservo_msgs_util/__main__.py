@@ -56,6 +56,9 @@ def _parser() -> argparse.ArgumentParser:
                      metavar="0..98",
                      help="SCHED_FIFO priority of the Fast DDS reception threads only "
                           "(0: normal scheduler; the Python writer thread always is)")
+    rec.add_argument("--use-sim-time", action="store_true",
+                     help="log times from the recorded /clock (simulated time), as "
+                          "rosbag2's --use-sim-time")
     rec.add_argument("--flush-interval", type=float, default=0.5, metavar="S",
                      help="longest time recorded messages stay in memory only, s "
                           "(default 0.5; what a kill -9 can lose on top of the "
@@ -156,7 +159,7 @@ def _record(args: argparse.Namespace) -> int:
                         compression=args.compression, queue_depth=args.queue_depth,
                         discovery_interval_s=args.discovery_interval,
                         flush_interval_s=args.flush_interval,
-                        rt_priority=args.rt_priority)
+                        rt_priority=args.rt_priority, use_sim_time=args.use_sim_time)
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, lambda *_: recorder.request_stop())
     die_with_launcher()  # SIGTERM (the bag is closed) when the launcher is gone

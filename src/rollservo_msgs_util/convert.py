@@ -17,6 +17,11 @@ def ns_from_stamp(stamp: Time) -> int:
     return stamp.sec * NS_PER_S + stamp.nanosec
 
 
+def stamp_from_ns(ns: int) -> Time:
+    sec, nanosec = divmod(int(ns), NS_PER_S)
+    return Time(sec=sec, nanosec=nanosec)
+
+
 class NamedValuesMessage:
     """One reusable named-value JointState per topic: names set once, then per publish
     only the stamp, the values and (optionally) ``header.frame_id``.

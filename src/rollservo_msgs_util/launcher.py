@@ -24,6 +24,7 @@ metrics are computed from the bag by `rollservo_msgs_util.report` — the same c
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import shutil
 import signal
@@ -226,6 +227,9 @@ class Rig:
         Simulated run length: the plant stops by itself after it (``run_duration_s``) and
         the controller puts it into run_info. None: the scenario's duration for run_info,
         and the plant runs until stopped.
+    lockstep : bool
+        Simulated time (`rollservo_plant.node`: the plant waits for each answer, /clock,
+        ``use_sim_time`` on every node and in the recorder); the run equals ``--offline``.
     """
 
     def __init__(self, scenario: str, controller: str, domain_id: int, *,
@@ -235,7 +239,7 @@ class Rig:
                  plant_params: dict[str, Any] | None = None,
                  controller_params: dict[str, Any] | None = None,
                  record_dir: str | Path | None = None,
-                 duration_s: float | None = None) -> None:
+                 duration_s: float | None = None, lockstep: bool = False) -> None:
         self.scenario_name = scenario
         self.scenario = load_scenario(scenario)
         self.controller = controller
@@ -245,11 +249,18 @@ class Rig:
         self.extra_commands = [list(c) for c in extra_commands]
         self.log_dir = Path(log_dir) if log_dir else None
         self.duration_s = duration_s
+        self.lockstep = bool(lockstep)
+        sim_time = {"use_sim_time": True, "lockstep": True} if lockstep else {}
         self.plant_params = {"running": False, "start_min_position_subscribers": 2,
-                             "start_min_truth_subscribers": 1, **(plant_params or {})}
+                             "start_min_truth_subscribers": 1, **sim_time,
+                             **(plant_params or {})}
         if duration_s is not None:
             self.plant_params.setdefault("run_duration_s", float(duration_s))
-        self.controller_params = {"controller": controller, **(controller_params or {})}
+        self.controller_params = {"controller": controller,
+                                  **({"use_sim_time": True} if lockstep else {}),
+                                  **(controller_params or {})}
+        self.started_at: float | None = None  # monotonic time the plant accepted running
+        self.finished_at: float | None = None
         if duration_s is not None:
             self.controller_params.setdefault("scenario.duration_s", float(duration_s))
         self._tmp = Path(tempfile.mkdtemp(prefix="rollservo-rig-"))
@@ -310,6 +321,8 @@ class Rig:
                 "--queue-depth", str(RECORDER_QUEUE_DEPTH),
                 "--flush-interval", str(RECORDER_FLUSH_INTERVAL_S),
                 "--rt-priority", str(max(self.rt_priority - 1, 0))]  # below the loop
+        if self.lockstep:
+            argv.append("--use-sim-time")
         proc = self._spawn("recorder", argv, stdout_pipe=True, stderr_path=log)
 
         def read() -> None:
@@ -485,6 +498,7 @@ class Rig:
                 result = self.monitor.set_parameters(topics.PLANT_NODE, {"running": True})
                 ok, reason = result[0]
                 if ok:
+                    self.started_at = time.monotonic()
                     return
             time.sleep(0.05)
         raise TimeoutError(f"rig not ready after {timeout_s} s: {reason}")
@@ -510,10 +524,13 @@ class Rig:
             duration_s = self.duration_s if self.duration_s is not None \
                 else self.scenario.run.duration_s
         n = int(round(duration_s / self.period_s))
-        wall_limit = time.monotonic() + WALL_LIMIT_FACTOR * duration_s + WALL_LIMIT_EXTRA_S
+        # lockstep: no wall-clock bound (the plant fails a run whose answers stop coming)
+        wall_limit = math.inf if self.lockstep else \
+            time.monotonic() + WALL_LIMIT_FACTOR * duration_s + WALL_LIMIT_EXTRA_S
         while True:
             values = self.monitor.values(topics.PLANT_NODE)
             if values.get("complete") == "true" or int(values.get("tick", 0)) >= n:
+                self.finished_at = time.monotonic()
                 return None
             if stop is not None and stop.is_set():
                 return getattr(stop, "reason", "a stop request")
@@ -665,9 +682,11 @@ def run_rig(args: argparse.Namespace, *,
         if not getattr(args, "no_record", False):
             record_dir = bag_dir_for(getattr(args, "bag_dir", None) or "bags", scenario.name)
         duration = args.duration if args.duration is not None else scenario.run.duration_s
+        lockstep = bool(getattr(args, "lockstep", False))
         rig = Rig(args.scenario, args.controller, args.domain_id, executor=args.executor,
-                  rt_priority=args.rt_priority, extra_commands=extra_commands,
-                  log_dir=args.log_dir, record_dir=record_dir, duration_s=duration)
+                  rt_priority=0 if lockstep else args.rt_priority,
+                  extra_commands=extra_commands, log_dir=args.log_dir,
+                  record_dir=record_dir, duration_s=duration, lockstep=lockstep)
     except ValueError as exc:
         print(f"run_rig.py: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -683,6 +702,7 @@ def run_rig(args: argparse.Namespace, *,
         health, problems = rig.assess(
             stopped_by=stopped_by,
             limits=HealthLimits(max_loop_fault_fraction=args.max_loop_faults))
+        plant_final = dict(rig.monitor.final.get(topics.PLANT_NODE, {}))
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
@@ -706,6 +726,11 @@ def run_rig(args: argparse.Namespace, *,
           f"missed samples {health['controller_missed_samples']}, fail-safe events "
           f"{health['fail_safe_events']}, sim time behind "
           f"{health['sim_time_behind_s'] * 1e3:.2f} ms; exit codes {codes}", file=sys.stderr)
+    if rig.lockstep:
+        wall = float(plant_final.get("run_wall_time_s", "nan"))
+        sim = float(plant_final.get("sim_time_s", "nan"))
+        print(f"lockstep: {sim:g} s simulated in {wall:.2f} s wall time "
+              f"({sim / wall:.2f}x real time)", file=sys.stderr)
     if args.metrics_json:
         write_metrics_json(metrics, args.metrics_json)
     if any(c != 0 for c in codes.values()):

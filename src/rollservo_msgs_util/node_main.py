@@ -61,8 +61,9 @@ def flush_publishers(publishers, budget_s: float = SHUTDOWN_ACK_BUDGET_S) -> Non
 
 
 def spin_until_stopped(executor, flag: _StopFlag, node: Node) -> None:
-    """Spin until a signal; a node with ``next_deadline_ns()`` (monotonic ns or None) has
-    ``on_deadline(now_ns)`` called when it passes, from this same thread.
+    """Spin until a signal or until the node sets ``failure`` (a reason: the run failed);
+    a node with ``next_deadline_ns()`` (monotonic ns or None) has ``on_deadline(now_ns)``
+    called when it passes, from this same thread.
 
     The plant's 1 kHz tick is such a deadline, not an rclpy timer: the EventsExecutor's
     timer thread cost 8 % of a core at 1 kHz, and waking the loop thread from it added its
@@ -70,7 +71,7 @@ def spin_until_stopped(executor, flag: _StopFlag, node: Node) -> None:
     deadline (or a message).
     """
     deadline_of = getattr(node, "next_deadline_ns", None)
-    while not flag.stop and rclpy.ok():
+    while not flag.stop and rclpy.ok() and not getattr(node, "failure", None):
         deadline = deadline_of() if deadline_of is not None else None
         if deadline is None:
             executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
@@ -132,6 +133,9 @@ def run_node(prog: str, factory: Callable[[], Node], args: Sequence[str] | None)
         flag.spinning = True
         if not flag.stop:
             spin_until_stopped(executor, flag, node)
+        if getattr(node, "failure", None):
+            print(f"{prog}: {node.failure}", file=sys.stderr)
+            code = 1
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ValueError as exc:  # configuration errors (ParameterError, ConfigError)

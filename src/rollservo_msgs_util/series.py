@@ -5,12 +5,14 @@
 rig topics and the ``/rollservo/run_info`` documents to `timeseries_from_topics`, so a
 live run and its bag give the same metrics by construction.
 
-Alignment: a sample exists at stamp t_k when the truth, reference, command and position
-topics all carry t_k (x from the truth topic, x_d from the reference topic, u from the
-command topic). The ``f`` column (what the ESO's z4 estimates) subtracts the model terms
-the controller knows, as the offline simulator does:
-f = x''' - b0 u - a1 x - a2 x' - a3 x'' with (a1, a2, a3, b0) = ``known_model`` from the
-run info in force at that stamp (a live controller switch publishes a new one).
+Alignment: a sample exists at stamp t_k when the truth, reference and position topics all
+carry t_k (x from the truth topic, x_d from the reference topic); u is the newest command
+answering a sample at or before t_k (0 before the first), as in the offline simulator,
+where a sample the controller misses keeps the held command. t_k = k T from the stamp's
+sample index (`rollservo_core.loop.sample_time`), and the ``f`` column (what the ESO's z4
+estimates) is `rollservo_core.loop.disturbance_residual` with ``known_model`` from the run
+info in force at that stamp (a live controller switch publishes a new one), so a run and
+its offline twin give the same numbers.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from rollservo_core.loop import disturbance_residual, sample_time
 from rollservo_core.timeseries import TimeSeries
 from rollservo_msgs_util import topics
 
@@ -30,6 +33,9 @@ RUN_INFO_VERSION = 1
 
 REQUIRED_TOPICS = (topics.TRUTH, topics.REFERENCE, topics.COMMAND, topics.POSITION)
 """Topics without which no sample can be aligned."""
+ALIGNED_TOPICS = (topics.TRUTH, topics.REFERENCE, topics.POSITION)
+"""A sample exists where all of these carry its stamp (the command may be missing: a
+sample the controller predicted across has none; the command in force is held)."""
 
 
 @dataclass
@@ -135,17 +141,14 @@ def decode_joint_states(raw: Sequence[bytes]) -> TopicData:
 
 # -- run info -----------------------------------------------------------------------------
 
-def run_info(*, scenario: str, controller: str, control_period_s: float,
-             settle_time_s: float, duration_s: float, reference: Any,
-             known_model: Sequence[float], valid_from_stamp_ns: int = 0,
-             revision: int = 0) -> dict[str, Any]:
+def run_info(metadata: Mapping[str, Any], *, known_model: Sequence[float],
+             valid_from_stamp_ns: int = 0, revision: int = 0) -> dict[str, Any]:
     """The ``/rollservo/run_info`` document (JSON-ready) of one controller configuration.
 
     Parameters
     ----------
-    reference : ReferenceParams
-        Scenario reference; its kind, step time and amplitude go into the document
-        (amplitude 0 for a constant reference, as in the offline simulator).
+    metadata : mapping
+        `rollservo_core.loop.run_metadata` of the scenario and controller.
     known_model : (a1, a2, a3, b0)
         The plant model terms the controller compensates (``Controller.known_model``).
     valid_from_stamp_ns : int
@@ -153,17 +156,9 @@ def run_info(*, scenario: str, controller: str, control_period_s: float,
     revision : int
         0 at start, +1 per accepted live change.
     """
-    kind = str(reference.kind)
-    return {
-        "version": RUN_INFO_VERSION, "revision": int(revision),
-        "valid_from_stamp_ns": int(valid_from_stamp_ns),
-        "scenario": str(scenario), "controller": str(controller),
-        "control_period_s": float(control_period_s), "settle_time_s": float(settle_time_s),
-        "duration_s": float(duration_s), "reference_kind": kind,
-        "step_time_s": float(reference.step_time_s),
-        "amplitude_m": 0.0 if kind == "constant" else abs(float(reference.amplitude_m)),
-        "known_model": [float(v) for v in known_model],
-    }
+    return {"version": RUN_INFO_VERSION, "revision": int(revision),
+            "valid_from_stamp_ns": int(valid_from_stamp_ns), **metadata,
+            "known_model": [float(v) for v in known_model]}
 
 
 def parse_run_info(text: str) -> dict[str, Any]:
@@ -180,6 +175,16 @@ def parse_run_info(text: str) -> dict[str, Any]:
 
 
 # -- conversion ---------------------------------------------------------------------------
+
+def _held(data: TopicData, stamps: np.ndarray, index: int) -> np.ndarray:
+    """Value of the newest message stamped at or before each of `stamps` (0 before any)."""
+    order = np.argsort(data.stamps_ns, kind="stable")
+    pos = np.searchsorted(data.stamps_ns[order], stamps, side="right") - 1
+    out = np.zeros(len(stamps))
+    have = pos >= 0
+    out[have] = data.values[order[pos[have]], index]
+    return out
+
 
 def _column(data: TopicData, stamps: np.ndarray, index: int) -> np.ndarray:
     order = np.argsort(data.stamps_ns, kind="stable")
@@ -218,8 +223,11 @@ def timeseries_from_topics(data: Mapping[str, TopicData], infos: Sequence[Mappin
     period_ns = int(round(period_s * 1e9))
     if duration_s is None:
         duration_s = first.get("duration_s")
+    missing = [name for name in REQUIRED_TOPICS if name not in data]
+    if missing:
+        raise ValueError(f"no {missing[0]} messages")
     common = None
-    for name in REQUIRED_TOPICS:
+    for name in ALIGNED_TOPICS:
         st = data[name].stamps_ns
         common = st if common is None else np.intersect1d(common, st)
     stamps = np.unique(common) if common is not None else np.zeros(0, dtype=np.int64)
@@ -238,7 +246,7 @@ def timeseries_from_topics(data: Mapping[str, TopicData], infos: Sequence[Mappin
         "x_d": _column(data[topics.REFERENCE], stamps, 0),
         "x": _column(truth, stamps, tr["true_position_m"]),
         "y": _column(data[topics.POSITION], stamps, 0),
-        "u": _column(data[topics.COMMAND], stamps, 0),
+        "u": _held(data[topics.COMMAND], stamps, 0),
         "p_l": _column(truth, stamps, tr["load_pressure_pa"]),
     }
     for j in range(4):
@@ -250,11 +258,11 @@ def timeseries_from_topics(data: Mapping[str, TopicData], infos: Sequence[Mappin
         starts = np.array([int(d.get("valid_from_stamp_ns", 0)) for d in infos])
         which = np.clip(np.searchsorted(starts, stamps, side="right") - 1, 0, len(infos) - 1)
         model = np.array([list(d["known_model"]) for d in infos], dtype=float)[which]
-        a1, a2, a3, b0 = model.T
-        cols["f"] = (_column(truth, stamps, tr["jerk_m_s3"])
-                     - b0 * _column(truth, stamps, tr["applied_command"])
-                     - a1 * cols["x"] - a2 * _column(truth, stamps, tr["velocity_m_s"])
-                     - a3 * _column(truth, stamps, tr["acceleration_m_s2"]))
+        cols["f"] = disturbance_residual(
+            model.T, jerk=_column(truth, stamps, tr["jerk_m_s3"]),
+            command=_column(truth, stamps, tr["applied_command"]), position=cols["x"],
+            velocity=_column(truth, stamps, tr["velocity_m_s"]),
+            acceleration=_column(truth, stamps, tr["acceleration_m_s2"]))
     names = []
     for d in infos:
         if not names or names[-1] != d["controller"]:
@@ -265,8 +273,10 @@ def timeseries_from_topics(data: Mapping[str, TopicData], infos: Sequence[Mappin
             "reference_kind": first.get("reference_kind", ""),
             "step_time_s": float(first.get("step_time_s", 0.0)),
             "amplitude_m": float(first.get("amplitude_m", 0.0)),
+            "load_step_time_s": first.get("load_step_time_s"),
             "known_model": list(first["known_model"]), "run_info_revisions": len(infos)}
-    return TimeSeries.from_mapping(stamps * 1e-9, cols, meta), gaps
+    t = sample_time(stamps // period_ns, period_s)
+    return TimeSeries.from_mapping(t, cols, meta), gaps
 
 
 def counter_loss(data: TopicData) -> dict[str, int]:

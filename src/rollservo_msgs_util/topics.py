@@ -18,12 +18,16 @@ QoS choices (1 kHz loop on one host or a LAN):
   report that joins late still gets the configuration in force.
 * /diagnostics uses the ROS default (reliable, volatile, keep-last 10), like
   diagnostic_updater, so ``ros2 topic echo /diagnostics`` and rqt_robot_monitor match.
+* /clock (lockstep only) is published reliable, volatile, keep-last 1; rclpy's time source
+  subscribes best effort (it only needs the newest time).
 """
 
 from __future__ import annotations
 
 from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.clock import Clock, ClockType
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock as ClockMessage
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
 
@@ -55,7 +59,11 @@ every accepted live change (`rollservo_msgs_util.series.run_info`): scenario, co
 control period, settle time, duration, reference kind/step time/amplitude, known_model
 (a1, a2, a3, b0), valid_from_stamp_ns."""
 DIAGNOSTICS = "/diagnostics"
-"""diagnostic_msgs/DiagnosticArray, 1 Hz (and on every fault transition)."""
+"""diagnostic_msgs/DiagnosticArray, 1 Hz of wall time (and on every fault transition);
+header.stamp on the node's ROS clock (simulated time in lockstep)."""
+CLOCK = "/clock"
+"""rosgraph_msgs/Clock, lockstep only: simulated time t_k, published by the plant just
+before sample k (every node runs with ``use_sim_time``)."""
 
 POSITION_JOINT = "cylinder"
 VALVE_JOINT = "servo_valve"
@@ -69,7 +77,7 @@ ESTIMATE_FIELDS = ("z1_m", "z2_m_s", "z3_m_s2", "z4_m_s3")
 
 TYPES = {POSITION: JointState, COMMAND: JointState, TRUTH: JointState,
          REFERENCE: JointState, ESTIMATE: JointState, SETPOINT: Float64,
-         RUN_INFO: String, DIAGNOSTICS: DiagnosticArray}
+         RUN_INFO: String, DIAGNOSTICS: DiagnosticArray, CLOCK: ClockMessage}
 
 DATA_PUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                           reliability=ReliabilityPolicy.RELIABLE,
@@ -90,9 +98,18 @@ SETPOINT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
 RUN_INFO_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                           reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                       reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
 DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                              reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.VOLATILE)
 
 PLANT_NODE = "rollservo_plant"
 CONTROLLER_NODE = "rollservo_controller"
+
+
+def wall_clock() -> Clock:
+    """Steady clock for the nodes' housekeeping timers (diagnostics): they must run before
+    and whatever /clock does (a lockstep rig is idle at simulated time 0 until it starts)."""
+    return Clock(clock_type=ClockType.STEADY_TIME)

@@ -1,15 +1,23 @@
-"""ROS 2 shell of the servo-cylinder plant: a 1 kHz wall-clock loop around the core model.
+"""ROS 2 shell of the servo-cylinder plant: the plant half of `rollservo_core.loop`.
 
 Tick k (simulated time t_k = k T, T = ``scenario.control_period_s``):
 
-1. take the valve command that answers sample k-1-d (d = ``scenario.command_delay_periods``)
-   — exactly as the offline simulator applies u_(k-1-d) over [t_(k-1), t_k]; if it has not
-   arrived, hold the newest earlier one (counted as a stale command);
-2. integrate the core model over T with the scenario's sub-steps (tick 0 only resets);
-3. publish the measured position y(t_k) with the command it applied over [t_(k-1), t_k]
+1. `PlantLoop.advance` (tick 0 only resets): integrate [t_(k-1), t_k] with the valve command
+   that answers sample k-1-d (d = ``scenario.command_delay_periods``) — the offline
+   simulator's loop; if it has not arrived, the newest earlier one is held (a stale command);
+2. publish the measured position y(t_k) with the command it applied over [t_(k-1), t_k]
    (what a servo valve's spool feedback reports), and the analysis truth, both stamped t_k.
 
-Simulated time advances exactly T per tick and stays on the wall clock: tick k is due at
+**Lockstep** (``lockstep:=true``, ``run_rig.py --lockstep``): tick k runs as soon as the
+answer to sample k-1 has arrived — simulated time runs as fast as the loop allows and the
+run is the offline simulator's, bit for bit. ``/clock`` carries t_k (published before
+sample k) for nodes with ``use_sim_time``. An answer that does not come within
+``lockstep_answer_timeout_s`` (wall time) is an error: the node logs it, reports ERROR on
+/diagnostics and exits with code 1. There is no wall-clock watchdog, catch-up or lateness
+in lockstep.
+
+**Real time** (default): simulated time advances exactly T per tick and stays on the wall
+clock: tick k is due at
 t_0 + k T (t_0 = wall time of tick 0; `next_deadline_ns`, which the spin loop of
 `rollservo_msgs_util.node_main` sleeps until). Every tick that is due runs: after a stall
 (the host froze this loop, or both nodes) the missed ticks are caught up *paced by the
@@ -43,18 +51,20 @@ from rclpy.node import Node
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 
 from rollservo_msgs_util import topics
-from rollservo_msgs_util.convert import NamedValuesMessage, ns_from_stamp
+from rollservo_msgs_util.convert import NamedValuesMessage, ns_from_stamp, stamp_from_ns
 from rollservo_msgs_util.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
 from rollservo_msgs_util.lifeline import command_token
 from rollservo_msgs_util.node_main import flush_publishers
 from rollservo_msgs_util.ros_params import (PLANT_SECTIONS, SCENARIO_SECTIONS,
-                                            SectionParameters, initial_position,
-                                            scenario_from)
+                                            SectionParameters, scenario_from)
+from rollservo_core.loop import PlantLoop
 from rollservo_plant.model import ServoCylinder
-from rollservo_plant.sensor import PositionSensor
 
 _RING = 4096  # publish wall times kept for round-trip measurement (4 s at 1 kHz)
-_CMD_RING = 16  # received commands kept by sample index (for the command delay)
+_TRUTH_PUBLISHED = tuple(ServoCylinder.TRUTH_ROWS.index(name) for name in (
+    "position_m", "velocity_m_s", "acceleration_m_s2", "jerk_m_s3", "load_pressure_pa",
+    "disturbance_m_s3", "command"))
+"""Truth rows in `topics.TRUTH_FIELDS` order."""
 MAX_CATCH_UP_TICKS = 250
 """Longest stall (periods) made up by catching up the missed ticks."""
 CATCH_UP_WAIT = 0.5
@@ -84,6 +94,17 @@ class PlantNode(Node):
         self.declare_parameter("run_duration_s", 0.0, ParameterDescriptor(
             description="> 0: stop after this much simulated time and report complete on "
                         "/diagnostics [s]; 0: run until stopped", read_only=True))
+        self.declare_parameter("lockstep", False, ParameterDescriptor(
+            description="true: tick k runs when the answer to sample k-1 is here (simulated "
+                        "time as fast as the loop allows, /clock published); false: real "
+                        "time", read_only=True))
+        self.declare_parameter("lockstep_answer_timeout_s", 10.0, ParameterDescriptor(
+            description="lockstep: longest wait for the answer to a sample before the run "
+                        "fails [s, wall time]", read_only=True))
+        self.lockstep = bool(self.get_parameter("lockstep").value)
+        self._answer_timeout_ns = int(float(
+            self.get_parameter("lockstep_answer_timeout_s").value) * 1e9)
+        self.failure: str | None = None  # set when the run fails; the node then exits 1
         self._timeout_ns = int(self.get_parameter("command_timeout_s").value * 1e9)
         self._running = bool(self.get_parameter("running").value)
         self._dump = str(self.get_parameter("timing_dump").value)
@@ -94,11 +115,7 @@ class PlantNode(Node):
         run = self.scenario.run
         self.period_s = run.control_period_s
         self.period_ns = int(round(self.period_s * 1e9))
-        self.model = ServoCylinder(self.scenario.plant, self.scenario.load,
-                                   variant=run.plant_model, substeps=run.plant_substeps)
-        self.sensor = PositionSensor(self.scenario.sensor, run.seed)
-        self._b0 = self.scenario.controllers.eso.input_gain_m_s3
-        self._delay = run.command_delay_periods
+        self.loop = PlantLoop(self.scenario)
         self._catch_up_wait_ns = int(CATCH_UP_WAIT * self.period_ns)
         self._tick_cost = self._warm_up()
         duration = float(self.get_parameter("run_duration_s").value)
@@ -116,7 +133,6 @@ class PlantNode(Node):
         self._token = command_token()
         self.rejected_commands = 0
         self.foreign_commands = 0
-        self.stale_commands = 0
         self.fail_safe_events = 0
         self.fail_safe = False
         self._fault_latency_ms = math.nan
@@ -127,29 +143,36 @@ class PlantNode(Node):
                                                topics.DATA_PUB_QOS)
         self.pub_diag = self.create_publisher(topics.TYPES[topics.DIAGNOSTICS],
                                               topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
+        self.pub_clock = self.create_publisher(topics.TYPES[topics.CLOCK], topics.CLOCK,
+                                               topics.CLOCK_QOS) if self.lockstep else None
+        self._msg_clock = topics.TYPES[topics.CLOCK]()
         self.sub_command = self.create_subscription(
             topics.TYPES[topics.COMMAND], topics.COMMAND, self._on_command,
             topics.CONTROL_SUB_QOS)
         self._diagnostics_due = False
         self._foreign_reported = 0
-        self.diag_timer = self.create_timer(1.0, self._on_diagnostics_timer)
+        self.diag_timer = self.create_timer(1.0, self._on_diagnostics_timer,
+                                            clock=topics.wall_clock())
         self.get_logger().info(
-            f"ready: scenario {run.name!r}, model {run.plant_model}, T = {self.period_s} s, "
+            f"ready: {'lockstep' if self.lockstep else 'real time'}, "
+            f"scenario {run.name!r}, model {run.plant_model}, T = {self.period_s} s, "
             f"{run.plant_substeps} sub-steps, core tick {self._tick_cost * 1e6:.0f} us, "
             f"{'running' if self._running else 'idle until running:=true'}")
 
     # -- set-up -------------------------------------------------------------------------
     def _warm_up(self) -> float:
         """Compile/load the numba kernels before announcing readiness; per-tick cost, s."""
-        self.model.reset(0.0)
-        self.model.step(0.0, self.period_s)
-        self.model.truth()
+        loop = self.loop
+        loop.reset()
+        loop.measure()
         t0 = time.perf_counter()
-        for _ in range(200):
-            self.model.step(0.0, self.period_s)
-            self.model.truth()
-            self.sensor.measure(self.model.position_m)
-        return (time.perf_counter() - t0) / 200
+        for k in range(200):
+            loop.deliver(k, 0.0)
+            loop.advance()
+            loop.measure()
+        cost = (time.perf_counter() - t0) / 200
+        loop.reset()
+        return cost
 
     def _reset_run(self) -> None:
         self.k = 0
@@ -162,12 +185,9 @@ class PlantNode(Node):
         self._last_lateness_ns = 0
         self._stall_ns = 0
         self._last_tick_ns = 0
-        x0 = initial_position(self.scenario.reference)
-        self.model.reset(position_m=x0)
-        self.sensor.reset()
-        self._cmd_u = 0.0
-        self._cmd_sample = -1
-        self._cmd_by_sample: list[tuple[int, float]] = [(-1, 0.0)] * _CMD_RING
+        self._first_tick_ns: int | None = None
+        self._last_publish_ns = 0
+        self.loop.reset()
         self._cmd_rx_ns: int | None = None
         self._start_ns = time.monotonic_ns()
 
@@ -202,7 +222,8 @@ class PlantNode(Node):
 
     # -- loop ---------------------------------------------------------------------------
     def _on_command(self, msg, rx: int | None = None) -> None:
-        """Keep a valid command by the sample it answers; `rx`: arrival, monotonic ns.
+        """Deliver a valid command to the loop by the sample it answers; `rx`: arrival,
+        monotonic ns.
 
         Only a command of the paired controller (the run's token in frame_id) that answers
         a published sample with a valve value in [-1, 1] is kept and refreshes the
@@ -214,12 +235,12 @@ class PlantNode(Node):
         u = msg.position[0] if len(msg.position) else math.nan
         stamp = ns_from_stamp(msg.header.stamp)
         j, rest = divmod(stamp, self.period_ns)
-        if not (math.isfinite(u) and abs(u) <= 1.0 and rest == 0 and 0 <= j < self.k):
+        if not (math.isfinite(u) and abs(u) <= 1.0 and rest == 0 and 0 <= j < self.k
+                and self.loop.deliver(j, u)):
             self.rejected_commands += 1
             return
         if self.k - j < _RING:
             self.rtt.add(rx - self._pub_wall[j % _RING])
-        self._cmd_by_sample[j % _CMD_RING] = (j, u)
         self._cmd_rx_ns = rx
 
     def next_deadline_ns(self) -> int | None:
@@ -229,9 +250,13 @@ class PlantNode(Node):
         k = self.k
         if k == 0:
             return 0  # now: tick 0 defines t_0
+        if self.lockstep:  # as soon as sample k-1 is answered (or none will come)
+            last = k - 1
+            if self.loop.has_answer(last) or not self.loop.expects_answer(last):
+                return 0
+            return self._pub_wall[last % _RING] + self._answer_timeout_ns
         due = self._origin_ns + k * self.period_ns
-        wanted = k - 1 - self._delay
-        if wanted < 0 or self._cmd_by_sample[wanted % _CMD_RING][0] == wanted:
+        if self.loop.next_command_ready():
             return due
         return max(due, self._last_tick_ns + self._catch_up_wait_ns)  # overdue: pace
 
@@ -256,6 +281,30 @@ class PlantNode(Node):
     def on_deadline(self, now: int) -> None:
         """Run tick k, due (or overdue and paced) at `now` (monotonic ns)."""
         self._take_commands()
+        if self.lockstep:
+            self._lockstep_tick(now)
+        else:
+            self._realtime_tick(now)
+        if self._diagnostics_due:
+            self._diagnostics_due = False
+            self._publish_diagnostics()
+
+    def _lockstep_tick(self, now: int) -> None:
+        k = self.k
+        if k > 0:
+            last = k - 1
+            if self.loop.expects_answer(last) and not self.loop.has_answer(last):
+                self._fail(f"lockstep: no answer to sample {last} (t = "
+                           f"{last * self.period_s:.3f} s) within "
+                           f"{self._answer_timeout_ns * 1e-9:g} s: the controller stalled, "
+                           f"or is gone ({self.sub_command.get_publisher_count()} command "
+                           f"writers matched)")
+                return
+            self.loop.advance()
+        self._last_tick_ns = now
+        self._publish_sample()
+
+    def _realtime_tick(self, now: int) -> None:
         self.stats.tick(now)
         if self.k == 0:
             self._origin_ns = now
@@ -270,13 +319,6 @@ class PlantNode(Node):
             self.wall_behind_ns += slip
             self.clock_slips += 1
         self._last_tick_ns = now
-        self._advance(now)
-        if self._diagnostics_due:
-            self._diagnostics_due = False
-            self._publish_diagnostics()
-
-    def _advance(self, now: int) -> None:
-        """Tick k: apply the command, integrate over T, publish y(t_k) and the truth."""
         k = self.k
         if k > 0:
             lateness = now - (self._origin_ns + k * self.period_ns)
@@ -284,15 +326,30 @@ class PlantNode(Node):
             self.max_lateness_ns = max(self.max_lateness_ns, lateness)
             if lateness > self.period_ns:
                 self.late_ticks += 1
-            self.model.step(self._command(now, k), self.period_s)
+            self.loop.advance(de_energised=self._watchdog(now))
+        self._publish_sample()
+
+    def _fail(self, reason: str) -> None:
+        """End the run with an error: logged, ERROR on /diagnostics, the node exits 1."""
+        self.failure = reason
+        self._running = False
+        self.get_logger().error(reason)
+        self._publish_diagnostics()
+
+    def _publish_sample(self) -> None:
+        """Publish y(t_k) (with the command applied over [t_(k-1), t_k]) and the truth;
+        in lockstep /clock = t_k first."""
+        k = self.k
         t_ns = k * self.period_ns
-        truth = self.model.truth()
-        y = float(self.sensor.measure(self.model.position_m)[0])
-        values = (truth.position_m[0], truth.velocity_m_s[0], truth.acceleration_m_s2[0],
-                  truth.jerk_m_s3[0], truth.load_pressure_pa[0], truth.disturbance_m_s3[0],
-                  truth.command[0])
-        self._pub_wall[k % _RING] = time.monotonic_ns()
-        self.pub_position.publish(self._msg_position.fill(t_ns, (y, values[6])))
+        truth, y = self.loop.measure()
+        values = tuple(float(truth[i, 0]) for i in _TRUTH_PUBLISHED)
+        if self.pub_clock is not None:
+            self._msg_clock.clock = stamp_from_ns(t_ns)
+            self.pub_clock.publish(self._msg_clock)
+        self._pub_wall[k % _RING] = self._last_publish_ns = time.monotonic_ns()
+        if self._first_tick_ns is None:
+            self._first_tick_ns = self._last_publish_ns
+        self.pub_position.publish(self._msg_position.fill(t_ns, (float(y[0]), values[6])))
         self.pub_truth.publish(self._msg_truth.fill(t_ns, values, str(k)))
         self.k = k + 1
         if self.k == self.run_ticks:
@@ -302,8 +359,8 @@ class PlantNode(Node):
                                    f"({self.k * self.period_s:g} s simulated)")
             self._publish_diagnostics()
 
-    def _command(self, now: int, k: int) -> float:
-        """Command for the period ending at tick k (watchdog and bookkeeping)."""
+    def _watchdog(self, now: int) -> bool:
+        """True if the valve must be de-energised: no valid command for the timeout."""
         rx = self._cmd_rx_ns
         age = math.inf if rx is None else now - rx
         if rx is not None:
@@ -316,21 +373,11 @@ class PlantNode(Node):
                 self.fail_safe_events += 1
                 self._fault_latency_ms = age * 1e-6 if rx is not None else math.nan
                 self._publish_diagnostics()
-            return 0.0
+            return True
         if self.fail_safe and rx is not None and age <= self._timeout_ns:
             self.fail_safe = False
             self._publish_diagnostics()
-        # the answer to sample k - 1 - d acts over [t_(k-1), t_k] (d = command delay);
-        # if it is not here yet, the newest earlier answer is held (a stale command)
-        wanted = k - 1 - self._delay
-        for j in range(wanted, max(self._cmd_sample, wanted - _CMD_RING + 1, -1), -1):
-            sample, u = self._cmd_by_sample[j % _CMD_RING]
-            if sample == j:
-                self._cmd_u, self._cmd_sample = u, j
-                break
-        if self._cmd_sample != wanted and wanted >= 0:
-            self.stale_commands += 1
-        return self._cmd_u
+        return False
 
     # -- diagnostics --------------------------------------------------------------------
     def _publish_diagnostics(self, final: bool = False) -> None:
@@ -341,6 +388,8 @@ class PlantNode(Node):
         rx = self._cmd_rx_ns
         values.update({
             "tick": self.k, "sim_time_s": self.k * self.period_s,
+            "run_wall_time_s": ((self._last_publish_ns - self._first_tick_ns) * 1e-9
+                                if self._first_tick_ns is not None else 0.0),
             "running": self._running, "complete": self.complete,
             "run_ticks": self.run_ticks,
             "published_position": self.k, "published_truth": self.k,
@@ -353,14 +402,16 @@ class PlantNode(Node):
             "rejected_commands": self.rejected_commands,
             "foreign_commands": self.foreign_commands,
             "command_writers": self.sub_command.get_publisher_count(),
-            "stale_commands": self.stale_commands,
+            "stale_commands": self.loop.stale_commands, "lockstep": self.lockstep,
             "fail_safe": self.fail_safe, "fail_safe_events": self.fail_safe_events,
             "fail_safe_detect_age_ms": self._fault_latency_ms,
             "core_tick_us": self._tick_cost * 1e6, "final": final,
         })
         intruders = self.foreign_commands - self._foreign_reported
         self._foreign_reported = self.foreign_commands
-        if self.fail_safe:
+        if self.failure:
+            level, text = ERROR, self.failure
+        elif self.fail_safe:
             level, text = ERROR, "valve commands timed out: valve de-energised (spool at null)"
         elif intruders or values["command_writers"] > 1:
             writers = ", ".join(sorted(
@@ -388,4 +439,4 @@ class PlantNode(Node):
         if self._dump:
             np.savez(self._dump, periods_ns=self.stats.all_periods_ns(),
                      round_trip_ns=self.rtt.all_values(), late_ticks=self.late_ticks,
-                     ticks=self.k, stale_commands=self.stale_commands)
+                     ticks=self.k, stale_commands=self.loop.stale_commands)

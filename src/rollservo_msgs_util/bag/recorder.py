@@ -14,7 +14,10 @@ Design (measured on this 2-core machine, see ``README_SECTION.md``):
   recorder that falls its queue depth behind stops acknowledging, and its reliable writers
   (1 s of history) then lose data for good (measured: 65 % of a run).
 * ``log_time`` = rmw ``received_timestamp``, ``publish_time`` = rmw ``source_timestamp``
-  (ns, system clock), both from the message info of the raw take.
+  (ns, system clock), both from the message info of the raw take. With ``use_sim_time``
+  (rosbag2's ``--use-sim-time``; the lockstep rig) ``log_time`` is the newest ``/clock``
+  time recorded when the message is taken (``/clock`` is taken first at every wake-up), so
+  the bag's time line is simulated time.
 * On stop, messages already queued in the subscriptions are drained (until 50 ms pass
   without one, at most 0.5 s) before the bag is closed.
 """
@@ -23,6 +26,7 @@ from __future__ import annotations
 
 import os
 import re
+import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -85,6 +89,13 @@ def request_for_offers(offers: list[QoSProfile], depth: int) -> QoSProfile:
     )
 
 
+def _clock_ns(data: bytes) -> int:
+    """Time of a serialised rosgraph_msgs/Clock (CDR: int32 sec, uint32 nanosec), ns."""
+    order = "<" if data[1] == 1 else ">"
+    sec, nanosec = struct.unpack_from(order + "iI", data, 4)
+    return sec * 1_000_000_000 + nanosec
+
+
 @dataclass
 class _Recorded:
     topic: str
@@ -137,6 +148,7 @@ class Recorder:
         discovery_interval_s: float = 0.5,
         flush_interval_s: float = 0.5,
         rt_priority: int = 0,
+        use_sim_time: bool = False,
     ) -> None:
         try:
             self._exclude = re.compile(exclude) if exclude else None
@@ -148,6 +160,8 @@ class Recorder:
         self._queue_depth = queue_depth
         self._discovery_interval_s = discovery_interval_s
         self._rt_priority = rt_priority
+        self._use_sim_time = bool(use_sim_time)
+        self._sim_time_ns = 0
         self._stop = False
         self._recorded: dict[str, _Recorded] = {}
         self._skipped: set[str] = set()
@@ -235,7 +249,7 @@ class Recorder:
         A bare rcl wait set instead of an rclpy executor: the executor's per-message
         Python bookkeeping was ~80 % of the recorder's CPU (py-spy).
         """
-        recorded = list(self._recorded.values())
+        recorded = sorted(self._recorded.values(), key=lambda r: r.topic != "/clock")
         if not recorded:
             time.sleep(timeout_s)
             return 0
@@ -258,8 +272,12 @@ class Recorder:
                         break
                     data, info = message
                     received = info.get("received_timestamp") or time.time_ns()
-                    self.writer.write(r.topic, data, received,
-                                      info.get("source_timestamp") or received)
+                    sent = info.get("source_timestamp") or received
+                    if self._use_sim_time:
+                        if r.topic == "/clock":
+                            self._sim_time_ns = max(self._sim_time_ns, _clock_ns(data))
+                        received = self._sim_time_ns
+                    self.writer.write(r.topic, data, received, sent)
                     taken += 1
         return taken
 

@@ -1,0 +1,225 @@
+"""The closed loop of the rig, defined once for every clock.
+
+Sample k is taken at t_k = k T. The loop is two halves that only exchange messages:
+
+* `PlantLoop` — the cylinder model, the sensor and the command-delay buffer: `measure`
+  gives the truth and y_k at t_k, `deliver` takes the controller's answer to a sample,
+  `advance` integrates [t_k, t_(k+1)] with the answer to sample k - d held
+  (d = ``scenario.command_delay_periods``), or the newest earlier answer that has arrived
+  if it has not (a stale command; u = 0 before the first).
+* `ControllerLoop` — the controller and its aim: `answer` runs
+  ``Controller.step(y_k, x_d(t_k + d T), applied)`` (it aims at the period its command acts
+  in; `applied` is the command the plant reports it applied over [t_(k-1), t_k]); a sample
+  that never came is predicted across (`coast`).
+
+`rollservo_core.simulator.simulate` connects the halves directly (offline, on a counter);
+the plant and controller nodes each run one half and exchange y_k and u_k as ROS messages,
+in lockstep (the plant waits for the answer to sample k before it integrates) or in real
+time (a 1 kHz wall-clock tick; what has not arrived in time is held). The seeded timing
+faults of ``scenario.timing`` (`rollservo_core.faults`) act inside the halves, so every
+clock sees the same ones.
+
+Also here, for every consumer of a run: the start position, the run metadata a report
+needs (`run_metadata`) and the residual the ESO's z4 estimates (`disturbance_residual`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from rollservo_controller.controllers import Controller, coast, make_controller
+from rollservo_controller.reference import ReferenceParams, reference_position
+from rollservo_core.faults import TimingFaults
+from rollservo_core.scenario import Scenario
+from rollservo_plant.loading import LoadSchedule
+from rollservo_plant.model import ServoCylinder
+from rollservo_plant.params import PlantParams
+from rollservo_plant.sensor import PositionSensor
+
+COMMAND_ROW = ServoCylinder.TRUTH_ROWS.index("command")
+"""Row of the truth array with the command applied over the last period."""
+ANSWERS_KEPT = 256
+"""Answers the plant keeps by sample index (an answer older than this is never applied)."""
+
+
+def start_position(reference: ReferenceParams) -> float:
+    """Where a run starts, m: at rest on the reference at t = 0 (a step: before it)."""
+    x0 = reference.offset_m if reference.kind == "step" else reference_position(reference, 0.0)
+    return float(x0) if math.isfinite(x0) else 0.0
+
+
+def sample_time(k: int, period_s: float) -> float:
+    """t_k = k T, s (the one expression every half uses, so they agree to the bit)."""
+    return k * period_s
+
+
+def run_metadata(scenario: Scenario, controller: str, *, duration_s: float | None = None
+                 ) -> dict[str, Any]:
+    """What a report of a run needs besides the samples (JSON-ready); `duration_s`
+    overrides the scenario's."""
+    ref, run, load = scenario.reference, scenario.run, scenario.load
+    load_step = LoadSchedule(load, [scenario.plant.spring_stiffness_n_per_m]).has_step
+    return {"scenario": scenario.name, "controller": controller,
+            "control_period_s": float(run.control_period_s),
+            "settle_time_s": float(run.settle_time_s), "duration_s": float(run.duration_s if duration_s is None else duration_s),
+            "reference_kind": str(ref.kind), "step_time_s": float(ref.step_time_s),
+            "amplitude_m": 0.0 if ref.kind == "constant" else abs(float(ref.amplitude_m)),
+            "load_step_time_s": float(load.step_time_s) if load_step else None}
+
+
+def disturbance_residual(known_model: Sequence[float], *, jerk, command, position,
+                         velocity, acceleration):
+    """What z4 estimates: x''' - b0 u - a1 x - a2 x' - a3 x'' (u held since t_(k-1)),
+    with (a1, a2, a3, b0) = ``known_model``, the terms the controller compensates itself."""
+    a1, a2, a3, b0 = (np.asarray(v, dtype=float) for v in known_model)
+    return jerk - b0 * command - a1 * position - a2 * velocity - a3 * acceleration
+
+
+class PlantLoop:
+    """Plant half of the loop: model, sensor, command-delay buffer, late-command faults.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Plant, load, sensor, timing and faults.
+    plants : sequence of PlantParams, optional
+        A batch of rigs with these parameters (default: one nominal rig).
+    """
+
+    def __init__(self, scenario: Scenario, plants: Sequence[PlantParams] | None = None
+                 ) -> None:
+        run = scenario.run
+        self.scenario = scenario
+        self.period_s = run.control_period_s
+        self.delay = run.command_delay_periods
+        params = list(plants) if plants is not None else [scenario.plant]
+        self.batch = len(params)
+        self.model = ServoCylinder(params, scenario.load, variant=run.plant_model,
+                                   substeps=run.plant_substeps)
+        self.sensor = PositionSensor(scenario.sensor, run.seed)
+        self.faults = TimingFaults(scenario.timing, run.seed)
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to t = 0 at the start position, no answer received."""
+        self.model.reset(position_m=start_position(self.scenario.reference))
+        self.sensor.reset()
+        self.k = 0
+        self.held_sample = -1
+        self.held_u = np.zeros(self.batch)
+        self.stale_commands = 0
+        self._answers: list[tuple[int, np.ndarray | None]] = [(-1, None)] * ANSWERS_KEPT
+
+    def measure(self, truth: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Sample k: the truth rows (`ServoCylinder.TRUTH_ROWS`, (8, N), written into
+        `truth` if given) and the measured position y_k (N,), m."""
+        truth = self.model.truth_array(truth)
+        return truth, self.sensor.measure(self.model.position_m)
+
+    def expects_answer(self, j: int) -> bool:
+        """Whether an answer to sample `j` will come (not a sample the controller misses)."""
+        return j >= 0 and not self.faults.missed(j)
+
+    def deliver(self, j: int, u: np.ndarray | float) -> bool:
+        """Keep the controller's answer to sample `j` (0 <= j <= k); False if refused."""
+        if not 0 <= j <= self.k or self.faults.missed(j):
+            return False
+        self._answers[j % ANSWERS_KEPT] = (j, np.broadcast_to(np.asarray(u, float),
+                                                              (self.batch,)).copy())
+        return True
+
+    def has_answer(self, j: int) -> bool:
+        """The answer to sample `j` is here (whether or not it counts as late)."""
+        return self._answers[j % ANSWERS_KEPT][0] == j
+
+    @property
+    def wanted_sample(self) -> int:
+        """The sample whose answer acts over [t_k, t_(k+1)]: k - d (negative: none yet)."""
+        return self.k - self.delay
+
+    def next_command_ready(self) -> bool:
+        """`advance` would apply the wanted answer now (it is here, or none will come)."""
+        j = self.wanted_sample
+        return j < 0 or not self.expects_answer(j) or self.has_answer(j)
+
+    def _choose(self) -> None:
+        """Hold the newest answer in (held, wanted] that has arrived by now: an answer to j
+        that is ``faults.late(j)`` periods late counts from sample j + late."""
+        wanted = self.wanted_sample
+        stop = max(self.held_sample, wanted - ANSWERS_KEPT, -1)
+        for j in range(wanted, stop, -1):
+            sample, u = self._answers[j % ANSWERS_KEPT]
+            if sample == j and j + self.faults.late(j) <= wanted:
+                self.held_sample, self.held_u = j, u
+                break
+        if wanted >= 0 and self.held_sample != wanted:
+            self.stale_commands += 1
+
+    def advance(self, *, de_energised: bool = False) -> np.ndarray:
+        """Integrate [t_k, t_(k+1)] with the chosen command (u = 0 if `de_energised`: the
+        fail-safe of the real-time plant) and move to sample k + 1; returns the command."""
+        self._choose()
+        u = np.zeros(self.batch) if de_energised else self.held_u
+        self.model.step(u, self.period_s)
+        self.k += 1
+        return u
+
+
+class ControllerLoop:
+    """Controller half of the loop: the controller, its aim, missed-sample faults.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Reference, timing, faults, gains and the nominal plant model.
+    controller : str
+        One of `rollservo_controller.controllers.CONTROLLERS`.
+    batch : int
+        Rigs controlled at once (one controller state each).
+    """
+
+    def __init__(self, scenario: Scenario, controller: str, batch: int = 1) -> None:
+        run = scenario.run
+        self.scenario = scenario
+        self.name = controller
+        self.period_s = run.control_period_s
+        self.delay = run.command_delay_periods
+        self.ctrl: Controller = make_controller(
+            controller, scenario.controllers, self.period_s, batch, plant=scenario.plant,
+            loop_delay_samples=scenario.loop_delay_samples,
+            command_delay_periods=run.command_delay_periods)
+        self.faults = TimingFaults(scenario.timing, run.seed)
+        self.reset()
+
+    def reset(self, position_m: float | np.ndarray | None = None) -> None:
+        """Restart the controller at rest at `position_m` (default: the start position)."""
+        self.ctrl.reset(start_position(self.scenario.reference) if position_m is None
+                        else position_m)
+
+    def reference(self, k: int) -> float:
+        """x_d(t_k), m: what sample k is judged against."""
+        return reference_position(self.scenario.reference, sample_time(k, self.period_s))
+
+    def aim(self, k: int) -> float:
+        """x_d(t_k + d T), m: where the answer to sample k acts."""
+        return reference_position(self.scenario.reference,
+                                  sample_time(k, self.period_s) + self.delay * self.period_s)
+
+    def answer(self, k: int, y: np.ndarray | float, applied: np.ndarray | float | None,
+               aim: float | None = None) -> np.ndarray | None:
+        """The command answering sample k (measured `y`, m; `applied`: the command the
+        plant applied over [t_(k-1), t_k], or None if not known), aiming at `aim` (default
+        `aim(k)`); None if sample k is one the controller misses (it coasts instead)."""
+        aim = self.aim(k) if aim is None else aim
+        if self.faults.missed(k):
+            self.coast(aim)
+            return None
+        return self.ctrl.step(y, aim, applied)
+
+    def coast(self, aim: float | np.ndarray) -> None:
+        """Predict across a sample that never came (the plant holds the last command)."""
+        coast(self.ctrl, aim)
