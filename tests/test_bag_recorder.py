@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import queue
-import random
 import resource
 import signal
 import subprocess
@@ -69,17 +68,6 @@ print(json.dumps({"sent": {"/joint_states": n, "/late_value": late_sent}, "acked
 node.destroy_node()
 rclpy.shutdown()
 '''
-
-_used_domains: set[int] = set()
-
-
-@pytest.fixture
-def domain_id() -> int:
-    while (d := random.randint(100, 149)) in _used_domains:
-        pass
-    _used_domains.add(d)
-    return d
-
 
 class Proc:
     """A subprocess whose stdout lines are collected by a thread."""

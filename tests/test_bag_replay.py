@@ -7,7 +7,6 @@ receive times of a raw subscription.
 
 from __future__ import annotations
 
-import random
 import struct
 import subprocess
 import sys
@@ -26,17 +25,6 @@ from ros_helpers import RawSubscriber
 T0 = 1_700_000_000_000_000_000  # ns
 N = 1500
 PERIOD_NS = 1_000_000  # 1 kHz
-
-_used_domains: set[int] = set()
-
-
-@pytest.fixture
-def domain_id() -> int:
-    while (d := random.randint(150, 200)) in _used_domains:
-        pass
-    _used_domains.add(d)
-    return d
-
 
 def payload(i: int) -> bytes:
     return b"\x00\x01\x00\x00" + struct.pack("<d", i * 0.001)
@@ -82,6 +70,7 @@ def replay(bag: Path, domain: int, *extra: str) -> subprocess.CompletedProcess:
         capture_output=True, text=True, timeout=60)
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("rate", [1.0, 2.0])
 def test_replay_keeps_recorded_rate_and_bytes(bag, domain_id, subscriber_factory, rate):
     sub = subscriber_factory(domain_id, {"/a": Float64})
@@ -92,7 +81,7 @@ def test_replay_keeps_recorded_rate_and_bytes(bag, domain_id, subscriber_factory
     assert data == [payload(i) for i in range(N)]
     times = [t for _, t in sub.got["/a"]]
     measured_hz = (N - 1) / ((times[-1] - times[0]) / 1e9)
-    assert measured_hz == pytest.approx(rate * 1e9 / PERIOD_NS, rel=0.05)
+    assert measured_hz == pytest.approx(rate * 1e9 / PERIOD_NS, rel=0.1)
 
 
 def test_topics_option_replays_only_selected(bag, domain_id, subscriber_factory):

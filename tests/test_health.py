@@ -88,6 +88,16 @@ def test_stale_commands_and_missed_samples_count_together_against_the_bound(stal
         assert problems[0].startswith("loop faults beyond the bound")
 
 
+def test_the_scenarios_own_timing_faults_do_not_count_against_the_bound():
+    # 6 % stale and 1 % missed, all of them drawn by scenario.timing on purpose
+    _, problems = _assess(_plant(stale_commands=600, injected_late_commands=600),
+                          _controller(missed_samples=100, injected_missed_samples=100))
+    assert problems == []
+    _, problems = _assess(_plant(stale_commands=700, injected_late_commands=600),
+                          _controller(missed_samples=100, injected_missed_samples=90))
+    assert len(problems) == 1 and "100 stale commands + 10 samples" in problems[0]
+
+
 def test_simulated_time_behind_the_wall_clock_beyond_10_ms_is_reported():
     _, problems = _assess(plant=_plant(sim_time_behind_s=0.0123, clock_slips=1))
     assert "1 clock slip(s): the plant stalled for more than it could catch up" in problems

@@ -1,11 +1,14 @@
 """Linear ADRC (rollservo_controller.ladrc): gains, observer poles, tracking, bad input.
 
-Closed-loop tests run the physical plant (eq. 1-4, RK4, 10 sub-steps) at a 1 ms control
-period; the controller only sees the measured position.
+Closed-loop tests run ``ladrc`` with the parameter sets they build through
+`rollservo_core.simulator.simulate` on the shipped no_load_sine scenario (the loop of
+`rollservo_core.loop`: physical plant eq. 1-4, RK4, 10 sub-steps, 1 ms control period, one
+period of command delay); the controller only sees the measured position.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -15,9 +18,10 @@ from rollservo_controller.ladrc import (LadrcParams, LinearAdrc, bandwidth_gains
                                         reduced_model)
 from rollservo_controller.td import TdParams
 from rollservo_core.errors import ParameterError
+from rollservo_core.metrics import compute_metrics
 from rollservo_core.params import build
-from rollservo_plant.loading import LoadParams
-from rollservo_plant.model import ServoCylinder
+from rollservo_core.scenario import load_scenario
+from rollservo_core.simulator import simulate
 from rollservo_plant.params import PlantParams
 
 T = 1.0e-3
@@ -26,16 +30,15 @@ TD = TdParams(filter_factor_s=1.0e-3)
 
 
 def _max_error_after(params: LadrcParams, duration_s: float = 3.0, settle_s: float = 2.0):
-    """Max |x_d - x| after `settle_s` on a 1 mm sine, no load, F_d = 75 kN cos t."""
-    plant = ServoCylinder(NO_LOAD, LoadParams(disturbance_amplitude_n=75e3), substeps=10)
-    ctl = LinearAdrc(params, TD, NO_LOAD, T)
-    err = 0.0
-    for k in range(int(round(duration_s / T))):
-        xd = 1e-3 * math.sin(k * T)
-        if k * T >= settle_s:
-            err = max(err, abs(xd - plant.position_m[0]))
-        plant.step(ctl.step(plant.position_m, xd), T)
-    return err
+    """Max |x_d - x| after `settle_s` of ladrc with `params` and `TD` on no_load_sine
+    (1 mm sine, k = 0, F_d = 75 kN cos t)."""
+    sc = load_scenario("no_load_sine")
+    sc = dataclasses.replace(sc, run=dataclasses.replace(sc.run, settle_time_s=settle_s),
+                             controllers=dataclasses.replace(sc.controllers, ladrc=params,
+                                                             td=TD))
+    m = compute_metrics(simulate(sc, "ladrc", duration_s=duration_s)[0])
+    assert m["finite"]
+    return m["max_abs_error_after_settle_m"]
 
 
 @pytest.mark.parametrize("order, expected", [
@@ -69,12 +72,15 @@ def test_first_order_input_gain_is_the_valve_velocity_gain():
     assert b0 == pytest.approx(k_v, rel=1e-3)
 
 
-def test_default_tracks_the_no_load_sine_within_a_quarter_percent():
-    assert _max_error_after(LadrcParams()) <= 0.0025e-3
+def test_default_tracks_the_no_load_sine_within_ten_nanometres():
+    """Code defaults (100/500 rad/s): measured 0.00022 um (the one-period reference advance
+    cancels the TD's 1 ms lag; 0.99 um without command delay)."""
+    assert _max_error_after(LadrcParams()) <= 0.01e-6
 
 
 def test_exact_leso_is_stable_where_the_euler_leso_is_not():
-    """Model-free third order at w_c = 234 rad/s, w_o = 5 w_c (PAPER-NOTES' limits)."""
+    """Model-free third order at w_c = 234 rad/s, w_o = 5 w_c (PAPER-NOTES' limits):
+    measured 5.7 um (ZOH) and 1.1 mm, the valve saturated (Euler)."""
     base = dict(order=3, bandwidth_rad_s=234.0, observer_bandwidth_rad_s=1170.0)
     zoh = _max_error_after(LadrcParams(**base, discretisation="zoh"))
     euler = _max_error_after(LadrcParams(**base, discretisation="euler",

@@ -1,7 +1,9 @@
 """Model-assisted ZOH ESO and discrete NTSMC law (rollservo_controller.model_eso).
 
-Closed-loop tests run the physical plant (eq. 1-4, RK4, 10 sub-steps) at a 1 ms control
-period; the controller only sees the (optionally noisy) measured position.
+Closed-loop tests run ``ntsmc_adrc`` through `rollservo_core.simulator.simulate` (the loop
+of `rollservo_core.loop`: physical plant eq. 1-4, RK4, 10 sub-steps, 1 ms control period,
+the shipped scenarios' one period of command delay and their sensor) with the tuned gains
+of config/controllers.yaml; the controller only sees the measured position.
 """
 
 from __future__ import annotations
@@ -29,22 +31,14 @@ T = 1.0e-3
 NO_LOAD = PlantParams(spring_stiffness_n_per_m=0.0)
 
 
-def _closed_loop(true_plants, nominal, load, reference, duration_s, noise_m=0.0, seed=0):
-    """Run ModelAssistedNtsmcAdrc on ServoCylinder; returns t, x_d, x (N cols), u."""
-    plant = ServoCylinder(true_plants, load, substeps=10)
-    ctl = ModelAssistedNtsmcAdrc(ModelNtsmcAdrcConfig(), nominal, T, plant.batch)
-    rng = np.random.default_rng(seed)
-    n = int(round(duration_s / T))
-    t = np.arange(n) * T
-    xd = np.array([reference(tk) for tk in t])
-    x = np.empty((n, plant.batch))
-    u = np.empty((n, plant.batch))
-    for k in range(n):
-        y = plant.position_m + noise_m * rng.standard_normal(plant.batch)
-        u[k] = ctl.step(y, xd[k])
-        x[k] = plant.position_m
-        plant.step(u[k], T)
-    return t, xd, x, u
+def _closed_loop(name, duration_s, *, plants=None, **parts):
+    """ntsmc_adrc on the shipped scenario `name` for `duration_s` via `simulate`; each
+    keyword in `parts` (run, reference, load, sensor) maps to the fields replaced in that
+    part of the scenario. One `TimeSeries` per rig in `plants` (default the nominal one)."""
+    sc = load_scenario(name)
+    sc = dataclasses.replace(sc, **{key: dataclasses.replace(getattr(sc, key), **fields)
+                                    for key, fields in parts.items()})
+    return simulate(sc, "ntsmc_adrc", duration_s=duration_s, plants=plants)
 
 
 def test_expm_matches_closed_form():
@@ -139,42 +133,51 @@ def test_reaching_gain_beyond_one_period_is_rejected():
 
 
 def test_no_load_sine_tracks_within_one_percent():
-    """1 mm sine, k = 0, F_d = 75 kN cos t: max |x_d - x| after 2 s <= 1 % of 1 mm."""
-    t, xd, x, _ = _closed_loop([NO_LOAD], NO_LOAD, LoadParams(disturbance_amplitude_n=75e3),
-                               lambda tk: 1e-3 * math.sin(tk), 8.0)
-    err = np.abs(xd[:, None] - x)[t >= 2.0].max()
-    assert err <= 0.01 * 1e-3
+    """no_load_sine: 1 mm sine, k = 0, F_d = 75 kN cos t: max |x_d - x| after 2 s <= 1 % of
+    1 mm (measured 1.0 um, the TD-lag floor)."""
+    m = compute_metrics(_closed_loop("no_load_sine", 8.0)[0])
+    assert m["finite"]
+    assert m["max_abs_error_after_settle_m"] <= 0.01 * 1e-3
 
 
 def test_loaded_sine_with_noise_tracks_within_two_percent():
-    """0.5 mm sine, k = 2.5e9, F_L = 2 MN, F_d = 11.94 kN cos 2 pi t, 1 um noise: <= 2 %."""
-    load = LoadParams(force_n=2e6, disturbance_amplitude_n=11.94e3,
-                      disturbance_angular_frequency_rad_s=2.0 * math.pi)
-    t, xd, x, _ = _closed_loop([PlantParams()], PlantParams(), load,
-                               lambda tk: 0.5e-3 * math.sin(tk), 8.0, noise_m=1e-6, seed=3)
-    err = np.abs(xd[:, None] - x)[t >= 2.0].max()
-    assert err <= 0.02 * 0.5e-3
+    """load_noise: 0.5 mm sine, k = 2.5e9, F_L = 2 MN, F_d = 11.94 kN cos 2 pi t, 1 um
+    noise (seed 3): max |x_d - x| after 2 s <= 2 % of 0.5 mm (measured 3.98 um)."""
+    m = compute_metrics(_closed_loop("load_noise", 8.0, run={"seed": 3})[0])
+    assert m["finite"]
+    assert m["max_abs_error_after_settle_m"] <= 0.02 * 0.5e-3
 
 
 def test_step_settles_within_100_ms_without_overshoot():
-    t, xd, x, _ = _closed_loop([NO_LOAD], NO_LOAD, LoadParams(), lambda tk: 1e-3, 0.3)
-    x = x[:, 0]
+    """no_load_step (F_d = 75 kN cos t) with the 1 mm step at t = 0 from rest at 0: inside
+    the 2 % band from 100 ms on (measured 60 ms) and peak <= 1.05 mm (measured 1.0000003 mm).
+    (compute_metrics takes the start of a step from x_d[0], already 1 mm at t = 0, hence
+    computed here.)"""
+    ts = _closed_loop("no_load_step", 0.3,
+                      reference={"offset_m": 0.0, "amplitude_m": 1e-3, "step_time_s": 0.0})[0]
+    x = ts["x"]
+    assert x[0] == 0.0 and np.all(ts["x_d"] == 1e-3)
     outside = np.nonzero(np.abs(x - 1e-3) > 0.02e-3)[0]
-    assert t[outside[-1] + 1] <= 0.1
+    assert outside.size and outside[-1] + 1 < x.size  # left the start, settled in the run
+    assert ts.t[outside[-1] + 1] <= 0.1
     assert x.max() <= 1.05e-3
 
 
 def test_no_load_sine_robust_to_plant_parameter_errors():
-    """Observer and law use nominal parameters; the rigs have m, beta_e +/-30 %, p_s +/-10 %."""
+    """Observer and law use the nominal no_load_sine plant; the rigs have m, beta_e +/-30 %,
+    p_s +/-10 % (measured 1.0 um on every rig; bound 1 % of 1 mm)."""
+    nominal = load_scenario("no_load_sine").plant
     changes = [dict(mass_kg=1950.0, bulk_modulus_pa=4.9e8, supply_pressure_pa=3.42e7),
                dict(mass_kg=1050.0, bulk_modulus_pa=9.1e8, supply_pressure_pa=4.18e7),
                dict(mass_kg=1950.0, bulk_modulus_pa=9.1e8, supply_pressure_pa=3.42e7),
                dict(mass_kg=1050.0, bulk_modulus_pa=4.9e8, supply_pressure_pa=4.18e7)]
-    rigs = [dataclasses.replace(NO_LOAD, **c) for c in changes]
-    t, xd, x, _ = _closed_loop(rigs, NO_LOAD, LoadParams(disturbance_amplitude_n=75e3),
-                               lambda tk: 1e-3 * math.sin(tk), 8.0)
-    err = np.abs(xd[:, None] - x)[t >= 2.0].max(axis=0)
-    assert np.all(err <= 0.01 * 1e-3)
+    rigs = [dataclasses.replace(nominal, **c) for c in changes]
+    runs = _closed_loop("no_load_sine", 8.0, plants=rigs)
+    assert len(runs) == len(rigs)
+    for ts in runs:
+        m = compute_metrics(ts)
+        assert m["finite"]
+        assert m["max_abs_error_after_settle_m"] <= 0.01 * 1e-3
 
 
 # ----------------------------------------------------------------------------------------

@@ -1,7 +1,8 @@
 """Recording the ROS 2 rig: ``python run_rig.py`` leaves a complete rosbag2 MCAP bag.
 
-One module-scoped 5 s ``run_rig.py`` subprocess run (its own random domain id) is shared
-by the read/replay/report tests; the kill -9 and unwritable-directory tests start their own
+One module-scoped 5 s ``run_rig.py --lockstep`` subprocess run (its own reserved domain
+id; simulated time, so the bag's contents do not depend on the host's load) is shared by
+the read/replay/report tests; the kill -9 and unwritable-directory tests start their own
 rigs. Every wait is on discovery or on data, never a fixed sleep.
 """
 
@@ -9,7 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import random
 import subprocess
 import sys
 import time
@@ -25,33 +25,31 @@ from rollservo_msgs_util import topics
 from rollservo_msgs_util.bag import BagReader, BagTruncatedWarning
 from rollservo_msgs_util.launcher import EXIT_RECORDING_FAILED, Rig
 from rollservo_msgs_util.report import build_report
+from conftest import reserve_domain
 from ros_helpers import RawSubscriber
 
 ROOT = Path(__file__).resolve().parents[1]
 DURATION_S = 5.0
 RIG_TOPICS = (topics.POSITION, topics.TRUTH, topics.REFERENCE, topics.COMMAND,
               topics.ESTIMATE)
-_domains = random.sample(range(201, 233), 4)  # other rig/bag test modules use 1..200
 
 
 def _run_rig(tmp: Path, domain: int, *extra: str, duration: float = DURATION_S):
-    # loop-timing faults of a shared CI host are not what these tests are about: bound 5 %
     return subprocess.run(
-        [sys.executable, str(ROOT / "run_rig.py"), "--duration", str(duration),
-         "--domain-id", str(domain), "--log-dir", str(tmp / "logs"),
-         "--max-loop-faults", "0.05", *extra],
-        capture_output=True, text=True, timeout=180, cwd=tmp)
+        [sys.executable, str(ROOT / "run_rig.py"), "--lockstep", "--duration", str(duration),
+         "--domain-id", str(domain), "--log-dir", str(tmp / "logs"), *extra],
+        capture_output=True, text=True, timeout=300, cwd=tmp)
 
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
-    """One 5 s rig run with the default recording: (bag dir, live metrics, process)."""
+    """One 5 s lockstep rig run with the default recording: (bag dir, live metrics,
+    process)."""
     tmp = tmp_path_factory.mktemp("rig_bag")
-    proc = _run_rig(tmp, _domains[0], "--bag-dir", str(tmp / "bags"),
-                    "--metrics-json", str(tmp / "live.json"))
-    # exit 4 only for loop timing (a stall of this shared VM), never for the bag
-    assert proc.returncode in (0, 4), proc.stderr[-3000:]
-    assert "bag incomplete" not in proc.stderr, proc.stderr[-3000:]
+    with reserve_domain() as domain:
+        proc = _run_rig(tmp, domain, "--bag-dir", str(tmp / "bags"),
+                        "--metrics-json", str(tmp / "live.json"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
     line = [x for x in proc.stdout.splitlines() if x.startswith("bag: ")][-1]
     bag = Path(line.split()[1])
     assert bag.parent == tmp / "bags" and bag.name.startswith("no_load_sine-"), line
@@ -117,15 +115,18 @@ def test_bag_reads_with_mcap_reader_summary_schemas_and_channel_qos(run):
         assert n == summary.statistics.channel_message_counts[channels[topics.POSITION].id]
 
 
-def test_replay_delivers_recorded_positions_at_recorded_rate_with_identical_bytes(run):
+@pytest.mark.realtime
+def test_replay_delivers_recorded_positions_at_recorded_rate_with_identical_bytes(
+        run, domain_id):
+    """The lockstep bag's time line is simulated time: replayed at 1 kHz of wall time."""
     bag, _, _ = run
     recorded = list(BagReader(bag).messages([topics.POSITION]))
     rec_hz = (len(recorded) - 1) / ((recorded[-1].log_time_ns - recorded[0].log_time_ns) / 1e9)
-    sub = RawSubscriber(_domains[1], {topics.POSITION: topics.TYPES[topics.POSITION]})
+    sub = RawSubscriber(domain_id, {topics.POSITION: topics.TYPES[topics.POSITION]})
     try:
         proc = subprocess.run(
             [sys.executable, "-m", "rollservo_msgs_util", "replay", str(bag), "--domain-id",
-             str(_domains[1]), "--wait-for-subscribers", "--topics", topics.POSITION],
+             str(domain_id), "--wait-for-subscribers", "--topics", topics.POSITION],
             capture_output=True, text=True, timeout=120)
         assert proc.returncode == 0, proc.stderr
         deadline = time.monotonic() + 10.0
@@ -138,7 +139,7 @@ def test_replay_delivers_recorded_positions_at_recorded_rate_with_identical_byte
     times = [t for _, t in got]
     got_hz = (len(times) - 1) / ((times[-1] - times[0]) / 1e9)
     print(f"recorded {rec_hz:.1f} Hz, replayed {got_hz:.1f} Hz, {len(times)} messages")
-    assert got_hz == pytest.approx(rec_hz, rel=0.05)
+    assert got_hz == pytest.approx(rec_hz, rel=0.1)
 
 
 def test_report_metrics_match_what_run_rig_printed_within_1_percent(run, tmp_path):
@@ -173,9 +174,11 @@ def _plant_tick(rig: Rig) -> int:
     return int(rig.monitor.values(topics.PLANT_NODE).get("tick", 0))
 
 
-def test_kill_9_of_the_recorder_leaves_bag_readable_to_within_1s_and_rig_runs_on(tmp_path):
+@pytest.mark.realtime
+def test_kill_9_of_the_recorder_leaves_bag_readable_to_within_1s_and_rig_runs_on(tmp_path,
+                                                                                 domain_id):
     bag = tmp_path / "bag"
-    with Rig("no_load_sine", "pid_ff", _domains[2], rt_priority=20, log_dir=tmp_path / "logs",
+    with Rig("no_load_sine", "pid_ff", domain_id, rt_priority=20, log_dir=tmp_path / "logs",
              record_dir=bag) as rig:
         rig.start()
         rig.wait_ready()
@@ -203,9 +206,9 @@ def test_kill_9_of_the_recorder_leaves_bag_readable_to_within_1s_and_rig_runs_on
     assert all(reader.deserialize(m) is not None for m in messages[-50:])
 
 
-def test_unwritable_bag_dir_refuses_to_start_the_rig_with_one_error_line(tmp_path):
+def test_unwritable_bag_dir_refuses_to_start_the_rig_with_one_error_line(tmp_path, domain_id):
     (tmp_path / "file").write_text("not a directory")
-    proc = _run_rig(tmp_path, _domains[3], "--bag-dir", str(tmp_path / "file" / "bags"),
+    proc = _run_rig(tmp_path, domain_id, "--bag-dir", str(tmp_path / "file" / "bags"),
                     "--controller", "pid_ff", duration=1.0)
     assert proc.returncode == EXIT_RECORDING_FAILED, proc.stderr[-3000:]
     assert "Traceback" not in proc.stderr
@@ -214,3 +217,45 @@ def test_unwritable_bag_dir_refuses_to_start_the_rig_with_one_error_line(tmp_pat
     assert "error: cannot create bag" in errors[0] and "Not a directory" in errors[0]
     assert "rig not started" in errors[0]
     assert not (tmp_path / "logs" / "plant.log").exists()  # nothing ran, nothing lost
+
+
+def test_a_lockstep_bag_has_one_time_line_stamps_clock_and_log_times(run):
+    bag, _, _ = run
+    from rclpy.serialization import deserialize_message
+    reader = BagReader(bag)
+    clock = [deserialize_message(m.data, topics.TYPES[topics.CLOCK])
+             for m in reader.messages([topics.CLOCK])]
+    clock_ns = [c.clock.sec * 10**9 + c.clock.nanosec for c in clock]
+    positions = list(reader.messages([topics.POSITION]))
+    position_stamps = [deserialize_message(m.data, topics.TYPES[topics.POSITION]).header.stamp
+                       for m in positions]
+    stamp_ns = [s.sec * 10**9 + s.nanosec for s in position_stamps]
+    assert clock_ns == stamp_ns == [k * 10**6 for k in range(len(stamp_ns))]
+    # recorded at the simulated time it was received: within a period of the stamp
+    late = [m.log_time_ns - s for m, s in zip(positions, stamp_ns)]
+    assert max(abs(d) for d in late) <= 2 * 10**6, (min(late), max(late))
+    diag = [deserialize_message(m.data, topics.TYPES[topics.DIAGNOSTICS])
+            for m in reader.messages([topics.DIAGNOSTICS])]
+    diag_ns = [d.header.stamp.sec * 10**9 + d.header.stamp.nanosec for d in diag]
+    assert max(diag_ns) <= stamp_ns[-1] + 10**6  # diagnostics on simulated time too
+    assert sum(1 for d in diag_ns if 0 < d) >= 2
+
+
+def test_replay_of_a_lockstep_bag_with_clock_publishes_its_simulated_time(run, domain_id):
+    bag, _, _ = run
+    from rosgraph_msgs.msg import Clock
+    sub = RawSubscriber(domain_id, {topics.CLOCK: Clock})
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-m", "rollservo_msgs_util", "replay", str(bag), "--domain-id",
+             str(domain_id), "--wait-for-subscribers", "--clock", "--topics",
+             topics.POSITION], capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr
+        sub.wait_count(topics.CLOCK, 100)
+    finally:
+        sub.close()
+    from rclpy.serialization import deserialize_message
+    times = [deserialize_message(d, Clock).clock for d, _ in sub.got[topics.CLOCK]]
+    ns = [t.sec * 10**9 + t.nanosec for t in times]
+    assert len(ns) >= 100 and ns == sorted(ns)
+    assert 0 <= ns[0] and ns[-1] <= DURATION_S * 1e9

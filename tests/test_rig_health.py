@@ -1,31 +1,34 @@
 """``run_rig.py`` fails loudly: a run that cannot be trusted exits non-zero with one line
 per reason, and a second rig on a domain refuses to start.
 
-Each test runs ``run_rig.py`` as a user would (a subprocess on its own random domain) and
-disturbs it the way users do: Ctrl-C, a recorder that stops, a second rig.
+Each test runs ``run_rig.py`` as a user would (a subprocess on its own reserved domain)
+and disturbs it the way users do: Ctrl-C, a recorder that stops, a second rig. In lockstep
+unless what is tested needs the wall clock (marked ``realtime``).
 """
 
 from __future__ import annotations
 
 import json
 import os
-import random
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from rollservo_msgs_util.health import EXIT_DOMAIN_IN_USE, EXIT_UNTRUSTWORTHY
 from rollservo_msgs_util.launcher import Rig
 
 ROOT = Path(__file__).resolve().parents[1]
-_domains = random.sample(range(150, 200), 4)
 
 
-def _start_rig(tmp: Path, domain: int, *extra: str, duration: float = 4.0):
+def _start_rig(tmp: Path, domain: int, *extra: str, duration: float = 4.0,
+               lockstep: bool = True):
     return subprocess.Popen(
-        [sys.executable, str(ROOT / "run_rig.py"), "--controller", "pid_ff", "--duration",
+        [sys.executable, str(ROOT / "run_rig.py"), *(["--lockstep"] if lockstep else []),
+         "--controller", "pid_ff", "--duration",
          str(duration), "--domain-id", str(domain), "--log-dir", str(tmp / "logs"),
          "--bag-dir", str(tmp / "bags"), "--metrics-json", str(tmp / "m.json"), *extra],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp)
@@ -65,8 +68,8 @@ def _problems(proc: subprocess.Popen, before: list[str]) -> tuple[int, list[str]
     return proc.returncode, lines, out + err
 
 
-def test_ctrl_c_mid_run_exits_4_and_says_the_run_was_cut_short(tmp_path):
-    proc = _start_rig(tmp_path, _domains[0], duration=30.0)
+def test_ctrl_c_mid_run_exits_4_and_says_the_run_was_cut_short(tmp_path, domain_id):
+    proc = _start_rig(tmp_path, domain_id, duration=30.0)
     before = _wait_ready(proc)
     time.sleep(2.0)  # some of the run, not all of it
     proc.send_signal(signal.SIGINT)
@@ -82,8 +85,9 @@ def test_ctrl_c_mid_run_exits_4_and_says_the_run_was_cut_short(tmp_path):
         "/rollservo/position"] == health["ticks"]
 
 
-def test_samples_missing_from_the_bag_exit_4_naming_topic_and_count(tmp_path):
-    proc = _start_rig(tmp_path, _domains[1], duration=6.0)
+@pytest.mark.realtime
+def test_samples_missing_from_the_bag_exit_4_naming_topic_and_count(tmp_path, domain_id):
+    proc = _start_rig(tmp_path, domain_id, duration=6.0, lockstep=False)
     before = _wait_ready(proc)
     recorder = _child(proc.pid, "rollservo_msgs_util record")
     os.kill(recorder, signal.SIGSTOP)  # longer than the writers' 1 s of history
@@ -99,10 +103,11 @@ def test_samples_missing_from_the_bag_exit_4_naming_topic_and_count(tmp_path):
     assert "INCOMPLETE" in text
 
 
-def test_a_second_rig_on_the_same_domain_refuses_to_start_and_the_first_runs_on(tmp_path):
-    domain = _domains[2]
-    with Rig("no_load_sine", "pid_ff", domain, rt_priority=20, log_dir=tmp_path / "first",
-             duration_s=20.0) as first:
+def test_a_second_rig_on_the_same_domain_refuses_to_start_and_the_first_runs_on(tmp_path,
+                                                                               domain_id):
+    domain = domain_id
+    with Rig("no_load_sine", "pid_ff", domain, log_dir=tmp_path / "first",
+             duration_s=60.0, lockstep=True) as first:
         first.start()
         first.wait_ready()
         second = subprocess.run(
@@ -122,15 +127,12 @@ def test_a_second_rig_on_the_same_domain_refuses_to_start_and_the_first_runs_on(
         assert not [p for p in problems if "bag incomplete" in p], problems
 
 
-def test_a_complete_run_exits_0_exactly_when_no_problem_is_listed(tmp_path):
-    # on this VM a whole-host stall can make even a short run untrustworthy (exit 4); the
-    # exit code must then list why, and the counts must be complete either way
-    proc = _start_rig(tmp_path, random.randint(100, 149), "--max-loop-faults", "0.05",
-                      duration=3.0)
+def test_a_complete_lockstep_run_exits_0_with_no_problem_and_every_count_complete(
+        tmp_path, domain_id):
+    proc = _start_rig(tmp_path, domain_id, duration=3.0)
     code, lines, text = _problems(proc, [])
     m = json.loads((tmp_path / "m.json").read_text())
-    assert code == (EXIT_UNTRUSTWORTHY if m["problems"] else 0), text[-3000:]
-    assert len(lines) == len(m["problems"])
+    assert code == 0 and m["problems"] == [] and lines == [], text[-3000:]
     health = m["health"]
     assert health["ticks"] == health["expected_ticks"] == 3000
     for topic, n in health["published"].items():
@@ -139,11 +141,31 @@ def test_a_complete_run_exits_0_exactly_when_no_problem_is_listed(tmp_path):
         assert health["recorded"].get(topic, 0) == n, topic
 
 
-def test_a_frozen_host_is_caught_up_without_fail_safe_or_stale_commands(tmp_path):
+def test_a_stopped_recorder_pauses_a_lockstep_run_and_the_bag_loses_nothing(tmp_path,
+                                                                             domain_id):
+    """The real-time twin of this loses samples (the test above); in lockstep the loop
+    waits for the recorder's acknowledgements, so nothing is lost."""
+    proc = _start_rig(tmp_path, domain_id, duration=6.0)
+    before = _wait_ready(proc)
+    recorder = _child(proc.pid, "rollservo_msgs_util record")
+    time.sleep(1.0)
+    os.kill(recorder, signal.SIGSTOP)
+    time.sleep(2.5)
+    os.kill(recorder, signal.SIGCONT)
+    code, lines, text = _problems(proc, before)
+    assert code == 0, text[-3000:]
+    health = json.loads((tmp_path / "m.json").read_text())["health"]
+    for topic, n in health["published"].items():
+        assert health["recorded"].get(topic, 0) == n, topic
+    assert health["published"]["/rollservo/position"] == 6000
+
+
+@pytest.mark.realtime
+def test_a_frozen_host_is_caught_up_without_fail_safe_or_stale_commands(tmp_path, domain_id):
     """Both nodes frozen for 120 ms (what a VM pause does): the plant catches the missed
     periods up paced by the controller's answers, so they see the commands they would have
     seen on time — no fail-safe, no clock slip, no stale command from the freeze."""
-    proc = _start_rig(tmp_path, _domains[3], duration=6.0)
+    proc = _start_rig(tmp_path, domain_id, duration=6.0, lockstep=False)
     before = _wait_ready(proc)
     nodes = [_child(proc.pid, "rollservo_plant"), _child(proc.pid, "rollservo_controller")]
     time.sleep(2.0)

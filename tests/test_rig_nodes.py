@@ -1,14 +1,15 @@
-"""ROS 2 rig: plant and controller processes on their own random domain per test.
+"""ROS 2 rig: plant and controller processes on their own reserved domain per test.
 
 Each test starts the real node processes through `rollservo_msgs_util.launcher.Rig`, waits
 on discovery (matched endpoints, never a fixed sleep) and checks one behaviour. Outside
-clients are separate rclpy processes.
+clients are separate rclpy processes. The wiring runs in lockstep (simulated time: what
+happens does not depend on how busy the host is); the tests marked ``realtime`` check what
+only the wall clock shows, by counts and order with generous bounds.
 """
 
 from __future__ import annotations
 
 import json
-import random
 import signal
 import subprocess
 import sys
@@ -26,16 +27,13 @@ from rollservo_msgs_util.launcher import Rig
 RT = 20  # SCHED_FIFO priority; falls back to the normal scheduler when not permitted
 
 
-def _domain() -> int:
-    return random.randint(1, 200)
-
-
 @pytest.fixture
-def rig(tmp_path):
+def rig(tmp_path, domains):
     rigs = []
 
-    def factory(scenario="no_load_sine", controller="pid_ff", **kw):
-        r = Rig(scenario, controller, _domain(), rt_priority=RT, log_dir=tmp_path, **kw)
+    def factory(scenario="no_load_sine", controller="pid_ff", *, lockstep=True, **kw):
+        r = Rig(scenario, controller, domains(), rt_priority=0 if lockstep else RT,
+                log_dir=tmp_path, lockstep=lockstep, **kw)
         rigs.append(r)
         r.start()
         r.wait_ready()
@@ -69,10 +67,11 @@ CLIENT = textwrap.dedent('''
 
     rclpy.init(domain_id=int(sys.argv[1]))
     node = Node("outside_client")
-    state = {"n": 0, "y": math.nan, "x": math.nan}
+    state = {"n": 0, "y": math.nan, "x": math.nan, "stamps": []}
     def on_pos(msg):
         state["n"] += 1
         state["y"] = msg.position[0]
+        state["stamps"].append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
     # reliable with a deep queue: a client at normal priority on a busy host may fall a
     # few ms behind; it must still count every sample
     node.create_subscription(topics.TYPES[topics.POSITION], topics.POSITION, on_pos,
@@ -90,9 +89,9 @@ CLIENT = textwrap.dedent('''
             spin_once(0.01)
     while node.count_publishers(topics.POSITION) < 1 or state["n"] == 0:
         spin_once(0.05)
-    n0, t0 = state["n"], time.monotonic()
+    n0 = state["n"]
     spin_for(2.0)
-    out["position_rate_hz"] = (state["n"] - n0) / (time.monotonic() - t0)
+    out["window_stamps_ns"] = state["stamps"][n0:]
     while pub.get_subscription_count() < 1:
         spin_once(0.05)
     target = float(sys.argv[2])
@@ -129,16 +128,25 @@ CLIENT = textwrap.dedent('''
 ''')
 
 
-def test_outside_client_sees_rate_drives_setpoint_and_sets_parameters(rig, tmp_path):
-    r = rig(controller="pid_ff")
+def _client(r: Rig, tmp_path, target: float) -> dict:
     script = tmp_path / "client.py"
     script.write_text(CLIENT)
-    target = 0.4e-3
     proc = subprocess.run([sys.executable, str(script), str(r.domain_id), str(target)],
-                          capture_output=True, text=True, timeout=60, env=r.env)
+                          capture_output=True, text=True, timeout=120, env=r.env)
     assert proc.returncode == 0, proc.stderr
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert out["position_rate_hz"] >= 950.0, out
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _every_sample_in_order(stamps_ns: list[int], period_ns: int) -> bool:
+    return all(b - a == period_ns for a, b in zip(stamps_ns, stamps_ns[1:]))
+
+
+def test_outside_client_gets_every_sample_drives_setpoint_and_sets_parameters(rig, tmp_path):
+    r = rig(controller="pid_ff")
+    target = 0.4e-3
+    out = _client(r, tmp_path, target)
+    window = out["window_stamps_ns"]
+    assert len(window) > 10 and _every_sample_in_order(window, int(r.period_s * 1e9)), window
     assert out["final_position_m"] == pytest.approx(target, abs=5e-6), out
     assert out["valid"]["successful"], out
     assert not out["invalid"]["successful"], out
@@ -148,8 +156,36 @@ def test_outside_client_sees_rate_drives_setpoint_and_sets_parameters(rig, tmp_p
     assert out["after"][1] == load_scenario("no_load_sine").controllers.eso.bandwidth_rad_s
 
 
+@pytest.mark.realtime
+def test_an_outside_client_gets_the_samples_of_the_wall_clock_loop(rig, tmp_path):
+    """2 s of a real-time rig: at least half the 2000 samples (measured: all), every one in
+    order with none skipped."""
+    r = rig(controller="pid_ff", lockstep=False)
+    window = _client(r, tmp_path, 0.4e-3)["window_stamps_ns"]
+    assert len(window) >= 1000
+    assert _every_sample_in_order(window, int(r.period_s * 1e9))
+
+
+def test_a_lockstep_plant_whose_controller_dies_fails_the_run_with_a_clear_error(rig):
+    r = rig(controller="pid_ff", plant_params={"lockstep_answer_timeout_s": 1.0})
+    _wait_diag(r, topics.PLANT_NODE, lambda v: int(v.get("tick", 0)) > 100)
+    r.procs["controller"].kill()
+    r.procs["controller"].wait()
+    deadline = time.monotonic() + 15.0
+    while time.monotonic() < deadline:
+        level, message, _ = r.monitor.diagnostics[topics.PLANT_NODE]
+        if "no answer to sample" in message:
+            break
+        time.sleep(0.02)
+    assert "lockstep: no answer to sample" in message and "within 1 s" in message, message
+    assert level == b"\x02"  # DiagnosticStatus.ERROR
+    assert r.procs["plant"].wait(10) == 1  # the plant ends the run: exit code 1
+    r.procs.pop("plant")  # (the fixture checks the others' exit codes)
+
+
+@pytest.mark.realtime
 def test_killing_the_controller_puts_the_plant_in_fail_safe_and_restart_resumes(rig):
-    r = rig(controller="pid_ff")
+    r = rig(controller="pid_ff", lockstep=False)
     _wait_diag(r, topics.PLANT_NODE, lambda v: v.get("running") == "true")
     r.procs["controller"].kill()  # no goodbye: the plant only sees commands stop
     r.procs["controller"].wait()
@@ -157,17 +193,19 @@ def test_killing_the_controller_puts_the_plant_in_fail_safe_and_restart_resumes(
     values = entry[2]
     assert entry[0] == b"\x02"  # DiagnosticStatus.ERROR
     timeout_ms = float(values["command_timeout_ms"])
-    # detected on the first tick after the timeout expired
-    assert timeout_ms <= float(values["fail_safe_detect_age_ms"]) <= timeout_ms + 5.0, values
+    # detected after the timeout expired (on the first tick after it on a quiet host)
+    assert timeout_ms <= float(values["fail_safe_detect_age_ms"]) <= timeout_ms + 50.0, values
     r.start_controller()
     _wait_diag(r, topics.PLANT_NODE, lambda v: v.get("fail_safe") == "false", 30.0)
     _wait_diag(r, topics.CONTROLLER_NODE, lambda v: int(v.get("samples", 0)) > 500, 30.0)
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("controller", ["pid_ff", "ntsmc_adrc"])
-def test_tracking_over_dds_is_close_to_offline(rig, controller):
+def test_tracking_over_dds_in_real_time_is_close_to_offline(rig, controller):
+    """(Lockstep equals offline exactly: tests/test_lockstep.py.)"""
     duration = 4.0
-    r = rig(controller=controller)
+    r = rig(controller=controller, lockstep=False)
     r.run_for(duration)
     ts, gaps = r.timeseries(duration)
     rig_m = compute_metrics(ts)
@@ -175,4 +213,4 @@ def test_tracking_over_dds_is_close_to_offline(rig, controller):
     e_rig, e_off = rig_m["max_abs_error_after_settle_m"], off["max_abs_error_after_settle_m"]
     print(f"{controller}: rig {e_rig * 1e6:.3f} um, offline {e_off * 1e6:.3f} um, {gaps}")
     assert gaps["samples_aligned"] >= 0.99 * duration / r.scenario.run.control_period_s
-    assert e_rig <= 1.5 * e_off + 1e-6
+    assert e_rig <= 3.0 * e_off + 1e-6

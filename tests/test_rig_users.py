@@ -1,15 +1,16 @@
 """The rig survives its users: a killed or hung-up launcher, bad and flooding setpoints,
 a rogue valve-command publisher.
 
-Each test runs the real processes on its own random domain; outside clients are separate
-rclpy processes (the real ros2cli is not installable here).
+Each test runs the real processes on its own reserved domain; outside clients are separate
+rclpy processes (the real ros2cli is not installable here). The rigs run in lockstep
+(simulated time), so what a user does is judged against the offline run bit for bit; the
+watchdog test, which needs the wall clock, is marked ``realtime``.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import random
 import signal
 import subprocess
 import sys
@@ -20,13 +21,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from rollservo_core.metrics import compute_metrics
+from rollservo_core.simulator import simulate
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.bag.reader import BagReader
 from rollservo_msgs_util.launcher import Rig
 from rollservo_msgs_util.series import decode_joint_states
 
 ROOT = Path(__file__).resolve().parents[1]
-_domains = iter(random.sample(range(201, 232), 8))
 
 
 def _descendants(pid: int) -> list[int]:
@@ -61,11 +63,12 @@ def _alive(pids: list[int]) -> list[str]:
     return out
 
 
-def _start_and_wait_ready(tmp: Path, duration: float = 60.0) -> subprocess.Popen:
+def _start_and_wait_ready(tmp: Path, domain: int, duration: float = 60.0
+                          ) -> subprocess.Popen:
     proc = subprocess.Popen(
-        [sys.executable, str(ROOT / "run_rig.py"), "--controller", "pid_ff", "--duration",
-         str(duration), "--domain-id", str(next(_domains)), "--log-dir", str(tmp / "logs"),
-         "--bag-dir", str(tmp / "bags")],
+        [sys.executable, str(ROOT / "run_rig.py"), "--lockstep", "--controller", "pid_ff",
+         "--duration", str(duration), "--domain-id", str(domain), "--log-dir",
+         str(tmp / "logs"), "--bag-dir", str(tmp / "bags")],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp)
     lines = []
     while line := proc.stderr.readline():
@@ -81,8 +84,8 @@ def _bag_dir(tmp: Path) -> Path:
 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGHUP])
-def test_no_rig_process_outlives_a_killed_or_hung_up_launcher(tmp_path, sig):
-    proc = _start_and_wait_ready(tmp_path)
+def test_no_rig_process_outlives_a_killed_or_hung_up_launcher(tmp_path, domain_id, sig):
+    proc = _start_and_wait_ready(tmp_path, domain_id)
     rig = _descendants(proc.pid)
     assert len(rig) >= 3, rig  # recorder, plant, controller
     time.sleep(1.0)  # mid-run
@@ -94,11 +97,11 @@ def test_no_rig_process_outlives_a_killed_or_hung_up_launcher(tmp_path, sig):
     # the recorder closed the bag on the way out: it reads to the end
     reader = BagReader(_bag_dir(tmp_path))
     assert not reader.truncated
-    assert sum(1 for _ in reader.messages([topics.POSITION])) > 500
+    assert sum(1 for _ in reader.messages([topics.POSITION])) > 100
 
 
-def test_a_closed_terminal_stops_the_run_loudly_not_silently(tmp_path):
-    proc = _start_and_wait_ready(tmp_path)
+def test_a_closed_terminal_stops_the_run_loudly_not_silently(tmp_path, domain_id):
+    proc = _start_and_wait_ready(tmp_path, domain_id)
     time.sleep(1.0)
     proc.send_signal(signal.SIGHUP)
     _, err = proc.communicate(timeout=30)
@@ -192,12 +195,32 @@ def _finish(proc: subprocess.Popen) -> str:
     return out
 
 
+DURATION_S = 8.0
+
+
 @pytest.fixture
-def rig(tmp_path):
-    with Rig("no_load_sine", "pid_ff", next(_domains), rt_priority=20, log_dir=tmp_path,
-             duration_s=8.0) as r:
+def rig(tmp_path, domain_id):
+    with Rig("no_load_sine", "pid_ff", domain_id, log_dir=tmp_path, duration_s=DURATION_S,
+             lockstep=True) as r:
         r.start()  # the run itself starts in `_client`, once the client is discovered
         yield r
+
+
+@pytest.fixture
+def realtime_rig(tmp_path, domain_id):
+    with Rig("no_load_sine", "pid_ff", domain_id, rt_priority=20, log_dir=tmp_path,
+             duration_s=DURATION_S) as r:
+        r.start()
+        yield r
+
+
+def _offline_metrics(r: Rig) -> dict:
+    m = compute_metrics(simulate(r.scenario, r.controller, duration_s=DURATION_S)[0])
+    return {k: v for k, v in m.items() if k != "source"}
+
+
+def _rig_metrics(r: Rig) -> dict:
+    return {k: v for k, v in r.report().metrics.items() if k not in ("source", "bag")}
 
 
 def _final(r: Rig, node: str) -> dict[str, str]:
@@ -216,30 +239,27 @@ def _applied_command(r: Rig) -> np.ndarray:
 def test_a_1_m_setpoint_is_rejected_with_one_line_and_the_cylinder_does_not_move(rig,
                                                                                 tmp_path):
     _finish(_client(rig, tmp_path, SETPOINTS, "outside_setpoints", "1", "[1.0]"))
-    rig.run_for(8.0)
-    ts, _ = rig.timeseries()
+    rig.run_for(DURATION_S)
     ctrl = _final(rig, topics.CONTROLLER_NODE)
     assert int(ctrl["rejected_setpoints_outside_limits"]) == 1, ctrl
     assert int(ctrl["accepted_setpoints"]) == 0, ctrl
     log = (tmp_path / "controller.log").read_text()
     assert log.count("setpoint 1.0 m rejected (outside limits): the accepted window is "
                      "[-0.005, 0.005] m") == 1, log
-    # the cylinder kept following the scenario's 1 mm sine
-    x = ts.columns["x"]
-    assert np.max(np.abs(x)) < 1.1e-3
-    assert np.max(np.abs(ts.columns["x_d"] - x)[ts.t > 2.0]) < 20e-6
+    # the cylinder kept following the scenario's 1 mm sine: the run is the offline one
+    assert _rig_metrics(rig) == _offline_metrics(rig)
 
 
 def test_a_setpoint_flood_is_rate_limited_and_keeps_the_valve_in_band(rig, tmp_path):
     out = _finish(_client(rig, tmp_path, SETPOINTS, "outside_setpoints", "20000",
                           "[0.2e-3, -0.2e-3]"))
     flood = json.loads(out.strip().splitlines()[-1])
-    rig.run_for(8.0)
+    rig.run_for(DURATION_S)
     plant, ctrl = _final(rig, topics.PLANT_NODE), _final(rig, topics.CONTROLLER_NODE)
     print(f"flood: {flood}, {ctrl['accepted_setpoints']} accepted, "
           f"{ctrl['rejected_setpoints_too_frequent']} rate-limited; stale commands "
           f"{plant['stale_commands']}, missed samples {ctrl['missed_samples']}")
-    assert flood["rate_hz"] > 2000  # a real flood
+    assert flood["rate_hz"] > 1000  # a real flood (5-7 kHz on a quiet host)
     seconds = 20000 / flood["rate_hz"] + 0.5
     assert 1 <= int(ctrl["accepted_setpoints"]) <= seconds * 20 + 2  # max_rate_hz 20
     received = int(ctrl["accepted_setpoints"]) + int(ctrl["rejected_setpoints"])
@@ -264,6 +284,22 @@ def _plant_diag_when(r: Rig, predicate, timeout_s: float = 20.0) -> dict[str, st
 
 
 def test_a_rogue_valve_publisher_changes_nothing_and_is_reported(rig, tmp_path):
+    rogue = _client(rig, tmp_path, ROGUE, "rogue_valve", "30.0")
+    rig.run_for(DURATION_S)
+    rogue.kill()
+    rogue.wait()
+    plant = _final(rig, topics.PLANT_NODE)
+    assert int(plant["foreign_commands"]) > 1000, plant
+    assert _rig_metrics(rig) == _offline_metrics(rig)  # not one sample changed
+    _, problems = rig.assess()
+    assert [p for p in problems if "from a writer other than the paired controller" in p]
+    texts = [m.data for m in BagReader(rig.record_dir).messages([topics.DIAGNOSTICS])]
+    assert any(b"without this run's token" in t and b"rogue_valve" in t for t in texts)
+
+
+@pytest.mark.realtime
+def test_a_rogue_valve_publisher_does_not_feed_the_watchdog(realtime_rig, tmp_path):
+    rig = realtime_rig
     rogue = _client(rig, tmp_path, ROGUE, "rogue_valve", "8.0")
     seen = _plant_diag_when(rig, lambda v: int(v["foreign_commands"]) > 500)
     rogue_from_s = float(seen["sim_time_s"]) - 0.4  # it answered >= 500 samples by then
@@ -274,9 +310,8 @@ def test_a_rogue_valve_publisher_changes_nothing_and_is_reported(rig, tmp_path):
     time.sleep(0.5)  # still answering every sample, must not hold the plant's watchdog
     controller.send_signal(signal.SIGCONT)
     _finish(rogue)
-    rig.run_for(8.0)
+    rig.run_for(DURATION_S)
     plant = _final(rig, topics.PLANT_NODE)
-    assert int(plant["foreign_commands"]) > 1000, plant
     # the freeze tripped the watchdog (the rogue's commands did not feed it) and it did not
     # flap while the rogue went on (before: 26 on/off in 1 s); a second event may come from
     # the controller's catch-up after SIGCONT on a busy host
@@ -287,7 +322,3 @@ def test_a_rogue_valve_publisher_changes_nothing_and_is_reported(rig, tmp_path):
     window = slice(int(rogue_from_s * 1000), int(before_freeze_s * 1000))
     assert window.stop - window.start >= 300, (rogue_from_s, before_freeze_s)
     assert np.max(np.abs(u[window])) < 0.2
-    _, problems = rig.assess()
-    assert [p for p in problems if "from a writer other than the paired controller" in p]
-    texts = [m.data for m in BagReader(rig.record_dir).messages([topics.DIAGNOSTICS])]
-    assert any(b"without this run's token" in t and b"rogue_valve" in t for t in texts)

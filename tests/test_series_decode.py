@@ -51,3 +51,15 @@ def test_float64_from_cdr_reads_what_rclpy_serialised(value):
 
     assert float64_from_cdr(serialize_message(Float64(data=value))) == value
     assert float64_from_cdr(b"\x00\x01\x00\x00") == float("inf")  # truncated: rejected
+
+
+def test_only_the_commands_carrying_the_runs_token_count_as_the_controllers():
+    from rollservo_msgs_util.series import frame_id_hash, paired_commands
+
+    token = "9f2c61d0a4b84e1e8d0c7a55b3e1f4aa"
+    ids = [token, "", "rogue", token, token[:-1], "7"]
+    data = decode_joint_states([_message(k, [0.1, 0.2, 0.3], f) for k, f in enumerate(ids)])
+    assert data.frame_hashes.tolist() == [frame_id_hash(f) for f in ids]
+    info = {"command_frame_id_hash": frame_id_hash(token)}
+    assert paired_commands(data, [info]).tolist() == [True, False, False, True, False, False]
+    assert paired_commands(data, [{}]).all()  # a bag from before tokens: every command

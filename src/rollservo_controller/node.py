@@ -43,13 +43,16 @@ from rollservo_msgs_util import topics
 from rollservo_msgs_util.convert import NamedValuesMessage, float64_from_cdr, ns_from_stamp
 from rollservo_msgs_util.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
 from rollservo_msgs_util.lifeline import command_token
-from rollservo_msgs_util.node_main import flush_publishers
+from rollservo_msgs_util.node_main import flush_publishers, wait_acknowledged
 from rollservo_msgs_util.series import run_info
 from rollservo_msgs_util.ros_params import (CONTROLLER_SECTIONS, PLANT_SECTIONS,
                                             SCENARIO_SECTIONS,
                                             SectionParameters, rejection, scenario_from)
 
 
+LOCKSTEP_ACK_TIMEOUT_S = 5.0
+"""Lockstep: longest wait for acknowledgements before going on with an error line (the
+plant fails the run if its own readers stall)."""
 PEER_SILENCE_S = 1.0
 """No position sample for this long after the first: /diagnostics ERROR (plant gone)."""
 
@@ -68,6 +71,11 @@ class ControllerNode(Node):
         self.declare_parameter("resync_gap_s", 0.1, ParameterDescriptor(
             description="a sample gap longer than this (or time going back) resets the "
                         "controller at the measured position [s]"))
+        self.declare_parameter("lockstep", False, ParameterDescriptor(
+            description="true: the rig runs in simulated time; every "
+                        f"{topics.LOCKSTEP_ACK_INTERVAL} samples wait until the reliable "
+                        "readers acknowledged the published ones", read_only=True))
+        self.lockstep = bool(self.get_parameter("lockstep").value)
         name = self.get_parameter("controller").value
         if name not in CONTROLLERS:
             raise ParameterError("controller", f"must be one of {', '.join(CONTROLLERS)}, "
@@ -92,6 +100,7 @@ class ControllerNode(Node):
         self.rejected_samples = 0
         self.rejected_parameters = 0
         self.missed_samples = 0
+        self.injected_missed_samples = 0
         self.resyncs = 0
         self.switches = 0
         self.published_estimates = 0
@@ -213,7 +222,7 @@ class ControllerNode(Node):
 
         doc = run_info(run_metadata(self.scenario, self.controller_name),
                        known_model=getattr(self.ctrl, "known_model", (0.0, 0.0, 0.0, 0.0)),
-                       valid_from_stamp_ns=valid_from_stamp_ns,
+                       command_token=self._token, valid_from_stamp_ns=valid_from_stamp_ns,
                        revision=self._run_info_revision)
         msg = topics.TYPES[topics.RUN_INFO]()
         msg.data = json.dumps(doc)
@@ -283,12 +292,19 @@ class ControllerNode(Node):
         if u is None:  # a sample the scenario's timing faults take from the controller
             self._publish_logs(k, aim, "")
             self.missed_samples += 1
+            self.injected_missed_samples += 1
             return
         seq = str(self.samples)
         self.pub_command.publish(self._msg_command.fill(stamp, (float(u[0]),), self._token))
         self.compute.add(time.monotonic_ns() - rx)
         self._publish_logs(k, aim, seq)
         self.samples += 1
+        if self.lockstep and self.samples % topics.LOCKSTEP_ACK_INTERVAL == 0:
+            slow = wait_acknowledged((self.pub_command, self.pub_reference, self.pub_estimate),
+                                     LOCKSTEP_ACK_TIMEOUT_S)
+            if slow is not None:
+                self.get_logger().error(f"lockstep: the reliable readers of {slow} did not "
+                                        f"acknowledge within {LOCKSTEP_ACK_TIMEOUT_S:g} s")
 
     def _publish_logs(self, k: int, aim: float, seq: str) -> None:
         """Reference (x_d(t_k) and the TD outputs) and estimate of sample k; `seq` is the
@@ -320,6 +336,7 @@ class ControllerNode(Node):
             "rejected_parameters": self.rejected_parameters,
             "rejected_measurements_core": int(np.sum(self.ctrl.rejected_measurements)),
             "missed_samples": self.missed_samples, "resyncs": self.resyncs,
+            "injected_missed_samples": self.injected_missed_samples,
             "rebuilds": self.switches,
             "published_command": self.samples,
             "published_reference": self.published_references,

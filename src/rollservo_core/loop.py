@@ -112,6 +112,7 @@ class PlantLoop:
         self.held_sample = -1
         self.held_u = np.zeros(self.batch)
         self.stale_commands = 0
+        self.injected_late_commands = 0
         self._answers: list[tuple[int, np.ndarray | None]] = [(-1, None)] * ANSWERS_KEPT
 
     def measure(self, truth: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -158,6 +159,8 @@ class PlantLoop:
                 break
         if wanted >= 0 and self.held_sample != wanted:
             self.stale_commands += 1
+            if self.has_answer(wanted) and self.faults.late(wanted):
+                self.injected_late_commands += 1  # here, but the scenario makes it late
 
     def advance(self, *, de_energised: bool = False) -> np.ndarray:
         """Integrate [t_k, t_(k+1)] with the chosen command (u = 0 if `de_energised`: the

@@ -46,7 +46,8 @@ class HealthLimits:
     ----------
     max_loop_fault_fraction : float
         Stale commands (the plant held an older command) plus samples the controller
-        never saw, as a fraction of the plant ticks.
+        never saw, as a fraction of the plant ticks — not counting the ones the scenario's
+        own timing faults (``scenario.timing``) made on purpose.
     max_sim_time_behind_s : float
         Simulated time behind the wall clock at the end of the run, s.
     """
@@ -97,11 +98,13 @@ def assess_run(*, expected_ticks: int, plant: Mapping[str, Any],
         "clock_slips": _count(plant, "clock_slips"),
         "sim_time_behind_s": _number(plant, "sim_time_behind_s"),
         "stale_commands": _count(plant, "stale_commands"),
+        "injected_late_commands": _count(plant, "injected_late_commands"),
         "rejected_commands": _count(plant, "rejected_commands"),
         "foreign_commands": _count(plant, "foreign_commands"),
         "fail_safe_events": _count(plant, "fail_safe_events"),
         "controller_samples": _count(controller, "samples"),
         "controller_missed_samples": _count(controller, "missed_samples"),
+        "injected_missed_samples": _count(controller, "injected_missed_samples"),
         "controller_resyncs": _count(controller, "resyncs"),
         "rt_demotions": _count(plant, "rt_demotions") + _count(controller, "rt_demotions"),
     }
@@ -128,14 +131,16 @@ def assess_run(*, expected_ticks: int, plant: Mapping[str, Any],
     if health["fail_safe_events"]:
         problems.append(f"{health['fail_safe_events']} fail-safe event(s): the valve was "
                         "de-energised for lack of commands")
-    faults = health["stale_commands"] + health["controller_missed_samples"]
+    stale = health["stale_commands"] - health["injected_late_commands"]
+    missed = health["controller_missed_samples"] - health["injected_missed_samples"]
+    faults = stale + missed
     allowed = limits.max_loop_fault_fraction * max(ticks, 1)
     if faults > allowed:
         problems.append(
-            f"loop faults beyond the bound: {health['stale_commands']} stale commands + "
-            f"{health['controller_missed_samples']} samples the controller missed = "
-            f"{faults} > {allowed:.0f} ({limits.max_loop_fault_fraction:.2%} of {ticks} "
-            "ticks)")
+            f"loop faults beyond the bound: {stale} stale commands + {missed} samples the "
+            f"controller missed = {faults} > {allowed:.0f} "
+            f"({limits.max_loop_fault_fraction:.2%} of {ticks} ticks; the scenario's own "
+            "timing faults not counted)")
     if health["rejected_commands"]:
         problems.append(f"{health['rejected_commands']} invalid valve command(s) rejected "
                         "by the plant")

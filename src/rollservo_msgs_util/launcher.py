@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from rollservo_core.config import CONFIG_DIR
 from rollservo_core.metrics import format_table, write_metrics_json
 from rollservo_core.scenario import load_scenario, resolve_scenario_path
 from rollservo_core.timeseries import TimeSeries
@@ -50,6 +51,8 @@ from rollservo_msgs_util.lifeline import launcher_env
 from rollservo_msgs_util.ros_params import params_files
 
 LAUNCHER_NODE = "rollservo_rig_launcher"
+LOCKSTEP_DDS_PROFILE = CONFIG_DIR / "dds" / "lockstep_fastdds.xml"
+"""Fast DDS profile of the lockstep processes (a 10 ms writer heartbeat)."""
 RIG_NODE_NAMES = (topics.PLANT_NODE, topics.CONTROLLER_NODE, LAUNCHER_NODE)
 """Nodes that belong to a rig: one of each per domain."""
 DOMAIN_CHECK_WINDOW_S = 3.0
@@ -257,7 +260,8 @@ class Rig:
         if duration_s is not None:
             self.plant_params.setdefault("run_duration_s", float(duration_s))
         self.controller_params = {"controller": controller,
-                                  **({"use_sim_time": True} if lockstep else {}),
+                                  **({"use_sim_time": True, "lockstep": True}
+                                     if lockstep else {}),
                                   **(controller_params or {})}
         self.started_at: float | None = None  # monotonic time the plant accepted running
         self.finished_at: float | None = None
@@ -272,7 +276,10 @@ class Rig:
         self._recorder_failure: str | None = None
         self._report = None
         # children get SIGTERM when this process ends, however it ends (lifeline)
-        self.env = launcher_env({**os.environ, "ROS_DOMAIN_ID": str(self.domain_id)})
+        env = {**os.environ, "ROS_DOMAIN_ID": str(self.domain_id)}
+        if lockstep:  # heartbeats that make the lockstep acknowledgement wait short
+            env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(LOCKSTEP_DDS_PROFILE)
+        self.env = launcher_env(env)
         self.procs: dict[str, subprocess.Popen] = {}
         self.monitor: RigMonitor | None = None
         self._logs = []

@@ -60,6 +60,18 @@ def flush_publishers(publishers, budget_s: float = SHUTDOWN_ACK_BUDGET_S) -> Non
         pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
 
 
+def wait_acknowledged(publishers, timeout_s: float) -> str | None:
+    """Lockstep pacing: wait until the reliable readers of `publishers` acknowledged all
+    they were sent; None, or the topic whose readers did not within `timeout_s`."""
+    from rclpy.duration import Duration
+    deadline = time.monotonic() + timeout_s
+    for pub in publishers:
+        left = max(0.0, deadline - time.monotonic())
+        if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+            return pub.topic_name
+    return None
+
+
 def spin_until_stopped(executor, flag: _StopFlag, node: Node) -> None:
     """Spin until a signal or until the node sets ``failure`` (a reason: the run failed);
     a node with ``next_deadline_ns()`` (monotonic ns or None) has ``on_deadline(now_ns)``

@@ -29,8 +29,8 @@ from rollservo_msgs_util import topics
 from rollservo_msgs_util.bag.errors import BagError
 from rollservo_msgs_util.bag.reader import BagReader
 from rollservo_msgs_util.series import (REQUIRED_TOPICS, TopicData, counter_loss,
-                                        decode_joint_states, parse_run_info,
-                                        timeseries_from_topics)
+                                        decode_joint_states, paired_commands,
+                                        parse_run_info, timeseries_from_topics)
 
 COUNTED_TOPICS = (topics.TRUTH, topics.REFERENCE, topics.ESTIMATE)
 """Topics whose ``header.frame_id`` is the publisher's message counter (the valve command's
@@ -98,7 +98,8 @@ class _TopicStream:
         parts = self._parts or [decode_joint_states([])]
         return TopicData(np.concatenate([p.stamps_ns for p in parts]),
                          np.concatenate([p.values for p in parts]),
-                         np.concatenate([p.counters for p in parts]))
+                         np.concatenate([p.counters for p in parts]),
+                         np.concatenate([p.frame_hashes for p in parts]))
 
     def times(self, column: int) -> np.ndarray:
         """publish (0) or log (1) times, ns, in the order read."""
@@ -152,6 +153,11 @@ def build_report(bag: str | Path, *, duration_s: float | None = None) -> BagRepo
         raise BagError(f"bag {reader.path}: {err}") from None
     publish = {t: st.times(0) for t, st in streams.items()}
     log = {t: st.times(1) for t, st in streams.items()}
+    paired = paired_commands(data[topics.COMMAND], infos)  # not a rogue writer's
+    other_writers = int(np.count_nonzero(~paired))
+    data[topics.COMMAND] = data[topics.COMMAND].select(paired)
+    publish[topics.COMMAND] = publish[topics.COMMAND][paired]
+    log[topics.COMMAND] = log[topics.COMMAND][paired]
     try:
         ts, gaps = timeseries_from_topics(data, infos, source="bag", duration_s=duration_s)
     except ValueError as err:
@@ -161,12 +167,14 @@ def build_report(bag: str | Path, *, duration_s: float | None = None) -> BagRepo
                        f"{', '.join(REQUIRED_TOPICS)}")
     metrics = {**compute_metrics(ts), "bag": str(reader.path)}
     loss = {t: counter_loss(data[t]) for t in COUNTED_TOPICS if t in data}
-    if topics.REFERENCE in loss and topics.COMMAND in data:  # one command per reference
-        n_cmd = len(np.unique(data[topics.COMMAND].stamps_ns))
+    if topics.REFERENCE in loss and topics.COMMAND in data:  # one command per answered
+        commands = data[topics.COMMAND]  # sample (the counted ones)
+        n_cmd = len(np.unique(commands.stamps_ns))
         published = loss[topics.REFERENCE]["published"]
-        loss[topics.COMMAND] = {"received": len(data[topics.COMMAND]), "published": published,
+        loss[topics.COMMAND] = {"received": len(commands), "published": published,
                                 "lost": published - n_cmd,
-                                "duplicates": len(data[topics.COMMAND]) - n_cmd}
+                                "duplicates": len(commands) - n_cmd,
+                                "other_writers": other_writers}
     if topics.TRUTH in loss:  # the plant's tick counter: one position message per tick
         ticks = loss[topics.TRUTH]["published"]
         n_pos = len(np.unique(data[topics.POSITION].stamps_ns))

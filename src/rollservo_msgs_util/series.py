@@ -51,11 +51,19 @@ class TopicData:
     counters : ndarray of int64
         ``header.frame_id`` read as the publisher's message counter on the rig topics
         (-1 where it is not a decimal number, e.g. empty).
+    frame_hashes : ndarray of int64
+        `frame_id_hash` of each ``header.frame_id`` (tells the paired controller's valve
+        commands, which carry the run's token, from anyone else's).
     """
 
     stamps_ns: np.ndarray
     values: np.ndarray
     counters: np.ndarray
+    frame_hashes: np.ndarray
+
+    def select(self, keep: np.ndarray) -> TopicData:
+        return TopicData(self.stamps_ns[keep], self.values[keep], self.counters[keep],
+                         self.frame_hashes[keep])
 
     def __len__(self) -> int:
         return len(self.stamps_ns)
@@ -67,9 +75,23 @@ def _u32(buf: np.ndarray, o: int) -> int:
             | (np.int64(buf[o + 3]) << 24))
 
 
+_FNV_OFFSET, _FNV_PRIME = -3750763034362895579, 1099511628211  # FNV-1a 64 (as int64)
+
+
+def frame_id_hash(frame_id: str) -> int:
+    """FNV-1a (64 bit, as a signed int64) of a ``header.frame_id``, as `decode_joint_states`
+    computes it per message."""
+    h = _FNV_OFFSET
+    for byte in frame_id.encode():
+        h = ((h ^ byte) * _FNV_PRIME) & 0xFFFFFFFFFFFFFFFF
+        h = h - (1 << 64) if h >= (1 << 63) else h
+    return h
+
+
 @njit(cache=True)
-def _position_offset(buf: np.ndarray, start: int) -> tuple[int, int, int, int]:
-    """(stamp ns, counter, offset of position[0], len(position)) of the message at `start`."""
+def _position_offset(buf: np.ndarray, start: int) -> tuple[int, int, int, int, int]:
+    """(stamp ns, counter, offset of position[0], len(position), frame_id hash) of the
+    message at `start`."""
     body = start + 4  # after the CDR encapsulation header; alignment is relative to it
     sec = _u32(buf, body)
     if sec >= 2**31:
@@ -79,12 +101,17 @@ def _position_offset(buf: np.ndarray, start: int) -> tuple[int, int, int, int]:
     size = _u32(buf, o)  # frame_id, with its NUL
     o += 4
     counter = 0 if size > 1 else -1
+    digits = True
+    h = np.int64(_FNV_OFFSET)
     for j in range(size - 1):
+        h = (h ^ np.int64(buf[o + j])) * np.int64(_FNV_PRIME)
         digit = np.int64(buf[o + j]) - 48
         if digit < 0 or digit > 9:
-            counter = -1
-            break
-        counter = counter * 10 + digit
+            digits = False
+        elif digits:
+            counter = counter * 10 + digit
+    if not digits:
+        counter = -1
     o = body + ((o + size - body + 3) & ~3)
     names = _u32(buf, o)
     o += 4
@@ -94,20 +121,21 @@ def _position_offset(buf: np.ndarray, start: int) -> tuple[int, int, int, int]:
     count = _u32(buf, o)
     o += 4
     o = body + ((o - body + 7) & ~7)
-    return stamp, counter, o, count
+    return stamp, counter, o, count, h
 
 
 @njit(cache=True)
 def _decode(buf: np.ndarray, starts: np.ndarray, width: int, stamps: np.ndarray,
-            values: np.ndarray, counters: np.ndarray) -> int:
+            values: np.ndarray, counters: np.ndarray, hashes: np.ndarray) -> int:
     """Fill the arrays; returns the index of the first message whose ``position`` does not
     have `width` values (or -1)."""
     for i in range(len(starts)):
-        stamp, counter, o, count = _position_offset(buf, starts[i])
+        stamp, counter, o, count, h = _position_offset(buf, starts[i])
         if count != width:
             return i
         stamps[i] = stamp
         counters[i] = counter
+        hashes[i] = h
         values[i, :] = buf[o:o + 8 * width].view(np.float64)
     return -1
 
@@ -121,7 +149,7 @@ def decode_joint_states(raw: Sequence[bytes]) -> TopicData:
     """
     if not raw:
         return TopicData(np.zeros(0, dtype=np.int64), np.zeros((0, 0)),
-                         np.zeros(0, dtype=np.int64))
+                         np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
     if any(data[:2] != b"\x00\x01" for data in raw[:1]):
         raise ValueError("JointState messages are not little-endian CDR")
     lengths = np.fromiter(map(len, raw), dtype=np.int64, count=len(raw))
@@ -131,18 +159,20 @@ def decode_joint_states(raw: Sequence[bytes]) -> TopicData:
     width = _position_offset(buf, 0)[3]
     stamps = np.empty(len(raw), dtype=np.int64)
     counters = np.empty(len(raw), dtype=np.int64)
+    hashes = np.empty(len(raw), dtype=np.int64)
     values = np.empty((len(raw), width))
-    bad = _decode(buf, starts, width, stamps, values, counters)
+    bad = _decode(buf, starts, width, stamps, values, counters, hashes)
     if bad >= 0:
         raise ValueError(f"JointState message {bad} has a position[] length other than "
                          f"{width}")
-    return TopicData(stamps, values, counters)
+    return TopicData(stamps, values, counters, hashes)
 
 
 # -- run info -----------------------------------------------------------------------------
 
 def run_info(metadata: Mapping[str, Any], *, known_model: Sequence[float],
-             valid_from_stamp_ns: int = 0, revision: int = 0) -> dict[str, Any]:
+             command_token: str = "", valid_from_stamp_ns: int = 0, revision: int = 0
+             ) -> dict[str, Any]:
     """The ``/rollservo/run_info`` document (JSON-ready) of one controller configuration.
 
     Parameters
@@ -151,6 +181,9 @@ def run_info(metadata: Mapping[str, Any], *, known_model: Sequence[float],
         `rollservo_core.loop.run_metadata` of the scenario and controller.
     known_model : (a1, a2, a3, b0)
         The plant model terms the controller compensates (``Controller.known_model``).
+    command_token : str
+        ``header.frame_id`` of the controller's valve commands; the document carries its
+        `frame_id_hash` (``command_frame_id_hash``), by which a report keeps only them.
     valid_from_stamp_ns : int
         First sample stamp (simulated time, ns) this configuration controls.
     revision : int
@@ -158,7 +191,8 @@ def run_info(metadata: Mapping[str, Any], *, known_model: Sequence[float],
     """
     return {"version": RUN_INFO_VERSION, "revision": int(revision),
             "valid_from_stamp_ns": int(valid_from_stamp_ns), **metadata,
-            "known_model": [float(v) for v in known_model]}
+            "known_model": [float(v) for v in known_model],
+            "command_frame_id_hash": frame_id_hash(command_token)}
 
 
 def parse_run_info(text: str) -> dict[str, Any]:
@@ -226,6 +260,8 @@ def timeseries_from_topics(data: Mapping[str, TopicData], infos: Sequence[Mappin
     missing = [name for name in REQUIRED_TOPICS if name not in data]
     if missing:
         raise ValueError(f"no {missing[0]} messages")
+    commands = data[topics.COMMAND]
+    data = {**data, topics.COMMAND: commands.select(paired_commands(commands, infos))}
     common = None
     for name in ALIGNED_TOPICS:
         st = data[name].stamps_ns
@@ -277,6 +313,16 @@ def timeseries_from_topics(data: Mapping[str, TopicData], infos: Sequence[Mappin
             "known_model": list(first["known_model"]), "run_info_revisions": len(infos)}
     t = sample_time(stamps // period_ns, period_s)
     return TimeSeries.from_mapping(t, cols, meta), gaps
+
+
+def paired_commands(commands: TopicData, infos: Sequence[Mapping[str, Any]]) -> np.ndarray:
+    """Mask of the valve commands of the run's controller: those whose ``frame_id``
+    carries the token named by the run info (bags recorded before run info named it:
+    all)."""
+    wanted = [d["command_frame_id_hash"] for d in infos if "command_frame_id_hash" in d]
+    if not wanted:
+        return np.ones(len(commands), dtype=bool)
+    return np.isin(commands.frame_hashes, wanted)
 
 
 def counter_loss(data: TopicData) -> dict[str, int]:

@@ -62,8 +62,8 @@ DIAGNOSTICS = "/diagnostics"
 """diagnostic_msgs/DiagnosticArray, 1 Hz of wall time (and on every fault transition);
 header.stamp on the node's ROS clock (simulated time in lockstep)."""
 CLOCK = "/clock"
-"""rosgraph_msgs/Clock, lockstep only: simulated time t_k, published by the plant just
-before sample k (every node runs with ``use_sim_time``)."""
+"""rosgraph_msgs/Clock, lockstep only: simulated time t_k, published by the plant right
+after sample k (every node runs with ``use_sim_time``)."""
 
 POSITION_JOINT = "cylinder"
 VALVE_JOINT = "servo_valve"
@@ -98,6 +98,12 @@ SETPOINT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
 RUN_INFO_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                           reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
+LOCKSTEP_ACK_INTERVAL = 500
+"""Lockstep: every this many samples a node waits until the reliable readers of its 1 kHz
+topics (the recorder, a ``ros2 topic echo``) have acknowledged what it published, so no
+writer history (keep-last 1000 >= this) ever overwrites a sample a reliable reader has not
+got; simulated time then runs at the pace of the slowest reliable reader. (Readers
+acknowledge when a heartbeat asks: ``config/dds/lockstep_fastdds.xml`` makes it 10 ms.)"""
 CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                        reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)

@@ -10,7 +10,7 @@ Tick k (simulated time t_k = k T, T = ``scenario.control_period_s``):
 
 **Lockstep** (``lockstep:=true``, ``run_rig.py --lockstep``): tick k runs as soon as the
 answer to sample k-1 has arrived — simulated time runs as fast as the loop allows and the
-run is the offline simulator's, bit for bit. ``/clock`` carries t_k (published before
+run is the offline simulator's, bit for bit. ``/clock`` carries t_k (published right after
 sample k) for nodes with ``use_sim_time``. An answer that does not come within
 ``lockstep_answer_timeout_s`` (wall time) is an error: the node logs it, reports ERROR on
 /diagnostics and exits with code 1. There is no wall-clock watchdog, catch-up or lateness
@@ -54,7 +54,7 @@ from rollservo_msgs_util import topics
 from rollservo_msgs_util.convert import NamedValuesMessage, ns_from_stamp, stamp_from_ns
 from rollservo_msgs_util.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
 from rollservo_msgs_util.lifeline import command_token
-from rollservo_msgs_util.node_main import flush_publishers
+from rollservo_msgs_util.node_main import flush_publishers, wait_acknowledged
 from rollservo_msgs_util.ros_params import (PLANT_SECTIONS, SCENARIO_SECTIONS,
                                             SectionParameters, scenario_from)
 from rollservo_core.loop import PlantLoop
@@ -301,6 +301,15 @@ class PlantNode(Node):
                            f"writers matched)")
                 return
             self.loop.advance()
+        if k and k % topics.LOCKSTEP_ACK_INTERVAL == 0:
+            slow = wait_acknowledged((self.pub_position, self.pub_truth),
+                                     self._answer_timeout_ns * 1e-9)
+            if slow is not None:
+                self._fail(f"lockstep: the reliable readers of {slow} did not acknowledge "
+                           f"the samples before {k} within "
+                           f"{self._answer_timeout_ns * 1e-9:g} s (a stalled recorder or "
+                           f"echo)")
+                return
         self._last_tick_ns = now
         self._publish_sample()
 
@@ -337,20 +346,20 @@ class PlantNode(Node):
         self._publish_diagnostics()
 
     def _publish_sample(self) -> None:
-        """Publish y(t_k) (with the command applied over [t_(k-1), t_k]) and the truth;
-        in lockstep /clock = t_k first."""
+        """Publish y(t_k) (with the command applied over [t_(k-1), t_k]), then the truth
+        and in lockstep /clock = t_k (while the controller computes its answer)."""
         k = self.k
         t_ns = k * self.period_ns
         truth, y = self.loop.measure()
         values = tuple(float(truth[i, 0]) for i in _TRUTH_PUBLISHED)
-        if self.pub_clock is not None:
-            self._msg_clock.clock = stamp_from_ns(t_ns)
-            self.pub_clock.publish(self._msg_clock)
         self._pub_wall[k % _RING] = self._last_publish_ns = time.monotonic_ns()
         if self._first_tick_ns is None:
             self._first_tick_ns = self._last_publish_ns
         self.pub_position.publish(self._msg_position.fill(t_ns, (float(y[0]), values[6])))
         self.pub_truth.publish(self._msg_truth.fill(t_ns, values, str(k)))
+        if self.pub_clock is not None:
+            self._msg_clock.clock = stamp_from_ns(t_ns)
+            self.pub_clock.publish(self._msg_clock)
         self.k = k + 1
         if self.k == self.run_ticks:
             self.complete = True
@@ -403,6 +412,7 @@ class PlantNode(Node):
             "foreign_commands": self.foreign_commands,
             "command_writers": self.sub_command.get_publisher_count(),
             "stale_commands": self.loop.stale_commands, "lockstep": self.lockstep,
+            "injected_late_commands": self.loop.injected_late_commands,
             "fail_safe": self.fail_safe, "fail_safe_events": self.fail_safe_events,
             "fail_safe_detect_age_ms": self._fault_latency_ms,
             "core_tick_us": self._tick_cost * 1e6, "final": final,

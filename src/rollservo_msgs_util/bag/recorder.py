@@ -69,21 +69,22 @@ def qos_from_rclpy(qos: QoSProfile) -> QosProfile:
     )
 
 
-def request_for_offers(offers: list[QoSProfile], depth: int) -> QoSProfile:
+def request_for_offers(offers: list[QoSProfile], depth: int | None) -> QoSProfile:
     """Return the subscription QoS compatible with every offered profile.
 
     Parameters
     ----------
     offers : list of rclpy QoSProfile
         Profiles of the topic's publishers (non-empty).
-    depth : int
-        Subscription queue depth in messages (KEEP_LAST).
+    depth : int or None
+        Subscription queue depth in messages (KEEP_LAST); None: KEEP_ALL (nothing a reliable
+        writer still holds is dropped by this reader, however far behind it is).
     """
     reliable = all(o.reliability == ReliabilityPolicy.RELIABLE for o in offers)
     latched = all(o.durability == DurabilityPolicy.TRANSIENT_LOCAL for o in offers)
     return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=depth,
+        history=HistoryPolicy.KEEP_LAST if depth is not None else HistoryPolicy.KEEP_ALL,
+        depth=depth or 1,
         reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
         durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
     )
@@ -157,10 +158,12 @@ class Recorder:
         self.writer = Rosbag2McapWriter(output, compression=compression,
                                         flush_interval_s=flush_interval_s)
         self._domain_id = domain_id
-        self._queue_depth = queue_depth
         self._discovery_interval_s = discovery_interval_s
         self._rt_priority = rt_priority
         self._use_sim_time = bool(use_sim_time)
+        # simulated time (lockstep): the loop waits for the recorder's acknowledgements,
+        # so a recorder that keeps everything it acknowledged makes the bag lossless
+        self._depth = None if use_sim_time else queue_depth
         self._sim_time_ns = 0
         self._stop = False
         self._recorded: dict[str, _Recorded] = {}
@@ -317,14 +320,14 @@ class Recorder:
         offers = [e.qos_profile for e in endpoints]
         self.writer.add_topic(topic, type_name, [qos_from_rclpy(q) for q in offers],
                               type_hash=type_hash, message_definition_text=definition)
-        qos = request_for_offers(offers, self._queue_depth)
+        qos = request_for_offers(offers, self._depth)
         self._recorded[topic] = _Recorded(topic, type_name, msg_class, qos,
                                           self._subscribe(topic, msg_class, qos))
         logger.info(f"recording {topic} [{type_name}] {qos.reliability.name.lower()}/"
                     f"{qos.durability.name.lower()}")
 
     def _adapt_qos(self, topic: str, recorded: _Recorded, offers: list[QoSProfile]) -> None:
-        wanted = request_for_offers(offers, self._queue_depth)
+        wanted = request_for_offers(offers, self._depth)
         weaker_reliability = (recorded.qos.reliability == ReliabilityPolicy.RELIABLE
                               and wanted.reliability != ReliabilityPolicy.RELIABLE)
         weaker_durability = (recorded.qos.durability == DurabilityPolicy.TRANSIENT_LOCAL
@@ -332,7 +335,7 @@ class Recorder:
         if not (weaker_reliability or weaker_durability):
             return
         qos = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST, depth=self._queue_depth,
+            history=wanted.history, depth=wanted.depth,
             reliability=wanted.reliability if weaker_reliability else recorded.qos.reliability,
             durability=wanted.durability if weaker_durability else recorded.qos.durability,
         )

@@ -1,0 +1,59 @@
+"""Shared fixtures of the test suite: ROS domain ids, the ``realtime`` marker.
+
+Domain ids: every test that starts ROS processes takes one from `reserve_domain`, which
+holds it for as long as the test (or module) needs it, across every pytest process on this
+host: a domain d is reserved by binding TCP port ``32768 + d`` (the convention of ROS 2's
+``domain_coordinator``, so its users and ours do not collide). Only 1..101: Fast DDS's
+ports of domains 102..232 overlap the ephemeral port range.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import random
+import socket
+from collections.abc import Iterator
+
+import pytest
+
+DOMAIN_IDS = range(1, 102)
+PORT_BASE = 32768
+
+
+@contextlib.contextmanager
+def reserve_domain() -> Iterator[int]:
+    """A ROS domain id no other test on this host uses until the block ends."""
+    for domain in random.sample(DOMAIN_IDS, len(DOMAIN_IDS)):
+        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        try:
+            sock.bind(("127.0.0.1", PORT_BASE + domain))
+        except OSError:
+            sock.close()
+            continue
+        try:
+            yield domain
+        finally:
+            sock.close()
+        return
+    raise RuntimeError(f"every ROS domain id in {DOMAIN_IDS.start}..{DOMAIN_IDS.stop - 1} "
+                       f"is reserved on this host")
+
+
+@pytest.fixture
+def domain_id() -> Iterator[int]:
+    """A reserved ROS domain id for one test."""
+    with reserve_domain() as domain:
+        yield domain
+
+
+@pytest.fixture
+def domains() -> Iterator[callable]:
+    """Factory of reserved domain ids (several per test), released after the test."""
+    with contextlib.ExitStack() as stack:
+        yield lambda: stack.enter_context(reserve_domain())
+
+
+def pytest_configure(config) -> None:
+    config.addinivalue_line(
+        "markers", "realtime: runs the rig on the wall clock (rates, latency, fail-safe "
+        "timing); asserts counts and ordering with generous bounds")
