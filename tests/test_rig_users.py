@@ -264,7 +264,7 @@ def test_a_setpoint_flood_is_rate_limited_and_keeps_the_valve_in_band(rig, tmp_p
     assert 1 <= int(ctrl["accepted_setpoints"]) <= seconds * 20 + 2  # max_rate_hz 20
     received = int(ctrl["accepted_setpoints"]) + int(ctrl["rejected_setpoints"])
     assert int(ctrl["rejected_setpoints_too_frequent"]) == received - int(
-        ctrl["accepted_setpoints"]) > 1000, ctrl
+        ctrl["accepted_setpoints"]) > 100, ctrl  # (the reader keeps only the newest)
     # (whether the loop keeps its 1 kHz beside a 5-7 kHz flood is measured, not asserted:
     # on this host it does not always — README "Safety envelope")
     # each accepted change is ramped at max_speed_m_s (0.02 m/s): the valve stays within

@@ -100,6 +100,8 @@ class ControllerNode(Node):
         self.rejected_samples = 0
         self.rejected_parameters = 0
         self.missed_samples = 0
+        self.repeated_answers = 0
+        self._last_answer = None
         self.injected_missed_samples = 0
         self.resyncs = 0
         self.switches = 0
@@ -121,7 +123,7 @@ class ControllerNode(Node):
                                               topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
         self.sub_position = self.create_subscription(
             topics.TYPES[topics.POSITION], topics.POSITION, self._on_sample,
-            topics.CONTROL_SUB_QOS)
+            topics.LOCKSTEP_CONTROL_SUB_QOS if self.lockstep else topics.CONTROL_SUB_QOS)
         # raw: a setpoint flood costs the loop's thread a byte read per message, no
         # deserialisation (the rate limit rejects most of them anyway)
         self.sub_setpoint = self.create_subscription(
@@ -272,6 +274,10 @@ class ControllerNode(Node):
             return
         y = float(msg.position[0])
         last = self._last_stamp_ns
+        if stamp == last and self._last_answer is not None:  # a lockstep plant sent a
+            self.pub_command.publish(self._last_answer)  # sample again: the same answer
+            self.repeated_answers += 1
+            return
         if k == 0:  # a run starts: at rest at the start position, as the plant
             self.loop.reset()
             self.resyncs += 1
@@ -295,7 +301,8 @@ class ControllerNode(Node):
             self.injected_missed_samples += 1
             return
         seq = str(self.samples)
-        self.pub_command.publish(self._msg_command.fill(stamp, (float(u[0]),), self._token))
+        self._last_answer = self._msg_command.fill(stamp, (float(u[0]),), self._token)
+        self.pub_command.publish(self._last_answer)
         self.compute.add(time.monotonic_ns() - rx)
         self._publish_logs(k, aim, seq)
         self.samples += 1
@@ -337,6 +344,7 @@ class ControllerNode(Node):
             "rejected_measurements_core": int(np.sum(self.ctrl.rejected_measurements)),
             "missed_samples": self.missed_samples, "resyncs": self.resyncs,
             "injected_missed_samples": self.injected_missed_samples,
+            "repeated_answers": self.repeated_answers,
             "rebuilds": self.switches,
             "published_command": self.samples,
             "published_reference": self.published_references,

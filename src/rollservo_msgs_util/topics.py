@@ -7,7 +7,8 @@ QoS choices (1 kHz loop on one host or a LAN):
   reliable get every sample (loss is provable from the tick counter / stamps); keep-last
   means a slow reader never blocks the 1 kHz writer (old samples are overwritten, not
   queued). ``ros2 topic echo`` (Jazzy) adapts its QoS to the publishers, so it matches.
-* The control loop *subscribes* best effort, keep-last 10: it must never stall on a
+* The control loop *subscribes* best effort, keep-last 10 (reliable in lockstep, where
+  every sample is waited for anyway): in real time it must never stall on a
   retransmission, and 10 samples (the plant's command timeout) let a controller that was
   held up for a few ms still step its observer through every sample. Best effort readers
   match reliable writers.
@@ -87,6 +88,12 @@ CONTROL_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                              reliability=ReliabilityPolicy.BEST_EFFORT,
                              durability=DurabilityPolicy.VOLATILE)
 """Control-loop readers (controller on position, plant on command)."""
+LOCKSTEP_CONTROL_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                                      reliability=ReliabilityPolicy.RELIABLE,
+                                      durability=DurabilityPolicy.VOLATILE)
+"""Control-loop readers in lockstep: reliable, because each sample and each answer is
+waited for (a best-effort sample dropped on a busy host, e.g. under a setpoint flood,
+would stop the loop; reliable repairs it within a heartbeat)."""
 RECORD_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10000,
                             reliability=ReliabilityPolicy.RELIABLE,
                             durability=DurabilityPolicy.VOLATILE)

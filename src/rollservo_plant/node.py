@@ -11,7 +11,10 @@ Tick k (simulated time t_k = k T, T = ``scenario.control_period_s``):
 **Lockstep** (``lockstep:=true``, ``run_rig.py --lockstep``): tick k runs as soon as the
 answer to sample k-1 has arrived — simulated time runs as fast as the loop allows and the
 run is the offline simulator's, bit for bit. ``/clock`` carries t_k (published right after
-sample k) for nodes with ``use_sim_time``. An answer that does not come within
+sample k) for nodes with ``use_sim_time``. A sample not answered within
+`LOCKSTEP_RESEND_NS` is sent again (a repeat in the bag, counted as ``resent_samples``;
+the controller answers a repeat with the answer it gave). An answer that does not come
+within
 ``lockstep_answer_timeout_s`` (wall time) is an error: the node logs it, reports ERROR on
 /diagnostics and exits with code 1. There is no wall-clock watchdog, catch-up or lateness
 in lockstep.
@@ -67,6 +70,8 @@ _TRUTH_PUBLISHED = tuple(ServoCylinder.TRUTH_ROWS.index(name) for name in (
 """Truth rows in `topics.TRUTH_FIELDS` order."""
 MAX_CATCH_UP_TICKS = 250
 """Longest stall (periods) made up by catching up the missed ticks."""
+LOCKSTEP_RESEND_NS = 50_000_000
+"""Lockstep: a sample not answered after this long (wall time) is sent again."""
 CATCH_UP_WAIT = 0.5
 """While catching up, longest wait (periods) for a tick's command before it runs stale."""
 
@@ -133,6 +138,7 @@ class PlantNode(Node):
         self._token = command_token()
         self.rejected_commands = 0
         self.foreign_commands = 0
+        self.resent_samples = 0
         self.fail_safe_events = 0
         self.fail_safe = False
         self._fault_latency_ms = math.nan
@@ -148,7 +154,7 @@ class PlantNode(Node):
         self._msg_clock = topics.TYPES[topics.CLOCK]()
         self.sub_command = self.create_subscription(
             topics.TYPES[topics.COMMAND], topics.COMMAND, self._on_command,
-            topics.CONTROL_SUB_QOS)
+            topics.LOCKSTEP_CONTROL_SUB_QOS if self.lockstep else topics.CONTROL_SUB_QOS)
         self._diagnostics_due = False
         self._foreign_reported = 0
         self.diag_timer = self.create_timer(1.0, self._on_diagnostics_timer,
@@ -254,7 +260,8 @@ class PlantNode(Node):
             last = k - 1
             if self.loop.has_answer(last) or not self.loop.expects_answer(last):
                 return 0
-            return self._pub_wall[last % _RING] + self._answer_timeout_ns
+            return min(self._pub_wall[last % _RING] + self._answer_timeout_ns,
+                       self._last_publish_ns + LOCKSTEP_RESEND_NS)
         due = self._origin_ns + k * self.period_ns
         if self.loop.next_command_ready():
             return due
@@ -293,7 +300,15 @@ class PlantNode(Node):
         k = self.k
         if k > 0:
             last = k - 1
-            if self.loop.expects_answer(last) and not self.loop.has_answer(last):
+            waiting = self.loop.expects_answer(last) and not self.loop.has_answer(last)
+            if waiting and now < self._pub_wall[last % _RING] + self._answer_timeout_ns:
+                # no answer yet: send the sample again (the controller answers a repeat
+                # with the answer it gave, or answers it now if the first never came)
+                self._last_publish_ns = now
+                self.pub_position.publish(self._msg_position.msg)
+                self.resent_samples += 1
+                return
+            if waiting:
                 self._fail(f"lockstep: no answer to sample {last} (t = "
                            f"{last * self.period_s:.3f} s) within "
                            f"{self._answer_timeout_ns * 1e-9:g} s: the controller stalled, "
@@ -413,6 +428,7 @@ class PlantNode(Node):
             "command_writers": self.sub_command.get_publisher_count(),
             "stale_commands": self.loop.stale_commands, "lockstep": self.lockstep,
             "injected_late_commands": self.loop.injected_late_commands,
+            "resent_samples": self.resent_samples,
             "fail_safe": self.fail_safe, "fail_safe_events": self.fail_safe_events,
             "fail_safe_detect_age_ms": self._fault_latency_ms,
             "core_tick_us": self._tick_cost * 1e6, "final": final,

@@ -16,8 +16,8 @@ Design (measured on this 2-core machine, see ``README_SECTION.md``):
 * ``log_time`` = rmw ``received_timestamp``, ``publish_time`` = rmw ``source_timestamp``
   (ns, system clock), both from the message info of the raw take. With ``use_sim_time``
   (rosbag2's ``--use-sim-time``; the lockstep rig) ``log_time`` is the newest ``/clock``
-  time recorded when the message is taken (``/clock`` is taken first at every wake-up), so
-  the bag's time line is simulated time.
+  time that arrived before the message (every wake-up takes all of ``/clock`` and sorts
+  what it took by arrival), so the bag's time line is simulated time.
 * On stop, messages already queued in the subscriptions are drained (until 50 ms pass
   without one, at most 0.5 s) before the bag is closed.
 """
@@ -252,7 +252,7 @@ class Recorder:
         A bare rcl wait set instead of an rclpy executor: the executor's per-message
         Python bookkeeping was ~80 % of the recorder's CPU (py-spy).
         """
-        recorded = sorted(self._recorded.values(), key=lambda r: r.topic != "/clock")
+        recorded = list(self._recorded.values())
         if not recorded:
             time.sleep(timeout_s)
             return 0
@@ -263,25 +263,35 @@ class Recorder:
                 wait_set.add_subscription(r.subscription.handle)
             wait_set.wait(int(timeout_s * 1e9))
             ready = set(wait_set.get_ready_entities("subscription"))
-        taken = 0
+        batch: list[tuple[int, int, str, bytes]] = []
+        if self._use_sim_time:  # /clock last and all of it: every time that arrived before
+            recorded.sort(key=lambda r: r.topic == "/clock")  # a message taken is known
         for r in recorded:
             handle = r.subscription.handle
-            if handle.pointer not in ready:
+            clock = self._use_sim_time and r.topic == "/clock"
+            if handle.pointer not in ready and not clock:
                 continue
+            limit = None if clock else _TAKE_BATCH
             with handle:
-                for _ in range(_TAKE_BATCH):
+                while limit is None or limit > 0:
                     message = handle.take_message(r.msg_class, True)
                     if message is None:
                         break
                     data, info = message
                     received = info.get("received_timestamp") or time.time_ns()
-                    sent = info.get("source_timestamp") or received
-                    if self._use_sim_time:
-                        if r.topic == "/clock":
-                            self._sim_time_ns = max(self._sim_time_ns, _clock_ns(data))
-                        received = self._sim_time_ns
-                    self.writer.write(r.topic, data, received, sent)
-                    taken += 1
+                    batch.append((received, info.get("source_timestamp") or received,
+                                  r.topic, data))
+                    if limit is not None:
+                        limit -= 1
+        if self._use_sim_time:
+            batch.sort(key=lambda m: m[0])
+        for received, sent, topic, data in batch:
+            if self._use_sim_time:
+                if topic == "/clock":
+                    self._sim_time_ns = max(self._sim_time_ns, _clock_ns(data))
+                received = self._sim_time_ns
+            self.writer.write(topic, data, received, sent)
+        taken = len(batch)
         return taken
 
     def _poll_graph(self) -> None:
