@@ -18,7 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent / "src"))
 
 from rollservo_controller.controllers import CONTROLLERS  # noqa: E402
 from rollservo_core.errors import ConfigError, ParameterError  # noqa: E402
-from rollservo_core.scenario import DEFAULT_SCENARIO, MAX_DURATION_S  # noqa: E402
+from rollservo_sim.scenario import DEFAULT_SCENARIO, MAX_DURATION_S  # noqa: E402
 from rollservo_msgs_util import MAX_DOMAIN_ID  # noqa: E402
 
 
@@ -38,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--plots", metavar="DIR", help="offline: write PNG figures to DIR")
     parser.add_argument("--sweep", type=int, metavar="N",
                         help="offline: Monte-Carlo robustness sweep over N seeded draws of "
-                             "plant uncertainty (rollservo_core.sweep); summary JSON via "
+                             "plant uncertainty (rollservo_sim.sweep); summary JSON via "
                              "--metrics-json, error-distribution PNGs via --plots")
     parser.add_argument("--sweep-seed", type=int, default=0, metavar="SEED",
                         help="seed of the sweep's plant draws (default 0)")
@@ -75,14 +75,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_offline(args: argparse.Namespace) -> int:
-    from rollservo_core.metrics import compute_metrics, format_table, write_metrics_json
-    from rollservo_core.scenario import load_scenario
-    from rollservo_core.simulator import simulate
+    from rollservo_sim.metrics import compute_metrics, format_table, write_metrics_json
+    from rollservo_sim.scenario import load_scenario
+    from rollservo_sim.simulator import simulate
 
     scenario = load_scenario(args.scenario)
     names = list(CONTROLLERS) if args.controller == "all" else [args.controller]
     if args.sweep is not None:
-        from rollservo_core.sweep import main_sweep
+        from rollservo_sim.sweep import main_sweep
 
         return main_sweep(scenario, names, draws=args.sweep, seed=args.sweep_seed,
                           chunk=args.sweep_chunk, duration_s=args.duration,
@@ -96,7 +96,7 @@ def run_offline(args: argparse.Namespace) -> int:
     if args.metrics_json:
         write_metrics_json(rows[0] if len(rows) == 1 else rows, args.metrics_json)
     if args.plots:
-        from rollservo_core.plots import plot_comparison
+        from rollservo_sim.plots import plot_comparison
 
         for path in plot_comparison(series, args.plots):
             print(f"wrote {path}")
@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.controller == "all":
             print("error: --controller all needs --offline", file=sys.stderr)
             return 2
-        from rollservo_msgs_util.launcher import run_rig
+        from rollservo_msgs_util.rig import run_rig
 
         return run_rig(args)
     except (ConfigError, ParameterError) as exc:

@@ -16,10 +16,10 @@ import sys
 import tempfile
 from pathlib import Path
 
-from rollservo_core.metrics import compute_metrics
-from rollservo_core.scenario import load_scenario
-from rollservo_core.simulator import simulate
-from rollservo_msgs_util.launcher import Rig
+from rollservo_sim.metrics import compute_metrics
+from rollservo_sim.scenario import load_scenario
+from rollservo_sim.simulator import simulate
+from rollservo_msgs_util.rig import Rig
 
 
 def trial(scenario: str, controller: str, duration: float, echo: bool) -> dict:

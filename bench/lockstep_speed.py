@@ -21,7 +21,7 @@ import tempfile
 from pathlib import Path
 
 from rollservo_controller.controllers import CONTROLLERS
-from rollservo_core.scenario import list_scenarios, load_scenario
+from rollservo_sim.scenario import list_scenarios, load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEED = re.compile(r"lockstep: ([0-9.]+) s simulated in ([0-9.]+) s wall time")

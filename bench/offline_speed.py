@@ -18,8 +18,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 from rollservo_controller.controllers import CONTROLLERS  # noqa: E402
-from rollservo_core.scenario import load_scenario  # noqa: E402
-from rollservo_core.simulator import simulate  # noqa: E402
+from rollservo_sim.scenario import load_scenario  # noqa: E402
+from rollservo_sim.simulator import simulate  # noqa: E402
 
 
 def main() -> int:

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from rollservo_msgs_util import topics
-from rollservo_msgs_util.launcher import Rig
+from rollservo_msgs_util.rig import Rig
 
 
 def main(argv: list[str] | None = None) -> int:

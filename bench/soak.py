@@ -73,9 +73,9 @@ def _steal_s() -> float:
 
 
 def _offline_error(scenario: str, controller: str, duration: float) -> float:
-    from rollservo_core.metrics import compute_metrics
-    from rollservo_core.scenario import load_scenario
-    from rollservo_core.simulator import simulate
+    from rollservo_sim.metrics import compute_metrics
+    from rollservo_sim.scenario import load_scenario
+    from rollservo_sim.simulator import simulate
 
     ts = simulate(load_scenario(scenario), controller, duration_s=duration)[0]
     return compute_metrics(ts)["max_abs_error_after_settle_m"]

@@ -4,7 +4,7 @@ from pathlib import Path
 import pytest
 
 from rollservo_core.errors import ConfigError, ParameterError
-from rollservo_core.scenario import list_scenarios, load_scenario
+from rollservo_sim.scenario import list_scenarios, load_scenario
 
 BASE = """/**:
   ros__parameters:

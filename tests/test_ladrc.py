@@ -1,8 +1,8 @@
 """Linear ADRC (rollservo_controller.ladrc): gains, observer poles, tracking, bad input.
 
 Closed-loop tests run ``ladrc`` with the parameter sets they build through
-`rollservo_core.simulator.simulate` on the shipped no_load_sine scenario (the loop of
-`rollservo_core.loop`: physical plant eq. 1-4, RK4, 10 sub-steps, 1 ms control period, one
+`rollservo_sim.simulator.simulate` on the shipped no_load_sine scenario (the loop of
+`rollservo_sim.loop`: physical plant eq. 1-4, RK4, 10 sub-steps, 1 ms control period, one
 period of command delay); the controller only sees the measured position.
 """
 
@@ -18,10 +18,10 @@ from rollservo_controller.ladrc import (LadrcParams, LinearAdrc, bandwidth_gains
                                         reduced_model)
 from rollservo_controller.td import TdParams
 from rollservo_core.errors import ParameterError
-from rollservo_core.metrics import compute_metrics
+from rollservo_sim.metrics import compute_metrics
 from rollservo_core.params import build
-from rollservo_core.scenario import load_scenario
-from rollservo_core.simulator import simulate
+from rollservo_sim.scenario import load_scenario
+from rollservo_sim.simulator import simulate
 from rollservo_plant.params import PlantParams
 
 T = 1.0e-3

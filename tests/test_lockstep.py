@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from rollservo_controller.controllers import CONTROLLERS
-from rollservo_core.scenario import list_scenarios
+from rollservo_sim.scenario import list_scenarios
 
 from conftest import reserve_domain
 

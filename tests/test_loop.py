@@ -1,4 +1,4 @@
-"""The closed loop's halves (`rollservo_core.loop`) and what every run shares."""
+"""The closed loop's halves (`rollservo_sim.loop`) and what every run shares."""
 
 from __future__ import annotations
 
@@ -7,9 +7,8 @@ import math
 
 import numpy as np
 
-from rollservo_core.loop import (PlantLoop, disturbance_residual, run_metadata,
-                                 start_position)
-from rollservo_core.scenario import load_scenario
+from rollservo_sim.loop import PlantLoop, disturbance_residual, run_metadata, start_position
+from rollservo_sim.scenario import load_scenario
 
 
 def test_a_step_run_starts_at_rest_before_the_step_and_a_sine_on_the_sine():

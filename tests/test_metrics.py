@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from rollservo_core.metrics import compute_metrics, step_response
+from rollservo_sim.metrics import compute_metrics, step_response
 from rollservo_core.timeseries import TimeSeries
 
 

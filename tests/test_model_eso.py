@@ -1,7 +1,8 @@
-"""Model-assisted ZOH ESO and discrete NTSMC law (rollservo_controller.model_eso).
+"""Model-assisted ZOH ESO and discrete NTSMC law (rollservo_controller.model_eso,
+rollservo_controller.discrete_ntsmc, rollservo_controller.analysis).
 
-Closed-loop tests run ``ntsmc_adrc`` through `rollservo_core.simulator.simulate` (the loop
-of `rollservo_core.loop`: physical plant eq. 1-4, RK4, 10 sub-steps, 1 ms control period,
+Closed-loop tests run ``ntsmc_adrc`` through `rollservo_sim.simulator.simulate` (the loop
+of `rollservo_sim.loop`: physical plant eq. 1-4, RK4, 10 sub-steps, 1 ms control period,
 the shipped scenarios' one period of command delay and their sensor) with the tuned gains
 of config/controllers.yaml; the controller only sees the measured position.
 """
@@ -14,14 +15,15 @@ import math
 import numpy as np
 import pytest
 
-from rollservo_controller.model_eso import (DiscreteNtsmcLaw, DiscreteNtsmcParams,
-                                            ModelAssistedESO, ModelAssistedNtsmcAdrc,
-                                            ModelEsoParams, ModelNtsmcAdrcConfig, acker,
-                                            closed_loop_matrix, expm, spectral_radius,
-                                            surface_coefficients, zoh_discretise)
-from rollservo_core.metrics import compute_metrics
-from rollservo_core.scenario import load_scenario
-from rollservo_core.simulator import simulate
+from rollservo_controller.discrete_ntsmc import (DiscreteNtsmcLaw, DiscreteNtsmcParams,
+                                                 surface_coefficients)
+from rollservo_controller.model_eso import ModelAssistedESO, ModelEsoParams
+from rollservo_controller.ntsmc_adrc import ModelAssistedNtsmcAdrc, ModelNtsmcAdrcConfig
+from rollservo_core.discrete import acker, expm, zoh_discretise
+from rollservo_controller.analysis import closed_loop_matrix, spectral_radius
+from rollservo_sim.metrics import compute_metrics
+from rollservo_sim.scenario import load_scenario
+from rollservo_sim.simulator import simulate
 from rollservo_core.errors import ParameterError
 from rollservo_plant.loading import LoadParams
 from rollservo_plant.model import ServoCylinder

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from rollservo_controller.controllers import CONTROLLERS
-from rollservo_core.metrics import compute_metrics
-from rollservo_core.scenario import load_scenario
-from rollservo_core.simulator import simulate
+from rollservo_sim.metrics import compute_metrics
+from rollservo_sim.scenario import load_scenario
+from rollservo_sim.simulator import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 REQUIRED_KEYS = {"scenario", "controller", "samples", "max_abs_error_m", "rms_error_m",

@@ -24,7 +24,8 @@ from rosbags.highlevel import AnyReader
 
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.bag import BagReader, BagTruncatedWarning
-from rollservo_msgs_util.launcher import EXIT_RECORDING_FAILED, Rig
+from rollservo_msgs_util.health import EXIT_RECORDING_FAILED
+from rollservo_msgs_util.rig import Rig
 from rollservo_msgs_util.report import build_report
 from conftest import reserve_domain
 from ros_helpers import RawSubscriber

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from rollservo_msgs_util.health import EXIT_DOMAIN_IN_USE, EXIT_UNTRUSTWORTHY
-from rollservo_msgs_util.launcher import Rig
+from rollservo_msgs_util.rig import Rig
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,6 +1,6 @@
 """ROS 2 rig: plant and controller processes on their own reserved domain per test.
 
-Each test starts the real node processes through `rollservo_msgs_util.launcher.Rig`, waits
+Each test starts the real node processes through `rollservo_msgs_util.rig.Rig`, waits
 on discovery (matched endpoints, never a fixed sleep) and checks one behaviour. Outside
 clients are separate rclpy processes. The wiring runs in lockstep (simulated time: what
 happens does not depend on how busy the host is); the tests marked ``realtime`` check what
@@ -18,11 +18,11 @@ import time
 
 import pytest
 
-from rollservo_core.metrics import compute_metrics
-from rollservo_core.scenario import load_scenario
-from rollservo_core.simulator import simulate
+from rollservo_sim.metrics import compute_metrics
+from rollservo_sim.scenario import load_scenario
+from rollservo_sim.simulator import simulate
 from rollservo_msgs_util import topics
-from rollservo_msgs_util.launcher import Rig
+from rollservo_msgs_util.rig import Rig
 
 RT = 20  # SCHED_FIFO priority; falls back to the normal scheduler when not permitted
 

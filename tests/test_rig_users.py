@@ -21,11 +21,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rollservo_core.metrics import compute_metrics
-from rollservo_core.simulator import simulate
+from rollservo_sim.metrics import compute_metrics
+from rollservo_sim.simulator import simulate
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.bag.reader import BagReader
-from rollservo_msgs_util.launcher import Rig
+from rollservo_msgs_util.rig import Rig
 from rollservo_msgs_util.series import decode_joint_states
 
 ROOT = Path(__file__).resolve().parents[1]

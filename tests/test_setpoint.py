@@ -8,7 +8,7 @@ import pytest
 
 from rollservo_controller.setpoint import SetpointEnvelope, SetpointParams
 from rollservo_core.errors import ParameterError
-from rollservo_core.scenario import load_scenario
+from rollservo_sim.scenario import load_scenario
 
 
 def _envelope(**kw) -> SetpointEnvelope:

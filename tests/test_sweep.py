@@ -1,4 +1,4 @@
-"""Monte-Carlo robustness sweep (rollservo_core.sweep) and ``run_rig.py --sweep``."""
+"""Monte-Carlo robustness sweep (rollservo_sim.sweep) and ``run_rig.py --sweep``."""
 
 from __future__ import annotations
 
@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from rollservo_core.errors import ParameterError
-from rollservo_core.scenario import load_scenario
-from rollservo_core.sweep import (DEFAULT_UNCERTAINTY, ProgressBar, Uncertainty, draw_factors,
-                                  perturbed_plants, run_sweep, stability)
+from rollservo_sim.scenario import load_scenario
+from rollservo_sim.sweep import (DEFAULT_UNCERTAINTY, ProgressBar, Uncertainty,
+                                 draw_factors, perturbed_plants, run_sweep, stability)
 from rollservo_core.timeseries import TimeSeries
 from rollservo_plant.params import PlantParams
 

@@ -1,4 +1,4 @@
-"""Seeded timing faults offline (`rollservo_core.faults`): late commands are replaced by the
+"""Seeded timing faults offline (`rollservo_sim.faults`): late commands are replaced by the
 newest earlier one, as on the rig; controllers predict across missed samples."""
 
 from __future__ import annotations
@@ -8,11 +8,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from rollservo_core.faults import TimingFaultParams, TimingFaults
-from rollservo_core.loop import PlantLoop
-from rollservo_core.metrics import compute_metrics
-from rollservo_core.scenario import load_scenario
-from rollservo_core.simulator import simulate
+from rollservo_sim.faults import TimingFaultParams, TimingFaults
+from rollservo_sim.loop import PlantLoop
+from rollservo_sim.metrics import compute_metrics
+from rollservo_sim.scenario import load_scenario
+from rollservo_sim.simulator import simulate
 
 FAULTS = TimingFaultParams(late_command_fraction=0.05, late_command_max_periods=1,
                            missed_sample_fraction=0.01)

@@ -1,4 +1,4 @@
-"""Tuning procedure (rollservo_core.tuning): search, constraints, objective, config writing."""
+"""Tuning procedure (rollservo_sim.tuning): search, constraints, objective, config writing."""
 
 from __future__ import annotations
 
@@ -11,10 +11,10 @@ import pytest
 from rollservo_controller.controllers import CONTROLLERS, ControllerConfig
 from rollservo_core.config import read_params_file
 from rollservo_core.errors import ParameterError
-from rollservo_core.scenario import load_scenario
+from rollservo_sim.scenario import load_scenario
 from rollservo_core.timeseries import TimeSeries
-from rollservo_core.tuning import (TUNABLE, Evaluation, Objective, TunableParameter, minimise,
-                                   tune, update_params_text)
+from rollservo_sim.tuning import (TUNABLE, Evaluation, Objective, TunableParameter,
+                                  minimise, tune, update_params_text)
 
 
 def _quadratic(optimum: float):

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Tune every controller the same way and write the tuned gains into config/controllers.yaml.
 
-The procedure is `rollservo_core.tuning` (module docstring): 1-3 bandwidth-type gains per
+The procedure is `rollservo_sim.tuning` (module docstring): 1-3 bandwidth-type gains per
 controller, a seeded Latin-hypercube + compass search on the tuning scenarios
 (``config/scenarios/tuning_*.yaml``, never used for evaluation), each candidate run on the
 nominal plant and four corners of the sweep's uncertainty box, objective ``max |e| after
@@ -31,11 +31,11 @@ sys.path.insert(0, str(ROOT / "src"))
 
 from rollservo_controller.controllers import CONTROLLERS  # noqa: E402
 from rollservo_core.errors import ConfigError, ParameterError  # noqa: E402
-from rollservo_core.metrics import compute_metrics, write_metrics_json  # noqa: E402
-from rollservo_core.scenario import load_scenario  # noqa: E402
-from rollservo_core.simulator import simulate  # noqa: E402
-from rollservo_core.tuning import (TUNABLE, TUNING_SCENARIOS, Objective,  # noqa: E402
-                                   format_value, tune, write_tuned_values)
+from rollservo_sim.metrics import compute_metrics, write_metrics_json  # noqa: E402
+from rollservo_sim.scenario import load_scenario  # noqa: E402
+from rollservo_sim.simulator import simulate  # noqa: E402
+from rollservo_sim.tuning import (TUNABLE, TUNING_SCENARIOS, Objective, format_value, tune,
+                                  write_tuned_values)  # noqa: E402
 
 EVALUATION_SCENARIOS = ("no_load_sine", "no_load_step", "load_noise", "roll_eccentricity",
                         "strip_entry")

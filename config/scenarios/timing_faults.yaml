@@ -1,5 +1,6 @@
 # load_noise on a loaded host, reproducibly: 5 % of valve commands one period late and 1 % of
-# position samples never reaching the controller (seeded; offline only, rollservo_core.faults).
+# position samples never reaching the controller (seeded, rollservo_sim.faults; the same faults
+# offline, in lockstep and in real time).
 /**:
   ros__parameters:
     scenario:

@@ -21,8 +21,9 @@ from rollservo_core.batch import as_batch
 from rollservo_controller.errors import ControllerError
 from rollservo_controller.eso import EsoParams, ExtendedStateObserver
 from rollservo_controller.ladrc import LadrcParams, LinearAdrc
-from rollservo_controller.model_eso import (DiscreteNtsmcParams, ModelAssistedNtsmcAdrc,
-                                            ModelEsoParams, ModelNtsmcAdrcConfig)
+from rollservo_controller.discrete_ntsmc import DiscreteNtsmcParams
+from rollservo_controller.ntsmc_adrc import ModelAssistedNtsmcAdrc, ModelNtsmcAdrcConfig
+from rollservo_controller.model_eso import ModelEsoParams
 from rollservo_controller.ntsmc import NtsmcLaw, NtsmcParams
 from rollservo_controller.setpoint import SetpointParams
 from rollservo_controller.td import TdParams, ThirdOrderTD
@@ -208,7 +209,7 @@ class NtsmcAdrc(_TdController):
 
     Registered as ``ntsmc_adrc_paper``; at a 1 ms period on the physical plant it does not
     track (README, "Honest result"). ``ntsmc_adrc`` is the model-assisted form in
-    `rollservo_controller.model_eso`.
+    `rollservo_controller.ntsmc_adrc`.
     """
 
     name = "ntsmc_adrc_paper"

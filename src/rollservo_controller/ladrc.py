@@ -57,7 +57,7 @@ altogether: its bandwidths stay far below it, where the cylinder is an integrato
 
 The observer is fed the command actually applied (saturated, from the previous period).
 The ZOH model, matrix exponential and observer pole placement reuse `zoh_discretise` and
-`acker` of `rollservo_controller.model_eso`. The per-sample work runs in one numba kernel
+`acker` of `rollservo_core.discrete`. The per-sample work runs in one numba kernel
 over the batch dimension (N, ...).
 """
 
@@ -72,7 +72,7 @@ import numpy as np
 from rollservo_core.batch import as_batch
 from rollservo_core.errors import ParameterError
 from rollservo_core.params import spec
-from rollservo_controller.model_eso import acker, zoh_discretise
+from rollservo_core.discrete import acker, zoh_discretise
 from rollservo_controller.td import TdParams, ThirdOrderTD
 from rollservo_plant.params import PlantParams
 

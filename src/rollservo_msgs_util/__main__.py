@@ -199,7 +199,7 @@ def _replay(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
-    from rollservo_core.metrics import format_table, write_metrics_json
+    from rollservo_sim.metrics import format_table, write_metrics_json
     from rollservo_msgs_util.report import build_report, plot_timing, summary_lines
 
     report = build_report(args.bag, duration_s=args.duration)
@@ -216,7 +216,7 @@ def _report(args: argparse.Namespace) -> int:
         except OSError as err:
             raise BagError(f"cannot write {args.metrics_json}: {err.strerror}") from None
     if args.plots:
-        from rollservo_core.plots import plot_comparison
+        from rollservo_sim.plots import plot_comparison
 
         prefix = str(meta.get("scenario") or "run")
         try:

@@ -10,7 +10,7 @@ it does on a user's SIGTERM (the recorder closes its bag first). A node started 
 
 ``ROLLSERVO_COMMAND_TOKEN`` (a random hex string per run, in the environment only, not on
 the ROS graph) is written by the controller in ``header.frame_id`` of every valve command;
-the plant applies only commands that carry it (`rollservo_plant.node`).
+the plant applies only commands that carry it (`rollservo_msgs_util.nodes.plant`).
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 The bag's rig topics go through `rollservo_msgs_util.series.timeseries_from_topics`, the
 same conversion the live monitor of ``run_rig.py`` uses, and then through
-`rollservo_core.metrics.compute_metrics`, so a report and the live run agree. Run metadata
+`rollservo_sim.metrics.compute_metrics`, so a report and the live run agree. Run metadata
 (scenario, controller, timing, reference, the controller's model terms) comes from the
 latched ``/rollservo/run_info`` topic that every rig bag carries.
 
@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from rollservo_core.metrics import compute_metrics
+from rollservo_sim.metrics import compute_metrics
 from rollservo_core.timeseries import TimeSeries
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.bag.errors import BagError
@@ -201,7 +201,7 @@ def _percentiles_us(values_ns: np.ndarray) -> str:
 
 def plot_timing(report: BagReport, out_dir: str | Path, *, prefix: str) -> list[Path]:
     """Loop-period and round-trip histograms (PNG); returns the paths."""
-    from rollservo_core.plots import plt, save_png
+    from rollservo_sim.plots import plt, save_png
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

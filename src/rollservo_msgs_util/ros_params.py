@@ -24,9 +24,9 @@ from rclpy.parameter import Parameter
 from rollservo_controller.controllers import ControllerConfig
 from rollservo_controller.reference import ReferenceParams
 from rollservo_core.errors import ParameterError
-from rollservo_core.faults import TimingFaultParams
+from rollservo_sim.faults import TimingFaultParams
 from rollservo_core.params import build, check_value, describe
-from rollservo_core.scenario import RunParams, Scenario
+from rollservo_sim.scenario import RunParams, Scenario
 from rollservo_plant.loading import LoadParams
 from rollservo_plant.params import PlantParams
 from rollservo_plant.sensor import SensorParams
@@ -46,7 +46,7 @@ CONTROLLER_SECTIONS: dict[str, type] = {
 def params_files(scenario: str | Path) -> list[Path]:
     """The params files a node needs for `scenario`, in override order."""
     from rollservo_core.config import CONFIG_DIR
-    from rollservo_core.scenario import resolve_scenario_path
+    from rollservo_sim.scenario import resolve_scenario_path
     return [CONFIG_DIR / "plant.yaml", CONFIG_DIR / "controllers.yaml",
             resolve_scenario_path(scenario)]
 

@@ -1,6 +1,6 @@
 """Rig topics -> `TimeSeries`: one conversion for the live monitor and for recorded bags.
 
-`rollservo_msgs_util.launcher` (messages the monitor received) and
+`rollservo_msgs_util.rig` (messages the monitor received) and
 `rollservo_msgs_util.report` (messages read from a bag) both hand the raw CDR bytes of the
 rig topics and the ``/rollservo/run_info`` documents to `timeseries_from_topics`, so a
 live run and its bag give the same metrics by construction.
@@ -9,8 +9,8 @@ Alignment: a sample exists at stamp t_k when the truth, reference and position t
 carry t_k (x from the truth topic, x_d from the reference topic); u is the newest command
 answering a sample at or before t_k (0 before the first), as in the offline simulator,
 where a sample the controller misses keeps the held command. t_k = k T from the stamp's
-sample index (`rollservo_core.loop.sample_time`), and the ``f`` column (what the ESO's z4
-estimates) is `rollservo_core.loop.disturbance_residual` with ``known_model`` from the run
+sample index (`rollservo_sim.loop.sample_time`), and the ``f`` column (what the ESO's z4
+estimates) is `rollservo_sim.loop.disturbance_residual` with ``known_model`` from the run
 info in force at that stamp (a live controller switch publishes a new one), so a run and
 its offline twin give the same numbers.
 """
@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from rollservo_core.loop import disturbance_residual, sample_time
+from rollservo_sim.loop import disturbance_residual, sample_time
 from rollservo_core.timeseries import TimeSeries
 from rollservo_msgs_util import topics
 
@@ -178,7 +178,7 @@ def run_info(metadata: Mapping[str, Any], *, known_model: Sequence[float],
     Parameters
     ----------
     metadata : mapping
-        `rollservo_core.loop.run_metadata` of the scenario and controller.
+        `rollservo_sim.loop.run_metadata` of the scenario and controller.
     known_model : (a1, a2, a3, b0)
         The plant model terms the controller compensates (``Controller.known_model``).
     command_token : str

@@ -315,7 +315,7 @@ def evaluate_candidate(controller: str, scenarios: Sequence[Any], values: Mappin
     without amplitude (constant) is scaled by 1 mm.
     """
     if simulate_fn is None:
-        from rollservo_core.simulator import simulate as simulate_fn
+        from rollservo_sim.simulator import simulate as simulate_fn
     errs, tvs, feasible = [], [], True
     try:
         for scn in scenarios:

@@ -1,4 +1,4 @@
-"""ROS 2 shell of the controllers: the controller half of `rollservo_core.loop`, one
+"""ROS 2 shell of the controllers: the controller half of `rollservo_sim.loop`, one
 control step per position sample (event driven).
 
 On every sample (stamp t_k, measured y_k) the node runs `ControllerLoop.answer` — the
@@ -37,7 +37,7 @@ from rclpy.node import Node
 
 from rollservo_controller.controllers import CONTROLLERS, make_controller
 from rollservo_controller.setpoint import SetpointEnvelope
-from rollservo_core.loop import ControllerLoop, run_metadata, sample_time
+from rollservo_sim.loop import ControllerLoop, run_metadata, sample_time
 from rollservo_core.errors import ParameterError
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.convert import NamedValuesMessage, float64_from_cdr, ns_from_stamp

@@ -1,4 +1,4 @@
-"""ROS 2 shell of the servo-cylinder plant: the plant half of `rollservo_core.loop`.
+"""ROS 2 shell of the servo-cylinder plant: the plant half of `rollservo_sim.loop`.
 
 Tick k (simulated time t_k = k T, T = ``scenario.control_period_s``):
 
@@ -60,7 +60,7 @@ from rollservo_msgs_util.lifeline import command_token
 from rollservo_msgs_util.node_main import flush_publishers, wait_acknowledged
 from rollservo_msgs_util.ros_params import (PLANT_SECTIONS, SCENARIO_SECTIONS,
                                             SectionParameters, scenario_from)
-from rollservo_core.loop import PlantLoop
+from rollservo_sim.loop import PlantLoop
 from rollservo_plant.model import ServoCylinder
 
 _RING = 4096  # publish wall times kept for round-trip measurement (4 s at 1 kHz)

@@ -1,4 +1,4 @@
-"""Offline closed loop without middleware: the two halves of `rollservo_core.loop`
+"""Offline closed loop without middleware: the two halves of `rollservo_sim.loop`
 connected directly, one control period per iteration, as fast as the host allows."""
 
 from __future__ import annotations
@@ -7,9 +7,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from rollservo_core.loop import (COMMAND_ROW, ControllerLoop, PlantLoop,
-                                 disturbance_residual, run_metadata, sample_time)
-from rollservo_core.scenario import Scenario
+from rollservo_sim.loop import (COMMAND_ROW, ControllerLoop, PlantLoop,
+                                disturbance_residual, run_metadata, sample_time)
+from rollservo_sim.scenario import Scenario
 from rollservo_core.timeseries import TimeSeries
 from rollservo_plant.model import ServoCylinder
 from rollservo_plant.params import PlantParams
@@ -21,7 +21,7 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
 
     Per sample k: `PlantLoop.measure`, `ControllerLoop.answer` (the answer goes straight
     back with `PlantLoop.deliver`), `PlantLoop.advance` — the loop the ROS nodes run over
-    topics (`rollservo_core.loop`). `plants` runs a batch with those parameter sets (the
+    topics (`rollservo_sim.loop`). `plants` runs a batch with those parameter sets (the
     controllers keep the nominal gains); default one nominal rig. Columns: x_d (raw
     reference), x, y, u (the controller's command in force: the held one on a missed
     sample), p_l, r1..r4 (TD), and with an observer z1..z4 and f (what z4 estimates).

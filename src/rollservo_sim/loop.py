@@ -12,11 +12,11 @@ Sample k is taken at t_k = k T. The loop is two halves that only exchange messag
   in; `applied` is the command the plant reports it applied over [t_(k-1), t_k]); a sample
   that never came is predicted across (`coast`).
 
-`rollservo_core.simulator.simulate` connects the halves directly (offline, on a counter);
+`rollservo_sim.simulator.simulate` connects the halves directly (offline, on a counter);
 the plant and controller nodes each run one half and exchange y_k and u_k as ROS messages,
 in lockstep (the plant waits for the answer to sample k before it integrates) or in real
 time (a 1 kHz wall-clock tick; what has not arrived in time is held). The seeded timing
-faults of ``scenario.timing`` (`rollservo_core.faults`) act inside the halves, so every
+faults of ``scenario.timing`` (`rollservo_sim.faults`) act inside the halves, so every
 clock sees the same ones.
 
 Also here, for every consumer of a run: the start position, the run metadata a report
@@ -33,8 +33,8 @@ import numpy as np
 
 from rollservo_controller.controllers import Controller, coast, make_controller
 from rollservo_controller.reference import ReferenceParams, reference_position
-from rollservo_core.faults import TimingFaults
-from rollservo_core.scenario import Scenario
+from rollservo_sim.faults import TimingFaults
+from rollservo_sim.scenario import Scenario
 from rollservo_plant.loading import LoadSchedule
 from rollservo_plant.model import ServoCylinder
 from rollservo_plant.params import PlantParams

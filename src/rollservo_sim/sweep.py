@@ -53,8 +53,8 @@ from typing import Any, TextIO
 import numpy as np
 
 from rollservo_core.errors import ParameterError
-from rollservo_core.metrics import compute_metrics
-from rollservo_core.scenario import Scenario
+from rollservo_sim.metrics import compute_metrics
+from rollservo_sim.scenario import Scenario
 from rollservo_plant.params import PlantParams
 
 DISTRIBUTIONS = ("uniform", "log_uniform")
@@ -270,7 +270,7 @@ def _chunk_metrics(scenario: Scenario, name: str, duration: float,
     """(rigs, 4) array of (max |e| after settle, rms e after settle, TV, finite) and the
     seconds it took; only these numbers leave the worker, never the time series."""
     if simulate_fn is None:
-        from rollservo_core.simulator import simulate as simulate_fn
+        from rollservo_sim.simulator import simulate as simulate_fn
     start = time.perf_counter()
     series = simulate_fn(scenario, name, duration_s=duration, plants=plants)
     out = np.empty((len(series), 4))
@@ -325,7 +325,7 @@ def run_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int = 20
     progress : text stream, optional
         Where the progress bar goes (e.g. ``sys.stderr``); None for silence.
     simulate_fn : callable, optional
-        Replacement for `rollservo_core.simulator.simulate` (tests; forces one worker).
+        Replacement for `rollservo_sim.simulator.simulate` (tests; forces one worker).
     """
     if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
         raise ParameterError("chunk", f"must be an integer >= 1, got {chunk!r}")
@@ -407,7 +407,7 @@ def format_sweep_table(result: SweepResult) -> str:
 
 def plot_sweep(result: SweepResult, out_dir: str | Path) -> list[Path]:
     """PNG per controller (histogram of max |e| after settle, % of amplitude) and an ECDF."""
-    from rollservo_core.plots import plt, save_png
+    from rollservo_sim.plots import plt, save_png
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -459,7 +459,7 @@ def main_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int, se
                metrics_json: str | None = None, plots: str | None = None,
                stream: TextIO = sys.stdout, progress: TextIO | None = sys.stderr) -> int:
     """What ``run_rig.py --offline --sweep N`` does: run, print, write JSON and PNGs."""
-    from rollservo_core.metrics import write_metrics_json
+    from rollservo_sim.metrics import write_metrics_json
 
     result = run_sweep(scenario, controllers, draws=draws, seed=seed, chunk=chunk,
                        duration_s=duration_s, workers=workers, progress=progress)

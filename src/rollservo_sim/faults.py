@@ -3,7 +3,7 @@
 What a loaded host or network does to the rig, reproducibly and without one: a command that
 arrives one or more periods late (the plant holds the newest earlier command meanwhile),
 and a position sample that never reaches the controller (no command answers it). The
-closed loop (`rollservo_core.loop`) applies them offline, in lockstep and in real time.
+closed loop (`rollservo_sim.loop`) applies them offline, in lockstep and in real time.
 """
 
 from __future__ import annotations

@@ -19,6 +19,9 @@ metrics are computed from the bag by `rollservo_msgs_util.report` — the same c
 
 `rollservo_msgs_util.health.assess_run` judges the run from the final counters and the bag;
 ``run_rig.py`` exits non-zero with one line per reason when it cannot be trusted.
+
+The launcher's monitor node is `rollservo_msgs_util.monitor.RigMonitor`; starting,
+watching and finishing the recorder is `rollservo_msgs_util.recorder_process`.
 """
 
 from __future__ import annotations
@@ -34,41 +37,31 @@ import tempfile
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from rollservo_core.config import CONFIG_DIR
-from rollservo_core.metrics import format_table, write_metrics_json
-from rollservo_core.scenario import load_scenario, resolve_scenario_path
 from rollservo_core.timeseries import TimeSeries
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.health import (EXIT_DOMAIN_IN_USE, EXIT_NODE_FAILED, EXIT_OK,
                                         EXIT_RECORDING_FAILED, EXIT_UNTRUSTWORTHY,
-                                        EXIT_USAGE, PUBLISHED_KEYS, HealthLimits,
-                                        assess_run)
+                                        EXIT_USAGE, HealthLimits, assess_run)
 from rollservo_msgs_util.lifeline import launcher_env
+from rollservo_msgs_util.monitor import LAUNCHER_NODE, RigMonitor
+from rollservo_msgs_util.recorder_process import (RECORDER_READY_TIMEOUT_S, RecorderProcess,
+                                                  RecorderResult, RecordingError)
 from rollservo_msgs_util.ros_params import params_files
+from rollservo_sim.metrics import format_table, write_metrics_json
+from rollservo_sim.scenario import load_scenario, resolve_scenario_path
 
-LAUNCHER_NODE = "rollservo_rig_launcher"
+
 LOCKSTEP_DDS_PROFILE = CONFIG_DIR / "dds" / "lockstep_fastdds.xml"
 """Fast DDS profile of the lockstep processes (a 10 ms writer heartbeat)."""
-RIG_NODE_NAMES = (topics.PLANT_NODE, topics.CONTROLLER_NODE, LAUNCHER_NODE)
-"""Nodes that belong to a rig: one of each per domain."""
 DOMAIN_CHECK_WINDOW_S = 3.0
 """How long the graph is watched for another rig before this one starts its nodes (the
 discovery bound measured here; node names arrive after their participants)."""
 STOP_TIMEOUT_S = 10.0
 """How long a process gets to exit after SIGINT before it is killed."""
-RECORDER_READY_TIMEOUT_S = 30.0
-"""How long the recorder gets to print READY."""
-RECORDER_QUEUE_DEPTH = 10000
-"""Recorder subscription depth: 10 s per 1 kHz topic, so a recorder starved for a while on
-a busy host (its Python executor falls behind while DDS keeps receiving) loses nothing."""
-RECORDER_FLUSH_INTERVAL_S = 0.1
-"""Recorder flush period: a kill -9 loses at most this plus the recorder's backlog."""
-RECORDER_CATCH_UP_S = 30.0
-"""After the nodes stop: longest wait for the recorder to write what it has queued."""
 WALL_LIMIT_FACTOR, WALL_LIMIT_EXTRA_S = 1.5, 10.0
 """A run that has not completed after factor x duration + extra s of wall time is stopped
 (and reported cut short)."""
@@ -88,125 +81,11 @@ def node_command(package: str, scenario: str | Path, *, executor: str = "events"
     return argv
 
 
-class RigMonitor:
-    """In-process rclpy node of the launcher: /diagnostics, the ROS graph, parameters.
-
-    It reads no 1 kHz topic (the recorder does; the metrics come from the bag), so its
-    memory and CPU do not grow with the run. It keeps the newest /diagnostics status of
-    each node and the final one a node publishes when it shuts down.
-    """
-
-    def __init__(self, domain_id: int) -> None:
-        import rclpy
-        from rclpy.context import Context
-        from rclpy.node import Node
-        from rclpy.signals import SignalHandlerOptions
-
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id,
-                   signal_handler_options=SignalHandlerOptions.NO)
-        self.node = Node(LAUNCHER_NODE, context=self.context)
-        self.diagnostics: dict[str, Any] = {}
-        self.final: dict[str, dict[str, str]] = {}
-        self.sub_diag = self.node.create_subscription(
-            topics.TYPES[topics.DIAGNOSTICS], topics.DIAGNOSTICS, self._on_diag,
-            topics.DIAGNOSTICS_QOS)
-        from rcl_interfaces.srv import SetParameters
-        self._param_clients = {
-            n: self.node.create_client(SetParameters, f"/{n}/set_parameters")
-            for n in (topics.PLANT_NODE, topics.CONTROLLER_NODE)}
-        self._stop = threading.Event()
-        from rclpy.executors import SingleThreadedExecutor
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self._thread = threading.Thread(target=self._spin, name="rig-monitor", daemon=True)
-        self._thread.start()
-
-    def _on_diag(self, msg) -> None:
-        from rollservo_msgs_util.diagnostics import status_values
-        for st in msg.status:
-            values = status_values(st)
-            self.diagnostics[st.hardware_id] = (st.level, st.message, values)
-            if values.get("final") == "true":
-                self.final[st.hardware_id] = values
-
-    def values(self, node_name: str) -> dict[str, str]:
-        """Newest /diagnostics values of a node ({} if none yet)."""
-        entry = self.diagnostics.get(node_name)
-        return entry[2] if entry is not None else {}
-
-    def _spin(self) -> None:
-        while not self._stop.is_set() and self.context.ok():
-            self.executor.spin_once(timeout_sec=0.05)
-
-    def rig_nodes(self) -> dict[str, int]:
-        """How many nodes of each rig name are in the graph (this launcher counts too)."""
-        names = [n for n, _ in self.node.get_node_names_and_namespaces()]
-        return {n: names.count(n) for n in RIG_NODE_NAMES if n in names}
-
-    def set_parameters(self, node_name: str, values: dict[str, Any],
-                       timeout_s: float = 2.0) -> list[tuple[bool, str]]:
-        """SetParameters service call; [(successful, reason)] per value."""
-        from rcl_interfaces.srv import SetParameters
-        from rclpy.parameter import Parameter
-        client = self._param_clients[node_name]
-        if not client.wait_for_service(timeout_sec=timeout_s):
-            return [(False, "service not available")] * len(values)
-        req = SetParameters.Request()
-        req.parameters = [Parameter(k, value=v).to_parameter_msg() for k, v in values.items()]
-        done = threading.Event()
-        future = client.call_async(req)
-        future.add_done_callback(lambda _f: done.set())
-        if not done.wait(timeout_s):
-            return [(False, "timeout")] * len(values)
-        return [(r.successful, r.reason) for r in future.result().results]
-
-    def close(self) -> None:
-        import rclpy
-        self._stop.set()
-        self._thread.join(2.0)
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-
-
 class DomainInUseError(RuntimeError):
     """Another rig's nodes are on this ROS domain."""
 
 
-class RecordingError(RuntimeError):
-    """The bag recorder failed (could not start, or exited during the run)."""
-
-
-@dataclass
-class RecorderResult:
-    """Outcome of the rig's bag recorder.
-
-    Attributes
-    ----------
-    bag : Path
-        The bag directory asked for.
-    ok : bool
-        True if the recorder printed READY, exited 0 and reported status ok.
-    error : str or None
-        The recorder's ``error:`` line (or what went wrong starting it).
-    message_count : int
-        Messages in the bag (recorder summary; 0 if unknown).
-    topics : dict
-        ``{topic: {"type", "message_count"}}`` from the recorder summary.
-    returncode : int or None
-        Exit code of the recorder process.
-    """
-
-    bag: Path
-    ok: bool
-    error: str | None
-    message_count: int = 0
-    topics: dict = field(default_factory=dict)
-    returncode: int | None = None
-
-
-class Rig:
+class Rig(RecorderProcess):
     """Plant + controller processes, the bag recorder, the launcher's monitor node.
 
     Parameters
@@ -231,8 +110,9 @@ class Rig:
         the controller puts it into run_info. None: the scenario's duration for run_info,
         and the plant runs until stopped.
     lockstep : bool
-        Simulated time (`rollservo_plant.node`: the plant waits for each answer, /clock,
-        ``use_sim_time`` on every node and in the recorder); the run equals ``--offline``.
+        Simulated time (`rollservo_msgs_util.nodes.plant`: the plant waits for each answer,
+        /clock, ``use_sim_time`` on every node and in the recorder); the run equals
+        ``--offline``.
     """
 
     def __init__(self, scenario: str, controller: str, domain_id: int, *,
@@ -316,112 +196,6 @@ class Rig:
         return node_command("rollservo_controller", self.scenario_name,
                             executor=self.executor, params=self.controller_params,
                             rt_priority=self.rt_priority)
-
-    # -- recorder -----------------------------------------------------------------------
-    def _start_recorder(self) -> None:
-        log = (self.log_dir / "recorder.log") if self.log_dir else self._tmp / "recorder.log"
-        log.parent.mkdir(parents=True, exist_ok=True)
-        self._recorder_log = log
-        argv = [sys.executable, "-m", "rollservo_msgs_util", "record", "--output",
-                str(self.record_dir), "--domain-id", str(self.domain_id),
-                "--summary-json", str(self._tmp / "summary.json"),
-                "--queue-depth", str(RECORDER_QUEUE_DEPTH),
-                "--flush-interval", str(RECORDER_FLUSH_INTERVAL_S),
-                "--rt-priority", str(max(self.rt_priority - 1, 0))]  # below the loop
-        if self.lockstep:
-            argv.append("--use-sim-time")
-        proc = self._spawn("recorder", argv, stdout_pipe=True, stderr_path=log)
-
-        def read() -> None:
-            for line in proc.stdout:
-                text = line.decode(errors="replace").strip()
-                self._recorder_lines.append(text)
-                if text.startswith("READY"):
-                    self._recorder_ready.set()
-            self._recorder_ready.set()  # EOF: exited (READY or not)
-        threading.Thread(target=read, name="recorder-stdout", daemon=True).start()
-
-    def _check_recorder_ready(self) -> None:
-        """RecordingError if the recorder failed or never printed READY (`start` waited)."""
-        proc = self.procs["recorder"]
-        if not any(x.startswith("READY") for x in self._recorder_lines) or \
-                proc.poll() is not None:
-            if proc.poll() is None:
-                self._recorder_failure = (f"no READY from the recorder within "
-                                          f"{RECORDER_READY_TIMEOUT_S:g} s")
-            self._finish_recorder()
-            raise RecordingError(self.recorder_result.error)
-
-    def _recorder_error(self) -> str | None:
-        try:
-            lines = self._recorder_log.read_text(errors="replace").splitlines()
-        except (OSError, AttributeError):
-            lines = []
-        errors = [x for x in lines if x.startswith("error:")]
-        return errors[-1] if errors else self._recorder_failure
-
-    def recorder_alive(self) -> bool:
-        proc = self.procs.get("recorder")
-        return proc is not None and proc.poll() is None
-
-    def _recorded_counts(self) -> dict[str, int]:
-        """Per-topic counts the recorder has flushed (its ``metadata.yaml``)."""
-        from rollservo_msgs_util.bag.metadata import METADATA_FILE, load_metadata_yaml
-        try:
-            info = load_metadata_yaml(self.record_dir / METADATA_FILE)
-        except Exception:  # noqa: BLE001 - absent or being replaced: nothing known yet
-            return {}
-        entries = (info or {}).get("topics_with_message_count") or []
-        return {e["topic_metadata"]["name"]: int(e["message_count"]) for e in entries}
-
-    def published_counts(self) -> dict[str, int]:
-        """Messages each rig topic's publisher reported, final if the node has stopped."""
-        out = {}
-        for topic, (node, key) in PUBLISHED_KEYS.items():
-            values = (self.monitor.final.get(node) or self.monitor.values(node)
-                      if self.monitor else {})
-            out[topic] = int(float(values.get(key, 0)))
-        return out
-
-    def _wait_recorder_caught_up(self) -> None:
-        """Until the bag holds what the publishers published, or no progress for 2 s.
-
-        The recorder's executor can run seconds behind DDS on a loaded host (the messages
-        wait in its deep subscription queues); stopping it then would cut the bag short.
-        """
-        targets = self.published_counts()
-        deadline = time.monotonic() + RECORDER_CATCH_UP_S
-        last, last_change = None, time.monotonic()
-        while time.monotonic() < deadline and self.recorder_alive():
-            counts = self._recorded_counts()
-            if all(counts.get(n, 0) >= t for n, t in targets.items()):
-                return
-            if counts != last:
-                last, last_change = counts, time.monotonic()
-            elif time.monotonic() - last_change > 2.0:
-                return
-            time.sleep(0.1)
-
-    def _finish_recorder(self) -> None:
-        import json
-        proc = self.procs.get("recorder")
-        if proc is None or self.recorder_result is not None:
-            return
-        self._wait_recorder_caught_up()
-        code = self.stop_process("recorder")
-        summary: dict[str, Any] = {}
-        try:
-            summary = json.loads((self._tmp / "summary.json").read_text())
-        except (OSError, ValueError):
-            pass
-        error = self._recorder_error() or summary.get("error")
-        ok = code == 0 and summary.get("status") == "ok" and error is None
-        if not ok and error is None:
-            error = f"recorder exited with code {code}"
-        self.recorder_result = RecorderResult(
-            bag=self.record_dir, ok=ok, error=error,
-            message_count=int(summary.get("message_count", 0) or 0),
-            topics=dict(summary.get("topics", {}) or {}), returncode=code)
 
     # -- start --------------------------------------------------------------------------
     def foreign_rig_nodes(self) -> list[str]:

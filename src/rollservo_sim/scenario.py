@@ -21,7 +21,7 @@ from rollservo_controller.controllers import ControllerConfig
 from rollservo_controller.reference import ReferenceParams
 from rollservo_core.config import CONFIG_DIR, deep_merge, read_params_file
 from rollservo_core.errors import ConfigError, ParameterError
-from rollservo_core.faults import TimingFaultParams
+from rollservo_sim.faults import TimingFaultParams
 from rollservo_core.params import build, spec
 from rollservo_plant.loading import LoadParams
 from rollservo_plant.params import PlantParams

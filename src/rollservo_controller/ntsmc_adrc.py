@@ -1,0 +1,163 @@
+"""Model-assisted, exactly discretised ESO and a discrete-time NTSMC law for the 1 kHz loop.
+
+Why this module exists
+----------------------
+At a 1 ms control period the loop's Nyquist frequency (3142 rad/s) sits on the 445 Hz
+hydraulic resonance of the cylinder. The paper's model-free design (eq. 9 ESO, forward
+Euler, total disturbance ``f`` estimated by z4; eq. 12 continuous-time NTSMC law) then has
+to estimate the whole ``a2 x2`` term (about 7800 m/s^3 for a 1 mm, 1 rad/s sine) through a
+sampled observer whose bandwidth is limited to a fraction of the resonance, and it does not
+track (about 14 % best case, most settings unstable). Here the *known* part of eq. 5,
+
+    x''' = a1 x1 + a2 x2 + a3 x3 + b0 u + d,                                   (eq. 5)
+
+is put into the observer and into the control law, and both are designed in discrete time
+on the exact zero-order-hold (ZOH) model, so the resonance is part of the design instead of
+a disturbance:
+
+* `ModelAssistedESO` -- fourth-order ESO (eq. 9 structure: z1..z3 = x, x', x''; z4 = the
+  *residual* disturbance, i.e. everything of x''' that the a1..a3 / b0 model does not
+  explain). ZOH discretisation of the extended model, gains by Ackermann pole placement
+  at ``exp(-w_o T)``, optional fal shaping of the innovation (eq. 10), current-estimator
+  form (the estimate used at sample k already contains y(k)), the command actually
+  applied (after saturation) as input.
+* `DiscreteNtsmcLaw` -- the eq. 11 surface on the estimated errors with regularised
+  fractional powers, and an eq. 12-type law derived for the sampled system: the model
+  terms and z4 are compensated through the one-step ZOH prediction, a discrete reaching
+  law with a boundary layer replaces ``M sgn(s)``.
+* `ModelAssistedNtsmcAdrc` -- TD (eq. 7-8, the project's convergent cascade TD) ->
+  `ModelAssistedESO` -> `DiscreteNtsmcLaw`, on the same interface as the controllers of
+  `rollservo_controller.controllers` (``reset``, ``step(y, x_d)``, ``reference``,
+  ``estimate``, ``rejected_measurements``).
+
+Servo-valve dynamics and sensor delay (``ModelEsoParams.valve_model``, default ``plant``:
+the nominal plant's ``valve_natural_frequency_rad_s`` / ``valve_damping``; 0 = ideal valve,
+which keeps the original fourth-order design bit for bit). With a second-order valve the
+one-period law of the ideal design cancels the u -> s numerator of a relative-degree-5
+plant, whose ZOH sampling zeros lie outside the unit circle: the loop limit-cycles
+(linear spectral radius 1.13 on roll_eccentricity's plant). The valve-aware form adds the
+valve states v1 = x_v / x_v,max, v2 = v1' (and optionally ``sensor_delay_samples`` delay
+states) to the ZOH model, places *all* n - 1 u -> s zeros (`surface_coefficients`): the
+hydraulic pair at the plant's own resonance (a 100 Hz valve cannot damp 445-490 Hz), a
+pair at 2000 rad/s / 0.7; reaching gain ``valve_reaching_gain_1_s`` = 100 1/s and observer
+``valve_bandwidth_rad_s`` = 1000 rad/s (measured best; 700 rad/s limit-cycles on strip
+entry, 1500 rad/s loses the +/-30 % valve margin). `closed_loop_matrix` /
+`spectral_radius` give the linear closed-loop check (true plant with its own valve,
+b/b0 and sensor delay against the nominal controller).
+
+Everything is pure numpy (no scipy): `expm` is scaling-and-squaring with a diagonal Pade
+approximant, `acker` is Ackermann's formula in time-scaled coordinates. Per-sample work
+runs in numba kernels over the batch dimension (N, ...).
+
+Where the parts live: the observer in `rollservo_controller.model_eso`, the law in
+`rollservo_controller.discrete_ntsmc`, the linear closed-loop check in
+`rollservo_controller.analysis`, `expm` / `zoh_discretise` / `acker` in
+`rollservo_core.discrete`; this module puts them together.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from rollservo_controller.discrete_ntsmc import DiscreteNtsmcLaw, DiscreteNtsmcParams
+from rollservo_controller.model_eso import ModelAssistedESO, ModelEsoParams
+from rollservo_controller.td import TdParams, ThirdOrderTD
+from rollservo_core.batch import as_batch
+from rollservo_plant.params import PlantParams
+
+
+@dataclass(frozen=True)
+class ModelNtsmcAdrcConfig:
+    """Parameters of `ModelAssistedNtsmcAdrc` (TD, observer, law).
+
+    The TD is the project's convergent cascade TD (eq. 7-8) with the filter factor h set
+    to the 1 ms control period (Han's usual h = T): its phase lag on a 1 rad/s sine is
+    then about 1 ms (0.1 % of the amplitude) instead of 3 ms with h = 2 ms, and this lag,
+    not the feedback loop, dominates the no-load sine error.
+    """
+
+    td: TdParams = field(default_factory=lambda: TdParams(filter_factor_s=1.0e-3))
+    eso: ModelEsoParams = field(default_factory=ModelEsoParams)
+    law: DiscreteNtsmcParams = field(default_factory=DiscreteNtsmcParams)
+
+
+class ModelAssistedNtsmcAdrc:
+    """TD (eq. 7-8) -> model-assisted ZOH ESO -> discrete NTSMC with -z4 (eq. 11-12).
+
+    Same interface as the controllers in `rollservo_controller.controllers`: once per
+    period T, ``step(y, x_d)`` takes the measured position y (m) and the raw reference x_d
+    (m) and returns the normalised valve command in [-1, 1]. The observer is fed the
+    command actually applied (the saturated one from the previous period).
+
+    Parameters
+    ----------
+    config : ModelNtsmcAdrcConfig
+    plant : PlantParams
+        Nominal plant model used by observer and law (the true plant may differ).
+    period_s : float
+    batch : int
+    """
+
+    name = "ntsmc_adrc"
+
+    def __init__(self, config: ModelNtsmcAdrcConfig, plant: PlantParams, period_s: float,
+                 batch: int = 1, *, command_delay_periods: int | None = None) -> None:
+        self.config = config
+        self.period_s = float(period_s)
+        self.batch = int(batch)
+        self.command_delay_periods = command_delay_periods
+        self.td = ThirdOrderTD(config.td, batch)
+        self.eso = ModelAssistedESO(config.eso, plant, period_s, batch)
+        self.law = DiscreteNtsmcLaw(config.law, self.eso.ad, self.eso.bd, period_s, batch,
+                                    layout=self.eso.layout)
+        a1, a2, a3 = plant.third_order_coefficients()
+        self.known_model = (a1, a2, a3, self.eso.input_gain_m_s3)
+        lag = command_delay_periods or 0
+        self._correction = self.eso.input_correction(lag) if lag else None
+        self.reset()
+
+    def reset(self, position_m: float | np.ndarray = 0.0) -> None:
+        """Forget all state; rest at `position_m` with u = 0."""
+        self.td.reset(position_m)
+        self.eso.reset(position_m)
+        self.u = np.zeros(self.batch)
+        self.surface = np.zeros(self.batch)
+        self.rejected_measurements = self.eso.rejected_measurements
+        self._inputs = [np.zeros(self.batch) for _ in range(self.command_delay_periods or 0)]
+
+    def step(self, y: np.ndarray | float, x_d: np.ndarray | float,
+             applied: np.ndarray | float | None = None) -> np.ndarray:
+        """One control period: measured `y` (m), raw reference `x_d` (m) -> u in [-1, 1].
+
+        `applied`: the command the plant reports it applied over the period that just ended
+        (the valve's measured spool command). With a command delay d it is the input the
+        observer assumed d steps ago; if it differs (a late or missing command: the plant
+        held an older one) the observer state is corrected by the difference, propagated
+        through the steps since (exact for the linear observer, fal exponents 1).
+        """
+        ref = self.td.step(x_d, self.period_s)
+        if self._inputs:
+            if applied is not None:
+                assumed = self._inputs[0]
+                du = np.clip(as_batch(applied, self.batch), -1.0, 1.0) - assumed
+                if np.any(du != 0.0) and np.all(np.isfinite(du)):
+                    self.eso.state += np.outer(du, self._correction)
+            self._inputs.pop(0)
+            self._inputs.append(self.u.copy())
+        self.eso.step(y, self.u)
+        out = self.law(self.eso.state, ref)
+        self.u = out[:, 0].copy()
+        self.surface = out[:, 1]
+        return self.u
+
+    @property
+    def reference(self) -> np.ndarray:
+        """(N, 4) TD output: x_d, x_d', x_d'', x_d''' (m, m/s, m/s^2, m/s^3)."""
+        return self.td.output
+
+    @property
+    def estimate(self) -> np.ndarray:
+        """(N, 4) ESO estimate z1..z4 (m, m/s, m/s^2, residual m/s^3)."""
+        return self.eso.z
