@@ -19,8 +19,8 @@ QoS choices (1 kHz loop on one host or a LAN):
   report that joins late still gets the configuration in force.
 * /diagnostics uses the ROS default (reliable, volatile, keep-last 10), like
   diagnostic_updater, so ``ros2 topic echo /diagnostics`` and rqt_robot_monitor match.
-* /clock (lockstep only) is published reliable, volatile, keep-last 1; rclpy's time source
-  subscribes best effort (it only needs the newest time).
+* /clock (lockstep only) is published reliable, volatile, keep-last 1000 (a recorder gets
+  every one, as every sample); rclpy's time source subscribes best effort, depth 1.
 """
 
 from __future__ import annotations
@@ -111,7 +111,7 @@ topics (the recorder, a ``ros2 topic echo``) have acknowledged what it published
 writer history (keep-last 1000 >= this) ever overwrites a sample a reliable reader has not
 got; simulated time then runs at the pace of the slowest reliable reader. (Readers
 acknowledge when a heartbeat asks: ``config/dds/lockstep_fastdds.xml`` makes it 10 ms.)"""
-CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                        reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)
 DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,

@@ -317,7 +317,7 @@ class PlantNode(Node):
                 return
             self.loop.advance()
         if k and k % topics.LOCKSTEP_ACK_INTERVAL == 0:
-            slow = wait_acknowledged((self.pub_position, self.pub_truth),
+            slow = wait_acknowledged((self.pub_position, self.pub_truth, self.pub_clock),
                                      self._answer_timeout_ns * 1e-9)
             if slow is not None:
                 self._fail(f"lockstep: the reliable readers of {slow} did not acknowledge "
@@ -416,7 +416,7 @@ class PlantNode(Node):
                                 if self._first_tick_ns is not None else 0.0),
             "running": self._running, "complete": self.complete,
             "run_ticks": self.run_ticks,
-            "published_position": self.k, "published_truth": self.k,
+            "published_position": self.k + self.resent_samples, "published_truth": self.k,
             "late_ticks": self.late_ticks, "clock_slips": self.clock_slips,
             "sim_time_behind_s": (self.wall_behind_ns + self._last_lateness_ns) * 1e-9,
             "max_tick_lateness_ms": self.max_lateness_ns * 1e-6,
