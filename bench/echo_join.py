@@ -23,7 +23,7 @@ from rollservo_msgs_util.rig import Rig
 
 
 def trial(scenario: str, controller: str, duration: float, echo: bool) -> dict:
-    domain = random.randint(1, 200)
+    domain = random.randint(1, 101)
     with tempfile.TemporaryDirectory() as tmp, \
             Rig(scenario, controller, domain, rt_priority=20, log_dir=tmp,
                 duration_s=duration) as rig:

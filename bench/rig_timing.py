@@ -35,7 +35,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="outside readers like `ros2 topic echo` of the position topic "
                         "(bench/echo_like.py) beside the rig")
     args = p.parse_args(argv)
-    domain = args.domain_id if args.domain_id is not None else random.randint(1, 200)
+    domain = args.domain_id if args.domain_id is not None else random.randint(1, 101)
     ctrl: dict[str, str] = {}
     with tempfile.TemporaryDirectory() as tmp:
         dump = Path(tmp) / "timing.npz"

@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=None,
                    help="keep the bag, logs and metrics here (default: a temporary dir)")
     args = p.parse_args(argv)
-    domain = args.domain_id if args.domain_id is not None else random.randint(1, 200)
+    domain = args.domain_id if args.domain_id is not None else random.randint(1, 101)
     out = args.out or Path(tempfile.mkdtemp(prefix="rollservo-soak-"))
     out.mkdir(parents=True, exist_ok=True)
     metrics_path = out / "metrics.json"
