@@ -137,8 +137,12 @@ def _client(r: Rig, tmp_path, target: float) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def _every_sample_in_order(stamps_ns: list[int], period_ns: int) -> bool:
-    return all(b - a == period_ns for a, b in zip(stamps_ns, stamps_ns[1:]))
+def _every_sample_in_order(stamps_ns: list[int], period_ns: int, *, repeats: bool = False
+                           ) -> bool:
+    """Consecutive stamps one period apart (`repeats`: a sample may also come twice, as a
+    lockstep plant sends a sample again that was not answered in time)."""
+    steps = {period_ns, 0} if repeats else {period_ns}
+    return all(b - a in steps for a, b in zip(stamps_ns, stamps_ns[1:]))
 
 
 def test_outside_client_gets_every_sample_drives_setpoint_and_sets_parameters(rig, tmp_path):
@@ -146,7 +150,8 @@ def test_outside_client_gets_every_sample_drives_setpoint_and_sets_parameters(ri
     target = 0.4e-3
     out = _client(r, tmp_path, target)
     window = out["window_stamps_ns"]
-    assert len(window) > 10 and _every_sample_in_order(window, int(r.period_s * 1e9)), window
+    assert len(window) > 10, window
+    assert _every_sample_in_order(window, int(r.period_s * 1e9), repeats=True), window
     assert out["final_position_m"] == pytest.approx(target, abs=5e-6), out
     assert out["valid"]["successful"], out
     assert not out["invalid"]["successful"], out

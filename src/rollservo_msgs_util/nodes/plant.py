@@ -70,7 +70,7 @@ _TRUTH_PUBLISHED = tuple(ServoCylinder.TRUTH_ROWS.index(name) for name in (
 """Truth rows in `topics.TRUTH_FIELDS` order."""
 MAX_CATCH_UP_TICKS = 250
 """Longest stall (periods) made up by catching up the missed ticks."""
-LOCKSTEP_RESEND_NS = 50_000_000
+LOCKSTEP_RESEND_NS = 250_000_000
 """Lockstep: a sample not answered after this long (wall time) is sent again."""
 CATCH_UP_WAIT = 0.5
 """While catching up, longest wait (periods) for a tick's command before it runs stale."""
