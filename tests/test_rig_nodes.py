@@ -16,6 +16,7 @@ import sys
 import textwrap
 import time
 
+import numpy as np
 import pytest
 
 from rollservo_sim.metrics import compute_metrics
@@ -169,6 +170,31 @@ def test_an_outside_client_gets_the_samples_of_the_wall_clock_loop(rig, tmp_path
     window = _client(r, tmp_path, 0.4e-3)["window_stamps_ns"]
     assert len(window) >= 1000
     assert _every_sample_in_order(window, int(r.period_s * 1e9))
+
+
+def test_a_live_controller_switch_is_bumpless_and_the_bag_names_both(rig):
+    """pid_ff -> ntsmc_adrc mid-run (``ros2 param set /rollservo_controller controller``):
+    the new controller starts from the measured position, the report splits the run at the
+    new run info (measured: max |e| after the switch 1.24 um, where ntsmc_adrc alone has
+    1.0 um; the bound is 20 um, 2 % of the amplitude). When the switch lands depends on the
+    wall clock; what follows it does not."""
+    duration = 4.0
+    r = rig(controller="pid_ff", duration_s=duration)
+    _wait_diag(r, topics.PLANT_NODE, lambda v: int(v.get("tick", 0)) > 2500)
+    assert r.monitor.set_parameters(topics.CONTROLLER_NODE,
+                                    {"controller": "ntsmc_adrc"}) == [(True, "")]
+    r.run_for(duration)
+    report = r.report()
+    ctrl = r.monitor.final[topics.CONTROLLER_NODE]
+    assert int(ctrl["rebuilds"]) == 1 and ctrl["controller"] == "ntsmc_adrc", ctrl
+    assert report.series.meta["controller"] == "pid_ff->ntsmc_adrc"
+    assert [d["controller"] for d in report.info] == ["pid_ff", "ntsmc_adrc"]
+    switched = report.info[1]["valid_from_stamp_ns"] * 1e-9
+    assert 2.5 <= switched < duration
+    ts = report.series
+    e = np.abs(ts["x"] - ts["x_d"])[ts.t >= switched]
+    print(f"max |e| after the switch at {switched:.3f} s: {e.max() * 1e6:.3f} um")
+    assert len(e) > 100 and e.max() < 20e-6  # no jump: within 2 % of the 1 mm amplitude
 
 
 def test_a_lockstep_plant_whose_controller_dies_fails_the_run_with_a_clear_error(rig):
