@@ -138,10 +138,3 @@ def scenario_from(values: Mapping[str, Any], source: str) -> Scenario:
                     values.get("scenario.sensor.", SensorParams()),
                     values.get("plant.", PlantParams()), controllers, source,
                     values.get("scenario.timing.", TimingFaultParams()))
-
-
-def initial_position(ref: ReferenceParams) -> float:
-    """Start position of a run, as the offline simulator chooses it."""
-    from rollservo_controller.reference import reference_position
-    x0 = reference_position(ref, 0.0) if ref.kind != "step" else ref.offset_m
-    return float(x0) if math.isfinite(x0) else 0.0

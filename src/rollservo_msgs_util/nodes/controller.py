@@ -35,7 +35,7 @@ import numpy as np
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 
-from rollservo_controller.controllers import CONTROLLERS, make_controller
+from rollservo_controller.controllers import CONTROLLERS
 from rollservo_controller.setpoint import SetpointEnvelope
 from rollservo_sim.loop import ControllerLoop, run_metadata, sample_time
 from rollservo_core.errors import ParameterError
@@ -142,10 +142,7 @@ class ControllerNode(Node):
     def _warm_up(self) -> None:
         """Compile/load every controller's numba kernels before announcing readiness."""
         for name in CONTROLLERS:
-            ctrl = make_controller(name, self.scenario.controllers,
-                                   self.scenario.run.control_period_s, plant=self.scenario.plant,
-                                   loop_delay_samples=self.scenario.loop_delay_samples,
-                                   command_delay_periods=self.scenario.run.command_delay_periods)
+            ctrl = ControllerLoop(self.scenario, name).ctrl
             ctrl.reset(0.0)
             for _ in range(5):
                 ctrl.step(0.0, 1e-4)
@@ -187,10 +184,7 @@ class ControllerNode(Node):
                     gap = p.value
                 elif not self.sections.owns(p.name) and p.name != "use_sim_time":
                     raise ParameterError(p.name, "not a parameter of this node")
-            scenario = scenario_from(values, "ros parameters")
-            make_controller(name, scenario.controllers, scenario.run.control_period_s,
-                            plant=scenario.plant,
-                            loop_delay_samples=scenario.loop_delay_samples)
+            ControllerLoop(scenario_from(values, "ros parameters"), name)  # validates
         except ValueError as exc:
             self.rejected_parameters += 1
             return rejection(exc)
