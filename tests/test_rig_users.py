@@ -4,7 +4,7 @@ a rogue valve-command publisher.
 Each test runs the real processes on its own reserved domain; outside clients are separate
 rclpy processes (the real ros2cli is not installable here). The rigs run in lockstep
 (simulated time), so what a user does is judged against the offline run bit for bit; the
-watchdog test, which needs the wall clock, is marked ``realtime``.
+watchdog and setpoint-flood tests, which need the wall clock, are marked ``realtime``.
 """
 
 from __future__ import annotations
@@ -250,7 +250,11 @@ def test_a_1_m_setpoint_is_rejected_with_one_line_and_the_cylinder_does_not_move
     assert _rig_metrics(rig) == _offline_metrics(rig)
 
 
-def test_a_setpoint_flood_is_rate_limited_and_keeps_the_valve_in_band(rig, tmp_path):
+@pytest.mark.realtime
+def test_a_setpoint_flood_is_rate_limited_and_keeps_the_valve_in_band(realtime_rig, tmp_path):
+    """On the wall clock: in lockstep the loop keeps the controller so busy that only a few
+    dozen of the flood's messages reach it (measured: 39 of 20 000), no flood at all."""
+    rig = realtime_rig
     out = _finish(_client(rig, tmp_path, SETPOINTS, "outside_setpoints", "20000",
                           "[0.2e-3, -0.2e-3]"))
     flood = json.loads(out.strip().splitlines()[-1])
@@ -259,12 +263,12 @@ def test_a_setpoint_flood_is_rate_limited_and_keeps_the_valve_in_band(rig, tmp_p
     print(f"flood: {flood}, {ctrl['accepted_setpoints']} accepted, "
           f"{ctrl['rejected_setpoints_too_frequent']} rate-limited; stale commands "
           f"{plant['stale_commands']}, missed samples {ctrl['missed_samples']}")
-    assert flood["rate_hz"] > 1000  # a real flood (5-7 kHz on a quiet host)
+    assert flood["rate_hz"] > 2000  # a real flood
     seconds = 20000 / flood["rate_hz"] + 0.5
     assert 1 <= int(ctrl["accepted_setpoints"]) <= seconds * 20 + 2  # max_rate_hz 20
     received = int(ctrl["accepted_setpoints"]) + int(ctrl["rejected_setpoints"])
     assert int(ctrl["rejected_setpoints_too_frequent"]) == received - int(
-        ctrl["accepted_setpoints"]) > 100, ctrl  # (the reader keeps only the newest)
+        ctrl["accepted_setpoints"]) > 1000, ctrl
     # (whether the loop keeps its 1 kHz beside a 5-7 kHz flood is measured, not asserted:
     # on this host it does not always — README "Safety envelope")
     # each accepted change is ramped at max_speed_m_s (0.02 m/s): the valve stays within
