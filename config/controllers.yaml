@@ -7,8 +7,12 @@
         speed_m_s2: 1.0         # r, first fhan stage
         speed2_m_s3: 100.0      # r, second fhan stage
         filter_factor_s: 0.001  # h
-      model_eso:                  # model-assisted ZOH ESO (ntsmc_adrc)
-        bandwidth_rad_s: 4000.0
+      model_eso:                  # model-assisted ZOH ESO (ntsmc_adrc, ntsmc)
+        gain_design: kalman         # kalman (noise-aware, below) | pole_placement (bandwidth_rad_s)
+        disturbance_rate_m_s4: 1.0e+05    # kalman: rate of change of z4 (random walk, std rate*T per period)
+        measurement_noise_m: 0.0        # kalman: sensor error std; 0 = the scenario's sensor
+        min_measurement_noise_m: 1.0e-7 # kalman: never assume a better sensor than this
+        bandwidth_rad_s: 4000.0     # pole_placement: all error poles at exp(-w_o T)
         current_estimator: true
         fal_alpha2: 1.0
         fal_alpha3: 1.0
@@ -30,7 +34,7 @@
         bandwidth_rad_s: 3556.0
         damping: 0.7
         linear_zone_m: 2.0e-5
-        reaching_gain_1_s: 50.0
+        reaching_gain_1_s: 96.96
         switching_gain_m_s3: 0.0
         boundary_layer_m_s2: 0.05
         command_limit: 1.0
@@ -63,7 +67,7 @@
         bandwidth_rad_s: 3415.0
         damping: 0.7
         linear_zone_m: 2.0e-5
-        reaching_gain_1_s: 395.3
+        reaching_gain_1_s: 847.4
         switching_gain_m_s3: 1000.0
         boundary_layer_m_s2: 1.0e-9
         command_limit: 1.0

@@ -72,7 +72,8 @@ def test_acker_places_observer_poles():
 
 @pytest.mark.parametrize("current", [True, False])
 def test_observer_error_poles_at_exp_minus_wo_t(current):
-    eso = ModelAssistedESO(ModelEsoParams(current_estimator=current), PlantParams(), T)
+    eso = ModelAssistedESO(ModelEsoParams(current_estimator=current,
+                                          gain_design="pole_placement"), PlantParams(), T)
     # a quadruple pole splits by ~ eps^(1/4) under rounding; 1e-3 is far below any effect
     np.testing.assert_allclose(np.abs(eso.error_poles()), math.exp(-2000.0 * T), atol=1e-3)
 
@@ -197,7 +198,8 @@ def _valve_ctl(nominal, **eso):
 def test_valve_model_adds_valve_and_delay_states_with_designed_error_poles():
     ideal = ModelAssistedESO(ModelEsoParams(), PlantParams(), T)
     assert ideal.layout.size == 4  # ideal valve: the original fourth-order observer
-    eso = ModelAssistedESO(ModelEsoParams(sensor_delay_samples=2), VALVE, T)
+    eso = ModelAssistedESO(ModelEsoParams(sensor_delay_samples=2,
+                                          gain_design="pole_placement"), VALVE, T)
     assert eso.layout.size == 8 and eso.layout.measured == 7 and eso.z.shape == (1, 4)
     got = np.sort(np.abs(eso.error_poles()))
     want = np.sort(np.abs(np.r_[eso._design_poles(), 0.0]))

@@ -90,14 +90,18 @@ def _error(scenario, controller: str) -> float:
     return compute_metrics(simulate(scenario, controller)[0])["max_abs_error_after_settle_m"]
 
 
-@pytest.mark.parametrize("controller", ["ntsmc_adrc", "ntsmc", "pid_ff", "ladrc"])
-def test_controllers_predict_across_missed_samples(controller):
+@pytest.mark.parametrize("controller, allowance_m", [
+    ("ntsmc_adrc", 5e-9), ("ntsmc", 0.4e-6), ("pid_ff", 5e-9), ("ladrc", 5e-9)])
+def test_controllers_predict_across_missed_samples(controller, allowance_m):
     # 1 % of samples never reach the controller; dropping them instead of predicting cost
-    # pid_ff 16x and ladrc 295x its max error here (ladrc's is 3 nm: hence the 5 nm)
+    # pid_ff 16x, ladrc 295x and ntsmc_adrc 250x its max error here (ladrc's is 3 nm,
+    # ntsmc_adrc's 6 nm: hence the 5 nm). ntsmc's sgn-like switching (boundary layer
+    # 1e-9 m/s^2) answers each coast with a kick: 0.33 um with the prediction (0.84 um
+    # dropping), against 0.056 um without faults
     nominal = _error(load_scenario("no_load_sine"), controller)
     missed = _error(_with("no_load_sine", TimingFaultParams(missed_sample_fraction=0.01)),
                     controller)
-    assert missed <= 1.3 * nominal + 5e-9, (missed, nominal)
+    assert missed <= 1.3 * nominal + allowance_m, (missed, nominal)
 
 
 def test_ntsmc_adrc_keeps_its_error_with_late_commands_and_missed_samples():

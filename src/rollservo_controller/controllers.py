@@ -115,11 +115,16 @@ def saturate(u, out, diverged):
 
 
 class Controller(Protocol):
-    """What the runner and the ROS node need from a controller."""
+    """What the runner and the ROS node need from a controller.
+
+    ``reference_lead_s``: how far beyond the time its command starts acting (t_k + d T)
+    the controller wants the reference sampled, s (`rollservo_sim.loop.ControllerLoop.aim`).
+    """
 
     name: str
     u: np.ndarray
     rejected_measurements: np.ndarray
+    reference_lead_s: float
 
     def reset(self, position_m: float | np.ndarray = 0.0) -> None: ...
 
@@ -152,6 +157,7 @@ class _TdController:
     """Shared part: TD on the reference, rejection of non-finite measurements, saturation."""
 
     name = ""
+    reference_lead_s = 0.0
 
     def __init__(self, config: ControllerConfig, period_s: float, batch: int) -> None:
         if not period_s > 0.0:
@@ -285,7 +291,8 @@ CONTROLLERS = ("ntsmc_adrc", "ntsmc_adrc_paper", "ntsmc", "pid_ff", "ladrc")
 def make_controller(name: str, config: ControllerConfig, period_s: float, batch: int = 1,
                     *, plant: PlantParams | None = None,
                     loop_delay_samples: int | None = None,
-                    command_delay_periods: int | None = None) -> Controller:
+                    command_delay_periods: int | None = None,
+                    sensor_error_std_m: float = 0.0) -> Controller:
     """Build controller `name` (one of `CONTROLLERS`).
 
     `plant` is the nominal model from which ``ntsmc_adrc`` and ``ntsmc`` build their
@@ -294,6 +301,8 @@ def make_controller(name: str, config: ControllerConfig, period_s: float, batch:
     delay, `Scenario.loop_delay_samples`); it replaces ``model_eso.sensor_delay_samples``.
     `command_delay_periods` (the scenario's) lets ``ntsmc_adrc`` and ``ntsmc`` use the
     command the plant reports it applied (``step(y, x_d, applied)``); the others ignore it.
+    `sensor_error_std_m` (the scenario sensor's `SensorParams.error_std_m`) sets the
+    measurement noise of the Kalman observer of ``ntsmc_adrc`` and ``ntsmc``.
     ``ntsmc`` is the paper's baseline on the same observer and law: no -z4 compensation,
     sgn-like switching (boundary layer 1e-9 m/s^2) with a gain M that dominates the
     disturbance.
@@ -305,13 +314,15 @@ def make_controller(name: str, config: ControllerConfig, period_s: float, batch:
         model = ModelNtsmcAdrcConfig(td=config.td, eso=config.model_eso,
                                      law=config.discrete_ntsmc)
         return ModelAssistedNtsmcAdrc(model, plant or PlantParams(), period_s, batch,
-                                      command_delay_periods=command_delay_periods)
+                                      command_delay_periods=command_delay_periods,
+                                      sensor_error_std_m=sensor_error_std_m)
     if name == "ntsmc_adrc_paper":
         return NtsmcAdrc(config, period_s, batch)
     if name == "ntsmc":
         model = ModelNtsmcAdrcConfig(td=config.td, eso=config.model_eso, law=config.ntsmc)
         ctrl = ModelAssistedNtsmcAdrc(model, plant or PlantParams(), period_s, batch,
-                                      command_delay_periods=command_delay_periods)
+                                      command_delay_periods=command_delay_periods,
+                                      sensor_error_std_m=sensor_error_std_m)
         ctrl.name = "ntsmc"
         return ctrl
     if name == "pid_ff":

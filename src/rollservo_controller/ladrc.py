@@ -235,6 +235,7 @@ class LinearAdrc:
     """
 
     name = "ladrc"
+    reference_lead_s = 0.0
 
     def __init__(self, params: LadrcParams, td: TdParams, plant: PlantParams,
                  period_s: float, batch: int = 1) -> None:

@@ -17,8 +17,10 @@ a disturbance:
 
 * `ModelAssistedESO` -- fourth-order ESO (eq. 9 structure: z1..z3 = x, x', x''; z4 = the
   *residual* disturbance, i.e. everything of x''' that the a1..a3 / b0 model does not
-  explain). ZOH discretisation of the extended model, gains by Ackermann pole placement
-  at ``exp(-w_o T)``, optional fal shaping of the innovation (eq. 10), current-estimator
+  explain). ZOH discretisation of the extended model; gains (default) the steady-state
+  Kalman gain for the sensor's noise and a random-walk z4 (noise-aware: a noisier sensor
+  gives a slower observer), or Ackermann pole placement at ``exp(-w_o T)``; optional fal
+  shaping of the innovation (eq. 10), current-estimator
   form (the estimate used at sample k already contains y(k)), the command actually
   applied (after saturation) as input.
 * `DiscreteNtsmcLaw` -- the eq. 11 surface on the estimated errors with regularised
@@ -74,8 +76,8 @@ class ModelNtsmcAdrcConfig:
 
     The TD is the project's convergent cascade TD (eq. 7-8) with the filter factor h set
     to the 1 ms control period (Han's usual h = T): its phase lag on a 1 rad/s sine is
-    then about 1 ms (0.1 % of the amplitude) instead of 3 ms with h = 2 ms, and this lag,
-    not the feedback loop, dominates the no-load sine error.
+    then exactly one period (`ThirdOrderTD.lag_s`), which the controller's reference lead
+    cancels (`ModelAssistedNtsmcAdrc`).
     """
 
     td: TdParams = field(default_factory=lambda: TdParams(filter_factor_s=1.0e-3))
@@ -91,6 +93,14 @@ class ModelAssistedNtsmcAdrc:
     (m) and returns the normalised valve command in [-1, 1]. The observer is fed the
     command actually applied (the saturated one from the previous period).
 
+    Where it aims: with the command delay d modelled as delay states, z(k) estimates the
+    state at t_k + d T, and the law predicts it one period ahead; the reference must be
+    x_d at those times, but the TD's output lags its input by the TD's own delay (one
+    period at h = T). So the controller asks for x_d(t_k + d T + `reference_lead_s`)
+    (`rollservo_sim.loop.ControllerLoop.aim`), with the lead the TD's measured lag. The
+    baselines compare the TD output with y(k) = x(t_k): for them the delay d of the aim
+    already cancels the TD's one-period lag, and their lead is 0.
+
     Parameters
     ----------
     config : ModelNtsmcAdrcConfig
@@ -98,18 +108,26 @@ class ModelAssistedNtsmcAdrc:
         Nominal plant model used by observer and law (the true plant may differ).
     period_s : float
     batch : int
+    command_delay_periods : int, optional
+        The loop's command delay d (use the applied command, `step`).
+    sensor_error_std_m : float
+        The sensor's measurement error (noise and quantisation), m, for the Kalman design
+        of the observer (`ModelEsoParams.measurement_noise_m` overrides it).
     """
 
     name = "ntsmc_adrc"
 
     def __init__(self, config: ModelNtsmcAdrcConfig, plant: PlantParams, period_s: float,
-                 batch: int = 1, *, command_delay_periods: int | None = None) -> None:
+                 batch: int = 1, *, command_delay_periods: int | None = None,
+                 sensor_error_std_m: float = 0.0) -> None:
         self.config = config
         self.period_s = float(period_s)
         self.batch = int(batch)
         self.command_delay_periods = command_delay_periods
         self.td = ThirdOrderTD(config.td, batch)
-        self.eso = ModelAssistedESO(config.eso, plant, period_s, batch)
+        self.reference_lead_s = self.td.lag_s(self.period_s)
+        self.eso = ModelAssistedESO(config.eso, plant, period_s, batch,
+                                    sensor_error_std_m=sensor_error_std_m)
         self.law = DiscreteNtsmcLaw(config.law, self.eso.ad, self.eso.bd, period_s, batch,
                                     layout=self.eso.layout)
         a1, a2, a3 = plant.third_order_coefficients()

@@ -119,6 +119,17 @@ class ThirdOrderTD:
             _printed_td_step(self._state, v, dt, p.speed_m_s2, p.filter_factor_s, self._out)
         return self._out
 
+    def lag_s(self, dt: float) -> float:
+        """Steady-state delay of the tracked value behind a slow ramp input, s, at step
+        `dt` (a fresh TD of the same parameters; exactly dt for the cascade TD with
+        h = dt, whose linear zone is then a one-step delay)."""
+        td = ThirdOrderTD(self.params, 1)
+        slope = 1.0e-4 * self.params.speed_m_s2  # far inside the linear zone of fhan
+        steps = max(200, int(round(20.0 * self.params.filter_factor_s / dt)))
+        for k in range(steps + 1):
+            td.step(np.array([slope * k * dt]), dt)
+        return float(steps * dt - td.output[0, 0] / slope)
+
     @property
     def output(self) -> np.ndarray:
         """(N, 4): tracked value, first, second and third derivative."""

@@ -1,9 +1,10 @@
 """Discrete-time helpers: matrix exponential, exact zero-order-hold (ZOH)
-discretisation, Ackermann pole placement.
+discretisation, Ackermann pole placement, steady-state Kalman gain.
 
 Pure numpy: scipy is not a dependency of the project, so `expm` is scaling-and-
 squaring with a diagonal Pade approximant (no eigen-decomposition: the plant
-matrices can be nearly defective) and `acker` is Ackermann's formula. Used at
+matrices can be nearly defective), `acker` is Ackermann's formula and
+`steady_state_kalman` solves the filter Riccati equation by doubling. Used at
 design time only (observer and law gains), never per sample.
 """
 
@@ -117,3 +118,53 @@ def acker(a: np.ndarray, c: np.ndarray, poles: np.ndarray) -> np.ndarray:
     en = np.zeros(n)
     en[-1] = 1.0
     return phi @ np.linalg.solve(obs, en)
+
+
+def steady_state_kalman(a: np.ndarray, c: np.ndarray, process_cov: np.ndarray,
+                        noise_var: float, *, tol: float = 1e-12,
+                        max_iter: int = 100) -> tuple[np.ndarray, np.ndarray]:
+    """Steady-state Kalman filter of ``x(k+1) = A x + w``, ``y = C x + v`` (single output).
+
+    Returns ``(P, L)``: the a-priori error covariance, the stabilising solution of the
+    filter Riccati equation
+
+        P = A P A' - A P C' (C P C' + R)^-1 C P A' + Q,
+
+    and the measurement-update gain ``L = P C' / (C P C' + R)`` (the current-estimator
+    form ``x(k|k) = x(k|k-1) + L (y(k) - C x(k|k-1))``; the one-step predictor's gain is
+    ``A L``). Solved by the structure-preserving doubling algorithm on the dual control
+    problem (A', C'), which converges quadratically and needs A neither invertible (delay
+    states) nor stable (integrators).
+
+    Parameters
+    ----------
+    a : ndarray (n, n)
+    c : ndarray (n,)
+    process_cov : ndarray (n, n)
+        Q, covariance of w per step (symmetric, positive semi-definite).
+    noise_var : float
+        R > 0, variance of v.
+    """
+    a = np.asarray(a, dtype=float)
+    c = np.asarray(c, dtype=float)
+    q = np.asarray(process_cov, dtype=float)
+    if not (noise_var > 0.0 and math.isfinite(noise_var)):
+        raise ValueError(f"noise variance must be finite and > 0, got {noise_var}")
+    n = a.shape[0]
+    eye = np.eye(n)
+    ak, gk, hk = a.T.copy(), np.outer(c, c) / noise_var, q.copy()
+    for _ in range(max_iter):
+        w = eye + gk @ hk
+        w_a = np.linalg.solve(w, ak)
+        w_g = np.linalg.solve(w, gk)
+        h_next = hk + ak.T @ hk @ w_a
+        gk = gk + ak @ w_g @ ak.T
+        ak = ak @ w_a
+        done = np.linalg.norm(h_next - hk) <= tol * np.linalg.norm(h_next)
+        hk = 0.5 * (h_next + h_next.T)
+        if done:
+            break
+    else:
+        raise ValueError(f"Riccati doubling did not converge in {max_iter} iterations")
+    gain = hk @ c / (c @ hk @ c + noise_var)
+    return hk, gain

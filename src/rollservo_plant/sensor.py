@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 from collections import deque
 from dataclasses import dataclass
 
@@ -18,6 +20,12 @@ class SensorParams:
     quantisation_m: float = spec(0.0, "m", low=0.0, doc="0 disables quantisation")
     delay_samples: int = spec(0, "1", low=0, high=100,
                               doc="transport delay of the transducer in control periods")
+
+    @property
+    def error_std_m(self) -> float:
+        """Standard deviation of y - x(k - delay), m: the noise and the rounding error of
+        the quantiser (uniform, q / sqrt(12)), independent of each other."""
+        return math.hypot(self.noise_std_m, self.quantisation_m / math.sqrt(12.0))
 
 
 class PositionSensor:

@@ -8,9 +8,10 @@ Sample k is taken at t_k = k T. The loop is two halves that only exchange messag
   (d = ``scenario.command_delay_periods``), or the newest earlier answer that has arrived
   if it has not (a stale command; u = 0 before the first).
 * `ControllerLoop` — the controller and its aim: `answer` runs
-  ``Controller.step(y_k, x_d(t_k + d T), applied)`` (it aims at the period its command acts
-  in; `applied` is the command the plant reports it applied over [t_(k-1), t_k]); a sample
-  that never came is predicted across (`coast`).
+  ``Controller.step(y_k, x_d(t_k + d T + lead), applied)`` (it aims at the period its
+  command acts in, plus the controller's ``reference_lead_s``; `applied` is the command
+  the plant reports it applied over [t_(k-1), t_k]); a sample that never came is
+  predicted across (`coast`).
 
 `rollservo_sim.simulator.simulate` connects the halves directly (offline, on a counter);
 the plant and controller nodes each run one half and exchange y_k and u_k as ROS messages,
@@ -194,7 +195,8 @@ class ControllerLoop:
         self.ctrl: Controller = make_controller(
             controller, scenario.controllers, self.period_s, batch, plant=scenario.plant,
             loop_delay_samples=scenario.loop_delay_samples,
-            command_delay_periods=run.command_delay_periods)
+            command_delay_periods=run.command_delay_periods,
+            sensor_error_std_m=scenario.sensor.error_std_m)
         self.faults = TimingFaults(scenario.timing, run.seed)
         self.reset()
 
@@ -208,9 +210,10 @@ class ControllerLoop:
         return reference_position(self.scenario.reference, sample_time(k, self.period_s))
 
     def aim(self, k: int) -> float:
-        """x_d(t_k + d T), m: where the answer to sample k acts."""
-        return reference_position(self.scenario.reference,
-                                  sample_time(k, self.period_s) + self.delay * self.period_s)
+        """x_d(t_k + d T + lead), m: where the answer to sample k acts (the lead is the
+        controller's `reference_lead_s`)."""
+        t = sample_time(k, self.period_s) + self.delay * self.period_s
+        return reference_position(self.scenario.reference, t + self.ctrl.reference_lead_s)
 
     def answer(self, k: int, y: np.ndarray | float, applied: np.ndarray | float | None,
                aim: float | None = None) -> np.ndarray | None:

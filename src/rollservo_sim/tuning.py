@@ -90,18 +90,19 @@ class TunableParameter:
 
 
 TUNABLE: dict[str, tuple[TunableParameter, ...]] = {
-    # model-assisted ESO bandwidth, reaching gain (position bandwidth), surface frequency;
-    # model_eso is shared with ntsmc, which is tuned after it with model_eso fixed
-    "ntsmc_adrc": (TunableParameter("model_eso", "bandwidth_rad_s", 400.0, 4000.0),
-                   TunableParameter("discrete_ntsmc", "reaching_gain_1_s", 50.0, 1000.0),
-                   TunableParameter("discrete_ntsmc", "bandwidth_rad_s", 800.0, 5000.0)),
+    # Kalman observer's disturbance rate (its bandwidth against the sensor noise), reaching
+    # gain (position bandwidth; K T <= 1), surface frequency; model_eso is shared with
+    # ntsmc, which is tuned after it with model_eso fixed
+    "ntsmc_adrc": (TunableParameter("model_eso", "disturbance_rate_m_s4", 1.0e3, 1.0e8),
+                   TunableParameter("discrete_ntsmc", "reaching_gain_1_s", 5.0, 1000.0),
+                   TunableParameter("discrete_ntsmc", "bandwidth_rad_s", 400.0, 10000.0)),
     # Euler fal ESO (w_o T < 2), surface bandwidth, reaching gain (paper form)
     "ntsmc_adrc_paper": (TunableParameter("eso", "bandwidth_rad_s", 100.0, 1900.0),
                          TunableParameter("ntsmc_adrc", "bandwidth_rad_s", 10.0, 600.0),
                          TunableParameter("ntsmc_adrc", "reaching_gain_1_s", 10.0, 600.0)),
     # same observer (model_eso, tuned with ntsmc_adrc) and law as ntsmc_adrc, without -z4
-    "ntsmc": (TunableParameter("ntsmc", "reaching_gain_1_s", 50.0, 1000.0),
-              TunableParameter("ntsmc", "bandwidth_rad_s", 800.0, 5000.0)),
+    "ntsmc": (TunableParameter("ntsmc", "reaching_gain_1_s", 5.0, 1000.0),
+              TunableParameter("ntsmc", "bandwidth_rad_s", 400.0, 10000.0)),
     "pid_ff": (TunableParameter("pid_ff", "bandwidth_rad_s", 10.0, 600.0),),
     "ladrc": (TunableParameter("ladrc", "bandwidth_rad_s", 10.0, 600.0),
               TunableParameter("ladrc", "observer_bandwidth_rad_s", 30.0, 3000.0)),
