@@ -164,3 +164,32 @@ def test_the_noise_study_has_a_row_per_sigma_and_controller():
     noisy, calm = study.row(2e-6, "ladrc"), study.row(0.5e-6, "ladrc")
     assert noisy["max_abs_error_after_settle_m"] > calm["max_abs_error_after_settle_m"]
     assert noisy["control_tv_per_s"] > calm["control_tv_per_s"]
+
+
+def test_the_linear_noise_response_predicts_the_simulated_valve_activity():
+    from rollservo_controller.analysis import noise_response
+    from rollservo_controller.reference import ReferenceParams
+    from rollservo_sim.loop import ControllerLoop
+
+    base = load_scenario("no_load_sine")  # noise only: hold still, no load disturbance
+    scenario = dataclasses.replace(
+        with_sensor_noise(base, 1e-6), reference=ReferenceParams(kind="constant"),
+        load=dataclasses.replace(base.load, disturbance_amplitude_n=0.0))
+    ts = simulate(scenario, "ntsmc_adrc")[0]
+    after = ts.t >= scenario.run.settle_time_s
+    predicted = noise_response(ControllerLoop(scenario, "ntsmc_adrc").ctrl, scenario.plant,
+                               delay_samples=scenario.loop_delay_samples)
+    # measured: TV 0.618 vs 0.621 /s, position std 0.316 vs 0.323 um
+    assert compute_metrics(ts)["control_tv_per_s"] == pytest.approx(
+        1e-6 * predicted.control_tv_per_s, rel=0.1)
+    assert np.std(ts["x"][after]) == pytest.approx(1e-6 * predicted.position_std, rel=0.1)
+    assert np.std(ts["u"][after]) == pytest.approx(1e-6 * predicted.command_std, rel=0.1)
+
+
+def test_the_noise_budget_charges_more_valve_activity_for_more_gain_and_more_noise():
+    from rollservo_sim.noise_study import noise_budget
+
+    rows = noise_budget(load_scenario("load_noise"), [0.5e-6, 2e-6], [30.0, 300.0])
+    tv = {(r["sigma_m"], r["reaching_gain_1_s"]): r["control_tv_per_s"] for r in rows}
+    assert tv[(0.5e-6, 30.0)] < tv[(0.5e-6, 300.0)] < tv[(2e-6, 300.0)]
+    assert tv[(0.5e-6, 30.0)] < tv[(2e-6, 30.0)]

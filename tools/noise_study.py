@@ -5,7 +5,8 @@ controllers, nominal plant and the robustness sweep's plant draws (`rollservo_si
     python tools/noise_study.py                  # load_noise, sigma 0.1..5 um, 100 draws
     python tools/noise_study.py --draws 0        # nominal plant only (seconds)
 
-Writes docs/noise_study.json, docs/figures/<scenario>_noise_study.png and the table between
+Also prints the linear noise budget of ntsmc_adrc's reaching gain (`noise_budget`).
+Writes docs/<scenario>_noise_study.json, docs/figures/<scenario>_noise_study.png and the table between
 the ``<!-- noise-study:begin -->`` / ``<!-- noise-study:end -->`` markers of README.md
 (``--no-readme`` leaves README.md alone).
 """
@@ -21,8 +22,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
 from rollservo_sim.noise_study import (STUDY_CONTROLLERS, STUDY_SIGMAS_M,  # noqa: E402
-                                       format_noise_table, plot_noise_study,
-                                       run_noise_study, write_noise_study)
+                                       format_noise_budget, format_noise_table,
+                                       noise_budget, plot_noise_study, run_noise_study,
+                                       write_noise_study)
 from rollservo_sim.scenario import load_scenario  # noqa: E402
 
 BEGIN, END = "<!-- noise-study:begin -->", "<!-- noise-study:end -->"
@@ -46,7 +48,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"wall time {time.perf_counter() - start:.1f} s")
     write_noise_study(study, ROOT / "docs" / f"{scenario.name}_noise_study.json")
     plot_noise_study(study, ROOT / "docs" / "figures" / f"{scenario.name}_noise_study.png")
-    table = format_noise_table(study)
+    budget = format_noise_budget(noise_budget(scenario, sigmas))
+    table = (f"{format_noise_table(study)}\n\nLinear noise budget of `ntsmc_adrc` "
+             f"(`noise_budget`): predicted control TV [1/s] / position jitter [um std] "
+             f"for reaching gains K, observer designed for each sigma:\n\n{budget}")
     print(table)
     if not args.no_readme:
         readme = ROOT / "README.md"

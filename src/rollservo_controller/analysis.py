@@ -1,9 +1,13 @@
 """Linear closed-loop analysis of `ModelAssistedNtsmcAdrc` (design check): the
 law's linear-zone gain, the transition matrix of true ZOH plant + sensor delay +
-observer + law, and its spectral radius (< 1: the sampled loop is locally stable).
+observer + law, and its spectral radius (< 1: the sampled loop is locally stable);
+what white sensor noise costs in that loop (`noise_response`).
 """
 
 from __future__ import annotations
+
+import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -38,6 +42,14 @@ def closed_loop_matrix(controller: ModelAssistedNtsmcAdrc, plant: PlantParams, *
     sensor returns x1(k - delay_samples). Only the current-estimator form is handled.
     Its spectral radius < 1 is local stability of the sampled loop.
     """
+    return _closed_loop(controller, plant, delay_samples, gain_factor)[0]
+
+
+def _closed_loop(controller: ModelAssistedNtsmcAdrc, plant: PlantParams,
+                 delay_samples: int, gain_factor: float) -> tuple[np.ndarray, np.ndarray]:
+    """`closed_loop_matrix` M and the column g through which white measurement noise v
+    enters, ``x(k+1) = M x(k) + g v(k)`` (v reaches z(k) through L, u(k) through the law
+    and the plant through the held u(k))."""
     if not controller.eso.params.current_estimator:
         raise ValueError("closed_loop_matrix handles the current-estimator form only")
     t = controller.period_s
@@ -82,9 +94,57 @@ def closed_loop_matrix(controller: ModelAssistedNtsmcAdrc, plant: PlantParams, *
             m[npl + j, npl + j - 1] = 1.0
     m[iz] = zk
     m[-1] = uk
-    return m
+    noise_u = float(law_gain(controller) @ eso.gain)
+    g = np.zeros(big)
+    g[:npl] = bp * noise_u
+    g[iz] = eso.gain
+    g[-1] = noise_u
+    return m, g
 
 
 def spectral_radius(m: np.ndarray) -> float:
     """max |eig(m)|."""
     return float(np.max(np.abs(np.linalg.eigvals(m))))
+
+
+@dataclass(frozen=True)
+class NoiseResponse:
+    """What white sensor noise of standard deviation 1 m does to the linear closed loop
+    (scale every figure by the sensor's sigma: the loop is linear)."""
+
+    position_std: float
+    """Standard deviation of the true position, m per m of noise."""
+    command_std: float
+    """Standard deviation of the valve command u, 1 per m of noise."""
+    command_step_std: float
+    """Standard deviation of u(k) - u(k-1), 1 per m of noise."""
+    period_s: float
+
+    @property
+    def control_tv_per_s(self) -> float:
+        """Expected control TV (sum of |du| per second) per m of noise; du is Gaussian,
+        so E|du| = sqrt(2 / pi) std(du)."""
+        return math.sqrt(2.0 / math.pi) * self.command_step_std / self.period_s
+
+
+def noise_response(controller: ModelAssistedNtsmcAdrc, plant: PlantParams, *,
+                   delay_samples: int = 0, gain_factor: float = 1.0) -> NoiseResponse:
+    """Steady-state response of the loop of `closed_loop_matrix` to white measurement
+    noise: the valve activity and position jitter a sensor's noise costs with these
+    observer and law gains, i.e. what noise level they can afford. Needs a stable loop."""
+    m, g = _closed_loop(controller, plant, delay_samples, gain_factor)
+    if spectral_radius(m) >= 1.0:
+        raise ValueError("noise_response needs a stable loop (spectral radius >= 1)")
+    cov = np.outer(g, g)
+    power = m.copy()
+    for _ in range(64):  # doubling: X = sum_j M^j g g' M'^j
+        step = power @ cov @ power.T
+        cov = cov + step
+        power = power @ power
+        if np.linalg.norm(step) <= 1e-15 * np.linalg.norm(cov):
+            break
+    big = m.shape[0]
+    du = (m - np.eye(big))[-1]  # u(k) - u(k-1) = (M - I)[u row] x(k) + g_u v(k)
+    step_var = du @ cov @ du + g[-1] ** 2
+    return NoiseResponse(math.sqrt(cov[0, 0]), math.sqrt(cov[-1, -1]), math.sqrt(step_var),
+                         controller.period_s)

@@ -12,11 +12,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
+from rollservo_controller.analysis import noise_response
+from rollservo_sim.loop import ControllerLoop
 from rollservo_sim.metrics import compute_metrics
 from rollservo_sim.scenario import Scenario
 from rollservo_sim.simulator import simulate
@@ -154,3 +156,41 @@ def write_noise_study(study: NoiseStudy, path: str | Path) -> Path:
     path = Path(path)
     path.write_text(json.dumps(study.to_json(), indent=1) + "\n", encoding="utf-8")
     return path
+
+
+def noise_budget(scenario: Scenario, sigmas_m: Sequence[float] = STUDY_SIGMAS_M,
+                 reaching_gains_1_s: Sequence[float] = (30.0, 100.0, 300.0, 1000.0)
+                 ) -> list[dict[str, float]]:
+    """What each reaching gain K of ``ntsmc_adrc`` can afford: the linear closed loop's
+    response to the sensor noise (`rollservo_controller.analysis.noise_response`, nominal
+    plant, valve gain b0) at each sigma, with the observer designed for that sigma as it
+    is in a run. Rows: sigma_m, reaching_gain_1_s, control_tv_per_s, position_std_m."""
+    rows = []
+    for sigma in sigmas_m:
+        noisy = with_sensor_noise(scenario, sigma)
+        for gain in reaching_gains_1_s:
+            cfg = noisy.controllers
+            law = dataclasses.replace(cfg.discrete_ntsmc, reaching_gain_1_s=float(gain))
+            tuned = dataclasses.replace(noisy, controllers=dataclasses.replace(
+                cfg, discrete_ntsmc=law))
+            r = noise_response(ControllerLoop(tuned, "ntsmc_adrc").ctrl, tuned.plant,
+                               delay_samples=tuned.loop_delay_samples)
+            rows.append({"sigma_m": float(sigma), "reaching_gain_1_s": float(gain),
+                         "control_tv_per_s": sigma * r.control_tv_per_s,
+                         "position_std_m": sigma * r.position_std})
+    return rows
+
+
+def format_noise_budget(rows: Sequence[Mapping[str, float]]) -> str:
+    """Markdown table: per sigma, for each K the predicted control TV (1/s) / position
+    jitter (um, standard deviation)."""
+    gains = list(dict.fromkeys(r["reaching_gain_1_s"] for r in rows))
+    sigmas = list(dict.fromkeys(r["sigma_m"] for r in rows))
+    lines = ["| sensor noise sigma [um] | " + " | ".join(f"K = {k:g} /s" for k in gains)
+             + " |", "|---|" + "---|" * len(gains)]
+    for sigma in sigmas:
+        cells = [next(f"{r['control_tv_per_s']:.3g} / {r['position_std_m'] * 1e6:.3g}"
+                      for r in rows if r["sigma_m"] == sigma and r["reaching_gain_1_s"] == k)
+                 for k in gains]
+        lines.append(f"| {sigma * 1e6:g} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
