@@ -49,3 +49,16 @@ def test_load_step_dip_and_recovery_time():
     m = compute_metrics(ts)
     assert m["max_abs_error_after_load_step_m"] == pytest.approx(100e-6)
     assert m["load_recovery_time_s"] == pytest.approx(0.01 * np.log(20), abs=2e-3)
+
+
+@pytest.mark.parametrize("step_time_s", [0.0, 0.1])
+def test_a_downward_step_settles_and_overshoots_downwards_also_at_t0(step_time_s):
+    t = np.arange(0, 1, 1e-3)
+    after = t >= step_time_s
+    x_d = np.where(after, -1e-3, 0.0)
+    x = np.where(after, -1e-3 * (1.0 + 0.1 * np.exp(-(t - step_time_s) / 0.05)), 0.0)
+    x[0] = 0.0  # at rest before the step, also when the step is at the first sample
+    m = compute_metrics(_series(x, x_d, np.zeros_like(t), reference_kind="step",
+                                step_time_s=step_time_s, amplitude_m=1e-3))
+    assert m["overshoot"] == pytest.approx(0.1, rel=3e-2)  # 0.098 at t0: x[1] is 1 ms in
+    assert m["settle_time_s"] == pytest.approx(0.05 * np.log(5), abs=2e-3)

@@ -95,8 +95,13 @@ def compute_metrics(ts: TimeSeries, *, settle_time_s: float | None = None) -> di
         m["max_abs_error_after_load_step_m"] = _max_abs(e[after])
         m["load_recovery_time_s"] = _recovery_time(t[after], e[after], load_step)
     if meta.get("reference_kind") == "step":
-        settle_s, overshoot = step_response(t, ts["x"], float(meta.get("step_time_s", 0.0)),
-                                            float(ts["x_d"][0]), amp)
+        step_time = float(meta.get("step_time_s", 0.0))
+        before = t < step_time
+        # where the step starts: the reference before it, or (a step at the first sample)
+        # where the cylinder rests then; its height is signed
+        start = float(ts["x_d"][before][0] if np.any(before) else ts["x"][0])
+        settle_s, overshoot = step_response(t, ts["x"], step_time, start,
+                                            float(ts["x_d"][-1]) - start)
         m["settle_time_s"] = settle_s
         m["overshoot"] = overshoot
     return m
