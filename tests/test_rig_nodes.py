@@ -175,10 +175,12 @@ def test_an_outside_client_gets_the_samples_of_the_wall_clock_loop(rig, tmp_path
 def test_a_live_controller_switch_is_bumpless_and_the_bag_names_both(rig):
     """pid_ff -> ntsmc_adrc mid-run (``ros2 param set /rollservo_controller controller``):
     the new controller starts from the measured position, the report splits the run at the
-    new run info (measured: max |e| after the switch 1.24 um, where ntsmc_adrc alone has
-    1.0 um; the bound is 20 um, 2 % of the amplitude). When the switch lands depends on the
-    wall clock; what follows it does not."""
-    duration = 4.0
+    new run info (measured: max |e| after the switch 1.43 um while the new observer
+    settles, where ntsmc_adrc alone has 0.006 um; the bound is 20 um, 2 % of the
+    amplitude). When the switch lands depends on the
+    wall clock (the tick is seen on 1 Hz diagnostics; a fresh-clone CI run switched at
+    3.9 s), what follows it does not: 6 s leave at least a second after it."""
+    duration = 6.0
     r = rig(controller="pid_ff", duration_s=duration)
     _wait_diag(r, topics.PLANT_NODE, lambda v: int(v.get("tick", 0)) > 2500)
     assert r.monitor.set_parameters(topics.CONTROLLER_NODE,
