@@ -46,6 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="rigs simulated per batch in the sweep (memory; default 50)")
     parser.add_argument("--sweep-workers", type=int, default=None, metavar="W",
                         help="worker processes of the sweep (default: usable CPUs, max 4)")
+    parser.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                        help="offline sweep: run its chunks on the Dask distributed scheduler "
+                             "at ADDRESS (e.g. tcp://host:8786) instead of local processes")
     rig = parser.add_argument_group("ROS 2 rig (without --offline)")
     rig.add_argument("--domain-id", type=int, default=int(os.environ.get("ROS_DOMAIN_ID", 0)),
                      help="ROS_DOMAIN_ID of the rig's processes (isolates concurrent rigs)")
@@ -87,6 +90,7 @@ def run_offline(args: argparse.Namespace) -> int:
         return main_sweep(scenario, names, draws=args.sweep, seed=args.sweep_seed,
                           chunk=args.sweep_chunk, duration_s=args.duration,
                           workers=args.sweep_workers,
+                          scheduler=args.scheduler,
                           metrics_json=args.metrics_json, plots=args.plots)
     series = [simulate(scenario, name, duration_s=args.duration)[0] for name in names]
     rows = [compute_metrics(ts) for ts in series]
@@ -128,6 +132,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.sweep is not None and not args.offline:
         print("error: --sweep needs --offline", file=sys.stderr)
+        return 2
+    if args.scheduler is not None and args.sweep is None:
+        print("error: --scheduler runs a sweep's chunks; it needs --offline --sweep N",
+              file=sys.stderr)
         return 2
     problem = argument_problem(args)
     if problem:

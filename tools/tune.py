@@ -79,6 +79,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-evaluate", action="store_true",
                         help="skip the before/after run on the evaluation scenarios")
     parser.add_argument("--report-json", type=Path, help="write the search history as JSON")
+    parser.add_argument("--scheduler", metavar="ADDRESS",
+                        help="run each candidate's tuning scenarios as parallel tasks on the "
+                             "Dask distributed scheduler at ADDRESS (e.g. tcp://host:8786)")
     args = parser.parse_args(argv)
     names = list(CONTROLLERS) if args.controller == "all" else [args.controller]
     for name in names:
@@ -111,7 +114,8 @@ def main(argv: list[str] | None = None) -> int:
                       f"{'feasible' if ev.feasible else 'INFEASIBLE'}) {ev.note}", flush=True)
 
             result = tune(name, scenarios, objective=objective, seed=args.seed,
-                          n_init=args.n_init, max_evaluations=args.max_evals, callback=show)
+                          n_init=args.n_init, max_evaluations=args.max_evals, callback=show,
+                          scheduler=args.scheduler)
             wall = time.perf_counter() - start
             verdict = "improved" if result.improved else "kept configured values"
             print(f"  -> {verdict}: J {result.default.cost:.4g} -> {result.best.cost:.4g}  "

@@ -34,6 +34,13 @@ per-rig metrics leave a worker, so the peak is one chunk's time series per worke
 25 arrays x samples x chunk x 8 bytes: ~100 MB for 10 s at 1 kHz and chunk = 50). The
 time goes into the plant's RK4 kernel (10 sub-steps per period), which is single-threaded:
 two worker processes on two cores halve the wall time.
+
+Scale-out: with ``scheduler`` (a Dask distributed scheduler address, e.g.
+``tcp://host:8786``) the same chunks are submitted as Dask tasks instead, one task per
+(controller, chunk), so any number of machines can share a sweep. A chunk's result depends
+only on (scenario, controller, its plants, seed, chunk), never on where it ran: the JSON
+equals the local run's except for the timing and executor keys (`EXECUTION_KEYS`). The
+workers need this package installed (the same version) and import it themselves.
 """
 
 from __future__ import annotations
@@ -58,6 +65,9 @@ from rollservo_sim.scenario import Scenario
 from rollservo_plant.params import PlantParams
 
 DISTRIBUTIONS = ("uniform", "log_uniform")
+EXECUTION_KEYS = ("wall_time_s", "workers", "scheduler", "compute_time_s",
+                  "rig_seconds_per_compute_s")
+"""Summary keys that describe how a sweep ran, not what it found."""
 CONSTANT_REFERENCE_SCALE_M = 1.0e-3
 """Error scale of the stability bound when the reference has no amplitude (constant)."""
 
@@ -202,6 +212,7 @@ class SweepResult:
     controllers: dict[str, ControllerSweep]
     wall_time_s: float = 0.0
     workers: int = 1
+    scheduler: str | None = None
 
     @property
     def draws(self) -> int:
@@ -252,7 +263,7 @@ class SweepResult:
             "stable_bound_m": self.stable_error_fraction
             * (self.amplitude_m or CONSTANT_REFERENCE_SCALE_M),
             "stable_error_fraction": self.stable_error_fraction, "chunk": self.chunk,
-            "workers": self.workers,
+            "workers": self.workers, "scheduler": self.scheduler,
             "uncertainty": [{"name": u.name, "field": u.field, "distribution": u.distribution,
                              "low": u.low, "high": u.high} for u in self.uncertainty],
             "wall_time_s": self.wall_time_s,
@@ -297,7 +308,8 @@ def run_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int = 20
               seed: int = 0, chunk: int = 50, duration_s: float | None = None,
               stable_error_fraction: float = 0.5,
               uncertainty: Sequence[Uncertainty] = DEFAULT_UNCERTAINTY,
-              workers: int | None = None, progress: TextIO | None = None,
+              workers: int | None = None, scheduler: str | None = None,
+              progress: TextIO | None = None,
               simulate_fn: Callable[..., Any] | None = None) -> SweepResult:
     """Simulate every controller on `draws` perturbed plants of `scenario`.
 
@@ -321,7 +333,10 @@ def run_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int = 20
     workers : int, optional
         Processes that simulate chunks in parallel (default `default_workers`); 1 runs
         everything in this process. The plant kernels are single-threaded, so on the
-        2-core target two workers halve the wall time.
+        2-core target two workers halve the wall time. Ignored with `scheduler`.
+    scheduler : str, optional
+        Address of a Dask distributed scheduler: run the chunks as tasks there (the
+        cluster's workers) instead of local processes; results are identical.
     progress : text stream, optional
         Where the progress bar goes (e.g. ``sys.stderr``); None for silence.
     simulate_fn : callable, optional
@@ -356,7 +371,11 @@ def run_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int = 20
         bar.update(hi - lo, name)
 
     used = 1 if simulate_fn is not None else min(workers, len(tasks))
-    if used == 1:
+    if scheduler is not None:
+        if simulate_fn is not None:
+            raise ParameterError("scheduler", "cannot be combined with simulate_fn")
+        used = _run_on_dask(scheduler, tasks, store, scenario, duration, plants)
+    elif used == 1:
         for task in tasks:
             store(task, *_chunk_metrics(scenario, task[0], duration,
                                         plants[task[1]:task[2]], simulate_fn))
@@ -378,7 +397,24 @@ def run_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int = 20
                                         cols[:, 2].copy(), finite, stable, seconds[name])
     return SweepResult(scenario.name, seed, factors, uncertainty, amplitude, duration,
                        run.settle_time_s, stable_error_fraction, chunk, results,
-                       time.perf_counter() - start_all, used)
+                       time.perf_counter() - start_all, used, scheduler)
+
+
+def _run_on_dask(scheduler: str, tasks: Sequence[tuple[str, int, int]],
+                 store: Callable[[tuple[str, int, int], np.ndarray, float], None],
+                 scenario: Scenario, duration: float, plants: Sequence[PlantParams]) -> int:
+    """Submit every (controller, chunk) task to the Dask scheduler at `scheduler`, store
+    the results as they complete; returns the number of workers the cluster had."""
+    from distributed import as_completed as completed
+
+    from rollservo_sim.cluster import connect
+
+    with connect(scheduler) as client:
+        futures = {client.submit(_chunk_metrics, scenario, t[0], duration,
+                                 plants[t[1]:t[2]], None, pure=False): t for t in tasks}
+        for fut in completed(futures):
+            store(futures[fut], *fut.result())
+        return max(1, len(client.scheduler_info().get("workers", {})))
 
 
 def format_sweep_table(result: SweepResult) -> str:
@@ -456,13 +492,15 @@ def plot_sweep(result: SweepResult, out_dir: str | Path) -> list[Path]:
 
 def main_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int, seed: int = 0,
                chunk: int = 50, duration_s: float | None = None, workers: int | None = None,
+               scheduler: str | None = None,
                metrics_json: str | None = None, plots: str | None = None,
                stream: TextIO = sys.stdout, progress: TextIO | None = sys.stderr) -> int:
     """What ``run_rig.py --offline --sweep N`` does: run, print, write JSON and PNGs."""
     from rollservo_sim.metrics import write_metrics_json
 
     result = run_sweep(scenario, controllers, draws=draws, seed=seed, chunk=chunk,
-                       duration_s=duration_s, workers=workers, progress=progress)
+                       duration_s=duration_s, workers=workers, scheduler=scheduler,
+                       progress=progress)
     summary = result.summary()
     print(f"sweep {scenario.name}: {result.draws} draws (seed {seed}), "
           f"{result.duration_s:g} s each, stable = {summary['stable_definition']}",
@@ -471,7 +509,9 @@ def main_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int, se
     rig_s = result.draws * result.duration_s * len(controllers)
     print(f"wall time {result.wall_time_s:.1f} s for {len(controllers)} controller(s) x "
           f"{result.draws} draws x {result.duration_s:g} s ({rig_s / result.wall_time_s:.0f} "
-          f"rig-s per wall s, {result.workers} worker process(es), chunks of {chunk})",
+          f"rig-s per wall s, {result.workers} "
+          + (f"Dask worker(s) at {scheduler}" if scheduler else "worker process(es)")
+          + f", chunks of {chunk})",
           file=stream)
     if metrics_json:
         write_metrics_json(summary, metrics_json)

@@ -305,37 +305,57 @@ class TuningResult:
         return {p.name: self.best.values[p.name] for p in self.parameters}
 
 
+def scenario_terms(controller: str, scenario: Any, values: Mapping[str, float],
+                   objective: Objective, corners: Sequence[Mapping[str, float]],
+                   simulate_fn: Callable[..., Any] | None = None
+                   ) -> tuple[float, float, bool] | str:
+    """One scenario of a candidate: (worst-rig error fraction, worst-rig TV, feasible), or
+    the message of a rejected parameter (e.g. K T > 1 in the discrete law). A task of its
+    own (`rollservo_sim.cluster`): picklable arguments, small result."""
+    if simulate_fn is None:
+        from rollservo_sim.simulator import simulate as simulate_fn
+    try:
+        run_scn = dataclasses.replace(scenario,
+                                      controllers=with_values(scenario.controllers, values))
+        series = simulate_fn(run_scn, controller, plants=robust_plants(scenario.plant,
+                                                                        corners))
+    except (ParameterError, ValueError) as exc:
+        return str(exc)
+    amp = (abs(scenario.reference.amplitude_m) if scenario.reference.kind != "constant"
+           else 0.0) or 1.0e-3
+    worst_err, worst_tv, feasible = 0.0, 0.0, True
+    for ts in series:
+        err, tv, ok = objective.rig_terms(ts.t, ts["x"] - ts["x_d"], ts["u"], amp,
+                                          scenario.run.settle_time_s,
+                                          scenario.run.control_period_s)
+        worst_err, worst_tv = max(worst_err, err), max(worst_tv, tv)
+        feasible = feasible and ok
+    return worst_err, worst_tv, feasible
+
+
 def evaluate_candidate(controller: str, scenarios: Sequence[Any], values: Mapping[str, float],
                        objective: Objective, *, corners: Sequence[Mapping[str, float]] =
-                       ROBUST_CORNERS, simulate_fn: Callable[..., Any] | None = None
-                       ) -> Evaluation:
+                       ROBUST_CORNERS, simulate_fn: Callable[..., Any] | None = None,
+                       run: Callable[[Callable[..., Any], Sequence[tuple]], list[Any]]
+                       | None = None) -> Evaluation:
     """Run `controller` with `values` on every scenario x robust rig.
 
     ``error_fraction`` and ``control_tv_per_s`` are the scenario means of the worst rig;
     ``note`` lists the worst-rig error of each scenario (% of amplitude). A reference
-    without amplitude (constant) is scaled by 1 mm.
+    without amplitude (constant) is scaled by 1 mm. `run` (from
+    `rollservo_sim.cluster.task_runner`) runs the scenarios, e.g. as parallel Dask tasks;
+    default one after the other here.
     """
-    if simulate_fn is None:
-        from rollservo_sim.simulator import simulate as simulate_fn
-    errs, tvs, feasible = [], [], True
-    try:
-        for scn in scenarios:
-            config = with_values(scn.controllers, values)
-            run_scn = dataclasses.replace(scn, controllers=config)
-            series = simulate_fn(run_scn, controller, plants=robust_plants(scn.plant, corners))
-            amp = (abs(scn.reference.amplitude_m) if scn.reference.kind != "constant"
-                   else 0.0) or 1.0e-3
-            worst_err, worst_tv = 0.0, 0.0
-            for ts in series:
-                err, tv, ok = objective.rig_terms(ts.t, ts["x"] - ts["x_d"], ts["u"], amp,
-                                                  scn.run.settle_time_s,
-                                                  scn.run.control_period_s)
-                worst_err, worst_tv = max(worst_err, err), max(worst_tv, tv)
-                feasible = feasible and ok
-            errs.append(worst_err)
-            tvs.append(worst_tv)
-    except (ParameterError, ValueError) as exc:  # e.g. K T > 1 in the discrete law
-        return Evaluation(dict(values), math.inf, False, note=f"rejected: {exc}")
+    args = [(controller, scn, dict(values), objective, tuple(corners), simulate_fn)
+            for scn in scenarios]
+    terms = run(scenario_terms, args) if run is not None else \
+        [scenario_terms(*a) for a in args]
+    rejected = [t for t in terms if isinstance(t, str)]
+    if rejected:
+        return Evaluation(dict(values), math.inf, False, note=f"rejected: {rejected[0]}")
+    errs = [t[0] for t in terms]
+    tvs = [t[1] for t in terms]
+    feasible = all(t[2] for t in terms)
     err, tv = float(np.mean(errs)), float(np.mean(tvs))
     return Evaluation(dict(values), objective.cost(err, tv, feasible), feasible, err, tv,
                       note=" ".join(f"{100 * e:.3g}%" for e in errs))
@@ -346,9 +366,21 @@ def tune(controller: str, scenarios: Sequence[Any], *, objective: Objective = Ob
          parameters: Sequence[TunableParameter] | None = None,
          corners: Sequence[Mapping[str, float]] = ROBUST_CORNERS,
          callback: Callable[[int, Evaluation], None] | None = None,
-         simulate_fn: Callable[..., Any] | None = None) -> TuningResult:
+         simulate_fn: Callable[..., Any] | None = None,
+         scheduler: str | None = None) -> TuningResult:
     """Tune `controller`'s `TUNABLE` gains on `scenarios` (their controller config is the
-    starting point); see the module docstring for the procedure."""
+    starting point); see the module docstring for the procedure. With `scheduler` (a Dask
+    scheduler address) each candidate's scenarios run as parallel tasks on that cluster;
+    the search and its result are the same."""
+    from rollservo_sim.cluster import task_runner
+
+    with task_runner(scheduler) as run:
+        return _tune(controller, scenarios, objective, seed, n_init, max_evaluations,
+                     parameters, corners, callback, simulate_fn, run)
+
+
+def _tune(controller, scenarios, objective, seed, n_init, max_evaluations, parameters,
+          corners, callback, simulate_fn, run) -> TuningResult:
     params = tuple(parameters if parameters is not None else TUNABLE[controller])
     base = scenarios[0].controllers
     current = {p.name: float(getattr(getattr(base, p.section), p.key)) for p in params}
@@ -356,11 +388,11 @@ def tune(controller: str, scenarios: Sequence[Any], *, objective: Objective = Ob
     def evaluate(x: np.ndarray) -> Evaluation:
         values = {p.name: p.value(u) for p, u in zip(params, x)}
         return evaluate_candidate(controller, scenarios, values, objective, corners=corners,
-                                  simulate_fn=simulate_fn)
+                                  simulate_fn=simulate_fn, run=run)
 
     # the configured values are evaluated as they are (even outside the search box)
     default = evaluate_candidate(controller, scenarios, current, objective, corners=corners,
-                                 simulate_fn=simulate_fn)
+                                 simulate_fn=simulate_fn, run=run)
     default.note = f"configured {default.note}"
     if callback is not None:
         callback(1, default)
