@@ -2,7 +2,9 @@
 """Offline simulator speed: simulated seconds per wall second, single rig and batch.
 
 Prints measured figures (no pass/fail): one 10 s scenario per controller, a batch of N rigs
-(the sweep path), and a profile of where the time of one single-rig run goes.
+(the sweep path), the robustness sweep of every controller (``--sweep``), and a
+profile of where the time of one single-rig run goes. Take the figures with nothing else
+running on the machine.
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ def main() -> int:
     parser.add_argument("--scenario", default="no_load_sine")
     parser.add_argument("--duration", type=float, default=10.0, help="simulated s per run")
     parser.add_argument("--batch", type=int, default=200, help="rigs in the batch run")
+    parser.add_argument("--sweep", type=int, default=200, metavar="N",
+                        help="draws of the --controller all sweep on load_noise (0: skip)")
     args = parser.parse_args()
     scenario = load_scenario(args.scenario)
     simulate(scenario, "ntsmc_adrc", duration_s=0.01)  # compile / load the numba cache
@@ -45,7 +49,15 @@ def main() -> int:
     simulate(scenario, "ntsmc_adrc", duration_s=args.duration, plants=plants)
     wall = time.perf_counter() - start
     print(f"batch {args.batch:4d}  ntsmc_adrc  {wall:7.3f} s wall  "
-          f"{args.batch * args.duration / wall:8.1f} rig-seconds per wall second")
+          f"{args.batch * args.duration / wall:8.1f} rig-seconds per wall second (one process)")
+    if args.sweep:
+        from rollservo_sim.sweep import run_sweep
+
+        result = run_sweep(load_scenario("load_noise"), CONTROLLERS, draws=args.sweep)
+        rig_s = args.sweep * result.duration_s * len(CONTROLLERS)
+        print(f"sweep {args.sweep} draws x {len(CONTROLLERS)} controllers on load_noise: "
+              f"{result.wall_time_s:.1f} s wall, {rig_s / result.wall_time_s:.0f} rig-s per "
+              f"wall s ({result.workers} worker processes)")
 
     profile = cProfile.Profile()
     profile.enable()
