@@ -59,8 +59,10 @@ Where the parts live: the observer in `rollservo_controller.model_eso`, the law 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from rollservo_controller.discrete_ntsmc import DiscreteNtsmcLaw, DiscreteNtsmcParams
@@ -68,6 +70,20 @@ from rollservo_controller.model_eso import ModelAssistedESO, ModelEsoParams
 from rollservo_controller.td import TdParams, ThirdOrderTD
 from rollservo_core.batch import as_batch
 from rollservo_plant.params import PlantParams
+
+
+@numba.njit(cache=True)
+def _correct_for_applied(state, applied, assumed, correction):
+    """Per rig: if the applied command (clipped to [-1, 1]) differs from the one the
+    observer assumed, add the difference times `correction` to its state (a non-finite
+    difference is skipped)."""
+    for i in range(state.shape[0]):
+        a = applied[i]
+        a = 1.0 if a > 1.0 else (-1.0 if a < -1.0 else a)
+        du = a - assumed[i]
+        if du != 0.0 and math.isfinite(du):
+            for j in range(state.shape[1]):
+                state[i, j] += du * correction[j]
 
 
 @dataclass(frozen=True)
@@ -158,10 +174,8 @@ class ModelAssistedNtsmcAdrc:
         ref = self.td.step(x_d, self.period_s)
         if self._inputs:
             if applied is not None:
-                assumed = self._inputs[0]
-                du = np.clip(as_batch(applied, self.batch), -1.0, 1.0) - assumed
-                if np.any(du != 0.0) and np.all(np.isfinite(du)):
-                    self.eso.state += np.outer(du, self._correction)
+                _correct_for_applied(self.eso.state, as_batch(applied, self.batch),
+                                     self._inputs[0], self._correction)
             self._inputs.pop(0)
             self._inputs.append(self.u.copy())
         self.eso.step(y, self.u)

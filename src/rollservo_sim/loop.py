@@ -34,6 +34,7 @@ import numpy as np
 
 from rollservo_controller.controllers import Controller, coast, make_controller
 from rollservo_controller.reference import ReferenceParams, reference_position
+from rollservo_core.batch import as_batch
 from rollservo_sim.faults import TimingFaults
 from rollservo_sim.scenario import Scenario
 from rollservo_plant.loading import LoadSchedule
@@ -130,8 +131,7 @@ class PlantLoop:
         """Keep the controller's answer to sample `j` (0 <= j <= k); False if refused."""
         if not 0 <= j <= self.k or self.faults.missed(j):
             return False
-        self._answers[j % ANSWERS_KEPT] = (j, np.broadcast_to(np.asarray(u, float),
-                                                              (self.batch,)).copy())
+        self._answers[j % ANSWERS_KEPT] = (j, as_batch(u, self.batch).copy())
         return True
 
     def has_answer(self, j: int) -> bool:
