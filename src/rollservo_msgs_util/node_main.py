@@ -49,20 +49,11 @@ class _StopFlag:
             raise KeyboardInterrupt
 
 
-def flush_publishers(publishers, budget_s: float = SHUTDOWN_ACK_BUDGET_S) -> None:
-    """Let reliable readers acknowledge what `publishers` sent, within one shared budget."""
-    from rclpy.duration import Duration
-    deadline = time.monotonic() + budget_s
-    for pub in publishers:
-        left = deadline - time.monotonic()
-        if left <= 0:
-            return
-        pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
-
-
-def wait_acknowledged(publishers, timeout_s: float) -> str | None:
-    """Lockstep pacing: wait until the reliable readers of `publishers` acknowledged all
-    they were sent; None, or the topic whose readers did not within `timeout_s`."""
+def wait_acknowledged(publishers, timeout_s: float = SHUTDOWN_ACK_BUDGET_S) -> str | None:
+    """Wait until the reliable readers of `publishers` acknowledged all they were sent,
+    within one shared `timeout_s` (lockstep pacing; at shutdown, so the last samples reach
+    the launcher and the recorder before the writers go away); None, or the topic whose
+    readers did not."""
     from rclpy.duration import Duration
     deadline = time.monotonic() + timeout_s
     for pub in publishers:

@@ -43,7 +43,7 @@ from rollservo_msgs_util import topics
 from rollservo_msgs_util.convert import NamedValuesMessage, float64_from_cdr, ns_from_stamp
 from rollservo_msgs_util.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
 from rollservo_msgs_util.lifeline import command_token
-from rollservo_msgs_util.node_main import flush_publishers, wait_acknowledged
+from rollservo_msgs_util.node_main import wait_acknowledged
 from rollservo_msgs_util.series import run_info
 from rollservo_msgs_util.ros_params import (CONTROLLER_SECTIONS, PLANT_SECTIONS,
                                             SCENARIO_SECTIONS,
@@ -371,5 +371,5 @@ class ControllerNode(Node):
         # final counters, then let reliable readers (launcher, recorder) receive the last
         # samples first (bounded)
         self._publish_diagnostics(final=True)
-        flush_publishers((self.pub_command, self.pub_reference, self.pub_estimate,
-                          self.pub_diag))
+        wait_acknowledged((self.pub_command, self.pub_reference, self.pub_estimate,
+                           self.pub_diag))

@@ -57,7 +57,7 @@ from rollservo_msgs_util import topics
 from rollservo_msgs_util.convert import NamedValuesMessage, ns_from_stamp, stamp_from_ns
 from rollservo_msgs_util.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
 from rollservo_msgs_util.lifeline import command_token
-from rollservo_msgs_util.node_main import flush_publishers, wait_acknowledged
+from rollservo_msgs_util.node_main import wait_acknowledged
 from rollservo_msgs_util.ros_params import (PLANT_SECTIONS, SCENARIO_SECTIONS,
                                             SectionParameters, scenario_from)
 from rollservo_sim.loop import PlantLoop
@@ -461,7 +461,7 @@ class PlantNode(Node):
         # final counters, then let reliable readers (launcher, recorder) receive the last
         # samples before the writers go away (bounded; best-effort readers are not waited for)
         self._publish_diagnostics(final=True)
-        flush_publishers((self.pub_position, self.pub_truth, self.pub_diag))
+        wait_acknowledged((self.pub_position, self.pub_truth, self.pub_diag))
         if self._dump:
             np.savez(self._dump, periods_ns=self.stats.all_periods_ns(),
                      round_trip_ns=self.rtt.all_values(), late_ticks=self.late_ticks,
