@@ -17,8 +17,6 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import pytest
-
 from rollservo_controller.controllers import CONTROLLERS
 from rollservo_sim.scenario import list_scenarios
 
