@@ -200,6 +200,10 @@ def test_a_live_controller_switch_is_bumpless_and_the_bag_names_both(rig):
 
 
 def test_a_lockstep_plant_whose_controller_dies_fails_the_run_with_a_clear_error(rig):
+    """The plant finds the dead controller within its 1 s timeout one of two ways: no
+    answer to a sample, or (killed just before an acknowledgement point, every 500
+    samples) its reliable position reader never acknowledging (seen in a fresh-clone CI
+    run); both name the controller and fail the run."""
     r = rig(controller="pid_ff", plant_params={"lockstep_answer_timeout_s": 1.0})
     _wait_diag(r, topics.PLANT_NODE, lambda v: int(v.get("tick", 0)) > 100)
     r.procs["controller"].kill()
@@ -207,10 +211,11 @@ def test_a_lockstep_plant_whose_controller_dies_fails_the_run_with_a_clear_error
     deadline = time.monotonic() + 15.0
     while time.monotonic() < deadline:
         level, message, _ = r.monitor.diagnostics[topics.PLANT_NODE]
-        if "no answer to sample" in message:
+        if "no answer to sample" in message or "did not acknowledge" in message:
             break
         time.sleep(0.02)
-    assert "lockstep: no answer to sample" in message and "within 1 s" in message, message
+    assert message.startswith("lockstep: ") and "within 1 s" in message, message
+    assert "controller" in message and "command writers matched" in message, message
     assert level == b"\x02"  # DiagnosticStatus.ERROR
     assert r.procs["plant"].wait(10) == 1  # the plant ends the run: exit code 1
     r.procs.pop("plant")  # (the fixture checks the others' exit codes)

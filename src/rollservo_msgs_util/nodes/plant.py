@@ -322,8 +322,10 @@ class PlantNode(Node):
             if slow is not None:
                 self._fail(f"lockstep: the reliable readers of {slow} did not acknowledge "
                            f"the samples before {k} within "
-                           f"{self._answer_timeout_ns * 1e-9:g} s (a stalled recorder or "
-                           f"echo)")
+                           f"{self._answer_timeout_ns * 1e-9:g} s: a stalled or dead "
+                           f"controller, recorder or echo "
+                           f"({self.sub_command.get_publisher_count()} command writers "
+                           f"matched)")
                 return
         self._last_tick_ns = now
         self._publish_sample()
