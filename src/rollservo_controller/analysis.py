@@ -73,8 +73,7 @@ def _closed_loop(controller: ModelAssistedNtsmcAdrc, plant: PlantParams,
     eso = controller.eso
     n = eso.layout.size
     npl, d = ap.shape[0], int(delay_samples)
-    c = np.zeros(n)
-    c[eso.layout.measured] = 1.0
+    c = eso.layout.output_row
     big = npl + d + n + 1  # plant, x1(k-1..k-d), z(k-1), u(k-1)
     iz = slice(npl + d, npl + d + n)
     y = np.zeros(big)

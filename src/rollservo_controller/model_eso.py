@@ -183,6 +183,13 @@ class ObserverLayout:
         return self.size - 1 if self.delay else 0
 
     @property
+    def output_row(self) -> np.ndarray:
+        """C: the row that picks the measured state out of the observer state."""
+        c = np.zeros(self.size)
+        c[self.measured] = 1.0
+        return c
+
+    @property
     def physical(self) -> np.ndarray:
         """Indices of the plant states the law acts on: x1..x3 (and v1, v2)."""
         return np.array([0, 1, 2, 4, 5] if self.valve else [0, 1, 2], dtype=np.int64)
@@ -336,29 +343,20 @@ class ModelAssistedESO:
         return np.array(poles)
 
     def _gain(self) -> np.ndarray:
-        if self.params.gain_design == "kalman":
-            return self._kalman_gain()
-        t = self.period_s
+        """Observer gain in physical units, designed in time-scaled coordinates
+        (`ObserverLayout.scale`; C is unchanged by the scaling)."""
         lay = self.layout
-        if lay.size == 4:
-            scale = np.array([1.0, t, t * t, t**3])
-            ad_s = (self.ad * scale[:, None]) / scale[None, :]
-            pole = math.exp(-self.params.bandwidth_rad_s * t)
-            c = np.array([1.0, 0.0, 0.0, 0.0])  # C is unchanged by the scaling
-            lp_s = acker(ad_s, c, np.full(4, pole))
-            if self.params.current_estimator:
-                lp_s = np.linalg.solve(ad_s, lp_s)  # Lc = Ad^-1 Lp: eig(Ad - Lc C Ad) = poles
-            return lp_s / scale
-        scale = lay.scale(t)
+        scale = lay.scale(self.period_s)
         ad_s = (self.ad * scale[:, None]) / scale[None, :]
+        c = lay.output_row
+        if self.params.gain_design == "kalman":
+            return self._kalman_gain(ad_s, c, scale) / scale
         n = lay.size
-        c = np.zeros(n)
-        c[lay.measured] = 1.0
         poles = self._design_poles()
         if not lay.delay:
             lp_s = acker(ad_s, c, poles)
             if self.params.current_estimator:
-                lp_s = np.linalg.solve(ad_s, lp_s)
+                lp_s = np.linalg.solve(ad_s, lp_s)  # Lc = Ad^-1 Lp: eig(Ad - Lc C Ad) = poles
             return lp_s / scale
         # With delay states the oldest one, w_D = y, drives nothing (a zero column of Ad):
         # its error mode sits at 0 whatever L is. Design the other n - 1 on the reduced
@@ -378,23 +376,17 @@ class ModelAssistedESO:
             gain_s = ad_s @ np.append(l_r, 1.0)
         return gain_s / scale
 
-    def _kalman_gain(self) -> np.ndarray:
-        """Steady-state Kalman gain of the same ZOH model: z4 a random walk whose change
-        per period has standard deviation ``disturbance_rate_m_s4 * T``, the measurement
-        error white with standard deviation `measurement_noise_m`; the other states are
-        driven by the model alone (valve and delay states included)."""
-        t = self.period_s
-        lay = self.layout
-        scale = lay.scale(t)
-        ad_s = (self.ad * scale[:, None]) / scale[None, :]
-        c = np.zeros(lay.size)
-        c[lay.measured] = 1.0
-        q = np.zeros((lay.size, lay.size))
-        q[3, 3] = (self.params.disturbance_rate_m_s4 * t * scale[3]) ** 2
+    def _kalman_gain(self, ad_s: np.ndarray, c: np.ndarray, scale: np.ndarray
+                     ) -> np.ndarray:
+        """Steady-state Kalman gain (scaled coordinates) of the same ZOH model: z4 a random
+        walk whose change per period has standard deviation ``disturbance_rate_m_s4 * T``,
+        the measurement error white with standard deviation `measurement_noise_m`; the
+        other states are driven by the model alone (valve and delay states included)."""
+        n = self.layout.size
+        q = np.zeros((n, n))
+        q[3, 3] = (self.params.disturbance_rate_m_s4 * self.period_s * scale[3]) ** 2
         _, gain_s = steady_state_kalman(ad_s, c, q, self.measurement_noise_m ** 2)
-        if not self.params.current_estimator:
-            gain_s = ad_s @ gain_s
-        return gain_s / scale
+        return gain_s if self.params.current_estimator else ad_s @ gain_s
 
     def reset(self, position_m: np.ndarray | float = 0.0) -> None:
         """Estimates at rest at `position_m`, zero residual disturbance."""
@@ -438,8 +430,7 @@ class ModelAssistedESO:
         (1: the last step) — ``M^(steps-1) N`` of the linear observer
         ``z(k) = M z(k-1) + N u(k-1) + L y(k)``."""
         n = self.layout.size
-        c = np.zeros(n)
-        c[self.layout.measured] = 1.0
+        c = self.layout.output_row
         if self.params.current_estimator:
             i_lc = np.eye(n) - np.outer(self.gain, c)
             m, vec = i_lc @ self.ad, i_lc @ self.bd
@@ -456,8 +447,7 @@ class ModelAssistedESO:
 
     def error_poles(self) -> np.ndarray:
         """Eigenvalues of the estimation-error dynamics (design check)."""
-        c = np.zeros(self.layout.size)
-        c[self.layout.measured] = 1.0
+        c = self.layout.output_row
         if self.params.current_estimator:
             m = self.ad - np.outer(self.gain, c) @ self.ad
         else:

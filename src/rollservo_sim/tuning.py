@@ -374,35 +374,28 @@ def tune(controller: str, scenarios: Sequence[Any], *, objective: Objective = Ob
     the search and its result are the same."""
     from rollservo_sim.cluster import task_runner
 
-    with task_runner(scheduler) as run:
-        return _tune(controller, scenarios, objective, seed, n_init, max_evaluations,
-                     parameters, corners, callback, simulate_fn, run)
-
-
-def _tune(controller, scenarios, objective, seed, n_init, max_evaluations, parameters,
-          corners, callback, simulate_fn, run) -> TuningResult:
     params = tuple(parameters if parameters is not None else TUNABLE[controller])
     base = scenarios[0].controllers
     current = {p.name: float(getattr(getattr(base, p.section), p.key)) for p in params}
-
-    def evaluate(x: np.ndarray) -> Evaluation:
-        values = {p.name: p.value(u) for p, u in zip(params, x)}
-        return evaluate_candidate(controller, scenarios, values, objective, corners=corners,
-                                  simulate_fn=simulate_fn, run=run)
-
-    # the configured values are evaluated as they are (even outside the search box)
-    default = evaluate_candidate(controller, scenarios, current, objective, corners=corners,
-                                 simulate_fn=simulate_fn, run=run)
-    default.note = f"configured {default.note}"
-    if callback is not None:
-        callback(1, default)
     start = np.array([p.unit(current[p.name]) for p in params])
     inside = all(p.low <= current[p.name] <= p.high for p in params)
-    search = minimise(evaluate, len(params), start=start,
-                      start_evaluation=default if inside else None, seed=seed, n_init=n_init,
-                      max_evaluations=max_evaluations,
-                      callback=None if callback is None else
-                      (lambda i, _x, ev: callback(i + (0 if inside else 1), ev)))
+    with task_runner(scheduler) as run:
+        def evaluate(x: np.ndarray) -> Evaluation:
+            values = {p.name: p.value(u) for p, u in zip(params, x)}
+            return evaluate_candidate(controller, scenarios, values, objective,
+                                      corners=corners, simulate_fn=simulate_fn, run=run)
+
+        # the configured values are evaluated as they are (even outside the search box)
+        default = evaluate_candidate(controller, scenarios, current, objective,
+                                     corners=corners, simulate_fn=simulate_fn, run=run)
+        default.note = f"configured {default.note}"
+        if callback is not None:
+            callback(1, default)
+        search = minimise(evaluate, len(params), start=start,
+                          start_evaluation=default if inside else None, seed=seed,
+                          n_init=n_init, max_evaluations=max_evaluations,
+                          callback=None if callback is None else
+                          (lambda i, _x, ev: callback(i + (0 if inside else 1), ev)))
     best = search.best
     if (default.feasible, -default.cost) > (best.feasible, -best.cost):
         best = default
