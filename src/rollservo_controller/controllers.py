@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numba
 import numpy as np
@@ -19,14 +19,16 @@ import numpy as np
 from rollservo_core.batch import as_batch
 
 from rollservo_controller.errors import ControllerError
-from rollservo_controller.eso import EsoParams, ExtendedStateObserver
+from rollservo_controller.eso import EsoKernel, EsoParams, ExtendedStateObserver, eso_row
+from rollservo_controller.kernels import (KernelController, accept_measurement,
+                                          coast_batch, register_row, saturate)
 from rollservo_controller.ladrc import LadrcParams, LinearAdrc
 from rollservo_controller.discrete_ntsmc import DiscreteNtsmcParams
 from rollservo_controller.ntsmc_adrc import ModelAssistedNtsmcAdrc, ModelNtsmcAdrcConfig
 from rollservo_controller.model_eso import ModelEsoParams
-from rollservo_controller.ntsmc import NtsmcLaw, NtsmcParams
+from rollservo_controller.ntsmc import NtsmcKernel, NtsmcLaw, NtsmcParams, ntsmc_law_row
 from rollservo_controller.setpoint import SetpointParams
-from rollservo_controller.td import TdParams, ThirdOrderTD
+from rollservo_controller.td import TdKernel, TdParams, ThirdOrderTD, td_row
 from rollservo_core.params import build, spec
 from rollservo_plant.params import PlantParams
 
@@ -87,44 +89,19 @@ class ControllerConfig:
         return cls(**parts)
 
 
-@numba.njit(cache=True)
-def accept_measurements(y, last_y, rejected):
-    """Replace non-finite measurements by the last valid one (counted in `rejected`)."""
-    for i in range(y.shape[0]):
-        if np.isfinite(y[i]):
-            last_y[i] = y[i]
-        else:
-            rejected[i] += 1
-    return last_y
-
-
-@numba.njit(cache=True)
-def saturate(u, out, diverged):
-    """Clip `u` to [-1, 1] into `out`; non-finite entries give 0 and set `diverged`."""
-    bad = False
-    for i in range(u.shape[0]):
-        v = u[i]
-        if not np.isfinite(v):
-            diverged[i] = True
-            bad = True
-            v = 0.0
-        else:
-            diverged[i] = False
-        out[i] = 1.0 if v > 1.0 else (-1.0 if v < -1.0 else v)
-    return bad
-
-
 class Controller(Protocol):
     """What the runner and the ROS node need from a controller.
 
     ``reference_lead_s``: how far beyond the time its command starts acting (t_k + d T)
     the controller wants the reference sampled, s (`rollservo_sim.loop.ControllerLoop.aim`).
+    ``kernel``: its state and design as arrays (`rollservo_controller.kernels`).
     """
 
     name: str
     u: np.ndarray
     rejected_measurements: np.ndarray
     reference_lead_s: float
+    kernel: tuple
 
     def reset(self, position_m: float | np.ndarray = 0.0) -> None: ...
 
@@ -139,22 +116,97 @@ class Controller(Protocol):
 
 
 def coast(ctrl: Controller, x_d: np.ndarray | float) -> None:
-    """Advance `ctrl` over a sample that never arrived: the plant held the last command.
-
-    The reference smoother steps, the observer predicts one period with the held command
-    and no measurement (the ESO's time update, eq. 9-10 without the correction), and the
-    command stays the held one; nothing is counted as a rejected measurement. The next
-    real sample then finds the observer where the plant is, not one period behind.
-    """
-    held = ctrl.u.copy()
-    rejected = ctrl.rejected_measurements.copy()
-    ctrl.step(np.full(held.shape, np.nan), x_d)
-    ctrl.u = held
-    ctrl.rejected_measurements[:] = rejected
+    """Advance `ctrl` over a sample that never arrived: the plant held the last command
+    (`rollservo_controller.kernels.coast_row`). The next real sample then finds the
+    observer where the plant is, not one period behind."""
+    coast_batch(ctrl.kernel, as_batch(x_d, ctrl.u.shape[0]))
 
 
-class _TdController:
-    """Shared part: TD on the reference, rejection of non-finite measurements, saturation."""
+class PaperNtsmcAdrcKernel(NamedTuple):
+    """State and design of `NtsmcAdrc` for `paper_ntsmc_adrc_row`."""
+
+    u: np.ndarray
+    rejected_measurements: np.ndarray
+    estimate: np.ndarray
+    td: TdKernel
+    last_y: np.ndarray
+    recoveries: np.ndarray
+    eso: EsoKernel
+    law: NtsmcKernel
+    jerk_column: int
+    """TD output the law feeds forward: 2 (x_d'', the printed law) or 3 (x_d''')."""
+    surface: np.ndarray
+    period: float
+
+
+@register_row(PaperNtsmcAdrcKernel)
+@numba.njit(cache=True)
+def paper_ntsmc_adrc_row(c, i, y, x_d, applied, use_applied):
+    """TD (eq. 7-8) -> fal ESO (eq. 9-10) -> NTSMC (eq. 11-12) with -z4, for rig `i`; a
+    non-finite command restarts the ESO at the measurement (counted in `recoveries`)."""
+    y = accept_measurement(y, c.last_y, c.rejected_measurements, i)
+    td_row(c.td, i, x_d, c.period)
+    ref = c.td.out[i]
+    eso_row(c.eso, i, y, c.u[i], c.period)
+    z = c.eso.z[i]
+    u, c.surface[i] = ntsmc_law_row(c.law, z[0] - ref[0], z[1] - ref[1], z[2] - ref[2],
+                                    ref[c.jerk_column], z[3])
+    c.u[i], diverged = saturate(u)
+    if diverged:  # never hand nan/inf to the valve: restart the estimator instead
+        c.recoveries[i] += 1
+        z[:] = 0.0
+        z[0] = y
+
+
+class PidFfKernel(NamedTuple):
+    """State and gains of `PidFeedForward` for `pid_ff_row`."""
+
+    u: np.ndarray
+    rejected_measurements: np.ndarray
+    estimate: np.ndarray
+    """(N, 0): no observer."""
+    td: TdKernel
+    last_y: np.ndarray
+    integral: np.ndarray
+    derivative: np.ndarray
+    previous_error: np.ndarray
+    proportional_gain: float
+    velocity_gain: float
+    feedforward: bool
+    derivative_time: float
+    derivative_filter: float
+    integral_time: float
+    period: float
+
+
+@register_row(PidFfKernel)
+@numba.njit(cache=True)
+def pid_ff_row(c, i, y, x_d, applied, use_applied):
+    """PID on the TD reference with velocity feed-forward and conditional integration
+    (no wind-up while the valve saturates), for rig `i`."""
+    y = accept_measurement(y, c.last_y, c.rejected_measurements, i)
+    td_row(c.td, i, x_d, c.period)
+    ref = c.td.out[i]
+    kp, dt = c.proportional_gain, c.period
+    e = ref[0] - y
+    u = kp * e
+    if c.feedforward:
+        u = u + ref[1] / c.velocity_gain
+    if c.derivative_time > 0.0:
+        a = dt / (c.derivative_filter + dt)
+        c.derivative[i] += a * ((e - c.previous_error[i]) / dt - c.derivative[i])
+        u = u + kp * c.derivative_time * c.derivative[i]
+    c.previous_error[i] = e
+    if c.integral_time > 0.0:
+        candidate = c.integral[i] + kp * dt / c.integral_time * e
+        if abs(u + candidate) <= 1.0:
+            c.integral[i] = candidate
+        u = u + c.integral[i]
+    c.u[i] = saturate(u)[0]
+
+
+class _TdController(KernelController):
+    """Shared part: TD on the reference, the last valid measurement, the command."""
 
     name = ""
     reference_lead_s = 0.0
@@ -166,38 +218,13 @@ class _TdController:
         self.period_s = period_s
         self.batch = batch
         self.td = ThirdOrderTD(config.td, batch)
-        self.u = np.zeros(batch)
-        self.rejected_measurements = np.zeros(batch, dtype=np.int64)
-        self.recoveries = np.zeros(batch, dtype=np.int64)
-        self._last_y = np.zeros(batch)
-        self._diverged = np.zeros(batch, dtype=np.bool_)
 
     def reset(self, position_m: float | np.ndarray = 0.0) -> None:
         """Forget all state; rest at `position_m` with u = 0."""
         self.td.reset(position_m)
         self.u = np.zeros(self.batch)
-        self.rejected_measurements[:] = 0
-        self.recoveries[:] = 0
+        self.rejected_measurements = np.zeros(self.batch, dtype=np.int64)
         self._last_y = np.broadcast_to(np.asarray(position_m, float), (self.batch,)).copy()
-
-    def step(self, y: np.ndarray | float, x_d: np.ndarray | float,
-             applied: np.ndarray | float | None = None) -> np.ndarray:
-        """One control period: measured position `y` (m), reference `x_d` (m) -> u.
-        (`applied`, the command the plant applied, is not used by these controllers.)"""
-        y = accept_measurements(as_batch(y, self.batch), self._last_y,
-                                self.rejected_measurements)
-        ref = self.td.step(x_d, self.period_s)
-        if saturate(self._command(y, ref), self.u, self._diverged):
-            # never hand nan/inf to the valve: restart the estimator instead
-            self.recoveries += self._diverged
-            self._recover(self._diverged, y)
-        return self.u
-
-    def _recover(self, rows: np.ndarray, y: np.ndarray) -> None:
-        """Restart the internal state of the rigs in `rows` at the measurement `y`."""
-
-    def _command(self, y: np.ndarray, ref: np.ndarray) -> np.ndarray:
-        raise NotImplementedError
 
     @property
     def reference(self) -> np.ndarray:
@@ -211,7 +238,8 @@ class _TdController:
 
 
 class NtsmcAdrc(_TdController):
-    """Paper form: TD (eq. 7–8) + fal ESO (eq. 9–10, Euler) + NTSMC (eq. 11–12) with -z4.
+    """Paper form: TD (eq. 7–8) + fal ESO (eq. 9–10, Euler) + NTSMC (eq. 11–12) with -z4
+    (`paper_ntsmc_adrc_row`).
 
     Registered as ``ntsmc_adrc_paper``; at a 1 ms period on the physical plant it does not
     track (README, "Honest result"). ``ntsmc_adrc`` is the model-assisted form in
@@ -224,25 +252,18 @@ class NtsmcAdrc(_TdController):
         super().__init__(config, period_s, batch)
         self.eso = ExtendedStateObserver(config.eso, batch)
         self.law = NtsmcLaw(config.ntsmc_adrc, config.eso.input_gain_m_s3, batch)
-        self.surface = np.zeros(batch)
         self.known_model = (0.0, 0.0, 0.0, config.eso.input_gain_m_s3)
+        self.reset()
 
     def reset(self, position_m: float | np.ndarray = 0.0) -> None:
         super().reset(position_m)
         self.eso.reset(position_m)
         self.surface = np.zeros(self.batch)
-
-    def _recover(self, rows: np.ndarray, y: np.ndarray) -> None:
-        self.eso.z[rows] = 0.0
-        self.eso.z[rows, 0] = y[rows]
-
-    def _command(self, y: np.ndarray, ref: np.ndarray) -> np.ndarray:
-        z = self.eso.step(y, self.u, self.period_s)
-        jerk = ref[:, 2] if self.law.params.law == "printed" else ref[:, 3]
-        out = self.law(z[:, 0] - ref[:, 0], z[:, 1] - ref[:, 1], z[:, 2] - ref[:, 2],
-                       jerk, z[:, 3])
-        self.surface = out[:, 1]
-        return out[:, 0]
+        self.recoveries = np.zeros(self.batch, dtype=np.int64)
+        self.kernel = PaperNtsmcAdrcKernel(
+            self.u, self.rejected_measurements, self.eso.z, self.td.kernel, self._last_y,
+            self.recoveries, self.eso.kernel, self.law.kernel,
+            2 if self.law.params.law == "printed" else 3, self.surface, self.period_s)
 
     @property
     def estimate(self) -> np.ndarray:
@@ -250,7 +271,8 @@ class NtsmcAdrc(_TdController):
 
 
 class PidFeedForward(_TdController):
-    """Industrial baseline: PID on y with velocity feed-forward and anti-windup."""
+    """Industrial baseline: PID on y with velocity feed-forward and anti-windup
+    (`pid_ff_row`)."""
 
     name = "pid_ff"
 
@@ -261,28 +283,12 @@ class PidFeedForward(_TdController):
 
     def reset(self, position_m: float | np.ndarray = 0.0) -> None:
         super().reset(position_m)
-        self._integral = np.zeros(self.batch)
-        self._deriv = np.zeros(self.batch)
-        self._prev_e = np.zeros(self.batch)
-
-    def _command(self, y: np.ndarray, ref: np.ndarray) -> np.ndarray:
-        p, dt = self.params, self.period_s
-        kp = p.bandwidth_rad_s / p.velocity_gain_m_s
-        e = ref[:, 0] - y
-        u = kp * e
-        if p.feedforward:
-            u = u + ref[:, 1] / p.velocity_gain_m_s
-        if p.derivative_time_s > 0.0:
-            a = dt / (p.derivative_filter_s + dt)
-            self._deriv += a * ((e - self._prev_e) / dt - self._deriv)
-            u = u + kp * p.derivative_time_s * self._deriv
-        self._prev_e = e
-        if p.integral_time_s > 0.0:
-            candidate = self._integral + kp * dt / p.integral_time_s * e
-            # conditional integration: do not wind up while the valve is saturated
-            self._integral = np.where(np.abs(u + candidate) <= 1.0, candidate, self._integral)
-            u = u + self._integral
-        return u
+        p = self.params
+        self.kernel = PidFfKernel(
+            self.u, self.rejected_measurements, np.zeros((self.batch, 0)), self.td.kernel,
+            self._last_y, np.zeros(self.batch), np.zeros(self.batch), np.zeros(self.batch),
+            p.bandwidth_rad_s / p.velocity_gain_m_s, p.velocity_gain_m_s, p.feedforward,
+            p.derivative_time_s, p.derivative_filter_s, p.integral_time_s, self.period_s)
 
 
 CONTROLLERS = ("ntsmc_adrc", "ntsmc_adrc_paper", "ntsmc", "pid_ff", "ladrc")

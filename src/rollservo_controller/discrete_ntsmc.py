@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -29,73 +30,99 @@ def _fal_slope(e, alpha, delta):
     return delta ** (alpha - 1.0)
 
 
-@numba.njit(cache=True)
-def _law_step(z, ref, ad, bd, t, c1, c2, a1, a2, eps1, eps2, gain_k, gain_m, phi, u_max,
-              compensate, out, phys, cv, model):
-    """Discrete eq. 11-12 law for every rig; out[:, 0] = u (saturated), out[:, 1] = s.
+class LawKernel(NamedTuple):
+    """The design `law_row` evaluates (`DiscreteNtsmcLaw`) and a per-rig work row."""
 
-    With `compensate` false the prediction ignores z4 (no disturbance compensation).
-    `phys` lists the plant states of z the law acts on (x1..x3, and v1, v2 with a valve
-    model); `cv` are the surface coefficients of the valve errors; `model` = a1..a3, b0
-    of the nominal model (valve reference v1_r from the model inverse).
+    ad: np.ndarray
+    bd: np.ndarray
+    period: float
+    c1: float
+    c2: float
+    alpha1: float
+    alpha2: float
+    eps1: float
+    eps2: float
+    reaching_gain: float
+    switching_gain: float
+    boundary_layer: float
+    u_max: float
+    compensate: bool
+    physical: np.ndarray
+    """Rows of the observer state the law acts on (x1..x3, and v1, v2 with a valve)."""
+    valve_coefficients: np.ndarray
+    model: np.ndarray
+    """a1..a3, b0 of the nominal model (valve reference from the model inverse)."""
+    predicted: np.ndarray
+    """(N, 5) work row: the one-step prediction without control."""
+
+
+@numba.njit(cache=True)
+def law_row(law, i, zi, r):
+    """Discrete eq. 11-12 law of rig `i` from its estimate `zi` and TD reference `r`;
+    returns (u saturated, s).
+
+    Without `compensate` the prediction ignores z4 (no disturbance compensation). With a
+    valve model the valve errors enter the surface with `valve_coefficients`.
     """
-    n = z.shape[0]
-    m = z.shape[1]
+    ad, bd, phys, t = law.ad, law.bd, law.physical, law.period
+    c1, c2, a1, a2, eps1, eps2 = law.c1, law.c2, law.alpha1, law.alpha2, law.eps1, law.eps2
+    m = zi.shape[0]
     npx = phys.shape[0]
-    zp = np.empty(npx)
-    rp = np.empty(3)
-    for i in range(n):
-        zi = z[i]
-        r = ref[i]
-        e1 = zi[0] - r[0]
-        e2 = zi[1] - r[1]
-        e3 = zi[2] - r[2]
-        s = e3 + c2 * fal(e2, a2, eps2) + c1 * fal(e1, a1, eps1)          # eq. 11
-        g1 = c1 * _fal_slope(e1, a1, eps1)
-        g2 = c2 * _fal_slope(e2, a2, eps2)
-        # one-step ZOH prediction without control: known model terms (a1..a3) and z4
-        for row in range(npx):
-            acc = 0.0
-            pr = phys[row]
-            for col in range(m):
-                if col == 3 and not compensate:
-                    continue
-                acc += ad[pr, col] * zi[col]
-            zp[row] = acc
-        # reference one period ahead from the TD's (v, v', v'', v''') (jerk held)
-        rp[0] = r[0] + t * r[1] + 0.5 * t * t * r[2] + t * t * t / 6.0 * r[3]
-        rp[1] = r[1] + t * r[2] + 0.5 * t * t * r[3]
-        rp[2] = r[2] + t * r[3]
-        de1 = (zp[0] - rp[0]) - e1
-        de2 = (zp[1] - rp[1]) - e2
-        de3 = (zp[2] - rp[2]) - e3
-        free = g1 * de1 + g2 * de2 + de3                                    # ~ T s'_free
-        den = g1 * bd[phys[0]] + g2 * bd[phys[1]] + bd[phys[2]]
-        if npx == 5:
-            # valve reference: the spool that makes the model produce the reference jerk
-            # (v1_r = (r''' - a.r - z4) / b0), its rate taken as 0
-            dist = zi[3] if compensate else 0.0
-            v1r = (r[3] - model[0] * r[0] - model[1] * r[1] - model[2] * r[2] - dist) \
-                / model[3]
-            v1rp = (r[3] - model[0] * rp[0] - model[1] * rp[1] - model[2] * rp[2]
-                    - dist) / model[3]
-            e4 = zi[4] - v1r
-            e5 = zi[5]
-            s += cv[0] * e4 + cv[1] * e5
-            free += cv[0] * ((zp[3] - v1rp) - e4) + cv[1] * (zp[4] - e5)
-            den += cv[0] * bd[phys[3]] + cv[1] * bd[phys[4]]
-        x = s / phi
-        sat = 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
-        target = -t * gain_k * s - t * gain_m * sat                         # reaching law
-        u = (target - free) / den
-        if not math.isfinite(u):
-            u = 0.0
-        if u > u_max:
-            u = u_max
-        elif u < -u_max:
-            u = -u_max
-        out[i, 0] = u
-        out[i, 1] = s
+    zp = law.predicted[i]
+    e1 = zi[0] - r[0]
+    e2 = zi[1] - r[1]
+    e3 = zi[2] - r[2]
+    s = e3 + c2 * fal(e2, a2, eps2) + c1 * fal(e1, a1, eps1)          # eq. 11
+    g1 = c1 * _fal_slope(e1, a1, eps1)
+    g2 = c2 * _fal_slope(e2, a2, eps2)
+    # one-step ZOH prediction without control: known model terms (a1..a3) and z4
+    for row in range(npx):
+        acc = 0.0
+        pr = phys[row]
+        for col in range(m):
+            if col == 3 and not law.compensate:
+                continue
+            acc += ad[pr, col] * zi[col]
+        zp[row] = acc
+    # reference one period ahead from the TD's (v, v', v'', v''') (jerk held)
+    rp0 = r[0] + t * r[1] + 0.5 * t * t * r[2] + t * t * t / 6.0 * r[3]
+    rp1 = r[1] + t * r[2] + 0.5 * t * t * r[3]
+    rp2 = r[2] + t * r[3]
+    de1 = (zp[0] - rp0) - e1
+    de2 = (zp[1] - rp1) - e2
+    de3 = (zp[2] - rp2) - e3
+    free = g1 * de1 + g2 * de2 + de3                                    # ~ T s'_free
+    den = g1 * bd[phys[0]] + g2 * bd[phys[1]] + bd[phys[2]]
+    if npx == 5:
+        # valve reference: the spool that makes the model produce the reference jerk
+        # (v1_r = (r''' - a.r - z4) / b0), its rate taken as 0
+        model, cv = law.model, law.valve_coefficients
+        dist = zi[3] if law.compensate else 0.0
+        v1r = (r[3] - model[0] * r[0] - model[1] * r[1] - model[2] * r[2] - dist) \
+            / model[3]
+        v1rp = (r[3] - model[0] * rp0 - model[1] * rp1 - model[2] * rp2 - dist) / model[3]
+        e4 = zi[4] - v1r
+        e5 = zi[5]
+        s += cv[0] * e4 + cv[1] * e5
+        free += cv[0] * ((zp[3] - v1rp) - e4) + cv[1] * (zp[4] - e5)
+        den += cv[0] * bd[phys[3]] + cv[1] * bd[phys[4]]
+    x = s / law.boundary_layer
+    sat = 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
+    target = -t * law.reaching_gain * s - t * law.switching_gain * sat   # reaching law
+    u = (target - free) / den
+    if not math.isfinite(u):
+        u = 0.0
+    if u > law.u_max:
+        u = law.u_max
+    elif u < -law.u_max:
+        u = -law.u_max
+    return u, s
+
+
+@numba.njit(cache=True)
+def _law_batch(law, z, ref, out):
+    for i in range(z.shape[0]):
+        out[i, 0], out[i, 1] = law_row(law, i, z[i], ref[i])
 
 
 @dataclass(frozen=True)
@@ -327,13 +354,13 @@ class DiscreteNtsmcLaw:
         self.c1 = self.c1d * self.eps1 ** (1.0 - params.alpha1)
         self.c2 = self.c2d * self.eps2 ** (1.0 - params.alpha2)
         self._out = np.zeros((batch, 2))
+        self.kernel = LawKernel(
+            self.ad, self.bd, self.period_s, self.c1, self.c2, params.alpha1, params.alpha2,
+            self.eps1, self.eps2, self.reaching_gain_1_s, params.switching_gain_m_s3,
+            params.boundary_layer_m_s2, params.command_limit, params.compensate_disturbance,
+            self.physical, self.valve_coefficients, self.model, np.zeros((batch, 5)))
 
     def __call__(self, z: np.ndarray, ref: np.ndarray) -> np.ndarray:
         """(N, 2): saturated command u and surface value s, from z (N, 4) and ref (N, 4)."""
-        p = self.params
-        _law_step(z, ref, self.ad, self.bd,
-                  self.period_s, self.c1, self.c2, p.alpha1, p.alpha2, self.eps1, self.eps2,
-                  self.reaching_gain_1_s, p.switching_gain_m_s3, p.boundary_layer_m_s2,
-                  p.command_limit, p.compensate_disturbance, self._out, self.physical,
-                  self.valve_coefficients, self.model)
+        _law_batch(self.kernel, z, ref, self._out)
         return self._out

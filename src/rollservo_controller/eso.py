@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -20,23 +21,40 @@ def fal(e, alpha, delta):
     return e / delta ** (1.0 - alpha)
 
 
+class EsoKernel(NamedTuple):
+    """State and gains of `ExtendedStateObserver` for `eso_row`."""
+
+    z: np.ndarray
+    beta: np.ndarray
+    alpha: np.ndarray
+    delta: float
+    scale: np.ndarray
+    input_gain: float
+
+
 @numba.njit(cache=True)
-def _eso_step(z, y, u, dt, beta, alpha, delta, scale, b0):
-    """One forward-Euler step of eq. 9 for every rig; z is (N, 4), updated in place."""
-    for i in range(z.shape[0]):
-        s = z[i]
-        eps = s[0] - y[i]
-        f2 = scale[1] * fal(eps, alpha[1], delta)
-        f3 = scale[2] * fal(eps, alpha[2], delta)
-        f4 = scale[3] * fal(eps, alpha[3], delta)
-        d0 = s[1] - beta[0] * eps
-        d1 = s[2] - beta[1] * f2
-        d2 = s[3] - beta[2] * f3 + b0 * u[i]
-        d3 = -beta[3] * f4
-        s[0] += dt * d0
-        s[1] += dt * d1
-        s[2] += dt * d2
-        s[3] += dt * d3
+def eso_row(eso, i, y, u, dt):
+    """One forward-Euler step of eq. 9 (fal of eq. 10) for rig `i`, z updated in place."""
+    s = eso.z[i]
+    beta, alpha, scale, delta = eso.beta, eso.alpha, eso.scale, eso.delta
+    eps = s[0] - y
+    f2 = scale[1] * fal(eps, alpha[1], delta)
+    f3 = scale[2] * fal(eps, alpha[2], delta)
+    f4 = scale[3] * fal(eps, alpha[3], delta)
+    d0 = s[1] - beta[0] * eps
+    d1 = s[2] - beta[1] * f2
+    d2 = s[3] - beta[2] * f3 + eso.input_gain * u
+    d3 = -beta[3] * f4
+    s[0] += dt * d0
+    s[1] += dt * d1
+    s[2] += dt * d2
+    s[3] += dt * d3
+
+
+@numba.njit(cache=True)
+def _eso_batch(eso, y, u, dt):
+    for i in range(y.shape[0]):
+        eso_row(eso, i, y[i], u[i], dt)
 
 
 @dataclass(frozen=True)
@@ -85,9 +103,10 @@ class ExtendedStateObserver:
         """Estimates at rest at `position_m`, zero disturbance."""
         self.z = np.zeros((self.batch, 4))
         self.z[:, 0] = position_m
+        self.kernel = EsoKernel(self.z, self._beta, self._alpha, self.params.fal_delta_m,
+                                self._scale, self.params.input_gain_m_s3)
 
     def step(self, y: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
         """Update with measurement `y` (m) and the command `u` applied since; returns z."""
-        _eso_step(self.z, y, u, dt, self._beta, self._alpha, self.params.fal_delta_m,
-                  self._scale, self.params.input_gain_m_s3)
+        _eso_batch(self.kernel, y, u, dt)
         return self.z

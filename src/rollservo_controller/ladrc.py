@@ -65,15 +65,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
 
-from rollservo_core.batch import as_batch
 from rollservo_core.errors import ParameterError
 from rollservo_core.params import spec
 from rollservo_core.discrete import acker, zoh_discretise
-from rollservo_controller.td import TdParams, ThirdOrderTD
+from rollservo_controller.kernels import KernelController, register_row
+from rollservo_controller.td import TdKernel, TdParams, ThirdOrderTD, td_row
 from rollservo_plant.params import PlantParams
 
 
@@ -147,62 +148,90 @@ def bandwidth_gains(bandwidth_rad_s: float, order: int) -> np.ndarray:
     return np.ascontiguousarray(coeffs[1:][::-1], dtype=float)
 
 
+class LadrcKernel(NamedTuple):
+    """State and design of `LinearAdrc` for `ladrc_row`."""
+
+    u: np.ndarray
+    rejected_measurements: np.ndarray
+    estimate: np.ndarray
+    """(N, 4) the LESO state for order 3; (N, 0) otherwise (no jerk-level z4)."""
+    td: TdKernel
+    recoveries: np.ndarray
+    z: np.ndarray
+    y_prev: np.ndarray
+    predicted: np.ndarray
+    """(N, n+1) work row for the time update."""
+    ad: np.ndarray
+    bd: np.ndarray
+    gain: np.ndarray
+    feedback_gains: np.ndarray
+    alphas: np.ndarray
+    input_gain: float
+    current: bool
+    u_max: float
+    period: float
+
+
+@register_row(LadrcKernel)
 @numba.njit(cache=True)
-def _ladrc_step(z, y, valid_y, u_prev, ref, ad, bd, gain, kfb, alpha, b0, current,
-                u_max, y_prev, u_out, diverged):
-    """LESO update and LADRC law for every rig; z (N, n+1) and y_prev updated in place.
+def ladrc_row(c, i, y, x_d, applied, use_applied):
+    """TD (eq. 7-8), LESO update and LADRC law for rig `i`. A non-finite y is rejected
+    (prediction only); a non-finite state restarts the observer at the measurement with
+    the valve at 0 (counted in `recoveries`).
 
     current: z(k|k) = zbar + L (y(k) - zbar_1), zbar = Ad z(k-1|k-1) + Bd u(k-1)
     predictor: z(k|k-1) = Ad z + Bd u(k-1) + L (y(k-1) - z_1)
     """
-    batch, m = z.shape
+    valid_y = math.isfinite(y)
+    if not valid_y:
+        c.rejected_measurements[i] += 1
+        y = 0.0
+    td_row(c.td, i, x_d, c.period)
+    ref = c.td.out[i]
+    s = c.z[i]
+    zbar = c.predicted[i]
+    ad, bd, gain = c.ad, c.bd, c.gain
+    m = s.shape[0]
     n = m - 1
-    zbar = np.empty(m)
-    for i in range(batch):
-        s = z[i]
-        if current:
-            eps_src = 0.0
-        else:
-            eps_src = y_prev[i] - s[0]
+    u_prev = c.u[i]
+    eps = c.y_prev[i] - s[0]  # predictor: the innovation of the previous sample
+    for r in range(m):
+        acc = bd[r] * u_prev
+        for col in range(m):
+            acc += ad[r, col] * s[col]
+        zbar[r] = acc
+    if c.current:
+        eps = y - zbar[0] if valid_y else 0.0
+    for r in range(m):
+        s[r] = zbar[r] + gain[r] * eps
+    if valid_y:
+        c.y_prev[i] = y
+    acc = ref[n] - s[n]                                   # r^(n) - z_(n+1)
+    for j in range(n):
+        acc += c.feedback_gains[j] * (ref[j] - s[j]) - c.alphas[j] * s[j]
+    u = acc / c.input_gain
+    ok = math.isfinite(u)
+    for r in range(m):
+        ok = ok and math.isfinite(s[r])
+    if not ok:  # restart this rig's observer at the measurement, valve to 0
+        c.recoveries[i] += 1
         for r in range(m):
-            acc = bd[r] * u_prev[i]
-            for c in range(m):
-                acc += ad[r, c] * s[c]
-            zbar[r] = acc
-        if current:
-            eps = y[i] - zbar[0] if valid_y[i] else 0.0
-        else:
-            eps = eps_src
-        for r in range(m):
-            s[r] = zbar[r] + gain[r] * eps
-        if valid_y[i]:
-            y_prev[i] = y[i]
-        acc = ref[i, n] - s[n]                                   # r^(n) - z_(n+1)
-        for j in range(n):
-            acc += kfb[j] * (ref[i, j] - s[j]) - alpha[j] * s[j]
-        u = acc / b0
-        ok = math.isfinite(u)
-        for r in range(m):
-            ok = ok and math.isfinite(s[r])
-        if not ok:  # restart this rig's observer at the measurement, valve to 0
-            diverged[i] = True
-            for r in range(m):
-                s[r] = 0.0
-            s[0] = y[i] if valid_y[i] else y_prev[i]
-            u = 0.0
-        if u > u_max:
-            u = u_max
-        elif u < -u_max:
-            u = -u_max
-        u_out[i] = u
+            s[r] = 0.0
+        s[0] = y if valid_y else c.y_prev[i]
+        u = 0.0
+    if u > c.u_max:
+        u = c.u_max
+    elif u < -c.u_max:
+        u = -c.u_max
+    c.u[i] = u
 
 
-class LinearAdrc:
+class LinearAdrc(KernelController):
     """TD (eq. 7-8) -> linear ESO of order n+1 -> LADRC law; bandwidth-parameterised.
 
     Same interface as the other controllers (`rollservo_controller.controllers`): once per
-    period T, ``step(y, x_d)`` takes the measured position y (m) and the raw reference x_d
-    (m) and returns the normalised valve command u in [-1, 1], shape (N,).
+    period T, ``step(y, x_d)`` (`ladrc_row`) takes the measured position y (m) and the raw
+    reference x_d (m) and returns the normalised valve command u in [-1, 1], shape (N,).
 
     Parameters
     ----------
@@ -295,37 +324,16 @@ class LinearAdrc:
         self.td.reset(position_m)
         self.z = np.zeros((self.batch, self.params.order + 1))
         self.z[:, 0] = position_m
-        self._y_prev = self.z[:, 0].copy()
         self.u = np.zeros(self.batch)
         self.rejected_measurements = np.zeros(self.batch, dtype=np.int64)
         self.recoveries = np.zeros(self.batch, dtype=np.int64)
-        self._u_out = np.zeros(self.batch)
-        self._diverged = np.zeros(self.batch, dtype=np.bool_)
-
-    def step(self, y: np.ndarray | float, x_d: np.ndarray | float,
-             applied: np.ndarray | float | None = None) -> np.ndarray:
-        """One control period: measured `y` (m), raw reference `x_d` (m) -> u in [-1, 1].
-        (`applied`, the command the plant applied, is not used: this LESO does not model
-        the command delay, so it assumes its own last command.)"""
-        y = as_batch(y, self.batch)
-        valid = np.isfinite(y)
-        if not valid.all():
-            self.rejected_measurements += ~valid
-            y = np.where(valid, y, 0.0)
-        x_d = as_batch(x_d, self.batch)
-        if not np.isfinite(x_d).all():
-            x_d = np.where(np.isfinite(x_d), x_d, self.td.output[:, 0])
-        ref = self.td.step(x_d, self.period_s)
         p = self.params
-        self._diverged[:] = False
-        _ladrc_step(self.z, y, valid, self.u, ref, self.ad, self.bd, self.gain,
-                    self.feedback_gains, self.alphas, self.input_gain,
-                    p.current_estimator, p.command_limit, self._y_prev, self._u_out,
-                    self._diverged)
-        if self._diverged.any():
-            self.recoveries += self._diverged
-        self.u = self._u_out.copy()
-        return self.u
+        self.kernel = LadrcKernel(
+            self.u, self.rejected_measurements,
+            self.z if p.order == 3 else np.zeros((self.batch, 0)), self.td.kernel,
+            self.recoveries, self.z, self.z[:, 0].copy(), np.zeros_like(self.z), self.ad,
+            self.bd, self.gain, self.feedback_gains, self.alphas, self.input_gain,
+            p.current_estimator, p.command_limit, self.period_s)
 
     @property
     def reference(self) -> np.ndarray:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -23,58 +24,75 @@ from rollservo_core.params import spec
 from rollservo_plant.params import PlantParams
 
 
+class ObserverKernel(NamedTuple):
+    """What one observer update reads and writes (`observer_row`): per-rig arrays of the
+    batch (updated in place) and the design."""
+
+    state: np.ndarray
+    """(N, n) estimates: x1..x3, z4, then valve and delay states."""
+    y_prev: np.ndarray
+    innovation: np.ndarray
+    rejected_measurements: np.ndarray
+    rejected_commands: np.ndarray
+    predicted: np.ndarray
+    """(N, n) work row for the time update."""
+    ad: np.ndarray
+    bd: np.ndarray
+    gain: np.ndarray
+    alpha: np.ndarray
+    delta: float
+    current: bool
+    y_limit: float
+    u_limit: float
+    measured: int
+
+
 @numba.njit(cache=True)
-def _observer_step(z, y_in, u_in, y_limit, u_limit, rejected_y, rejected_u, ad, bd, gain,
-                   alpha, delta, current, y_prev, innov, meas):
-    """One ZOH observer update for every rig; z (N, n) is updated in place.
+def observer_row(eso, i, y, u):
+    """One ZOH observer update of rig `i` (eq. 9 structure, eq. 10 fal shaping) with the
+    measurement `y` (m) and the command `u` applied over the period that just ended.
 
     A non-finite y or |y| > y_limit is rejected (prediction only); a non-finite u counts as
-    0; u is clipped to +/- u_limit. Rejections are counted per rig. y measures z[meas]
-    (0: x1; with sensor-delay states the oldest delayed position).
+    0; u is clipped to +/- u_limit. Rejections are counted per rig. y measures
+    state[measured] (0: x1; with sensor-delay states the oldest delayed position).
     current: z(k|k) = zbar + L fal(y(k) - zbar_meas), zbar = Ad z(k-1|k-1) + Bd u(k-1).
     predictor: z(k|k-1) = Ad z + Bd u + L fal(y(k-1) - z_meas).
     """
-    n = z.shape[0]
-    m = z.shape[1]
-    zbar = np.empty(m)
-    u = np.empty(n)
-    y = np.empty(n)
-    valid_y = np.empty(n, dtype=np.bool_)
-    for i in range(n):
-        valid_y[i] = np.isfinite(y_in[i]) and abs(y_in[i]) <= y_limit
-        y[i] = y_in[i] if valid_y[i] else 0.0
-        if not valid_y[i]:
-            rejected_y[i] += 1
-        ui = u_in[i]
-        if not np.isfinite(ui):
-            rejected_u[i] += 1
-            ui = 0.0
-        u[i] = u_limit if ui > u_limit else (-u_limit if ui < -u_limit else ui)
-    for i in range(n):
-        s = z[i]
-        if current:
-            for r in range(m):
-                acc = bd[r] * u[i]
-                for col in range(m):
-                    acc += ad[r, col] * s[col]
-                zbar[r] = acc
-            eps = y[i] - zbar[meas] if valid_y[i] else 0.0
-        else:
-            eps = y_prev[i] - s[meas]
-            for r in range(m):
-                acc = bd[r] * u[i]
-                for col in range(m):
-                    acc += ad[r, col] * s[col]
-                zbar[r] = acc
-        innov[i] = eps
-        for r in range(m):
-            if alpha[r] == 1.0:
-                corr = eps
-            else:  # normalised fal: equals eps for |eps| <= delta
-                corr = fal(eps, alpha[r], delta) * delta ** (1.0 - alpha[r])
-            s[r] = zbar[r] + gain[r] * corr
-        if valid_y[i]:
-            y_prev[i] = y[i]
+    s = eso.state[i]
+    zbar = eso.predicted[i]
+    ad, bd, m, meas = eso.ad, eso.bd, s.shape[0], eso.measured
+    valid_y = np.isfinite(y) and abs(y) <= eso.y_limit
+    if not valid_y:
+        y = 0.0
+        eso.rejected_measurements[i] += 1
+    if not np.isfinite(u):
+        eso.rejected_commands[i] += 1
+        u = 0.0
+    lim = eso.u_limit
+    u = lim if u > lim else (-lim if u < -lim else u)
+    eps = eso.y_prev[i] - s[meas]  # predictor: the innovation of the previous sample
+    for r in range(m):
+        acc = bd[r] * u
+        for col in range(m):
+            acc += ad[r, col] * s[col]
+        zbar[r] = acc
+    if eso.current:
+        eps = y - zbar[meas] if valid_y else 0.0
+    eso.innovation[i] = eps
+    for r in range(m):
+        if eso.alpha[r] == 1.0:
+            corr = eps
+        else:  # normalised fal: equals eps for |eps| <= delta
+            corr = fal(eps, eso.alpha[r], eso.delta) * eso.delta ** (1.0 - eso.alpha[r])
+        s[r] = zbar[r] + eso.gain[r] * corr
+    if valid_y:
+        eso.y_prev[i] = y
+
+
+@numba.njit(cache=True)
+def _observer_batch(eso, y, u):
+    for i in range(y.shape[0]):
+        observer_row(eso, i, y[i], u[i])
 
 
 @dataclass(frozen=True)
@@ -399,6 +417,12 @@ class ModelAssistedESO:
         self.innovation = np.zeros(self.batch)
         self.rejected_measurements = np.zeros(self.batch, dtype=np.int64)
         self.rejected_commands = np.zeros(self.batch, dtype=np.int64)
+        p = self.params
+        self.kernel = ObserverKernel(
+            self.state, self._y_prev, self.innovation, self.rejected_measurements,
+            self.rejected_commands, np.zeros_like(self.state), self.ad, self.bd, self.gain,
+            self._alpha, p.fal_delta_m, p.current_estimator, p.measurement_limit_m,
+            p.command_limit, self.layout.measured)
 
     def step(self, y: np.ndarray | float, u_applied: np.ndarray | float) -> np.ndarray:
         """Advance one period.
@@ -417,12 +441,8 @@ class ModelAssistedESO:
             ``z`` (a view; current form: estimate at this sample given y up to now;
             predictor form: estimate at this sample given y up to the previous one).
         """
-        p = self.params
-        _observer_step(self.state, as_batch(y, self.batch), as_batch(u_applied, self.batch),
-                       p.measurement_limit_m, p.command_limit, self.rejected_measurements,
-                       self.rejected_commands, self.ad, self.bd, self.gain, self._alpha,
-                       p.fal_delta_m, p.current_estimator, self._y_prev, self.innovation,
-                       self.layout.measured)
+        _observer_batch(self.kernel, as_batch(y, self.batch),
+                        as_batch(u_applied, self.batch))
         return self.z
 
     def input_correction(self, steps: int) -> np.ndarray:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -37,24 +38,44 @@ def switching(s, boundary_layer):
     return 1.0 if s > 0.0 else (-1.0 if s < 0.0 else 0.0)
 
 
+class NtsmcKernel(NamedTuple):
+    """Gains of `NtsmcLaw` for `ntsmc_law_row`."""
+
+    input_gain: float
+    c1: float
+    c2: float
+    alpha1: float
+    alpha2: float
+    eps1: float
+    eps2: float
+    switching_gain: float
+    reaching_gain: float
+    boundary_layer: float
+    printed: bool
+
+
 @numba.njit(cache=True)
-def _ntsmc_law(e1, e2, e3, jerk_ref, f_hat, b0, c1, c2, a1, a2, eps1, eps2, gain_m,
-               gain_k, boundary_layer, printed, out):
-    """Eq. 11 surface and eq. 12 law for a batch; writes u (unsaturated) and s."""
+def ntsmc_law_row(law, e1, e2, e3, jerk_ref, f_hat):
+    """Eq. 11 surface and eq. 12 law from the errors; returns (u unsaturated, s)."""
+    c1, c2, a1, a2 = law.c1, law.c2, law.alpha1, law.alpha2
+    s = e3 + c2 * sig(e2, a2) + c1 * sig(e1, a1)
+    d2 = c2 * a2 * reg_power(e2, a2 - 1.0, law.eps2) * e3
+    d1 = c1 * a1 * reg_power(e1, a1 - 1.0, law.eps1) * e2
+    sw = law.switching_gain * switching(s, law.boundary_layer)
+    if law.printed:
+        # eq. 12 as printed: u = -b^-1 (-c2 a2 e2^(a2-1) e3 - c1 a1 e1^(a1-1) e2 + x_d'' - z4
+        # + M sgn s); jerk_ref holds x_d'' here.
+        u = -(-d2 - d1 + jerk_ref - f_hat + sw) / law.input_gain
+    else:
+        # from s' = -M sw(s) - K s with x''' = f + b0 u (eq. 14)
+        u = (jerk_ref - f_hat - d2 - d1 - sw - law.reaching_gain * s) / law.input_gain
+    return u, s
+
+
+@numba.njit(cache=True)
+def _ntsmc_batch(law, e1, e2, e3, jerk_ref, f_hat, out):
     for i in range(e1.shape[0]):
-        s = e3[i] + c2 * sig(e2[i], a2) + c1 * sig(e1[i], a1)
-        d2 = c2 * a2 * reg_power(e2[i], a2 - 1.0, eps2) * e3[i]
-        d1 = c1 * a1 * reg_power(e1[i], a1 - 1.0, eps1) * e2[i]
-        sw = gain_m * switching(s, boundary_layer)
-        if printed:
-            # eq. 12 as printed: u = -b^-1 (-c2 a2 e2^(a2-1) e3 - c1 a1 e1^(a1-1) e2 + x_d'' - z4
-            # + M sgn s); jerk_ref holds x_d'' here.
-            u = -(-d2 - d1 + jerk_ref[i] - f_hat[i] + sw) / b0
-        else:
-            # from s' = -M sw(s) - K s with x''' = f + b0 u (eq. 14)
-            u = (jerk_ref[i] - f_hat[i] - d2 - d1 - sw - gain_k * s) / b0
-        out[i, 0] = u
-        out[i, 1] = s
+        out[i, 0], out[i, 1] = ntsmc_law_row(law, e1[i], e2[i], e3[i], jerk_ref[i], f_hat[i])
 
 
 def _is_positive_odd(n: int) -> bool:
@@ -119,12 +140,13 @@ class NtsmcLaw:
         self.c1 = w**2 * big_l ** (1.0 - params.alpha1)
         self.c2 = 2.0 * w * (w * big_l) ** (1.0 - params.alpha2)
         self._out = np.zeros((batch, 2))
+        self.kernel = NtsmcKernel(
+            input_gain_m_s3, self.c1, self.c2, params.alpha1, params.alpha2,
+            params.regularisation_m, params.regularisation_m * params.bandwidth_rad_s,
+            params.switching_gain_m_s3, params.reaching_gain_1_s, params.boundary_layer_m_s2,
+            params.law == "printed")
 
     def __call__(self, e1, e2, e3, jerk_ref, f_hat) -> np.ndarray:
         """(N, 2): raw command u and surface value s."""
-        p = self.params
-        _ntsmc_law(e1, e2, e3, jerk_ref, f_hat, self.input_gain, self.c1, self.c2,
-                   p.alpha1, p.alpha2, p.regularisation_m, p.regularisation_m * p.bandwidth_rad_s,
-                   p.switching_gain_m_s3, p.reaching_gain_1_s, p.boundary_layer_m_s2,
-                   p.law == "printed", self._out)
+        _ntsmc_batch(self.kernel, e1, e2, e3, jerk_ref, f_hat, self._out)
         return self._out

@@ -61,29 +61,63 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numba
 import numpy as np
 
-from rollservo_controller.discrete_ntsmc import DiscreteNtsmcLaw, DiscreteNtsmcParams
-from rollservo_controller.model_eso import ModelAssistedESO, ModelEsoParams
-from rollservo_controller.td import TdParams, ThirdOrderTD
-from rollservo_core.batch import as_batch
+from rollservo_controller.discrete_ntsmc import (DiscreteNtsmcLaw, DiscreteNtsmcParams,
+                                                 LawKernel, law_row)
+from rollservo_controller.kernels import KernelController, register_row
+from rollservo_controller.model_eso import (ModelAssistedESO, ModelEsoParams,
+                                            ObserverKernel, observer_row)
+from rollservo_controller.td import TdKernel, TdParams, ThirdOrderTD, td_row
 from rollservo_plant.params import PlantParams
 
 
+class ModelNtsmcAdrcKernel(NamedTuple):
+    """State and design of `ModelAssistedNtsmcAdrc` for `model_ntsmc_adrc_row`."""
+
+    u: np.ndarray
+    rejected_measurements: np.ndarray
+    estimate: np.ndarray
+    """(N, n) observer state; its first four columns are z1..z4."""
+    td: TdKernel
+    eso: ObserverKernel
+    law: LawKernel
+    surface: np.ndarray
+    inputs: np.ndarray
+    """(d, N) the commands of the last d periods, oldest first (d: the command delay)."""
+    correction: np.ndarray
+    """(n,) change of the observer state per unit change of the input d steps ago."""
+    period: float
+
+
+@register_row(ModelNtsmcAdrcKernel)
 @numba.njit(cache=True)
-def _correct_for_applied(state, applied, assumed, correction):
-    """Per rig: if the applied command (clipped to [-1, 1]) differs from the one the
-    observer assumed, add the difference times `correction` to its state (a non-finite
-    difference is skipped)."""
-    for i in range(state.shape[0]):
-        a = applied[i]
-        a = 1.0 if a > 1.0 else (-1.0 if a < -1.0 else a)
-        du = a - assumed[i]
-        if du != 0.0 and math.isfinite(du):
-            for j in range(state.shape[1]):
-                state[i, j] += du * correction[j]
+def model_ntsmc_adrc_row(c, i, y, x_d, applied, use_applied):
+    """TD (eq. 7-8) -> model-assisted ESO -> discrete NTSMC (eq. 11-12) for rig `i`.
+
+    With a command delay d the applied command (clipped to [-1, 1]) is the input the
+    observer assumed d steps ago; if it differs, the observer state is corrected by the
+    difference times `correction` (a non-finite difference is skipped).
+    """
+    td_row(c.td, i, x_d, c.period)
+    inputs = c.inputs
+    d = inputs.shape[0]
+    if d:
+        if use_applied:
+            a = 1.0 if applied > 1.0 else (-1.0 if applied < -1.0 else applied)
+            du = a - inputs[0, i]
+            if du != 0.0 and math.isfinite(du):
+                state = c.eso.state[i]
+                for j in range(state.shape[0]):
+                    state[j] += du * c.correction[j]
+        for j in range(d - 1):
+            inputs[j, i] = inputs[j + 1, i]
+        inputs[d - 1, i] = c.u[i]
+    observer_row(c.eso, i, y, c.u[i])
+    c.u[i], c.surface[i] = law_row(c.law, i, c.eso.state[i], c.td.out[i])
 
 
 @dataclass(frozen=True)
@@ -101,13 +135,18 @@ class ModelNtsmcAdrcConfig:
     law: DiscreteNtsmcParams = field(default_factory=DiscreteNtsmcParams)
 
 
-class ModelAssistedNtsmcAdrc:
+class ModelAssistedNtsmcAdrc(KernelController):
     """TD (eq. 7-8) -> model-assisted ZOH ESO -> discrete NTSMC with -z4 (eq. 11-12).
 
     Same interface as the controllers in `rollservo_controller.controllers`: once per
     period T, ``step(y, x_d)`` takes the measured position y (m) and the raw reference x_d
-    (m) and returns the normalised valve command in [-1, 1]. The observer is fed the
-    command actually applied (the saturated one from the previous period).
+    (m) and returns the normalised valve command in [-1, 1] (`model_ntsmc_adrc_row`). The
+    observer is fed the command actually applied (the saturated one from the previous
+    period); with a command delay d, ``step(y, x_d, applied)`` with the command the plant
+    reports it applied (the valve's measured spool command) corrects the observer when
+    that differs from the one it assumed d steps ago (a late or missing command: the plant
+    held an older one), propagated through the steps since (exact for the linear
+    observer, fal exponents 1).
 
     Where it aims: with the command delay d modelled as delay states, z(k) estimates the
     state at t_k + d T, and the law predicts it one period ahead; the reference must be
@@ -149,7 +188,8 @@ class ModelAssistedNtsmcAdrc:
         a1, a2, a3 = plant.third_order_coefficients()
         self.known_model = (a1, a2, a3, self.eso.input_gain_m_s3)
         lag = command_delay_periods or 0
-        self._correction = self.eso.input_correction(lag) if lag else None
+        self._correction = (self.eso.input_correction(lag) if lag
+                            else np.zeros(self.eso.layout.size))
         self.reset()
 
     def reset(self, position_m: float | np.ndarray = 0.0) -> None:
@@ -159,30 +199,11 @@ class ModelAssistedNtsmcAdrc:
         self.u = np.zeros(self.batch)
         self.surface = np.zeros(self.batch)
         self.rejected_measurements = self.eso.rejected_measurements
-        self._inputs = [np.zeros(self.batch) for _ in range(self.command_delay_periods or 0)]
-
-    def step(self, y: np.ndarray | float, x_d: np.ndarray | float,
-             applied: np.ndarray | float | None = None) -> np.ndarray:
-        """One control period: measured `y` (m), raw reference `x_d` (m) -> u in [-1, 1].
-
-        `applied`: the command the plant reports it applied over the period that just ended
-        (the valve's measured spool command). With a command delay d it is the input the
-        observer assumed d steps ago; if it differs (a late or missing command: the plant
-        held an older one) the observer state is corrected by the difference, propagated
-        through the steps since (exact for the linear observer, fal exponents 1).
-        """
-        ref = self.td.step(x_d, self.period_s)
-        if self._inputs:
-            if applied is not None:
-                _correct_for_applied(self.eso.state, as_batch(applied, self.batch),
-                                     self._inputs[0], self._correction)
-            self._inputs.pop(0)
-            self._inputs.append(self.u.copy())
-        self.eso.step(y, self.u)
-        out = self.law(self.eso.state, ref)
-        self.u = out[:, 0].copy()
-        self.surface = out[:, 1]
-        return self.u
+        self.kernel = ModelNtsmcAdrcKernel(
+            self.u, self.rejected_measurements, self.eso.state, self.td.kernel,
+            self.eso.kernel, self.law.kernel, self.surface,
+            np.zeros((self.command_delay_periods or 0, self.batch)), self._correction,
+            self.period_s)
 
     @property
     def reference(self) -> np.ndarray:

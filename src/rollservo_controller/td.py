@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -44,32 +45,51 @@ def fhan(x1_minus_v, x2, r, h):
     return -r * a / d
 
 
+class TdKernel(NamedTuple):
+    """What one TD step reads and writes (`td_row`): the state and output arrays of the
+    batch (updated in place) and the parameters."""
+
+    state: np.ndarray
+    """(N, 4) cascade (x1, x2, y1, y2); (N, 3) printed (x1, x2, x3)."""
+    out: np.ndarray
+    """(N, 4) estimates of v and its first three derivatives (m, m/s, m/s^2, m/s^3)."""
+    printed: bool
+    speed: float
+    speed2: float
+    filter_factor: float
+
+
 @numba.njit(cache=True)
-def _printed_td_step(state, v, dt, r, h, out):
-    """Eq. 7 as printed: fhan drives the third integrator; no feedback on x3 (diverges)."""
-    for i in range(state.shape[0]):
-        s = state[i]
-        target = v[i] if math.isfinite(v[i]) else s[0]  # hold on a bad input
+def td_row(td, i, v, dt):
+    """One TD step (eq. 7-8) of rig `i` towards input `v` (a non-finite v holds), step `dt`.
+
+    printed (eq. 7 as printed): fhan drives the third integrator, no feedback on x3
+    (diverges). cascade: two fhan TDs, (x1, x2) tracks v, (y1, y2) tracks x2, so y2 ~ v''.
+    """
+    s = td.state[i]
+    out = td.out[i]
+    r, h = td.speed, td.filter_factor
+    target = v if math.isfinite(v) else s[0]  # hold on a bad input
+    if td.printed:
         u = fhan(s[0] - target, s[1], r, h)
         s[0] += dt * s[1]
         s[1] += dt * s[2]
         s[2] += dt * u
-        out[i, 0], out[i, 1], out[i, 2], out[i, 3] = s[0], s[1], s[2], u
-
-
-@numba.njit(cache=True)
-def _cascade_td_step(state, v, dt, r, r2, h, out):
-    """Two fhan TDs in cascade: (x1, x2) tracks v; (y1, y2) tracks x2, so y2 ~ v''."""
-    for i in range(state.shape[0]):
-        s = state[i]
-        target = v[i] if math.isfinite(v[i]) else s[0]  # hold on a bad input
+        out[0], out[1], out[2], out[3] = s[0], s[1], s[2], u
+    else:
         u1 = fhan(s[0] - target, s[1], r, h)
-        u2 = fhan(s[2] - s[1], s[3], r2, h)
+        u2 = fhan(s[2] - s[1], s[3], td.speed2, h)
         s[0] += dt * s[1]
         s[1] += dt * u1
         s[2] += dt * s[3]
         s[3] += dt * u2
-        out[i, 0], out[i, 1], out[i, 2], out[i, 3] = s[0], s[1], s[3], u2
+        out[0], out[1], out[2], out[3] = s[0], s[1], s[3], u2
+
+
+@numba.njit(cache=True)
+def _td_batch(td, v, dt):
+    for i in range(v.shape[0]):
+        td_row(td, i, v[i], dt)
 
 
 @dataclass(frozen=True)
@@ -102,21 +122,17 @@ class ThirdOrderTD:
 
     def reset(self, value: np.ndarray | float = 0.0) -> None:
         """Rest at `value` with zero derivatives."""
-        n = 4 if self.params.form == "cascade" else 3
-        self._state = np.zeros((self.batch, n))
-        self._state[:, 0] = value
+        p = self.params
+        state = np.zeros((self.batch, 4 if p.form == "cascade" else 3))
+        state[:, 0] = value
         self._out[:] = 0.0
         self._out[:, 0] = value
+        self.kernel = TdKernel(state, self._out, p.form == "printed", p.speed_m_s2,
+                               p.speed2_m_s3, p.filter_factor_s)
 
     def step(self, v: np.ndarray, dt: float) -> np.ndarray:
         """Advance by `dt` towards input `v` (a non-finite v holds); returns (N, 4) outputs."""
-        p = self.params
-        v = as_batch(v, self.batch)
-        if p.form == "cascade":
-            _cascade_td_step(self._state, v, dt, p.speed_m_s2, p.speed2_m_s3,
-                             p.filter_factor_s, self._out)
-        else:
-            _printed_td_step(self._state, v, dt, p.speed_m_s2, p.filter_factor_s, self._out)
+        _td_batch(self.kernel, as_batch(v, self.batch), dt)
         return self._out
 
     def lag_s(self, dt: float) -> float:

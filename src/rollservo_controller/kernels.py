@@ -1,0 +1,113 @@
+"""One step of any controller as a compiled kernel on arrays.
+
+Each controller keeps its whole state in arrays gathered in a kernel tuple (a
+``NamedTuple`` with at least the fields ``u``, ``rejected_measurements``, ``estimate`` and
+``td``) and registers the function that steps one rig of it (`register_row`). Then
+
+* `step_batch` is the controller's ``step`` for the whole batch (what the ROS node and the
+  Python loop halves call), and `coast_batch` its step across a missed sample;
+* `controller_row` / `coast_row` step one rig inside other compiled code: the offline
+  closed loop (`rollservo_sim.compiled`) calls the very same row functions.
+
+Row signature: ``row(kernel, i, y, x_d, applied, use_applied)`` with the measured
+position y (m), the reference x_d (m) and, if ``use_applied``, the command the plant
+reports it applied over the period that just ended.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numba.extending import overload
+
+from rollservo_core.batch import as_batch
+
+_ROWS: dict[type, object] = {}
+
+
+def register_row(kernel_type: type):
+    """Decorator: the compiled function that steps one rig of a `kernel_type` tuple."""
+    def register(row):
+        _ROWS[kernel_type] = row
+        return row
+    return register
+
+
+def controller_row(kernel, i, y, x_d, applied, use_applied):
+    """Step rig `i` of `kernel` (compiled code only: resolved by the kernel's type)."""
+    raise TypeError("controller_row runs inside compiled code; use step_batch")
+
+
+@overload(controller_row)
+def _controller_row_impl(kernel, i, y, x_d, applied, use_applied):
+    row = _ROWS[kernel.instance_class]
+
+    def impl(kernel, i, y, x_d, applied, use_applied):
+        row(kernel, i, y, x_d, applied, use_applied)
+    return impl
+
+
+@numba.njit(cache=True)
+def coast_row(kernel, i, x_d):
+    """Advance rig `i` over a sample that never arrived: the plant held the last command.
+
+    The reference smoother steps, the observer predicts one period with the held command
+    and no measurement (the time update without the correction), the command stays the
+    held one, and nothing is counted as a rejected measurement.
+    """
+    held = kernel.u[i]
+    rejected = kernel.rejected_measurements[i]
+    controller_row(kernel, i, math.nan, x_d, 0.0, False)
+    kernel.u[i] = held
+    kernel.rejected_measurements[i] = rejected
+
+
+@numba.njit(cache=True)
+def step_batch(kernel, y, x_d, applied, use_applied):
+    """One control period of every rig: y, x_d, applied of shape (N,)."""
+    for i in range(y.shape[0]):
+        controller_row(kernel, i, y[i], x_d[i], applied[i], use_applied)
+
+
+@numba.njit(cache=True)
+def coast_batch(kernel, x_d):
+    """`coast_row` for every rig."""
+    for i in range(x_d.shape[0]):
+        coast_row(kernel, i, x_d[i])
+
+
+@numba.njit(cache=True)
+def accept_measurement(y, last_y, rejected, i):
+    """y if finite (kept as the last valid one), else the last valid one (counted)."""
+    if math.isfinite(y):
+        last_y[i] = y
+    else:
+        rejected[i] += 1
+    return last_y[i]
+
+
+@numba.njit(cache=True)
+def saturate(v):
+    """(v clipped to [-1, 1], False), or (0, True) for a non-finite v."""
+    if not math.isfinite(v):
+        return 0.0, True
+    return (1.0 if v > 1.0 else (-1.0 if v < -1.0 else v)), False
+
+
+class KernelController:
+    """Python face of a kernel controller: ``step`` runs `step_batch` on ``self.kernel``
+    (needs ``batch``, ``u`` and ``kernel``)."""
+
+    def step(self, y: np.ndarray | float, x_d: np.ndarray | float,
+             applied: np.ndarray | float | None = None) -> np.ndarray:
+        """One control period: measured position `y` (m), raw reference `x_d` (m) -> the
+        normalised valve command u in [-1, 1], (N,) (a new array). `applied`: the command
+        the plant reports it applied over the period that just ended, if known (used by
+        the controllers that model the command delay)."""
+        n = self.batch
+        known = applied is not None
+        step_batch(self.kernel, as_batch(y, n), as_batch(x_d, n),
+                   as_batch(applied, n) if known else np.zeros(n), known)
+        return self.u.copy()
