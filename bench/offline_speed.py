@@ -1,27 +1,96 @@
 #!/usr/bin/env python3
 """Offline simulator speed: simulated seconds per wall second, single rig and batch.
 
-Prints measured figures (no pass/fail): one 10 s scenario per controller, a batch of N rigs
-(the sweep path), the robustness sweep of every controller (``--sweep``), and a
-profile of where the time of one single-rig run goes. Take the figures with nothing else
-running on the machine.
+Prints measured figures (no pass/fail): one 10 s scenario per controller (after a first
+run that compiles or loads the kernels), a batch of N rigs on one thread and on every
+usable CPU, the robustness sweep of every controller (``--sweep``), and a breakdown of one
+control period of the compiled loop (``ntsmc_adrc``): the plant's RK4 sub-steps, the
+controller's row kernel, the inputs prepared per block, and the rest (truth, sensor,
+command choice, logging). Take the figures with nothing else running on the machine.
 """
 
 from __future__ import annotations
 
 import argparse
-import cProfile
-import io
-import pstats
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
+import numba  # noqa: E402
+import numpy as np  # noqa: E402
+
 from rollservo_controller.controllers import CONTROLLERS  # noqa: E402
+from rollservo_controller.kernels import controller_row  # noqa: E402
+from rollservo_controller.reference import reference_data  # noqa: E402
+from rollservo_plant.model import integrate_rig, stage_forces  # noqa: E402
+from rollservo_sim import simulator  # noqa: E402
+from rollservo_sim.loop import ControllerLoop, PlantLoop  # noqa: E402
 from rollservo_sim.scenario import load_scenario  # noqa: E402
-from rollservo_sim.simulator import simulate  # noqa: E402
+from rollservo_sim.simulator import simulate, usable_cpus  # noqa: E402
+
+
+@numba.njit
+def _plant_periods(n, variant, coeffs, state, f, fr, spring, h, substeps):
+    for k in range(n):
+        integrate_rig(variant, coeffs, state, 0.0, f, fr, spring, h, substeps)
+
+
+@numba.njit
+def _controller_periods(n, kernel, y, x_d):
+    for k in range(n):
+        controller_row(kernel, 0, y[k], x_d[k], 0.0, True)
+
+
+def best_of(runs: int, fn) -> float:
+    """Shortest wall time of `runs` calls of `fn`, s."""
+    best = float("inf")
+    for _ in range(runs):
+        start = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def breakdown(scenario, controller: str, periods: int) -> dict[str, float]:
+    """Microseconds per control period of each part of the compiled loop (one rig)."""
+    T = scenario.run.control_period_s
+    plant = PlantLoop(scenario)
+    model = plant.model
+    substeps = model.substeps
+    f = np.zeros((substeps, 3))
+    fr = np.zeros((substeps, 3))
+    stage_forces(0.0, T / substeps, substeps, 0.0, *model.harmonics, f, fr)
+    state = model.state[0].copy()
+    args = (model.variant_id, model.coeffs[0], state, f, fr, 0.0, T / substeps, substeps)
+    _plant_periods(2, *args)
+    plant_s = best_of(3, lambda: _plant_periods(periods, *args))
+    loop = ControllerLoop(scenario, controller)
+    t = np.arange(periods) * T
+    x_d = 1e-3 * np.sin(t)
+    y = x_d + 1e-7 * np.cos(50.0 * t)
+    _controller_periods(2, loop.ctrl.kernel, y, x_d)
+    ctrl_s = best_of(3, lambda: _controller_periods(periods, loop.ctrl.kernel, y, x_d))
+    step_time, before, after, _, _ = model.schedule.stepped()
+    m = simulator.BLOCK
+    out = [np.empty(m), np.empty(m), np.empty(m, dtype=np.bool_),
+           np.empty((m, substeps, 3)), np.empty((m, substeps, 3))]
+
+    def prepare():
+        for k0 in range(0, periods, m):
+            simulator._prepare(0.0, m, T, substeps, step_time, before, after,
+                               *model.harmonics, reference_data(scenario.reference), k0,
+                               np.zeros(2), *out)
+    prepare()
+    prep_s = best_of(3, prepare) * periods / (m * -(-periods // m))
+    total_s = best_of(3, lambda: simulate(scenario, controller,
+                                          duration_s=periods * T))
+    us = 1e6 / periods
+    return {"plant RK4": plant_s * us, "controller row": ctrl_s * us,
+            "inputs per block": prep_s * us,
+            "rest (truth, sensor, choice, logs, Python)":
+                (total_s - plant_s - ctrl_s - prep_s) * us, "total": total_s * us}
 
 
 def main() -> int:
@@ -29,27 +98,30 @@ def main() -> int:
     parser.add_argument("--scenario", default="no_load_sine")
     parser.add_argument("--duration", type=float, default=10.0, help="simulated s per run")
     parser.add_argument("--batch", type=int, default=200, help="rigs in the batch run")
+    parser.add_argument("--runs", type=int, default=3, help="best of this many runs")
     parser.add_argument("--sweep", type=int, default=200, metavar="N",
                         help="draws of the --controller all sweep on load_noise (0: skip)")
     args = parser.parse_args()
     scenario = load_scenario(args.scenario)
-    simulate(scenario, "ntsmc_adrc", duration_s=0.01)  # compile / load the numba cache
-
+    start = time.perf_counter()
+    for name in CONTROLLERS:  # compile or load every kernel once
+        simulate(scenario, name, duration_s=0.01, plants=[scenario.plant] * 2)
+    print(f"startup (compile or load the kernels): {time.perf_counter() - start:.1f} s")
     print(f"scenario {scenario.name}, {args.duration:g} s simulated, T = "
           f"{scenario.run.control_period_s * 1e3:g} ms, {scenario.run.plant_substeps} RK4 "
-          "sub-steps per period")
+          f"sub-steps per period, best of {args.runs}")
     for name in CONTROLLERS:
-        start = time.perf_counter()
-        simulate(scenario, name, duration_s=args.duration)
-        wall = time.perf_counter() - start
-        print(f"single rig  {name:11s} {wall:7.3f} s wall  {args.duration / wall:8.1f}x real time"
-              f"  {wall / args.duration * 1e3:6.1f} us per control period")
+        wall = best_of(args.runs, lambda: simulate(scenario, name,
+                                                   duration_s=args.duration))
+        print(f"single rig  {name:16s} {wall:7.3f} s wall  {args.duration / wall:7.0f}x "
+              f"real time  {wall / args.duration * 1e3:5.2f} us per control period")
     plants = [scenario.plant] * args.batch
-    start = time.perf_counter()
-    simulate(scenario, "ntsmc_adrc", duration_s=args.duration, plants=plants)
-    wall = time.perf_counter() - start
-    print(f"batch {args.batch:4d}  ntsmc_adrc  {wall:7.3f} s wall  "
-          f"{args.batch * args.duration / wall:8.1f} rig-seconds per wall second (one process)")
+    for threads in sorted({1, usable_cpus()}):
+        wall = best_of(args.runs, lambda: simulate(
+            scenario, "ntsmc_adrc", duration_s=args.duration, plants=plants,
+            threads=threads))
+        print(f"batch {args.batch:4d}  ntsmc_adrc  {threads} thread(s) {wall:7.3f} s wall  "
+              f"{args.batch * args.duration / wall:6.0f} rig-seconds per wall second")
     if args.sweep:
         from rollservo_sim.sweep import run_sweep
 
@@ -58,15 +130,11 @@ def main() -> int:
         print(f"sweep {args.sweep} draws x {len(CONTROLLERS)} controllers on load_noise: "
               f"{result.wall_time_s:.1f} s wall, {rig_s / result.wall_time_s:.0f} rig-s per "
               f"wall s ({result.workers} worker processes)")
-
-    profile = cProfile.Profile()
-    profile.enable()
-    simulate(scenario, "ntsmc_adrc", duration_s=min(args.duration, 2.0))
-    profile.disable()
-    text = io.StringIO()
-    pstats.Stats(profile, stream=text).sort_stats("tottime").print_stats(8)
-    print("\nwhere the time goes (single rig, ntsmc_adrc, tottime):")
-    print("\n".join(line for line in text.getvalue().splitlines()[6:] if line.strip()))
+    print("\none control period of the compiled loop (single rig, ntsmc_adrc), us:")
+    for part, us in breakdown(scenario, "ntsmc_adrc",
+                              int(round(args.duration / scenario.run.control_period_s))
+                              ).items():
+        print(f"  {part:42s} {us:6.2f}")
     return 0
 
 

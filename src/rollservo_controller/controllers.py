@@ -140,7 +140,7 @@ class PaperNtsmcAdrcKernel(NamedTuple):
 
 
 @register_row(PaperNtsmcAdrcKernel)
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def paper_ntsmc_adrc_row(c, i, y, x_d, applied, use_applied):
     """TD (eq. 7-8) -> fal ESO (eq. 9-10) -> NTSMC (eq. 11-12) with -z4, for rig `i`; a
     non-finite command restarts the ESO at the measurement (counted in `recoveries`)."""
@@ -180,7 +180,7 @@ class PidFfKernel(NamedTuple):
 
 
 @register_row(PidFfKernel)
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def pid_ff_row(c, i, y, x_d, applied, use_applied):
     """PID on the TD reference with velocity feed-forward and conditional integration
     (no wind-up while the valve saturates), for rig `i`."""

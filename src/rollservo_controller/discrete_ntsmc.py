@@ -22,7 +22,7 @@ from rollservo_core.errors import ParameterError
 from rollservo_core.params import spec
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _fal_slope(e, alpha, delta):
     """d fal / d e (right-hand value at the knot): alpha |e|^(alpha-1), delta^(alpha-1)."""
     if abs(e) > delta:
@@ -56,7 +56,7 @@ class LawKernel(NamedTuple):
     """(N, 5) work row: the one-step prediction without control."""
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def law_row(law, i, zi, r):
     """Discrete eq. 11-12 law of rig `i` from its estimate `zi` and TD reference `r`;
     returns (u saturated, s).

@@ -13,7 +13,7 @@ from rollservo_core.errors import ParameterError
 from rollservo_core.params import spec
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def fal(e, alpha, delta):
     """Eq. 10: |e|^alpha sign(e) outside [-delta, delta], e / delta^(1 - alpha) inside."""
     if abs(e) > delta:

@@ -78,7 +78,7 @@ def coast_batch(kernel, x_d):
         coast_row(kernel, i, x_d[i])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def accept_measurement(y, last_y, rejected, i):
     """y if finite (kept as the last valid one), else the last valid one (counted)."""
     if math.isfinite(y):
@@ -88,7 +88,7 @@ def accept_measurement(y, last_y, rejected, i):
     return last_y[i]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def saturate(v):
     """(v clipped to [-1, 1], False), or (0, True) for a non-finite v."""
     if not math.isfinite(v):
@@ -111,3 +111,13 @@ class KernelController:
         step_batch(self.kernel, as_batch(y, n), as_batch(x_d, n),
                    as_batch(applied, n) if known else np.zeros(n), known)
         return self.u.copy()
+
+
+@numba.njit(cache=True, inline="always")
+def zoh_predict(ad, bd, z, u, out):
+    """Time update of a discrete observer: out = Ad z + Bd u (the command held over T)."""
+    for r in range(z.shape[0]):
+        acc = bd[r] * u
+        for col in range(z.shape[0]):
+            acc += ad[r, col] * z[col]
+        out[r] = acc

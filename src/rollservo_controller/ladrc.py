@@ -73,7 +73,7 @@ import numpy as np
 from rollservo_core.errors import ParameterError
 from rollservo_core.params import spec
 from rollservo_core.discrete import acker, zoh_discretise
-from rollservo_controller.kernels import KernelController, register_row
+from rollservo_controller.kernels import KernelController, register_row, zoh_predict
 from rollservo_controller.td import TdKernel, TdParams, ThirdOrderTD, td_row
 from rollservo_plant.params import PlantParams
 
@@ -173,7 +173,7 @@ class LadrcKernel(NamedTuple):
 
 
 @register_row(LadrcKernel)
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def ladrc_row(c, i, y, x_d, applied, use_applied):
     """TD (eq. 7-8), LESO update and LADRC law for rig `i`. A non-finite y is rejected
     (prediction only); a non-finite state restarts the observer at the measurement with
@@ -190,16 +190,12 @@ def ladrc_row(c, i, y, x_d, applied, use_applied):
     ref = c.td.out[i]
     s = c.z[i]
     zbar = c.predicted[i]
-    ad, bd, gain = c.ad, c.bd, c.gain
+    gain = c.gain
     m = s.shape[0]
     n = m - 1
     u_prev = c.u[i]
     eps = c.y_prev[i] - s[0]  # predictor: the innovation of the previous sample
-    for r in range(m):
-        acc = bd[r] * u_prev
-        for col in range(m):
-            acc += ad[r, col] * s[col]
-        zbar[r] = acc
+    zoh_predict(c.ad, c.bd, s, u_prev, zbar)
     if c.current:
         eps = y - zbar[0] if valid_y else 0.0
     for r in range(m):

@@ -17,6 +17,7 @@ import numba
 import numpy as np
 
 from rollservo_controller.eso import fal
+from rollservo_controller.kernels import zoh_predict
 from rollservo_core.batch import as_batch
 from rollservo_core.discrete import acker, steady_state_kalman, zoh_discretise
 from rollservo_core.errors import ParameterError
@@ -47,7 +48,7 @@ class ObserverKernel(NamedTuple):
     measured: int
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def observer_row(eso, i, y, u):
     """One ZOH observer update of rig `i` (eq. 9 structure, eq. 10 fal shaping) with the
     measurement `y` (m) and the command `u` applied over the period that just ended.
@@ -60,7 +61,7 @@ def observer_row(eso, i, y, u):
     """
     s = eso.state[i]
     zbar = eso.predicted[i]
-    ad, bd, m, meas = eso.ad, eso.bd, s.shape[0], eso.measured
+    m, meas = s.shape[0], eso.measured
     valid_y = np.isfinite(y) and abs(y) <= eso.y_limit
     if not valid_y:
         y = 0.0
@@ -71,11 +72,7 @@ def observer_row(eso, i, y, u):
     lim = eso.u_limit
     u = lim if u > lim else (-lim if u < -lim else u)
     eps = eso.y_prev[i] - s[meas]  # predictor: the innovation of the previous sample
-    for r in range(m):
-        acc = bd[r] * u
-        for col in range(m):
-            acc += ad[r, col] * s[col]
-        zbar[r] = acc
+    zoh_predict(eso.ad, eso.bd, s, u, zbar)
     if eso.current:
         eps = y - zbar[meas] if valid_y else 0.0
     eso.innovation[i] = eps

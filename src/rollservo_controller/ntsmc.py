@@ -12,7 +12,7 @@ from rollservo_core.errors import ParameterError
 from rollservo_core.params import spec
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def sig(e, a):
     """sign(e) |e|^a, the real-valued power used for e^a in eq. 11 (works for e < 0)."""
     if e == 0.0:
@@ -20,7 +20,7 @@ def sig(e, a):
     return (abs(e) ** a) * (1.0 if e > 0.0 else -1.0)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def reg_power(e, a, eps):
     """|e|^a for a < 0, with |e| floored at eps > 0 (eq. 12's e^(alpha - 1) at e -> 0)."""
     m = abs(e)
@@ -29,7 +29,7 @@ def reg_power(e, a, eps):
     return m ** a
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def switching(s, boundary_layer):
     """sgn(s) of eq. 12, or s / phi saturated at 1 when a boundary layer phi > 0 is set."""
     if boundary_layer > 0.0:

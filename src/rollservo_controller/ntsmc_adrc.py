@@ -94,7 +94,7 @@ class ModelNtsmcAdrcKernel(NamedTuple):
 
 
 @register_row(ModelNtsmcAdrcKernel)
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def model_ntsmc_adrc_row(c, i, y, x_d, applied, use_applied):
     """TD (eq. 7-8) -> model-assisted ESO -> discrete NTSMC (eq. 11-12) for rig `i`.
 

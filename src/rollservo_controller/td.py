@@ -14,7 +14,7 @@ from rollservo_core.batch import as_batch
 from rollservo_core.params import spec
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def fhan(x1_minus_v, x2, r, h):
     """Han's time-optimal synthesis function, eq. 8.
 
@@ -59,7 +59,7 @@ class TdKernel(NamedTuple):
     filter_factor: float
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def td_row(td, i, v, dt):
     """One TD step (eq. 7-8) of rig `i` towards input `v` (a non-finite v holds), step `dt`.
 

@@ -9,6 +9,7 @@ validation, documentation and the ROS parameter declarations all read the same s
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import typing
 from collections.abc import Mapping
@@ -73,14 +74,19 @@ def _check_number(name: str, value: Any, meta: Mapping[str, Any], kind: type) ->
     return value
 
 
+@functools.cache
+def _field_types(cls: type) -> dict[str, tuple[Any, Mapping[str, Any]]]:
+    """Field name -> (resolved type, metadata) of a parameter dataclass."""
+    hints = typing.get_type_hints(cls)
+    return {f.name: (hints[f.name], f.metadata) for f in dataclasses.fields(cls)}
+
+
 def check_value(cls: type, name: str, value: Any) -> Any:
     """Validate one field value of `cls`; return it converted to the field's type."""
-    fields = {f.name: f for f in dataclasses.fields(cls)}
+    fields = _field_types(cls)
     if name not in fields:
         raise ParameterError(name, f"unknown key; known keys: {', '.join(sorted(fields))}")
-    field = fields[name]
-    kind = typing.get_type_hints(cls)[name]
-    meta = field.metadata
+    kind, meta = fields[name]
     if kind is str:
         if not isinstance(value, str):
             raise ParameterError(name, f"expected a string, got {value!r}")

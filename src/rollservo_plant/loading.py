@@ -47,7 +47,7 @@ class LoadParams:
                                  "needs one phase per entry of eccentricity_amplitudes_n")
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def external_force(t, load_force, amps, omegas, phases):
     """F(t) = F_L + sum_k A_k cos(w_k t + phi_k) and its rate dF/dt (N, N/s)."""
     f = load_force
@@ -57,6 +57,12 @@ def external_force(t, load_force, amps, omegas, phases):
         f += amps[k] * math.cos(arg)
         fr -= amps[k] * omegas[k] * math.sin(arg)
     return f, fr
+
+
+@numba.njit(cache=True, inline="always")
+def after_step(t, step_time, before, after):
+    """`after` from the step time on (t >= step_time), else `before`."""
+    return after if t >= step_time else before
 
 
 def paper_jerk_to_force_amplitude(jerk_amplitude_m_s3: float, angular_frequency_rad_s: float,
@@ -95,7 +101,7 @@ class LoadSchedule:
 
     def load_force(self, t: float) -> float:
         """F_L(t) in N."""
-        return self._force_after if t >= self.load.step_time_s else self.load.force_n
+        return after_step(t, self.load.step_time_s, self.load.force_n, self._force_after)
 
     def harmonics(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(amplitudes N, angular frequencies rad/s, phases rad) of every cosine in F_d."""
@@ -118,4 +124,11 @@ class LoadSchedule:
 
     def spring(self, t: float) -> np.ndarray:
         """k(t) per rig in N/m."""
-        return self._spring_after if t >= self.load.step_time_s else self._spring_before
+        return self._spring_after if after_step(t, self.load.step_time_s, False, True) \
+            else self._spring_before
+
+    def stepped(self) -> tuple[float, float, float, np.ndarray, np.ndarray]:
+        """(step time s, F_L before and after N, k before and after per rig N/m): the
+        schedule as data for compiled code (`after_step`)."""
+        return (float(self.load.step_time_s), float(self.load.force_n),
+                float(self._force_after), self._spring_before, self._spring_after)

@@ -41,15 +41,16 @@ _M, _BP, _BETA, _VOL, _AP, _CT, _CD, _W, _RHO, _PS, _XVMAX, _WV, _ZV, _XVLIM, _K
     _XMIN, _XMAX = range(len(_COEFF_FIELDS))
 
 
-@numba.njit(cache=True)
-def _spool(c, s, u):
-    """Spool position x_v (m): the valve state, or u x_v,max for an ideal valve; limited."""
-    x_v = s[3] if c[_WV] > 0.0 else u * c[_XVMAX]
+@numba.njit(cache=True, inline="always")
+def _spool(c, s3, u):
+    """Spool position x_v (m): the valve state s3, or u x_v,max for an ideal valve;
+    limited."""
+    x_v = s3 if c[_WV] > 0.0 else u * c[_XVMAX]
     lim = c[_XVLIM]
     return lim if x_v > lim else (-lim if x_v < -lim else x_v)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _load_flow(c, x_v, p_l):
     """Eq. 1: Q_l = C_d w x_v sqrt((p_s - p_l sgn x_v) / rho), root argument clamped at 0,
     minus the valve's null leakage K_null p_l."""
@@ -60,55 +61,101 @@ def _load_flow(c, x_v, p_l):
     return c[_CD] * c[_W] * x_v * math.sqrt(drop / c[_RHO]) - c[_KNULL] * p_l
 
 
-@numba.njit(cache=True)
-def _derivative(variant, c, s, u, force, force_rate, spring, out):
-    """State derivative of one rig (see the module docstring for the state)."""
+@numba.njit(cache=True, inline="always")
+def _derivative(variant, c, s0, s1, s2, s3, s4, u, force, force_rate, spring):
+    """State derivative of one rig (see the module docstring for the state), as scalars
+    in and out (they stay in registers through the RK4 stages)."""
     m, bp, beta, vol, ap, ct = c[_M], c[_BP], c[_BETA], c[_VOL], c[_AP], c[_CT]
-    x_v = _spool(c, s, u)
-    if variant == PHYSICAL:
-        x, v, p_l = s[0], s[1], s[2]
-        out[0] = v
-        out[1] = (ap * p_l - bp * v - spring * x - force) / m                         # eq. 4
-        out[2] = 4.0 * beta / vol * (_load_flow(c, x_v, p_l) - ap * v - ct * p_l)    # eq. 2
-    else:
-        x1, x2, x3 = s[0], s[1], s[2]
+    x_v = _spool(c, s3, u)
+    if variant == PHYSICAL:  # states x, x', p_l
+        d1 = (ap * s2 - bp * s1 - spring * s0 - force) / m                        # eq. 4
+        d2 = 4.0 * beta / vol * (_load_flow(c, x_v, s2) - ap * s1 - ct * s2)     # eq. 2
+    else:  # states x, x', x''
         k4 = 4.0 * beta / vol
         a1 = -k4 * ct * spring / m
         a2 = -spring / m - k4 * (ap * ap + ct * bp) / m
         a3 = -bp / m - k4 * ct
-        p_l = (m * x3 + bp * x2 + spring * x1 + force) / ap
+        p_l = (m * s2 + bp * s1 + spring * s0 + force) / ap
         d = -force_rate / m - k4 * ct * force / m
-        out[0] = x2
-        out[1] = x3
-        out[2] = a1 * x1 + a2 * x2 + a3 * x3 + k4 * ap / m * _load_flow(c, x_v, p_l) + d  # eq. 5
+        d1 = s2
+        d2 = a1 * s0 + a2 * s1 + a3 * s2 + k4 * ap / m * _load_flow(c, x_v, p_l) + d  # eq. 5
     wv = c[_WV]
     if wv > 0.0:  # second-order servo valve
-        out[3] = s[4]
-        out[4] = wv * wv * (u * c[_XVMAX] - s[3]) - 2.0 * c[_ZV] * wv * s[4]
-    else:
-        out[3] = 0.0
-        out[4] = 0.0
+        return s1, d1, d2, s4, wv * wv * (u * c[_XVMAX] - s3) - 2.0 * c[_ZV] * wv * s4
+    return s1, d1, d2, 0.0, 0.0
+
+
+@numba.njit(cache=True, inline="always")
+def _constrain(variant, c, s0, s1, s2, s3, s4):
+    """Projections after a sub-step: |p_l| <= p_s, spool stroke, cylinder end stops."""
+    if variant != PHYSICAL:
+        return s0, s1, s2, s3, s4
+    ps = c[_PS]
+    if s2 > ps:
+        s2 = ps
+    elif s2 < -ps:
+        s2 = -ps
+    lim = c[_XVLIM]
+    if s3 > lim:
+        s3, s4 = lim, min(s4, 0.0)
+    elif s3 < -lim:
+        s3, s4 = -lim, max(s4, 0.0)
+    if s0 < c[_XMIN]:  # inelastic end stop
+        s0, s1 = c[_XMIN], max(s1, 0.0)
+    elif s0 > c[_XMAX]:
+        s0, s1 = c[_XMAX], min(s1, 0.0)
+    return s0, s1, s2, s3, s4
 
 
 @numba.njit(cache=True)
-def _constrain(variant, c, s):
-    """Projections after a sub-step: |p_l| <= p_s, spool stroke, cylinder end stops."""
-    if variant != PHYSICAL:
-        return
-    ps = c[_PS]
-    if s[2] > ps:
-        s[2] = ps
-    elif s[2] < -ps:
-        s[2] = -ps
-    lim = c[_XVLIM]
-    if s[3] > lim:
-        s[3], s[4] = lim, min(s[4], 0.0)
-    elif s[3] < -lim:
-        s[3], s[4] = -lim, max(s[4], 0.0)
-    if s[0] < c[_XMIN]:  # inelastic end stop
-        s[0], s[1] = c[_XMIN], max(s[1], 0.0)
-    elif s[0] > c[_XMAX]:
-        s[0], s[1] = c[_XMAX], min(s[1], 0.0)
+def stage_forces(t0, h, substeps, load_force, amps, omegas, phases, f, fr):
+    """External force and its rate at the three RK4 stage times of every sub-step of a
+    period starting at `t0` ((substeps, 3) each, shared by all rigs). The end of a
+    sub-step is the start of the next (the same time to the bit), computed once."""
+    for j in range(substeps):
+        if j:
+            f[j, 0], fr[j, 0] = f[j - 1, 2], fr[j - 1, 2]
+        else:
+            f[0, 0], fr[0, 0] = external_force(t0, load_force, amps, omegas, phases)
+        for q in (1, 2):
+            f[j, q], fr[j, q] = external_force(t0 + (j + 0.5 * q) * h, load_force, amps,
+                                                omegas, phases)
+
+
+@numba.njit(cache=True, inline="always")
+def accept_command(requested, command, rejected, i):
+    """Rig `i` takes `requested` if finite and in [-1, 1]; otherwise it holds its previous
+    command and counts the rejection."""
+    if math.isfinite(requested) and abs(requested) <= 1.0:
+        command[i] = requested
+    else:
+        rejected[i] += 1
+
+
+@numba.njit(cache=True)
+def integrate_rig(variant, c, s, u, f, fr, spring, h, substeps):
+    """Advance one rig's state `s` (in place) by `substeps` RK4 sub-steps of `h` with the
+    command `u` held and the forces `f`, `fr` of `stage_forces`."""
+    s0, s1, s2, s3, s4 = s[0], s[1], s[2], s[3], s[4]
+    for j in range(substeps):
+        a0, a1, a2, a3, a4 = _derivative(variant, c, s0, s1, s2, s3, s4, u, f[j, 0],
+                                         fr[j, 0], spring)
+        b0, b1, b2, b3, b4 = _derivative(
+            variant, c, s0 + 0.5 * h * a0, s1 + 0.5 * h * a1, s2 + 0.5 * h * a2,
+            s3 + 0.5 * h * a3, s4 + 0.5 * h * a4, u, f[j, 1], fr[j, 1], spring)
+        c0, c1, c2, c3, c4 = _derivative(
+            variant, c, s0 + 0.5 * h * b0, s1 + 0.5 * h * b1, s2 + 0.5 * h * b2,
+            s3 + 0.5 * h * b3, s4 + 0.5 * h * b4, u, f[j, 1], fr[j, 1], spring)
+        d0, d1, d2, d3, d4 = _derivative(
+            variant, c, s0 + h * c0, s1 + h * c1, s2 + h * c2, s3 + h * c3, s4 + h * c4, u,
+            f[j, 2], fr[j, 2], spring)
+        s0, s1, s2, s3, s4 = _constrain(
+            variant, c, s0 + h / 6.0 * (a0 + 2.0 * b0 + 2.0 * c0 + d0),
+            s1 + h / 6.0 * (a1 + 2.0 * b1 + 2.0 * c1 + d1),
+            s2 + h / 6.0 * (a2 + 2.0 * b2 + 2.0 * c2 + d2),
+            s3 + h / 6.0 * (a3 + 2.0 * b3 + 2.0 * c3 + d3),
+            s4 + h / 6.0 * (a4 + 2.0 * b4 + 2.0 * c4 + d4))
+    s[0], s[1], s[2], s[3], s[4] = s0, s1, s2, s3, s4
 
 
 @numba.njit(cache=True)
@@ -121,63 +168,40 @@ def _integrate(variant, coeffs, state, requested, command, rejected, t0, dt, sub
     """
     n = state.shape[0]
     for i in range(n):
-        r = requested[i]
-        if math.isfinite(r) and abs(r) <= 1.0:
-            command[i] = r
-        else:
-            rejected[i] += 1
+        accept_command(requested[i], command, rejected, i)
     h = dt / substeps
-    # external force at the three RK4 stage times of every sub-step, shared by all rigs
     f = np.empty((substeps, 3))
     fr = np.empty((substeps, 3))
-    for j in range(substeps):
-        for q in range(3):
-            f[j, q], fr[j, q] = external_force(t0 + (j + 0.5 * q) * h, load_force, amps,
-                                                omegas, phases)
-    k1 = np.empty(STATES)
-    k2 = np.empty(STATES)
-    k3 = np.empty(STATES)
-    k4 = np.empty(STATES)
-    tmp = np.empty(STATES)
+    stage_forces(t0, h, substeps, load_force, amps, omegas, phases, f, fr)
     for i in range(n):
-        c = coeffs[i]
-        s = state[i]
-        u = command[i]
-        for j in range(substeps):
-            _derivative(variant, c, s, u, f[j, 0], fr[j, 0], spring[i], k1)
-            for q in range(STATES):
-                tmp[q] = s[q] + 0.5 * h * k1[q]
-            _derivative(variant, c, tmp, u, f[j, 1], fr[j, 1], spring[i], k2)
-            for q in range(STATES):
-                tmp[q] = s[q] + 0.5 * h * k2[q]
-            _derivative(variant, c, tmp, u, f[j, 1], fr[j, 1], spring[i], k3)
-            for q in range(STATES):
-                tmp[q] = s[q] + h * k3[q]
-            _derivative(variant, c, tmp, u, f[j, 2], fr[j, 2], spring[i], k4)
-            for q in range(STATES):
-                s[q] += h / 6.0 * (k1[q] + 2.0 * k2[q] + 2.0 * k3[q] + k4[q])
-            _constrain(variant, c, s)
+        integrate_rig(variant, coeffs[i], state[i], command[i], f, fr, spring[i], h,
+                      substeps)
+
+
+@numba.njit(cache=True)
+def truth_rig(variant, c, s, u, force, force_rate, spring, out, i):
+    """Column `i` of `out` (rows in `ServoCylinder.TRUTH_ROWS` order) from one rig's state
+    `s` and command `u`."""
+    _, d1, d2, _, _ = _derivative(variant, c, s[0], s[1], s[2], s[3], s[4], u, force,
+                                  force_rate, spring)
+    m, bp, ap = c[_M], c[_BP], c[_AP]
+    if variant == PHYSICAL:
+        out[0, i], out[1, i], out[3, i] = s[1], d1, s[2]
+        out[2, i] = (ap * d2 - bp * d1 - spring * s[1] - force_rate) / m
+    else:
+        out[0, i], out[1, i], out[2, i] = s[1], s[2], d2
+        out[3, i] = (m * s[2] + bp * s[1] + spring * s[0] + force) / ap
+    out[4, i] = -force_rate / m - 4.0 * c[_BETA] / c[_VOL] * c[_CT] * force / m
+    out[5, i] = s[0]
+    out[6, i] = u
+    out[7, i] = _spool(c, s[3], u)
 
 
 @numba.njit(cache=True)
 def _truth(variant, coeffs, state, u, force, force_rate, spring, out):
     """Rows of `out` in `ServoCylinder.TRUTH_ROWS` order."""
-    deriv = np.empty(STATES)
     for i in range(state.shape[0]):
-        c = coeffs[i]
-        s = state[i]
-        _derivative(variant, c, s, u[i], force, force_rate, spring[i], deriv)
-        m, bp, ap = c[_M], c[_BP], c[_AP]
-        if variant == PHYSICAL:
-            out[0, i], out[1, i], out[3, i] = s[1], deriv[1], s[2]
-            out[2, i] = (ap * deriv[2] - bp * deriv[1] - spring[i] * s[1] - force_rate) / m
-        else:
-            out[0, i], out[1, i], out[2, i] = s[1], s[2], deriv[2]
-            out[3, i] = (m * s[2] + bp * s[1] + spring[i] * s[0] + force) / ap
-        out[4, i] = -force_rate / m - 4.0 * c[_BETA] / c[_VOL] * c[_CT] * force / m
-        out[5, i] = s[0]
-        out[6, i] = u[i]
-        out[7, i] = _spool(c, s, u[i])
+        truth_rig(variant, coeffs[i], state[i], u[i], force, force_rate, spring[i], out, i)
 
 
 @dataclass
@@ -225,8 +249,8 @@ class ServoCylinder:
         self.params = [params] if isinstance(params, PlantParams) else list(params)
         self.variant = variant
         self.substeps = int(substeps)
-        self._variant_id = MODEL_VARIANTS[variant]
-        self._coeffs = np.array([[getattr(p, f) for f in _COEFF_FIELDS] for p in self.params])
+        self.variant_id = MODEL_VARIANTS[variant]
+        self.coeffs = np.array([[getattr(p, f) for f in _COEFF_FIELDS] for p in self.params])
         self.schedule = LoadSchedule(load, [p.spring_stiffness_n_per_m for p in self.params])
         if variant == "third_order":
             if self.schedule.has_step:
@@ -235,7 +259,7 @@ class ServoCylinder:
             if any(p.has_realism_options for p in self.params):
                 raise PlantError("valve dynamics, stroke limit, null leakage and end stops "
                                  "need variant physical")
-        self._harmonics = self.schedule.harmonics()
+        self.harmonics = self.schedule.harmonics()
         self.batch = len(self.params)
         self.reset()
 
@@ -244,19 +268,19 @@ class ServoCylinder:
         self.t = t
         self.state = np.zeros((self.batch, STATES))
         self.state[:, 0] = position_m
-        if self._variant_id == PHYSICAL:
+        if self.variant_id == PHYSICAL:
             force = self.schedule.load_force(t) + self.schedule.disturbance_force(t)
             spring = self.schedule.spring(t)
-            self.state[:, 2] = (force + spring * position_m) / self._coeffs[:, _AP]
+            self.state[:, 2] = (force + spring * position_m) / self.coeffs[:, _AP]
         self.command = np.zeros(self.batch)
         self.rejected_commands = np.zeros(self.batch, dtype=np.int64)
 
     def step(self, command: np.ndarray | float, dt: float) -> None:
         """Hold `command` (normalised, [-1, 1]) for `dt` seconds and integrate."""
-        _integrate(self._variant_id, self._coeffs, self.state, as_batch(command, self.batch),
+        _integrate(self.variant_id, self.coeffs, self.state, as_batch(command, self.batch),
                    self.command, self.rejected_commands, self.t, dt, self.substeps,
                    self.schedule.load_force(self.t), self.schedule.spring(self.t),
-                   *self._harmonics)
+                   *self.harmonics)
         self.t += dt
 
     @property
@@ -272,8 +296,8 @@ class ServoCylinder:
         """True signals now as an (8, N) array in `TRUTH_ROWS` order (written into `out`)."""
         t, sched = self.t, self.schedule
         out = np.empty((len(self.TRUTH_ROWS), self.batch)) if out is None else out
-        force, force_rate = external_force(t, sched.load_force(t), *self._harmonics)
-        _truth(self._variant_id, self._coeffs, self.state, self.command, force, force_rate,
+        force, force_rate = external_force(t, sched.load_force(t), *self.harmonics)
+        _truth(self.variant_id, self.coeffs, self.state, self.command, force, force_rate,
                sched.spring(t), out)
         return out
 

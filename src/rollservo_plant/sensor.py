@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import math
-
-from collections import deque
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from rollservo_core.params import spec
@@ -28,8 +27,32 @@ class SensorParams:
         return math.hypot(self.noise_std_m, self.quantisation_m / math.sqrt(12.0))
 
 
+@numba.njit(cache=True)
+def sense_row(x, noise, quantisation, delayed, k, i):
+    """Measurement k of rig `i` from its true position `x` (m): x + `noise`, rounded to
+    `quantisation` (0: none), delayed by ``delayed.shape[0]`` samples through the ring
+    `delayed` (D, N) (sample 0 fills it: the cylinder was at rest there before)."""
+    y = x + noise
+    if quantisation > 0.0:
+        y = np.rint(y / quantisation) * quantisation
+    depth = delayed.shape[0]
+    if depth:
+        if k == 0:
+            delayed[:, i] = y
+        slot = k % depth
+        y, delayed[slot, i] = delayed[slot, i], y
+    return y
+
+
+@numba.njit(cache=True)
+def _sense_batch(x, noise, quantisation, delayed, k, out):
+    for i in range(x.shape[0]):
+        out[i] = sense_row(x[i], noise[i], quantisation, delayed, k, i)
+
+
 class PositionSensor:
-    """Measures a batch of true positions. The same seed gives bit-identical samples."""
+    """Measures a batch of true positions (`sense_row`). The same seed gives bit-identical
+    samples."""
 
     def __init__(self, params: SensorParams, seed: int) -> None:
         self.params = params
@@ -44,25 +67,38 @@ class PositionSensor:
         self._rng = np.random.default_rng(self.seed)
         self._noise = np.empty((0, 0))
         self._next = 0
-        self._delayed: deque[np.ndarray] = deque()
+        self.k = 0
+        self._delayed = np.empty((self.params.delay_samples, 0))
+
+    def noise(self, samples: int, batch: int) -> np.ndarray:
+        """The noise of the next `samples` measurements, (samples, batch), m (zeros without
+        noise); `measure` takes its noise from here, so both see one stream."""
+        if self.params.noise_std_m <= 0.0:
+            return np.zeros((samples, batch))
+        parts = []
+        while samples > 0:
+            if self._next >= len(self._noise) or self._noise.shape[1] != batch:
+                self._noise = self._rng.normal(0.0, self.params.noise_std_m,
+                                               size=(self._BLOCK, batch))
+                self._next = 0
+            take = min(samples, len(self._noise) - self._next)
+            parts.append(self._noise[self._next:self._next + take])
+            self._next += take
+            samples -= take
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+    def delay_ring(self, batch: int) -> np.ndarray:
+        """The transducer's delay ring (D, batch) that `sense_row` reads and writes."""
+        if self._delayed.shape[1] != batch:
+            self._delayed = np.zeros((self.params.delay_samples, batch))
+        return self._delayed
 
     def measure(self, position_m: np.ndarray) -> np.ndarray:
         """Measured positions, m."""
-        y = np.array(position_m, dtype=float)
-        if self.params.noise_std_m > 0.0:
-            if self._next >= len(self._noise) or self._noise.shape[1:] != y.shape:
-                self._noise = self._rng.normal(0.0, self.params.noise_std_m,
-                                               size=(self._BLOCK, *y.shape))
-                self._next = 0
-            y += self._noise[self._next]
-            self._next += 1
-        q = self.params.quantisation_m
-        if q > 0.0:
-            y = np.round(y / q) * q
-        delay = self.params.delay_samples
-        if delay:
-            if not self._delayed:  # start as if the cylinder had been at rest there
-                self._delayed.extend(y.copy() for _ in range(delay))
-            self._delayed.append(y)
-            y = self._delayed.popleft()
+        x = np.asarray(position_m, dtype=float)
+        batch = x.shape[0]
+        y = np.empty(batch)
+        _sense_batch(x, self.noise(1, batch)[0], self.params.quantisation_m,
+                     self.delay_ring(batch), self.k, y)
+        self.k += 1
         return y

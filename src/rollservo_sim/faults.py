@@ -73,3 +73,21 @@ class TimingFaults:
             return False
         i = self._load(k)
         return bool(self._missed[i])
+
+    def schedule(self, start: int, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """`late` and `missed` of samples start .. start + count - 1 as arrays ((count,)
+        int64 and bool), for compiled code."""
+        late = np.zeros(count, dtype=np.int64)
+        missed = np.zeros(count, dtype=np.bool_)
+        if not self.params.active:
+            return late, missed
+        k = start
+        while k < start + count:
+            i = self._load(k)
+            take = min(self.BLOCK - i, start + count - k)
+            if self.params.late_command_fraction:
+                late[k - start:k - start + take] = self._late[i:i + take]
+            if self.params.missed_sample_fraction:
+                missed[k - start:k - start + take] = self._missed[i:i + take]
+            k += take
+        return late, missed

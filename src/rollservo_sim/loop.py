@@ -30,6 +30,7 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
+import numba
 import numpy as np
 
 from rollservo_controller.controllers import Controller, coast, make_controller
@@ -81,6 +82,24 @@ def disturbance_residual(known_model: Sequence[float], *, jerk, command, positio
     return jerk - b0 * command - a1 * position - a2 * velocity - a3 * acceleration
 
 
+@numba.njit(cache=True)
+def choose_command(wanted, held, samples, arrivals):
+    """Which answer the plant holds over [t_k, t_(k+1)]: the newest in (held, wanted]
+    that has arrived by now (ring slot j % ANSWERS_KEPT holds sample ``samples`` arriving
+    at sample ``arrivals``: j plus its lateness). Returns (sample to hold, 1 if that is
+    not the wanted one (a stale command), 1 if the wanted one is here but made late)."""
+    stop = max(held, wanted - ANSWERS_KEPT, -1)
+    chosen = held
+    for j in range(wanted, stop, -1):
+        slot = j % ANSWERS_KEPT
+        if samples[slot] == j and arrivals[slot] <= wanted:
+            chosen = j
+            break
+    if wanted < 0 or chosen == wanted:
+        return chosen, 0, 0
+    return chosen, 1, 1 if samples[wanted % ANSWERS_KEPT] == wanted else 0
+
+
 class PlantLoop:
     """Plant half of the loop: model, sensor, command-delay buffer, late-command faults.
 
@@ -115,7 +134,9 @@ class PlantLoop:
         self.held_u = np.zeros(self.batch)
         self.stale_commands = 0
         self.injected_late_commands = 0
-        self._answers: list[tuple[int, np.ndarray | None]] = [(-1, None)] * ANSWERS_KEPT
+        self._samples = np.full(ANSWERS_KEPT, -1, dtype=np.int64)
+        self._arrivals = np.zeros(ANSWERS_KEPT, dtype=np.int64)
+        self._values = np.zeros((ANSWERS_KEPT, self.batch))
 
     def measure(self, truth: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Sample k: the truth rows (`ServoCylinder.TRUTH_ROWS`, (8, N), written into
@@ -131,12 +152,15 @@ class PlantLoop:
         """Keep the controller's answer to sample `j` (0 <= j <= k); False if refused."""
         if not 0 <= j <= self.k or self.faults.missed(j):
             return False
-        self._answers[j % ANSWERS_KEPT] = (j, as_batch(u, self.batch).copy())
+        slot = j % ANSWERS_KEPT
+        self._samples[slot] = j
+        self._arrivals[slot] = j + self.faults.late(j)
+        self._values[slot] = as_batch(u, self.batch)
         return True
 
     def has_answer(self, j: int) -> bool:
         """The answer to sample `j` is here (whether or not it counts as late)."""
-        return self._answers[j % ANSWERS_KEPT][0] == j
+        return self._samples[j % ANSWERS_KEPT] == j
 
     @property
     def wanted_sample(self) -> int:
@@ -149,19 +173,14 @@ class PlantLoop:
         return j < 0 or not self.expects_answer(j) or self.has_answer(j)
 
     def _choose(self) -> None:
-        """Hold the newest answer in (held, wanted] that has arrived by now: an answer to j
-        that is ``faults.late(j)`` periods late counts from sample j + late."""
-        wanted = self.wanted_sample
-        stop = max(self.held_sample, wanted - ANSWERS_KEPT, -1)
-        for j in range(wanted, stop, -1):
-            sample, u = self._answers[j % ANSWERS_KEPT]
-            if sample == j and j + self.faults.late(j) <= wanted:
-                self.held_sample, self.held_u = j, u
-                break
-        if wanted >= 0 and self.held_sample != wanted:
-            self.stale_commands += 1
-            if self.has_answer(wanted) and self.faults.late(wanted):
-                self.injected_late_commands += 1  # here, but the scenario makes it late
+        """Hold the answer `choose_command` picks; count stale and made-late commands."""
+        chosen, stale, late = choose_command(self.wanted_sample, self.held_sample,
+                                             self._samples, self._arrivals)
+        if chosen != self.held_sample:
+            self.held_sample = chosen
+            self.held_u = self._values[chosen % ANSWERS_KEPT].copy()
+        self.stale_commands += stale
+        self.injected_late_commands += late
 
     def advance(self, *, de_energised: bool = False) -> np.ndarray:
         """Integrate [t_k, t_(k+1)] with the chosen command (u = 0 if `de_energised`: the

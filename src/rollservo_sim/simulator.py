@@ -1,30 +1,197 @@
 """Offline closed loop without middleware: the two halves of `rollservo_sim.loop`
-connected directly, one control period per iteration, as fast as the host allows."""
+connected directly, compiled as one loop per controller kind.
+
+Per sample k and rig, in this order (the loop the ROS nodes run over topics, where
+`PlantLoop` and `ControllerLoop` call the same kernels one sample at a time):
+
+1. `PlantLoop.measure`: the truth (`truth_rig`) and y_k (`sense_row`);
+2. `ControllerLoop.answer`: the controller's row kernel on (y_k, aim_k, applied), or
+   `coast_row` on a sample the controller misses; the answer is delivered at once
+   (it arrives ``late[k]`` periods later);
+3. `PlantLoop.advance`: `choose_command`, `accept_command`, `integrate_rig`.
+
+Everything that does not depend on the loop's state — the reference, the aim, the sensor
+noise, the timing faults, the load forces at every RK4 stage — is computed per block of
+`BLOCK` periods before the block runs; the rigs of a batch are independent and run one
+after the other through each block.
+"""
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from typing import NamedTuple
 
+import numba
 import numpy as np
 
-from rollservo_sim.loop import (COMMAND_ROW, ControllerLoop, PlantLoop,
+from rollservo_controller.kernels import coast_row, controller_row
+from rollservo_controller.reference import reference_at, reference_data
+from rollservo_core.timeseries import TimeSeries
+from rollservo_plant.loading import after_step
+from rollservo_plant.model import (ServoCylinder, accept_command, integrate_rig,
+                                   stage_forces, truth_rig)
+from rollservo_plant.params import PlantParams
+from rollservo_plant.sensor import sense_row
+from rollservo_sim.loop import (ANSWERS_KEPT, ControllerLoop, PlantLoop, choose_command,
                                 disturbance_residual, run_metadata, sample_time)
 from rollservo_sim.scenario import Scenario
-from rollservo_core.timeseries import TimeSeries
-from rollservo_plant.model import ServoCylinder
-from rollservo_plant.params import PlantParams
+
+BLOCK = 4096
+"""Periods prepared and run per call of the compiled loop."""
+
+
+class RigState(NamedTuple):
+    """The plant half of every rig between blocks (arrays (N, ...), updated in place)."""
+
+    variant: int
+    coeffs: np.ndarray
+    state: np.ndarray
+    command: np.ndarray
+    rejected_commands: np.ndarray
+    spring_before: np.ndarray
+    spring_after: np.ndarray
+    quantisation: float
+    sensor_delay: np.ndarray
+    """(D, N) the transducer's delay ring."""
+    answer_samples: np.ndarray
+    """(N, ANSWERS_KEPT) sample index of the answer in each ring slot (-1: none)."""
+    answer_arrivals: np.ndarray
+    answer_values: np.ndarray
+    held_sample: np.ndarray
+    held_u: np.ndarray
+    stale_commands: np.ndarray
+    command_delay: int
+    period: float
+    substeps: int
+
+
+class BlockInputs(NamedTuple):
+    """What periods k0 .. k0 + n - 1 need that the loop's state does not change."""
+
+    k0: int
+    aim: np.ndarray
+    late: np.ndarray
+    missed: np.ndarray
+    spring_after: np.ndarray
+    noise: np.ndarray
+    """(N, n) sensor noise, m."""
+    force: np.ndarray
+    """(n, substeps, 3) external force at each RK4 stage, N (stage 0: at t_k)."""
+    force_rate: np.ndarray
+
+
+class BlockLog(NamedTuple):
+    """Where a block's samples go: (N, ..., n) windows of the run's arrays, rig-major so
+    each rig writes its own contiguous rows."""
+
+    truth: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    reference: np.ndarray
+    estimate: np.ndarray
+
+
+@numba.njit(cache=True)
+def _prepare(t0, n, period, substeps, step_time, force_before, force_after, amps, omegas,
+             phases, reference, k0, aim_offset, x_d, aim, spring_after, force, force_rate):
+    """Plant time t_k (accumulated as `ServoCylinder.step` does), x_d(t_k), the aim and
+    the stage forces of n periods from t0; returns the time after them."""
+    kind, offset, amplitude, omega, ref_step = reference
+    h = period / substeps
+    t = t0
+    for j in range(n):
+        tk = (k0 + j) * period
+        x_d[j] = reference_at(kind, offset, amplitude, omega, ref_step, tk)
+        aim[j] = reference_at(kind, offset, amplitude, omega, ref_step,
+                              tk + aim_offset[0] + aim_offset[1])
+        spring_after[j] = after_step(t, step_time, False, True)
+        stage_forces(t, h, substeps, after_step(t, step_time, force_before, force_after),
+                     amps, omegas, phases, force[j], force_rate[j])
+        t += period
+    return t
+
+
+@numba.njit(cache=True, nogil=True)
+def _run_block(ctrl, rigs, inputs, log, first, stop):
+    """Periods k0 .. k0 + n - 1 of rigs first .. stop - 1 (module docstring, steps 1-3);
+    runs without the GIL, so rigs can be split across threads."""
+    n = inputs.aim.shape[0]
+    h = rigs.period / rigs.substeps
+    has_estimate = ctrl.estimate.shape[1] >= 4
+    for i in range(first, stop):
+        s = rigs.state[i]
+        c = rigs.coeffs[i]
+        samples = rigs.answer_samples[i]
+        arrivals = rigs.answer_arrivals[i]
+        values = rigs.answer_values[i]
+        for j in range(n):
+            k = inputs.k0 + j
+            spring = rigs.spring_after[i] if inputs.spring_after[j] else rigs.spring_before[i]
+            truth_rig(rigs.variant, c, s, rigs.command[i], inputs.force[j, 0, 0],
+                      inputs.force_rate[j, 0, 0], spring, log.truth[i], j)
+            y = sense_row(s[0], inputs.noise[i, j], rigs.quantisation, rigs.sensor_delay,
+                          k, i)
+            if inputs.missed[j]:
+                coast_row(ctrl, i, inputs.aim[j])
+            else:
+                controller_row(ctrl, i, y, inputs.aim[j], rigs.command[i], True)
+                slot = k % ANSWERS_KEPT
+                samples[slot] = k
+                arrivals[slot] = k + inputs.late[j]
+                values[slot] = ctrl.u[i]
+            log.y[i, j] = y
+            log.u[i, j] = ctrl.u[i]
+            for q in range(4):
+                log.reference[i, q, j] = ctrl.td.out[i, q]
+            if has_estimate:
+                for q in range(4):
+                    log.estimate[i, q, j] = ctrl.estimate[i, q]
+            held, stale, _ = choose_command(k - rigs.command_delay, rigs.held_sample[i],
+                                            samples, arrivals)
+            if held != rigs.held_sample[i]:
+                rigs.held_sample[i] = held
+                rigs.held_u[i] = values[held % ANSWERS_KEPT]
+            rigs.stale_commands[i] += stale
+            accept_command(rigs.held_u[i], rigs.command, rigs.rejected_commands, i)
+            integrate_rig(rigs.variant, c, s, rigs.command[i], inputs.force[j],
+                          inputs.force_rate[j], spring, h, rigs.substeps)
+
+
+def _rig_state(plant: PlantLoop) -> RigState:
+    model, batch = plant.model, plant.batch
+    _, _, _, before, after = model.schedule.stepped()
+    return RigState(
+        model.variant_id, model.coeffs, model.state, model.command,
+        model.rejected_commands, np.ascontiguousarray(before, dtype=float),
+        np.ascontiguousarray(after, dtype=float), float(plant.sensor.params.quantisation_m),
+        plant.sensor.delay_ring(batch), np.full((batch, ANSWERS_KEPT), -1, dtype=np.int64),
+        np.zeros((batch, ANSWERS_KEPT), dtype=np.int64), np.zeros((batch, ANSWERS_KEPT)),
+        np.full(batch, -1, dtype=np.int64), np.zeros(batch), np.zeros(batch, dtype=np.int64),
+        int(plant.delay), float(plant.period_s), int(model.substeps))
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
 
 
 def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = None,
-             plants: Sequence[PlantParams] | None = None) -> list[TimeSeries]:
+             plants: Sequence[PlantParams] | None = None,
+             threads: int | None = None) -> list[TimeSeries]:
     """Run `controller` on `scenario`; one `TimeSeries` per rig.
 
-    Per sample k: `PlantLoop.measure`, `ControllerLoop.answer` (the answer goes straight
-    back with `PlantLoop.deliver`), `PlantLoop.advance` — the loop the ROS nodes run over
-    topics (`rollservo_sim.loop`). `plants` runs a batch with those parameter sets (the
-    controllers keep the nominal gains); default one nominal rig. Columns: x_d (raw
-    reference), x, y, u (the controller's command in force: the held one on a missed
-    sample), p_l, r1..r4 (TD), and with an observer z1..z4 and f (what z4 estimates).
+    The loop of the ROS nodes (`rollservo_sim.loop`), compiled (module docstring).
+    `plants` runs a batch with those parameter sets (the controllers keep the nominal
+    gains); default one nominal rig. The rigs of a batch are split over `threads` threads
+    (default `usable_cpus`; the compiled loop runs without the GIL); the results do not
+    depend on it. Columns: x_d (raw reference), x, y, u (the controller's command in
+    force: the held one on a missed sample), p_l, r1..r4 (TD), and with an observer
+    z1..z4 and f (what z4 estimates).
     """
     run = scenario.run
     T = run.control_period_s
@@ -34,40 +201,57 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
     ctrl = loop.ctrl
     batch = plant.batch
     has_eso = ctrl.estimate is not None
-    truth = np.empty((n, len(ServoCylinder.TRUTH_ROWS), batch))
+    truth = np.empty((batch, len(ServoCylinder.TRUTH_ROWS), n))
     x_d = np.empty(n)
-    y_log = np.empty((n, batch))
-    u_log = np.empty((n, batch))
-    ref_log = np.empty((n, batch, 4))
-    z_log = np.empty((n, batch, 4)) if has_eso else None
-    for k in range(n):
-        _, y = plant.measure(truth[k])
-        u = loop.answer(k, y, truth[k, COMMAND_ROW])
-        if u is not None:
-            plant.deliver(k, u)
-        x_d[k] = loop.reference(k)
-        y_log[k] = y
-        u_log[k] = ctrl.u
-        ref_log[k] = ctrl.reference
-        if has_eso:
-            z_log[k] = ctrl.estimate
-        plant.advance()
+    y_log = np.empty((batch, n))
+    u_log = np.empty((batch, n))
+    ref_log = np.empty((batch, 4, n))
+    z_log = np.empty((batch, 4 if has_eso else 0, n))
+    rigs = _rig_state(plant)
+    model = plant.model
+    step_time, force_before, force_after, _, _ = model.schedule.stepped()
+    amps, omegas, phases = model.harmonics
+    aim_offset = np.array([plant.delay * T, ctrl.reference_lead_s])
+    parts = min(batch, usable_cpus() if threads is None else max(1, int(threads)))
+    bounds = np.linspace(0, batch, parts + 1).round().astype(int)
+    t = model.t
+    with ThreadPoolExecutor(parts) as pool:
+        for k0 in range(0, n, BLOCK):
+            m = min(BLOCK, n - k0)
+            aim = np.empty(m)
+            spring_after = np.empty(m, dtype=np.bool_)
+            force = np.empty((m, rigs.substeps, 3))
+            force_rate = np.empty((m, rigs.substeps, 3))
+            t = _prepare(t, m, T, rigs.substeps, step_time, force_before, force_after,
+                         amps, omegas, phases, reference_data(scenario.reference), k0,
+                         aim_offset, x_d[k0:k0 + m], aim, spring_after, force, force_rate)
+            late, missed = plant.faults.schedule(k0, m)
+            inputs = BlockInputs(k0, aim, late, missed, spring_after,
+                                 np.ascontiguousarray(plant.sensor.noise(m, batch).T),
+                                 force, force_rate)
+            window = slice(k0, k0 + m)
+            log = BlockLog(truth[..., window], y_log[:, window], u_log[:, window],
+                           ref_log[..., window], z_log[..., window])
+            if parts == 1:
+                _run_block(ctrl.kernel, rigs, inputs, log, 0, batch)
+            else:
+                list(pool.map(lambda lo, hi: _run_block(ctrl.kernel, rigs, inputs, log,
+                                                        lo, hi), bounds[:-1], bounds[1:]))
     rows = {name: truth[:, j] for j, name in enumerate(ServoCylinder.TRUTH_ROWS)}
-    out = {"x_d": np.repeat(x_d[:, None], batch, axis=1), "x": rows["position_m"],
-           "y": y_log, "u": u_log, "p_l": rows["load_pressure_pa"]}
+    out = {"x": rows["position_m"], "y": y_log, "u": u_log,
+           "p_l": rows["load_pressure_pa"]}
     for j in range(4):
-        out[f"r{j + 1}"] = ref_log[:, :, j]
+        out[f"r{j + 1}"] = ref_log[:, j]
     if has_eso:
         for j in range(4):
-            out[f"z{j + 1}"] = z_log[:, :, j]
+            out[f"z{j + 1}"] = z_log[:, j]
         out["f"] = disturbance_residual(
             ctrl.known_model, jerk=rows["jerk_m_s3"], command=rows["command"],
             position=rows["position_m"], velocity=rows["velocity_m_s"],
             acceleration=rows["acceleration_m_s2"])
-    t = sample_time(np.arange(n), T)
-    meta = {**run_metadata(scenario, controller, duration_s=n * T), "source": "offline",
-            "stale_commands": plant.stale_commands}
-    return [TimeSeries(t, {k: v[:, i] for k, v in out.items()},
-                       {**meta, "rig": i,
-                        "rejected_commands": int(plant.model.rejected_commands[i])})
+    t_k = sample_time(np.arange(n), T)
+    meta = {**run_metadata(scenario, controller, duration_s=n * T), "source": "offline"}
+    return [TimeSeries(t_k, {"x_d": x_d, **{k: v[i] for k, v in out.items()}},
+                       {**meta, "rig": i, "stale_commands": int(rigs.stale_commands[i]),
+                        "rejected_commands": int(rigs.rejected_commands[i])})
             for i in range(batch)]

@@ -31,9 +31,9 @@ percentiles (written as null in JSON).
 Memory and speed: the draws are simulated in chunks of ``chunk`` rigs (one `simulate` call
 each), spread over ``workers`` processes (default: the usable CPUs, at most 4), and only
 per-rig metrics leave a worker, so the peak is one chunk's time series per worker (about
-25 arrays x samples x chunk x 8 bytes: ~100 MB for 10 s at 1 kHz and chunk = 50). The
-time goes into the plant's RK4 kernel (10 sub-steps per period), which is single-threaded:
-two worker processes on two cores halve the wall time.
+25 arrays x samples x chunk x 8 bytes: ~100 MB for 10 s at 1 kHz and chunk = 50). Each
+chunk is one call of the compiled closed loop (`rollservo_sim.simulator`): one thread per
+worker process, all of the usable CPUs' threads when the sweep runs in this process.
 
 Scale-out: with ``scheduler`` (a Dask distributed scheduler address, e.g.
 ``tcp://host:8786``) the same chunks are submitted as Dask tasks instead, one task per
@@ -46,6 +46,7 @@ workers need this package installed (the same version) and import it themselves.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import multiprocessing
 import os
@@ -276,12 +277,14 @@ class SweepResult:
 
 
 def _chunk_metrics(scenario: Scenario, name: str, duration: float,
-                   plants: Sequence[PlantParams], simulate_fn: Callable[..., Any] | None
-                   ) -> tuple[np.ndarray, float]:
+                   plants: Sequence[PlantParams], simulate_fn: Callable[..., Any] | None,
+                   threads: int | None = 1) -> tuple[np.ndarray, float]:
     """(rigs, 4) array of (max |e| after settle, rms e after settle, TV, finite) and the
-    seconds it took; only these numbers leave the worker, never the time series."""
+    seconds it took; only these numbers leave the worker, never the time series.
+    `threads`: of `simulate` (1 where processes or a cluster already fill the CPUs)."""
     if simulate_fn is None:
-        from rollservo_sim.simulator import simulate as simulate_fn
+        from rollservo_sim.simulator import simulate
+        simulate_fn = functools.partial(simulate, threads=threads)
     start = time.perf_counter()
     series = simulate_fn(scenario, name, duration_s=duration, plants=plants)
     out = np.empty((len(series), 4))
@@ -331,9 +334,9 @@ def run_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int = 20
     stable_error_fraction : float
         Stability bound on max |e| after settle, as a fraction of the amplitude.
     workers : int, optional
-        Processes that simulate chunks in parallel (default `default_workers`); 1 runs
-        everything in this process. The plant kernels are single-threaded, so on the
-        2-core target two workers halve the wall time. Ignored with `scheduler`.
+        Processes that simulate chunks in parallel (default `default_workers`), one
+        thread each; 1 runs everything in this process, each chunk's rigs split over the
+        usable CPUs. Ignored with `scheduler`.
     scheduler : str, optional
         Address of a Dask distributed scheduler: run the chunks as tasks there (the
         cluster's workers) instead of local processes; results are identical.
@@ -378,7 +381,7 @@ def run_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int = 20
     elif used == 1:
         for task in tasks:
             store(task, *_chunk_metrics(scenario, task[0], duration,
-                                        plants[task[1]:task[2]], simulate_fn))
+                                        plants[task[1]:task[2]], simulate_fn, None))
     else:
         methods = multiprocessing.get_all_start_methods()
         ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")

@@ -1,0 +1,109 @@
+"""The compiled offline loop (`rollservo_sim.simulator`) is the loop of the two halves the
+ROS nodes run (`PlantLoop`, `ControllerLoop`), sample for sample, to the bit."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rollservo_controller.controllers import CONTROLLERS
+from rollservo_sim import simulator
+from rollservo_sim.loop import COMMAND_ROW, ControllerLoop, PlantLoop
+from rollservo_sim.scenario import load_scenario
+from rollservo_sim.simulator import simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def stepped_halves(scenario, controller, samples, plants=None):
+    """The loop of the nodes in Python: measure, answer (or coast), deliver, advance."""
+    plant = PlantLoop(scenario, plants)
+    loop = ControllerLoop(scenario, controller, plant.batch)
+    rows = {name: [] for name in ("x", "y", "u", "reference", "estimate", "command")}
+    for k in range(samples):
+        truth, y = plant.measure()
+        u = loop.answer(k, y, truth[COMMAND_ROW])
+        if u is not None:
+            plant.deliver(k, u)
+        rows["x"].append(truth[5].copy())
+        rows["command"].append(truth[COMMAND_ROW].copy())
+        rows["y"].append(y.copy())
+        rows["u"].append(loop.ctrl.u.copy())
+        rows["reference"].append(loop.ctrl.reference.copy())
+        if loop.ctrl.estimate is not None:
+            rows["estimate"].append(loop.ctrl.estimate[:, :4].copy())
+        plant.advance()
+    return {k: np.array(v) for k, v in rows.items()}, plant
+
+
+def faulty_scenario():
+    """Every part of the loop at once: noise, quantiser, a 2-sample transducer delay, a
+    2-period command delay, late (up to 2 periods) and missed samples, a load step."""
+    s = load_scenario("strip_entry")
+    noisy = load_scenario("timing_faults")
+    return dataclasses.replace(
+        s, run=dataclasses.replace(s.run, command_delay_periods=2, seed=5),
+        load=dataclasses.replace(s.load, step_time_s=0.25),
+        sensor=dataclasses.replace(s.sensor, noise_std_m=0.5e-6, delay_samples=2),
+        timing=dataclasses.replace(noisy.timing, late_command_fraction=0.2,
+                                   late_command_max_periods=2, missed_sample_fraction=0.05))
+
+
+@pytest.mark.parametrize("controller", CONTROLLERS)
+def test_the_compiled_loop_equals_the_halves_stepped_as_the_nodes_do(controller,
+                                                                     monkeypatch):
+    monkeypatch.setattr(simulator, "BLOCK", 37)  # cross many block boundaries
+    s = faulty_scenario()
+    n = 400
+    assert s.load.step_time_s < n * s.run.control_period_s
+    want, plant = stepped_halves(s, controller, n)
+    got = simulate(s, controller, duration_s=n * s.run.control_period_s)[0]
+    assert plant.stale_commands > 0 and plant.faults.schedule(0, n)[1].any()
+    for column, key in (("x", "x"), ("y", "y"), ("u", "u")):
+        np.testing.assert_array_equal(got[column], want[key][:, 0], err_msg=column)
+    for j in range(4):
+        np.testing.assert_array_equal(got[f"r{j + 1}"], want["reference"][:, 0, j])
+        if want["estimate"].size:
+            np.testing.assert_array_equal(got[f"z{j + 1}"], want["estimate"][:, 0, j])
+    assert got.meta["stale_commands"] == plant.stale_commands
+
+
+def test_a_batch_gives_the_same_rigs_whatever_the_thread_count():
+    s = load_scenario("load_noise")
+    plants = [dataclasses.replace(s.plant, mass_kg=s.plant.mass_kg * f)
+              for f in (0.8, 1.0, 1.3)]
+    one = simulate(s, "ntsmc_adrc", duration_s=0.3, plants=plants, threads=1)
+    three = simulate(s, "ntsmc_adrc", duration_s=0.3, plants=plants, threads=3)
+    for a, b in zip(one, three):
+        for column in a.columns:
+            np.testing.assert_array_equal(a[column], b[column], err_msg=column)
+    assert not np.array_equal(one[0]["x"], one[2]["x"])  # the rigs do differ
+
+
+def test_a_rig_of_a_batch_is_the_rig_run_alone():
+    s = load_scenario("roll_eccentricity")
+    other = dataclasses.replace(s.plant, bulk_modulus_pa=s.plant.bulk_modulus_pa * 0.7)
+    batch = simulate(s, "ladrc", duration_s=0.2, plants=[other, s.plant])
+    alone = simulate(s, "ladrc", duration_s=0.2)[0]
+    np.testing.assert_array_equal(batch[1]["x"], alone["x"])
+
+
+def _cache_dir(env):
+    code = "import os, rollservo_core; print(os.environ['NUMBA_CACHE_DIR'])"
+    return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                          text=True, check=True).stdout.strip()
+
+
+def test_compiled_kernels_are_cached_under_a_hash_of_the_source_unless_the_user_says():
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    env["PYTHONPATH"] = str(ROOT / "src")
+    import rollservo_core
+    assert _cache_dir(env) == str(rollservo_core.compiled_cache_dir())
+    assert Path(_cache_dir(env)).parent.name == "numba"
+    assert _cache_dir({**env, "NUMBA_CACHE_DIR": "/tmp/mine"}) == "/tmp/mine"
