@@ -14,21 +14,19 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-import numba  # noqa: E402
-import numpy as np  # noqa: E402
+import numba
+import numpy as np
 
-from rollservo_controller.controllers import CONTROLLERS  # noqa: E402
-from rollservo_controller.kernels import controller_row  # noqa: E402
-from rollservo_controller.reference import reference_data  # noqa: E402
-from rollservo_plant.model import integrate_rig, stage_forces  # noqa: E402
-from rollservo_sim import simulator  # noqa: E402
-from rollservo_sim.loop import ControllerLoop, PlantLoop  # noqa: E402
-from rollservo_sim.scenario import load_scenario  # noqa: E402
-from rollservo_sim.simulator import simulate, usable_cpus  # noqa: E402
+from rollservo_controller.controllers import CONTROLLERS
+from rollservo_controller.kernels import controller_row
+from rollservo_controller.reference import reference_data
+from rollservo_plant.model import integrate_rig, stage_forces
+from rollservo_sim import simulator
+from rollservo_sim.loop import ControllerLoop, PlantLoop
+from rollservo_sim.scenario import load_scenario
+from rollservo_sim.simulator import simulate, usable_cpus
 
 
 @numba.njit

@@ -4,6 +4,8 @@ position -> command round trip, measured in the plant process (``timing_dump``).
     python bench/rig_timing.py                  # 30 s, EventsExecutor, SCHED_FIFO 20,
                                                 # recorder and one echo-like reader beside
     python bench/rig_timing.py --duration 5 --executor single --rt-priority 0 --echo 0
+    python bench/rig_timing.py --foxglove       # and a Foxglove live-view client on
+                                                # every channel (run_rig.py --foxglove)
 
 Targets: >= 99.9 % of periods within 1 ms +/- 0.2 ms, round trip p99 <= 500 us (the bare
 rclpy ping-pong between two processes here: p99 364 us).
@@ -12,15 +14,42 @@ rclpy ping-pong between two processes here: p99 364 us).
 from __future__ import annotations
 
 import argparse
+import json
 import random
 import sys
 import tempfile
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
 
 from rollservo_msgs_util import topics
+from rollservo_msgs_util.foxglove_live import SUBPROTOCOL
 from rollservo_msgs_util.rig import Rig
+
+
+def foxglove_client(url: str, stop: threading.Event, counts: dict[str, int]) -> None:
+    """Subscribe to every advertised channel and count the message frames received."""
+    from websockets.sync.client import connect
+
+    with connect(url, subprotocols=[SUBPROTOCOL], open_timeout=10) as ws:
+        subscribed: set[int] = set()
+        while not stop.is_set():
+            try:
+                message = ws.recv(timeout=0.5)
+            except TimeoutError:
+                continue
+            if isinstance(message, bytes):
+                counts["messages"] += 1
+                continue
+            op = json.loads(message)
+            if op.get("op") == "advertise":
+                new = [c["id"] for c in op["channels"] if c["id"] not in subscribed]
+                ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                    {"id": cid, "channelId": cid} for cid in new]}))
+                subscribed.update(new)
+        counts["channels"] = len(subscribed)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -34,6 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--echo", type=int, default=1, metavar="N",
                    help="outside readers like `ros2 topic echo` of the position topic "
                         "(bench/echo_like.py) beside the rig")
+    p.add_argument("--foxglove", action="store_true",
+                   help="run the Foxglove live view and keep a client subscribed to every "
+                        "channel during the run")
     args = p.parse_args(argv)
     domain = args.domain_id if args.domain_id is not None else random.randint(1, 101)
     ctrl: dict[str, str] = {}
@@ -44,11 +76,23 @@ def main(argv: list[str] | None = None) -> int:
         rig = Rig(args.scenario, args.controller, domain, executor=args.executor,
                   rt_priority=args.rt_priority, log_dir=tmp,
                   plant_params={"timing_dump": str(dump)},
-                  extra_commands=[echo] * args.echo)
+                  extra_commands=[echo] * args.echo,
+                  foxglove_port=0 if args.foxglove else None)
+        stop = threading.Event()
+        client = {"messages": 0, "channels": 0}
         try:
             rig.start()
             rig.wait_ready()
+            if args.foxglove:
+                thread = threading.Thread(target=foxglove_client,
+                                          args=(rig.foxglove_url, stop, client), daemon=True)
+                thread.start()
+                started = time.monotonic()
             rig.run_for(args.duration)
+            if args.foxglove:
+                stop.set()
+                thread.join(5.0)
+                client["rate"] = client["messages"] / (time.monotonic() - started)
             entry = rig.monitor.diagnostics.get(topics.CONTROLLER_NODE)
             ctrl = entry[2] if entry else {}  # its last 1 s window while running
         finally:
@@ -62,7 +106,11 @@ def main(argv: list[str] | None = None) -> int:
     band = float(np.mean(np.abs(periods - 1000.0) <= 200.0)) * 100.0
     print(f"rig timing: {args.duration:g} s, executor {args.executor}, "
           f"rt priority {args.rt_priority}, controller {args.controller}, recorder on, "
-          f"{args.echo} echo-like reader(s) of {topics.POSITION}")
+          f"{args.echo} echo-like reader(s) of {topics.POSITION}"
+          + (", a Foxglove live-view client on every channel" if args.foxglove else ""))
+    if args.foxglove:
+        print(f"foxglove client: {client['channels']} channels, {client['messages']} "
+              f"messages, {client['rate']:.0f} msg/s")
     print(f"plant period   p50 {np.percentile(periods, 50):8.1f} us  p99 "
           f"{np.percentile(periods, 99):8.1f} us  max {periods.max():8.1f} us")
     print(f"within 1 ms +/- 0.2 ms: {band:.3f} % of {len(periods)} periods (target >= 99.9 %)")

@@ -6,11 +6,13 @@ only reorganises the closed loop (speed, layering) must leave every figure equal
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
-from reference_cases import PATH, cases, run_case
+from rollservo_sim.regression import cases, run_case
 
+PATH = Path(__file__).resolve().parent / "data" / "reference_metrics.json"
 STORED = json.loads(PATH.read_text(encoding="utf-8"))
 
 

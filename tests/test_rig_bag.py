@@ -8,6 +8,7 @@ rigs. Every wait is on discovery or on data, never a fixed sleep.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -20,6 +21,7 @@ import numpy as np
 import pytest
 import yaml
 from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 
 from rollservo_msgs_util import topics
@@ -77,6 +79,39 @@ def test_bag_opens_with_rosbags_every_message_deserialises_and_counts_match(run)
     assert meta["message_count"] == sum(counts.values())
     for topic in (*RIG_TOPICS, topics.RUN_INFO, topics.DIAGNOSTICS, "/rosout"):
         assert counts.get(topic, 0) >= 1, topic
+
+
+def _plain(value):
+    """A decoded message as nested lists and dicts of its fields, whichever decoder made
+    it (rosbags: dataclasses and numpy arrays; mcap-ros2-support: slotted objects, lists,
+    bytes)."""
+    if dataclasses.is_dataclass(value):  # rosbags also lists the type's constants
+        return {f.name: _plain(getattr(value, f.name))  # (UPPER_CASE) and __msgtype__
+                for f in dataclasses.fields(value)
+                if not (f.name.isupper() or f.name.startswith("__"))}
+    if hasattr(value, "__slots__") and not isinstance(value, (str, bytes)):
+        return {name: _plain(getattr(value, name)) for name in value.__slots__}
+    if isinstance(value, (list, tuple, np.ndarray, bytes, bytearray)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def test_foxglove_decoder_reads_every_message_to_the_values_rosbags_reads(run):
+    bag, _, _ = run
+    with AnyReader([bag]) as reader:
+        want = [(conn.topic, t, _plain(reader.deserialize(raw, conn.msgtype)))
+                for conn, t, raw in reader.messages()]
+    with open(next(bag.glob("*.mcap")), "rb") as f:
+        got = [(channel.topic, message.log_time, _plain(decoded))
+               for _, channel, message, decoded in make_reader(
+                   f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+                       log_time_order=True)]
+    assert len(got) == len(want) > 5000
+    assert sorted(got, key=repr) == sorted(want, key=repr)
+    position = next(m for topic, _, m in got if topic == topics.POSITION)
+    assert position["name"][0] == topics.POSITION_JOINT and len(position["position"]) == 2
 
 
 def test_position_holds_one_message_per_plant_tick_and_no_rig_topic_loses_any(run):

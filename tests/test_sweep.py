@@ -15,7 +15,8 @@ import pytest
 from rollservo_core.errors import ParameterError
 from rollservo_sim.scenario import load_scenario
 from rollservo_sim.sweep import (DEFAULT_UNCERTAINTY, ProgressBar, Uncertainty,
-                                 draw_factors, perturbed_plants, run_sweep, stability)
+                                 draw_factors, percentiles, perturbed_plants,
+                                 rank_correlations, run_sweep, stability)
 from rollservo_core.timeseries import TimeSeries
 from rollservo_plant.params import PlantParams
 
@@ -131,3 +132,21 @@ def test_run_rig_sweep_writes_the_summary_and_one_png_per_controller(tmp_path):
     assert summary["stable_fraction"] == 1.0
     assert (tmp_path / "no_load_sine_sweep_pid_ff.png").stat().st_size > 0
     assert "wall time" in proc.stdout and "4/4" in proc.stderr
+
+
+def test_percentiles_of_diverged_draws_are_inf_not_nan():
+    values = np.array([1.0, 2.0, np.inf, np.inf, np.nan])
+    got = percentiles(values, "e")
+    assert got == {"e_p50": np.inf, "e_p95": np.inf, "e_max": np.inf}
+    assert percentiles(np.array([3.0, 1.0, 2.0]), "e")["e_p50"] == 2.0  # a sample value
+
+
+def test_rank_correlation_does_not_depend_on_the_order_of_tied_draws():
+    rng = np.random.default_rng(3)
+    factors = rng.random((40, 2))
+    errors = np.where(factors[:, 0] > 0.5, np.inf, factors[:, 0])  # half diverged
+    order = rng.permutation(40)
+    a = rank_correlations(factors, errors, ["a", "b"])
+    b = rank_correlations(factors[order], errors[order], ["a", "b"])
+    assert a == pytest.approx(b, rel=1e-12) and a["a"] > 0.8
+    assert rank_correlations(factors, np.full(40, np.inf), ["a", "b"]) is None

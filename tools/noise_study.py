@@ -18,14 +18,13 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "src"))
-
-from rollservo_sim.noise_study import (STUDY_CONTROLLERS, STUDY_SIGMAS_M,  # noqa: E402
+from rollservo_sim.noise_study import (STUDY_CONTROLLERS, STUDY_SIGMAS_M,
                                        format_noise_budget, format_noise_table,
                                        noise_budget, plot_noise_study, run_noise_study,
                                        write_noise_study)
-from rollservo_sim.scenario import load_scenario  # noqa: E402
+from rollservo_sim.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
 
 BEGIN, END = "<!-- noise-study:begin -->", "<!-- noise-study:end -->"
 

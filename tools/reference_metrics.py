@@ -15,11 +15,10 @@ import json
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "src"))
-sys.path.insert(0, str(ROOT / "tests"))
+from rollservo_sim.regression import reference_metrics
 
-from reference_cases import PATH, reference_metrics  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
+PATH = ROOT / "tests" / "data" / "reference_metrics.json"
 
 
 def main() -> int:

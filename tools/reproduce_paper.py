@@ -10,14 +10,13 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "src"))
+from rollservo_controller.controllers import CONTROLLERS
+from rollservo_sim.metrics import compute_metrics, format_table, write_metrics_json
+from rollservo_sim.plots import plot_comparison
+from rollservo_sim.scenario import load_scenario
+from rollservo_sim.simulator import simulate
 
-from rollservo_controller.controllers import CONTROLLERS  # noqa: E402
-from rollservo_sim.metrics import compute_metrics, format_table, write_metrics_json  # noqa: E402
-from rollservo_sim.plots import plot_comparison  # noqa: E402
-from rollservo_sim.scenario import load_scenario  # noqa: E402
-from rollservo_sim.simulator import simulate  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 SCENARIOS = ("no_load_sine", "no_load_step", "load_noise", "paper_third_order",
              "roll_eccentricity", "strip_entry")

@@ -6,11 +6,11 @@ as they are; this module reads the same files for the offline simulator and the 
 
 from __future__ import annotations
 
+import importlib.resources
+import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
-
-import re
 
 import yaml
 
@@ -26,7 +26,9 @@ _ParamsLoader.add_implicit_resolver(
     re.compile(r"^[-+]?(?:\d+\.?\d*|\.\d+)[eE][-+]?\d+$"),
     list("-+0123456789."))
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
+CONFIG_DIR = Path(str(importlib.resources.files("rollservo_config")))
+"""The shipped configuration (``config/`` of the source tree, installed as the package
+``rollservo_config``): plant.yaml, controllers.yaml, scenarios/, dds/."""
 
 
 def read_params_file(path: str | Path, node_name: str | None = None) -> dict[str, Any]:

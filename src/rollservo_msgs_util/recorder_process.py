@@ -62,7 +62,7 @@ class RecorderProcess:
 
     Uses the rig's ``procs``, ``_spawn``, ``stop_process``, ``monitor``,
     ``record_dir``, ``log_dir``, ``_tmp``, ``domain_id``, ``rt_priority``,
-    ``lockstep`` and its recorder state (``recorder_result``,
+    ``lockstep``, ``foxglove_port`` and its recorder state (``recorder_result``,
     ``_recorder_lines``, ``_recorder_ready``, ``_recorder_failure``), all set
     in ``Rig.__init__``.
     """
@@ -80,6 +80,8 @@ class RecorderProcess:
                 "--rt-priority", str(max(self.rt_priority - 1, 0))]  # below the loop
         if self.lockstep:
             argv.append("--use-sim-time")
+        if self.foxglove_port is not None:
+            argv += ["--foxglove-port", str(self.foxglove_port)]
         proc = self._spawn("recorder", argv, stdout_pipe=True, stderr_path=log)
 
         def read() -> None:
@@ -90,6 +92,15 @@ class RecorderProcess:
                     self._recorder_ready.set()
             self._recorder_ready.set()  # EOF: exited (READY or not)
         threading.Thread(target=read, name="recorder-stdout", daemon=True).start()
+
+    @property
+    def foxglove_url(self) -> str | None:
+        """``ws://localhost:<port>`` of the live view, once the recorder serves it."""
+        for line in self._recorder_lines:
+            words = line.split()
+            if words[:1] == ["READY"] and "FOXGLOVE" in words:
+                return f"ws://localhost:{words[words.index('FOXGLOVE') + 1]}"
+        return None
 
     def _check_recorder_ready(self) -> None:
         """RecordingError if the recorder failed or never printed READY (`start` waited)."""

@@ -113,6 +113,9 @@ class Rig(RecorderProcess):
         Simulated time (`rollservo_msgs_util.nodes.plant`: the plant waits for each answer,
         /clock, ``use_sim_time`` on every node and in the recorder); the run equals
         ``--offline``.
+    foxglove_port : int, optional
+        Relay every recorded topic live to a Foxglove WebSocket server on this localhost
+        port (`rollservo_msgs_util.foxglove_live`; 0: any free port, see `foxglove_url`).
     """
 
     def __init__(self, scenario: str, controller: str, domain_id: int, *,
@@ -122,7 +125,8 @@ class Rig(RecorderProcess):
                  plant_params: dict[str, Any] | None = None,
                  controller_params: dict[str, Any] | None = None,
                  record_dir: str | Path | None = None,
-                 duration_s: float | None = None, lockstep: bool = False) -> None:
+                 duration_s: float | None = None, lockstep: bool = False,
+                 foxglove_port: int | None = None) -> None:
         self.scenario_name = scenario
         self.scenario = load_scenario(scenario)
         self.controller = controller
@@ -133,6 +137,7 @@ class Rig(RecorderProcess):
         self.log_dir = Path(log_dir) if log_dir else None
         self.duration_s = duration_s
         self.lockstep = bool(lockstep)
+        self.foxglove_port = foxglove_port
         sim_time = {"use_sim_time": True, "lockstep": True} if lockstep else {}
         self.plant_params = {"running": False, "start_min_position_subscribers": 2,
                              "start_min_truth_subscribers": 1, **sim_time,
@@ -433,7 +438,9 @@ def _start_and_run(rig: Rig, duration: float, stop: _StopRequest
         rig.wait_ready()
         print(f"rig ready on ROS_DOMAIN_ID={rig.domain_id}: scenario {rig.scenario.name}, "
               f"controller {rig.controller}, {duration} s"
-              + (f", recording {rig.record_dir}" if rig.keep_bag else ""), file=sys.stderr)
+              + (f", recording {rig.record_dir}" if rig.keep_bag else "")
+              + (f", Foxglove live view on {rig.foxglove_url}" if rig.foxglove_url else ""),
+              file=sys.stderr)
         return None, rig.run_for(duration, stop)
     except DomainInUseError as exc:
         print(f"run_rig.py: {exc}: run stopped", file=sys.stderr)
@@ -467,7 +474,8 @@ def run_rig(args: argparse.Namespace, *,
         rig = Rig(args.scenario, args.controller, args.domain_id, executor=args.executor,
                   rt_priority=0 if lockstep else args.rt_priority,
                   extra_commands=extra_commands, log_dir=args.log_dir,
-                  record_dir=record_dir, duration_s=duration, lockstep=lockstep)
+                  record_dir=record_dir, duration_s=duration, lockstep=lockstep,
+                  foxglove_port=getattr(args, "foxglove", None))
     except ValueError as exc:
         print(f"run_rig.py: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -59,6 +59,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
+from scipy import stats
 
 from rollservo_core.errors import ParameterError
 from rollservo_sim.metrics import compute_metrics
@@ -183,18 +184,24 @@ def stability(max_abs_error_after_settle_m: np.ndarray, finite: np.ndarray,
     return ok & (err <= stable_error_fraction * amplitude_m)
 
 
-def _percentiles(values: np.ndarray, key: str) -> dict[str, float]:
+def percentiles(values: np.ndarray, key: str) -> dict[str, float]:
+    """p50, p95 and max; a percentile is a value of the sample (the inverted CDF), never an
+    interpolation, so diverged draws (inf) give inf, not nan between two infs."""
     v = np.where(np.isfinite(values), values, np.inf)
-    return {f"{key}_p50": float(np.percentile(v, 50)),
-            f"{key}_p95": float(np.percentile(v, 95)),
+    p50, p95 = np.percentile(v, [50, 95], method="inverted_cdf")
+    return {f"{key}_p50": float(p50), f"{key}_p95": float(p95),
             f"{key}_max": float(np.max(v))}
 
 
-def _rank(values: np.ndarray) -> np.ndarray:
-    order = np.argsort(values, kind="stable")
-    ranks = np.empty(len(values))
-    ranks[order] = np.arange(len(values))
-    return ranks
+def rank_correlations(factors: np.ndarray, errors: np.ndarray, names: Sequence[str]
+                      ) -> dict[str, float] | None:
+    """Spearman rank correlation of each factor column with the errors (inf for a diverged
+    draw; ties share their average rank, so the result does not depend on draw order);
+    None when the errors do not vary or there are fewer than 3 draws."""
+    if len(errors) < 3 or len(np.unique(errors)) < 2:
+        return None
+    return {name: float(stats.spearmanr(factors[:, j], errors).statistic)
+            for j, name in enumerate(names)}
 
 
 @dataclass
@@ -226,13 +233,13 @@ class SweepResult:
         out: dict[str, Any] = {"draws": self.draws,
                                "stable_fraction": float(np.mean(r.stable)),
                                "finite_fraction": float(np.mean(r.finite))}
-        out.update(_percentiles(r.max_abs_error_after_settle_m,
+        out.update(percentiles(r.max_abs_error_after_settle_m,
                                 "max_abs_error_after_settle_m"))
         if amp:
-            out.update(_percentiles(100.0 * r.max_abs_error_after_settle_m / amp,
+            out.update(percentiles(100.0 * r.max_abs_error_after_settle_m / amp,
                                     "max_abs_error_after_settle_pct"))
-        out.update(_percentiles(r.rms_error_after_settle_m, "rms_error_after_settle_m"))
-        out.update(_percentiles(r.control_tv_per_s, "control_tv_per_s"))
+        out.update(percentiles(r.rms_error_after_settle_m, "rms_error_after_settle_m"))
+        out.update(percentiles(r.control_tv_per_s, "control_tv_per_s"))
         worst = int(np.argmax(np.where(np.isfinite(r.max_abs_error_after_settle_m),
                                        r.max_abs_error_after_settle_m, np.inf)))
         out["worst_draw"] = {"index": worst, **{u.name: float(self.factors[worst, j])
@@ -240,11 +247,10 @@ class SweepResult:
         # Spearman rank correlation of each factor with the error: which uncertainty hurts
         err = np.where(np.isfinite(r.max_abs_error_after_settle_m),
                        r.max_abs_error_after_settle_m, np.inf)
-        if self.draws > 2 and np.ptp(_rank(err)) > 0:
-            re = _rank(err)
-            out["error_rank_correlation"] = {
-                u.name: float(np.corrcoef(_rank(self.factors[:, j]), re)[0, 1])
-                for j, u in enumerate(self.uncertainty)}
+        correlation = rank_correlations(self.factors, err,
+                                        [u.name for u in self.uncertainty])
+        if correlation is not None:
+            out["error_rank_correlation"] = correlation
         out["compute_time_s"] = r.compute_time_s
         out["rig_seconds_per_compute_s"] = (self.draws * self.duration_s / r.compute_time_s
                                             if r.compute_time_s > 0 else math.nan)

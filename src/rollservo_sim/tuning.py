@@ -23,7 +23,7 @@ The procedure (the same for ``ntsmc_adrc``, ``ntsmc_adrc_paper``, ``ntsmc``, ``p
    of 0.1 % of the amplitude), chosen before any run. A mean, not a max, over scenarios:
    a scenario whose error does not depend on a controller's searched gains (e.g. the
    valve case of ``ntsmc_adrc``, which has its own valve-case gains) must not mask the
-   others. The module defaults of `tune` (6 / 24) are for tests; ``tools/tune.py`` uses
+   others. The module defaults of `tune` (6 / 24) are for tests; ``rollservo-tune`` uses
    ``n_init = 8``, ``max_evaluations = 30``, seed 0. A candidate is **feasible** only if
    on every rig all samples are finite, max |e| after settle <= 50 % of the amplitude and
    |u| >= 0.99 on at most 5 % of the samples after settle (no bang-bang); infeasible
@@ -33,7 +33,7 @@ The procedure (the same for ``ntsmc_adrc``, ``ntsmc_adrc_paper``, ``ntsmc``, ``p
    (pattern) search from the best point (step 1/4 of the box, halved on failure, down to
    1/32), within ``max_evaluations``. Bounds are never left.
 6. **Decision**: the tuned values are written only if they are feasible and lower J than
-   the configured values by at least 1 %; `tools/tune.py` then re-runs the evaluation
+   the configured values by at least 1 %; `rollservo-tune` then re-runs the evaluation
    scenarios and prints before/after, so a tuned result that is worse there is visible.
 """
 

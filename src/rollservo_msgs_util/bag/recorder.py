@@ -31,7 +31,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import rclpy
 from rclpy.context import Context
@@ -46,6 +46,9 @@ from rollservo_msgs_util.bag.msgdefs import get_message_class, message_definitio
 from rollservo_msgs_util.bag.qos import QosProfile
 from rollservo_msgs_util.bag.writer import Rosbag2McapWriter
 from rollservo_msgs_util.realtime import LoopRealtime, lock_memory
+
+if TYPE_CHECKING:
+    from rollservo_msgs_util.foxglove_live import FoxgloveRelay
 
 NODE_NAME = "rollservo_bag_recorder"
 _DRAIN_QUIET_S = 0.05
@@ -130,6 +133,11 @@ class Recorder:
         (`rollservo_msgs_util.realtime`), so that DDS keeps acknowledging every sample into
         the deep queues while the Python thread (normal scheduler) writes; with a
         writer's history of 1 s, a starved reception thread lost seconds of data.
+    use_sim_time : bool
+        Log times from /clock (lockstep) instead of the receive time.
+    live : FoxgloveRelay, optional
+        Also relay every recorded message, raw, to this Foxglove server
+        (`rollservo_msgs_util.foxglove_live`).
 
     Examples
     --------
@@ -150,6 +158,7 @@ class Recorder:
         flush_interval_s: float = 0.5,
         rt_priority: int = 0,
         use_sim_time: bool = False,
+        live: FoxgloveRelay | None = None,
     ) -> None:
         try:
             self._exclude = re.compile(exclude) if exclude else None
@@ -169,6 +178,7 @@ class Recorder:
         self._recorded: dict[str, _Recorded] = {}
         self._skipped: set[str] = set()
         self._node: Node | None = None
+        self._live = live
 
     @property
     def bag_dir(self) -> Path:
@@ -291,6 +301,8 @@ class Recorder:
                     self._sim_time_ns = max(self._sim_time_ns, _clock_ns(data))
                 received = self._sim_time_ns
             self.writer.write(topic, data, received, sent)
+            if self._live is not None:
+                self._live.log(topic, data, received)
         taken = len(batch)
         return taken
 
@@ -330,6 +342,8 @@ class Recorder:
         offers = [e.qos_profile for e in endpoints]
         self.writer.add_topic(topic, type_name, [qos_from_rclpy(q) for q in offers],
                               type_hash=type_hash, message_definition_text=definition)
+        if self._live is not None:
+            self._live.add_topic(topic, type_name, definition)
         qos = request_for_offers(offers, self._depth)
         self._recorded[topic] = _Recorded(topic, type_name, msg_class, qos,
                                           self._subscribe(topic, msg_class, qos))

@@ -1,10 +1,11 @@
-"""The scenario x controller runs pinned by `test_reference_metrics.py` and written by
-`tools/reference_metrics.py` (one definition for both)."""
+"""The regression reference: the kept offline metrics of every shipped scenario x
+controller, pinned by ``tests/test_reference_metrics.py`` and stored by
+``tools/reference_metrics.py`` in ``tests/data/reference_metrics.json`` (one definition
+for both)."""
 
 from __future__ import annotations
 
 import math
-from pathlib import Path
 from typing import Any
 
 from rollservo_controller.controllers import CONTROLLERS
@@ -12,7 +13,6 @@ from rollservo_sim.metrics import compute_metrics
 from rollservo_sim.scenario import list_scenarios, load_scenario
 from rollservo_sim.simulator import simulate
 
-PATH = Path(__file__).resolve().parent / "data" / "reference_metrics.json"
 KEYS = ("max_abs_error_m", "rms_error_m", "max_abs_error_after_settle_m",
         "rms_error_after_settle_m", "control_tv_per_s", "max_abs_command",
         "settle_time_s", "overshoot", "max_abs_error_after_load_step_m",

@@ -1,4 +1,3 @@
-#!/usr/bin/env python3
 """Tune every controller the same way and write the tuned gains into config/controllers.yaml.
 
 The procedure is `rollservo_sim.tuning` (module docstring): 1-3 bandwidth-type gains per
@@ -11,9 +10,9 @@ feasible and lower the objective by >= 1 %. Afterwards the evaluation scenarios 
 the configured ("before") and tuned ("after") gains and both are printed, so a tuned result
 that is worse on them is visible.
 
-    python tools/tune.py                       # all controllers, write config/controllers.yaml
-    python tools/tune.py --controller ladrc    # one controller
-    python tools/tune.py --dry-run             # search and report, write nothing
+    rollservo-tune                       # all controllers, write config/controllers.yaml
+    rollservo-tune --controller ladrc    # one controller
+    rollservo-tune --dry-run             # search and report, write nothing
 """
 
 from __future__ import annotations
@@ -26,16 +25,14 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "src"))
-
-from rollservo_controller.controllers import CONTROLLERS  # noqa: E402
-from rollservo_core.errors import ConfigError, ParameterError  # noqa: E402
-from rollservo_sim.metrics import compute_metrics, write_metrics_json  # noqa: E402
-from rollservo_sim.scenario import load_scenario  # noqa: E402
-from rollservo_sim.simulator import simulate  # noqa: E402
+from rollservo_controller.controllers import CONTROLLERS
+from rollservo_core.config import CONFIG_DIR
+from rollservo_core.errors import ConfigError, ParameterError
+from rollservo_sim.metrics import compute_metrics, write_metrics_json
+from rollservo_sim.scenario import load_scenario
+from rollservo_sim.simulator import simulate
 from rollservo_sim.tuning import (TUNABLE, TUNING_SCENARIOS, Objective, format_value, tune,
-                                  write_tuned_values)  # noqa: E402
+                                  write_tuned_values)
 
 EVALUATION_SCENARIOS = ("no_load_sine", "no_load_step", "load_noise", "roll_eccentricity",
                         "strip_entry")
@@ -62,11 +59,11 @@ def _cell(m: dict, key: str, scale: float = 1.0) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__,
+    parser = argparse.ArgumentParser(prog="rollservo-tune", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--controller", default="all",
                         help=f"one of {', '.join(CONTROLLERS)}, or all (default)")
-    parser.add_argument("--config", type=Path, default=ROOT / "config" / "controllers.yaml",
+    parser.add_argument("--config", type=Path, default=CONFIG_DIR / "controllers.yaml",
                         help="controllers params file to start from and write into")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-evals", type=int, default=30,

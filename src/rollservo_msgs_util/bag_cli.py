@@ -1,0 +1,263 @@
+"""Command line ``rollservo-bag record|replay|info|report ...`` (also
+``python -m rollservo_msgs_util``).
+
+Exit codes: 0 success (also after SIGINT/SIGTERM), 2 error (one ``error: ...`` line on
+stderr, no traceback; argparse usage errors also exit 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+import warnings
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+from rollservo_msgs_util import MAX_DOMAIN_ID
+from rollservo_msgs_util.bag.errors import BagError
+from rollservo_msgs_util.lifeline import die_with_launcher
+
+EXIT_OK = 0
+EXIT_ERROR = 2
+
+
+def _domain_id(text: str) -> int:
+    value = int(text)
+    if not 0 <= value <= MAX_DOMAIN_ID:
+        raise argparse.ArgumentTypeError(f"domain id must be 0..{MAX_DOMAIN_ID}, got {value}")
+    return value
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="rollservo-bag",
+                                     description="rosbag2-compatible MCAP bags")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    rec = sub.add_parser("record", help="record every topic of a ROS domain",
+                         description="Record every topic of the domain (also ones appearing "
+                         "later) until SIGINT/SIGTERM. Prints 'READY <bag dir>' when "
+                         "recording and 'SAVED <bag dir> <n> messages' on exit.")
+    rec.add_argument("--output", "-o", required=True, help="bag directory to create")
+    rec.add_argument("--domain-id", type=_domain_id, help="ROS domain id (default ROS_DOMAIN_ID)")
+    rec.add_argument("--exclude", metavar="REGEX", help="do not record topics matching REGEX "
+                     "(re.search)")
+    rec.add_argument("--compression", choices=["auto", "zstd", "lz4", "none"], default="auto",
+                     help="chunk compression (default: zstd if available)")
+    rec.add_argument("--summary-json", metavar="FILE", type=Path,
+                     help="on exit write bag path, per-topic counts and status to FILE")
+    rec.add_argument("--queue-depth", type=int, default=1000,
+                     help="subscription queue depth in messages (default 1000)")
+    rec.add_argument("--discovery-interval", type=float, default=0.5, metavar="S",
+                     help="graph polling period in s (default 0.5)")
+    rec.add_argument("--rt-priority", type=int, default=0, choices=range(0, 99),
+                     metavar="0..98",
+                     help="SCHED_FIFO priority of the Fast DDS reception threads only "
+                          "(0: normal scheduler; the Python writer thread always is)")
+    rec.add_argument("--use-sim-time", action="store_true",
+                     help="log times from the recorded /clock (simulated time), as "
+                          "rosbag2's --use-sim-time")
+    rec.add_argument("--foxglove-port", type=int, metavar="PORT",
+                     help="also relay every recorded message to a Foxglove WebSocket "
+                          "server on localhost:PORT (0: any free port)")
+    rec.add_argument("--flush-interval", type=float, default=0.5, metavar="S",
+                     help="longest time recorded messages stay in memory only, s "
+                          "(default 0.5; what a kill -9 can lose on top of the "
+                          "recorder's backlog)")
+
+    play = sub.add_parser("replay", help="republish a bag",
+                          description="Republish recorded messages with recorded timing/QoS.")
+    play.add_argument("bag", help="bag directory or .mcap file")
+    play.add_argument("--rate", type=float, default=1.0, help="speed factor (default 1)")
+    play.add_argument("--loop", action="store_true", help="repeat until SIGINT")
+    play.add_argument("--topics", nargs="+", metavar="TOPIC", help="only these topics")
+    play.add_argument("--clock", action="store_true", help="publish /clock from bag time")
+    play.add_argument("--clock-hz", type=float, default=100.0, help="/clock rate (default 100)")
+    play.add_argument("--domain-id", type=_domain_id, help="ROS domain id (default ROS_DOMAIN_ID)")
+    play.add_argument("--wait-for-subscribers", action="store_true",
+                      help="start only when every replayed topic (and /clock) has a subscriber")
+    play.add_argument("--queue-depth", type=int, default=1000,
+                      help="publisher queue depth in messages (default 1000)")
+
+    info = sub.add_parser("info", help="summarise a bag (like ros2 bag info)")
+    info.add_argument("bag", help="bag directory or .mcap file")
+
+    rep = sub.add_parser("report", help="metrics and figures of a recorded rig run",
+                         description="Metrics of a rig bag (the same conversion and metrics "
+                         "as run_rig.py's live output), message loss per rig topic, loop "
+                         "period and round-trip latency; optional PNG figures.")
+    rep.add_argument("bag", help="bag directory or .mcap file")
+    rep.add_argument("--plots", metavar="DIR", type=Path,
+                     help="write tracking, error, control, disturbance, loop-period and "
+                          "round-trip PNGs to DIR")
+    rep.add_argument("--metrics-json", metavar="FILE", type=Path,
+                     help="write the metrics as JSON (same keys as run_rig.py)")
+    rep.add_argument("--duration", type=float, metavar="S",
+                     help="only samples before S s (default: the run's duration from run_info)")
+    return parser
+
+
+def _size(n: int) -> str:
+    value = float(n)
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if value < 1024 or unit == "GiB":
+            return f"{value:.0f} {unit}" if unit == "B" else f"{value:.1f} {unit}"
+        value /= 1024
+    raise AssertionError("unreachable")
+
+
+def _stamp(ns: int) -> str:
+    when = datetime.fromtimestamp(ns / 1e9)
+    return f"{when.strftime('%b %e %Y %H:%M:%S')}.{when.microsecond // 1000:03d} ({ns / 1e9:.3f})"
+
+
+def _info(args: argparse.Namespace) -> int:
+    from rollservo_msgs_util.bag.reader import BagReader
+
+    bag = BagReader(args.bag)
+    start, end = bag.start_time_ns, bag.end_time_ns
+    label = "Files:"
+    lines = []
+    for path in bag.files:
+        lines.append(f"{label:<19}{path.name}")
+        label = ""
+    lines += [
+        f"{'Bag size:':<19}{_size(bag.size_bytes)}",
+        f"{'Storage id:':<19}mcap",
+        f"{'ROS Distro:':<19}{(bag.metadata or {}).get('ros_distro', 'unknown')}",
+        f"{'Duration:':<19}{((end - start) if start is not None else 0) / 1e9:.3f}s",
+    ]
+    if start is not None:
+        lines += [f"{'Start:':<19}{_stamp(start)}", f"{'End:':<19}{_stamp(end)}"]
+    lines.append(f"{'Messages:':<19}{bag.message_count}")
+    if bag.truncated:
+        lines.append(f"{'Truncated:':<19}yes (read up to the last complete chunk)")
+    label = "Topic information:"
+    for topic in sorted(bag.topics.values(), key=lambda t: t.name):
+        lines.append(f"{label:<19}Topic: {topic.name} | Type: {topic.type} | "
+                     f"Count: {topic.message_count} | "
+                     f"Serialization Format: {topic.serialization_format}")
+        label = ""
+    if not bag.topics:
+        lines.append(label)
+    print("\n".join(lines))
+    return EXIT_OK
+
+
+def _write_summary(path: Path | None, summary: dict[str, Any]) -> None:
+    if path is None:
+        return
+    try:
+        path.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    except OSError as err:
+        print(f"error: cannot write summary {path}: {err.strerror}", file=sys.stderr)
+
+
+def _record(args: argparse.Namespace) -> int:
+    from rollservo_msgs_util.bag.recorder import Recorder
+
+    live = None
+    if args.foxglove_port is not None:
+        from rollservo_msgs_util.foxglove_live import FoxgloveRelay
+
+        try:
+            live = FoxgloveRelay(args.foxglove_port)
+        except Exception as err:  # foxglove-sdk raises its own (e.g. port in use)
+            raise BagError(f"cannot start the Foxglove server on port "
+                           f"{args.foxglove_port}: {err}") from None
+    recorder = Recorder(args.output, domain_id=args.domain_id, exclude=args.exclude,
+                        compression=args.compression, queue_depth=args.queue_depth,
+                        discovery_interval_s=args.discovery_interval,
+                        flush_interval_s=args.flush_interval,
+                        rt_priority=args.rt_priority, use_sim_time=args.use_sim_time,
+                        live=live)
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, lambda *_: recorder.request_stop())
+    die_with_launcher()  # SIGTERM (the bag is closed) when the launcher is gone
+    ready = f"READY {recorder.bag_dir}" + (f" FOXGLOVE {live.port}" if live else "")
+    try:
+        recorder.run(on_ready=lambda: _say(ready))
+    except BagError as err:
+        _write_summary(args.summary_json, {**recorder.summary(), "status": "error",
+                                           "error": str(err)})
+        raise
+    finally:
+        if live is not None:
+            live.close()
+    summary = recorder.summary()
+    _write_summary(args.summary_json, {**summary, "status": "ok", "error": None})
+    _say(f"SAVED {summary['bag']} {summary['message_count']} messages")
+    return EXIT_OK
+
+
+def _say(line: str) -> None:
+    """Print a status line for the launcher; if it is gone (closed pipe) say nothing."""
+    try:
+        print(line, flush=True)
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from rollservo_msgs_util.bag.replay import Player
+
+    player = Player(args.bag, rate=args.rate, loop=args.loop, topics=args.topics,
+                    clock=args.clock, clock_hz=args.clock_hz, domain_id=args.domain_id,
+                    wait_for_subscribers=args.wait_for_subscribers,
+                    queue_depth=args.queue_depth)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: player.request_stop())
+    player.run()
+    print(f"REPLAYED {sum(player.published.values())} messages from {player.reader.path}",
+          flush=True)
+    return EXIT_OK
+
+
+def _report(args: argparse.Namespace) -> int:
+    from rollservo_sim.metrics import format_table, write_metrics_json
+    from rollservo_msgs_util.report import build_report, plot_timing, summary_lines
+
+    report = build_report(args.bag, duration_s=args.duration)
+    meta = report.series.meta
+    print(f"bag {report.metrics['bag']}: scenario {meta['scenario']}, controller "
+          f"{meta['controller']}, T = {meta['control_period_s'] * 1e3:g} ms, "
+          f"{report.metrics['samples']} samples"
+          + (" (truncated bag)" if report.truncated else ""))
+    print(format_table([report.metrics]))
+    print("\n".join(summary_lines(report)))
+    if args.metrics_json:
+        try:
+            write_metrics_json(report.metrics, args.metrics_json)
+        except OSError as err:
+            raise BagError(f"cannot write {args.metrics_json}: {err.strerror}") from None
+    if args.plots:
+        from rollservo_sim.plots import plot_comparison
+
+        prefix = str(meta.get("scenario") or "run")
+        try:
+            paths = plot_comparison([report.series], args.plots, prefix=prefix)
+            paths += plot_timing(report, args.plots, prefix=prefix)
+        except OSError as err:
+            raise BagError(f"cannot write plots to {args.plots}: {err.strerror}") from None
+        for path in paths:
+            print(f"wrote {path}")
+    return EXIT_OK
+
+
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"warning: {message}", file=sys.stderr)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the CLI; return the exit code."""
+    args = _parser().parse_args(argv)
+    warnings.showwarning = _one_line_warning
+    handlers = {"record": _record, "replay": _replay, "info": _info, "report": _report}
+    try:
+        return handlers[args.command](args)
+    except BagError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_ERROR
