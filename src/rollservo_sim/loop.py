@@ -83,6 +83,16 @@ def disturbance_residual(known_model: Sequence[float], *, jerk, command, positio
 
 
 @numba.njit(cache=True)
+def keep_answer(samples, arrivals, j, late):
+    """Note in the answer ring that the answer to sample `j` is here and counts from
+    sample j + `late`; returns its slot (where the caller keeps the command)."""
+    slot = j % ANSWERS_KEPT
+    samples[slot] = j
+    arrivals[slot] = j + late
+    return slot
+
+
+@numba.njit(cache=True)
 def choose_command(wanted, held, samples, arrivals):
     """Which answer the plant holds over [t_k, t_(k+1)]: the newest in (held, wanted]
     that has arrived by now (ring slot j % ANSWERS_KEPT holds sample ``samples`` arriving
@@ -152,9 +162,7 @@ class PlantLoop:
         """Keep the controller's answer to sample `j` (0 <= j <= k); False if refused."""
         if not 0 <= j <= self.k or self.faults.missed(j):
             return False
-        slot = j % ANSWERS_KEPT
-        self._samples[slot] = j
-        self._arrivals[slot] = j + self.faults.late(j)
+        slot = keep_answer(self._samples, self._arrivals, j, self.faults.late(j))
         self._values[slot] = as_batch(u, self.batch)
         return True
 

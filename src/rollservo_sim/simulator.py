@@ -35,7 +35,8 @@ from rollservo_plant.model import (ServoCylinder, accept_command, integrate_rig,
 from rollservo_plant.params import PlantParams
 from rollservo_plant.sensor import sense_row
 from rollservo_sim.loop import (ANSWERS_KEPT, ControllerLoop, PlantLoop, choose_command,
-                                disturbance_residual, run_metadata, sample_time)
+                                disturbance_residual, keep_answer, run_metadata,
+                                sample_time)
 from rollservo_sim.scenario import Scenario
 
 BLOCK = 4096
@@ -137,10 +138,7 @@ def _run_block(ctrl, rigs, inputs, log, first, stop):
                 coast_row(ctrl, i, inputs.aim[j])
             else:
                 controller_row(ctrl, i, y, inputs.aim[j], rigs.command[i], True)
-                slot = k % ANSWERS_KEPT
-                samples[slot] = k
-                arrivals[slot] = k + inputs.late[j]
-                values[slot] = ctrl.u[i]
+                values[keep_answer(samples, arrivals, k, inputs.late[j])] = ctrl.u[i]
             log.y[i, j] = y
             log.u[i, j] = ctrl.u[i]
             for q in range(4):

@@ -49,7 +49,6 @@ import dataclasses
 import functools
 import math
 import multiprocessing
-import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -306,11 +305,9 @@ def _chunk_metrics(scenario: Scenario, name: str, duration: float,
 
 def default_workers() -> int:
     """Worker processes for the sweep: the CPUs this process may use, at most 4."""
-    try:
-        n = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        n = os.cpu_count() or 1
-    return max(1, min(4, n))
+    from rollservo_sim.simulator import usable_cpus
+
+    return max(1, min(4, usable_cpus()))
 
 
 def run_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int = 200,
