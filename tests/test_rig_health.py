@@ -138,7 +138,7 @@ def test_a_complete_lockstep_run_exits_0_with_no_problem_and_every_count_complet
     for topic, n in health["published"].items():
         if topic != "/rollservo/eso_estimate":  # pid_ff has no observer
             assert n > 0
-        assert health["recorded"].get(topic, 0) == n, topic
+        assert health["recorded"].get(topic, 0) >= n, topic  # + resent samples
 
 
 def test_a_stopped_recorder_pauses_a_lockstep_run_and_the_bag_loses_nothing(tmp_path,
@@ -155,8 +155,8 @@ def test_a_stopped_recorder_pauses_a_lockstep_run_and_the_bag_loses_nothing(tmp_
     code, lines, text = _problems(proc, before)
     assert code == 0, text[-3000:]
     health = json.loads((tmp_path / "m.json").read_text())["health"]
-    for topic, n in health["published"].items():
-        assert health["recorded"].get(topic, 0) == n, topic
+    for topic, n in health["published"].items():  # a resent sample and its repeated
+        assert health["recorded"].get(topic, 0) >= n, topic  # answer are recorded twice
     assert health["ticks"] == 6000
     assert health["recorded"]["/clock"] == 6000  # every simulated time too
 

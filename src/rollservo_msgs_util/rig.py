@@ -164,6 +164,12 @@ class Rig(RecorderProcess):
         env = {**os.environ, "ROS_DOMAIN_ID": str(self.domain_id)}
         if lockstep:  # heartbeats that make the lockstep acknowledgement wait short
             env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(LOCKSTEP_DDS_PROFILE)
+            # no shared memory: its port health check declares a reader frozen for 1 s
+            # (a stopped recorder, which lockstep waits for) dead, and every process then
+            # re-creates the port; once in CI a writer kept sending to the old one and the
+            # bag lost the rest of its topics. Over UDP a frozen reader only drops
+            # datagrams, which reliable repairs. Lockstep does not care about latency.
+            env.setdefault("FASTDDS_BUILTIN_TRANSPORTS", "UDPv4")
         self.env = launcher_env(env)
         self.procs: dict[str, subprocess.Popen] = {}
         self.monitor: RigMonitor | None = None
