@@ -130,6 +130,29 @@ def test_position_holds_one_message_per_plant_tick_and_no_rig_topic_loses_any(ru
     assert report.gaps["samples_aligned"] >= 0.99 * DURATION_S / 1e-3
 
 
+def test_a_bag_without_the_last_samples_reports_them_lost_from_the_final_diagnostics(
+        run, tmp_path):
+    """No counter in frame_id: the count comes from the publisher's last /diagnostics."""
+    from rollservo_msgs_util.bag.writer import Rosbag2McapWriter
+
+    bag, _, _ = run
+    reader = BagReader(bag)
+    positions = reader.topics[topics.POSITION].message_count
+    with Rosbag2McapWriter(tmp_path / "cut") as out:
+        for info in reader.topics.values():
+            out.add_topic(info.name, info.type, info.offered_qos_profiles,
+                          info.type_description_hash, info.message_definition)
+        seen = 0
+        for m in reader.messages():
+            if m.topic == topics.POSITION:
+                seen += 1
+                if seen > positions - 25:  # the last 25 samples never reached the bag
+                    continue
+            out.write(m.topic, m.data, m.log_time_ns, m.publish_time_ns)
+    loss = build_report(tmp_path / "cut").loss[topics.POSITION]
+    assert loss["lost"] == 25 and loss["published"] == positions, loss
+
+
 def test_bag_reads_with_mcap_reader_summary_schemas_and_channel_qos(run):
     bag, _, _ = run
     with open(next(bag.glob("*.mcap")), "rb") as f:
@@ -241,6 +264,42 @@ def test_kill_9_of_the_recorder_leaves_bag_readable_to_within_1s_and_rig_runs_on
           f"{len(messages)} messages readable")
     assert gap_s <= 1.0
     assert all(reader.deserialize(m) is not None for m in messages[-50:])
+
+
+@pytest.mark.realtime
+def test_real_time_stamps_are_wall_time_of_tick_0_plus_k_periods_and_frame_ids_hold_no_counter(
+        tmp_path, domain_id):
+    from rclpy.serialization import deserialize_message
+
+    bag = tmp_path / "bag"
+    with Rig("no_load_sine", "ntsmc_adrc", domain_id, rt_priority=20,
+             log_dir=tmp_path / "logs", record_dir=bag, duration_s=2.0) as rig:
+        rig.start()
+        rig.wait_ready()
+        rig.run_for(2.0)
+        rig.stop()
+    reader = BagReader(bag)
+    plant_info = [json.loads(reader.deserialize(m).data)
+                  for m in reader.messages([topics.PLANT_INFO])]
+    assert len(plant_info) == 1 and plant_info[0]["control_period_s"] == 1e-3
+    t0 = plant_info[0]["stamp_origin_ns"]
+    infos = [json.loads(reader.deserialize(m).data) for m in reader.messages([topics.RUN_INFO])]
+    assert infos[-1]["stamp_origin_ns"] == t0  # the controller repeats it in run_info
+    for topic in RIG_TOPICS:
+        messages = list(reader.messages([topic]))
+        headers = [deserialize_message(m.data, topics.TYPES[topic]).header for m in messages]
+        stamps = np.array([h.stamp.sec * 10**9 + h.stamp.nanosec for h in headers])
+        if topic != topics.COMMAND:  # every sample, in order (commands: answered ones)
+            assert np.array_equal(stamps, t0 + 10**6 * np.arange(len(stamps))), topic
+        # on the bag's time line: received a fraction of a period after its stamp
+        late_ms = (np.array([m.log_time_ns for m in messages]) - stamps) / 1e6
+        assert 0.0 < np.median(late_ms) < 5.0, (topic, np.median(late_ms))
+        frame_ids = {h.frame_id for h in headers}
+        assert frame_ids == ({rig.env["ROLLSERVO_COMMAND_TOKEN"]} if topic == topics.COMMAND
+                             else {""}), (topic, list(frame_ids)[:3])
+    report = build_report(bag)
+    assert len(report.series) == 2000 and report.series.t[0] == 0.0
+    assert all(c["lost"] == 0 for c in report.loss.values()), report.loss
 
 
 def test_unwritable_bag_dir_refuses_to_start_the_rig_with_one_error_line(tmp_path, domain_id):

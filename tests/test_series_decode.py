@@ -7,7 +7,7 @@ import pytest
 from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
 
-from rollservo_msgs_util.series import counter_loss, decode_joint_states
+from rollservo_msgs_util.series import decode_joint_states, sample_loss
 
 
 def _message(k: int, values, frame_id: str, names=("a", "bb", "ccc")) -> bytes:
@@ -19,21 +19,39 @@ def _message(k: int, values, frame_id: str, names=("a", "bb", "ccc")) -> bytes:
     return serialize_message(msg)
 
 
-@pytest.mark.parametrize("frame_id", ["", "7", "123456789"])
-def test_stamps_values_and_counters_equal_the_messages(frame_id):
+@pytest.mark.parametrize("frame_id", ["", "7", "cylinder_frame"])
+def test_stamps_values_and_frame_ids_equal_the_messages(frame_id):
+    from rollservo_msgs_util.series import frame_id_hash
+
     rng = np.random.default_rng(1)
     values = rng.normal(size=(50, 3)) * 1e-3
     raw = [_message(2000 + k, values[k], frame_id) for k in range(50)]
     data = decode_joint_states(raw)
     assert data.stamps_ns.tolist() == [(2000 + k) * 1_000_000 for k in range(50)]
     assert np.array_equal(data.values, values)  # bit for bit
-    assert data.counters.tolist() == [int(frame_id) if frame_id else -1] * 50
+    assert data.frame_hashes.tolist() == [frame_id_hash(frame_id)] * 50
 
 
-def test_counters_of_a_publisher_with_a_gap_count_as_lost():
-    raw = [_message(k, (0.0,), str(k), names=("x",)) for k in (0, 1, 2, 4, 4)]
-    assert counter_loss(decode_joint_states(raw)) == {
+def test_a_sample_no_message_carries_counts_as_lost_and_a_repeat_as_a_duplicate():
+    raw = [_message(k, (0.0,), "", names=("x",)) for k in (0, 1, 2, 4, 4)]
+    data = decode_joint_states(raw)
+    assert sample_loss(data, published=5, period_ns=1_000_000) == {
         "received": 5, "published": 5, "lost": 1, "duplicates": 1}
+
+
+def test_without_the_publishers_count_the_span_of_the_stamps_shows_a_gap():
+    raw = [_message(k, (0.0,), "", names=("x",)) for k in (10, 11, 13)]
+    assert sample_loss(decode_joint_states(raw), None, period_ns=1_000_000) == {
+        "received": 3, "published": 4, "lost": 1, "duplicates": 0}
+
+
+def test_stamps_count_from_the_origin_and_earlier_ones_are_dropped():
+    origin = 1_765_000_000_123_000_000  # a wall-clock t0 (2025), on the 1 ms grid
+    raw = [_message(0, (1.0,), "", names=("x",))]
+    raw += [_message(origin // 1_000_000 + k, (float(k),), "", names=("x",)) for k in range(3)]
+    data = decode_joint_states(raw).shifted(origin)
+    assert data.stamps_ns.tolist() == [0, 1_000_000, 2_000_000]
+    assert data.values[:, 0].tolist() == [0.0, 1.0, 2.0]
 
 
 def test_messages_of_different_lengths_are_refused():

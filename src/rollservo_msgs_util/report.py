@@ -28,13 +28,20 @@ from rollservo_core.timeseries import TimeSeries
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.bag.errors import BagError
 from rollservo_msgs_util.bag.reader import BagReader
-from rollservo_msgs_util.series import (REQUIRED_TOPICS, TopicData, counter_loss,
-                                        decode_joint_states, paired_commands,
-                                        parse_run_info, timeseries_from_topics)
+from rollservo_msgs_util.series import (REQUIRED_TOPICS, TopicData, decode_joint_states,
+                                        paired_commands, parse_run_info, sample_loss,
+                                        stamp_origin_ns, timeseries_from_topics)
 
-COUNTED_TOPICS = (topics.TRUTH, topics.REFERENCE, topics.ESTIMATE)
-"""Topics whose ``header.frame_id`` is the publisher's message counter (the valve command's
-carries the run's command token; it is counted against the reference, one per sample)."""
+SAMPLES_PUBLISHED = {
+    topics.POSITION: (topics.PLANT_NODE, "published_truth", True),
+    topics.TRUTH: (topics.PLANT_NODE, "published_truth", True),
+    topics.COMMAND: (topics.CONTROLLER_NODE, "published_command", False),
+    topics.REFERENCE: (topics.CONTROLLER_NODE, "published_reference", True),
+    topics.ESTIMATE: (topics.CONTROLLER_NODE, "published_estimate", True),
+}
+"""Rig topic -> (node, /diagnostics key of the distinct samples its publisher sent, whether
+it carries every sample from its first to its last: the valve command skips the samples
+the controller predicted across)."""
 
 
 @dataclass
@@ -50,8 +57,8 @@ class BagReport:
     gaps : dict
         ``samples_aligned`` and ``missing_<topic>``.
     loss : dict
-        Per counted topic: received/published/lost/duplicates (`series.counter_loss`),
-        and for the position topic ``ticks`` (truth counter) against its message count.
+        Per rig topic: received/published/lost/duplicates (`series.sample_loss`; published
+        from the node's last /diagnostics in the bag and the span of the stamps).
     periods_ns, round_trip_publish_ns, round_trip_log_ns : ndarray
         Loop periods and position -> command delays.
     truncated : bool
@@ -98,7 +105,6 @@ class _TopicStream:
         parts = self._parts or [decode_joint_states([])]
         return TopicData(np.concatenate([p.stamps_ns for p in parts]),
                          np.concatenate([p.values for p in parts]),
-                         np.concatenate([p.counters for p in parts]),
                          np.concatenate([p.frame_hashes for p in parts]))
 
     def times(self, column: int) -> np.ndarray:
@@ -132,14 +138,22 @@ def build_report(bag: str | Path, *, duration_s: float | None = None) -> BagRepo
     if missing:
         raise BagError(f"topic {missing[0]!r} is not in bag {reader.path} (not a rig bag? "
                        f"topics: {', '.join(sorted(reader.topics)) or 'none'})")
-    wanted = [*needed] + ([topics.ESTIMATE] if topics.ESTIMATE in reader.topics else [])
-    streams = {t: _TopicStream() for t in wanted if t != topics.RUN_INFO}
+    from rclpy.serialization import deserialize_message
+
+    optional = [t for t in (topics.ESTIMATE, topics.DIAGNOSTICS) if t in reader.topics]
+    wanted = [*needed, *optional]
+    streams = {t: _TopicStream() for t in wanted
+               if t not in (topics.RUN_INFO, topics.DIAGNOSTICS)}
     infos = []
+    counts: dict[str, dict[str, str]] = {}  # node -> its newest /diagnostics values
     for msg in reader.messages(wanted, log_time_order=False):
-        if msg.topic != topics.RUN_INFO:
+        if msg.topic in streams:
             streams[msg.topic].add(msg)
             continue
-        from rclpy.serialization import deserialize_message
+        if msg.topic == topics.DIAGNOSTICS:
+            for st in deserialize_message(msg.data, topics.TYPES[msg.topic]).status:
+                counts[st.hardware_id] = {v.key: v.value for v in st.values}
+            continue
         text = deserialize_message(msg.data, topics.TYPES[topics.RUN_INFO]).data
         try:
             doc = parse_run_info(text)
@@ -166,21 +180,15 @@ def build_report(bag: str | Path, *, duration_s: float | None = None) -> BagRepo
         raise BagError(f"bag {reader.path}: fewer than 2 aligned samples of "
                        f"{', '.join(REQUIRED_TOPICS)}")
     metrics = {**compute_metrics(ts), "bag": str(reader.path)}
-    loss = {t: counter_loss(data[t]) for t in COUNTED_TOPICS if t in data}
-    if topics.REFERENCE in loss and topics.COMMAND in data:  # one command per answered
-        commands = data[topics.COMMAND]  # sample (the counted ones)
-        n_cmd = len(np.unique(commands.stamps_ns))
-        published = loss[topics.REFERENCE]["published"]
-        loss[topics.COMMAND] = {"received": len(commands), "published": published,
-                                "lost": published - n_cmd,
-                                "duplicates": len(commands) - n_cmd,
-                                "other_writers": other_writers}
-    if topics.TRUTH in loss:  # the plant's tick counter: one position message per tick
-        ticks = loss[topics.TRUTH]["published"]
-        n_pos = len(np.unique(data[topics.POSITION].stamps_ns))
-        loss[topics.POSITION] = {"received": len(data[topics.POSITION]), "published": ticks,
-                                 "lost": ticks - n_pos,
-                                 "duplicates": len(data[topics.POSITION]) - n_pos}
+    origin = stamp_origin_ns(infos)
+    period_ns = int(round(float(infos[0]["control_period_s"]) * 1e9))
+    loss = {}
+    for topic, (node, key, every_sample) in SAMPLES_PUBLISHED.items():
+        if topic in data:
+            loss[topic] = sample_loss(data[topic].shifted(origin),
+                                      _published(counts.get(node, {}), key),
+                                      period_ns if every_sample else None)
+    loss[topics.COMMAND]["other_writers"] = other_writers
     pos_pub = publish[topics.POSITION]
     order = np.argsort(data[topics.POSITION].stamps_ns, kind="stable")
     periods = np.diff(pos_pub[order])
@@ -190,6 +198,13 @@ def build_report(bag: str | Path, *, duration_s: float | None = None) -> BagRepo
                          log[topics.COMMAND])
     return BagReport(ts, metrics, gaps, loss, periods, rt_pub, rt_log, reader.truncated,
                      infos)
+
+
+def _published(values: dict[str, str], key: str) -> int | None:
+    try:
+        return int(float(values[key]))
+    except (KeyError, ValueError):
+        return None
 
 
 def _percentiles_us(values_ns: np.ndarray) -> str:

@@ -8,8 +8,10 @@ live run and its bag give the same metrics by construction.
 Alignment: a sample exists at stamp t_k when the truth, reference and position topics all
 carry t_k (x from the truth topic, x_d from the reference topic); u is the newest command
 answering a sample at or before t_k (0 before the first), as in the offline simulator,
-where a sample the controller misses keeps the held command. t_k = k T from the stamp's
-sample index (`rollservo_sim.loop.sample_time`), and the ``f`` column (what the ESO's z4
+where a sample the controller misses keeps the held command. Stamps are t0 + k T on the
+ROS clock (t0: the run info's ``stamp_origin_ns``, 0 for lockstep runs and for bags recorded
+before stamps moved to the ROS clock); t_k = k T from the sample index
+(`rollservo_sim.loop.sample_time`), and the ``f`` column (what the ESO's z4
 estimates) is `rollservo_sim.loop.disturbance_residual` with ``known_model`` from the run
 info in force at that stamp (a live controller switch publishes a new one), so a run and
 its offline twin give the same numbers.
@@ -45,12 +47,9 @@ class TopicData:
     Attributes
     ----------
     stamps_ns : ndarray of int64
-        ``header.stamp`` (simulated time) in ns.
+        ``header.stamp`` in ns (t0 + k T on the ROS clock).
     values : ndarray, shape (n, m)
         ``position[]`` of each message.
-    counters : ndarray of int64
-        ``header.frame_id`` read as the publisher's message counter on the rig topics
-        (-1 where it is not a decimal number, e.g. empty).
     frame_hashes : ndarray of int64
         `frame_id_hash` of each ``header.frame_id`` (tells the paired controller's valve
         commands, which carry the run's token, from anyone else's).
@@ -58,11 +57,15 @@ class TopicData:
 
     stamps_ns: np.ndarray
     values: np.ndarray
-    counters: np.ndarray
     frame_hashes: np.ndarray
 
     def select(self, keep: np.ndarray) -> TopicData:
-        return TopicData(self.stamps_ns[keep], self.values[keep], self.counters[keep],
+        return TopicData(self.stamps_ns[keep], self.values[keep], self.frame_hashes[keep])
+
+    def shifted(self, origin_ns: int) -> TopicData:
+        """Stamps relative to t0 (sample k at k T); messages stamped before it dropped."""
+        keep = self.stamps_ns >= origin_ns
+        return TopicData(self.stamps_ns[keep] - origin_ns, self.values[keep],
                          self.frame_hashes[keep])
 
     def __len__(self) -> int:
@@ -89,9 +92,9 @@ def frame_id_hash(frame_id: str) -> int:
 
 
 @njit(cache=True)
-def _position_offset(buf: np.ndarray, start: int) -> tuple[int, int, int, int, int]:
-    """(stamp ns, counter, offset of position[0], len(position), frame_id hash) of the
-    message at `start`."""
+def _position_offset(buf: np.ndarray, start: int) -> tuple[int, int, int, int]:
+    """(stamp ns, offset of position[0], len(position), frame_id hash) of the message at
+    `start`."""
     body = start + 4  # after the CDR encapsulation header; alignment is relative to it
     sec = _u32(buf, body)
     if sec >= 2**31:
@@ -100,18 +103,9 @@ def _position_offset(buf: np.ndarray, start: int) -> tuple[int, int, int, int, i
     o = body + 8
     size = _u32(buf, o)  # frame_id, with its NUL
     o += 4
-    counter = 0 if size > 1 else -1
-    digits = True
     h = np.int64(_FNV_OFFSET)
     for j in range(size - 1):
         h = (h ^ np.int64(buf[o + j])) * np.int64(_FNV_PRIME)
-        digit = np.int64(buf[o + j]) - 48
-        if digit < 0 or digit > 9:
-            digits = False
-        elif digits:
-            counter = counter * 10 + digit
-    if not digits:
-        counter = -1
     o = body + ((o + size - body + 3) & ~3)
     names = _u32(buf, o)
     o += 4
@@ -121,20 +115,19 @@ def _position_offset(buf: np.ndarray, start: int) -> tuple[int, int, int, int, i
     count = _u32(buf, o)
     o += 4
     o = body + ((o - body + 7) & ~7)
-    return stamp, counter, o, count, h
+    return stamp, o, count, h
 
 
 @njit(cache=True)
 def _decode(buf: np.ndarray, starts: np.ndarray, width: int, stamps: np.ndarray,
-            values: np.ndarray, counters: np.ndarray, hashes: np.ndarray) -> int:
+            values: np.ndarray, hashes: np.ndarray) -> int:
     """Fill the arrays; returns the index of the first message whose ``position`` does not
     have `width` values (or -1)."""
     for i in range(len(starts)):
-        stamp, counter, o, count, h = _position_offset(buf, starts[i])
+        stamp, o, count, h = _position_offset(buf, starts[i])
         if count != width:
             return i
         stamps[i] = stamp
-        counters[i] = counter
         hashes[i] = h
         values[i, :] = buf[o:o + 8 * width].view(np.float64)
     return -1
@@ -142,37 +135,36 @@ def _decode(buf: np.ndarray, starts: np.ndarray, width: int, stamps: np.ndarray,
 
 def decode_joint_states(raw: Sequence[bytes]) -> TopicData:
     """Decode raw little-endian CDR ``sensor_msgs/JointState`` messages (as rmw publishes
-    them) into arrays, in one compiled pass: stamp, ``header.frame_id`` counter and
+    them) into arrays, in one compiled pass: stamp, ``header.frame_id`` hash and
     ``position[]``, which must have the same length in every message.
 
     rclpy's ``deserialize_message`` took ~25 us a message (an hour of the rig: 18 M).
     """
     if not raw:
         return TopicData(np.zeros(0, dtype=np.int64), np.zeros((0, 0)),
-                         np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
+                         np.zeros(0, dtype=np.int64))
     if any(data[:2] != b"\x00\x01" for data in raw[:1]):
         raise ValueError("JointState messages are not little-endian CDR")
     lengths = np.fromiter(map(len, raw), dtype=np.int64, count=len(raw))
     starts = np.zeros(len(raw), dtype=np.int64)
     np.cumsum(lengths[:-1], out=starts[1:])
     buf = np.frombuffer(b"".join(raw), dtype=np.uint8)
-    width = _position_offset(buf, 0)[3]
+    width = _position_offset(buf, 0)[2]
     stamps = np.empty(len(raw), dtype=np.int64)
-    counters = np.empty(len(raw), dtype=np.int64)
     hashes = np.empty(len(raw), dtype=np.int64)
     values = np.empty((len(raw), width))
-    bad = _decode(buf, starts, width, stamps, values, counters, hashes)
+    bad = _decode(buf, starts, width, stamps, values, hashes)
     if bad >= 0:
         raise ValueError(f"JointState message {bad} has a position[] length other than "
                          f"{width}")
-    return TopicData(stamps, values, counters, hashes)
+    return TopicData(stamps, values, hashes)
 
 
 # -- run info -----------------------------------------------------------------------------
 
 def run_info(metadata: Mapping[str, Any], *, known_model: Sequence[float],
-             command_token: str = "", valid_from_stamp_ns: int = 0, revision: int = 0
-             ) -> dict[str, Any]:
+             command_token: str = "", valid_from_stamp_ns: int = 0,
+             stamp_origin_ns: int | None = None, revision: int = 0) -> dict[str, Any]:
     """The ``/rollservo/run_info`` document (JSON-ready) of one controller configuration.
 
     Parameters
@@ -185,12 +177,17 @@ def run_info(metadata: Mapping[str, Any], *, known_model: Sequence[float],
         ``header.frame_id`` of the controller's valve commands; the document carries its
         `frame_id_hash` (``command_frame_id_hash``), by which a report keeps only them.
     valid_from_stamp_ns : int
-        First sample stamp (simulated time, ns) this configuration controls.
+        First sample stamp (ns, ROS clock) this configuration controls.
+    stamp_origin_ns : int, optional
+        t0: the stamp of sample 0 (ns, ROS clock; 0 in lockstep), once the plant announced
+        it; sample k is stamped t0 + k T (T = ``control_period_s``).
     revision : int
         0 at start, +1 per accepted live change.
     """
     return {"version": RUN_INFO_VERSION, "revision": int(revision),
-            "valid_from_stamp_ns": int(valid_from_stamp_ns), **metadata,
+            "valid_from_stamp_ns": int(valid_from_stamp_ns),
+            **({"stamp_origin_ns": int(stamp_origin_ns)} if stamp_origin_ns is not None
+               else {}), **metadata,
             "known_model": [float(v) for v in known_model],
             "command_frame_id_hash": frame_id_hash(command_token)}
 
@@ -237,7 +234,8 @@ def timeseries_from_topics(data: Mapping[str, TopicData], infos: Sequence[Mappin
         At least `REQUIRED_TOPICS`; ``topics.ESTIMATE`` adds z1..z4 and f.
     infos : sequence of run-info documents
         At least one; the one with the largest ``valid_from_stamp_ns`` <= t_k applies
-        to sample k. Metadata (scenario, settle time, ...) comes from the first.
+        to sample k. Metadata (scenario, settle time, ...) comes from the first; stamps
+        count from `stamp_origin_ns` (earlier ones are another run's and dropped).
     source : str
         ``meta["source"]`` (e.g. ``ros2_rig``, ``bag``).
     duration_s : float, optional
@@ -251,10 +249,14 @@ def timeseries_from_topics(data: Mapping[str, TopicData], infos: Sequence[Mappin
     """
     if not infos:
         raise ValueError("no run_info: cannot tell scenario, controller and model terms")
-    infos = sorted(infos, key=lambda d: int(d.get("valid_from_stamp_ns", 0)))
+    origin = stamp_origin_ns(infos)
+    infos = sorted(({**d, "valid_from_stamp_ns": max(
+        0, int(d.get("valid_from_stamp_ns", 0)) - origin)} for d in infos),
+        key=lambda d: d["valid_from_stamp_ns"])
     first = infos[0]
     period_s = float(first["control_period_s"])
     period_ns = int(round(period_s * 1e9))
+    data = {name: d.shifted(origin) for name, d in data.items()}
     if duration_s is None:
         duration_s = first.get("duration_s")
     missing = [name for name in REQUIRED_TOPICS if name not in data]
@@ -325,16 +327,28 @@ def paired_commands(commands: TopicData, infos: Sequence[Mapping[str, Any]]) -> 
     return np.isin(commands.frame_hashes, wanted)
 
 
-def counter_loss(data: TopicData) -> dict[str, int]:
-    """Loss check from the publisher's ``header.frame_id`` counter (0, 1, 2, ...).
+def stamp_origin_ns(infos: Sequence[Mapping[str, Any]]) -> int:
+    """t0 of the run (the newest ``stamp_origin_ns`` the run info announced); 0 if none did:
+    a lockstep run, or a bag recorded when stamps were simulated time from 0."""
+    origins = [int(d["stamp_origin_ns"]) for d in infos
+               if d.get("stamp_origin_ns") is not None]
+    return max(origins, default=0)
 
-    Returns ``received``, ``published`` (last counter + 1, the publisher's own count up to
-    its last message received), ``lost`` and ``duplicates``. Non-numeric ids count as lost.
+
+def sample_loss(data: TopicData, published: int | None, period_ns: int | None = None
+                ) -> dict[str, int]:
+    """Loss check of one 1 kHz topic from its stamps and its publisher's own count.
+
+    `published` is how many distinct samples the publisher reported on its last
+    /diagnostics in the bag (None if there is none: then loss after the last message
+    received cannot be seen). With `period_ns` (a topic that carries every sample from its
+    first to its last) the span of the stamps counts too. Returns ``received``,
+    ``published``, ``lost`` (published samples no message carries) and ``duplicates``
+    (repeats of a resent sample).
     """
-    ids = data.counters[data.counters >= 0]
-    if not len(ids):
-        return {"received": len(data), "published": 0, "lost": 0, "duplicates": 0}
-    unique = len(np.unique(ids))
-    published = int(ids.max()) + 1
-    return {"received": len(data), "published": published, "lost": published - unique,
-            "duplicates": len(ids) - unique}
+    unique = np.unique(data.stamps_ns)
+    count = published or 0
+    if period_ns and len(unique):
+        count = max(count, int((unique[-1] - unique[0]) // period_ns) + 1)
+    return {"received": len(data), "published": count, "lost": max(0, count - len(unique)),
+            "duplicates": len(data) - len(unique)}

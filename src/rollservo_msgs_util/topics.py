@@ -15,8 +15,9 @@ QoS choices (1 kHz loop on one host or a LAN):
 * The setpoint subscription is reliable, volatile, depth 1: it matches ``ros2 topic pub``
   with its defaults (reliable; transient-local or volatile writers both match a volatile
   reader). Only the newest setpoint matters.
-* /rollservo/run_info is latched (reliable, transient-local, depth 1): a recorder or
-  report that joins late still gets the configuration in force.
+* /rollservo/run_info and /rollservo/plant_info are latched (reliable, transient-local,
+  depth 1): a recorder, report or restarted controller that joins late still gets the
+  configuration and the stamp origin in force.
 * /diagnostics uses the ROS default (reliable, volatile, keep-last 10), like
   diagnostic_updater, so ``ros2 topic echo /diagnostics`` and rqt_robot_monitor match.
 * /clock (lockstep only) is published reliable, volatile, keep-last 1000 (a recorder gets
@@ -37,15 +38,20 @@ NAMESPACE = "/rollservo"
 POSITION = f"{NAMESPACE}/position"
 """sensor_msgs/JointState, 1 kHz: name ['cylinder', 'servo_valve'], position [measured
 cylinder position y (m), valve command the plant applied over the period that ended at the
-stamp (normalised, the spool's measurement)]."""
+stamp (normalised, the spool's measurement)].
+
+Every 1 kHz message of sample k is stamped t0 + k T on the ROS clock (`sample_stamp_ns`):
+t0 is the wall time of tick 0 in real time (`PLANT_INFO`), 0 in lockstep (simulated time,
+/clock), so the stamp names the sample exactly. header.frame_id is empty on every 1 kHz
+topic but the valve command, where it carries the run's command token."""
 COMMAND = f"{NAMESPACE}/valve_command"
 """sensor_msgs/JointState, 1 kHz: normalised valve spool command u in [-1, 1], name
 ['servo_valve']; header.stamp is the stamp of the position sample it answers;
-header.frame_id = the run's command token (`rollservo_msgs_util.lifeline`); reference and
-estimate carry the controller step counter there (loss check)."""
+header.frame_id = the run's command token (`rollservo_msgs_util.lifeline`): the plant
+applies only commands that carry it."""
 TRUTH = f"{NAMESPACE}/analysis/plant_truth"
 """sensor_msgs/JointState, 1 kHz: TRUE plant signals for analysis only (never control);
-named values (see `TRUTH_FIELDS`), header.frame_id = plant tick counter."""
+named values (see `TRUTH_FIELDS`)."""
 REFERENCE = f"{NAMESPACE}/reference"
 """sensor_msgs/JointState, 1 kHz: raw x_d and TD outputs (see `REFERENCE_FIELDS`)."""
 ESTIMATE = f"{NAMESPACE}/eso_estimate"
@@ -62,6 +68,11 @@ control period, settle time, duration, reference kind/step time/amplitude, known
 DIAGNOSTICS = "/diagnostics"
 """diagnostic_msgs/DiagnosticArray, 1 Hz of wall time (and on every fault transition);
 header.stamp on the node's ROS clock (simulated time in lockstep)."""
+PLANT_INFO = f"{NAMESPACE}/plant_info"
+"""std_msgs/String, latched: JSON published by the plant before tick 0 of every run:
+``stamp_origin_ns`` (t0, ns on the ROS clock: the stamp of sample 0) and
+``control_period_s`` (T, s). The controller maps stamps to samples with it and repeats both
+in run_info."""
 CLOCK = "/clock"
 """rosgraph_msgs/Clock, lockstep only: simulated time t_k, published by the plant right
 after sample k (every node runs with ``use_sim_time``)."""
@@ -78,7 +89,7 @@ ESTIMATE_FIELDS = ("z1_m", "z2_m_s", "z3_m_s2", "z4_m_s3")
 
 TYPES = {POSITION: JointState, COMMAND: JointState, TRUTH: JointState,
          REFERENCE: JointState, ESTIMATE: JointState, SETPOINT: Float64,
-         RUN_INFO: String, DIAGNOSTICS: DiagnosticArray, CLOCK: ClockMessage}
+         RUN_INFO: String, PLANT_INFO: String, DIAGNOSTICS: DiagnosticArray, CLOCK: ClockMessage}
 
 DATA_PUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                           reliability=ReliabilityPolicy.RELIABLE,
@@ -102,7 +113,7 @@ a while on a busy host still gets every sample."""
 SETPOINT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                           reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.VOLATILE)
-RUN_INFO_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                           reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
 LOCKSTEP_ACK_INTERVAL = 500
@@ -126,3 +137,14 @@ def wall_clock() -> Clock:
     """Steady clock for the nodes' housekeeping timers (diagnostics): they must run before
     and whatever /clock does (a lockstep rig is idle at simulated time 0 until it starts)."""
     return Clock(clock_type=ClockType.STEADY_TIME)
+
+
+def sample_stamp_ns(origin_ns: int, k: int, period_ns: int) -> int:
+    """header.stamp of sample k, ns: t0 + k T."""
+    return origin_ns + k * period_ns
+
+
+def sample_index(stamp_ns: int, origin_ns: int, period_ns: int) -> int | None:
+    """The sample a stamp names, or None if it names none (before t0, or off the grid)."""
+    k, rest = divmod(stamp_ns - origin_ns, period_ns)
+    return k if k >= 0 and rest == 0 else None

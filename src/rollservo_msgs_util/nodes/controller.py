@@ -1,23 +1,25 @@
 """ROS 2 shell of the controllers: the controller half of `rollservo_sim.loop`, one
 control step per position sample (event driven).
 
-On every sample (stamp t_k, measured y_k) the node runs `ControllerLoop.answer` — the
-offline simulator's step: it aims at the scenario reference where the command acts,
-driven by the sample stamp (simulated time, never the wall clock), or at the user setpoint
+On every sample (stamp t0 + t_k, measured y_k) the node runs `ControllerLoop.answer` —
+the offline simulator's step: it aims at the scenario reference where the command acts,
+driven by the sample index k the stamp names (t0 from the plant's latched
+/rollservo/plant_info; never the wall clock), or at the user setpoint
 from the setpoint topic through its safety envelope (`rollservo_controller.setpoint`:
 window, rate limit, speed ramp); `applied` is the command the plant reports it applied over
-the period that ended at t_k. It publishes the valve command stamped t_k with the run's
-command token in ``header.frame_id``, the reference (x_d(t_k), TD outputs) and the ESO
-estimates, both with ``header.frame_id`` = the node's step counter (loss check). Samples
-that never came are predicted across (`ControllerLoop.coast`): their reference and
-estimate are published with an empty ``frame_id`` and no command answers them. A sample
-stamped 0 starts a run: the controller restarts at the scenario's start position, as the
-plant does.
+the period that ended at t_k. It publishes the valve command with the sample's stamp and
+the run's command token in ``header.frame_id``, the reference (x_d(t_k), TD outputs) and
+the ESO estimates, stamped the same. Samples that never came are predicted across
+(`ControllerLoop.coast`): their reference and estimate are published, no command answers
+them. Sample 0 starts a run: the controller restarts at the scenario's start position, as
+the plant does. Until it knows t0 (real time: the plant publishes it 50 ms before tick 0;
+lockstep: 0) a sample names no index and is rejected.
 
 ``/rollservo/run_info`` (latched JSON, `rollservo_msgs_util.series.run_info`) carries the
 run metadata a report of a bag needs (scenario, controller, timing, reference, the model
-terms the controller knows); it is republished on every accepted live change, with the
-stamp of the first sample the new configuration controls.
+terms the controller knows, t0 as ``stamp_origin_ns``); it is republished when t0 is
+announced and on every accepted live change, with the stamp of the first sample the new
+configuration controls.
 
 Every gain and scenario value is a ROS parameter (same dotted names as ``config/``);
 ``ros2 param set`` is validated by the core and, when accepted, rebuilds the controller
@@ -91,6 +93,8 @@ class ControllerNode(Node):
         self._warm_up()
         self._build_controller(0.0)
         self._last_stamp_ns: int | None = None
+        self.stamp_origin_ns: int | None = 0 if self.lockstep else None  # t0 of the run
+        self.samples_before_origin = 0
         self._last_rx_ns = 0
         self._token = command_token()  # frame_id of the valve commands: the plant checks it
         self._peer_gone_logged = False
@@ -130,9 +134,12 @@ class ControllerNode(Node):
             topics.TYPES[topics.SETPOINT], topics.SETPOINT, self._on_setpoint,
             topics.SETPOINT_QOS, raw=True)
         self.pub_run_info = self.create_publisher(topics.TYPES[topics.RUN_INFO],
-                                                  topics.RUN_INFO, topics.RUN_INFO_QOS)
+                                                  topics.RUN_INFO, topics.LATCHED_QOS)
         self._run_info_revision = 0
         self._publish_run_info(0)
+        self.sub_plant_info = self.create_subscription(
+            topics.TYPES[topics.PLANT_INFO], topics.PLANT_INFO, self._on_plant_info,
+            topics.LATCHED_QOS)
         self.diag_timer = self.create_timer(1.0, self._publish_diagnostics,
                                             clock=topics.wall_clock())
         self.get_logger().info(f"ready: controller {self.controller_name}, "
@@ -211,7 +218,8 @@ class ControllerNode(Node):
                                    f"(rebuilt at y = {self._last_y:.6g} m)")
         self._run_info_revision += 1
         last = self._last_stamp_ns
-        self._publish_run_info(0 if last is None else last + self.period_ns)
+        self._publish_run_info((self.stamp_origin_ns or 0) if last is None
+                               else last + self.period_ns)
 
     def _publish_run_info(self, valid_from_stamp_ns: int) -> None:
         import json
@@ -219,10 +227,31 @@ class ControllerNode(Node):
         doc = run_info(run_metadata(self.scenario, self.controller_name),
                        known_model=getattr(self.ctrl, "known_model", (0.0, 0.0, 0.0, 0.0)),
                        command_token=self._token, valid_from_stamp_ns=valid_from_stamp_ns,
+                       stamp_origin_ns=self.stamp_origin_ns,
                        revision=self._run_info_revision)
         msg = topics.TYPES[topics.RUN_INFO]()
         msg.data = json.dumps(doc)
         self.pub_run_info.publish(msg)
+
+    def _on_plant_info(self, msg) -> None:
+        """t0 of the plant's run: the stamp of sample 0 (announced before tick 0)."""
+        import json
+
+        try:
+            doc = json.loads(msg.data)
+            origin, period_s = int(doc["stamp_origin_ns"]), float(doc["control_period_s"])
+        except (ValueError, TypeError, KeyError) as exc:
+            self.get_logger().error(f"{topics.PLANT_INFO}: not a plant info ({exc!r}): "
+                                    f"{msg.data[:200]!r}")
+            return
+        if period_s != self.period_s:
+            self.get_logger().error(f"{topics.PLANT_INFO}: the plant runs at T = "
+                                    f"{period_s:g} s, this controller at {self.period_s:g} s")
+        if origin != self.stamp_origin_ns:
+            self.stamp_origin_ns = origin
+            self._last_stamp_ns = None
+            self._run_info_revision += 1
+            self._publish_run_info(origin)
 
     # -- loop ---------------------------------------------------------------------------
     def _aim(self, k: int) -> float:
@@ -262,8 +291,11 @@ class ControllerNode(Node):
         rx = self._last_rx_ns = time.monotonic_ns()
         self.stats.tick(rx)
         stamp = ns_from_stamp(msg.header.stamp)
-        k, rest = divmod(stamp, self.period_ns)
-        if not len(msg.position) or not math.isfinite(msg.position[0]) or rest:
+        if self.stamp_origin_ns is None:  # t0 not announced yet: no sample index
+            self.samples_before_origin += 1
+            return
+        k = topics.sample_index(stamp, self.stamp_origin_ns, self.period_ns)
+        if k is None or not len(msg.position) or not math.isfinite(msg.position[0]):
             self.rejected_samples += 1
             return
         y = float(msg.position[0])
@@ -279,10 +311,10 @@ class ControllerNode(Node):
             self.loop.reset(y)
             self.resyncs += 1
         else:  # samples that never came: predict across them
-            for j in range(last // self.period_ns + 1, k):
+            for j in range(k - (stamp - last) // self.period_ns + 1, k):
                 aim = self._aim(j)
                 self.loop.coast(aim)
-                self._publish_logs(j, aim, "")
+                self._publish_logs(j, aim)
                 self.missed_samples += 1
         self._last_stamp_ns = stamp
         self._last_y = y
@@ -290,15 +322,14 @@ class ControllerNode(Node):
         applied = msg.position[1] if len(msg.position) > 1 else math.nan  # valve feedback
         u = self.loop.answer(k, y, applied if math.isfinite(applied) else None, aim)
         if u is None:  # a sample the scenario's timing faults take from the controller
-            self._publish_logs(k, aim, "")
+            self._publish_logs(k, aim)
             self.missed_samples += 1
             self.injected_missed_samples += 1
             return
-        seq = str(self.samples)
         self._last_answer = self._msg_command.fill(stamp, (float(u[0]),), self._token)
         self.pub_command.publish(self._last_answer)
         self.compute.add(time.monotonic_ns() - rx)
-        self._publish_logs(k, aim, seq)
+        self._publish_logs(k, aim)
         self.samples += 1
         if self.lockstep and self.samples % topics.LOCKSTEP_ACK_INTERVAL == 0:
             slow = wait_acknowledged((self.pub_command, self.pub_reference, self.pub_estimate),
@@ -307,18 +338,17 @@ class ControllerNode(Node):
                 self.get_logger().error(f"lockstep: the reliable readers of {slow} did not "
                                         f"acknowledge within {LOCKSTEP_ACK_TIMEOUT_S:g} s")
 
-    def _publish_logs(self, k: int, aim: float, seq: str) -> None:
-        """Reference (x_d(t_k) and the TD outputs) and estimate of sample k; `seq` is the
-        frame_id (the step counter, or empty on a sample predicted across)."""
-        stamp = k * self.period_ns
+    def _publish_logs(self, k: int, aim: float) -> None:
+        """Reference (x_d(t_k) and the TD outputs) and estimate of sample k."""
+        stamp = topics.sample_stamp_ns(self.stamp_origin_ns, k, self.period_ns)
         x_d = aim if self.envelope.target is not None else self.loop.reference(k)
         ref = self.ctrl.reference[0]
         self.pub_reference.publish(self._msg_reference.fill(
-            stamp, (x_d, ref[0], ref[1], ref[2], ref[3]), seq))
+            stamp, (x_d, ref[0], ref[1], ref[2], ref[3])))
         self.published_references += 1
         z = self.ctrl.estimate
         if z is not None:
-            self.pub_estimate.publish(self._msg_estimate.fill(stamp, z[0], seq))
+            self.pub_estimate.publish(self._msg_estimate.fill(stamp, z[0]))
             self.published_estimates += 1
 
     # -- diagnostics --------------------------------------------------------------------
@@ -331,6 +361,9 @@ class ControllerNode(Node):
             "setpoint_m": (self.envelope.target if self.envelope.target is not None
                            else "scenario"),
             "rejected_samples": self.rejected_samples,
+            "samples_before_origin": self.samples_before_origin,
+            "stamp_origin_ns": (self.stamp_origin_ns if self.stamp_origin_ns is not None
+                                else "not announced"),
             "accepted_setpoints": self.envelope.accepted,
             "rejected_setpoints": sum(self.envelope.rejected.values()),
             **{f"rejected_setpoints_{k}": v for k, v in self.envelope.rejected.items()},

@@ -6,7 +6,13 @@ Tick k (simulated time t_k = k T, T = ``scenario.control_period_s``):
    that answers sample k-1-d (d = ``scenario.command_delay_periods``) — the offline
    simulator's loop; if it has not arrived, the newest earlier one is held (a stale command);
 2. publish the measured position y(t_k) with the command it applied over [t_(k-1), t_k]
-   (what a servo valve's spool feedback reports), and the analysis truth, both stamped t_k.
+   (what a servo valve's spool feedback reports), and the analysis truth, both stamped
+   t0 + t_k on the ROS clock (`topics.sample_stamp_ns`).
+
+Before tick 0 of every run the plant publishes the stamp origin t0 and T, latched, on
+/rollservo/plant_info: in real time t0 is the wall time (ROS clock) tick 0 is due at,
+`START_LEAD_NS` ahead and on the T grid, so the controller has it before sample 0; in
+lockstep t0 = 0 (simulated time).
 
 **Lockstep** (``lockstep:=true``, ``run_rig.py --lockstep``): tick k runs as soon as the
 answer to sample k-1 has arrived — simulated time runs as fast as the loop allows and the
@@ -46,6 +52,7 @@ controller) the valve is de-energised (u = 0, spool at null), a fault is raised 
 
 from __future__ import annotations
 
+import json
 import math
 import time
 
@@ -73,6 +80,9 @@ MAX_CATCH_UP_TICKS = 250
 LOCKSTEP_RESEND_NS = 250_000_000
 """Lockstep: a sample not answered after this long (wall time) is sent again."""
 CATCH_UP_WAIT = 0.5
+START_LEAD_NS = 50_000_000
+"""Real time: tick 0 is due this long after the run starts, so /rollservo/plant_info (t0)
+reaches the controller before sample 0."""
 """While catching up, longest wait (periods) for a tick's command before it runs stale."""
 
 
@@ -149,6 +159,8 @@ class PlantNode(Node):
                                                topics.DATA_PUB_QOS)
         self.pub_diag = self.create_publisher(topics.TYPES[topics.DIAGNOSTICS],
                                               topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
+        self.pub_plant_info = self.create_publisher(topics.TYPES[topics.PLANT_INFO],
+                                                    topics.PLANT_INFO, topics.LATCHED_QOS)
         self.pub_clock = self.create_publisher(topics.TYPES[topics.CLOCK], topics.CLOCK,
                                                topics.CLOCK_QOS) if self.lockstep else None
         self._msg_clock = topics.TYPES[topics.CLOCK]()
@@ -183,7 +195,8 @@ class PlantNode(Node):
     def _reset_run(self) -> None:
         self.k = 0
         self.complete = False
-        self._origin_ns = 0
+        self._origin_ns: int | None = None  # monotonic time tick 0 is due; None: not chosen
+        self.stamp_origin_ns = 0  # t0: ROS-clock stamp of sample 0
         self.wall_behind_ns = 0  # clock slips, total
         self.late_ticks = 0
         self.clock_slips = 0
@@ -239,9 +252,9 @@ class PlantNode(Node):
             return
         rx = time.monotonic_ns() if rx is None else rx
         u = msg.position[0] if len(msg.position) else math.nan
-        stamp = ns_from_stamp(msg.header.stamp)
-        j, rest = divmod(stamp, self.period_ns)
-        if not (math.isfinite(u) and abs(u) <= 1.0 and rest == 0 and 0 <= j < self.k
+        j = topics.sample_index(ns_from_stamp(msg.header.stamp), self.stamp_origin_ns,
+                                self.period_ns)
+        if not (math.isfinite(u) and abs(u) <= 1.0 and j is not None and j < self.k
                 and self.loop.deliver(j, u)):
             self.rejected_commands += 1
             return
@@ -255,7 +268,9 @@ class PlantNode(Node):
             return None
         k = self.k
         if k == 0:
-            return 0  # now: tick 0 defines t_0
+            if self._origin_ns is None:
+                self._choose_origin()
+            return self._origin_ns
         if self.lockstep:  # as soon as sample k-1 is answered (or none will come)
             last = k - 1
             if self.loop.has_answer(last) or not self.loop.expects_answer(last):
@@ -332,8 +347,6 @@ class PlantNode(Node):
 
     def _realtime_tick(self, now: int) -> None:
         self.stats.tick(now)
-        if self.k == 0:
-            self._origin_ns = now
         due = (now - self._origin_ns) // self.period_ns + 1  # ticks due by now
         behind = due - self.k
         # how long this loop itself was held up: the watchdog does not count that time
@@ -355,6 +368,21 @@ class PlantNode(Node):
             self.loop.advance(de_energised=self._watchdog(now))
         self._publish_sample()
 
+    def _choose_origin(self) -> None:
+        """Fix t0 (and when tick 0 is due) and announce it on /rollservo/plant_info."""
+        mono = time.monotonic_ns()
+        if self.lockstep:  # simulated time from 0, on /clock
+            self.stamp_origin_ns, self._origin_ns = 0, 0
+        else:
+            now = self.get_clock().now().nanoseconds
+            t0 = -(-(now + START_LEAD_NS) // self.period_ns) * self.period_ns
+            self.stamp_origin_ns, self._origin_ns = t0, mono + (t0 - now)
+            self._start_ns = self._origin_ns  # the command watchdog's grace starts at tick 0
+        msg = topics.TYPES[topics.PLANT_INFO]()
+        msg.data = json.dumps({"stamp_origin_ns": self.stamp_origin_ns,
+                               "control_period_s": self.period_s})
+        self.pub_plant_info.publish(msg)
+
     def _fail(self, reason: str) -> None:
         """End the run with an error: logged, ERROR on /diagnostics, the node exits 1."""
         self.failure = reason
@@ -366,14 +394,14 @@ class PlantNode(Node):
         """Publish y(t_k) (with the command applied over [t_(k-1), t_k]), then the truth
         and in lockstep /clock = t_k (while the controller computes its answer)."""
         k = self.k
-        t_ns = k * self.period_ns
+        t_ns = topics.sample_stamp_ns(self.stamp_origin_ns, k, self.period_ns)
         truth, y = self.loop.measure()
         values = tuple(float(truth[i, 0]) for i in _TRUTH_PUBLISHED)
         self._pub_wall[k % _RING] = self._last_publish_ns = time.monotonic_ns()
         if self._first_tick_ns is None:
             self._first_tick_ns = self._last_publish_ns
         self.pub_position.publish(self._msg_position.fill(t_ns, (float(y[0]), values[6])))
-        self.pub_truth.publish(self._msg_truth.fill(t_ns, values, str(k)))
+        self.pub_truth.publish(self._msg_truth.fill(t_ns, values))
         if self.pub_clock is not None:
             self._msg_clock.clock = stamp_from_ns(t_ns)
             self.pub_clock.publish(self._msg_clock)
@@ -414,6 +442,7 @@ class PlantNode(Node):
         rx = self._cmd_rx_ns
         values.update({
             "tick": self.k, "sim_time_s": self.k * self.period_s,
+            "stamp_origin_ns": self.stamp_origin_ns,
             "run_wall_time_s": ((self._last_publish_ns - self._first_tick_ns) * 1e-9
                                 if self._first_tick_ns is not None else 0.0),
             "running": self._running, "complete": self.complete,

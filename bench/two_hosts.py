@@ -1,0 +1,252 @@
+"""Plant and controller on two "hosts": network namespaces joined only by a veth pair.
+
+Namespace A holds the launcher, the plant and the recorder; namespace B the controller. All
+DDS traffic is UDPv4 over the veth (``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``: the namespaces
+share /dev/shm, and shared memory would not be a second host). Needs root (``ip netns``).
+
+    python bench/two_hosts.py                     # one host, then two; link faults
+    python bench/two_hosts.py --faults 0.05 0.5 5 --duration 20
+
+Prints, per configuration: discovery time (launcher start -> rig ready), loop round trip
+p50/p99 (the plant's send of y_k -> its receipt of u_k, from /diagnostics), periods within
+T +/- 20 %, max |e| after settle; and per link fault (``ip link set ... down``, up again
+after the fault's length): fail-safe latency (the command age when the plant
+de-energised the valve), whether any command reached the plant's side while the link was
+down (it must not), how long after the link came back the fail-safe cleared, and the max
+|e| from 0.5 s after recovery to the next fault.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+NET = "10.231.77"
+"""/30 of the veth pair: A is .1, B is .2 (link-local to the two namespaces)."""
+
+
+def _ip(*args: str) -> None:
+    subprocess.run(["ip", *args], check=True, capture_output=True, text=True)
+
+
+class TwoHosts:
+    """Namespaces A and B and the veth pair between them; removed on exit, whatever
+    happens (deleting a namespace deletes its end of the pair and so the pair)."""
+
+    def __init__(self, tag: str | None = None) -> None:
+        tag = tag or str(os.getpid())
+        self.a, self.b = f"rsA{tag}", f"rsB{tag}"
+        self.veth_a, self.veth_b = f"rsa{tag}"[:15], f"rsb{tag}"[:15]
+
+    def __enter__(self) -> TwoHosts:
+        try:
+            _ip("netns", "add", self.a)
+            _ip("netns", "add", self.b)
+            _ip("link", "add", self.veth_a, "netns", self.a, "type", "veth",
+                "peer", "name", self.veth_b, "netns", self.b)
+            for ns, dev, host in ((self.a, self.veth_a, 1), (self.b, self.veth_b, 2)):
+                _ip("-n", ns, "addr", "add", f"{NET}.{host}/30", "dev", dev)
+                _ip("-n", ns, "link", "set", "lo", "up")
+                _ip("-n", ns, "link", "set", dev, "up")
+                # multicast (DDS discovery) leaves by the veth: the only way out
+                _ip("-n", ns, "route", "add", "224.0.0.0/4", "dev", dev)
+        except BaseException:
+            self.__exit__()
+            raise
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        for ns in (self.a, self.b):
+            subprocess.run(["ip", "netns", "delete", ns], capture_output=True)
+
+    def exec_prefix(self, ns: str) -> list[str]:
+        return ["ip", "netns", "exec", ns]
+
+    def set_link(self, up: bool) -> None:
+        _ip("-n", self.a, "link", "set", self.veth_a, "up" if up else "down")
+
+
+def can_make_namespaces() -> str | None:
+    """None, or why namespaces cannot be made here."""
+    if os.geteuid() != 0:
+        return "needs root (ip netns add)"
+    try:
+        with TwoHosts(f"chk{os.getpid()}"[-9:]):
+            return None
+    except (OSError, subprocess.CalledProcessError) as exc:
+        return f"ip netns / veth not available: {getattr(exc, 'stderr', exc)!s}".strip()
+
+
+# -- inside namespace A -------------------------------------------------------------------
+
+def _inside(args) -> dict:
+    """The rig, run from namespace A with the controller in namespace B."""
+    from rollservo_msgs_util.rig import Rig
+    from rollservo_sim.metrics import compute_metrics
+
+    prefix = ["ip", "netns", "exec", args.controller_ns] if args.controller_ns else []
+
+    class SplitRig(Rig):
+        def controller_command(self) -> list[str]:
+            return [*prefix, *super().controller_command()]
+
+    faults = list(args.faults)
+    out: dict = {"two_hosts": bool(prefix), "faults": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        t_start = time.monotonic()
+        with SplitRig(args.scenario, args.controller, args.domain_id, rt_priority=20,
+                      log_dir=Path(tmp) / "logs", record_dir=Path(tmp) / "bag",
+                      duration_s=args.duration) as rig:
+            rig.start()
+            rig.wait_ready()
+            out["discovery_s"] = time.monotonic() - t_start
+            t_ready = time.monotonic()
+            spacing = args.duration / (len(faults) + 1)
+            for i, length in enumerate(faults):
+                _sleep_until(t_ready + spacing * (i + 1))
+                down = time.time_ns()
+                subprocess.run(["ip", "link", "set", args.veth, "down"], check=True)
+                time.sleep(length)
+                subprocess.run(["ip", "link", "set", args.veth, "up"], check=True)
+                out["faults"].append({"length_s": length, "down_ns": down,
+                                      "up_ns": time.time_ns()})
+            rig.run_for(args.duration)
+            health, problems = rig.assess()
+            report = rig.report()
+            out["health"], out["problems"] = health, problems
+            out["metrics"] = compute_metrics(report.series)
+            out["loss"] = report.loss
+            _link_figures(out, report, Path(tmp) / "bag", args.duration)
+    return out
+
+
+def _sleep_until(t: float) -> None:
+    time.sleep(max(0.0, t - time.monotonic()))
+
+
+def _link_figures(out: dict, report, bag: Path, duration: float) -> None:
+    """Round trip and periods from /diagnostics and the bag; per-fault figures."""
+    from rollservo_msgs_util import topics
+    from rollservo_msgs_util.bag import BagReader
+
+    reader = BagReader(bag)
+    plant, transitions = [], []
+    for m in reader.messages([topics.DIAGNOSTICS]):
+        for st in reader.deserialize(m).status:
+            if st.hardware_id == topics.PLANT_NODE:
+                values = {v.key: v.value for v in st.values}
+                plant.append(values)
+                transitions.append((m.log_time_ns, values.get("fail_safe") == "true",
+                                    values.get("fail_safe_detect_age_ms")))
+    rtt = [(float(v["round_trip_us_p50"]), float(v["round_trip_us_p99"])) for v in plant
+           if v.get("running") == "true" and "round_trip_us_p50" in v
+           and v["round_trip_us_p50"] not in ("nan", "inf")]
+    if rtt:  # the 1 s windows of the run, median of each percentile
+        out["round_trip_us"] = {"p50": float(np.median([r[0] for r in rtt])),
+                                "p99": float(np.median([r[1] for r in rtt]))}
+    periods = report.periods_ns * 1e-6
+    out["periods_in_band"] = float(np.mean(np.abs(periods - 1.0) <= 0.2)) if len(periods) \
+        else float("nan")
+    command_log = np.array([m.log_time_ns for m in reader.messages([topics.COMMAND])])
+    infos = [json.loads(reader.deserialize(m).data) for m in reader.messages([topics.RUN_INFO])]
+    t0 = max(int(d.get("stamp_origin_ns") or 0) for d in infos)
+    series = report.series
+    e = np.abs(series["x"] - series["x_d"])
+    for i, fault in enumerate(out["faults"]):
+        down, up = fault["down_ns"], fault["up_ns"]
+        # commands the recorder beside the plant received while the link was down (a few
+        # in the first ms can be in flight already)
+        fault["commands_during_outage"] = int(np.count_nonzero(
+            (command_log > down + 2_000_000) & (command_log < up)))
+        on = [t for t in transitions if t[1] and down <= t[0] <= up + 1_000_000_000]
+        fault["fail_safe"] = bool(on)
+        fault["fail_safe_latency_ms"] = float(on[0][2]) if on else float("nan")
+        off = [t for t in transitions if not t[1] and t[0] > up]
+        fault["recovered_after_s"] = (off[0][0] - up) * 1e-9 if off else float("nan")
+        start = (up - t0) * 1e-9 + 0.5
+        end = ((out["faults"][i + 1]["down_ns"] - t0) * 1e-9 if i + 1 < len(out["faults"])
+               else duration)
+        window = (series.t >= start) & (series.t < end)
+        fault["max_abs_error_after_um"] = float(e[window].max() * 1e6) if window.any() \
+            else float("nan")
+
+
+# -- outside: set up, run, print ----------------------------------------------------------
+
+def run(hosts: TwoHosts | None, *, scenario: str, controller: str, duration: float,
+        faults: list[float], domain_id: int, udp: bool = True) -> dict:
+    """One rig run (two hosts if `hosts`, else one; `udp`: UDPv4 only, else Fast DDS's
+    default, shared memory on one host) in a child process; its result."""
+    with tempfile.NamedTemporaryFile("r", suffix=".json") as result:
+        argv = [sys.executable, __file__, "--inside", result.name, "--scenario", scenario,
+                "--controller", controller, "--duration", str(duration),
+                "--domain-id", str(domain_id), "--faults", *map(str, faults)]
+        env = {**os.environ, **({"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"} if udp else {})}
+        if hosts is not None:
+            argv = [*hosts.exec_prefix(hosts.a), *argv, "--controller-ns", hosts.b,
+                    "--veth", hosts.veth_a]
+        proc = subprocess.run(argv, env=env, capture_output=True, text=True,
+                              timeout=duration * 3 + 120)
+        if proc.returncode != 0:
+            raise RuntimeError(f"rig run failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+        return json.loads(Path(result.name).read_text())
+
+
+def _print(name: str, r: dict) -> None:
+    m = r["metrics"]
+    rtt = r.get("round_trip_us", {})
+    print(f"{name}: discovery {r['discovery_s']:.2f} s, round trip p50 "
+          f"{rtt.get('p50', float('nan')):.0f} / p99 {rtt.get('p99', float('nan')):.0f} us, "
+          f"periods in band {r['periods_in_band'] * 100:.2f} %, max |e| after settle "
+          f"{m['max_abs_error_after_settle_m'] * 1e6:.3f} um, fail-safe events "
+          f"{r['health']['fail_safe_events']}")
+    for f in r["faults"]:
+        print(f"  link down {f['length_s'] * 1e3:g} ms: fail-safe {f['fail_safe']} after "
+              f"{f['fail_safe_latency_ms']:.1f} ms (command age), commands through while "
+              f"down {f['commands_during_outage']}, cleared {f['recovered_after_s']:.3f} s "
+              f"after link up, max |e| after recovery {f['max_abs_error_after_um']:.3f} um")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenario", default="no_load_sine")
+    ap.add_argument("--controller", default="ntsmc_adrc")
+    ap.add_argument("--duration", type=float, default=12.0, help="s of each run")
+    ap.add_argument("--faults", type=float, nargs="*", default=[0.05, 0.5, 5.0],
+                    help="link-down lengths, s, spread over the two-host run")
+    ap.add_argument("--domain-id", type=int, default=61)
+    ap.add_argument("--inside", help=argparse.SUPPRESS)
+    ap.add_argument("--controller-ns", help=argparse.SUPPRESS)
+    ap.add_argument("--veth", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.inside:
+        Path(args.inside).write_text(json.dumps(_inside(args), default=str))
+        return 0
+    why = can_make_namespaces()
+    if why:
+        print(f"two_hosts: {why}", file=sys.stderr)
+        return 2
+    common = dict(scenario=args.scenario, controller=args.controller,
+                  duration=args.duration, domain_id=args.domain_id)
+    _print("one host (shared memory)", run(None, faults=[], udp=False, **common))
+    _print("one host (UDPv4 loopback)", run(None, faults=[], **common))
+    with TwoHosts() as hosts:
+        clean = run(hosts, faults=[], **common)
+        _print("two hosts (veth)", clean)
+        faulty = run(hosts, faults=args.faults, **common)
+        _print("two hosts, link faults", faulty)
+    return 0
+
+
+if __name__ == "__main__":
+    with contextlib.suppress(KeyboardInterrupt):
+        sys.exit(main())
