@@ -5,7 +5,11 @@ DDS traffic is UDPv4 over the veth (``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``: the na
 share /dev/shm, and shared memory would not be a second host). Needs root (``ip netns``).
 
     python bench/two_hosts.py                     # one host, then two; link faults
-    python bench/two_hosts.py --faults 0.05 0.5 5 --duration 20
+    python bench/two_hosts.py --faults 0.05 0.5 5 --gap 3 --json out.json
+
+Runs: one host with Fast DDS's default transports (shared memory), one host on UDPv4
+loopback, two hosts; then two hosts with the link faults, one after the other, `--gap` s
+apart (the run lasts the faults plus the gaps).
 
 Prints, per configuration: discovery time (launcher start -> rig ready), loop round trip
 p50/p99 (the plant's send of y_k -> its receipt of u_k, from /diagnostics), periods within
@@ -110,9 +114,11 @@ def _inside(args) -> dict:
             rig.wait_ready()
             out["discovery_s"] = time.monotonic() - t_start
             t_ready = time.monotonic()
-            spacing = args.duration / (len(faults) + 1)
-            for i, length in enumerate(faults):
-                _sleep_until(t_ready + spacing * (i + 1))
+            at = t_ready
+            for length in faults:
+                at += args.gap
+                _sleep_until(at)
+                at += length
                 down = time.time_ns()
                 subprocess.run(["ip", "link", "set", args.veth, "down"], check=True)
                 time.sleep(length)
@@ -127,6 +133,11 @@ def _inside(args) -> dict:
             out["loss"] = report.loss
             _link_figures(out, report, Path(tmp) / "bag", args.duration)
     return out
+
+
+def fault_run_duration(faults: list[float], gap: float) -> float:
+    """Length of a run with `faults` (s each), `gap` s before, between and after them."""
+    return float(sum(faults) + gap * (len(faults) + 1))
 
 
 def _sleep_until(t: float) -> None:
@@ -183,13 +194,14 @@ def _link_figures(out: dict, report, bag: Path, duration: float) -> None:
 # -- outside: set up, run, print ----------------------------------------------------------
 
 def run(hosts: TwoHosts | None, *, scenario: str, controller: str, duration: float,
-        faults: list[float], domain_id: int, udp: bool = True) -> dict:
+        faults: list[float], domain_id: int, udp: bool = True, gap: float = 3.0) -> dict:
     """One rig run (two hosts if `hosts`, else one; `udp`: UDPv4 only, else Fast DDS's
     default, shared memory on one host) in a child process; its result."""
     with tempfile.NamedTemporaryFile("r", suffix=".json") as result:
         argv = [sys.executable, __file__, "--inside", result.name, "--scenario", scenario,
                 "--controller", controller, "--duration", str(duration),
-                "--domain-id", str(domain_id), "--faults", *map(str, faults)]
+                "--domain-id", str(domain_id), "--gap", str(gap),
+                "--faults", *map(str, faults)]
         env = {**os.environ, **({"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"} if udp else {})}
         if hosts is not None:
             argv = [*hosts.exec_prefix(hosts.a), *argv, "--controller-ns", hosts.b,
@@ -220,9 +232,15 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenario", default="no_load_sine")
     ap.add_argument("--controller", default="ntsmc_adrc")
-    ap.add_argument("--duration", type=float, default=12.0, help="s of each run")
+    ap.add_argument("--duration", type=float, default=10.0,
+                    help="s of each run without faults")
     ap.add_argument("--faults", type=float, nargs="*", default=[0.05, 0.5, 5.0],
-                    help="link-down lengths, s, spread over the two-host run")
+                    help="link-down lengths, s, one after the other in the last run")
+    ap.add_argument("--gap", type=float, default=3.0, help="s before, between and after "
+                    "the faults")
+    ap.add_argument("--no-shm", action="store_true",
+                    help="skip the one-host run with shared memory")
+    ap.add_argument("--json", help="also write every result here")
     ap.add_argument("--domain-id", type=int, default=61)
     ap.add_argument("--inside", help=argparse.SUPPRESS)
     ap.add_argument("--controller-ns", help=argparse.SUPPRESS)
@@ -236,14 +254,24 @@ def main() -> int:
         print(f"two_hosts: {why}", file=sys.stderr)
         return 2
     common = dict(scenario=args.scenario, controller=args.controller,
-                  duration=args.duration, domain_id=args.domain_id)
-    _print("one host (shared memory)", run(None, faults=[], udp=False, **common))
-    _print("one host (UDPv4 loopback)", run(None, faults=[], **common))
+                  domain_id=args.domain_id, gap=args.gap)
+    results = {}
+    if not args.no_shm:
+        results["one_host_shm"] = run(None, faults=[], udp=False, duration=args.duration,
+                                      **common)
+        _print("one host (shared memory)", results["one_host_shm"])
+    results["one_host_udp"] = run(None, faults=[], duration=args.duration, **common)
+    _print("one host (UDPv4 loopback)", results["one_host_udp"])
     with TwoHosts() as hosts:
-        clean = run(hosts, faults=[], **common)
-        _print("two hosts (veth)", clean)
-        faulty = run(hosts, faults=args.faults, **common)
-        _print("two hosts, link faults", faulty)
+        results["two_hosts"] = run(hosts, faults=[], duration=args.duration, **common)
+        _print("two hosts (veth)", results["two_hosts"])
+        if args.faults:
+            results["link_faults"] = run(
+                hosts, faults=args.faults,
+                duration=fault_run_duration(args.faults, args.gap), **common)
+            _print("two hosts, link faults", results["link_faults"])
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1, default=str))
     return 0
 
 

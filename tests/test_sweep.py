@@ -14,7 +14,7 @@ import pytest
 
 from rollservo_core.errors import ParameterError
 from rollservo_sim.scenario import load_scenario
-from rollservo_sim.sweep import (DEFAULT_UNCERTAINTY, ProgressBar, Uncertainty,
+from rollservo_sim.sweep import (DEFAULT_UNCERTAINTY, Uncertainty,
                                  draw_factors, percentiles, perturbed_plants,
                                  rank_correlations, run_sweep, stability)
 from rollservo_core.timeseries import TimeSeries
@@ -111,13 +111,13 @@ def test_bad_uncertainty_definitions_are_rejected(kwargs, match):
         Uncertainty("x", **kwargs)
 
 
-def test_progress_bar_draws_on_its_stream_and_ends_the_line():
+def test_a_sweep_draws_its_progress_on_the_stream_it_is_given_and_ends_the_line():
     stream = io.StringIO()
-    bar = ProgressBar(4, stream, width=8, clock=lambda: 0.0)
-    bar.update(2, "a")
-    bar.update(2, "b")
+    scenario = load_scenario("no_load_sine")
+    run_sweep(scenario, ["pid_ff"], draws=4, chunk=2, workers=1, duration_s=0.05,
+              progress=stream)
     text = stream.getvalue()
-    assert "[####....] 2/4" in text and "[########] 4/4" in text and text.endswith("\n")
+    assert "2/4" in text and "4/4" in text and "pid_ff" in text and text.endswith("\n")
 
 
 def test_run_rig_sweep_writes_the_summary_and_one_png_per_controller(tmp_path):

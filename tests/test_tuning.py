@@ -134,3 +134,23 @@ def test_writing_tuned_values_keeps_comments_and_adds_missing_keys(tmp_path):
 def test_writing_into_a_missing_section_is_an_error():
     with pytest.raises(ParameterError, match="ntsmc"):
         update_params_text(TEXT, {"ntsmc.bandwidth_rad_s": 1.0})
+
+
+def test_latin_hypercube_puts_one_point_in_every_stratum_of_every_dimension():
+    from rollservo_sim.tuning import latin_hypercube
+
+    points = latin_hypercube(7, 3, np.random.default_rng(5))
+    assert points.shape == (7, 3)
+    for column in points.T:
+        assert sorted(np.floor(column * 7).astype(int)) == list(range(7))
+    assert np.array_equal(points, latin_hypercube(7, 3, np.random.default_rng(5)))
+
+
+def test_writing_a_tuned_value_into_the_shipped_gains_changes_only_its_line():
+    from rollservo_core.config import CONFIG_DIR
+
+    text = (CONFIG_DIR / "controllers.yaml").read_text()
+    new = update_params_text(text, {"pid_ff.bandwidth_rad_s": 2.345e-5})
+    changed = [(a, b) for a, b in zip(text.splitlines(), new.splitlines()) if a != b]
+    assert len(new.splitlines()) == len(text.splitlines()) and len(changed) == 1, changed
+    assert changed[0][1].split("#")[0].split(":")[1].strip() == "2.345e-05"

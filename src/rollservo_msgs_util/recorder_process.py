@@ -82,7 +82,15 @@ class RecorderProcess:
             argv.append("--use-sim-time")
         if self.foxglove_port is not None:
             argv += ["--foxglove-port", str(self.foxglove_port)]
-        proc = self._spawn("recorder", argv, stdout_pipe=True, stderr_path=log)
+        # UDPv4 only: Fast DDS's shared-memory port health check declares a reader that
+        # has not taken from its port for 1 s (a recorder stopped by SIGSTOP, starved on a
+        # busy host) dead, and every writer re-creates the port; measured, a writer then
+        # kept sending into the old port for the rest of the run (a 2.5 s stop: 0 of 6000
+        # plant messages in the bag, 2 of 6 trials). Over UDP a frozen reader only drops
+        # datagrams, which reliable repairs. The loop's own traffic stays on shared memory.
+        env = {**self.env, "FASTDDS_BUILTIN_TRANSPORTS": self.env.get(
+            "FASTDDS_BUILTIN_TRANSPORTS", "UDPv4")}
+        proc = self._spawn("recorder", argv, stdout_pipe=True, stderr_path=log, env=env)
 
         def read() -> None:
             for line in proc.stdout:

@@ -164,11 +164,9 @@ class Rig(RecorderProcess):
         env = {**os.environ, "ROS_DOMAIN_ID": str(self.domain_id)}
         if lockstep:  # heartbeats that make the lockstep acknowledgement wait short
             env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(LOCKSTEP_DDS_PROFILE)
-            # no shared memory: its port health check declares a reader frozen for 1 s
-            # (a stopped recorder, which lockstep waits for) dead, and every process then
-            # re-creates the port; once in CI a writer kept sending to the old one and the
-            # bag lost the rest of its topics. Over UDP a frozen reader only drops
-            # datagrams, which reliable repairs. Lockstep does not care about latency.
+            # no shared memory at all (see RecorderProcess: in lockstep the loop waits
+            # for a stopped recorder, so its peers' ports matter too); lockstep does not
+            # care about latency
             env.setdefault("FASTDDS_BUILTIN_TRANSPORTS", "UDPv4")
         self.env = launcher_env(env)
         self.procs: dict[str, subprocess.Popen] = {}
@@ -181,7 +179,8 @@ class Rig(RecorderProcess):
 
     # -- processes ----------------------------------------------------------------------
     def _spawn(self, name: str, argv: Sequence[str], *, stdout_pipe: bool = False,
-               stderr_path: Path | None = None) -> subprocess.Popen:
+               stderr_path: Path | None = None,
+               env: dict[str, str] | None = None) -> subprocess.Popen:
         out = err = None
         if stderr_path is not None:
             err = open(stderr_path, "ab")  # noqa: SIM115 - closed in stop
@@ -192,7 +191,7 @@ class Rig(RecorderProcess):
             self._logs.append(out)
         # own session: a terminal Ctrl-C reaches only the launcher, which stops the
         # children in order (nodes first, recorder last)
-        proc = subprocess.Popen(list(argv), env=self.env,
+        proc = subprocess.Popen(list(argv), env=self.env if env is None else env,
                                 stdout=subprocess.PIPE if stdout_pipe else out,
                                 stderr=err if err else (subprocess.STDOUT if out else None),
                                 start_new_session=True)

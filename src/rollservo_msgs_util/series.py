@@ -259,7 +259,7 @@ def timeseries_from_topics(data: Mapping[str, TopicData], infos: Sequence[Mappin
     data = {name: d.shifted(origin) for name, d in data.items()}
     if duration_s is None:
         duration_s = first.get("duration_s")
-    missing = [name for name in REQUIRED_TOPICS if name not in data]
+    missing = [name for name in REQUIRED_TOPICS if name not in data or not len(data[name])]
     if missing:
         raise ValueError(f"no {missing[0]} messages")
     commands = data[topics.COMMAND]

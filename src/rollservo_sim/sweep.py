@@ -59,6 +59,7 @@ from typing import Any, TextIO
 
 import numpy as np
 from scipy import stats
+from tqdm import tqdm
 
 from rollservo_core.errors import ParameterError
 from rollservo_sim.metrics import compute_metrics
@@ -132,33 +133,6 @@ def perturbed_plants(nominal: PlantParams, factors: np.ndarray,
                    for u, f in zip(uncertainty, row)}
         plants.append(dataclasses.replace(nominal, **changes))
     return plants
-
-
-class ProgressBar:
-    """A one-line text progress bar (``\\r``-redrawn) on a stream, usually stderr."""
-
-    def __init__(self, total: int, stream: TextIO | None = None, width: int = 30,
-                 clock: Callable[[], float] = time.perf_counter) -> None:
-        self.total = max(1, int(total))
-        self.stream = stream
-        self.width = width
-        self.done = 0
-        self._clock = clock
-        self._start = clock()
-
-    def update(self, n: int, label: str = "") -> None:
-        """Advance by `n` units and redraw."""
-        self.done = min(self.total, self.done + n)
-        if self.stream is None:
-            return
-        frac = self.done / self.total
-        fill = int(round(frac * self.width))
-        elapsed = self._clock() - self._start
-        self.stream.write(f"\r[{'#' * fill}{'.' * (self.width - fill)}] {self.done}/"
-                          f"{self.total} {label:<16s} {elapsed:6.1f} s")
-        if self.done >= self.total:
-            self.stream.write("\n")
-        self.stream.flush()
 
 
 @dataclass
@@ -363,7 +337,8 @@ def run_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int = 20
     duration = run.duration_s if duration_s is None else float(duration_s)
     amplitude = 0.0 if scenario.reference.kind == "constant" else \
         abs(scenario.reference.amplitude_m)
-    bar = ProgressBar(len(controllers) * draws, progress)
+    bar = tqdm(total=len(controllers) * draws, file=progress, disable=progress is None,
+               unit="draw", dynamic_ncols=True)
     tasks = [(name, lo, min(draws, lo + chunk)) for name in controllers
              for lo in range(0, draws, chunk)]
     table = {name: np.empty((draws, 4)) for name in controllers}
@@ -374,7 +349,8 @@ def run_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int = 20
         name, lo, hi = task
         table[name][lo:hi] = rows
         seconds[name] += took
-        bar.update(hi - lo, name)
+        bar.set_postfix_str(name, refresh=False)
+        bar.update(hi - lo)
 
     used = 1 if simulate_fn is not None else min(workers, len(tasks))
     if scheduler is not None:
@@ -393,6 +369,7 @@ def run_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int = 20
                                    plants[t[1]:t[2]], None): t for t in tasks}
             for fut in as_completed(futures):
                 store(futures[fut], *fut.result())
+    bar.close()
     results: dict[str, ControllerSweep] = {}
     for name in controllers:
         cols = table[name]

@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import re
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -186,9 +185,11 @@ class SearchResult:
 
 
 def latin_hypercube(n: int, dims: int, rng: np.random.Generator) -> np.ndarray:
-    """(n, dims) points in [0, 1): one per stratum in every dimension, centred jitter."""
-    cols = [(rng.permutation(n) + rng.uniform(0.25, 0.75, n)) / n for _ in range(dims)]
-    return np.column_stack(cols) if n else np.zeros((0, dims))
+    """(n, dims) points in [0, 1): one per stratum in every dimension
+    (`scipy.stats.qmc.LatinHypercube`, drawn from `rng`)."""
+    from scipy.stats import qmc
+
+    return qmc.LatinHypercube(d=dims, rng=rng).random(n) if n else np.zeros((0, dims))
 
 
 def minimise(evaluate: Callable[[np.ndarray], Evaluation], dims: int, *,
@@ -420,46 +421,42 @@ def format_value(value: float) -> str:
 
 def update_params_text(text: str, values: Mapping[str, float], *,
                        root: str = "controllers") -> str:
-    """Set ``root.section.key`` values in a params-file text; comments and layout kept.
+    """Set ``root.section.key`` values in a params-file text; comments and layout kept
+    (a round trip through ruamel.yaml: untouched lines come back byte for byte).
 
     A key missing from an existing section is added as its first entry; a missing section
     raises `ParameterError` (this only edits, it does not restructure the file).
     """
-    lines = text.splitlines(keepends=True)
+    import io
 
-    def indent(line: str) -> int:
-        return len(line) - len(line.lstrip(" "))
+    from ruamel.yaml import YAML
 
-    def find_block(start: int, end: int, name: str, min_indent: int) -> tuple[int, int]:
-        pat = re.compile(rf"^(\s*){re.escape(name)}:\s*(#.*)?$")
-        for i in range(start, end):
-            m = pat.match(lines[i].rstrip("\n"))
-            if m and indent(lines[i]) >= min_indent:
-                level = indent(lines[i])
-                j = i + 1
-                while j < end and (not lines[j].strip() or lines[j].lstrip().startswith("#")
-                                   or indent(lines[j]) > level):
-                    j += 1
-                return i, j
-        raise ParameterError(name, "section not found in the params file")
-
-    root_start, root_end = find_block(0, len(lines), root, 0)
+    yaml = YAML()  # round-trip mode
+    yaml.width = 4096  # never re-wrap a long line
+    # new values as `format_value` writes them (a float to YAML 1.1 readers too: "2.35e-05"
+    # without a dot is a string to PyYAML)
+    yaml.representer.add_representer(float, lambda rep, v: rep.represent_scalar(
+        "tag:yaml.org,2002:float", format_value(v)))
+    doc = yaml.load(text)
+    node = None
+    for params in (doc or {}).values():  # "/**" or a node name
+        ros = params.get("ros__parameters") if isinstance(params, Mapping) else None
+        if isinstance(ros, Mapping) and root in ros:
+            node = ros[root]
+            break
+    if node is None:
+        raise ParameterError(root, "section not found in the params file")
     for name, value in values.items():
         section, key = name.split(".", 1)
-        s_start, s_end = find_block(root_start + 1, root_end, section,
-                                    indent(lines[root_start]) + 1)
-        key_pat = re.compile(rf"^(\s*{re.escape(key)}:\s*)([^#\n]*?)(\s*#.*)?(\n?)$")
-        for i in range(s_start + 1, s_end):
-            m = key_pat.match(lines[i])
-            if m and indent(lines[i]) > indent(lines[s_start]):
-                comment = m.group(3) or ""
-                lines[i] = f"{m.group(1)}{format_value(value)}{comment}{m.group(4)}"
-                break
+        if not isinstance(node.get(section), Mapping):
+            raise ParameterError(section, "section not found in the params file")
+        if key in node[section]:
+            node[section][key] = float(value)
         else:
-            child = indent(lines[s_start]) + 2
-            lines.insert(s_start + 1, f"{' ' * child}{key}: {format_value(value)}\n")
-            root_end += 1
-    return "".join(lines)
+            node[section].insert(0, key, float(value))
+    out = io.StringIO()
+    yaml.dump(doc, out)
+    return out.getvalue()
 
 
 def write_tuned_values(path: str | Path, values: Mapping[str, float]) -> None:

@@ -1,0 +1,83 @@
+"""Two hosts for real: the plant (and the launcher, the recorder) in network namespace A,
+the controller in namespace B, joined only by a veth pair, all DDS traffic UDPv4 over it.
+
+Runs ``bench/two_hosts.py`` (which makes and always removes the namespaces) and checks
+what it measured: the loop over the link, nothing crossing a downed link, the plant's
+fail-safe within its command timeout on every outage, and recovery without a restart.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from conftest import reserve_domain
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCH = ROOT / "bench" / "two_hosts.py"
+FAULTS = (0.05, 0.5, 5.0)
+
+
+def _why_not() -> str | None:
+    if os.geteuid() != 0:
+        return "needs root to create network namespaces (ip netns add)"
+    probe = subprocess.run(["ip", "netns", "add", f"rsprobe{os.getpid()}"],
+                           capture_output=True, text=True)
+    if probe.returncode != 0:
+        return f"cannot create network namespaces here: {probe.stderr.strip()}"
+    subprocess.run(["ip", "netns", "delete", f"rsprobe{os.getpid()}"], capture_output=True)
+    return None
+
+
+@pytest.fixture(scope="module")
+def measured(tmp_path_factory):
+    why = _why_not()
+    if why:
+        pytest.skip(why)
+    out = tmp_path_factory.mktemp("two_hosts") / "result.json"
+    with reserve_domain() as domain:
+        proc = subprocess.run(
+            [sys.executable, str(BENCH), "--no-shm", "--duration", "6", "--gap", "3",
+             "--faults", *map(str, FAULTS), "--domain-id", str(domain), "--json", str(out)],
+            capture_output=True, text=True, timeout=600)
+    print(proc.stdout)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    names = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    left = [n for n in names.split("\n") if n.startswith(("rsA", "rsB"))]
+    assert not left, left  # the bench removed its namespaces
+    return json.loads(out.read_text())
+
+
+@pytest.mark.realtime
+def test_the_loop_runs_over_the_link_as_well_as_on_one_host(measured):
+    one, two = measured["one_host_udp"], measured["two_hosts"]
+    assert two["two_hosts"] and not one["two_hosts"]
+    assert two["health"]["fail_safe_events"] == 0, two["problems"]
+    assert all(c["lost"] == 0 for c in two["loss"].values()), two["loss"]
+    assert two["periods_in_band"] >= 0.95
+    e_one = one["metrics"]["max_abs_error_after_settle_m"]
+    e_two = two["metrics"]["max_abs_error_after_settle_m"]
+    assert e_two <= 3.0 * e_one + 1e-6, (e_two, e_one)
+
+
+@pytest.mark.realtime
+@pytest.mark.parametrize("index", range(len(FAULTS)))
+def test_a_downed_link_passes_nothing_puts_the_plant_in_fail_safe_and_recovers(measured,
+                                                                               index):
+    run = measured["link_faults"]
+    fault = run["faults"][index]
+    assert fault["length_s"] == FAULTS[index]
+    assert fault["commands_during_outage"] == 0, fault  # proof the traffic is on the veth
+    assert fault["fail_safe"], fault
+    timeout_ms = 10.0  # the plant's command_timeout_s
+    assert timeout_ms <= fault["fail_safe_latency_ms"] <= timeout_ms + 20.0, fault
+    assert math.isfinite(fault["recovered_after_s"]) and fault["recovered_after_s"] < 2.0, \
+        fault
+    one = measured["one_host_udp"]["metrics"]["max_abs_error_after_settle_m"] * 1e6
+    assert fault["max_abs_error_after_um"] <= 3.0 * one + 1.0, (fault, one)
