@@ -106,6 +106,7 @@ def _inside(args) -> dict:
     faults = list(args.faults)
     out: dict = {"two_hosts": bool(prefix), "faults": []}
     with tempfile.TemporaryDirectory() as tmp:
+        tmp = args.keep or tmp
         t_start = time.monotonic()
         with SplitRig(args.scenario, args.controller, args.domain_id, rt_priority=20,
                       log_dir=Path(tmp) / "logs", record_dir=Path(tmp) / "bag",
@@ -119,13 +120,15 @@ def _inside(args) -> dict:
                 at += args.gap
                 _sleep_until(at)
                 at += length
-                down = time.time_ns()
+                # the window is inside the outage: the link is down once `ip` returns
                 subprocess.run(["ip", "link", "set", args.veth, "down"], check=True)
+                down = time.time_ns()
                 time.sleep(length)
+                up = time.time_ns()
                 subprocess.run(["ip", "link", "set", args.veth, "up"], check=True)
-                out["faults"].append({"length_s": length, "down_ns": down,
-                                      "up_ns": time.time_ns()})
+                out["faults"].append({"length_s": length, "down_ns": down, "up_ns": up})
             rig.run_for(args.duration)
+            rig.stop()
             health, problems = rig.assess()
             report = rig.report()
             out["health"], out["problems"] = health, problems
@@ -167,17 +170,20 @@ def _link_figures(out: dict, report, bag: Path, duration: float) -> None:
     periods = report.periods_ns * 1e-6
     out["periods_in_band"] = float(np.mean(np.abs(periods - 1.0) <= 0.2)) if len(periods) \
         else float("nan")
-    command_log = np.array([m.log_time_ns for m in reader.messages([topics.COMMAND])])
+    commands = np.array([reader.deserialize(m).header.stamp for m in
+                         reader.messages([topics.COMMAND])], dtype=object)
+    command_stamps = np.array([s.sec * 10**9 + s.nanosec for s in commands], dtype=np.int64)
     infos = [json.loads(reader.deserialize(m).data) for m in reader.messages([topics.RUN_INFO])]
     t0 = max(int(d.get("stamp_origin_ns") or 0) for d in infos)
     series = report.series
     e = np.abs(series["x"] - series["x_d"])
     for i, fault in enumerate(out["faults"]):
         down, up = fault["down_ns"], fault["up_ns"]
-        # commands the recorder beside the plant received while the link was down (a few
-        # in the first ms can be in flight already)
+        # commands that answer a sample the plant sent while the link was down: the
+        # controller's reader is best effort, so such a sample reached it only if the
+        # link let it through
         fault["commands_during_outage"] = int(np.count_nonzero(
-            (command_log > down + 2_000_000) & (command_log < up)))
+            (command_stamps > down) & (command_stamps < up)))
         on = [t for t in transitions if t[1] and down <= t[0] <= up + 1_000_000_000]
         fault["fail_safe"] = bool(on)
         fault["fail_safe_latency_ms"] = float(on[0][2]) if on else float("nan")
@@ -194,11 +200,13 @@ def _link_figures(out: dict, report, bag: Path, duration: float) -> None:
 # -- outside: set up, run, print ----------------------------------------------------------
 
 def run(hosts: TwoHosts | None, *, scenario: str, controller: str, duration: float,
-        faults: list[float], domain_id: int, udp: bool = True, gap: float = 3.0) -> dict:
+        faults: list[float], domain_id: int, udp: bool = True, gap: float = 3.0,
+        keep: str | None = None) -> dict:
     """One rig run (two hosts if `hosts`, else one; `udp`: UDPv4 only, else Fast DDS's
     default, shared memory on one host) in a child process; its result."""
     with tempfile.NamedTemporaryFile("r", suffix=".json") as result:
         argv = [sys.executable, __file__, "--inside", result.name, "--scenario", scenario,
+                *(["--keep", keep] if keep else []),
                 "--controller", controller, "--duration", str(duration),
                 "--domain-id", str(domain_id), "--gap", str(gap),
                 "--faults", *map(str, faults)]
@@ -241,6 +249,7 @@ def main() -> int:
     ap.add_argument("--no-shm", action="store_true",
                     help="skip the one-host run with shared memory")
     ap.add_argument("--json", help="also write every result here")
+    ap.add_argument("--keep", help="keep the last run's bag and logs in this directory")
     ap.add_argument("--domain-id", type=int, default=61)
     ap.add_argument("--inside", help=argparse.SUPPRESS)
     ap.add_argument("--controller-ns", help=argparse.SUPPRESS)
@@ -267,7 +276,7 @@ def main() -> int:
         _print("two hosts (veth)", results["two_hosts"])
         if args.faults:
             results["link_faults"] = run(
-                hosts, faults=args.faults,
+                hosts, faults=args.faults, keep=args.keep,
                 duration=fault_run_duration(args.faults, args.gap), **common)
             _print("two hosts, link faults", results["link_faults"])
     if args.json:

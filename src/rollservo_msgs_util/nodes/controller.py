@@ -70,9 +70,13 @@ class ControllerNode(Node):
         self.sections = SectionParameters(self, sections)
         self.declare_parameter("controller", "ntsmc_adrc", ParameterDescriptor(
             description=f"control law: {', '.join(CONTROLLERS)} (live switch, bumpless)"))
-        self.declare_parameter("resync_gap_s", 0.1, ParameterDescriptor(
+        self.declare_parameter("resync_gap_s", 0.01, ParameterDescriptor(
             description="a sample gap longer than this (or time going back) resets the "
-                        "controller at the measured position [s]"))
+                        "controller at the measured position; a shorter one is predicted "
+                        "across [s]. Default: the plant's command timeout, after which "
+                        "the valve was de-energised, so the controller's own commands no "
+                        "longer tell what the plant did (measured over a 50 ms link "
+                        "outage: predicting across left a 0.69 mm error)"))
         self.declare_parameter("lockstep", False, ParameterDescriptor(
             description="true: the rig runs in simulated time; every "
                         f"{topics.LOCKSTEP_ACK_INTERVAL} samples wait until the reliable "
