@@ -2,7 +2,9 @@
 
 Namespace A holds the launcher, the plant and the recorder; namespace B the controller. All
 DDS traffic is UDPv4 over the veth (``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``: the namespaces
-share /dev/shm, and shared memory would not be a second host). Needs root (``ip netns``).
+share /dev/shm, and shared memory would not be a second host), every process publishes
+synchronously (``RMW_FASTRTPS_PUBLICATION_MODE=SYNCHRONOUS``; see `PUBLICATION_MODE`).
+Needs root (``ip netns``).
 
     python bench/two_hosts.py                     # one host, then two; link faults
     python bench/two_hosts.py --faults 0.05 0.5 5 --gap 3 --json out.json
@@ -11,12 +13,13 @@ Runs: one host with Fast DDS's default transports (shared memory), one host on U
 loopback, two hosts; then two hosts with the link faults, one after the other, `--gap` s
 apart (the run lasts the faults plus the gaps).
 
-Prints, per configuration: discovery time (launcher start -> rig ready), loop round trip
-p50/p99 (the plant's send of y_k -> its receipt of u_k, from /diagnostics), periods within
-T +/- 20 %, max |e| after settle; and per link fault (``ip link set ... down``, up again
-after the fault's length): fail-safe latency (the command age when the plant
-de-energised the valve), whether any command reached the plant's side while the link was
-down (it must not), how long after the link came back the fail-safe cleared, and the max
+Prints, per configuration: launcher start -> rig ready (process start, warm-up, discovery,
+matching), loop round trip p50/p99 (the plant's send of y_k -> its receipt of u_k, from
+/diagnostics), periods within T +/- 20 %, max |e| after settle; and per link fault
+(``ip link set ... down``, up again after the fault's length): fail-safe latency (the
+command age when the plant de-energised the valve), commands in the bag that answer a
+sample sent while the link was down (there must be none: the proof that the traffic
+crosses the veth), how long after the link came back the fail-safe cleared, and the max
 |e| from 0.5 s after recovery to the next fault.
 """
 
@@ -34,6 +37,12 @@ from pathlib import Path
 
 import numpy as np
 
+PUBLICATION_MODE = "SYNCHRONOUS"
+"""rmw_fastrtps's default lets a send that fails (the link is down) fall back to Fast DDS's
+asynchronous writer thread, which then delivers the backlog FIFO after the link returns:
+measured, 5 of 15 outages (50 ms to 5 s) took ~1 s longer to recover and the controller
+then saw 20-600 samples/s for seconds (max |e| 0.1-1.2 mm). Synchronous: 6 of 6 recovered
+within 9 ms."""
 NET = "10.231.77"
 """/30 of the veth pair: A is .1, B is .2 (link-local to the two namespaces)."""
 
@@ -113,7 +122,7 @@ def _inside(args) -> dict:
                       duration_s=args.duration) as rig:
             rig.start()
             rig.wait_ready()
-            out["discovery_s"] = time.monotonic() - t_start
+            out["start_to_ready_s"] = time.monotonic() - t_start
             t_ready = time.monotonic()
             at = t_ready
             for length in faults:
@@ -210,7 +219,8 @@ def run(hosts: TwoHosts | None, *, scenario: str, controller: str, duration: flo
                 "--controller", controller, "--duration", str(duration),
                 "--domain-id", str(domain_id), "--gap", str(gap),
                 "--faults", *map(str, faults)]
-        env = {**os.environ, **({"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"} if udp else {})}
+        env = {**os.environ, "RMW_FASTRTPS_PUBLICATION_MODE": PUBLICATION_MODE,
+               **({"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"} if udp else {})}
         if hosts is not None:
             argv = [*hosts.exec_prefix(hosts.a), *argv, "--controller-ns", hosts.b,
                     "--veth", hosts.veth_a]
@@ -224,7 +234,7 @@ def run(hosts: TwoHosts | None, *, scenario: str, controller: str, duration: flo
 def _print(name: str, r: dict) -> None:
     m = r["metrics"]
     rtt = r.get("round_trip_us", {})
-    print(f"{name}: discovery {r['discovery_s']:.2f} s, round trip p50 "
+    print(f"{name}: start to ready {r['start_to_ready_s']:.2f} s, round trip p50 "
           f"{rtt.get('p50', float('nan')):.0f} / p99 {rtt.get('p99', float('nan')):.0f} us, "
           f"periods in band {r['periods_in_band'] * 100:.2f} %, max |e| after settle "
           f"{m['max_abs_error_after_settle_m'] * 1e6:.3f} um, fail-safe events "

@@ -40,8 +40,8 @@ SAMPLES_PUBLISHED = {
     topics.ESTIMATE: (topics.CONTROLLER_NODE, "published_estimate", True),
 }
 """Rig topic -> (node, /diagnostics key of the distinct samples its publisher sent, whether
-it carries every sample from its first to its last: the valve command skips the samples
-the controller predicted across)."""
+it carries every sample from its first to its last when that count is not in the bag: the
+valve command skips the samples the controller predicted across)."""
 
 
 @dataclass

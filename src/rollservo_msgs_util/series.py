@@ -340,15 +340,15 @@ def sample_loss(data: TopicData, published: int | None, period_ns: int | None = 
     """Loss check of one 1 kHz topic from its stamps and its publisher's own count.
 
     `published` is how many distinct samples the publisher reported on its last
-    /diagnostics in the bag (None if there is none: then loss after the last message
-    received cannot be seen). With `period_ns` (a topic that carries every sample from its
-    first to its last) the span of the stamps counts too. Returns ``received``,
-    ``published``, ``lost`` (published samples no message carries) and ``duplicates``
-    (repeats of a resent sample).
+    /diagnostics in the bag. Without it (None: the node's diagnostics are not in the bag)
+    and with `period_ns` (a topic that carries every sample from its first to its last),
+    the span of the stamps stands in for it; loss after the last message received cannot
+    be seen then. Returns ``received``, ``published``, ``lost`` (published samples no
+    message carries) and ``duplicates`` (repeats of a resent sample).
     """
     unique = np.unique(data.stamps_ns)
     count = published or 0
-    if period_ns and len(unique):
-        count = max(count, int((unique[-1] - unique[0]) // period_ns) + 1)
+    if published is None and period_ns and len(unique):
+        count = int((unique[-1] - unique[0]) // period_ns) + 1
     return {"received": len(data), "published": count, "lost": max(0, count - len(unique)),
             "duplicates": len(data) - len(unique)}
