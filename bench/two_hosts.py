@@ -3,7 +3,6 @@
 Namespace A holds the launcher, the plant and the recorder; namespace B the controller. All
 DDS traffic is UDPv4 over the veth (``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``: the namespaces
 share /dev/shm, and shared memory would not be a second host), every process publishes
-synchronously (``RMW_FASTRTPS_PUBLICATION_MODE=SYNCHRONOUS``; see `PUBLICATION_MODE`).
 Needs root (``ip netns``).
 
     python bench/two_hosts.py                     # one host, then two; link faults
@@ -20,7 +19,7 @@ matching), loop round trip p50/p99 (the plant's send of y_k -> its receipt of u_
 command age when the plant de-energised the valve), commands in the bag that answer a
 sample sent while the link was down (there must be none: the proof that the traffic
 crosses the veth), how long after the link came back the fail-safe cleared, and the max
-|e| from 0.5 s after recovery to the next fault.
+|e| from 0.5 s after the fail-safe cleared to the next fault.
 """
 
 from __future__ import annotations
@@ -28,6 +27,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import subprocess
 import sys
@@ -37,12 +37,12 @@ from pathlib import Path
 
 import numpy as np
 
-PUBLICATION_MODE = "SYNCHRONOUS"
-"""rmw_fastrtps's default lets a send that fails (the link is down) fall back to Fast DDS's
-asynchronous writer thread, which then delivers the backlog FIFO after the link returns:
-measured, 5 of 15 outages (50 ms to 5 s) took ~1 s longer to recover and the controller
-then saw 20-600 samples/s for seconds (max |e| 0.1-1.2 mm). Synchronous: 6 of 6 recovered
-within 9 ms."""
+ARP_RETRY_MS = 50
+"""``retrans_time_ms`` of the veth ends (Linux default 1000). When a downed link comes back,
+the first ARP request can reach the peer before its end is ready and go unanswered; the
+sender asks again only after this long, and until then nothing is sent (measured with a
+packet capture on both ends: the request at link-up unanswered, the reply to the retry 1 s
+later; 5 of 15 outages took ~1 s longer to recover)."""
 NET = "10.231.77"
 """/30 of the veth pair: A is .1, B is .2 (link-local to the two namespaces)."""
 
@@ -72,6 +72,9 @@ class TwoHosts:
                 _ip("-n", ns, "link", "set", dev, "up")
                 # multicast (DDS discovery) leaves by the veth: the only way out
                 _ip("-n", ns, "route", "add", "224.0.0.0/4", "dev", dev)
+                subprocess.run(["ip", "netns", "exec", ns, "sysctl", "-q", "-w",
+                                f"net.ipv4.neigh.{dev}.retrans_time_ms={ARP_RETRY_MS}"],
+                               check=True, capture_output=True)
         except BaseException:
             self.__exit__()
             raise
@@ -198,7 +201,9 @@ def _link_figures(out: dict, report, bag: Path, duration: float) -> None:
         fault["fail_safe_latency_ms"] = float(on[0][2]) if on else float("nan")
         off = [t for t in transitions if not t[1] and t[0] > up]
         fault["recovered_after_s"] = (off[0][0] - up) * 1e-9 if off else float("nan")
-        start = (up - t0) * 1e-9 + 0.5
+        # from 0.5 s after the loop is back (the fail-safe cleared) to the next fault
+        back = fault["recovered_after_s"] if math.isfinite(fault["recovered_after_s"]) else 0.0
+        start = (up - t0) * 1e-9 + back + 0.5
         end = ((out["faults"][i + 1]["down_ns"] - t0) * 1e-9 if i + 1 < len(out["faults"])
                else duration)
         window = (series.t >= start) & (series.t < end)
@@ -219,8 +224,7 @@ def run(hosts: TwoHosts | None, *, scenario: str, controller: str, duration: flo
                 "--controller", controller, "--duration", str(duration),
                 "--domain-id", str(domain_id), "--gap", str(gap),
                 "--faults", *map(str, faults)]
-        env = {**os.environ, "RMW_FASTRTPS_PUBLICATION_MODE": PUBLICATION_MODE,
-               **({"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"} if udp else {})}
+        env = {**os.environ, **({"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"} if udp else {})}
         if hosts is not None:
             argv = [*hosts.exec_prefix(hosts.a), *argv, "--controller-ns", hosts.b,
                     "--veth", hosts.veth_a]

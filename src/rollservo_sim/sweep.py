@@ -338,7 +338,7 @@ def run_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int = 20
     amplitude = 0.0 if scenario.reference.kind == "constant" else \
         abs(scenario.reference.amplitude_m)
     bar = tqdm(total=len(controllers) * draws, file=progress, disable=progress is None,
-               unit="draw", dynamic_ncols=True)
+               unit="draw", dynamic_ncols=True, mininterval=0.0)  # every chunk shows
     tasks = [(name, lo, min(draws, lo + chunk)) for name in controllers
              for lo in range(0, draws, chunk)]
     table = {name: np.empty((draws, 4)) for name in controllers}
