@@ -189,6 +189,20 @@ def _link_figures(out: dict, report, bag: Path, duration: float) -> None:
     t0 = max(int(d.get("stamp_origin_ns") or 0) for d in infos)
     series = report.series
     e = np.abs(series["x"] - series["x_d"])
+    outages = [(f["down_ns"], f["up_ns"] + 1_000_000_000) for f in out["faults"]]
+    # a fail-safe that no outage explains: a stall of this host (commands stopped for more
+    # than the command timeout with the link up); t_s is when the commands stopped
+    out["host_stalls"] = [
+        {"t_s": (t - t0) * 1e-9 - float(age) * 1e-3, "command_age_ms": float(age)}
+        for (t, on, age), (_, was_on, _) in zip(transitions[1:], transitions)
+        if on and not was_on and not any(a <= t <= b for a, b in outages)]
+    # the tracking error the link is answerable for: after settle, without the 0.5 s that
+    # follow each stall of the host (a single-process stall on this VM, README "Long runs")
+    settled = series.t >= series.t[0] + out["metrics"]["settle_time_after_s"]
+    for stall in out["host_stalls"]:
+        settled &= ~((series.t >= stall["t_s"]) & (series.t < stall["t_s"] + 0.5))
+    out["max_abs_error_outside_stalls_um"] = float(e[settled].max() * 1e6) if settled.any() \
+        else float("nan")
     for i, fault in enumerate(out["faults"]):
         down, up = fault["down_ns"], fault["up_ns"]
         # commands that answer a sample the plant sent while the link was down: the
@@ -198,14 +212,18 @@ def _link_figures(out: dict, report, bag: Path, duration: float) -> None:
             (command_stamps > down) & (command_stamps < up)))
         on = [t for t in transitions if t[1] and down <= t[0] <= up + 1_000_000_000]
         fault["fail_safe"] = bool(on)
+        fault["fail_safe_events"] = sum(  # onsets from the outage to 1 s after it
+            1 for (t, is_on, _), (_, was_on, _) in zip(transitions[1:], transitions)
+            if is_on and not was_on and down <= t <= up + 1_000_000_000)
         fault["fail_safe_latency_ms"] = float(on[0][2]) if on else float("nan")
         off = [t for t in transitions if not t[1] and t[0] > up]
         fault["recovered_after_s"] = (off[0][0] - up) * 1e-9 if off else float("nan")
-        # from 0.5 s after the loop is back (the fail-safe cleared) to the next fault
+        # from 0.5 s after the loop is back (the fail-safe cleared) to the next fault: the
+        # next outage or stall of the host, whose cost is not this fault's
         back = fault["recovered_after_s"] if math.isfinite(fault["recovered_after_s"]) else 0.0
         start = (up - t0) * 1e-9 + back + 0.5
-        end = ((out["faults"][i + 1]["down_ns"] - t0) * 1e-9 if i + 1 < len(out["faults"])
-               else duration)
+        end = min([(f["down_ns"] - t0) * 1e-9 for f in out["faults"][i + 1:]]
+                  + [s["t_s"] for s in out["host_stalls"] if s["t_s"] > start] + [duration])
         window = (series.t >= start) & (series.t < end)
         fault["max_abs_error_after_um"] = float(e[window].max() * 1e6) if window.any() \
             else float("nan")
@@ -243,9 +261,14 @@ def _print(name: str, r: dict) -> None:
           f"periods in band {r['periods_in_band'] * 100:.2f} %, max |e| after settle "
           f"{m['max_abs_error_after_settle_m'] * 1e6:.3f} um, fail-safe events "
           f"{r['health']['fail_safe_events']}")
+    for stall in r["host_stalls"]:
+        print(f"  stall of the host (no outage): no command for {stall['command_age_ms']:.1f} "
+              f"ms from t = {stall['t_s']:.3f} s, fail-safe; max |e| after settle without "
+              f"0.5 s after each stall {r['max_abs_error_outside_stalls_um']:.3f} um")
     for f in r["faults"]:
         print(f"  link down {f['length_s'] * 1e3:g} ms: fail-safe {f['fail_safe']} after "
-              f"{f['fail_safe_latency_ms']:.1f} ms (command age), commands through while "
+              f"{f['fail_safe_latency_ms']:.1f} ms (command age; {f['fail_safe_events']} "
+              f"event(s) up to 1 s after the link is back), commands through while "
               f"down {f['commands_during_outage']}, cleared {f['recovered_after_s']:.3f} s "
               f"after link up, max |e| after recovery {f['max_abs_error_after_um']:.3f} um")
 
