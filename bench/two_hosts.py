@@ -37,6 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rollservo_msgs_util import topics
+
 ARP_RETRY_MS = 50
 """``retrans_time_ms`` of the veth ends (Linux default 1000). When a downed link comes back,
 the first ARP request can reach the peer before its end is ready and go unanswered; the
@@ -161,7 +163,6 @@ def _sleep_until(t: float) -> None:
 
 def _link_figures(out: dict, report, bag: Path, duration: float) -> None:
     """Round trip and periods from /diagnostics and the bag; per-fault figures."""
-    from rollservo_msgs_util import topics
     from rollservo_msgs_util.bag import BagReader
 
     reader = BagReader(bag)
@@ -242,7 +243,7 @@ def run(hosts: TwoHosts | None, *, scenario: str, controller: str, duration: flo
                 "--controller", controller, "--duration", str(duration),
                 "--domain-id", str(domain_id), "--gap", str(gap),
                 "--faults", *map(str, faults)]
-        env = {**os.environ, **({"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"} if udp else {})}
+        env = {**os.environ, **({"FASTDDS_BUILTIN_TRANSPORTS": topics.UDP_ONLY_TRANSPORTS} if udp else {})}
         if hosts is not None:
             argv = [*hosts.exec_prefix(hosts.a), *argv, "--controller-ns", hosts.b,
                     "--veth", hosts.veth_a]

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from rollservo_msgs_util import topics
 from rollservo_msgs_util.health import PUBLISHED_KEYS
 
 
@@ -89,7 +90,7 @@ class RecorderProcess:
         # plant messages in the bag, 2 of 6 trials). Over UDP a frozen reader only drops
         # datagrams, which reliable repairs. The loop's own traffic stays on shared memory.
         env = {**self.env, "FASTDDS_BUILTIN_TRANSPORTS": self.env.get(
-            "FASTDDS_BUILTIN_TRANSPORTS", "UDPv4")}
+            "FASTDDS_BUILTIN_TRANSPORTS", topics.UDP_ONLY_TRANSPORTS)}
         proc = self._spawn("recorder", argv, stdout_pipe=True, stderr_path=log, env=env)
 
         def read() -> None:

@@ -167,7 +167,7 @@ class Rig(RecorderProcess):
             # no shared memory at all (see RecorderProcess: in lockstep the loop waits
             # for a stopped recorder, so its peers' ports matter too); lockstep does not
             # care about latency
-            env.setdefault("FASTDDS_BUILTIN_TRANSPORTS", "UDPv4")
+            env.setdefault("FASTDDS_BUILTIN_TRANSPORTS", topics.UDP_ONLY_TRANSPORTS)
         self.env = launcher_env(env)
         self.procs: dict[str, subprocess.Popen] = {}
         self.monitor: RigMonitor | None = None

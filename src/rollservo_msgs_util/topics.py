@@ -122,6 +122,12 @@ topics (the recorder, a ``ros2 topic echo``) have acknowledged what it published
 writer history (keep-last 1000 >= this) ever overwrites a sample a reliable reader has not
 got; simulated time then runs at the pace of the slowest reliable reader. (Readers
 acknowledge when a heartbeat asks: ``config/dds/lockstep_fastdds.xml`` makes it 10 ms.)"""
+UDP_ONLY_TRANSPORTS = "UDPv4?sockets_size=4194304"
+"""``FASTDDS_BUILTIN_TRANSPORTS`` of a process that talks UDPv4 only (the recorder; every
+process in lockstep and on two hosts): socket buffers of 4 MiB (this host's ``rmem_max``)
+instead of the kernel's 208 KiB, which hold ~160 datagrams, 0.03 s of the rig. Measured:
+a recorder stopped for 0.3 s dropped 1337 datagrams, for 1 s ~4840 and its bag lost up to
+179 messages (3 of 4 trials); with 4 MiB none was dropped or lost (4 trials)."""
 CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                        reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)

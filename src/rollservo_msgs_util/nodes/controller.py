@@ -42,7 +42,8 @@ from rollservo_controller.setpoint import SetpointEnvelope
 from rollservo_sim.loop import ControllerLoop, run_metadata, sample_time
 from rollservo_core.errors import ParameterError
 from rollservo_msgs_util import topics
-from rollservo_msgs_util.convert import NamedValuesMessage, float64_from_cdr, ns_from_stamp
+from rollservo_msgs_util.convert import (NamedValuesMessage, float64_from_cdr,
+                                         joint_state_from_cdr)
 from rollservo_msgs_util.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
 from rollservo_msgs_util.lifeline import command_token
 from rollservo_msgs_util.node_main import wait_acknowledged
@@ -115,7 +116,7 @@ class ControllerNode(Node):
         self.switches = 0
         self.published_estimates = 0
         self.published_references = 0
-        self._msg_command = NamedValuesMessage((topics.VALVE_JOINT,))
+        self._msg_command = NamedValuesMessage((topics.VALVE_JOINT,), self._token)
         self._msg_reference = NamedValuesMessage(topics.REFERENCE_FIELDS)
         self._msg_estimate = NamedValuesMessage(topics.ESTIMATE_FIELDS)
         self.stats = LoopStats(self.period_s)
@@ -131,7 +132,8 @@ class ControllerNode(Node):
                                               topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
         self.sub_position = self.create_subscription(
             topics.TYPES[topics.POSITION], topics.POSITION, self._on_sample,
-            topics.LOCKSTEP_CONTROL_SUB_QOS if self.lockstep else topics.CONTROL_SUB_QOS)
+            topics.LOCKSTEP_CONTROL_SUB_QOS if self.lockstep else topics.CONTROL_SUB_QOS,
+            raw=True)
         # raw: a setpoint flood costs the loop's thread a byte read per message, no
         # deserialisation (the rate limit rejects most of them anyway)
         self.sub_setpoint = self.create_subscription(
@@ -291,18 +293,22 @@ class ControllerNode(Node):
             log.info(f"setpoint {value:g} m accepted (ramped at "
                      f"{envelope.params.max_speed_m_s:g} m/s)")
 
-    def _on_sample(self, msg) -> None:
+    def _on_sample(self, data: bytes) -> None:
         rx = self._last_rx_ns = time.monotonic_ns()
         self.stats.tick(rx)
-        stamp = ns_from_stamp(msg.header.stamp)
+        try:
+            stamp, _, position = joint_state_from_cdr(data)
+        except ValueError:
+            self.rejected_samples += 1
+            return
         if self.stamp_origin_ns is None:  # t0 not announced yet: no sample index
             self.samples_before_origin += 1
             return
         k = topics.sample_index(stamp, self.stamp_origin_ns, self.period_ns)
-        if k is None or not len(msg.position) or not math.isfinite(msg.position[0]):
+        if k is None or not position or not math.isfinite(position[0]):
             self.rejected_samples += 1
             return
-        y = float(msg.position[0])
+        y = position[0]
         last = self._last_stamp_ns
         if stamp == last and self._last_answer is not None:  # a lockstep plant sent a
             self.pub_command.publish(self._last_answer)  # sample again: the same answer
@@ -323,14 +329,14 @@ class ControllerNode(Node):
         self._last_stamp_ns = stamp
         self._last_y = y
         aim = self._aim(k)
-        applied = msg.position[1] if len(msg.position) > 1 else math.nan  # valve feedback
+        applied = position[1] if len(position) > 1 else math.nan  # valve feedback
         u = self.loop.answer(k, y, applied if math.isfinite(applied) else None, aim)
         if u is None:  # a sample the scenario's timing faults take from the controller
             self._publish_logs(k, aim)
             self.missed_samples += 1
             self.injected_missed_samples += 1
             return
-        self._last_answer = self._msg_command.fill(stamp, (float(u[0]),), self._token)
+        self._last_answer = self._msg_command.fill(stamp, (float(u[0]),))
         self.pub_command.publish(self._last_answer)
         self.compute.add(time.monotonic_ns() - rx)
         self._publish_logs(k, aim)

@@ -61,7 +61,8 @@ from rclpy.node import Node
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 
 from rollservo_msgs_util import topics
-from rollservo_msgs_util.convert import NamedValuesMessage, ns_from_stamp, stamp_from_ns
+from rollservo_msgs_util.convert import (NamedValuesMessage, joint_state_from_cdr,
+                                         stamp_from_ns)
 from rollservo_msgs_util.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
 from rollservo_msgs_util.lifeline import command_token
 from rollservo_msgs_util.node_main import wait_acknowledged
@@ -166,7 +167,8 @@ class PlantNode(Node):
         self._msg_clock = topics.TYPES[topics.CLOCK]()
         self.sub_command = self.create_subscription(
             topics.TYPES[topics.COMMAND], topics.COMMAND, self._on_command,
-            topics.LOCKSTEP_CONTROL_SUB_QOS if self.lockstep else topics.CONTROL_SUB_QOS)
+            topics.LOCKSTEP_CONTROL_SUB_QOS if self.lockstep else topics.CONTROL_SUB_QOS,
+            raw=True)
         self._diagnostics_due = False
         self._foreign_reported = 0
         self.diag_timer = self.create_timer(1.0, self._on_diagnostics_timer,
@@ -240,20 +242,24 @@ class PlantNode(Node):
                 self._running = bool(p.value)
 
     # -- loop ---------------------------------------------------------------------------
-    def _on_command(self, msg, rx: int | None = None) -> None:
-        """Deliver a valid command to the loop by the sample it answers; `rx`: arrival,
-        monotonic ns.
+    def _on_command(self, data: bytes, rx: int | None = None) -> None:
+        """Deliver a valid command (a serialised JointState) to the loop by the sample it
+        answers; `rx`: arrival, monotonic ns.
 
         Only a command of the paired controller (the run's token in frame_id) that answers
         a published sample with a valve value in [-1, 1] is kept and refreshes the
         watchdog; anything else is counted and dropped."""
-        if msg.header.frame_id != self._token:
+        try:
+            stamp, frame_id, position = joint_state_from_cdr(data)
+        except ValueError:
+            self.rejected_commands += 1
+            return
+        if frame_id != self._token:
             self.foreign_commands += 1
             return
         rx = time.monotonic_ns() if rx is None else rx
-        u = msg.position[0] if len(msg.position) else math.nan
-        j = topics.sample_index(ns_from_stamp(msg.header.stamp), self.stamp_origin_ns,
-                                self.period_ns)
+        u = position[0] if position else math.nan
+        j = topics.sample_index(stamp, self.stamp_origin_ns, self.period_ns)
         if not (math.isfinite(u) and abs(u) <= 1.0 and j is not None and j < self.k
                 and self.loop.deliver(j, u)):
             self.rejected_commands += 1
@@ -289,7 +295,7 @@ class PlantNode(Node):
         offset = time.monotonic_ns() - time.time_ns()  # rmw stamps use the system clock
         handle = self.sub_command.handle
         with handle:
-            while (taken := handle.take_message(self.sub_command.msg_type, False)) is not None:
+            while (taken := handle.take_message(self.sub_command.msg_type, True)) is not None:
                 msg, info = taken
                 received = info.get("received_timestamp")
                 self._on_command(msg, received + offset if received else None)
@@ -320,7 +326,7 @@ class PlantNode(Node):
                 # no answer yet: send the sample again (the controller answers a repeat
                 # with the answer it gave, or answers it now if the first never came)
                 self._last_publish_ns = now
-                self.pub_position.publish(self._msg_position.msg)
+                self.pub_position.publish(self._msg_position.data)
                 self.resent_samples += 1
                 return
             if waiting:
