@@ -22,6 +22,12 @@ from rollservo_sim.simulator import simulate
 from rollservo_msgs_util.rig import Rig
 
 
+def outside_env(env: dict[str, str]) -> dict[str, str]:
+    """The rig's environment without its Fast DDS transport choice: an outside tool
+    (``ros2 topic echo``) runs with Fast DDS's defaults."""
+    return {k: v for k, v in env.items() if k != "FASTDDS_BUILTIN_TRANSPORTS"}
+
+
 def trial(scenario: str, controller: str, duration: float, echo: bool) -> dict:
     domain = random.randint(1, 101)
     with tempfile.TemporaryDirectory() as tmp, \
@@ -34,7 +40,7 @@ def trial(scenario: str, controller: str, duration: float, echo: bool) -> dict:
             reader = subprocess.Popen(
                 [sys.executable, str(Path(__file__).with_name("echo_like.py")),
                  "--domain-id", str(domain), "--duration", str(duration)],
-                stdout=subprocess.DEVNULL, env=rig.env)
+                stdout=subprocess.DEVNULL, env=outside_env(rig.env))
         rig.run_for(duration)
         if reader is not None:
             reader.wait(timeout=60)

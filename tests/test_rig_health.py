@@ -87,11 +87,12 @@ def test_ctrl_c_mid_run_exits_4_and_says_the_run_was_cut_short(tmp_path, domain_
 
 @pytest.mark.realtime
 def test_samples_missing_from_the_bag_exit_4_naming_topic_and_count(tmp_path, domain_id):
-    proc = _start_rig(tmp_path, domain_id, duration=6.0, lockstep=False)
+    proc = _start_rig(tmp_path, domain_id, duration=9.0, lockstep=False)
     before = _wait_ready(proc)
     recorder = _child(proc.pid, "rollservo_msgs_util record")
-    os.kill(recorder, signal.SIGSTOP)  # longer than the writers' 1 s of history
-    time.sleep(2.5)
+    # longer than its sockets (4 MiB: ~1-2 s of the rig) and the writers' 1 s of history
+    os.kill(recorder, signal.SIGSTOP)
+    time.sleep(6.0)
     os.kill(recorder, signal.SIGCONT)
     code, lines, text = _problems(proc, before)
     assert code == EXIT_UNTRUSTWORTHY, text[-3000:]
@@ -99,7 +100,7 @@ def test_samples_missing_from_the_bag_exit_4_naming_topic_and_count(tmp_path, do
     assert len(missing) == 1, text[-3000:]
     health = json.loads((tmp_path / "m.json").read_text())["health"]
     assert health["recorded"]["/rollservo/position"] < health["published"][
-        "/rollservo/position"] == 6000
+        "/rollservo/position"] == 9000
     assert "INCOMPLETE" in text
 
 

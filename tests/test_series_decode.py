@@ -81,3 +81,14 @@ def test_only_the_commands_carrying_the_runs_token_count_as_the_controllers():
     info = {"command_frame_id_hash": frame_id_hash(token)}
     assert paired_commands(data, [info]).tolist() == [True, False, False, True, False, False]
     assert paired_commands(data, [{}]).all()  # a bag from before tokens: every command
+
+
+def test_plant_info_reads_back_and_anything_else_is_a_value_error():
+    from rollservo_msgs_util.series import parse_plant_info, plant_info
+
+    assert parse_plant_info(plant_info(1_797_472_651_000_000_000, 1e-3)) == (
+        1_797_472_651_000_000_000, 1e-3)
+    for text in ("", "[]", '{"stamp_origin_ns": 1}', '{"stamp_origin_ns": "x", '
+                 '"control_period_s": 0.001}'):
+        with pytest.raises(ValueError, match="not a plant info"):
+            parse_plant_info(text)

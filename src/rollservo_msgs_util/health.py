@@ -63,9 +63,14 @@ def _number(values: Mapping[str, Any], key: str) -> float:
         return math.nan
 
 
-def _count(values: Mapping[str, Any], key: str) -> int:
+def counter(values: Mapping[str, Any], key: str) -> int | None:
+    """A node's /diagnostics counter as an int; None if it does not report it."""
     value = _number(values, key)
-    return int(value) if math.isfinite(value) else 0
+    return int(value) if math.isfinite(value) else None
+
+
+def _count(values: Mapping[str, Any], key: str) -> int:
+    return counter(values, key) or 0
 
 
 def assess_run(*, expected_ticks: int, plant: Mapping[str, Any],

@@ -28,6 +28,7 @@ from rollservo_core.timeseries import TimeSeries
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.bag.errors import BagError
 from rollservo_msgs_util.bag.reader import BagReader
+from rollservo_msgs_util.health import counter
 from rollservo_msgs_util.series import (REQUIRED_TOPICS, TopicData, decode_joint_states,
                                         paired_commands, parse_run_info, sample_loss,
                                         stamp_origin_ns, timeseries_from_topics)
@@ -186,7 +187,7 @@ def build_report(bag: str | Path, *, duration_s: float | None = None) -> BagRepo
     for topic, (node, key, every_sample) in SAMPLES_PUBLISHED.items():
         if topic in data:
             loss[topic] = sample_loss(data[topic].shifted(origin),
-                                      _published(counts.get(node, {}), key),
+                                      counter(counts.get(node, {}), key),
                                       period_ns if every_sample else None)
     loss[topics.COMMAND]["other_writers"] = other_writers
     pos_pub = publish[topics.POSITION]
@@ -198,13 +199,6 @@ def build_report(bag: str | Path, *, duration_s: float | None = None) -> BagRepo
                          log[topics.COMMAND])
     return BagReport(ts, metrics, gaps, loss, periods, rt_pub, rt_log, reader.truncated,
                      infos)
-
-
-def _published(values: dict[str, str], key: str) -> int | None:
-    try:
-        return int(float(values[key]))
-    except (KeyError, ValueError):
-        return None
 
 
 def _percentiles_us(values_ns: np.ndarray) -> str:

@@ -205,6 +205,22 @@ def parse_run_info(text: str) -> dict[str, Any]:
     return doc
 
 
+def plant_info(stamp_origin_ns: int, control_period_s: float) -> str:
+    """The ``/rollservo/plant_info`` document (JSON text): t0, the stamp of sample 0 (ns,
+    ROS clock), and the plant's period T [s]; sample k is stamped t0 + k T."""
+    return json.dumps({"stamp_origin_ns": int(stamp_origin_ns),
+                       "control_period_s": float(control_period_s)})
+
+
+def parse_plant_info(text: str) -> tuple[int, float]:
+    """(t0 ns, T s) of a plant-info document; ValueError if it is not one."""
+    try:
+        doc = json.loads(text)
+        return int(doc["stamp_origin_ns"]), float(doc["control_period_s"])
+    except (ValueError, TypeError, KeyError) as exc:
+        raise ValueError(f"not a plant info ({exc!r}): {text[:200]!r}") from None
+
+
 # -- conversion ---------------------------------------------------------------------------
 
 def _held(data: TopicData, stamps: np.ndarray, index: int) -> np.ndarray:

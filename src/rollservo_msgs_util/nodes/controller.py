@@ -47,7 +47,7 @@ from rollservo_msgs_util.convert import (NamedValuesMessage, float64_from_cdr,
 from rollservo_msgs_util.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
 from rollservo_msgs_util.lifeline import command_token
 from rollservo_msgs_util.node_main import wait_acknowledged
-from rollservo_msgs_util.series import run_info
+from rollservo_msgs_util.series import parse_plant_info, run_info
 from rollservo_msgs_util.ros_params import (CONTROLLER_SECTIONS, PLANT_SECTIONS,
                                             SCENARIO_SECTIONS,
                                             SectionParameters, rejection, scenario_from)
@@ -241,14 +241,10 @@ class ControllerNode(Node):
 
     def _on_plant_info(self, msg) -> None:
         """t0 of the plant's run: the stamp of sample 0 (announced before tick 0)."""
-        import json
-
         try:
-            doc = json.loads(msg.data)
-            origin, period_s = int(doc["stamp_origin_ns"]), float(doc["control_period_s"])
-        except (ValueError, TypeError, KeyError) as exc:
-            self.get_logger().error(f"{topics.PLANT_INFO}: not a plant info ({exc!r}): "
-                                    f"{msg.data[:200]!r}")
+            origin, period_s = parse_plant_info(msg.data)
+        except ValueError as exc:
+            self.get_logger().error(f"{topics.PLANT_INFO}: {exc}")
             return
         if period_s != self.period_s:
             self.get_logger().error(f"{topics.PLANT_INFO}: the plant runs at T = "

@@ -52,7 +52,6 @@ controller) the valve is de-energised (u = 0, spool at null), a fault is raised 
 
 from __future__ import annotations
 
-import json
 import math
 import time
 
@@ -66,6 +65,7 @@ from rollservo_msgs_util.convert import (NamedValuesMessage, joint_state_from_cd
 from rollservo_msgs_util.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
 from rollservo_msgs_util.lifeline import command_token
 from rollservo_msgs_util.node_main import wait_acknowledged
+from rollservo_msgs_util.series import plant_info
 from rollservo_msgs_util.ros_params import (PLANT_SECTIONS, SCENARIO_SECTIONS,
                                             SectionParameters, scenario_from)
 from rollservo_sim.loop import PlantLoop
@@ -384,10 +384,8 @@ class PlantNode(Node):
             t0 = -(-(now + START_LEAD_NS) // self.period_ns) * self.period_ns
             self.stamp_origin_ns, self._origin_ns = t0, mono + (t0 - now)
             self._start_ns = self._origin_ns  # the command watchdog's grace starts at tick 0
-        msg = topics.TYPES[topics.PLANT_INFO]()
-        msg.data = json.dumps({"stamp_origin_ns": self.stamp_origin_ns,
-                               "control_period_s": self.period_s})
-        self.pub_plant_info.publish(msg)
+        self.pub_plant_info.publish(topics.TYPES[topics.PLANT_INFO](
+            data=plant_info(self.stamp_origin_ns, self.period_s)))
 
     def _fail(self, reason: str) -> None:
         """End the run with an error: logged, ERROR on /diagnostics, the node exits 1."""
