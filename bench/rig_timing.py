@@ -117,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"late ticks {late} of {ticks}; stale commands (the answer to sample k - 2 not "
           f"back by tick k) {stale} ({100.0 * stale / max(ticks, 1):.2f} %)")
     print(f"position -> command round trip p50 {np.percentile(rtt, 50):7.1f} us  p99 "
-          f"{np.percentile(rtt, 99):7.1f} us  max {rtt.max():7.1f} us (target p99 <= 500 us; the bare rclpy ping-pong here: 364 us)")
+          f"{np.percentile(rtt, 99):7.1f} us  max {rtt.max():7.1f} us (target p99 <= 500 us; "
+          f"the bare rclpy ping-pong here: 364 us)")
     print(f"  of which in the controller, sample received -> command published (its last "
           f"1 s window): p50 {ctrl.get('sample_to_command_us_p50', 'n/a')} us, p99 "
           f"{ctrl.get('sample_to_command_us_p99', 'n/a')} us")

@@ -2,8 +2,7 @@
 
 Namespace A holds the launcher, the plant and the recorder; namespace B the controller. All
 DDS traffic is UDPv4 over the veth (``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``: the namespaces
-share /dev/shm, and shared memory would not be a second host), every process publishes
-Needs root (``ip netns``).
+share /dev/shm, and shared memory would not be a second host). Needs root (``ip netns``).
 
     python bench/two_hosts.py                     # one host, then two; link faults
     python bench/two_hosts.py --faults 0.05 0.5 5 --gap 3 --json out.json
@@ -164,6 +163,7 @@ def _sleep_until(t: float) -> None:
 def _link_figures(out: dict, report, bag: Path, duration: float) -> None:
     """Round trip and periods from /diagnostics and the bag; per-fault figures."""
     from rollservo_msgs_util.bag import BagReader
+    from rollservo_msgs_util.series import stamp_origin_ns
 
     reader = BagReader(bag)
     plant, transitions = [], []
@@ -186,17 +186,18 @@ def _link_figures(out: dict, report, bag: Path, duration: float) -> None:
     commands = np.array([reader.deserialize(m).header.stamp for m in
                          reader.messages([topics.COMMAND])], dtype=object)
     command_stamps = np.array([s.sec * 10**9 + s.nanosec for s in commands], dtype=np.int64)
-    infos = [json.loads(reader.deserialize(m).data) for m in reader.messages([topics.RUN_INFO])]
-    t0 = max(int(d.get("stamp_origin_ns") or 0) for d in infos)
+    t0 = stamp_origin_ns(report.info)
     series = report.series
     e = np.abs(series["x"] - series["x_d"])
+    # each fault's window: from the link going down to 1 s after it is back
     outages = [(f["down_ns"], f["up_ns"] + 1_000_000_000) for f in out["faults"]]
+    onsets = [(t, age) for (t, on, age), (_, was_on, _) in zip(transitions[1:], transitions)
+              if on and not was_on]  # the fail-safe switching on: log time, command age
     # a fail-safe that no outage explains: a stall of this host (commands stopped for more
     # than the command timeout with the link up); t_s is when the commands stopped
     out["host_stalls"] = [
         {"t_s": (t - t0) * 1e-9 - float(age) * 1e-3, "command_age_ms": float(age)}
-        for (t, on, age), (_, was_on, _) in zip(transitions[1:], transitions)
-        if on and not was_on and not any(a <= t <= b for a, b in outages)]
+        for t, age in onsets if not any(a <= t <= b for a, b in outages)]
     # the tracking error the link is answerable for: after settle, without the 0.5 s that
     # follow each stall of the host (a single-process stall on this VM, README "Long runs")
     settled = series.t >= series.t[0] + out["metrics"]["settle_time_after_s"]
@@ -206,16 +207,15 @@ def _link_figures(out: dict, report, bag: Path, duration: float) -> None:
         else float("nan")
     for i, fault in enumerate(out["faults"]):
         down, up = fault["down_ns"], fault["up_ns"]
+        window_end = outages[i][1]
         # commands that answer a sample the plant sent while the link was down: the
         # controller's reader is best effort, so such a sample reached it only if the
         # link let it through
         fault["commands_during_outage"] = int(np.count_nonzero(
             (command_stamps > down) & (command_stamps < up)))
-        on = [t for t in transitions if t[1] and down <= t[0] <= up + 1_000_000_000]
+        on = [t for t in transitions if t[1] and down <= t[0] <= window_end]
         fault["fail_safe"] = bool(on)
-        fault["fail_safe_events"] = sum(  # onsets from the outage to 1 s after it
-            1 for (t, is_on, _), (_, was_on, _) in zip(transitions[1:], transitions)
-            if is_on and not was_on and down <= t <= up + 1_000_000_000)
+        fault["fail_safe_events"] = sum(1 for t, _ in onsets if down <= t <= window_end)
         fault["fail_safe_latency_ms"] = float(on[0][2]) if on else float("nan")
         off = [t for t in transitions if not t[1] and t[0] > up]
         fault["recovered_after_s"] = (off[0][0] - up) * 1e-9 if off else float("nan")
@@ -243,7 +243,8 @@ def run(hosts: TwoHosts | None, *, scenario: str, controller: str, duration: flo
                 "--controller", controller, "--duration", str(duration),
                 "--domain-id", str(domain_id), "--gap", str(gap),
                 "--faults", *map(str, faults)]
-        env = {**os.environ, **({"FASTDDS_BUILTIN_TRANSPORTS": topics.UDP_ONLY_TRANSPORTS} if udp else {})}
+        udp_only = {"FASTDDS_BUILTIN_TRANSPORTS": topics.UDP_ONLY_TRANSPORTS}
+        env = {**os.environ, **(udp_only if udp else {})}
         if hosts is not None:
             argv = [*hosts.exec_prefix(hosts.a), *argv, "--controller-ns", hosts.b,
                     "--veth", hosts.veth_a]

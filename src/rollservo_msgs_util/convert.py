@@ -32,7 +32,7 @@ def _align(out: bytearray, n: int) -> None:
 def _put_string(out: bytearray, text: str) -> None:
     _align(out, 4)
     data = text.encode() + b"\0"
-    out += struct.pack("<I", len(data)) + data
+    out += _U32.pack(len(data)) + data
 
 
 def joint_state_cdr(stamp_ns: int, frame_id: str, names: Sequence[str],
@@ -44,11 +44,11 @@ def joint_state_cdr(stamp_ns: int, frame_id: str, names: Sequence[str],
     out += _STAMP.pack(*divmod(int(stamp_ns), NS_PER_S))
     _put_string(out, frame_id)
     _align(out, 4)
-    out += struct.pack("<I", len(names))
+    out += _U32.pack(len(names))
     for name in names:
         _put_string(out, name)
     _align(out, 4)
-    out += struct.pack("<I", len(position))
+    out += _U32.pack(len(position))
     _align(out, 8)
     at = len(out)
     out += struct.pack(f"<{len(position)}d", *position)
@@ -71,6 +71,11 @@ def joint_state_from_cdr(data: bytes) -> tuple[int, str, tuple[float, ...]]:
             raise ValueError("not a JointState: a length past the end of the message")
         return n, at + 4
 
+    def doubles(at: int) -> tuple[tuple[float, ...], int]:
+        n, at = count(at)
+        at += -(at - 4) % 8 if n else 0
+        return struct.unpack_from(f"<{n}d", data, at), at + 8 * n
+
     try:
         sec, nanosec = _STAMP.unpack_from(data, 4)
         n, at = count(12)
@@ -82,13 +87,9 @@ def joint_state_from_cdr(data: bytes) -> tuple[int, str, tuple[float, ...]]:
         for _ in range(names):
             n, at = count(at)
             at += n
-        position = ()
-        for i in range(3):  # position, velocity, effort
-            n, at = count(at)
-            at += -(at - 4) % 8 if n else 0
-            values = struct.unpack_from(f"<{n}d", data, at)
-            at += 8 * n
-            position = values if i == 0 else position
+        position, at = doubles(at)
+        _velocity, at = doubles(at)
+        _effort, at = doubles(at)  # read, so a message cut short is refused
     except (struct.error, UnicodeDecodeError) as exc:
         raise ValueError(f"not a JointState: {exc}") from None
     return sec * NS_PER_S + nanosec, frame_id, position
@@ -101,12 +102,9 @@ class NamedValuesMessage:
     its serialisation cost ~7 us of each publish here)."""
 
     def __init__(self, names: Sequence[str], frame_id: str = "") -> None:
-        self.names = tuple(names)
-        self.frame_id = frame_id
-        self.data, self._values_at = joint_state_cdr(0, frame_id, self.names,
-                                                     [0.0] * len(self.names))
+        self.data, self._values_at = joint_state_cdr(0, frame_id, names, [0.0] * len(names))
         self._buffer = bytearray(self.data)
-        self._values = struct.Struct(f"<{len(self.names)}d")
+        self._values = struct.Struct(f"<{len(names)}d")
 
     def fill(self, stamp_ns: int, values: Sequence[float]) -> bytes:
         """The message with this stamp and these values (one per name)."""
