@@ -1,5 +1,6 @@
-"""Seeded timing faults offline (`rollservo_sim.faults`): late commands are replaced by the
-newest earlier one, as on the rig; controllers predict across missed samples."""
+"""Seeded timing faults offline (`rollservo_sim.faults`): a late command is replaced by the
+trend of the newest earlier ones (or the newest, held), as on the rig; controllers predict
+across missed samples."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import numpy as np
 import pytest
 
 from rollservo_sim.faults import TimingFaultParams, TimingFaults
-from rollservo_sim.loop import PlantLoop
+from rollservo_sim.loop import COMMAND_ROW, PlantLoop
 from rollservo_sim.metrics import compute_metrics
 from rollservo_sim.scenario import load_scenario
 from rollservo_sim.simulator import simulate
@@ -64,6 +65,80 @@ def test_a_late_command_is_replaced_by_the_newest_earlier_one_that_arrived():
     # 2 is late (hold 1), 3 on time, 4 two periods late (hold 3), 5 never sent, 6 on time
     assert applied == [0, 1, 1, 3, 3, 3, 6]
     assert plant.stale_commands == 3
+
+
+def _fit(periods: int, scenario: str = "no_load_sine"):
+    s = load_scenario(scenario)
+    return dataclasses.replace(s, run=dataclasses.replace(
+        s.run, stale_command_fit_periods=periods))
+
+
+def _applied_over_a_stall(fit: int, answers, stalled_from: int, periods: int):
+    """Commands the plant applies when the answers from sample `stalled_from` on do not
+    come for `periods` periods (d = 1: the answer to sample k acts over [t_(k+1), ...])."""
+    plant = PlantLoop(_fit(fit))
+    applied = []
+    for k in range(stalled_from + periods + 1):
+        if k < stalled_from:
+            plant.deliver(k, answers[k])
+        plant.advance()
+        applied.append(float(plant.measure()[0][COMMAND_ROW, 0]))
+    return applied[stalled_from:], plant.stale_commands
+
+
+def test_a_stale_period_extends_the_line_of_the_newest_answers():
+    ramp = [0.01 + 0.002 * k for k in range(60)]
+    applied, stale = _applied_over_a_stall(40, ramp, stalled_from=50, periods=6)
+    # answers 0..49 came; over the stall the plant applies the ramp's 50, 51, ... and
+    # reports it with the sample, so the controller's observer sees what acted
+    np.testing.assert_allclose(applied, ramp[49:56], rtol=1e-12)
+    assert stale == 6
+
+
+def test_with_a_fit_of_0_the_newest_answer_is_held():
+    ramp = [0.01 + 0.002 * k for k in range(60)]
+    applied, stale = _applied_over_a_stall(0, ramp, stalled_from=50, periods=6)
+    assert applied == [ramp[49]] * 7 and stale == 6
+
+
+def test_the_extension_stops_after_fit_periods_and_inside_the_valve_range():
+    ramp = [0.5 + 0.01 * k for k in range(30)]  # 20 periods on would ask 1.19
+    applied, _ = _applied_over_a_stall(10, ramp, stalled_from=20, periods=20)
+    assert applied[10] == pytest.approx(ramp[19] + 0.1)  # held from 10 periods on
+    assert applied[11:] == [applied[10]] * 10
+    steep = [0.9 + 0.01 * k for k in range(30)]
+    applied, _ = _applied_over_a_stall(10, steep, stalled_from=10, periods=10)
+    assert max(applied) == 1.0
+
+
+def test_answers_that_have_not_arrived_are_left_out_of_the_line():
+    plant = PlantLoop(_fit(40))
+    plant.faults = _Faults(late=[0] * 9 + [5] + [0] * 40, missed=[0] * 50)
+    for k in range(11):
+        plant.deliver(k, 0.01 * k if k != 9 else 0.9)  # 9 arrives at sample 14
+        plant.advance()
+    # [t_10, t_11] wants the answer to 9, which arrives only at sample 14: the line
+    # through 0..8 (0.01 per period) gives 0.09, leaving out 9's 0.9
+    assert plant.stale_commands == 1
+    assert float(plant.measure()[0][COMMAND_ROW, 0]) == pytest.approx(0.09)
+
+
+def test_a_controller_stall_costs_the_fit_little_and_the_hold_much(monkeypatch):
+    # the rig's worst events: the controller's answers stop for ~9 periods and then all
+    # arrive at once, while the plant runs on (measured in a 10-minute rig bag)
+    stall = 9
+
+    def stalls(self, start, count):  # the answers to 9 samples each second come at once
+        k = np.arange(start, start + count)
+        phase = k % 1000
+        late = np.where((k > 2000) & (phase < stall), stall - phase, 0)
+        return late.astype(np.int64), np.zeros(count, dtype=np.bool_)
+
+    nominal = _error(_fit(40), "ntsmc_adrc")
+    monkeypatch.setattr(TimingFaults, "schedule", stalls)
+    fitted, held = _error(_fit(40), "ntsmc_adrc"), _error(_fit(0), "ntsmc_adrc")
+    assert fitted <= 1.3 * nominal, (fitted, nominal)
+    assert held > 3 * nominal, (held, nominal)  # measured 37 nm against 5.8 nm
 
 
 def test_reporting_the_command_that_was_assumed_changes_nothing():

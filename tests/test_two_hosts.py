@@ -86,7 +86,7 @@ def test_a_downed_link_passes_nothing_puts_the_plant_in_fail_safe_and_recovers(m
     assert fault["length_s"] == FAULTS[index]
     assert fault["commands_during_outage"] == 0, fault  # proof the traffic is on the veth
     assert fault["fail_safe"], fault
-    timeout_ms = 10.0  # the plant's command_timeout_s
+    timeout_ms = 20.0  # the plant's command_timeout_s
     assert timeout_ms <= fault["fail_safe_latency_ms"] <= timeout_ms + 20.0, fault
     assert math.isfinite(fault["recovered_after_s"]) and fault["recovered_after_s"] < 0.5, \
         fault  # no restart; the link's ARP retry is 50 ms (bench/two_hosts.py)

@@ -7,10 +7,10 @@ QoS choices (1 kHz loop on one host or a LAN):
   reliable get every sample (loss is provable from the tick counter / stamps); keep-last
   means a slow reader never blocks the 1 kHz writer (old samples are overwritten, not
   queued). ``ros2 topic echo`` (Jazzy) adapts its QoS to the publishers, so it matches.
-* The control loop *subscribes* best effort, keep-last 10 (reliable in lockstep, where
+* The control loop *subscribes* best effort, keep-last 20 (reliable in lockstep, where
   every sample is waited for anyway): in real time it must never stall on a
-  retransmission, and 10 samples (the plant's command timeout) let a controller that was
-  held up for a few ms still step its observer through every sample. Best effort readers
+  retransmission, and 20 samples (the plant's command timeout) let a controller that was
+  held up for up to that long still step its observer through every sample. Best effort readers
   match reliable writers.
 * The setpoint subscription is reliable, volatile, depth 1: it matches ``ros2 topic pub``
   with its defaults (reliable; transient-local or volatile writers both match a volatile
@@ -95,7 +95,7 @@ DATA_PUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                           reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.VOLATILE)
 """Writers of the 1 kHz topics."""
-CONTROL_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+CONTROL_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=20,
                              reliability=ReliabilityPolicy.BEST_EFFORT,
                              durability=DurabilityPolicy.VOLATILE)
 """Control-loop readers (controller on position, plant on command)."""

@@ -5,8 +5,9 @@ Sample k is taken at t_k = k T. The loop is two halves that only exchange messag
 * `PlantLoop` — the cylinder model, the sensor and the command-delay buffer: `measure`
   gives the truth and y_k at t_k, `deliver` takes the controller's answer to a sample,
   `advance` integrates [t_k, t_(k+1)] with the answer to sample k - d held
-  (d = ``scenario.command_delay_periods``), or the newest earlier answer that has arrived
-  if it has not (a stale command; u = 0 before the first).
+  (d = ``scenario.command_delay_periods``). If that has not arrived (a stale command) it
+  extends the trend of the newest answers that have (`extrapolated_command`), or holds the
+  newest with ``scenario.stale_command_fit_periods`` < 2; u = 0 before the first answer.
 * `ControllerLoop` — the controller and its aim: `answer` runs
   ``Controller.step(y_k, x_d(t_k + d T + lead), applied)`` (it aims at the period its
   command acts in, plus the controller's ``reference_lead_s``; `applied` is the command
@@ -110,6 +111,36 @@ def choose_command(wanted, held, samples, arrivals):
     return chosen, 1, 1 if samples[wanted % ANSWERS_KEPT] == wanted else 0
 
 
+@numba.njit(cache=True)
+def extrapolated_command(values, samples, arrivals, held, wanted, fit):
+    """The command over a stale period, whose answer (to sample `wanted`) has not arrived:
+    the least-squares line through the answers to samples held - fit + 1 .. held that
+    have arrived by now (`held`: the newest, `choose_command`), at sample
+    min(wanted, held + fit), clipped to [-1, 1]. With fewer than two such answers, or
+    `fit` < 2, the held answer itself (a bare valve's zero-order hold). A host stall that
+    delays the commands then costs what the commands' own curvature does, not their
+    slope (README "Stale commands")."""
+    u = values[held % ANSWERS_KEPT]
+    if fit < 2:
+        return u
+    n, sx, sy, sxx, sxy = 0, 0.0, 0.0, 0.0, 0.0
+    for j in range(max(held - fit + 1, 0), held + 1):
+        slot = j % ANSWERS_KEPT
+        if samples[slot] == j and arrivals[slot] <= wanted:
+            x, v = float(j - held), values[slot]
+            n += 1
+            sx += x
+            sy += v
+            sxx += x * x
+            sxy += x * v
+    det = n * sxx - sx * sx
+    if n < 2 or det <= 0.0:
+        return u
+    slope = (n * sxy - sx * sy) / det
+    u = (sy - slope * sx) / n + slope * min(wanted - held, fit)
+    return min(1.0, max(-1.0, u))
+
+
 class PlantLoop:
     """Plant half of the loop: model, sensor, command-delay buffer, late-command faults.
 
@@ -127,6 +158,7 @@ class PlantLoop:
         self.scenario = scenario
         self.period_s = run.control_period_s
         self.delay = run.command_delay_periods
+        self.fit = run.stale_command_fit_periods
         params = list(plants) if plants is not None else [scenario.plant]
         self.batch = len(params)
         self.model = ServoCylinder(params, scenario.load, variant=run.plant_model,
@@ -142,6 +174,7 @@ class PlantLoop:
         self.k = 0
         self.held_sample = -1
         self.held_u = np.zeros(self.batch)
+        self.applied_u = self.held_u
         self.stale_commands = 0
         self.injected_late_commands = 0
         self._samples = np.full(ANSWERS_KEPT, -1, dtype=np.int64)
@@ -181,12 +214,19 @@ class PlantLoop:
         return j < 0 or not self.expects_answer(j) or self.has_answer(j)
 
     def _choose(self) -> None:
-        """Hold the answer `choose_command` picks; count stale and made-late commands."""
-        chosen, stale, late = choose_command(self.wanted_sample, self.held_sample,
-                                             self._samples, self._arrivals)
+        """Hold the answer `choose_command` picks, extended over a stale period
+        (`extrapolated_command`); count stale and made-late commands."""
+        wanted = self.wanted_sample
+        chosen, stale, late = choose_command(wanted, self.held_sample, self._samples,
+                                             self._arrivals)
         if chosen != self.held_sample:
             self.held_sample = chosen
             self.held_u = self._values[chosen % ANSWERS_KEPT].copy()
+        self.applied_u = self.held_u
+        if stale and chosen >= 0:
+            self.applied_u = np.array([
+                extrapolated_command(self._values[:, i], self._samples, self._arrivals,
+                                     chosen, wanted, self.fit) for i in range(self.batch)])
         self.stale_commands += stale
         self.injected_late_commands += late
 
@@ -194,7 +234,7 @@ class PlantLoop:
         """Integrate [t_k, t_(k+1)] with the chosen command (u = 0 if `de_energised`: the
         fail-safe of the real-time plant) and move to sample k + 1; returns the command."""
         self._choose()
-        u = np.zeros(self.batch) if de_energised else self.held_u
+        u = np.zeros(self.batch) if de_energised else self.applied_u
         self.model.step(u, self.period_s)
         self.k += 1
         return u

@@ -8,7 +8,8 @@ Per sample k and rig, in this order (the loop the ROS nodes run over topics, whe
 2. `ControllerLoop.answer`: the controller's row kernel on (y_k, aim_k, applied), or
    `coast_row` on a sample the controller misses; the answer is delivered at once
    (it arrives ``late[k]`` periods later);
-3. `PlantLoop.advance`: `choose_command`, `accept_command`, `integrate_rig`.
+3. `PlantLoop.advance`: `choose_command` (`extrapolated_command` over a stale period),
+   `accept_command`, `integrate_rig`.
 
 Everything that does not depend on the loop's state — the reference, the aim, the sensor
 noise, the timing faults, the load forces at every RK4 stage — is computed per block of
@@ -35,8 +36,8 @@ from rollservo_plant.model import (ServoCylinder, accept_command, integrate_rig,
 from rollservo_plant.params import PlantParams
 from rollservo_plant.sensor import sense_row
 from rollservo_sim.loop import (ANSWERS_KEPT, ControllerLoop, PlantLoop, choose_command,
-                                disturbance_residual, keep_answer, run_metadata,
-                                sample_time)
+                                disturbance_residual, extrapolated_command, keep_answer,
+                                run_metadata, sample_time)
 from rollservo_sim.scenario import Scenario
 
 BLOCK = 4096
@@ -64,6 +65,7 @@ class RigState(NamedTuple):
     held_u: np.ndarray
     stale_commands: np.ndarray
     command_delay: int
+    stale_fit: int
     period: float
     substeps: int
 
@@ -152,7 +154,11 @@ def _run_block(ctrl, rigs, inputs, log, first, stop):
                 rigs.held_sample[i] = held
                 rigs.held_u[i] = values[held % ANSWERS_KEPT]
             rigs.stale_commands[i] += stale
-            accept_command(rigs.held_u[i], rigs.command, rigs.rejected_commands, i)
+            u = rigs.held_u[i]
+            if stale and held >= 0:
+                u = extrapolated_command(values, samples, arrivals, held,
+                                         k - rigs.command_delay, rigs.stale_fit)
+            accept_command(u, rigs.command, rigs.rejected_commands, i)
             integrate_rig(rigs.variant, c, s, rigs.command[i], inputs.force[j],
                           inputs.force_rate[j], spring, h, rigs.substeps)
 
@@ -167,7 +173,7 @@ def _rig_state(plant: PlantLoop) -> RigState:
         plant.sensor.delay_ring(batch), np.full((batch, ANSWERS_KEPT), -1, dtype=np.int64),
         np.zeros((batch, ANSWERS_KEPT), dtype=np.int64), np.zeros((batch, ANSWERS_KEPT)),
         np.full(batch, -1, dtype=np.int64), np.zeros(batch), np.zeros(batch, dtype=np.int64),
-        int(plant.delay), float(plant.period_s), int(model.substeps))
+        int(plant.delay), int(plant.fit), float(plant.period_s), int(model.substeps))
 
 
 def usable_cpus() -> int:

@@ -71,7 +71,7 @@ class ControllerNode(Node):
         self.sections = SectionParameters(self, sections)
         self.declare_parameter("controller", "ntsmc_adrc", ParameterDescriptor(
             description=f"control law: {', '.join(CONTROLLERS)} (live switch, bumpless)"))
-        self.declare_parameter("resync_gap_s", 0.01, ParameterDescriptor(
+        self.declare_parameter("resync_gap_s", 0.02, ParameterDescriptor(
             description="a sample gap longer than this (or time going back) resets the "
                         "controller at the measured position; a shorter one is predicted "
                         "across [s]. Default: the plant's command timeout, after which "

@@ -4,7 +4,8 @@ Tick k (simulated time t_k = k T, T = ``scenario.control_period_s``):
 
 1. `PlantLoop.advance` (tick 0 only resets): integrate [t_(k-1), t_k] with the valve command
    that answers sample k-1-d (d = ``scenario.command_delay_periods``) — the offline
-   simulator's loop; if it has not arrived, the newest earlier one is held (a stale command);
+   simulator's loop; if it has not arrived (a stale command), the trend of the newest
+   answers is extended over the period (`rollservo_sim.loop.extrapolated_command`);
 2. publish the measured position y(t_k) with the command it applied over [t_(k-1), t_k]
    (what a servo valve's spool feedback reports), and the analysis truth, both stamped
    t0 + t_k on the ROS clock (`topics.sample_stamp_ns`).
@@ -95,8 +96,9 @@ class PlantNode(Node):
         self.sections = SectionParameters(self, {**SCENARIO_SECTIONS, **PLANT_SECTIONS},
                                           read_only=True)
         self.scenario = scenario_from(self.sections.values, "ros parameters")
-        self.declare_parameter("command_timeout_s", 0.010, ParameterDescriptor(
-            description="valve de-energised when no valid command for this long [s]"))
+        self.declare_parameter("command_timeout_s", 0.020, ParameterDescriptor(
+            description="valve de-energised when no valid command for this long [s]; "
+                        "until then a stale period gets the commands' extended trend"))
         self.declare_parameter("running", True, ParameterDescriptor(
             description="false: idle; setting true starts (or restarts) the run at t = 0"))
         self.declare_parameter("start_min_position_subscribers", 1, ParameterDescriptor(
