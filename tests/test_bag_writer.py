@@ -168,6 +168,37 @@ def test_metadata_yaml_counts_equal_mcap_statistics(tmp_path):
                                                - summary.statistics.message_start_time)
 
 
+def test_a_split_bag_is_complete_files_that_together_hold_every_message(tmp_path):
+    sent = write_bag(tmp_path / "bag", max_file_duration_s=0.02)  # 87 messages, 1 ms apart
+    info = yaml.safe_load((tmp_path / "bag" / "metadata.yaml").read_text())
+    info = info["rosbag2_bagfile_information"]
+    names = [f"bag_{i}.mcap" for i in range(5)]  # 0-19, 20-39, 40-59, 60-79, 80-86 ms
+    assert info["relative_file_paths"] == names == [f["path"] for f in info["files"]]
+    for entry in info["files"]:  # each file is finished: its own summary and statistics
+        with open(tmp_path / "bag" / entry["path"], "rb") as f:
+            summary = make_reader(f).get_summary()
+        assert sorted(c.topic for c in summary.channels.values()) == sorted(TOPICS)
+        assert summary.statistics.message_count == entry["message_count"]
+        assert summary.statistics.message_start_time == \
+            entry["starting_time"]["nanoseconds_since_epoch"]
+    assert [f["message_count"] for f in info["files"]] == [20, 20, 20, 20, 7]
+    assert info["message_count"] == 87
+    got: dict[str, list[bytes]] = {t: [] for t in TOPICS}
+    with AnyReader([tmp_path / "bag"]) as reader:
+        for connection, _, raw in reader.messages():
+            got[connection.topic].append(bytes(raw))
+    assert got == sent
+    ours: dict[str, list[bytes]] = {t: [] for t in TOPICS}
+    for message in BagReader(tmp_path / "bag").messages():
+        ours[message.topic].append(message.data)
+    assert ours == sent
+
+
+def test_a_negative_file_duration_is_refused(tmp_path):
+    with pytest.raises(BagError, match="max_file_duration_s must be >= 0"):
+        Rosbag2McapWriter(tmp_path / "bag", max_file_duration_s=-1.0)
+
+
 def test_mcap_header_schemas_and_channels(tmp_path):
     write_bag(tmp_path / "bag")
     with open(tmp_path / "bag" / "bag_0.mcap", "rb") as f:

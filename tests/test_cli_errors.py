@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from rollservo_msgs_util.bag.metadata import (METADATA_FILE, BagMetadata,
+from rollservo_msgs_util.bag.metadata import (METADATA_FILE, BagMetadata, FileMetadata,
                                               write_metadata_yaml)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -79,7 +79,7 @@ def test_a_full_disk_leaves_no_half_written_metadata(tmp_path):
         finally:
             os.close(fd)
         with pytest.raises(OSError):
-            write_metadata_yaml(disk, BagMetadata("bag_0.mcap",
+            write_metadata_yaml(disk, BagMetadata((FileMetadata("bag_0.mcap"),),
                                                   custom_data={"padding": "x" * 20000}))
         assert sorted(p.name for p in disk.iterdir()) == ["filler"]
     finally:

@@ -67,6 +67,10 @@ def _parser() -> argparse.ArgumentParser:
                      help="longest time recorded messages stay in memory only, s "
                           "(default 0.5; what a kill -9 can lose on top of the "
                           "recorder's backlog)")
+    rec.add_argument("--max-file-duration", type=float, default=0.0, metavar="S",
+                     help="split the bag into MCAP files of S s each, as ros2 bag record's "
+                          "--max-bag-duration (default 0: one file; memory then grows by "
+                          "one chunk index entry per flush)")
 
     play = sub.add_parser("replay", help="republish a bag",
                           description="Republish recorded messages with recorded timing/QoS.")
@@ -172,6 +176,7 @@ def _record(args: argparse.Namespace) -> int:
                         compression=args.compression, queue_depth=args.queue_depth,
                         discovery_interval_s=args.discovery_interval,
                         flush_interval_s=args.flush_interval,
+                        max_file_duration_s=args.max_file_duration,
                         rt_priority=args.rt_priority, use_sim_time=args.use_sim_time,
                         live=live)
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):

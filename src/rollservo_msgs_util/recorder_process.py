@@ -22,6 +22,9 @@ RECORDER_QUEUE_DEPTH = 10000
 a busy host (its Python executor falls behind while DDS keeps receiving) loses nothing."""
 RECORDER_FLUSH_INTERVAL_S = 0.1
 """Recorder flush period: a kill -9 loses at most this plus the recorder's backlog."""
+RECORDER_FILE_DURATION_S = 600.0
+"""The rig's bags are split into MCAP files of this many seconds: the writer keeps an index
+entry per flushed chunk until its file is finished (measured: +27 MB an hour unsplit)."""
 RECORDER_CATCH_UP_S = 30.0
 """After the nodes stop: longest wait for the recorder to write what it has queued."""
 
@@ -78,6 +81,7 @@ class RecorderProcess:
                 "--summary-json", str(self._tmp / "summary.json"),
                 "--queue-depth", str(RECORDER_QUEUE_DEPTH),
                 "--flush-interval", str(RECORDER_FLUSH_INTERVAL_S),
+                "--max-file-duration", str(RECORDER_FILE_DURATION_S),
                 "--rt-priority", str(max(self.rt_priority - 1, 0))]  # below the loop
         if self.lockstep:
             argv.append("--use-sim-time")

@@ -69,13 +69,31 @@ class TopicMetadata:
 
 
 @dataclass(frozen=True)
-class BagMetadata:
-    """The ``rosbag2_bagfile_information`` of a single-file MCAP bag.
+class FileMetadata:
+    """One entry of ``files``: an MCAP file of the bag and the messages in it.
 
     Attributes
     ----------
-    relative_file_path : str
-        The MCAP file name, relative to the bag directory.
+    path : str
+        The file name, relative to the bag directory (``<bag>_<index>.mcap``).
+    starting_time_ns, duration_ns, message_count : int
+        As in `BagMetadata`, for this file's messages.
+    """
+
+    path: str
+    starting_time_ns: int = UNSET_START_NS
+    duration_ns: int = 0
+    message_count: int = 0
+
+
+@dataclass(frozen=True)
+class BagMetadata:
+    """The ``rosbag2_bagfile_information`` of an MCAP bag.
+
+    Attributes
+    ----------
+    files : tuple of FileMetadata
+        The MCAP files in order (more than one when the recording was split).
     starting_time_ns : int
         Smallest log (receive) time in ns since the epoch; ``UNSET_START_NS`` if empty.
     duration_ns : int
@@ -86,7 +104,7 @@ class BagMetadata:
         Free key/value data (``custom_data`` in rosbag2).
     """
 
-    relative_file_path: str
+    files: tuple[FileMetadata, ...]
     starting_time_ns: int = UNSET_START_NS
     duration_ns: int = 0
     topics: tuple[TopicMetadata, ...] = ()
@@ -129,20 +147,18 @@ def _body_lines(meta: BagMetadata) -> list[str]:
             ]
     else:
         lines.append("topics_with_message_count: []")
-    path = yaml_scalar(meta.relative_file_path)
-    lines += [
-        'compression_format: ""',
-        'compression_mode: ""',
-        "relative_file_paths:",
-        f"  - {path}",
-        "files:",
-        f"  - path: {path}",
-        "    starting_time:",
-        f"      nanoseconds_since_epoch: {meta.starting_time_ns}",
-        "    duration:",
-        f"      nanoseconds: {meta.duration_ns}",
-        f"    message_count: {count}",
-    ]
+    lines += ['compression_format: ""', 'compression_mode: ""', "relative_file_paths:"]
+    lines += [f"  - {yaml_scalar(f.path)}" for f in meta.files]
+    lines.append("files:")
+    for f in meta.files:
+        lines += [
+            f"  - path: {yaml_scalar(f.path)}",
+            "    starting_time:",
+            f"      nanoseconds_since_epoch: {f.starting_time_ns}",
+            "    duration:",
+            f"      nanoseconds: {f.duration_ns}",
+            f"    message_count: {f.message_count}",
+        ]
     if meta.custom_data:
         lines.append("custom_data:")
         lines += [f"  {yaml_scalar(k)}: {yaml_scalar(v)}" for k, v in meta.custom_data.items()]

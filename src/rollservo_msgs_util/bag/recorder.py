@@ -128,6 +128,8 @@ class Recorder:
         Graph polling period in s.
     flush_interval_s : float
         Longest time in s that recorded messages stay in memory only.
+    max_file_duration_s : float
+        > 0: split the bag into files of this much log time (`Rosbag2McapWriter`).
     rt_priority : int
         > 0: SCHED_FIFO for the Fast DDS reception and event threads only
         (`rollservo_msgs_util.realtime`), so that DDS keeps acknowledging every sample into
@@ -156,6 +158,7 @@ class Recorder:
         queue_depth: int = 1000,
         discovery_interval_s: float = 0.5,
         flush_interval_s: float = 0.5,
+        max_file_duration_s: float = 0.0,
         rt_priority: int = 0,
         use_sim_time: bool = False,
         live: FoxgloveRelay | None = None,
@@ -165,7 +168,8 @@ class Recorder:
         except re.error as err:
             raise BagError(f"invalid --exclude regular expression {exclude!r}: {err}") from None
         self.writer = Rosbag2McapWriter(output, compression=compression,
-                                        flush_interval_s=flush_interval_s)
+                                        flush_interval_s=flush_interval_s,
+                                        max_file_duration_s=max_file_duration_s)
         self._domain_id = domain_id
         self._discovery_interval_s = discovery_interval_s
         self._rt_priority = rt_priority
@@ -241,7 +245,7 @@ class Recorder:
         types = self.writer.topic_types
         return {
             "bag": str(self.writer.bag_dir),
-            "mcap": str(self.writer.mcap_path),
+            "mcap": [str(path) for path in self.writer.mcap_paths],
             "message_count": self.writer.message_count,
             "topics": {name: {"type": types[name], "message_count": counts[name]}
                        for name in counts},

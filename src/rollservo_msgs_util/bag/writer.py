@@ -1,6 +1,9 @@
 """rosbag2-compatible (ROS 2 Jazzy, MCAP storage) bag writer. Pure Python, no rclpy.
 
-A bag is a directory ``<name>/`` holding ``<name>_0.mcap`` and ``metadata.yaml``:
+A bag is a directory ``<name>/`` holding ``<name>_0.mcap`` (and ``<name>_1.mcap``, ... when
+split by ``max_file_duration_s``, as ``ros2 bag record --max-bag-duration`` does: each file
+is a complete MCAP file with its own summary, so memory stays bounded however long the
+recording) and ``metadata.yaml``:
 
 * MCAP profile ``ros2``; chunked (zstd, else lz4, else uncompressed), with chunk, message
   and metadata indexes, statistics and summary offsets.
@@ -37,6 +40,7 @@ from rollservo_msgs_util.bag.errors import BagError
 from rollservo_msgs_util.bag.metadata import (
     UNSET_START_NS,
     BagMetadata,
+    FileMetadata,
     TopicMetadata,
     render_serialized_metadata,
     write_metadata_yaml,
@@ -64,6 +68,7 @@ def available_compression() -> str:
 class _Topic:
     meta: TopicMetadata
     channel_id: int
+    channel_metadata: dict[str, str]
     count: int = 0
 
 
@@ -80,6 +85,10 @@ class Rosbag2McapWriter:
         Uncompressed chunk size in bytes at which a chunk is closed early.
     flush_interval_s : float
         Longest time in s that written messages stay only in memory.
+    max_file_duration_s : float
+        > 0: a message logged this long or longer after the first of the current file
+        starts the next file (the MCAP writer keeps one index entry per chunk in memory
+        until its file is finished: about 27 MB an hour at 10 chunks a second). 0: one file.
     custom_data : mapping of str to str, optional
         Written as ``custom_data`` in ``metadata.yaml``.
 
@@ -97,6 +106,7 @@ class Rosbag2McapWriter:
         compression: str = "auto",
         chunk_size: int = 1024 * 1024,
         flush_interval_s: float = 0.5,
+        max_file_duration_s: float = 0.0,
         custom_data: Mapping[str, str] | None = None,
     ) -> None:
         if compression == "auto":
@@ -107,16 +117,23 @@ class Rosbag2McapWriter:
                 _COMPRESSION_MODULE[compression]) is None:
             raise BagError(f"compression {compression!r} needs the Python package "
                            f"{_COMPRESSION_MODULE[compression]!r}")
+        if not max_file_duration_s >= 0.0:
+            raise BagError(f"max_file_duration_s must be >= 0 s, got {max_file_duration_s!r}")
         self.bag_dir = Path(bag_dir).absolute()
-        self.mcap_path = self.bag_dir / f"{self.bag_dir.name}_0.mcap"
         self.compression = compression
         self._chunk_size = chunk_size
         self._flush_interval_s = flush_interval_s
+        self._max_file_ns = int(max_file_duration_s * 1e9)
         self._custom_data = dict(custom_data or {})
         self._topics: dict[str, _Topic] = {}
         self._schemas: dict[str, int] = {}
+        self._schema_texts: dict[str, bytes] = {}
         self._file = None
         self._mcap: Writer | None = None
+        self._finished_files: list[FileMetadata] = []
+        self._file_start_ns = UNSET_START_NS
+        self._file_end_ns = 0
+        self._file_count = 0
         self._start_ns = UNSET_START_NS
         self._end_ns = 0
         self._pending = 0
@@ -140,15 +157,7 @@ class Rosbag2McapWriter:
             raise BagError(f"bag directory {self.bag_dir} already exists and is not empty")
         try:
             self.bag_dir.mkdir(parents=True, exist_ok=True)
-            self._file = open(self.mcap_path, "xb")
-            self._mcap = Writer(
-                self._file,
-                chunk_size=self._chunk_size,
-                compression=_COMPRESSION[self.compression],
-                index_types=IndexType.ALL,
-            )
-            self._mcap.start(profile="ros2", library=LIBRARY)
-            self._file.flush()
+            self._open_file()
             write_metadata_yaml(self.bag_dir, self._metadata())
         except OSError as err:
             self._fail()
@@ -178,12 +187,7 @@ class Rosbag2McapWriter:
             return
         try:
             meta = self._metadata()
-            self._mcap.add_metadata("rosbag2", {"serialized_metadata":
-                                                render_serialized_metadata(meta)})
-            self._mcap.finish()
-            self._file.flush()
-            os.fsync(self._file.fileno())
-            self._close_file()
+            self._finish_file(meta)
             write_metadata_yaml(self.bag_dir, meta)
         except OSError as err:
             self._fail()
@@ -237,15 +241,17 @@ class Rosbag2McapWriter:
         if schema_id is None:
             text = (message_definition(type_name) if message_definition_text is None
                     else message_definition_text)
+            self._schema_texts[type_name] = text.encode("utf-8")
             schema_id = self._guard(lambda: self._mcap.register_schema(
-                name=type_name, encoding="ros2msg", data=text.encode("utf-8")))
+                name=type_name, encoding="ros2msg", data=self._schema_texts[type_name]))
             self._schemas[type_name] = schema_id
+        channel_metadata = {"offered_qos_profiles": dump_qos_profiles(profiles),
+                            "topic_type_hash": type_hash}
         channel_id = self._guard(lambda: self._mcap.register_channel(
             topic=name, message_encoding="cdr", schema_id=schema_id,
-            metadata={"offered_qos_profiles": dump_qos_profiles(profiles),
-                      "topic_type_hash": type_hash}))
+            metadata=channel_metadata))
         self._topics[name] = _Topic(TopicMetadata(name, type_name, profiles, type_hash),
-                                    channel_id)
+                                    channel_id, channel_metadata)
 
     def write(self, topic: str, data: bytes, log_time_ns: int,
               publish_time_ns: int | None = None) -> None:
@@ -271,6 +277,9 @@ class Rosbag2McapWriter:
         entry = self._topics.get(topic)
         if entry is None:
             raise BagError(f"topic {topic!r} was not added to bag {self.bag_dir}")
+        if self._max_file_ns and self._file_count and (
+                log_time_ns - self._file_start_ns >= self._max_file_ns):
+            self._guard(self._next_file)
         entry.count += 1
         self._guard(lambda: self._mcap.add_message(
             channel_id=entry.channel_id, log_time=log_time_ns, data=data,
@@ -278,6 +287,9 @@ class Rosbag2McapWriter:
             sequence=entry.count % 2**32))
         self._start_ns = min(self._start_ns, log_time_ns)
         self._end_ns = max(self._end_ns, log_time_ns)
+        self._file_start_ns = min(self._file_start_ns, log_time_ns)
+        self._file_end_ns = max(self._file_end_ns, log_time_ns)
+        self._file_count += 1
         self._pending += 1
         if time.monotonic() - self._last_flush >= self._flush_interval_s:
             self.flush()
@@ -327,14 +339,63 @@ class Rosbag2McapWriter:
 
     # -- internals -------------------------------------------------------------------------
 
+    @property
+    def mcap_path(self) -> Path:
+        """The MCAP file being written (the last one once closed)."""
+        return self.bag_dir / f"{self.bag_dir.name}_{len(self._finished_files)}.mcap"
+
+    @property
+    def mcap_paths(self) -> list[Path]:
+        """Every MCAP file of the bag so far, in order."""
+        return [self.bag_dir / f.path for f in self._finished_files] + [self.mcap_path]
+
     def _metadata(self) -> BagMetadata:
         topics = tuple(
             TopicMetadata(e.meta.name, e.meta.type, e.meta.offered_qos_profiles,
                           e.meta.type_description_hash, e.count)
             for e in self._topics.values())
         duration = self._end_ns - self._start_ns if self._start_ns != UNSET_START_NS else 0
-        return BagMetadata(self.mcap_path.name, self._start_ns, duration, topics,
-                           self._custom_data)
+        files = (*self._finished_files, self._current_file())
+        return BagMetadata(files, self._start_ns, duration, topics, self._custom_data)
+
+    def _current_file(self) -> FileMetadata:
+        started = self._file_start_ns != UNSET_START_NS
+        return FileMetadata(self.mcap_path.name, self._file_start_ns,
+                            self._file_end_ns - self._file_start_ns if started else 0,
+                            self._file_count)
+
+    def _open_file(self) -> None:
+        """Create `mcap_path`, write its header and every schema and channel so far."""
+        self._file = open(self.mcap_path, "xb")
+        self._mcap = Writer(self._file, chunk_size=self._chunk_size,
+                            compression=_COMPRESSION[self.compression],
+                            index_types=IndexType.ALL)
+        self._mcap.start(profile="ros2", library=LIBRARY)
+        for type_name, text in self._schema_texts.items():
+            self._schemas[type_name] = self._mcap.register_schema(
+                name=type_name, encoding="ros2msg", data=text)
+        for name, entry in self._topics.items():
+            entry.channel_id = self._mcap.register_channel(
+                topic=name, message_encoding="cdr", schema_id=self._schemas[entry.meta.type],
+                metadata=entry.channel_metadata)
+        self._file.flush()
+
+    def _finish_file(self, meta: BagMetadata) -> None:
+        """The ``rosbag2`` metadata record (`meta`) and the summary; synced and closed."""
+        self._mcap.add_metadata("rosbag2", {"serialized_metadata":
+                                            render_serialized_metadata(meta)})
+        self._mcap.finish()
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._close_file()
+
+    def _next_file(self) -> None:
+        """Finish the current file and continue in ``<name>_<index + 1>.mcap``."""
+        self._finish_file(self._metadata())
+        self._finished_files.append(self._current_file())
+        self._file_start_ns, self._file_end_ns, self._file_count = UNSET_START_NS, 0, 0
+        self._open_file()
+        write_metadata_yaml(self.bag_dir, self._metadata())
 
     def _check_open(self) -> None:
         if not self.is_open:
