@@ -237,21 +237,16 @@ class Rosbag2McapWriter:
         if type_hash is None:
             type_hash = type_description_hash(type_name)
         profiles = tuple(offered_qos_profiles)
-        schema_id = self._schemas.get(type_name)
-        if schema_id is None:
+        if type_name not in self._schema_texts:
             text = (message_definition(type_name) if message_definition_text is None
                     else message_definition_text)
             self._schema_texts[type_name] = text.encode("utf-8")
-            schema_id = self._guard(lambda: self._mcap.register_schema(
-                name=type_name, encoding="ros2msg", data=self._schema_texts[type_name]))
-            self._schemas[type_name] = schema_id
-        channel_metadata = {"offered_qos_profiles": dump_qos_profiles(profiles),
-                            "topic_type_hash": type_hash}
-        channel_id = self._guard(lambda: self._mcap.register_channel(
-            topic=name, message_encoding="cdr", schema_id=schema_id,
-            metadata=channel_metadata))
-        self._topics[name] = _Topic(TopicMetadata(name, type_name, profiles, type_hash),
-                                    channel_id, channel_metadata)
+            self._guard(lambda: self._register_schema(type_name))
+        entry = _Topic(TopicMetadata(name, type_name, profiles, type_hash), -1,
+                       {"offered_qos_profiles": dump_qos_profiles(profiles),
+                        "topic_type_hash": type_hash})
+        self._guard(lambda: self._register_channel(name, entry))
+        self._topics[name] = entry
 
     def write(self, topic: str, data: bytes, log_time_ns: int,
               publish_time_ns: int | None = None) -> None:
@@ -371,14 +366,20 @@ class Rosbag2McapWriter:
                             compression=_COMPRESSION[self.compression],
                             index_types=IndexType.ALL)
         self._mcap.start(profile="ros2", library=LIBRARY)
-        for type_name, text in self._schema_texts.items():
-            self._schemas[type_name] = self._mcap.register_schema(
-                name=type_name, encoding="ros2msg", data=text)
+        for type_name in self._schema_texts:
+            self._register_schema(type_name)
         for name, entry in self._topics.items():
-            entry.channel_id = self._mcap.register_channel(
-                topic=name, message_encoding="cdr", schema_id=self._schemas[entry.meta.type],
-                metadata=entry.channel_metadata)
+            self._register_channel(name, entry)
         self._file.flush()
+
+    def _register_schema(self, type_name: str) -> None:
+        self._schemas[type_name] = self._mcap.register_schema(
+            name=type_name, encoding="ros2msg", data=self._schema_texts[type_name])
+
+    def _register_channel(self, name: str, entry: _Topic) -> None:
+        entry.channel_id = self._mcap.register_channel(
+            topic=name, message_encoding="cdr", schema_id=self._schemas[entry.meta.type],
+            metadata=entry.channel_metadata)
 
     def _finish_file(self, meta: BagMetadata) -> None:
         """The ``rosbag2`` metadata record (`meta`) and the summary; synced and closed."""
