@@ -1,8 +1,8 @@
 """Seeded timing faults of the loop (``scenario.timing``), the same under every clock.
 
 What a loaded host or network does to the rig, reproducibly and without one: a command that
-arrives one or more periods late (meanwhile the plant extends the trend of the newest
-earlier commands, `rollservo_sim.loop.extrapolated_command`),
+arrives one or more periods late (meanwhile the plant holds the newest earlier command, or
+extends their trend: `rollservo_sim.loop.extrapolated_command`),
 and a position sample that never reaches the controller (no command answers it). The
 closed loop (`rollservo_sim.loop`) applies them offline, in lockstep and in real time.
 """

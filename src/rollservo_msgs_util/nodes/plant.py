@@ -4,8 +4,9 @@ Tick k (simulated time t_k = k T, T = ``scenario.control_period_s``):
 
 1. `PlantLoop.advance` (tick 0 only resets): integrate [t_(k-1), t_k] with the valve command
    that answers sample k-1-d (d = ``scenario.command_delay_periods``) — the offline
-   simulator's loop; if it has not arrived (a stale command), the trend of the newest
-   answers is extended over the period (`rollservo_sim.loop.extrapolated_command`);
+   simulator's loop; if it has not arrived (a stale command), the newest is held, or with
+   ``scenario.stale_command_fit_periods`` the trend of the newest answers extended
+   (`rollservo_sim.loop.extrapolated_command`);
 2. publish the measured position y(t_k) with the command it applied over [t_(k-1), t_k]
    (what a servo valve's spool feedback reports), and the analysis truth, both stamped
    t0 + t_k on the ROS clock (`topics.sample_stamp_ns`).
