@@ -28,8 +28,11 @@ def test_the_plant_applies_the_answer_to_sample_k_minus_d_and_holds_when_it_is_m
     assert plant.next_command_ready()  # the answer to sample 0 is here
     plant.advance()  # [t_1, t_2]: the answer to sample 0
     assert plant.held_sample == 0 and np.all(plant.held_u == 0.1)
+    assert plant.command_age == 0
     plant.advance()  # the answer to sample 1 never came: 0 is held, counted stale
     assert plant.held_sample == 0 and plant.stale_commands == 1
+    plant.advance()  # nor the answer to sample 2: the held one is two periods old
+    assert plant.command_age == 2 and plant.stale_commands == 2
     assert not plant.deliver(7, 0.5)  # a sample not measured yet is refused
 
 

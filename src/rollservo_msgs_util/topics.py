@@ -83,7 +83,8 @@ VALVE_JOINT = "servo_valve"
 # "Named values" messages: JointState.name lists the quantities (unit in the name) and
 # JointState.position holds their values in the same order.
 TRUTH_FIELDS = ("true_position_m", "velocity_m_s", "acceleration_m_s2", "jerk_m_s3",
-                "load_pressure_pa", "disturbance_m_s3", "applied_command")
+                "load_pressure_pa", "disturbance_m_s3", "applied_command",
+                "command_age_periods")
 REFERENCE_FIELDS = ("x_d_m", "r1_m", "r2_m_s", "r3_m_s2", "r4_m_s3")
 ESTIMATE_FIELDS = ("z1_m", "z2_m_s", "z3_m_s2", "z4_m_s3")
 

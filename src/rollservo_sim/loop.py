@@ -175,6 +175,7 @@ class PlantLoop:
         self.held_sample = -1
         self.held_u = np.zeros(self.batch)
         self.applied_u = self.held_u
+        self.command_age = 0
         self.stale_commands = 0
         self.injected_late_commands = 0
         self._samples = np.full(ANSWERS_KEPT, -1, dtype=np.int64)
@@ -215,10 +216,12 @@ class PlantLoop:
 
     def _choose(self) -> None:
         """Hold the answer `choose_command` picks, extended over a stale period
-        (`extrapolated_command`); count stale and made-late commands."""
+        (`extrapolated_command`); count stale and made-late commands; ``command_age``:
+        periods by which the held answer is older than the wanted one (0: on time)."""
         wanted = self.wanted_sample
         chosen, stale, late = choose_command(wanted, self.held_sample, self._samples,
                                              self._arrivals)
+        self.command_age = wanted - chosen if wanted >= 0 else 0
         if chosen != self.held_sample:
             self.held_sample = chosen
             self.held_u = self._values[chosen % ANSWERS_KEPT].copy()

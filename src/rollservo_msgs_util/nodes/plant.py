@@ -77,7 +77,7 @@ _RING = 4096  # publish wall times kept for round-trip measurement (4 s at 1 kHz
 _TRUTH_PUBLISHED = tuple(ServoCylinder.TRUTH_ROWS.index(name) for name in (
     "position_m", "velocity_m_s", "acceleration_m_s2", "jerk_m_s3", "load_pressure_pa",
     "disturbance_m_s3", "command"))
-"""Truth rows in `topics.TRUTH_FIELDS` order."""
+"""Truth rows in `topics.TRUTH_FIELDS` order (then the loop's ``command_age``)."""
 MAX_CATCH_UP_TICKS = 250
 """Longest stall (periods) made up by catching up the missed ticks."""
 LOCKSTEP_RESEND_NS = 250_000_000
@@ -403,7 +403,8 @@ class PlantNode(Node):
         k = self.k
         t_ns = topics.sample_stamp_ns(self.stamp_origin_ns, k, self.period_ns)
         truth, y = self.loop.measure()
-        values = tuple(float(truth[i, 0]) for i in _TRUTH_PUBLISHED)
+        values = (*(float(truth[i, 0]) for i in _TRUTH_PUBLISHED),
+                  float(self.loop.command_age))
         self._pub_wall[k % _RING] = self._last_publish_ns = time.monotonic_ns()
         if self._first_tick_ns is None:
             self._first_tick_ns = self._last_publish_ns
