@@ -14,6 +14,11 @@ from rollservo_sim.regression import cases, run_case
 
 PATH = Path(__file__).resolve().parent / "data" / "reference_metrics.json"
 STORED = json.loads(PATH.read_text(encoding="utf-8"))
+ABSOLUTE = {"overshoot": 1e-14}
+"""An overshoot of a few 1e-7 of the step is (x - target) / h of positions equal to 10
+digits: its last bits are the positions' (one ulp of a 1 mm position is 2e-16 of h), and
+they differ by 2e-9 relative between this machine and the one that stored them (other
+figures by 1e-11)."""
 
 
 def test_the_stored_reference_covers_every_scenario_and_controller():
@@ -29,4 +34,4 @@ def test_offline_metrics_equal_the_stored_ones(scenario, controller):
         if value is None:
             assert got[key] is None, key
         else:
-            assert got[key] == pytest.approx(value, rel=1e-9, abs=1e-18), key
+            assert got[key] == pytest.approx(value, rel=1e-9, abs=ABSOLUTE.get(key, 1e-18)), key
