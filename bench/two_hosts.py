@@ -180,12 +180,22 @@ def _link_figures(out: dict, report, bag: Path, duration: float) -> None:
     if rtt:  # the 1 s windows of the run, median of each percentile
         out["round_trip_us"] = {"p50": float(np.median([r[0] for r in rtt])),
                                 "p99": float(np.median([r[1] for r in rtt]))}
-    periods = report.periods_ns * 1e-6
-    out["periods_in_band"] = float(np.mean(np.abs(periods - 1.0) <= 0.2)) if len(periods) \
-        else float("nan")
-    commands = np.array([reader.deserialize(m).header.stamp for m in
-                         reader.messages([topics.COMMAND])], dtype=object)
-    command_stamps = np.array([s.sec * 10**9 + s.nanosec for s in commands], dtype=np.int64)
+    out["periods_in_band"] = report.periods.fraction_between(800_000, 1_200_000)
+    def stamps(topic: str) -> tuple[np.ndarray, np.ndarray]:
+        """(header stamps, publish times) of a topic's messages, ns."""
+        messages = list(reader.messages([topic]))
+        heads = [reader.deserialize(m).header.stamp for m in messages]
+        return (np.array([h.sec * 10**9 + h.nanosec for h in heads], dtype=np.int64),
+                np.array([m.publish_time_ns for m in messages], dtype=np.int64))
+
+    # when the plant sent each answered sample (its rmw source time, this host's clock):
+    # a stamp is t0 + k T, which the wall clock drifts from over a run
+    position_stamps, position_sent = stamps(topics.POSITION)
+    order = np.argsort(position_stamps)
+    command_stamps = stamps(topics.COMMAND)[0]
+    at = np.clip(np.searchsorted(position_stamps[order], command_stamps), 0, len(order) - 1)
+    answered_sent = np.where(position_stamps[order][at] == command_stamps,
+                             position_sent[order][at], -1)
     t0 = stamp_origin_ns(report.info)
     series = report.series
     e = np.abs(series["x"] - series["x_d"])
@@ -211,8 +221,11 @@ def _link_figures(out: dict, report, bag: Path, duration: float) -> None:
         # commands that answer a sample the plant sent while the link was down: the
         # controller's reader is best effort, so such a sample reached it only if the
         # link let it through
-        fault["commands_during_outage"] = int(np.count_nonzero(
-            (command_stamps > down) & (command_stamps < up)))
+        through = (answered_sent > down) & (answered_sent < up)
+        fault["commands_during_outage"] = int(np.count_nonzero(through))
+        fault["through_after_down_us"] = [  # (stamp, sent) - down of the first few
+            (int(stamp - down) // 1000, int(sent - down) // 1000) for stamp, sent in
+            zip(command_stamps[through][:5], answered_sent[through][:5])]
         on = [t for t in transitions if t[1] and down <= t[0] <= window_end]
         fault["fail_safe"] = bool(on)
         fault["fail_safe_events"] = sum(1 for t, _ in onsets if down <= t <= window_end)
