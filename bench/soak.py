@@ -66,6 +66,17 @@ def _cpu_rss(pid: int) -> tuple[float, float] | None:
     return (int(fields[11]) + int(fields[12])) / _TICKS, rss_pages * _PAGE_MB
 
 
+def _peak_rss_mb(pid: int) -> float | None:
+    """Peak RSS so far (VmHWM) of a process, MiB; None if it is gone."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return None
+
+
 def _steal_s() -> float:
     """CPU time the hypervisor gave to other guests (all CPUs, ``/proc/stat``), s."""
     fields = Path("/proc/stat").read_text().splitlines()[0].split()
@@ -110,8 +121,10 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.monotonic()
         steal0 = last_steal = _steal_s()
         next_sample = t0 + args.interval
+        launcher_peak_mb = 0.0  # read every 0.5 s: the report after the run is in it
         while proc.poll() is None:
             time.sleep(min(0.5, max(0.0, next_sample - time.monotonic())))
+            launcher_peak_mb = max(launcher_peak_mb, _peak_rss_mb(proc.pid) or 0.0)
             if len(pids) < 1 + len(ROLES):  # scanning /proc is kernel work: only until found
                 for child in _children(proc.pid):
                     role = _role(child)
@@ -159,6 +172,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {role:10s} CPU mean {sum(cpu) / len(cpu):5.1f} % max {max(cpu):5.1f} %"
                   f"  RSS {min(rss):6.1f} .. {max(rss):6.1f} MB (spread "
                   f"{max(rss) - min(rss):.1f} MB)")
+    print(f"  launcher peak RSS (VmHWM, with the report it computes after the run) "
+          f"{launcher_peak_mb:.1f} MB")
     both = [r.get("plant_cpu_pct", 0.0) + r.get("controller_cpu_pct", 0.0) for r in steady
             if "plant_cpu_pct" in r]
     if both:

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from rollservo_sim.metrics import compute_metrics, step_response
+from rollservo_sim.metrics import SUM_BLOCK, MetricsAccumulator, compute_metrics
 from rollservo_core.timeseries import TimeSeries
 
 
@@ -27,18 +27,43 @@ def test_control_total_variation_is_per_second():
     assert m["control_tv_per_s"] == pytest.approx(99.9)
 
 
+def _step_metrics(x: np.ndarray, step_time_s: float = 0.1) -> dict:
+    t = np.arange(len(x)) * 1e-3
+    return compute_metrics(_series(x, np.where(t < step_time_s, 0.0, 1.0), np.zeros_like(t),
+                                   reference_kind="step", step_time_s=step_time_s,
+                                   amplitude_m=1.0))
+
+
 def test_step_response_settle_time_and_overshoot():
     t = np.arange(0, 1, 1e-3)
-    x = np.where(t < 0.1, 0.0, 1.0 + 0.1 * np.exp(-(t - 0.1) / 0.05))
-    settle, overshoot = step_response(t, x, 0.1, 0.0, 1.0)
-    assert overshoot == pytest.approx(0.1, rel=1e-3)
-    assert settle == pytest.approx(0.05 * np.log(5), abs=2e-3)  # 0.1 e^-t/tau = 0.02
+    m = _step_metrics(np.where(t < 0.1, 0.0, 1.0 + 0.1 * np.exp(-(t - 0.1) / 0.05)))
+    assert m["overshoot"] == pytest.approx(0.1, rel=1e-3)
+    assert m["settle_time_s"] == pytest.approx(0.05 * np.log(5), abs=2e-3)  # 0.1 e^-t/tau = 0.02
 
 
 def test_step_that_never_settles_reports_nan():
-    t = np.arange(0, 1, 1e-3)
-    settle, _ = step_response(t, np.zeros_like(t), 0.1, 0.0, 1.0)
-    assert np.isnan(settle)
+    assert np.isnan(_step_metrics(np.zeros(1000))["settle_time_s"])
+
+
+def test_a_run_handed_over_in_pieces_gives_the_metrics_of_the_whole_bit_for_bit():
+    n = 3 * SUM_BLOCK + 123
+    t = np.arange(n) * 1e-3
+    rng = np.random.default_rng(1)
+    x_d = np.where(t < 0.5, 0.0, 1e-3)
+    x = x_d + 1e-5 * np.exp(-t) * rng.standard_normal(n)
+    cols = {"x": x, "x_d": x_d, "u": rng.uniform(-1, 1, n), "z4": rng.standard_normal(n),
+            "f": rng.standard_normal(n)}
+    meta = {"control_period_s": 1e-3, "settle_time_s": 0.5, "reference_kind": "step",
+            "step_time_s": 0.5, "load_step_time_s": 20.0}
+    whole = compute_metrics(TimeSeries.from_mapping(t, cols, meta))
+    acc = MetricsAccumulator(meta)
+    for lo, hi in ((0, 7), (7, SUM_BLOCK + 5), (SUM_BLOCK + 5, 2 * SUM_BLOCK),
+                   (2 * SUM_BLOCK, n)):
+        acc.add(TimeSeries.from_mapping(t[lo:hi], {k: v[lo:hi] for k, v in cols.items()},
+                                        meta))
+    pieces = acc.result()
+    assert {"load_recovery_time_s", "settle_time_s", "disturbance_rms"} <= set(whole)
+    assert pieces == whole
 
 
 def test_load_step_dip_and_recovery_time():

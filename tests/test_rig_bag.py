@@ -153,6 +153,30 @@ def test_a_bag_without_the_last_samples_reports_them_lost_from_the_final_diagnos
     assert loss["lost"] == 25 and loss["published"] == positions, loss
 
 
+def test_a_report_in_windows_of_500_samples_equals_the_one_of_the_whole_bag(run,
+                                                                           monkeypatch):
+    """How an hours-long bag is read (window after window of stamps, memory bounded),
+    shrunk to this 5 s bag: metrics, counts and every aligned sample bit for bit."""
+    from rollservo_msgs_util import report as report_module
+
+    bag, _, _ = run
+    whole = build_report(bag, keep_series=True)
+    monkeypatch.setattr(report_module, "REPORT_WINDOW", 500)
+    monkeypatch.setattr(report_module, "REPORT_LAG_S", 0.2)
+    monkeypatch.setattr(report_module._TopicStream, "CHUNK", 700)
+    windows = build_report(bag, keep_series=True)
+    assert windows.metrics == whole.metrics
+    assert windows.gaps == whole.gaps and windows.loss == whole.loss
+    assert all(c["late"] == 0 for c in windows.loss.values())
+    assert windows.series.columns.keys() == whole.series.columns.keys()
+    assert all(np.array_equal(windows.series[c], whole.series[c])
+               for c in whole.series.columns)
+    for name in ("periods", "round_trip_publish", "round_trip_log"):
+        a, b = getattr(windows, name), getattr(whole, name)
+        assert np.array_equal(a.counts, b.counts) and a.max_ns == b.max_ns, name
+    assert len(whole.periods) == whole.loss[topics.POSITION]["received"] - 1
+
+
 def test_bag_reads_with_mcap_reader_summary_schemas_and_channel_qos(run):
     bag, _, _ = run
     with open(next(bag.glob("*.mcap")), "rb") as f:
@@ -297,7 +321,7 @@ def test_real_time_stamps_are_wall_time_of_tick_0_plus_k_periods_and_frame_ids_h
         frame_ids = {h.frame_id for h in headers}
         assert frame_ids == ({rig.env["ROLLSERVO_COMMAND_TOKEN"]} if topic == topics.COMMAND
                              else {""}), (topic, list(frame_ids)[:3])
-    report = build_report(bag)
+    report = build_report(bag, keep_series=True)
     assert len(report.series) == 2000 and report.series.t[0] == 0.0
     assert all(c["lost"] == 0 for c in report.loss.values()), report.loss
 

@@ -35,13 +35,12 @@ def test_stamps_values_and_frame_ids_equal_the_messages(frame_id):
 def test_a_sample_no_message_carries_counts_as_lost_and_a_repeat_as_a_duplicate():
     raw = [_message(k, (0.0,), "", names=("x",)) for k in (0, 1, 2, 4, 4)]
     data = decode_joint_states(raw)
-    assert sample_loss(data, published=5, period_ns=1_000_000) == {
+    assert sample_loss(len(data), len(np.unique(data.stamps_ns)), published=5) == {
         "received": 5, "published": 5, "lost": 1, "duplicates": 1}
 
 
 def test_without_the_publishers_count_the_span_of_the_stamps_shows_a_gap():
-    raw = [_message(k, (0.0,), "", names=("x",)) for k in (10, 11, 13)]
-    assert sample_loss(decode_joint_states(raw), None, period_ns=1_000_000) == {
+    assert sample_loss(3, 3, None, span=13 - 10 + 1) == {
         "received": 3, "published": 4, "lost": 1, "duplicates": 0}
 
 

@@ -225,8 +225,8 @@ def _report(args: argparse.Namespace) -> int:
     from rollservo_sim.metrics import format_table, write_metrics_json
     from rollservo_msgs_util.report import build_report, plot_timing, summary_lines
 
-    report = build_report(args.bag, duration_s=args.duration)
-    meta = report.series.meta
+    report = build_report(args.bag, duration_s=args.duration, keep_series=bool(args.plots))
+    meta = report.meta
     print(f"bag {report.metrics['bag']}: scenario {meta['scenario']}, controller "
           f"{meta['controller']}, T = {meta['control_period_s'] * 1e3:g} ms, "
           f"{report.metrics['samples']} samples"

@@ -355,12 +355,15 @@ class Rig(RecorderProcess):
         self._logs.clear()
         return codes
 
-    def report(self):
-        """`BagReport` of the finished run (stops the rig first if it still runs)."""
+    def report(self, *, keep_series: bool = True):
+        """`BagReport` of the finished run (stops the rig first if it still runs); with
+        `keep_series` it holds the aligned samples (memory grows with the run: a long
+        run's report is made without)."""
         from rollservo_msgs_util.report import build_report
-        if self._report is None:
+        if self._report is None or (keep_series and self._report.series is None):
             self.stop()
-            self._report = build_report(self.record_dir, duration_s=self.duration_s)
+            self._report = build_report(self.record_dir, duration_s=self.duration_s,
+                                        keep_series=keep_series)
         return self._report
 
     def timeseries(self, duration_s: float | None = None) -> tuple[TimeSeries, dict[str, int]]:
@@ -370,7 +373,7 @@ class Rig(RecorderProcess):
             report = self.report()
         else:
             self.stop()
-            report = build_report(self.record_dir, duration_s=duration_s)
+            report = build_report(self.record_dir, duration_s=duration_s, keep_series=True)
         return report.series, report.gaps
 
     def assess(self, *, stopped_by: str | None = None,
@@ -542,9 +545,10 @@ def run_rig(args: argparse.Namespace, *,
 
 
 def build_report_or_none(rig: Rig):
-    """The run's `BagReport`, or None if the bag holds no aligned samples."""
+    """The run's `BagReport` (metrics and counts, not the samples), or None if the bag
+    holds no aligned samples."""
     from rollservo_msgs_util.bag.errors import BagError
     try:
-        return rig.report()
+        return rig.report(keep_series=False)
     except BagError:
         return None

@@ -1,9 +1,8 @@
-"""Rig topics -> `TimeSeries`: one conversion for the live monitor and for recorded bags.
+"""Rig topics -> `TimeSeries`: how the rig topics of a recorded bag become one result.
 
-`rollservo_msgs_util.rig` (messages the monitor received) and
-`rollservo_msgs_util.report` (messages read from a bag) both hand the raw CDR bytes of the
-rig topics and the ``/rollservo/run_info`` documents to `timeseries_from_topics`, so a
-live run and its bag give the same metrics by construction.
+`rollservo_msgs_util.report` hands the decoded rig topics of a bag and its
+``/rollservo/run_info`` documents to `SeriesAligner`, window of stamps after window, so the
+metrics of a run of any length are computed in bounded memory.
 
 Alignment: a sample exists at stamp t_k when the truth, reference and position topics all
 carry t_k (x from the truth topic, x_d from the reference topic); u is the newest command
@@ -223,31 +222,18 @@ def parse_plant_info(text: str) -> tuple[int, float]:
 
 # -- conversion ---------------------------------------------------------------------------
 
-def _held(data: TopicData, stamps: np.ndarray, index: int) -> np.ndarray:
-    """Value of the newest message stamped at or before each of `stamps` (0 before any)."""
-    order = np.argsort(data.stamps_ns, kind="stable")
-    pos = np.searchsorted(data.stamps_ns[order], stamps, side="right") - 1
-    out = np.zeros(len(stamps))
-    have = pos >= 0
-    out[have] = data.values[order[pos[have]], index]
-    return out
-
-
 def _column(data: TopicData, stamps: np.ndarray, index: int) -> np.ndarray:
     order = np.argsort(data.stamps_ns, kind="stable")
     pos = np.searchsorted(data.stamps_ns[order], stamps)
     return data.values[order[pos], index]
 
 
-def timeseries_from_topics(data: Mapping[str, TopicData], infos: Sequence[Mapping[str, Any]],
-                           *, source: str, duration_s: float | None = None
-                           ) -> tuple[TimeSeries, dict[str, int]]:
-    """Align the rig topics by stamp into a `TimeSeries`; also count gaps.
+class SeriesAligner:
+    """Align the rig topics by stamp into `TimeSeries` pieces, window after window of
+    stamps, in memory that does not grow with the run; also count gaps.
 
     Parameters
     ----------
-    data : mapping topic -> TopicData
-        At least `REQUIRED_TOPICS`; ``topics.ESTIMATE`` adds z1..z4 and f.
     infos : sequence of run-info documents
         At least one; the one with the largest ``valid_from_stamp_ns`` <= t_k applies
         to sample k. Metadata (scenario, settle time, ...) comes from the first; stamps
@@ -257,80 +243,130 @@ def timeseries_from_topics(data: Mapping[str, TopicData], infos: Sequence[Mappin
     duration_s : float, optional
         Keep t < duration_s - T/2 (default: the run info's ``duration_s``; None there or
         here keeps everything).
-
-    Returns
-    -------
-    (TimeSeries, gaps)
-        gaps: ``samples_aligned`` and ``missing_<topic>`` (stamps absent in [0, last]).
     """
-    if not infos:
-        raise ValueError("no run_info: cannot tell scenario, controller and model terms")
-    origin = stamp_origin_ns(infos)
-    infos = sorted(({**d, "valid_from_stamp_ns": max(
-        0, int(d.get("valid_from_stamp_ns", 0)) - origin)} for d in infos),
-        key=lambda d: d["valid_from_stamp_ns"])
-    first = infos[0]
-    period_s = float(first["control_period_s"])
-    period_ns = int(round(period_s * 1e9))
-    data = {name: d.shifted(origin) for name, d in data.items()}
-    if duration_s is None:
-        duration_s = first.get("duration_s")
-    missing = [name for name in REQUIRED_TOPICS if name not in data or not len(data[name])]
-    if missing:
-        raise ValueError(f"no {missing[0]} messages")
-    commands = data[topics.COMMAND]
-    data = {**data, topics.COMMAND: commands.select(paired_commands(commands, infos))}
-    common = None
-    for name in ALIGNED_TOPICS:
-        st = data[name].stamps_ns
-        common = st if common is None else np.intersect1d(common, st)
-    stamps = np.unique(common) if common is not None else np.zeros(0, dtype=np.int64)
-    if duration_s is not None:
-        stamps = stamps[stamps * 1e-9 < float(duration_s) - 0.5 * period_s]
-    gaps = {"samples_aligned": int(len(stamps))}
-    for name in REQUIRED_TOPICS:  # samples absent within the span [0, last aligned stamp]
-        seen = np.unique(data[name].stamps_ns)
-        seen = seen[seen <= stamps[-1]] if len(stamps) else seen[:0]
-        expected = int(stamps[-1] // period_ns + 1) if len(stamps) else 0
-        gaps[f"missing_{name.rsplit('/', 1)[-1]}"] = max(0, expected - len(seen))
 
-    tr = {f: i for i, f in enumerate(topics.TRUTH_FIELDS)}
-    truth = data[topics.TRUTH]
-    cols = {
-        "x_d": _column(data[topics.REFERENCE], stamps, 0),
-        "x": _column(truth, stamps, tr["true_position_m"]),
-        "y": _column(data[topics.POSITION], stamps, 0),
-        "u": _held(data[topics.COMMAND], stamps, 0),
-        "p_l": _column(truth, stamps, tr["load_pressure_pa"]),
-    }
-    for j in range(4):
-        cols[f"r{j + 1}"] = _column(data[topics.REFERENCE], stamps, j + 1)
-    est = data.get(topics.ESTIMATE)
-    if est is not None and len(est) and len(stamps) and np.all(np.isin(stamps, est.stamps_ns)):
-        for j in range(4):
-            cols[f"z{j + 1}"] = _column(est, stamps, j)
-        starts = np.array([int(d.get("valid_from_stamp_ns", 0)) for d in infos])
-        which = np.clip(np.searchsorted(starts, stamps, side="right") - 1, 0, len(infos) - 1)
-        model = np.array([list(d["known_model"]) for d in infos], dtype=float)[which]
-        cols["f"] = disturbance_residual(
-            model.T, jerk=_column(truth, stamps, tr["jerk_m_s3"]),
-            command=_column(truth, stamps, tr["applied_command"]), position=cols["x"],
-            velocity=_column(truth, stamps, tr["velocity_m_s"]),
-            acceleration=_column(truth, stamps, tr["acceleration_m_s2"]))
-    names = []
-    for d in infos:
-        if not names or names[-1] != d["controller"]:
-            names.append(str(d["controller"]))
-    meta = {"scenario": first["scenario"], "controller": "->".join(names), "source": source,
+    def __init__(self, infos: Sequence[Mapping[str, Any]], *, source: str,
+                 duration_s: float | None = None) -> None:
+        if not infos:
+            raise ValueError("no run_info: cannot tell scenario, controller and model terms")
+        self.origin_ns = stamp_origin_ns(infos)
+        self.infos = sorted(({**d, "valid_from_stamp_ns": max(
+            0, int(d.get("valid_from_stamp_ns", 0)) - self.origin_ns)} for d in infos),
+            key=lambda d: d["valid_from_stamp_ns"])
+        first = self.infos[0]
+        self.period_s = float(first["control_period_s"])
+        self.period_ns = int(round(self.period_s * 1e9))
+        self.duration_s = first.get("duration_s") if duration_s is None else duration_s
+        self._starts = np.array([int(d["valid_from_stamp_ns"]) for d in self.infos])
+        self._models = np.array([list(d["known_model"]) for d in self.infos], dtype=float)
+        self._command: TopicData | None = None  # the newest command of earlier windows
+        self._seen = dict.fromkeys(REQUIRED_TOPICS, 0)  # distinct stamps in earlier windows
+        self._seen_to_last = dict(self._seen)  # ... up to the last aligned sample
+        self.samples = 0
+        self.last_stamp_ns: int | None = None
+        names = []
+        for d in self.infos:
+            if not names or names[-1] != d["controller"]:
+                names.append(str(d["controller"]))
+        self.meta = {
+            "scenario": first["scenario"], "controller": "->".join(names), "source": source,
             "settle_time_s": float(first.get("settle_time_s", 2.0)),
-            "control_period_s": period_s,
+            "control_period_s": self.period_s,
             "reference_kind": first.get("reference_kind", ""),
             "step_time_s": float(first.get("step_time_s", 0.0)),
             "amplitude_m": float(first.get("amplitude_m", 0.0)),
             "load_step_time_s": first.get("load_step_time_s"),
-            "known_model": list(first["known_model"]), "run_info_revisions": len(infos)}
-    t = sample_time(stamps // period_ns, period_s)
-    return TimeSeries.from_mapping(t, cols, meta), gaps
+            "known_model": list(first["known_model"]), "run_info_revisions": len(self.infos)}
+
+    def add(self, data: Mapping[str, TopicData]) -> TimeSeries:
+        """The aligned samples of the next window: `data` (topic -> TopicData, stamps
+        relative to t0, at least `REQUIRED_TOPICS`; ``topics.ESTIMATE`` adds z1..z4 and f)
+        holds every message stamped in it, and none stamped in an earlier window.
+
+        A sample exists at stamp t_k when the truth, reference and position topics all
+        carry it; u is the newest paired command stamped at or before t_k, also from an
+        earlier window (0 before the first).
+        """
+        common = None
+        for name in ALIGNED_TOPICS:
+            st = data[name].stamps_ns
+            common = st if common is None else np.intersect1d(common, st)
+        stamps = np.unique(common)
+        if self.duration_s is not None:
+            stamps = stamps[stamps * 1e-9 < float(self.duration_s) - 0.5 * self.period_s]
+        commands = data[topics.COMMAND]
+        commands = commands.select(paired_commands(commands, self.infos))
+        if self._command is not None:
+            commands = TopicData(np.concatenate((self._command.stamps_ns, commands.stamps_ns)),
+                                 np.concatenate((self._command.values, commands.values)),
+                                 np.concatenate((self._command.frame_hashes,
+                                                 commands.frame_hashes)))
+        for name in REQUIRED_TOPICS:
+            seen = np.unique(data[name].stamps_ns)
+            if len(stamps):
+                self._seen_to_last[name] = self._seen[name] + int(
+                    np.count_nonzero(seen <= stamps[-1]))
+            self._seen[name] += len(seen)
+        if len(commands):
+            newest = np.argsort(commands.stamps_ns, kind="stable")[-1:]
+            self._command = commands.select(newest)
+        if len(stamps):
+            self.samples += len(stamps)
+            self.last_stamp_ns = int(stamps[-1])
+        return self._series(data, commands, stamps)
+
+    def _series(self, data: Mapping[str, TopicData], commands: TopicData,
+                stamps: np.ndarray) -> TimeSeries:
+        if not len(stamps):
+            return TimeSeries.from_mapping(stamps * 0.0, {}, self.meta)
+        tr = {f: i for i, f in enumerate(topics.TRUTH_FIELDS)}
+        truth, reference = data[topics.TRUTH], data[topics.REFERENCE]
+        cols = {
+            "x_d": _column(reference, stamps, 0),
+            "x": _column(truth, stamps, tr["true_position_m"]),
+            "y": _column(data[topics.POSITION], stamps, 0),
+            "u": _held(commands, stamps),
+            "p_l": _column(truth, stamps, tr["load_pressure_pa"]),
+        }
+        for j in range(4):
+            cols[f"r{j + 1}"] = _column(reference, stamps, j + 1)
+        est = data.get(topics.ESTIMATE)
+        if est is not None and len(est) and np.all(
+                np.isin(stamps, est.stamps_ns)):
+            for j in range(4):
+                cols[f"z{j + 1}"] = _column(est, stamps, j)
+            which = np.clip(np.searchsorted(self._starts, stamps, side="right") - 1, 0,
+                            len(self.infos) - 1)
+            cols["f"] = disturbance_residual(
+                self._models[which].T, jerk=_column(truth, stamps, tr["jerk_m_s3"]),
+                command=_column(truth, stamps, tr["applied_command"]), position=cols["x"],
+                velocity=_column(truth, stamps, tr["velocity_m_s"]),
+                acceleration=_column(truth, stamps, tr["acceleration_m_s2"]))
+        t = sample_time(stamps // self.period_ns, self.period_s)
+        return TimeSeries.from_mapping(t, cols, self.meta)
+
+    @property
+    def gaps(self) -> dict[str, int]:
+        """``samples_aligned`` and ``missing_<topic>`` (stamps absent in [0, last aligned
+        stamp]) of the windows so far."""
+        gaps = {"samples_aligned": self.samples}
+        expected = self.last_stamp_ns // self.period_ns + 1 if self.samples else 0
+        for name in REQUIRED_TOPICS:
+            seen = self._seen_to_last[name] if self.samples else 0
+            gaps[f"missing_{name.rsplit('/', 1)[-1]}"] = max(0, expected - seen)
+        return gaps
+
+
+def _held(data: TopicData, stamps: np.ndarray) -> np.ndarray:
+    """Value of the newest message stamped at or before each of `stamps` (0 before any)."""
+    if not len(data):
+        return np.zeros(len(stamps))
+    order = np.argsort(data.stamps_ns, kind="stable")
+    pos = np.searchsorted(data.stamps_ns[order], stamps, side="right") - 1
+    out = np.zeros(len(stamps))
+    have = pos >= 0
+    out[have] = data.values[order[pos[have]], 0]
+    return out
 
 
 def paired_commands(commands: TopicData, infos: Sequence[Mapping[str, Any]]) -> np.ndarray:
@@ -351,20 +387,18 @@ def stamp_origin_ns(infos: Sequence[Mapping[str, Any]]) -> int:
     return max(origins, default=0)
 
 
-def sample_loss(data: TopicData, published: int | None, period_ns: int | None = None
-                ) -> dict[str, int]:
-    """Loss check of one 1 kHz topic from its stamps and its publisher's own count.
-
-    `published` is how many distinct samples the publisher reported on its last
-    /diagnostics in the bag. Without it (None: the node's diagnostics are not in the bag)
-    and with `period_ns` (a topic that carries every sample from its first to its last),
-    the span of the stamps stands in for it; loss after the last message received cannot
-    be seen then. Returns ``received``, ``published``, ``lost`` (published samples no
-    message carries) and ``duplicates`` (repeats of a resent sample).
+def sample_loss(received: int, distinct: int, published: int | None,
+                span: int | None = None) -> dict[str, int]:
+    """Loss check of one 1 kHz topic: `received` messages carrying `distinct` stamps,
+    against `published`, how many distinct samples the publisher reported on its last
+    /diagnostics in the bag. Without it (None: the node's diagnostics are not in the bag),
+    `span` (samples from the first stamp to the last, for a topic that carries every
+    sample) stands in for it; loss after the last message received cannot be seen then.
+    Returns ``received``, ``published``, ``lost`` (published samples no message carries)
+    and ``duplicates`` (repeats of a resent sample).
     """
-    unique = np.unique(data.stamps_ns)
     count = published or 0
-    if published is None and period_ns and len(unique):
-        count = int((unique[-1] - unique[0]) // period_ns) + 1
-    return {"received": len(data), "published": count, "lost": max(0, count - len(unique)),
-            "duplicates": len(data) - len(unique)}
+    if published is None and span:
+        count = span
+    return {"received": received, "published": count, "lost": max(0, count - distinct),
+            "duplicates": received - distinct}

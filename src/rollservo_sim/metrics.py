@@ -20,91 +20,191 @@ RECOVERY_BAND_M = 5e-6
 """After a load step, the position counts as recovered once |e| stays below this, m."""
 
 
-def _rms(values: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(values**2))) if len(values) else math.nan
+SUM_BLOCK = 16384
+"""Sums (rms, total variation) add the samples of each block of this many sample indices
+(k // SUM_BLOCK) with numpy and the blocks' sums with `math.fsum`: the result is the same
+however a run is handed to `MetricsAccumulator`, whole or in pieces."""
 
 
-def _max_abs(values: np.ndarray) -> float:
-    return float(np.max(np.abs(values))) if len(values) else math.nan
+class _Band:
+    """When a signal last left a band for good: the time of the sample after the last one
+    outside it (None: never outside; nan: the last sample seen is outside)."""
+
+    def __init__(self) -> None:
+        self.back_s: float | None = None
+
+    def add(self, t: np.ndarray, outside: np.ndarray) -> None:
+        idx = np.flatnonzero(outside)
+        if len(idx):
+            self.back_s = math.nan if idx[-1] == len(t) - 1 else float(t[idx[-1] + 1])
+        elif len(t) and self.back_s is not None and math.isnan(self.back_s):
+            self.back_s = float(t[0])
+
+    def time_after(self, start_s: float) -> float:
+        """s from `start_s` until the signal stayed in the band (0 if never outside)."""
+        return 0.0 if self.back_s is None else self.back_s - start_s
 
 
-def step_response(t: np.ndarray, x: np.ndarray, step_time_s: float, start_m: float,
-                  height_m: float) -> tuple[float, float]:
-    """Settle time (s after the step, 2 % band, nan if never) and overshoot (fraction)."""
-    after = t >= step_time_s
-    tt, xx = t[after], x[after]
-    if not len(tt) or height_m == 0.0:
-        return math.nan, math.nan
-    target = start_m + height_m
-    outside = np.flatnonzero(np.abs(xx - target) > SETTLE_BAND * abs(height_m))
-    if len(outside) == 0:
-        settle = 0.0
-    elif outside[-1] == len(xx) - 1:
-        settle = math.nan
-    else:
-        settle = float(tt[outside[-1] + 1] - step_time_s)
-    overshoot = max(0.0, float(np.max((xx - target) * np.sign(height_m))) / abs(height_m))
-    return settle, overshoot
+class _Stat:
+    """Count, block-wise sum of squares and largest magnitude of one signal."""
+
+    def __init__(self) -> None:
+        self.n, self.sums, self.peak = 0, [], math.nan
+
+    def add(self, values: np.ndarray) -> None:
+        if len(values):
+            self.n += len(values)
+            self.sums.append(float(np.sum(values * values)))
+            top = float(np.max(np.abs(values)))
+            self.peak = top if math.isnan(self.peak) else max(self.peak, top)
+
+    @property
+    def rms(self) -> float:
+        return math.sqrt(math.fsum(self.sums) / self.n) if self.n else math.nan
 
 
-def _recovery_time(t: np.ndarray, e: np.ndarray, start_s: float) -> float:
-    """Time from `start_s` until |e| stays within `RECOVERY_BAND_M` (nan if never)."""
-    outside = np.flatnonzero(np.abs(e) > RECOVERY_BAND_M)
-    if len(outside) == 0:
-        return 0.0
-    if outside[-1] == len(e) - 1:
-        return math.nan
-    return float(t[outside[-1] + 1] - start_s)
+class MetricsAccumulator:
+    """`compute_metrics` of a run handed over in consecutive pieces (`add`, rows in time
+    order after every earlier one), in memory that does not grow with the run: what a
+    report of an hours-long bag needs. ``result()`` equals `compute_metrics` of the whole.
+
+    A step's target is the reference at its first sample at or after the step time, and
+    it starts from the reference before the step (or where the cylinder is at the first
+    sample, for a step at it).
+    """
+
+    def __init__(self, meta: dict[str, Any], *, settle_time_s: float | None = None) -> None:
+        self.meta = meta
+        self.settle_s = meta.get("settle_time_s", 2.0) if settle_time_s is None \
+            else settle_time_s
+        self.period_s = float(meta.get("control_period_s", 0.0))
+        self.load_step_s = meta.get("load_step_time_s")
+        self.step_s = float(meta.get("step_time_s", 0.0)) \
+            if meta.get("reference_kind") == "step" else None
+        self._pending: dict[str, np.ndarray] | None = None
+        self._block = None
+        self.first_t = self.last_t = self.last_u = None
+        self.error, self.late, self.command = _Stat(), _Stat(), _Stat()
+        self.estimate_error, self.disturbance = _Stat(), _Stat()
+        self.has_estimate = True
+        self.tv_sums: list[float] = []
+        self.finite = True
+        self.x_d_range = (math.inf, -math.inf)
+        self.after_load, self.load_band = _Stat(), _Band()
+        self.step_start = self.step_target = None
+        self.overshoot, self.step_band = -math.inf, _Band()
+
+    def add(self, ts: TimeSeries) -> MetricsAccumulator:
+        """Take the next rows of the run; returns self."""
+        if not len(ts):
+            return self
+        cols = {"t": ts.t, "x": ts["x"], "x_d": ts["x_d"], "u": ts["u"]}
+        if "z4" in ts and "f" in ts:
+            cols.update(z4=ts["z4"], f=ts["f"])
+        else:
+            self.has_estimate = False
+        if self.first_t is None:
+            self.first_t = float(ts.t[0])
+            if self.step_s is not None:
+                self.step_start = float(ts["x_d"][0] if ts.t[0] < self.step_s
+                                        else ts["x"][0])
+        period = self.period_s if self.period_s > 0 else 1.0
+        blocks = np.floor_divide(np.rint(ts.t / period).astype(np.int64), SUM_BLOCK)
+        cuts = np.flatnonzero(np.diff(blocks)) + 1
+        for lo, hi in zip((0, *cuts), (*cuts, len(blocks))):
+            part = {k: v[lo:hi] for k, v in cols.items()}
+            if self._pending is not None and blocks[lo] == self._block:
+                part = {k: np.concatenate((self._pending[k], v)) for k, v in part.items()
+                        if k in self._pending}
+            elif self._pending is not None:
+                self._take(self._pending)
+            self._pending, self._block = part, blocks[lo]
+        return self
+
+    def _take(self, rows: dict[str, np.ndarray]) -> None:
+        """Fold one whole block of rows into the sums."""
+        t, x, x_d, u = rows["t"], rows["x"], rows["x_d"], rows["u"]
+        e = x - x_d
+        late = t >= self.first_t + self.settle_s
+        self.error.add(e)
+        self.late.add(e[late])
+        self.command.add(u)
+        previous = u[:0] if self.last_u is None else np.array([self.last_u])
+        self.tv_sums.append(float(np.sum(np.abs(np.diff(np.concatenate((previous, u)))))))
+        self.last_u, self.last_t = float(u[-1]), float(t[-1])
+        self.finite = self.finite and bool(np.all(np.isfinite(e)) and np.all(np.isfinite(u)))
+        self.x_d_range = (min(self.x_d_range[0], float(np.min(x_d))),
+                          max(self.x_d_range[1], float(np.max(x_d))))
+        if self.has_estimate and "z4" in rows:
+            self.estimate_error.add((rows["z4"] - rows["f"])[late])
+            self.disturbance.add(rows["f"][late])
+        if self.load_step_s is not None and math.isfinite(self.load_step_s):
+            after = t >= self.load_step_s
+            self.after_load.add(e[after])
+            self.load_band.add(t[after], np.abs(e[after]) > RECOVERY_BAND_M)
+        if self.step_s is not None:
+            after = t >= self.step_s
+            if self.step_target is None and np.any(after):
+                self.step_target = float(x_d[after][0])
+            if self.step_target is not None:
+                height = self.step_target - self.step_start
+                xx = x[after]
+                if len(xx):
+                    self.overshoot = max(self.overshoot, float(np.max(
+                        (xx - self.step_target) * np.sign(height))))
+                self.step_band.add(t[after], np.abs(xx - self.step_target)
+                                   > SETTLE_BAND * abs(height))
+
+    def result(self) -> dict[str, Any]:
+        """The metrics dict (JSON-ready): errors in m, control total variation in 1/s."""
+        if self._pending is not None:
+            self._take(self._pending)
+            self._pending = None
+        meta = self.meta
+        duration = (self.last_t - self.first_t + self.period_s) if self.first_t is not None \
+            else 0.0
+        lo, hi = self.x_d_range
+        m: dict[str, Any] = {
+            "scenario": meta.get("scenario", ""),
+            "controller": meta.get("controller", ""),
+            "source": meta.get("source", ""),
+            "samples": self.error.n,
+            "duration_s": duration,
+            "settle_time_after_s": float(self.settle_s),
+            "amplitude_m": float(meta.get("amplitude_m", (hi - lo) / 2)),
+            "max_abs_error_m": self.error.peak,
+            "rms_error_m": self.error.rms,
+            "max_abs_error_after_settle_m": self.late.peak,
+            "rms_error_after_settle_m": self.late.rms,
+            "control_tv_per_s": math.fsum(self.tv_sums) / duration if duration else math.nan,
+            "max_abs_command": self.command.peak,
+            "finite": self.finite,
+        }
+        amp = m["amplitude_m"]
+        m["max_abs_error_after_settle_pct"] = 100.0 * m["max_abs_error_after_settle_m"] / amp \
+            if amp else math.nan
+        if self.has_estimate and self.first_t is not None:
+            m["disturbance_estimate_rms_error"] = self.estimate_error.rms
+            m["disturbance_rms"] = self.disturbance.rms
+        load = self.load_step_s
+        if load is not None and math.isfinite(load) and self.first_t is not None \
+                and self.first_t <= load <= self.last_t:
+            m["max_abs_error_after_load_step_m"] = self.after_load.peak
+            m["load_recovery_time_s"] = self.load_band.time_after(load)
+        if self.step_s is not None:
+            height = (self.step_target - self.step_start) if self.step_target is not None \
+                else 0.0
+            settled = height != 0.0
+            m["settle_time_s"] = self.step_band.time_after(self.step_s) if settled \
+                else math.nan
+            m["overshoot"] = max(0.0, self.overshoot) / abs(height) if settled else math.nan
+        return m
 
 
 def compute_metrics(ts: TimeSeries, *, settle_time_s: float | None = None) -> dict[str, Any]:
-    """Metrics dict (JSON-ready): errors in m, control total variation in 1/s."""
-    meta = ts.meta
-    settle = meta.get("settle_time_s", 2.0) if settle_time_s is None else settle_time_s
-    t = ts.t
-    e = ts["x"] - ts["x_d"]
-    late = t >= t[0] + settle
-    duration = float(t[-1] - t[0]) + float(meta.get("control_period_s", 0.0)) if len(t) else 0.0
-    u = ts["u"]
-    finite = bool(np.all(np.isfinite(e)) and np.all(np.isfinite(u)))
-    m: dict[str, Any] = {
-        "scenario": meta.get("scenario", ""),
-        "controller": meta.get("controller", ""),
-        "source": meta.get("source", ""),
-        "samples": int(len(t)),
-        "duration_s": duration,
-        "settle_time_after_s": float(settle),
-        "amplitude_m": float(meta.get("amplitude_m", (np.max(ts["x_d"]) - np.min(ts["x_d"])) / 2)),
-        "max_abs_error_m": _max_abs(e),
-        "rms_error_m": _rms(e),
-        "max_abs_error_after_settle_m": _max_abs(e[late]),
-        "rms_error_after_settle_m": _rms(e[late]),
-        "control_tv_per_s": float(np.sum(np.abs(np.diff(u))) / duration) if duration else math.nan,
-        "max_abs_command": _max_abs(u),
-        "finite": finite,
-    }
-    amp = m["amplitude_m"]
-    m["max_abs_error_after_settle_pct"] = 100.0 * m["max_abs_error_after_settle_m"] / amp \
-        if amp else math.nan
-    if "z4" in ts and "f" in ts:
-        m["disturbance_estimate_rms_error"] = _rms((ts["z4"] - ts["f"])[late])
-        m["disturbance_rms"] = _rms(ts["f"][late])
-    load_step = meta.get("load_step_time_s")
-    if load_step is not None and math.isfinite(load_step) and t[0] <= load_step <= t[-1]:
-        after = t >= load_step
-        m["max_abs_error_after_load_step_m"] = _max_abs(e[after])
-        m["load_recovery_time_s"] = _recovery_time(t[after], e[after], load_step)
-    if meta.get("reference_kind") == "step":
-        step_time = float(meta.get("step_time_s", 0.0))
-        before = t < step_time
-        # where the step starts: the reference before it, or (a step at the first sample)
-        # where the cylinder rests then; its height is signed
-        start = float(ts["x_d"][before][0] if np.any(before) else ts["x"][0])
-        settle_s, overshoot = step_response(t, ts["x"], step_time, start,
-                                            float(ts["x_d"][-1]) - start)
-        m["settle_time_s"] = settle_s
-        m["overshoot"] = overshoot
-    return m
+    """Metrics dict (JSON-ready) of a whole run: errors in m, control total variation in
+    1/s (`MetricsAccumulator` given the run in one piece)."""
+    return MetricsAccumulator(ts.meta, settle_time_s=settle_time_s).add(ts).result()
 
 
 def write_metrics_json(metrics: dict[str, Any] | list[dict[str, Any]], path: str | Path) -> None:
