@@ -49,11 +49,10 @@ class RunParams:
         0, "1", low=0, high=10, doc="the command computed from the sample at t_k acts from "
         "t_(k+d); d = 1 is the digital loop with one period for transport and computation")
     stale_command_fit_periods: int = spec(
-        0, "1", low=0, high=100, doc="a period whose command has not arrived (stale) gets "
+        40, "1", low=0, high=100, doc="a period whose command has not arrived (stale) gets "
         "the line fitted to the newest this many answers, extended to it (at most this many "
         "periods; 40 measured best, README 'Stale commands'); 0 or 1: the newest answer is "
-        "held, as a bare servo valve does (default: the line is not yet bounded by the "
-        "controller's command envelope)")
+        "held, as a bare servo valve does")
 
 
 @dataclass(frozen=True)
