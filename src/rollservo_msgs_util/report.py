@@ -172,7 +172,7 @@ class _TopicStream:
         (publish, log) times; those stamped before `start_ns` (an earlier window's) are
         counted as ``late`` and dropped."""
         self.decode()
-        data = _concat(self._data)
+        data = TopicData.concat(self._data)
         times = np.concatenate(self._time_parts) if self._time_parts else \
             np.zeros((0, 2), dtype=np.int64)
         early = data.stamps_ns < start_ns
@@ -181,16 +181,6 @@ class _TopicStream:
         rest = ~early & ~inside
         self._data, self._time_parts = [data.select(rest)], [times[rest]]
         return data.select(inside), times[inside]
-
-
-def _concat(parts: list[TopicData]) -> TopicData:
-    parts = [p for p in parts if len(p)]
-    if not parts:
-        return TopicData(np.zeros(0, dtype=np.int64), np.zeros((0, 0)),
-                         np.zeros(0, dtype=np.int64))
-    return TopicData(np.concatenate([p.stamps_ns for p in parts]),
-                     np.concatenate([p.values for p in parts]),
-                     np.concatenate([p.frame_hashes for p in parts]))
 
 
 def _round_trip(pos: TopicData, pos_t: np.ndarray, cmd: TopicData,
@@ -222,9 +212,8 @@ def _run_infos(reader: BagReader) -> list[dict[str, Any]]:
 class _Report:
     """`build_report`'s state while it reads the bag window after window."""
 
-    def __init__(self, reader: BagReader, infos: list[dict[str, Any]],
+    def __init__(self, infos: list[dict[str, Any]],
                  duration_s: float | None, keep_series: bool) -> None:
-        self.reader = reader
         self.aligner = SeriesAligner(infos, source="bag", duration_s=duration_s)
         self.metrics = MetricsAccumulator(self.aligner.meta)
         self.pieces: list[TimeSeries] | None = [] if keep_series else None
@@ -253,9 +242,8 @@ class _Report:
         command = data[topics.COMMAND]
         paired = paired_commands(command, self.aligner.infos)  # not a rogue writer's
         self.other_writers += int(np.count_nonzero(~paired))
-        for topic in data:
-            if topic == topics.COMMAND:
-                data[topic], times[topic] = command.select(paired), times[topic][paired]
+        data[topics.COMMAND] = command.select(paired)
+        times[topics.COMMAND] = times[topics.COMMAND][paired]
         piece = self.aligner.add(data)
         self.metrics.add(piece)
         if self.pieces is not None and len(piece):
@@ -303,7 +291,7 @@ def build_report(bag: str | Path, *, duration_s: float | None = None,
 
     infos = _run_infos(reader)
     try:
-        report = _Report(reader, infos, duration_s, keep_series)
+        report = _Report(infos, duration_s, keep_series)
     except ValueError as err:
         raise BagError(f"bag {reader.path}: {err}") from None
     origin = report.aligner.origin_ns

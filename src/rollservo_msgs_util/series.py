@@ -70,6 +70,17 @@ class TopicData:
     def __len__(self) -> int:
         return len(self.stamps_ns)
 
+    @staticmethod
+    def concat(parts: Sequence[TopicData]) -> TopicData:
+        """The messages of `parts` one after the other (empty parts left out)."""
+        parts = [p for p in parts if len(p)]
+        if not parts:
+            return TopicData(np.zeros(0, dtype=np.int64), np.zeros((0, 0)),
+                             np.zeros(0, dtype=np.int64))
+        return TopicData(np.concatenate([p.stamps_ns for p in parts]),
+                         np.concatenate([p.values for p in parts]),
+                         np.concatenate([p.frame_hashes for p in parts]))
+
 
 @njit(cache=True)
 def _u32(buf: np.ndarray, o: int) -> int:
@@ -140,8 +151,7 @@ def decode_joint_states(raw: Sequence[bytes]) -> TopicData:
     rclpy's ``deserialize_message`` took ~25 us a message (an hour of the rig: 18 M).
     """
     if not raw:
-        return TopicData(np.zeros(0, dtype=np.int64), np.zeros((0, 0)),
-                         np.zeros(0, dtype=np.int64))
+        return TopicData.concat(())
     if any(data[:2] != b"\x00\x01" for data in raw[:1]):
         raise ValueError("JointState messages are not little-endian CDR")
     lengths = np.fromiter(map(len, raw), dtype=np.int64, count=len(raw))
@@ -297,10 +307,7 @@ class SeriesAligner:
         commands = data[topics.COMMAND]
         commands = commands.select(paired_commands(commands, self.infos))
         if self._command is not None:
-            commands = TopicData(np.concatenate((self._command.stamps_ns, commands.stamps_ns)),
-                                 np.concatenate((self._command.values, commands.values)),
-                                 np.concatenate((self._command.frame_hashes,
-                                                 commands.frame_hashes)))
+            commands = TopicData.concat((self._command, commands))
         for name in REQUIRED_TOPICS:
             seen = np.unique(data[name].stamps_ns)
             if len(stamps):
