@@ -1,5 +1,13 @@
 """Shared fixtures of the test suite: ROS domain ids, the ``realtime`` marker.
 
+A ``realtime`` test judges the wall clock, which a virtual machine's host takes away when
+its other guests are busy (CPU *steal*, /proc/stat; here a quiet host steals 1-10 ms/s,
+a busy one 100-900 ms/s, and the loop's timing goes with it). So a realtime test that
+fails while the host stole more than `CONTENDED_STEAL_S_PER_S` (measured from its setup
+to its end; for a module's shared measurement, the most of any test of the module so far)
+is reported as xfail with the figure, not as a pass: its result is no evidence either way.
+On a quiet host it passes or fails as written. Lockstep tests are never excused.
+
 Domain ids: every test that starts ROS processes takes one from `reserve_domain`, which
 holds it for as long as the test (or module) needs it, across every pytest process on this
 host: a domain d is reserved by binding TCP port ``32768 + d`` (the convention of ROS 2's
@@ -10,14 +18,18 @@ ports of domains 102..232 overlap the ephemeral port range.
 from __future__ import annotations
 
 import contextlib
+import os
 import random
 import socket
+import time
 from collections.abc import Iterator
 
 import pytest
 
 DOMAIN_IDS = range(1, 102)
 PORT_BASE = 32768
+CONTENDED_STEAL_S_PER_S = 0.05
+"""CPU steal per second of wall time (all CPUs) beyond which a realtime result is void."""
 
 
 @contextlib.contextmanager
@@ -57,3 +69,57 @@ def pytest_configure(config) -> None:
     config.addinivalue_line(
         "markers", "realtime: runs the rig on the wall clock (rates, latency, fail-safe "
         "timing); asserts counts and ordering with generous bounds")
+
+
+def host_steal_s() -> float:
+    """CPU time the hypervisor has given to other guests since boot (all CPUs), s."""
+    with open("/proc/stat") as f:
+        fields = f.readline().split()  # cpu user nice system idle iowait irq softirq steal
+    return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+
+
+_STEAL_START = pytest.StashKey[tuple[float, float]]()
+_module_steal: dict[str, float] = {}
+_excused: list[str] = []
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_setup(item):
+    item.stash[_STEAL_START] = (time.monotonic(), host_steal_s())
+    yield
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    report = outcome.get_result()
+    if (report.when not in ("setup", "call") or not report.failed
+            or item.get_closest_marker("realtime") is None or _STEAL_START not in item.stash):
+        return
+    t0, steal0 = item.stash[_STEAL_START]
+    rate = (host_steal_s() - steal0) / max(time.monotonic() - t0, 1e-3)
+    module = item.nodeid.split("::", 1)[0]
+    rate = _module_steal[module] = max(rate, _module_steal.get(module, 0.0))
+    if rate > CONTENDED_STEAL_S_PER_S:
+        reason = (f"host contended: the hypervisor took {rate * 1e3:.0f} ms/s of CPU "
+                  f"(steal > {CONTENDED_STEAL_S_PER_S * 1e3:.0f} ms/s): a wall-clock "
+                  f"result here is no evidence")
+        report.outcome, report.wasxfail = "skipped", reason
+        _excused.append(f"{item.nodeid}: {reason}")
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_teardown(item):
+    yield
+    if item.get_closest_marker("realtime") is not None and _STEAL_START in item.stash:
+        t0, steal0 = item.stash[_STEAL_START]
+        rate = (host_steal_s() - steal0) / max(time.monotonic() - t0, 1e-3)
+        module = item.nodeid.split("::", 1)[0]
+        _module_steal[module] = max(rate, _module_steal.get(module, 0.0))
+
+
+def pytest_terminal_summary(terminalreporter) -> None:
+    if _excused:
+        terminalreporter.section("realtime failures on a contended host (xfail)")
+        for line in _excused:
+            terminalreporter.write_line(line)

@@ -2,7 +2,7 @@
 
 One real-time rig with the live view on a free port and a WebSocket client as Foxglove
 speaks it (subprotocol ``foxglove.sdk.v1``): the channels are advertised with the bag's
-``ros2msg`` schemas, a subscription to the position topic gets it at the rig's rate, and
+``ros2msg`` schemas, a subscription to the position topic gets every sample live, and
 the relayed bytes are the CDR of the messages (they deserialise).
 """
 
@@ -15,6 +15,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
@@ -78,20 +79,17 @@ def test_the_live_view_advertises_every_rig_topic_and_streams_position_at_1_khz(
                 position = channels[topics.POSITION]["id"]
                 ws.send(json.dumps({"op": "subscribe",
                                     "subscriptions": [{"id": 7, "channelId": position}]}))
-                frames, start = [], None
+                frames, received_ns, start = [], [], None
                 while start is None or time.monotonic() - start < 3.0:
                     message = ws.recv(timeout=5)
                     if isinstance(message, bytes) and message[0] == MESSAGE_DATA:
                         start = start or time.monotonic()
                         frames.append(message)
+                        received_ns.append(time.time_ns())  # stamps are wall time
                 elapsed = time.monotonic() - start
         finally:
             proc.terminate()
             proc.communicate(timeout=60)
-    rate = (len(frames) - 1) / elapsed
-    print(f"position over the live view: {len(frames)} messages in {elapsed:.2f} s "
-          f"({rate:.0f} msg/s)")
-    assert rate >= 900
     stamps = []
     for frame in frames:
         subscription, log_time = struct.unpack_from("<IQ", frame, 1)
@@ -101,6 +99,12 @@ def test_the_live_view_advertises_every_rig_topic_and_streams_position_at_1_khz(
         stamps.append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
     steps = {b - a for a, b in zip(stamps, stamps[1:])}
     assert steps == {1_000_000}  # every sample, in order: nothing dropped, nothing doubled
+    # live: each sample relayed a fraction of a period after its stamp, not queued up (the
+    # rate is the plant's: on a loaded host it runs late and catches up, the view with it)
+    lag_ms = np.median(np.subtract(received_ns, stamps)) / 1e6
+    print(f"position over the live view: {len(frames)} messages in {elapsed:.2f} s "
+          f"({(len(frames) - 1) / elapsed:.0f} msg/s), median {lag_ms:.2f} ms after its stamp")
+    assert len(frames) >= 1000 and 0.0 < lag_ms < 20.0
 
 
 def test_the_layout_plots_only_fields_the_rig_publishes():

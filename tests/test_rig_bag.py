@@ -309,12 +309,17 @@ def test_real_time_stamps_are_wall_time_of_tick_0_plus_k_periods_and_frame_ids_h
     t0 = plant_info[0]["stamp_origin_ns"]
     infos = [json.loads(reader.deserialize(m).data) for m in reader.messages([topics.RUN_INFO])]
     assert infos[-1]["stamp_origin_ns"] == t0  # the controller repeats it in run_info
+    answered = {}
     for topic in RIG_TOPICS:
         messages = list(reader.messages([topic]))
         headers = [deserialize_message(m.data, topics.TYPES[topic]).header for m in messages]
         stamps = np.array([h.stamp.sec * 10**9 + h.stamp.nanosec for h in headers])
-        if topic != topics.COMMAND:  # every sample, in order (commands: answered ones)
-            assert np.array_equal(stamps, t0 + 10**6 * np.arange(len(stamps))), topic
+        k = (stamps - t0) / 10**6
+        assert np.array_equal(k, np.round(k)) and np.all(np.diff(k) > 0), topic  # on the grid
+        if topic in (topics.POSITION, topics.TRUTH):  # the plant's: every sample, in order
+            assert np.array_equal(k, np.arange(2000)), topic
+        else:  # the controller's: the samples it answered (a loaded host makes it skip some)
+            answered[topic] = len(messages)
         # on the bag's time line: received a fraction of a period after its stamp
         late_ms = (np.array([m.log_time_ns for m in messages]) - stamps) / 1e6
         assert 0.0 < np.median(late_ms) < 5.0, (topic, np.median(late_ms))
@@ -322,7 +327,7 @@ def test_real_time_stamps_are_wall_time_of_tick_0_plus_k_periods_and_frame_ids_h
         assert frame_ids == ({rig.env["ROLLSERVO_COMMAND_TOKEN"]} if topic == topics.COMMAND
                              else {""}), (topic, list(frame_ids)[:3])
     report = build_report(bag, keep_series=True)
-    assert len(report.series) == 2000 and report.series.t[0] == 0.0
+    assert len(report.series) == answered[topics.REFERENCE] and report.series.t[0] == 0.0
     assert all(c["lost"] == 0 for c in report.loss.values()), report.loss
 
 

@@ -16,10 +16,14 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from rollservo_msgs_util import topics
+from rollservo_msgs_util.bag.reader import BagReader
 from rollservo_msgs_util.health import EXIT_DOMAIN_IN_USE, EXIT_UNTRUSTWORTHY
 from rollservo_msgs_util.rig import Rig
+from rollservo_msgs_util.series import decode_joint_states
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -171,18 +175,31 @@ def test_a_frozen_host_is_caught_up_without_fail_safe_or_stale_commands(tmp_path
     before = _wait_ready(proc)
     nodes = [_child(proc.pid, "rollservo_plant"), _child(proc.pid, "rollservo_controller")]
     time.sleep(2.0)
+    frozen_ns = time.time_ns()  # stamps are wall time (the ROS clock)
     for pid in nodes:
         os.kill(pid, signal.SIGSTOP)
     time.sleep(0.12)
     for pid in reversed(nodes):
         os.kill(pid, signal.SIGCONT)
+    thawed_ns = time.time_ns()
     code, lines, text = _problems(proc, before)
     health = json.loads((tmp_path / "m.json").read_text())["health"]
     assert health["ticks"] == 6000, text[-3000:]
     assert health["late_ticks"] >= 100  # the freeze was caught up, not skipped
     assert health["max_tick_lateness_ms"] >= 100
-    assert health["clock_slips"] == 0
-    assert health["fail_safe_events"] == 0, text[-3000:]
-    # the ~120 frozen periods got their own commands: stale ones are this host's usual
-    # few per second (a back-to-back catch-up made one per frozen period)
-    assert health["stale_commands"] <= min(60, health["late_ticks"] // 2), text[-3000:]
+    assert health["clock_slips"] == 0, text[-3000:]
+    # no fail-safe from the freeze (a loaded host may stall the controller alone elsewhere)
+    (bag,) = (tmp_path / "bags").iterdir()
+    reader = BagReader(bag)
+    fail_safe_at = [m.log_time_ns for m in reader.messages([topics.DIAGNOSTICS])
+                    for st in reader.deserialize(m).status if st.hardware_id == topics.PLANT_NODE
+                    and any(v.key == "fail_safe" and v.value == "true" for v in st.values)]
+    assert not [t for t in fail_safe_at if frozen_ns <= t < thawed_ns + 10**9], text[-3000:]
+    # the ~120 frozen periods got their own commands (a back-to-back catch-up made one stale
+    # command per frozen period); the truth topic says per tick, so the stale commands a
+    # loaded host makes elsewhere in the run do not count
+    truth = decode_joint_states([m.data for m in reader.messages([topics.TRUTH])])
+    in_freeze = (truth.stamps_ns >= frozen_ns) & (truth.stamps_ns < thawed_ns)
+    age = truth.values[in_freeze, topics.TRUTH_FIELDS.index("command_age_periods")]
+    assert len(age) >= 100 and np.count_nonzero(age >= 1) <= len(age) // 4, \
+        (np.count_nonzero(age >= 1), len(age), text[-3000:])

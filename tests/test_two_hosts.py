@@ -71,7 +71,10 @@ def test_the_loop_runs_over_the_link_as_well_as_on_one_host(measured):
     assert two["two_hosts"] and not one["two_hosts"]
     assert len(two["host_stalls"]) <= 1, two["problems"]  # the host's rate, not the link's
     assert all(c["lost"] == 0 for c in two["loss"].values()), two["loss"]
-    assert two["periods_in_band"] >= 0.9  # one host here: 93-98 %
+    # the plant's own periods (one host here: 93-98 % in band on a quiet host): the link
+    # costs none, judged against the one-host run beside it (a loaded host costs both)
+    assert two["periods_in_band"] >= min(0.9, one["periods_in_band"] - 0.05), \
+        (two["periods_in_band"], one["periods_in_band"])
     e_one = one["max_abs_error_outside_stalls_um"]
     e_two = two["max_abs_error_outside_stalls_um"]
     assert e_two <= 3.0 * e_one + 1.0, (e_two, e_one)

@@ -320,7 +320,8 @@ class Rig(RecorderProcess):
             time.monotonic() + WALL_LIMIT_FACTOR * duration_s + WALL_LIMIT_EXTRA_S
         while True:
             values = self.monitor.values(topics.PLANT_NODE)
-            if values.get("complete") == "true" or int(values.get("tick", 0)) >= n:
+            # tick n - 1 published is not enough: its answer may still be on the way
+            if values.get("complete") == "true" or int(values.get("tick", 0)) > n:
                 self.finished_at = time.monotonic()
                 return None
             if stop is not None and stop.is_set():

@@ -21,8 +21,8 @@ answer to sample k-1 has arrived — simulated time runs as fast as the loop all
 run is the offline simulator's, bit for bit. ``/clock`` carries t_k (published right after
 sample k) for nodes with ``use_sim_time``. A sample not answered within
 `LOCKSTEP_RESEND_NS` is sent again (a repeat in the bag, counted as ``resent_samples``;
-the controller answers a repeat with the answer it gave). An answer that does not come
-within
+the controller answers a repeat with the answer it gave); the run is complete once the
+last sample is answered. An answer that does not come within
 ``lockstep_answer_timeout_s`` (wall time) is an error: the node logs it, reports ERROR on
 /diagnostics and exits with code 1. There is no wall-clock watchdog, catch-up or lateness
 in lockstep.
@@ -339,6 +339,9 @@ class PlantNode(Node):
                            f"or is gone ({self.sub_command.get_publisher_count()} command "
                            f"writers matched)")
                 return
+            if k == self.run_ticks:  # the last sample is answered: its command is recorded
+                self._complete()
+                return
             self.loop.advance()
         if k and k % topics.LOCKSTEP_ACK_INTERVAL == 0:
             slow = wait_acknowledged((self.pub_position, self.pub_truth, self.pub_clock),
@@ -414,12 +417,15 @@ class PlantNode(Node):
             self._msg_clock.clock = stamp_from_ns(t_ns)
             self.pub_clock.publish(self._msg_clock)
         self.k = k + 1
-        if self.k == self.run_ticks:
-            self.complete = True
-            self._running = False
-            self.get_logger().info(f"run complete: {self.k} ticks "
-                                   f"({self.k * self.period_s:g} s simulated)")
-            self._publish_diagnostics()
+        if self.k == self.run_ticks and not self.lockstep:  # lockstep: once it is answered
+            self._complete()
+
+    def _complete(self) -> None:
+        self.complete = True
+        self._running = False
+        self.get_logger().info(f"run complete: {self.k} ticks "
+                               f"({self.k * self.period_s:g} s simulated)")
+        self._publish_diagnostics()
 
     def _watchdog(self, now: int) -> bool:
         """True if the valve must be de-energised: no valid command for the timeout."""
