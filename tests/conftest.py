@@ -89,17 +89,26 @@ def pytest_runtest_setup(item):
     yield
 
 
+def _steal_rate(item) -> float:
+    """Steal per second since `item`'s setup, folded into its module's most so far."""
+    t0, steal0 = item.stash[_STEAL_START]
+    rate = (host_steal_s() - steal0) / max(time.monotonic() - t0, 1e-3)
+    module = item.nodeid.split("::", 1)[0]
+    _module_steal[module] = max(rate, _module_steal.get(module, 0.0))
+    return _module_steal[module]
+
+
+def _watched(item) -> bool:
+    return item.get_closest_marker("realtime") is not None and _STEAL_START in item.stash
+
+
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_makereport(item, call):
     outcome = yield
     report = outcome.get_result()
-    if (report.when not in ("setup", "call") or not report.failed
-            or item.get_closest_marker("realtime") is None or _STEAL_START not in item.stash):
+    if report.when not in ("setup", "call") or not report.failed or not _watched(item):
         return
-    t0, steal0 = item.stash[_STEAL_START]
-    rate = (host_steal_s() - steal0) / max(time.monotonic() - t0, 1e-3)
-    module = item.nodeid.split("::", 1)[0]
-    rate = _module_steal[module] = max(rate, _module_steal.get(module, 0.0))
+    rate = _steal_rate(item)
     if rate > CONTENDED_STEAL_S_PER_S:
         reason = (f"host contended: the hypervisor took {rate * 1e3:.0f} ms/s of CPU "
                   f"(steal > {CONTENDED_STEAL_S_PER_S * 1e3:.0f} ms/s): a wall-clock "
@@ -111,11 +120,8 @@ def pytest_runtest_makereport(item, call):
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_teardown(item):
     yield
-    if item.get_closest_marker("realtime") is not None and _STEAL_START in item.stash:
-        t0, steal0 = item.stash[_STEAL_START]
-        rate = (host_steal_s() - steal0) / max(time.monotonic() - t0, 1e-3)
-        module = item.nodeid.split("::", 1)[0]
-        _module_steal[module] = max(rate, _module_steal.get(module, 0.0))
+    if _watched(item):
+        _steal_rate(item)
 
 
 def pytest_terminal_summary(terminalreporter) -> None:
