@@ -114,7 +114,8 @@ def pytest_runtest_makereport(item, call):
                   f"(steal > {CONTENDED_STEAL_S_PER_S * 1e3:.0f} ms/s): a wall-clock "
                   f"result here is no evidence")
         report.outcome, report.wasxfail = "skipped", reason
-        _excused.append(f"{item.nodeid}: {reason}")
+        failed = call.excinfo.exconly().splitlines()[0][:300] if call.excinfo else ""
+        _excused.append(f"{item.nodeid}: {reason}; it failed with: {failed}")
 
 
 @pytest.hookimpl(hookwrapper=True)
