@@ -116,6 +116,9 @@ def pytest_runtest_makereport(item, call):
         report.outcome, report.wasxfail = "skipped", reason
         failed = call.excinfo.exconly().splitlines()[0][:300] if call.excinfo else ""
         _excused.append(f"{item.nodeid}: {reason}; it failed with: {failed}")
+    else:
+        report.sections.append(("host steal", f"the hypervisor took {rate * 1e3:.1f} ms/s of "
+                                f"CPU (excused above {CONTENDED_STEAL_S_PER_S * 1e3:.0f})"))
 
 
 @pytest.hookimpl(hookwrapper=True)

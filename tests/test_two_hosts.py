@@ -71,10 +71,13 @@ def test_the_loop_runs_over_the_link_as_well_as_on_one_host(measured):
     assert two["two_hosts"] and not one["two_hosts"]
     assert len(two["host_stalls"]) <= 1, two["problems"]  # the host's rate, not the link's
     assert all(c["lost"] == 0 for c in two["loss"].values()), two["loss"]
-    # the plant's own periods (one host here: 93-98 % in band on a quiet host): the link
-    # costs none, judged against the one-host run beside it (a loaded host costs both)
-    assert two["periods_in_band"] >= min(0.9, one["periods_in_band"] - 0.05), \
-        (two["periods_in_band"], one["periods_in_band"])
+    # what the link costs the loop is its round trip: the veth's hop adds tens of us to the
+    # loopback's ~500 (p50 over the link 488-532 us, one host 429-535 us, 4 runs here). The
+    # plant's periods in band are its timer's, which the host's load moves: 70.7-92.6 % on
+    # one host and 73.9-89.2 % over the link in 6 s runs at 29-96 ms/s of steal (CI failed
+    # once on 81.8 against 90.5 %): printed by the bench, no evidence about the link
+    assert two["round_trip_us"]["p50"] <= 1.5 * one["round_trip_us"]["p50"], \
+        (two["round_trip_us"], one["round_trip_us"])
     e_one = one["max_abs_error_outside_stalls_um"]
     e_two = two["max_abs_error_outside_stalls_um"]
     assert e_two <= 3.0 * e_one + 1.0, (e_two, e_one)
