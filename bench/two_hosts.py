@@ -163,18 +163,12 @@ def _sleep_until(t: float) -> None:
 def _link_figures(out: dict, report, bag: Path, duration: float) -> None:
     """Round trip and periods from /diagnostics and the bag; per-fault figures."""
     from rollservo_msgs_util.bag import BagReader
+    from rollservo_msgs_util.report import fail_safe_onsets, plant_statuses
     from rollservo_msgs_util.series import stamp_origin_ns
 
     reader = BagReader(bag)
-    plant, transitions = [], []
-    for m in reader.messages([topics.DIAGNOSTICS]):
-        for st in reader.deserialize(m).status:
-            if st.hardware_id == topics.PLANT_NODE:
-                values = {v.key: v.value for v in st.values}
-                plant.append(values)
-                transitions.append((m.log_time_ns, values.get("fail_safe") == "true",
-                                    values.get("fail_safe_detect_age_ms")))
-    rtt = [(float(v["round_trip_us_p50"]), float(v["round_trip_us_p99"])) for v in plant
+    statuses = plant_statuses(reader)
+    rtt = [(float(v["round_trip_us_p50"]), float(v["round_trip_us_p99"])) for _, v in statuses
            if v.get("running") == "true" and "round_trip_us_p50" in v
            and v["round_trip_us_p50"] not in ("nan", "inf")]
     if rtt:  # the 1 s windows of the run, median of each percentile
@@ -201,8 +195,8 @@ def _link_figures(out: dict, report, bag: Path, duration: float) -> None:
     e = np.abs(series["x"] - series["x_d"])
     # each fault's window: from the link going down to 1 s after it is back
     outages = [(f["down_ns"], f["up_ns"] + 1_000_000_000) for f in out["faults"]]
-    onsets = [(t, age) for (t, on, age), (_, was_on, _) in zip(transitions[1:], transitions)
-              if on and not was_on]  # the fail-safe switching on: log time, command age
+    onsets = fail_safe_onsets(statuses)
+    fail_safe = [(t, v.get("fail_safe") == "true") for t, v in statuses]
     # a fail-safe that no outage explains: a stall of this host (commands stopped for more
     # than the command timeout with the link up); t_s is when the commands stopped
     out["host_stalls"] = [
@@ -226,12 +220,12 @@ def _link_figures(out: dict, report, bag: Path, duration: float) -> None:
         fault["through_after_down_us"] = [  # (stamp, sent) - down of the first few
             (int(stamp - down) // 1000, int(sent - down) // 1000) for stamp, sent in
             zip(command_stamps[through][:5], answered_sent[through][:5])]
-        on = [t for t in transitions if t[1] and down <= t[0] <= window_end]
-        fault["fail_safe"] = bool(on)
-        fault["fail_safe_events"] = sum(1 for t, _ in onsets if down <= t <= window_end)
-        fault["fail_safe_latency_ms"] = float(on[0][2]) if on else float("nan")
-        off = [t for t in transitions if not t[1] and t[0] > up]
-        fault["recovered_after_s"] = (off[0][0] - up) * 1e-9 if off else float("nan")
+        on = [age for t, age in onsets if down <= t <= window_end]
+        fault["fail_safe"] = any(is_on and down <= t <= window_end for t, is_on in fail_safe)
+        fault["fail_safe_events"] = len(on)
+        fault["fail_safe_latency_ms"] = on[0] if on else float("nan")
+        off = [t for t, is_on in fail_safe if not is_on and t > up]
+        fault["recovered_after_s"] = (off[0] - up) * 1e-9 if off else float("nan")
         # from 0.5 s after the loop is back (the fail-safe cleared) to the next fault: the
         # next outage or stall of the host, whose cost is not this fault's
         back = fault["recovered_after_s"] if math.isfinite(fault["recovered_after_s"]) else 0.0

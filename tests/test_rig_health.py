@@ -22,6 +22,7 @@ import pytest
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.bag.reader import BagReader
 from rollservo_msgs_util.health import EXIT_DOMAIN_IN_USE, EXIT_UNTRUSTWORTHY
+from rollservo_msgs_util.report import plant_statuses
 from rollservo_msgs_util.rig import Rig
 from rollservo_msgs_util.series import decode_joint_states
 
@@ -191,9 +192,7 @@ def test_a_frozen_host_is_caught_up_without_fail_safe_or_stale_commands(tmp_path
     # no fail-safe from the freeze (a loaded host may stall the controller alone elsewhere)
     (bag,) = (tmp_path / "bags").iterdir()
     reader = BagReader(bag)
-    fail_safe_at = [m.log_time_ns for m in reader.messages([topics.DIAGNOSTICS])
-                    for st in reader.deserialize(m).status if st.hardware_id == topics.PLANT_NODE
-                    and any(v.key == "fail_safe" and v.value == "true" for v in st.values)]
+    fail_safe_at = [t for t, values in plant_statuses(reader) if values["fail_safe"] == "true"]
     assert not [t for t in fail_safe_at if frozen_ns <= t < thawed_ns + 10**9], text[-3000:]
     # the ~120 frozen periods got their own commands (a back-to-back catch-up made one stale
     # command per frozen period); the truth topic says per tick, so the stale commands a

@@ -25,6 +25,7 @@ from rollservo_sim.metrics import compute_metrics
 from rollservo_sim.simulator import simulate
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.bag.reader import BagReader
+from rollservo_msgs_util.report import fail_safe_onsets, plant_statuses
 from rollservo_msgs_util.rig import Rig
 from rollservo_msgs_util.series import decode_joint_states
 
@@ -325,16 +326,26 @@ def test_a_rogue_valve_publisher_does_not_feed_the_watchdog(realtime_rig, tmp_pa
     time.sleep(0.3)
     controller = rig.procs["controller"]
     before_freeze_s = float(rig.monitor.diagnostics[topics.PLANT_NODE][2]["sim_time_s"])
+    frozen_ns = time.time_ns()  # /diagnostics stamps are wall time in real time
     controller.send_signal(signal.SIGSTOP)  # the real writer freezes for 0.5 s: the rogue,
     time.sleep(0.5)  # still answering every sample, must not hold the plant's watchdog
+    thawed_ns = time.time_ns()
     controller.send_signal(signal.SIGCONT)
     _finish(rogue)
     rig.run_for(DURATION_S)
     plant = _final(rig, topics.PLANT_NODE)
-    # the freeze tripped the watchdog (the rogue's commands did not feed it) and it did not
-    # flap while the rogue went on (before: 26 on/off in 1 s); a second event may come from
-    # the controller's catch-up after SIGCONT on a busy host
-    assert 1 <= int(plant["fail_safe_events"]) <= 2, plant
+    # the freeze tripped the watchdog once (the rogue's commands did not feed it) and it held
+    # while the rogue went on (before: 26 on/off in 1 s); judged within the freeze, and in
+    # the second after it, where the controller's catch-up after SIGCONT may trip it once
+    # more (a loaded host may stall the controller alone elsewhere in the run: CI once had
+    # 3 events in 8 s at 15 ms/s of steal)
+    statuses = plant_statuses(BagReader(rig.record_dir))
+    onsets = [t for t, _ in fail_safe_onsets(statuses)]
+    during = [t for t in onsets if frozen_ns <= t <= thawed_ns]
+    after = [t for t in onsets if thawed_ns < t <= thawed_ns + 10**9]
+    assert len(during) == 1 and len(after) <= 1, (during, after, frozen_ns, thawed_ns, plant)
+    held = [v["fail_safe"] for t, v in statuses if during[0] <= t <= thawed_ns]
+    assert held and set(held) == {"true"}, held
     # while the rogue answered and the controller ran, u = 1 was never applied (after the
     # freeze the controller itself saturates to catch up: that is its own command)
     u = _applied_command(rig)

@@ -209,6 +209,30 @@ def _run_infos(reader: BagReader) -> list[dict[str, Any]]:
     return infos
 
 
+def plant_statuses(reader: BagReader) -> list[tuple[int, dict[str, str]]]:
+    """(stamp ns, key -> value) of each plant status on the bag's /diagnostics, in log
+    order; the stamp is the plant's clock when it published (wall time in real time)."""
+    out = []
+    for msg in reader.messages([topics.DIAGNOSTICS]):
+        array = reader.deserialize(msg)
+        stamp_ns = array.header.stamp.sec * 10**9 + array.header.stamp.nanosec
+        out.extend((stamp_ns, {kv.key: kv.value for kv in st.values})
+                   for st in array.status if st.hardware_id == topics.PLANT_NODE)
+    return out
+
+
+def fail_safe_onsets(statuses: list[tuple[int, dict[str, str]]]) -> list[tuple[int, float]]:
+    """(stamp ns, command age ms) of each of `statuses` where the plant's fail-safe switched
+    on (the plant publishes at once on a change, with the age the watchdog saw)."""
+    onsets, was_on = [], False
+    for stamp_ns, values in statuses:
+        on = values.get("fail_safe") == "true"
+        if on and not was_on:
+            onsets.append((stamp_ns, float(values.get("fail_safe_detect_age_ms", "nan"))))
+        was_on = on
+    return onsets
+
+
 class _Report:
     """`build_report`'s state while it reads the bag window after window."""
 
