@@ -28,6 +28,7 @@ needs (`run_metadata`) and the residual the ESO's z4 estimates (`disturbance_res
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -182,6 +183,28 @@ class PlantLoop:
         self._arrivals = np.zeros(ANSWERS_KEPT, dtype=np.int64)
         self._values = np.zeros((ANSWERS_KEPT, self.batch))
 
+    def warm_up(self) -> float:
+        """Load or compile every kernel a run can call: an answer on time, none (a stale
+        period: `extrapolated_command`), a late one, a de-energised valve. A real-time
+        loop must not meet a first call (a compile took 1.5 s of a core in a 10-minute
+        run here). Back at t = 0 after; returns the on-time tick's cost, s."""
+        self.reset()
+        self.measure()
+        t0 = time.perf_counter()
+        for k in range(200):
+            self.deliver(k, 0.0)
+            self.advance()
+            self.measure()
+        cost = (time.perf_counter() - t0) / 200
+        for _ in range(3):  # no answer: stale periods
+            self.advance()
+            self.measure()
+        self.deliver(self.k - 1, 0.0)  # a late answer
+        self.advance(de_energised=True)
+        self.measure()
+        self.reset()
+        return cost
+
     def measure(self, truth: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Sample k: the truth rows (`ServoCylinder.TRUTH_ROWS`, (8, N), written into
         `truth` if given) and the measured position y_k (N,), m."""
@@ -274,6 +297,17 @@ class ControllerLoop:
         """Restart the controller at rest at `position_m` (default: the start position)."""
         self.ctrl.reset(start_position(self.scenario.reference) if position_m is None
                         else position_m)
+
+    def warm_up(self) -> None:
+        """Load or compile every kernel a run can call: a step with and without the valve
+        feedback, a coast across a missed sample, a resync at a measured position (see
+        `PlantLoop.warm_up`). Back at the start position after."""
+        for applied in (None, 0.0):
+            self.ctrl.step(0.0, 1e-4, applied)
+        self.coast(1e-4)
+        self.reset(1e-4)
+        self.ctrl.step(1e-4, 1e-4)
+        self.reset()
 
     def reference(self, k: int) -> float:
         """x_d(t_k), m: what sample k is judged against."""

@@ -153,12 +153,10 @@ class ControllerNode(Node):
 
     # -- set-up -------------------------------------------------------------------------
     def _warm_up(self) -> None:
-        """Compile/load every controller's numba kernels before announcing readiness."""
+        """Every controller's kernels loaded before announcing readiness (a live switch
+        takes any of them), each path a run can take (`ControllerLoop.warm_up`)."""
         for name in CONTROLLERS:
-            ctrl = ControllerLoop(self.scenario, name).ctrl
-            ctrl.reset(0.0)
-            for _ in range(5):
-                ctrl.step(0.0, 1e-4)
+            ControllerLoop(self.scenario, name).warm_up()
 
     def _build_controller(self, position_m: float) -> None:
         run = self.scenario.run

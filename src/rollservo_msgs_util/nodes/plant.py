@@ -136,7 +136,7 @@ class PlantNode(Node):
         self.period_ns = int(round(self.period_s * 1e9))
         self.loop = PlantLoop(self.scenario)
         self._catch_up_wait_ns = int(CATCH_UP_WAIT * self.period_ns)
-        self._tick_cost = self._warm_up()
+        self._tick_cost = self.loop.warm_up()
         duration = float(self.get_parameter("run_duration_s").value)
         if not (math.isfinite(duration) and duration >= 0.0):
             raise ValueError(f"run_duration_s: must be >= 0, got {duration}")
@@ -183,20 +183,6 @@ class PlantNode(Node):
             f"{'running' if self._running else 'idle until running:=true'}")
 
     # -- set-up -------------------------------------------------------------------------
-    def _warm_up(self) -> float:
-        """Compile/load the numba kernels before announcing readiness; per-tick cost, s."""
-        loop = self.loop
-        loop.reset()
-        loop.measure()
-        t0 = time.perf_counter()
-        for k in range(200):
-            loop.deliver(k, 0.0)
-            loop.advance()
-            loop.measure()
-        cost = (time.perf_counter() - t0) / 200
-        loop.reset()
-        return cost
-
     def _reset_run(self) -> None:
         self.k = 0
         self.complete = False

@@ -1,0 +1,77 @@
+"""`warm_up` leaves no kernel for a run to call the first time.
+
+A numba kernel's first call with a new signature loads it from the disk cache, or compiles
+it: in a 10-minute real-time run here the controller's first coast across a missed sample
+compiled `coast_batch` at SCHED_FIFO, 1.5 s of a core; the real-time watchdog demoted the
+thread, the plant went fail-safe and the run failed. So the nodes warm every path up
+before they announce readiness. Run in a fresh interpreter: the dispatchers of this test
+process have long been called by other tests.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+SCRIPT = textwrap.dedent('''
+    import json, sys
+    from numba.core.dispatcher import Dispatcher
+    from rollservo_controller.controllers import CONTROLLERS
+    from rollservo_sim.loop import ControllerLoop, PlantLoop
+    from rollservo_sim.scenario import load_scenario
+
+    def overloads():
+        """Signatures each rollservo kernel has been called with so far."""
+        return {f"{name}.{attr}": len(obj.overloads)
+                for name, module in list(sys.modules.items()) if name.startswith("rollservo")
+                for attr, obj in list(vars(module).items()) if isinstance(obj, Dispatcher)}
+
+    scenario = load_scenario(sys.argv[1])
+    plant = PlantLoop(scenario)
+    controllers = [ControllerLoop(scenario, name) for name in CONTROLLERS]
+    if sys.argv[2] == "warm":
+        plant.warm_up()
+        for loop in controllers:
+            loop.warm_up()
+    before = overloads()
+    for loop in controllers:  # a run as the nodes drive it, with every rare path
+        plant.reset()
+        loop.reset()
+        for k in range(300):
+            _, y = plant.measure()
+            aim = loop.aim(k)
+            if 100 <= k < 104:  # samples that never reached the controller: it coasts,
+                loop.coast(aim)  # the plant holds a stale command
+            elif k == 150:  # a gap beyond resync_gap_s: restart at the measured position
+                loop.reset(float(y[0]))
+            else:
+                u = loop.answer(k, float(y[0]), None if k % 2 else 0.0, aim)
+                if u is not None:
+                    plant.deliver(k - (k == 120), float(u[0]))  # one answer late
+            plant.advance(de_energised=200 <= k < 230)  # the fail-safe
+    after = overloads()
+    print(json.dumps({name: [before.get(name, 0), n] for name, n in after.items()
+                      if n != before.get(name, 0)}))
+''')
+
+
+def _first_calls(scenario: str, warm: bool) -> dict[str, list[int]]:
+    """Kernels a run called with a signature not seen before: name -> [before, after]."""
+    proc = subprocess.run([sys.executable, "-c", SCRIPT, scenario, "warm" if warm else "cold"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize("scenario", ["no_load_sine", "timing_faults"])
+def test_after_warm_up_a_run_with_every_rare_path_calls_no_kernel_the_first_time(scenario):
+    assert _first_calls(scenario, warm=True) == {}
+
+
+def test_without_warm_up_the_same_run_does_call_kernels_the_first_time():
+    first = _first_calls("no_load_sine", warm=False)
+    assert "rollservo_controller.kernels.coast_batch" in first, first
