@@ -31,6 +31,7 @@ from rollservo_core.timeseries import TimeSeries
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.bag.errors import BagError
 from rollservo_msgs_util.bag.reader import BagReader
+from rollservo_msgs_util.diagnostics import status_values
 from rollservo_msgs_util.health import counter
 from rollservo_msgs_util.series import (REQUIRED_TOPICS, SeriesAligner, TopicData,
                                         decode_joint_states, paired_commands,
@@ -216,7 +217,7 @@ def plant_statuses(reader: BagReader) -> list[tuple[int, dict[str, str]]]:
     for msg in reader.messages([topics.DIAGNOSTICS]):
         array = reader.deserialize(msg)
         stamp_ns = array.header.stamp.sec * 10**9 + array.header.stamp.nanosec
-        out.extend((stamp_ns, {kv.key: kv.value for kv in st.values})
+        out.extend((stamp_ns, status_values(st))
                    for st in array.status if st.hardware_id == topics.PLANT_NODE)
     return out
 
@@ -331,7 +332,7 @@ def build_report(bag: str | Path, *, duration_s: float | None = None,
         for msg in reader.messages([*streams, *optional], log_time_order=False):
             if msg.topic == topics.DIAGNOSTICS:
                 for st in deserialize_message(msg.data, topics.TYPES[msg.topic]).status:
-                    counts[st.hardware_id] = {v.key: v.value for v in st.values}
+                    counts[st.hardware_id] = status_values(st)
                 continue
             streams[msg.topic].add(msg)
             read += 1
