@@ -175,18 +175,21 @@ def _link_figures(out: dict, report, bag: Path, duration: float) -> None:
         out["round_trip_us"] = {"p50": float(np.median([r[0] for r in rtt])),
                                 "p99": float(np.median([r[1] for r in rtt]))}
     out["periods_in_band"] = report.periods.fraction_between(800_000, 1_200_000)
-    def stamps(topic: str) -> tuple[np.ndarray, np.ndarray]:
-        """(header stamps, publish times) of a topic's messages, ns."""
+    def stamps(topic: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(header stamps, publish times, receive times) of a topic's messages, ns."""
         messages = list(reader.messages([topic]))
         heads = [reader.deserialize(m).header.stamp for m in messages]
         return (np.array([h.sec * 10**9 + h.nanosec for h in heads], dtype=np.int64),
-                np.array([m.publish_time_ns for m in messages], dtype=np.int64))
+                np.array([m.publish_time_ns for m in messages], dtype=np.int64),
+                np.array([m.log_time_ns for m in messages], dtype=np.int64))
 
     # when the plant sent each answered sample (its rmw source time, this host's clock):
     # a stamp is t0 + k T, which the wall clock drifts from over a run
-    position_stamps, position_sent = stamps(topics.POSITION)
+    position_stamps, position_sent, _ = stamps(topics.POSITION)
     order = np.argsort(position_stamps)
-    command_stamps = stamps(topics.COMMAND)[0]
+    # when each command left the controller (its host's rmw source time; the namespaces
+    # share one clock) and reached the recorder beside the plant
+    command_stamps, command_sent, command_received = stamps(topics.COMMAND)
     at = np.clip(np.searchsorted(position_stamps[order], command_stamps), 0, len(order) - 1)
     answered_sent = np.where(position_stamps[order][at] == command_stamps,
                              position_sent[order][at], -1)
@@ -212,14 +215,21 @@ def _link_figures(out: dict, report, bag: Path, duration: float) -> None:
     for i, fault in enumerate(out["faults"]):
         down, up = fault["down_ns"], fault["up_ns"]
         window_end = outages[i][1]
-        # commands that answer a sample the plant sent while the link was down: the
-        # controller's reader is best effort, so such a sample reached it only if the
-        # link let it through
-        through = (answered_sent > down) & (answered_sent < up)
+        # commands that crossed while the link was down: sent after it went down and
+        # received beside the plant before it was back. Only a path other than the veth
+        # carries one
+        through = (command_sent > down) & (command_received < up)
         fault["commands_during_outage"] = int(np.count_nonzero(through))
-        fault["through_after_down_us"] = [  # (stamp, sent) - down of the first few
-            (int(stamp - down) // 1000, int(sent - down) // 1000) for stamp, sent in
-            zip(command_stamps[through][:5], answered_sent[through][:5])]
+        fault["through_after_down_us"] = [  # (sent, received) - down of the first few
+            (int(sent - down) // 1000, int(received - down) // 1000) for sent, received in
+            zip(command_sent[through][:5], command_received[through][:5])]
+        # samples the plant sent while the link was down and the controller answered all
+        # the same, (sample sent, answer received) - down: an answer received after the
+        # link was back is a late delivery, not a crossing (CI had one in a 50 ms outage)
+        late = (answered_sent > down) & (answered_sent < up)
+        fault["late_answers"] = [  # (sample sent, answer received) - down
+            (int(sent - down) // 1000, int(received - down) // 1000) for sent, received in
+            zip(answered_sent[late][:5], command_received[late][:5])]
         on = [age for t, age in onsets if down <= t <= window_end]
         fault["fail_safe"] = any(is_on and down <= t <= window_end for t, is_on in fail_safe)
         fault["fail_safe_events"] = len(on)
@@ -278,7 +288,8 @@ def _print(name: str, r: dict) -> None:
         print(f"  link down {f['length_s'] * 1e3:g} ms: fail-safe {f['fail_safe']} after "
               f"{f['fail_safe_latency_ms']:.1f} ms (command age; {f['fail_safe_events']} "
               f"event(s) up to 1 s after the link is back), commands through while "
-              f"down {f['commands_during_outage']}, cleared {f['recovered_after_s']:.3f} s "
+              f"down {f['commands_during_outage']}, answers to samples sent while down "
+              f"{len(f['late_answers'])}, cleared {f['recovered_after_s']:.3f} s "
               f"after link up, max |e| after recovery {f['max_abs_error_after_um']:.3f} um")
 
 

@@ -93,7 +93,7 @@ CLIENT = textwrap.dedent('''
     n0 = state["n"]
     spin_for(2.0)
     out["window_stamps_ns"] = state["stamps"][n0:]
-    while pub.get_subscription_count() < 1:
+    while not topics.reaches_node(node, pub, topics.SETPOINT, topics.CONTROLLER_NODE):
         spin_once(0.05)
     target = float(sys.argv[2])
     pub.publish(Float64(data=target))

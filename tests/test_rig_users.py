@@ -124,9 +124,9 @@ SETPOINTS = textwrap.dedent('''
     count, values = int(sys.argv[2]), json.loads(sys.argv[3])
     pub = node.create_publisher(topics.TYPES[topics.SETPOINT], topics.SETPOINT,
                                 topics.SETPOINT_QOS)
-    end = time.monotonic() + 10.0  # the recorder subscribes too: wait for the controller
-    while time.monotonic() < end and topics.CONTROLLER_NODE not in [
-            i.node_name for i in node.get_subscriptions_info_by_topic(topics.SETPOINT)]:
+    end = time.monotonic() + 10.0
+    while time.monotonic() < end and not topics.reaches_node(node, pub, topics.SETPOINT,
+                                                             topics.CONTROLLER_NODE):
         time.sleep(0.01)
     running = []  # joined before the run: act once it runs (its first position sample)
     node.create_subscription(topics.TYPES[topics.POSITION], topics.POSITION,

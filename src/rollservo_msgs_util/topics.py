@@ -155,3 +155,13 @@ def sample_index(stamp_ns: int, origin_ns: int, period_ns: int) -> int | None:
     """The sample a stamp names, or None if it names none (before t0, or off the grid)."""
     k, rest = divmod(stamp_ns - origin_ns, period_ns)
     return k if k >= 0 and rest == 0 else None
+
+
+def reaches_node(node, publisher, topic: str, node_name: str) -> bool:
+    """True once `publisher` has matched every reader the graph shows on `topic` and
+    `node_name` has one of them. A publisher matched to one reader may not yet reach the
+    one it is meant for: the rig's recorder reads every topic too (``ros2 topic pub
+    --once`` waits for one match)."""
+    readers = node.get_subscriptions_info_by_topic(topic)
+    return any(r.node_name == node_name for r in readers) and \
+        publisher.get_subscription_count() >= len(readers)
