@@ -110,6 +110,16 @@ def test_a_real_time_demotion_by_the_watchdog_is_reported():
                         "the node logs)"]
 
 
+def test_a_kernel_first_called_while_running_is_named_with_its_node():
+    health, problems = _assess(controller=_controller(
+        kernel_first_calls=1, kernel_first_called="rollservo_controller.kernels.coast_batch"))
+    assert health["kernel_first_calls"] == {
+        topics.CONTROLLER_NODE: "rollservo_controller.kernels.coast_batch"}
+    assert problems == [f"{topics.CONTROLLER_NODE} called kernel(s) with a new signature "
+                        "while running (rollservo_controller.kernels.coast_batch): loaded or "
+                        "compiled inside the loop, which the warm-up should have done"]
+
+
 def test_missing_final_diagnostics_mean_unknown_counters():
     _, problems = _assess(controller={})
     assert "no final diagnostics from the controller: its counters are unknown" in problems

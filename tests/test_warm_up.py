@@ -19,16 +19,9 @@ import pytest
 
 SCRIPT = textwrap.dedent('''
     import json, sys
-    from numba.core.dispatcher import Dispatcher
     from rollservo_controller.controllers import CONTROLLERS
-    from rollservo_sim.loop import ControllerLoop, PlantLoop
+    from rollservo_sim.loop import ControllerLoop, KernelFirstCalls, PlantLoop
     from rollservo_sim.scenario import load_scenario
-
-    def overloads():
-        """Signatures each rollservo kernel has been called with so far."""
-        return {f"{name}.{attr}": len(obj.overloads)
-                for name, module in list(sys.modules.items()) if name.startswith("rollservo")
-                for attr, obj in list(vars(module).items()) if isinstance(obj, Dispatcher)}
 
     scenario = load_scenario(sys.argv[1])
     plant = PlantLoop(scenario)
@@ -37,7 +30,8 @@ SCRIPT = textwrap.dedent('''
         plant.warm_up()
         for loop in controllers:
             loop.warm_up()
-    before = overloads()
+    watch = KernelFirstCalls()
+    before = watch.signatures()
     for loop in controllers:  # a run as the nodes drive it, with every rare path
         plant.reset()
         loop.reset()
@@ -53,9 +47,8 @@ SCRIPT = textwrap.dedent('''
                 if u is not None:
                     plant.deliver(k - (k == 120), float(u[0]))  # one answer late
             plant.advance(de_energised=200 <= k < 230)  # the fail-safe
-    after = overloads()
-    print(json.dumps({name: [before.get(name, 0), n] for name, n in after.items()
-                      if n != before.get(name, 0)}))
+    after = watch.signatures()
+    print(json.dumps({name: [before[name], after[name]] for name in watch.since()}))
 ''')
 
 
@@ -75,3 +68,28 @@ def test_after_warm_up_a_run_with_every_rare_path_calls_no_kernel_the_first_time
 def test_without_warm_up_the_same_run_does_call_kernels_the_first_time():
     first = _first_calls("no_load_sine", warm=False)
     assert "rollservo_controller.kernels.coast_batch" in first, first
+
+
+class _Logger:
+    def __init__(self) -> None:
+        self.errors: list[str] = []
+
+    def error(self, text: str) -> None:
+        self.errors.append(text)
+
+
+def test_a_node_names_a_kernel_first_called_after_ready_and_logs_it_once():
+    import numba
+    import numpy as np
+    from rollservo_controller.reference import reference_at
+    from rollservo_msgs_util.diagnostics import FirstCallReport
+    args = (np.int16(0), *np.zeros(5, dtype=np.float32))  # a signature no run uses
+    assert tuple(map(numba.typeof, args)) not in reference_at.signatures
+    logger = _Logger()
+    report = FirstCallReport(logger)
+    assert report.values() == {"kernel_first_calls": 0, "kernel_first_called": "none"}
+    reference_at(*args)
+    name = "rollservo_controller.reference.reference_at"
+    assert report.values() == {"kernel_first_calls": 1, "kernel_first_called": name}
+    report.values()
+    assert len(logger.errors) == 1 and name in logger.errors[0], logger.errors

@@ -112,6 +112,10 @@ def assess_run(*, expected_ticks: int, plant: Mapping[str, Any],
         "injected_missed_samples": _count(controller, "injected_missed_samples"),
         "controller_resyncs": _count(controller, "resyncs"),
         "rt_demotions": _count(plant, "rt_demotions") + _count(controller, "rt_demotions"),
+        "kernel_first_calls": {node: values.get("kernel_first_called", "none")
+                               for node, values in ((topics.PLANT_NODE, plant),
+                                                    (topics.CONTROLLER_NODE, controller))
+                               if _count(values, "kernel_first_calls")},
     }
     problems = []
     if not plant:
@@ -159,4 +163,7 @@ def assess_run(*, expected_ticks: int, plant: Mapping[str, Any],
     if health["rt_demotions"]:
         problems.append(f"{health['rt_demotions']} real-time thread(s) spun and were demoted "
                         "by the watchdog (see the node logs)")
+    for node, names in health["kernel_first_calls"].items():
+        problems.append(f"{node} called kernel(s) with a new signature while running ({names}): "
+                        "loaded or compiled inside the loop, which the warm-up should have done")
     return health, problems

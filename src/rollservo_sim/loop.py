@@ -28,12 +28,14 @@ needs (`run_metadata`) and the residual the ESO's z4 estimates (`disturbance_res
 from __future__ import annotations
 
 import math
+import sys
 import time
 from collections.abc import Sequence
 from typing import Any
 
 import numba
 import numpy as np
+from numba.core.dispatcher import Dispatcher
 
 from rollservo_controller.controllers import Controller, coast, make_controller
 from rollservo_controller.reference import ReferenceParams, reference_position
@@ -333,3 +335,26 @@ class ControllerLoop:
     def coast(self, aim: float | np.ndarray) -> None:
         """Predict across a sample that never came (the plant holds the last command)."""
         coast(self.ctrl, aim)
+
+
+class KernelFirstCalls:
+    """Which numba kernels of the rollservo modules imported by now have been called with a
+    new signature since this was made: each such call loads the kernel from the disk cache or compiles it (1.5 s of a
+    core once in a 10-minute real-time run here). Made after `PlantLoop.warm_up` /
+    `ControllerLoop.warm_up`, any name `since()` returns is a path the warm-up missed."""
+
+    def __init__(self) -> None:
+        self._kernels = {f"{module_name}.{attr}": obj
+                         for module_name, module in list(sys.modules.items())
+                         if module_name.startswith("rollservo")
+                         for attr, obj in list(vars(module).items())
+                         if isinstance(obj, Dispatcher)}
+        self._signatures = self.signatures()
+
+    def signatures(self) -> dict[str, int]:
+        """Signatures each kernel has been called with so far."""
+        return {name: len(kernel.overloads) for name, kernel in self._kernels.items()}
+
+    def since(self) -> list[str]:
+        """The kernels called with a signature not seen when this was made, by name."""
+        return [name for name, n in self.signatures().items() if n > self._signatures[name]]

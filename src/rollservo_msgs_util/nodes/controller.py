@@ -44,7 +44,8 @@ from rollservo_core.errors import ParameterError
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.convert import (NamedValuesMessage, float64_from_cdr,
                                          joint_state_from_cdr)
-from rollservo_msgs_util.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
+from rollservo_msgs_util.diagnostics import (ERROR, OK, WARN, FirstCallReport, LoopStats,
+                                             Samples, array, status)
 from rollservo_msgs_util.lifeline import command_token
 from rollservo_msgs_util.node_main import wait_acknowledged
 from rollservo_msgs_util.series import parse_plant_info, run_info
@@ -146,6 +147,7 @@ class ControllerNode(Node):
         self.sub_plant_info = self.create_subscription(
             topics.TYPES[topics.PLANT_INFO], topics.PLANT_INFO, self._on_plant_info,
             topics.LATCHED_QOS)
+        self.first_calls = FirstCallReport(self.get_logger())  # after every warm-up
         self.diag_timer = self.create_timer(1.0, self._publish_diagnostics,
                                             clock=topics.wall_clock())
         self.get_logger().info(f"ready: controller {self.controller_name}, "
@@ -387,6 +389,7 @@ class ControllerNode(Node):
             "reference_readers_matched": self.pub_reference.get_subscription_count(),
             "estimate_readers_matched": self.pub_estimate.get_subscription_count(),
         })
+        values.update(self.first_calls.values())
         silent_s = (now - self._last_rx_ns) * 1e-9
         if self._last_stamp_ns is None:
             level, text = WARN, "waiting for position samples"

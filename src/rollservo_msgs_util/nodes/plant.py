@@ -64,7 +64,8 @@ from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.convert import (NamedValuesMessage, joint_state_from_cdr,
                                          stamp_from_ns)
-from rollservo_msgs_util.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
+from rollservo_msgs_util.diagnostics import (ERROR, OK, WARN, FirstCallReport, LoopStats,
+                                             Samples, array, status)
 from rollservo_msgs_util.lifeline import command_token
 from rollservo_msgs_util.node_main import wait_acknowledged
 from rollservo_msgs_util.series import plant_info
@@ -174,6 +175,7 @@ class PlantNode(Node):
             raw=True)
         self._diagnostics_due = False
         self._foreign_reported = 0
+        self.first_calls = FirstCallReport(self.get_logger())  # after every warm-up
         self.diag_timer = self.create_timer(1.0, self._on_diagnostics_timer,
                                             clock=topics.wall_clock())
         self.get_logger().info(
@@ -464,6 +466,7 @@ class PlantNode(Node):
             "fail_safe_detect_age_ms": self._fault_latency_ms,
             "core_tick_us": self._tick_cost * 1e6, "final": final,
         })
+        values.update(self.first_calls.values())
         intruders = self.foreign_commands - self._foreign_reported
         self._foreign_reported = self.foreign_commands
         if self.failure:
