@@ -17,6 +17,8 @@ import textwrap
 
 import pytest
 
+from rollservo_sim.scenario import list_scenarios
+
 SCRIPT = textwrap.dedent('''
     import json, sys
     from rollservo_controller.controllers import CONTROLLERS
@@ -60,7 +62,7 @@ def _first_calls(scenario: str, warm: bool) -> dict[str, list[int]]:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.parametrize("scenario", ["no_load_sine", "timing_faults"])
+@pytest.mark.parametrize("scenario", list_scenarios())  # references, loads, faults
 def test_after_warm_up_a_run_with_every_rare_path_calls_no_kernel_the_first_time(scenario):
     assert _first_calls(scenario, warm=True) == {}
 

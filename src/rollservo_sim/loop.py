@@ -301,9 +301,11 @@ class ControllerLoop:
                         else position_m)
 
     def warm_up(self) -> None:
-        """Load or compile every kernel a run can call: a step with and without the valve
-        feedback, a coast across a missed sample, a resync at a measured position (see
-        `PlantLoop.warm_up`). Back at the start position after."""
+        """Load or compile every kernel a run can call: the reference and the aim, a step
+        with and without the valve feedback, a coast across a missed sample, a resync at a
+        measured position (see `PlantLoop.warm_up`). Back at the start position after."""
+        self.reference(0)  # a step's start position does not call the reference kernel
+        self.aim(0)
         for applied in (None, 0.0):
             self.ctrl.step(0.0, 1e-4, applied)
         self.coast(1e-4)
@@ -344,11 +346,11 @@ class KernelFirstCalls:
     `ControllerLoop.warm_up`, any name `since()` returns is a path the warm-up missed."""
 
     def __init__(self) -> None:
-        self._kernels = {f"{module_name}.{attr}": obj
+        self._kernels = {f"{obj.py_func.__module__}.{obj.py_func.__name__}": obj
                          for module_name, module in list(sys.modules.items())
                          if module_name.startswith("rollservo")
-                         for attr, obj in list(vars(module).items())
-                         if isinstance(obj, Dispatcher)}
+                         for obj in list(vars(module).values())
+                         if isinstance(obj, Dispatcher)}  # named where defined, once
         self._signatures = self.signatures()
 
     def signatures(self) -> dict[str, int]:
