@@ -84,7 +84,7 @@ def test_a_node_names_a_kernel_first_called_after_ready_and_logs_it_once():
     import numba
     import numpy as np
     from rollservo_controller.reference import reference_at
-    from rollservo_msgs_util.diagnostics import FirstCallReport
+    from rollservo_msgs_util.nodes.first_calls import FirstCallReport
     args = (np.int16(0), *np.zeros(5, dtype=np.float32))  # a signature no run uses
     assert tuple(map(numba.typeof, args)) not in reference_at.signatures
     logger = _Logger()

@@ -8,8 +8,6 @@ from typing import Any
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
-from rollservo_sim.loop import KernelFirstCalls
-
 # numpy's percentile machinery takes ~10 ms on its first call: pay that at import, not in
 # the first diagnostics of a running loop
 np.percentile(np.stack((np.zeros(2), np.ones(2))), (50, 99), axis=1)
@@ -102,27 +100,6 @@ class Samples:
     def all_values(self) -> np.ndarray:
         parts = list(self._all or []) + [self._buf[:self._n].copy()]
         return np.concatenate(parts) if parts else np.zeros(0)
-
-
-class FirstCallReport:
-    """/diagnostics values of the kernels a node first called after it was ready
-    (`KernelFirstCalls`, made when this is); each one is logged once, as an error."""
-
-    def __init__(self, logger) -> None:
-        self._watch = KernelFirstCalls()
-        self._logger = logger
-        self._logged: set[str] = set()
-
-    def values(self) -> dict[str, Any]:
-        names = self._watch.since()
-        for name in names:
-            if name not in self._logged:
-                self._logged.add(name)
-                self._logger.error(f"kernel {name} called with a new signature after the "
-                                   "node was ready: loaded or compiled inside the loop (its "
-                                   "path is missing from the warm-up)")
-        return {"kernel_first_calls": len(names),
-                "kernel_first_called": " ".join(names) or "none"}
 
 
 def _fmt(value: Any) -> str:

@@ -341,9 +341,10 @@ class ControllerLoop:
 
 class KernelFirstCalls:
     """Which numba kernels of the rollservo modules imported by now have been called with a
-    new signature since this was made: each such call loads the kernel from the disk cache or compiles it (1.5 s of a
-    core once in a 10-minute real-time run here). Made after `PlantLoop.warm_up` /
-    `ControllerLoop.warm_up`, any name `since()` returns is a path the warm-up missed."""
+    new signature since this was made: each such call loads the kernel from the disk cache
+    or compiles it (1.5 s of a core once in a 10-minute real-time run here). Made after
+    `PlantLoop.warm_up` / `ControllerLoop.warm_up`, any name `since()` returns is a path
+    the warm-up missed."""
 
     def __init__(self) -> None:
         self._kernels = {f"{obj.py_func.__module__}.{obj.py_func.__name__}": obj

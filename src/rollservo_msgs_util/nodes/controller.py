@@ -44,10 +44,10 @@ from rollservo_core.errors import ParameterError
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.convert import (NamedValuesMessage, float64_from_cdr,
                                          joint_state_from_cdr)
-from rollservo_msgs_util.diagnostics import (ERROR, OK, WARN, FirstCallReport, LoopStats,
-                                             Samples, array, status)
+from rollservo_msgs_util.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
 from rollservo_msgs_util.lifeline import command_token
 from rollservo_msgs_util.node_main import wait_acknowledged
+from rollservo_msgs_util.nodes.first_calls import FirstCallReport
 from rollservo_msgs_util.series import parse_plant_info, run_info
 from rollservo_msgs_util.ros_params import (CONTROLLER_SECTIONS, PLANT_SECTIONS,
                                             SCENARIO_SECTIONS,

@@ -64,10 +64,10 @@ from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.convert import (NamedValuesMessage, joint_state_from_cdr,
                                          stamp_from_ns)
-from rollservo_msgs_util.diagnostics import (ERROR, OK, WARN, FirstCallReport, LoopStats,
-                                             Samples, array, status)
+from rollservo_msgs_util.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
 from rollservo_msgs_util.lifeline import command_token
 from rollservo_msgs_util.node_main import wait_acknowledged
+from rollservo_msgs_util.nodes.first_calls import FirstCallReport
 from rollservo_msgs_util.series import plant_info
 from rollservo_msgs_util.ros_params import (PLANT_SECTIONS, SCENARIO_SECTIONS,
                                             SectionParameters, scenario_from)
