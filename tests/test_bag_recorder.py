@@ -245,3 +245,66 @@ def test_uncreatable_bag_dir_is_one_line_error(tmp_path, domain_id, procs):
     assert code == 2 and "Traceback" not in err
     assert err.strip().splitlines()[-1].startswith(
         f"error: cannot create bag {tmp_path / 'file' / 'bag'}: Not a directory")
+
+
+def test_sim_time_log_times_stay_right_after_a_recorder_stall_longer_than_its_take(
+        tmp_path, domain_id, monkeypatch):
+    """A recorder that falls more than one take (`_TAKE_BATCH`) behind still gives each
+    message the newest /clock that arrived before it (seen in CI: 102 ms late in lockstep)."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+    from std_msgs.msg import Header
+
+    from rollservo_msgs_util.bag import recorder as recorder_module
+
+    stalled = threading.Event()
+    write = recorder_module.Rosbag2McapWriter.write
+
+    def write_stalling_once(self, topic, *args, **kwargs):
+        if topic == "/x" and not stalled.is_set():
+            stalled.set()
+            time.sleep(0.5)  # meanwhile ~500 pairs queue, more than one take of /x
+        return write(self, topic, *args, **kwargs)
+
+    monkeypatch.setattr(recorder_module.Rosbag2McapWriter, "write", write_stalling_once)
+    bag = tmp_path / "bag"
+    rec = recorder_module.Recorder(bag, domain_id=domain_id, use_sim_time=True,
+                                   discovery_interval_s=0.05)
+    context = Context()
+    rclpy.init(context=context, domain_id=domain_id)
+    node = rclpy.create_node("sim_time_publisher", context=context)
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    clock_pub = node.create_publisher(Clock, "/clock", qos)
+    x_pub = node.create_publisher(Header, "/x", qos)
+    thread = threading.Thread(target=rec.run, daemon=True)
+    try:
+        thread.start()
+        deadline = time.monotonic() + 30
+        while clock_pub.get_subscription_count() == 0 or x_pub.get_subscription_count() == 0:
+            assert time.monotonic() < deadline, "the recorder did not subscribe"
+            time.sleep(0.01)
+        n = 1000
+        for k in range(n):  # sample k follows /clock = k ms, as the lockstep plant sends it
+            stamp = Clock().clock
+            stamp.sec, stamp.nanosec = divmod(k * 10**6, 10**9)
+            clock_pub.publish(Clock(clock=stamp))
+            x_pub.publish(Header(stamp=stamp))
+            time.sleep(0.001)
+        assert clock_pub.wait_for_all_acked(rclpy.duration.Duration(seconds=10))
+        assert x_pub.wait_for_all_acked(rclpy.duration.Duration(seconds=10))
+        assert stalled.is_set()
+    finally:
+        rec.request_stop()
+        thread.join(30)
+        node.destroy_node()
+        context.try_shutdown()
+    assert not thread.is_alive()
+    reader = BagReader(bag)
+    late = [m.log_time_ns - (h := reader.deserialize(m).stamp).sec * 10**9 - h.nanosec
+            for m in reader.messages(["/x"])]
+    assert len(late) == n
+    # /clock = t_k arrived before sample k, /clock = t_(k+1) after it; equal receive times
+    # put sample k first (t_(k-1))
+    assert set(late) <= {-10**6, 0}, sorted(set(late))[-5:]

@@ -358,7 +358,8 @@ def test_a_lockstep_bag_has_one_time_line_stamps_clock_and_log_times(run):
     assert clock_ns == stamp_ns == [k * 10**6 for k in range(len(stamp_ns))]
     # recorded at the newest simulated time that arrived before it: /clock = t_k follows
     # sample k, so t_(k-1) or t_k; a sample whose delivery to the recorder lagged behind the
-    # clock's gets a later time (measured: 1.2 % by 1-10 ms with a CPU-heavy job beside)
+    # clock's gets a later time (measured: 1.2 % by 1-10 ms with a CPU-heavy job beside); a
+    # recorder behind its own take must not (test_bag_recorder; CI once saw 102 ms)
     late = np.array([m.log_time_ns - s for m, s in zip(positions, stamp_ns)])
     assert np.median(late) in (-10**6, 0), np.unique(late, return_counts=True)
     assert late.min() >= -10**6 and late.max() <= 100 * 10**6, (late.min(), late.max())

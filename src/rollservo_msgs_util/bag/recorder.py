@@ -17,13 +17,17 @@ Design (measured on this 2-core machine, see ``README_SECTION.md``):
   (ns, system clock), both from the message info of the raw take. With ``use_sim_time``
   (rosbag2's ``--use-sim-time``; the lockstep rig) ``log_time`` is the newest ``/clock``
   time that arrived before the message (every wake-up takes all of ``/clock`` and sorts
-  what it took by arrival), so the bag's time line is simulated time.
+  what it took by arrival), so the bag's time line is simulated time. A topic that hit
+  `_TAKE_BATCH` may hold more that arrived before the rest of the wake-up's take: what
+  arrived after its last message taken waits for the next wake-up (without that, a
+  recorder stall of 0.3 s gave 0.1 s of samples a log time 0.1 s late).
 * On stop, messages already queued in the subscriptions are drained (until 50 ms pass
   without one, at most 0.5 s) before the bag is closed.
 """
 
 from __future__ import annotations
 
+import bisect
 import os
 import re
 import struct
@@ -178,6 +182,7 @@ class Recorder:
         # so a recorder that keeps everything it acknowledged makes the bag lossless
         self._depth = None if use_sim_time else queue_depth
         self._sim_time_ns = 0
+        self._held: list[tuple[int, int, str, bytes]] = []  # taken, written next wake-up
         self._stop = False
         self._recorded: dict[str, _Recorded] = {}
         self._skipped: set[str] = set()
@@ -257,11 +262,13 @@ class Recorder:
         deadline = time.monotonic() + _DRAIN_MAX_S
         while time.monotonic() < deadline:
             if not self._take_ready(_DRAIN_QUIET_S):
-                return
+                break
+        self._write(self._held)
+        self._held = []
 
     def _take_ready(self, timeout_s: float) -> int:
         """Wait (at most `timeout_s`) until a subscription has data, then take what every
-        ready one holds (up to `_TAKE_BATCH` each) into the bag; returns how many.
+        ready one holds (up to `_TAKE_BATCH` each) into the bag; returns how many it wrote.
 
         A bare rcl wait set instead of an rclpy executor: the executor's per-message
         Python bookkeeping was ~80 % of the recorder's CPU (py-spy).
@@ -277,7 +284,8 @@ class Recorder:
                 wait_set.add_subscription(r.subscription.handle)
             wait_set.wait(int(timeout_s * 1e9))
             ready = set(wait_set.get_ready_entities("subscription"))
-        batch: list[tuple[int, int, str, bytes]] = []
+        batch, self._held = self._held, []
+        capped_ns: list[int] = []  # receive time of the last message taken from a capped topic
         if self._use_sim_time:  # /clock last and all of it: every time that arrived before
             recorded.sort(key=lambda r: r.topic == "/clock")  # a message taken is known
         for r in recorded:
@@ -297,8 +305,18 @@ class Recorder:
                                   r.topic, data))
                     if limit is not None:
                         limit -= 1
+            if limit == 0:
+                capped_ns.append(batch[-1][0])
         if self._use_sim_time:
             batch.sort(key=lambda m: m[0])
+            if capped_ns:
+                complete = bisect.bisect_right(batch, min(capped_ns), key=lambda m: m[0])
+                batch, self._held = batch[:complete], batch[complete:]
+        self._write(batch)
+        return len(batch)
+
+    def _write(self, batch: list[tuple[int, int, str, bytes]]) -> None:
+        """Write `batch` (receive time, send time, topic, data), in order, into the bag."""
         for received, sent, topic, data in batch:
             if self._use_sim_time:
                 if topic == "/clock":
@@ -307,8 +325,6 @@ class Recorder:
             self.writer.write(topic, data, received, sent)
             if self._live is not None:
                 self._live.log(topic, data, received)
-        taken = len(batch)
-        return taken
 
     def _poll_graph(self) -> None:
         node = self._node
