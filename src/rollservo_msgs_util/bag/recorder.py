@@ -19,8 +19,8 @@ Design (measured on this 2-core machine, see ``README_SECTION.md``):
   time that arrived before the message (every wake-up takes all of ``/clock`` and sorts
   what it took by arrival), so the bag's time line is simulated time. A topic that hit
   `_TAKE_BATCH` may hold more that arrived before the rest of the wake-up's take: what
-  arrived after its last message taken waits for the next wake-up (without that, a
-  recorder stall of 0.3 s gave 0.1 s of samples a log time 0.1 s late).
+  arrived after its last message taken waits for the next wake-up (without that, a 0.5 s
+  stall of the bag writes gave samples log times up to 209 ms late).
 * On stop, messages already queued in the subscriptions are drained (until 50 ms pass
   without one, at most 0.5 s) before the bag is closed.
 """
