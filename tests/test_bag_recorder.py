@@ -250,9 +250,11 @@ def test_uncreatable_bag_dir_is_one_line_error(tmp_path, domain_id, procs):
 def test_sim_time_log_times_stay_right_after_a_recorder_stall_longer_than_its_take(
         tmp_path, domain_id, monkeypatch):
     """A recorder that falls more than one take (`_TAKE_BATCH`) behind still gives each
-    message the newest /clock that arrived before it (seen in CI: 102 ms late in lockstep)."""
+    message the newest /clock that arrived before it (seen in CI: 102 ms late in lockstep;
+    with a CPU-heavy job beside, a topic taken before /clock arrived was 1-3 ms late)."""
     import rclpy
     from rclpy.context import Context
+    from rclpy.duration import Duration
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
     from std_msgs.msg import Header
@@ -292,8 +294,8 @@ def test_sim_time_log_times_stay_right_after_a_recorder_stall_longer_than_its_ta
             clock_pub.publish(Clock(clock=stamp))
             x_pub.publish(Header(stamp=stamp))
             time.sleep(0.001)
-        assert clock_pub.wait_for_all_acked(rclpy.duration.Duration(seconds=10))
-        assert x_pub.wait_for_all_acked(rclpy.duration.Duration(seconds=10))
+        assert clock_pub.wait_for_all_acked(Duration(seconds=10))
+        assert x_pub.wait_for_all_acked(Duration(seconds=10))
         assert stalled.is_set()
     finally:
         rec.request_stop()

@@ -357,12 +357,13 @@ def test_a_lockstep_bag_has_one_time_line_stamps_clock_and_log_times(run):
     stamp_ns = [s.sec * 10**9 + s.nanosec for s in position_stamps]
     assert clock_ns == stamp_ns == [k * 10**6 for k in range(len(stamp_ns))]
     # recorded at the newest simulated time that arrived before it: /clock = t_k follows
-    # sample k, so t_(k-1) or t_k; a sample whose delivery to the recorder lagged behind the
-    # clock's gets a later time (measured: 1.2 % by 1-10 ms with a CPU-heavy job beside); a
-    # recorder behind its own take must not (test_bag_recorder; CI once saw 102 ms)
+    # sample k, so t_(k-1) or t_k. Measured with a CPU-heavy job beside, 4 runs: every
+    # sample so (before the recorder's take-order fix: up to 31 ms late). Only a delivery
+    # that lagged behind /clock's (a DDS repair) may be later: a few, by less than 0.1 s.
     late = np.array([m.log_time_ns - s for m, s in zip(positions, stamp_ns)])
-    assert np.median(late) in (-10**6, 0), np.unique(late, return_counts=True)
-    assert late.min() >= -10**6 and late.max() <= 100 * 10**6, (late.min(), late.max())
+    outside = late[(late != -10**6) & (late != 0)]
+    assert len(outside) <= 5 and np.all((outside > 0) & (outside <= 100 * 10**6)), \
+        np.unique(late, return_counts=True)
     diag = [deserialize_message(m.data, topics.TYPES[topics.DIAGNOSTICS])
             for m in reader.messages([topics.DIAGNOSTICS])]
     diag_ns = [d.header.stamp.sec * 10**9 + d.header.stamp.nanosec for d in diag]

@@ -16,11 +16,11 @@ Design (measured on this 2-core machine, see ``README_SECTION.md``):
 * ``log_time`` = rmw ``received_timestamp``, ``publish_time`` = rmw ``source_timestamp``
   (ns, system clock), both from the message info of the raw take. With ``use_sim_time``
   (rosbag2's ``--use-sim-time``; the lockstep rig) ``log_time`` is the newest ``/clock``
-  time that arrived before the message (every wake-up takes all of ``/clock`` and sorts
-  what it took by arrival), so the bag's time line is simulated time. A topic that hit
-  `_TAKE_BATCH` may hold more that arrived before the rest of the wake-up's take: what
-  arrived after its last message taken waits for the next wake-up (without that, a 0.5 s
-  stall of the bag writes gave samples log times up to 209 ms late).
+  time that arrived before the message, so the bag's time line is simulated time. Every
+  wake-up takes every subscription and writes, in arrival order, what arrived before it
+  and before the last message taken of a topic that hit `_TAKE_BATCH`; the rest waits for
+  the next one (before, /clock was taken whole: a 0.5 s stall of the bag writes gave
+  samples log times up to 209 ms late).
 * On stop, messages already queued in the subscriptions are drained (until 50 ms pass
   without one, at most 0.5 s) before the bag is closed.
 """
@@ -270,6 +270,11 @@ class Recorder:
         """Wait (at most `timeout_s`) until a subscription has data, then take what every
         ready one holds (up to `_TAKE_BATCH` each) into the bag; returns how many it wrote.
 
+        With simulated time every subscription is taken and only what arrived before the
+        wait returned, and before the last message taken of a topic that hit the cap, is
+        written now, in arrival order; the rest waits for the next call. So each message
+        follows every /clock that arrived before it, and precedes every one after it.
+
         A bare rcl wait set instead of an rclpy executor: the executor's per-message
         Python bookkeeping was ~80 % of the recorder's CPU (py-spy).
         """
@@ -284,18 +289,15 @@ class Recorder:
                 wait_set.add_subscription(r.subscription.handle)
             wait_set.wait(int(timeout_s * 1e9))
             ready = set(wait_set.get_ready_entities("subscription"))
+        complete_ns = time.time_ns()  # the receive time (system clock) known to be complete
         batch, self._held = self._held, []
-        capped_ns: list[int] = []  # receive time of the last message taken from a capped topic
-        if self._use_sim_time:  # /clock last and all of it: every time that arrived before
-            recorded.sort(key=lambda r: r.topic == "/clock")  # a message taken is known
         for r in recorded:
             handle = r.subscription.handle
-            clock = self._use_sim_time and r.topic == "/clock"
-            if handle.pointer not in ready and not clock:
+            if handle.pointer not in ready and not self._use_sim_time:
                 continue
-            limit = None if clock else _TAKE_BATCH
+            taken = 0
             with handle:
-                while limit is None or limit > 0:
+                while taken < _TAKE_BATCH:
                     message = handle.take_message(r.msg_class, True)
                     if message is None:
                         break
@@ -303,15 +305,13 @@ class Recorder:
                     received = info.get("received_timestamp") or time.time_ns()
                     batch.append((received, info.get("source_timestamp") or received,
                                   r.topic, data))
-                    if limit is not None:
-                        limit -= 1
-            if limit == 0:
-                capped_ns.append(batch[-1][0])
+                    taken += 1
+            if taken == _TAKE_BATCH:
+                complete_ns = min(complete_ns, batch[-1][0])
         if self._use_sim_time:
             batch.sort(key=lambda m: m[0])
-            if capped_ns:
-                complete = bisect.bisect_right(batch, min(capped_ns), key=lambda m: m[0])
-                batch, self._held = batch[:complete], batch[complete:]
+            complete = bisect.bisect_right(batch, complete_ns, key=lambda m: m[0])
+            batch, self._held = batch[:complete], batch[complete:]
         self._write(batch)
         return len(batch)
 
