@@ -254,12 +254,12 @@ def test_sim_time_log_times_stay_right_after_a_recorder_stall_longer_than_its_ta
     with a CPU-heavy job beside, a topic taken before /clock arrived was 1-3 ms late)."""
     import rclpy
     from rclpy.context import Context
-    from rclpy.duration import Duration
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
     from std_msgs.msg import Header
 
     from rollservo_msgs_util.bag import recorder as recorder_module
+    from rollservo_msgs_util.node_main import wait_acknowledged
 
     stalled = threading.Event()
     write = recorder_module.Rosbag2McapWriter.write
@@ -294,8 +294,7 @@ def test_sim_time_log_times_stay_right_after_a_recorder_stall_longer_than_its_ta
             clock_pub.publish(Clock(clock=stamp))
             x_pub.publish(Header(stamp=stamp))
             time.sleep(0.001)
-        assert clock_pub.wait_for_all_acked(Duration(seconds=10))
-        assert x_pub.wait_for_all_acked(Duration(seconds=10))
+        assert wait_acknowledged([clock_pub, x_pub], 10.0) is None
         assert stalled.is_set()
     finally:
         rec.request_stop()
