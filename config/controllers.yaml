@@ -7,6 +7,7 @@
         speed_m_s2: 1.0         # r, first fhan stage
         speed2_m_s3: 100.0      # r, second fhan stage
         filter_factor_s: 0.001  # h
+        reengage_bandwidth_rad_s: 100.0  # after a stall: rejoin the reference through a triple pole here
       model_eso:                  # model-assisted ZOH ESO (ntsmc_adrc, ntsmc)
         gain_design: kalman         # kalman (noise-aware, below) | pole_placement (bandwidth_rad_s)
         disturbance_rate_m_s4: 1.0e+05    # kalman: rate of change of z4 (random walk, std rate*T per period)

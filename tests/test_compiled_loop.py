@@ -26,9 +26,14 @@ def stepped_halves(scenario, controller, samples, plants=None):
     plant = PlantLoop(scenario, plants)
     loop = ControllerLoop(scenario, controller, plant.batch)
     rows = {name: [] for name in ("x", "y", "u", "reference", "estimate", "command")}
+    def observed(j, aim):  # a sample stepped through by a catch-up: logged then
+        rows["reference"][j] = loop.ctrl.reference.copy()
+        if loop.ctrl.estimate is not None:
+            rows["estimate"][j] = loop.ctrl.estimate[:, :4].copy()
+
     for k in range(samples):
         truth, y = plant.measure()
-        u = loop.answer(k, y, truth[COMMAND_ROW])
+        u = loop.answer(k, y, truth[COMMAND_ROW], observed=observed)
         if u is not None:
             plant.deliver(k, u)
         rows["x"].append(truth[5].copy())
@@ -44,15 +49,21 @@ def stepped_halves(scenario, controller, samples, plants=None):
 
 def faulty_scenario():
     """Every part of the loop at once: noise, quantiser, a 2-sample transducer delay, a
-    2-period command delay, late (up to 2 periods) and missed samples, a load step."""
+    2-period command delay, late (up to 2 periods) and missed samples, a load step, a
+    30 ms controller freeze (its catch-up), a latency burst of 4 periods past the age
+    bound, which the plant refuses, and the command timeout."""
     s = load_scenario("strip_entry")
     noisy = load_scenario("timing_faults")
     return dataclasses.replace(
-        s, run=dataclasses.replace(s.run, command_delay_periods=2, seed=5),
+        s, run=dataclasses.replace(s.run, command_delay_periods=2, seed=5,
+                                   max_command_age_periods=1, command_timeout_periods=25),
         load=dataclasses.replace(s.load, step_time_s=0.25),
         sensor=dataclasses.replace(s.sensor, noise_std_m=0.5e-6, delay_samples=2),
         timing=dataclasses.replace(noisy.timing, late_command_fraction=0.2,
-                                   late_command_max_periods=2, missed_sample_fraction=0.05))
+                                   late_command_max_periods=2, missed_sample_fraction=0.05,
+                                   controller_freeze_s=0.03, controller_freeze_at_s=0.1,
+                                   latency_burst_s=0.02, latency_burst_periods=4,
+                                   latency_burst_at_s=0.2))
 
 
 @pytest.mark.parametrize("controller", CONTROLLERS)
@@ -65,6 +76,8 @@ def test_the_compiled_loop_equals_the_halves_stepped_as_the_nodes_do(controller,
     want, plant = stepped_halves(s, controller, n)
     got = simulate(s, controller, duration_s=n * s.run.control_period_s)[0]
     assert plant.stale_commands > 0 and plant.faults.schedule(0, n)[1].any()
+    assert plant.faults.schedule(0, n)[2].sum() == 30
+    assert plant.refused_old_commands > 0 and plant.timed_out_periods > 0
     for column, key in (("x", "x"), ("y", "y"), ("u", "u")):
         np.testing.assert_array_equal(got[column], want[key][:, 0], err_msg=column)
     for j in range(4):
@@ -72,6 +85,8 @@ def test_the_compiled_loop_equals_the_halves_stepped_as_the_nodes_do(controller,
         if want["estimate"].size:
             np.testing.assert_array_equal(got[f"z{j + 1}"], want["estimate"][:, 0, j])
     assert got.meta["stale_commands"] == plant.stale_commands
+    assert got.meta["refused_old_commands"] == plant.refused_old_commands
+    assert got.meta["timed_out_periods"] == plant.timed_out_periods
 
 
 def test_a_batch_gives_the_same_rigs_whatever_the_thread_count():

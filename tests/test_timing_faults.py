@@ -1,6 +1,6 @@
 """Seeded timing faults offline (`rollservo_sim.faults`): a late command is replaced by the
-trend of the newest earlier ones (or the newest, held), as on the rig; controllers predict
-across missed samples."""
+newest earlier one, held (or, with the non-hardware fit, their trend), as on the rig;
+controllers predict across missed samples."""
 
 from __future__ import annotations
 
@@ -26,10 +26,10 @@ def _with(scenario: str, faults: TimingFaultParams):
 
 def test_the_same_seed_draws_the_same_faults_and_about_the_asked_fractions():
     n = 100_000
-    draw = TimingFaults(FAULTS, seed=3)
+    draw = TimingFaults(FAULTS, seed=3, period_s=1e-3)
     late = np.array([draw.late(k) for k in range(n)])
     missed = np.array([draw.missed(k) for k in range(n)])
-    again = TimingFaults(FAULTS, seed=3)
+    again = TimingFaults(FAULTS, seed=3, period_s=1e-3)
     backwards = [again.missed(k) for k in range(n - 1, -1, -1)]  # any order of asking
     assert backwards[::-1] == list(missed)
     assert [again.late(k) for k in range(n)] == list(late)
@@ -50,6 +50,9 @@ class _Faults:
 
     def missed(self, k):
         return k >= 0 and self._missed[k]
+
+    def frozen(self, k):
+        return False
 
 
 def test_a_late_command_is_replaced_by_the_newest_earlier_one_that_arrived():
@@ -123,16 +126,18 @@ def test_answers_that_have_not_arrived_are_left_out_of_the_line():
     assert float(plant.measure()[0][COMMAND_ROW, 0]) == pytest.approx(0.09)
 
 
-def test_a_controller_stall_costs_the_fit_little_and_the_hold_much(monkeypatch):
-    # the rig's worst events: the controller's answers stop for ~9 periods and then all
-    # arrive at once, while the plant runs on (measured in a 10-minute rig bag)
+def test_the_non_hardware_fit_bridges_a_stall_that_the_hold_pays_for(monkeypatch):
+    # the rig's worst events before the catch-up: the controller's answers stop for ~9
+    # periods and then all arrive at once (measured in a 10-minute rig bag); the default
+    # hold pays for it, the fit (an option, not hardware) does not
     stall = 9
 
     def stalls(self, start, count):  # the answers to 9 samples each second come at once
         k = np.arange(start, start + count)
         phase = k % 1000
         late = np.where((k > 2000) & (phase < stall), stall - phase, 0)
-        return late.astype(np.int64), np.zeros(count, dtype=np.bool_)
+        none = np.zeros(count, dtype=np.bool_)
+        return late.astype(np.int64), none, none
 
     nominal = _error(_fit(40), "ntsmc_adrc")
     monkeypatch.setattr(TimingFaults, "schedule", stalls)

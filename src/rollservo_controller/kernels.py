@@ -22,6 +22,7 @@ import numba
 import numpy as np
 from numba.extending import overload
 
+from rollservo_controller.td import engage_td_row
 from rollservo_core.batch import as_batch
 
 _ROWS: dict[type, object] = {}
@@ -62,6 +63,42 @@ def coast_row(kernel, i, x_d):
     controller_row(kernel, i, math.nan, x_d, 0.0, False)
     kernel.u[i] = held
     kernel.rejected_measurements[i] = rejected
+
+
+@numba.njit(cache=True)
+def observe_row(kernel, i, y, x_d, applied, next_input):
+    """Step rig `i` through a sample of a backlog that will not be answered (a controller
+    that fell behind, `rollservo_sim.loop.ControllerLoop.catch_up`): the TD and the
+    observer take the sample and the command the plant applied, and the command the
+    controller then holds is `next_input`, the one the plant applied next (so the
+    observer's input history is what the plant did, not what was never sent)."""
+    controller_row(kernel, i, y, x_d, applied, True)
+    kernel.u[i] = next_input
+
+
+@numba.njit(cache=True)
+def engage_row(kernel, i, y):
+    """Bumpless re-engagement of rig `i` after a stall: the TD's position output restarts
+    at the observer's estimate z1 (without an observer: the measured position `y`) and
+    rejoins the reference smoothly (`rollservo_controller.td.engage_td_row`),
+    so the error accumulated in the stall is not a step for the law."""
+    out = kernel.td.out[i]
+    position = kernel.estimate[i, 0] if kernel.estimate.shape[1] else y
+    engage_td_row(kernel.td, i, position, out[1], out[2])
+
+
+@numba.njit(cache=True)
+def observe_batch(kernel, y, x_d, applied, next_input):
+    """`observe_row` for every rig: arrays of shape (N,)."""
+    for i in range(y.shape[0]):
+        observe_row(kernel, i, y[i], x_d[i], applied[i], next_input[i])
+
+
+@numba.njit(cache=True)
+def engage_batch(kernel, y):
+    """`engage_row` for every rig: y of shape (N,)."""
+    for i in range(y.shape[0]):
+        engage_row(kernel, i, y[i])
 
 
 @numba.njit(cache=True)

@@ -57,6 +57,50 @@ class TdKernel(NamedTuple):
     speed: float
     speed2: float
     filter_factor: float
+    blend: np.ndarray
+    """(N, 4) re-engagement offset (`engage_td_row`): c0, c1, c2 of
+    o(t) = exp(-w t) (c0 + c1 t + c2 t^2) and t since engaging, s (< 0: none)."""
+    reengage_rate: float
+    """w of the offset, rad/s."""
+
+
+@numba.njit(cache=True, inline="always")
+def _subtract_blend(td, i, dt, out):
+    """Subtract the re-engagement offset o(t) and its first three derivatives from the
+    outputs of rig `i` after advancing its time by `dt`; ends it once it has decayed."""
+    b = td.blend[i]
+    if b[3] < 0.0:
+        return
+    w = td.reengage_rate
+    t = b[3] + dt
+    if w * t > 40.0:  # exp(-40): below any resolution of the position
+        b[3] = -1.0
+        return
+    b[3] = t
+    p = b[0] + t * (b[1] + t * b[2])
+    p1 = b[1] + 2.0 * b[2] * t
+    p2 = 2.0 * b[2]
+    e = math.exp(-w * t)
+    out[0] -= e * p
+    out[1] -= e * (p1 - w * p)
+    out[2] -= e * (p2 - 2.0 * w * p1 + w * w * p)
+    out[3] -= e * (-3.0 * w * p2 + 3.0 * w * w * p1 - w * w * w * p)
+
+
+@numba.njit(cache=True, inline="always")
+def engage_td_row(td, i, position, velocity, acceleration):
+    """Bumpless re-engagement of rig `i`: from now the outputs start at the plant's
+    estimated (position, velocity, acceleration) (m, m/s, m/s^2) and return to the TD's
+    own through an offset o(t) with a triple pole at -w (`TdParams.reengage_bandwidth_rad_s`;
+    o starts at the difference, with its rate and acceleration, and decays to 0 without
+    changing sign for a position offset alone). The TD's own state is not touched."""
+    out, b, w = td.out[i], td.blend[i], td.reengage_rate
+    o0, o1, o2 = out[0] - position, out[1] - velocity, out[2] - acceleration
+    b[0] = o0
+    b[1] = o1 + w * o0
+    b[2] = 0.5 * (o2 + 2.0 * w * o1 + w * w * o0)
+    b[3] = 0.0
+    out[0], out[1], out[2] = position, velocity, acceleration
 
 
 @numba.njit(cache=True, inline="always")
@@ -76,6 +120,7 @@ def td_row(td, i, v, dt):
         s[1] += dt * s[2]
         s[2] += dt * u
         out[0], out[1], out[2], out[3] = s[0], s[1], s[2], u
+        _subtract_blend(td, i, dt, out)
     else:
         u1 = fhan(s[0] - target, s[1], r, h)
         u2 = fhan(s[2] - s[1], s[3], td.speed2, h)
@@ -84,6 +129,7 @@ def td_row(td, i, v, dt):
         s[2] += dt * s[3]
         s[3] += dt * u2
         out[0], out[1], out[2], out[3] = s[0], s[1], s[3], u2
+    _subtract_blend(td, i, dt, out)
 
 
 @numba.njit(cache=True)
@@ -103,6 +149,10 @@ class TdParams:
     speed2_m_s3: float = spec(100.0, "m/s^3", low=0.0, low_open=True,
                               doc="r of the second fhan stage (jerk limit; cascade only)")
     filter_factor_s: float = spec(0.002, "s", low=0.0, low_open=True, doc="h of fhan")
+    reengage_bandwidth_rad_s: float = spec(
+        100.0, "rad/s", low=0.0, low_open=True,
+        doc="after a stall the outputs start where the plant is and rejoin the TD's "
+            "through an offset with a triple pole here (bumpless re-engagement)")
 
 
 class ThirdOrderTD:
@@ -127,8 +177,11 @@ class ThirdOrderTD:
         state[:, 0] = value
         self._out[:] = 0.0
         self._out[:, 0] = value
+        blend = np.zeros((self.batch, 4))
+        blend[:, 3] = -1.0
         self.kernel = TdKernel(state, self._out, p.form == "printed", p.speed_m_s2,
-                               p.speed2_m_s3, p.filter_factor_s)
+                               p.speed2_m_s3, p.filter_factor_s, blend,
+                               p.reengage_bandwidth_rad_s)
 
     def step(self, v: np.ndarray, dt: float) -> np.ndarray:
         """Advance by `dt` towards input `v` (a non-finite v holds); returns (N, 4) outputs."""

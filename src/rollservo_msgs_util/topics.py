@@ -100,6 +100,12 @@ CONTROL_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=20,
                              reliability=ReliabilityPolicy.BEST_EFFORT,
                              durability=DurabilityPolicy.VOLATILE)
 """Control-loop readers (controller on position, plant on command)."""
+SAMPLE_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                            reliability=ReliabilityPolicy.BEST_EFFORT,
+                            durability=DurabilityPolicy.VOLATILE)
+"""The real-time controller on position: best effort as `CONTROL_SUB_QOS`, but a second of
+samples kept, so a controller that was stalled finds its whole backlog and catches up
+through it (`rollservo_sim.loop.ControllerLoop.catch_up`) instead of resetting."""
 LOCKSTEP_CONTROL_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                                       reliability=ReliabilityPolicy.RELIABLE,
                                       durability=DurabilityPolicy.VOLATILE)

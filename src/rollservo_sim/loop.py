@@ -2,17 +2,23 @@
 
 Sample k is taken at t_k = k T. The loop is two halves that only exchange messages:
 
-* `PlantLoop` — the cylinder model, the sensor and the command-delay buffer: `measure`
-  gives the truth and y_k at t_k, `deliver` takes the controller's answer to a sample,
-  `advance` integrates [t_k, t_(k+1)] with the answer to sample k - d held
-  (d = ``scenario.command_delay_periods``). If that has not arrived (a stale command) it
-  extends the trend of the newest answers that have (`extrapolated_command`), or holds the
-  newest with ``scenario.stale_command_fit_periods`` < 2; u = 0 before the first answer.
+* `PlantLoop` — the cylinder model, the sensor and the command-delay buffer, behaving as
+  a servo amplifier does: `measure` gives the truth and y_k at t_k, `deliver` takes the
+  controller's answer to a sample (refused, and counted, if it would first act more than
+  ``scenario.max_command_age_periods`` after its sample's time), `advance` integrates
+  [t_k, t_(k+1)] with the answer to sample k - d (d = ``scenario.command_delay_periods``).
+  If that has not arrived (a stale command) the newest that has is held (zero-order
+  hold); once the held one answers a sample more than ``scenario.command_timeout_periods``
+  older than the one due, the valve is de-energised (u = 0); u = 0 before the first
+  answer. ``scenario.stale_command_fit_periods`` >= 2 extends the trend of the newest
+  answers instead of holding (`extrapolated_command`: not hardware, off by default).
 * `ControllerLoop` — the controller and its aim: `answer` runs
   ``Controller.step(y_k, x_d(t_k + d T + lead), applied)`` (it aims at the period its
   command acts in, plus the controller's ``reference_lead_s``; `applied` is the command
   the plant reports it applied over [t_(k-1), t_k]); a sample that never came is
-  predicted across (`coast`).
+  predicted across (`coast`); a controller that fell behind (a freeze) steps through its
+  backlog with the commands the plant applied, answers only the newest sample and
+  re-engages bumplessly (`catch_up`).
 
 `rollservo_sim.simulator.simulate` connects the halves directly (offline, on a counter);
 the plant and controller nodes each run one half and exchange y_k and u_k as ROS messages,
@@ -38,6 +44,7 @@ import numpy as np
 from numba.core.dispatcher import Dispatcher
 
 from rollservo_controller.controllers import Controller, coast, make_controller
+from rollservo_controller.kernels import engage_batch, observe_batch
 from rollservo_controller.reference import ReferenceParams, reference_position
 from rollservo_core.batch import as_batch
 from rollservo_sim.faults import TimingFaults
@@ -94,6 +101,14 @@ def keep_answer(samples, arrivals, j, late):
     samples[slot] = j
     arrivals[slot] = j + late
     return slot
+
+
+@numba.njit(cache=True)
+def answer_too_old(j, late, k, delay, max_age):
+    """Whether the answer to sample `j`, arriving `late` periods after its time at plant
+    sample `k`, would first act when its sample is more than `max_age` periods older than
+    the one due (k - `delay` at the next period): a servo amplifier refuses it."""
+    return max(k, j + late) - delay - j > max_age
 
 
 @numba.njit(cache=True)
@@ -162,12 +177,14 @@ class PlantLoop:
         self.period_s = run.control_period_s
         self.delay = run.command_delay_periods
         self.fit = run.stale_command_fit_periods
+        self.max_age = run.max_command_age_periods
+        self.timeout = run.command_timeout_periods
         params = list(plants) if plants is not None else [scenario.plant]
         self.batch = len(params)
         self.model = ServoCylinder(params, scenario.load, variant=run.plant_model,
                                    substeps=run.plant_substeps)
         self.sensor = PositionSensor(scenario.sensor, run.seed)
-        self.faults = TimingFaults(scenario.timing, run.seed)
+        self.faults = TimingFaults(scenario.timing, run.seed, self.period_s)
         self.reset()
 
     def reset(self) -> None:
@@ -180,6 +197,8 @@ class PlantLoop:
         self.applied_u = self.held_u
         self.command_age = 0
         self.stale_commands = 0
+        self.refused_old_commands = 0
+        self.timed_out_periods = 0
         self.injected_late_commands = 0
         self._samples = np.full(ANSWERS_KEPT, -1, dtype=np.int64)
         self._arrivals = np.zeros(ANSWERS_KEPT, dtype=np.int64)
@@ -202,6 +221,7 @@ class PlantLoop:
             self.advance()
             self.measure()
         self.deliver(self.k - 1, 0.0)  # a late answer
+        self.deliver(0, 0.0)  # one too old, refused
         self.advance(de_energised=True)
         self.measure()
         self.reset()
@@ -215,13 +235,18 @@ class PlantLoop:
 
     def expects_answer(self, j: int) -> bool:
         """Whether an answer to sample `j` will come (not a sample the controller misses)."""
-        return j >= 0 and not self.faults.missed(j)
+        return j >= 0 and not self.faults.missed(j) and not self.faults.frozen(j)
 
     def deliver(self, j: int, u: np.ndarray | float) -> bool:
-        """Keep the controller's answer to sample `j` (0 <= j <= k); False if refused."""
-        if not 0 <= j <= self.k or self.faults.missed(j):
+        """Keep the controller's answer to sample `j` (0 <= j <= k); False if refused:
+        not a sample answered, or too old (`answer_too_old`, counted)."""
+        if not 0 <= j <= self.k or self.faults.missed(j) or self.faults.frozen(j):
             return False
-        slot = keep_answer(self._samples, self._arrivals, j, self.faults.late(j))
+        late = self.faults.late(j)
+        if answer_too_old(j, late, self.k, self.delay, self.max_age):
+            self.refused_old_commands += 1
+            return False
+        slot = keep_answer(self._samples, self._arrivals, j, late)
         self._values[slot] = as_batch(u, self.batch)
         return True
 
@@ -240,9 +265,10 @@ class PlantLoop:
         return j < 0 or not self.expects_answer(j) or self.has_answer(j)
 
     def _choose(self) -> None:
-        """Hold the answer `choose_command` picks, extended over a stale period
-        (`extrapolated_command`); count stale and made-late commands; ``command_age``:
-        periods by which the held answer is older than the wanted one (0: on time)."""
+        """Hold the answer `choose_command` picks (extended over a stale period with the
+        trend fit, `extrapolated_command`; u = 0 past the command timeout); count stale
+        and made-late commands; ``command_age``: periods by which the held answer is
+        older than the wanted one (0: on time)."""
         wanted = self.wanted_sample
         chosen, stale, late = choose_command(wanted, self.held_sample, self._samples,
                                              self._arrivals)
@@ -255,6 +281,9 @@ class PlantLoop:
             self.applied_u = np.array([
                 extrapolated_command(self._values[:, i], self._samples, self._arrivals,
                                      chosen, wanted, self.fit) for i in range(self.batch)])
+        if self.command_age > self.timeout:
+            self.applied_u = np.zeros(self.batch)
+            self.timed_out_periods += 1
         self.stale_commands += stale
         self.injected_late_commands += late
 
@@ -292,13 +321,14 @@ class ControllerLoop:
             loop_delay_samples=scenario.loop_delay_samples,
             command_delay_periods=run.command_delay_periods,
             sensor_error_std_m=scenario.sensor.error_std_m)
-        self.faults = TimingFaults(scenario.timing, run.seed)
+        self.faults = TimingFaults(scenario.timing, run.seed, self.period_s)
         self.reset()
 
     def reset(self, position_m: float | np.ndarray | None = None) -> None:
         """Restart the controller at rest at `position_m` (default: the start position)."""
         self.ctrl.reset(start_position(self.scenario.reference) if position_m is None
                         else position_m)
+        self._frozen: list[tuple] = []  # samples held by a freeze fault
 
     def warm_up(self) -> None:
         """Load or compile every kernel a run can call: the reference and the aim, a step
@@ -309,6 +339,7 @@ class ControllerLoop:
         for applied in (None, 0.0):
             self.ctrl.step(0.0, 1e-4, applied)
         self.coast(1e-4)
+        self.catch_up([(1, 1e-4, 0.0, 1e-4), (2, 1e-4, 0.0, 1e-4)])
         self.reset(1e-4)
         self.ctrl.step(1e-4, 1e-4)
         self.reset()
@@ -324,14 +355,56 @@ class ControllerLoop:
         return reference_position(self.scenario.reference, t + self.ctrl.reference_lead_s)
 
     def answer(self, k: int, y: np.ndarray | float, applied: np.ndarray | float | None,
-               aim: float | None = None) -> np.ndarray | None:
+               aim: float | None = None, observed=None) -> np.ndarray | None:
         """The command answering sample k (measured `y`, m; `applied`: the command the
         plant applied over [t_(k-1), t_k], or None if not known), aiming at `aim` (default
-        `aim(k)`); None if sample k is one the controller misses (it coasts instead)."""
+        `aim(k)`); None if sample k is one the controller misses (it coasts instead) or
+        one a freeze fault holds (`frozen`: stepped through by the catch-up at the
+        freeze's end, which calls `observed` for each, see `catch_up`)."""
         aim = self.aim(k) if aim is None else aim
+        if self.faults.frozen(k):
+            self._frozen.append((k, y, applied, aim))
+            return None
+        if self._frozen:
+            backlog, self._frozen = self._frozen + [(k, y, applied, aim)], []
+            return self.catch_up(backlog, observed)
         if self.faults.missed(k):
             self.coast(aim)
             return None
+        return self.ctrl.step(y, aim, applied)
+
+    @property
+    def frozen(self) -> list[tuple]:
+        """The samples (k, y, applied, aim) a freeze fault holds for the catch-up."""
+        return self._frozen
+
+    def catch_up(self, backlog: Sequence[tuple], observed=None) -> np.ndarray:
+        """Answer the newest of `backlog` — (k, y, applied, aim) per sample, oldest first,
+        consecutive — after stepping through the others without answering them: the
+        TD and the observer take each sample with the command the plant applied, the
+        command held after sample j is the one the plant reports it applied over the
+        period that sample j's answer would have acted in (`observe_row`), and
+        `observed(k, aim)` is called after each (to log it). Then the controller
+        re-engages bumplessly (`engage_row`: the reference it tracks restarts at the
+        estimated state and rejoins the real one smoothly) and answers the newest sample.
+        An answer to an older sample would act at the plant after its time, with the
+        error it had then: answering the whole backlog drove the valve to -1 and then +1
+        after a 100 ms freeze on the rig (a 145 um overshoot from a 37 um error)."""
+        n = len(backlog)
+        for idx in range(n - 1):
+            j, y, applied, aim = backlog[idx]
+            if applied is None:
+                self.ctrl.step(y, aim, None)
+            else:
+                nxt = backlog[min(idx + 1 + self.delay, n - 1)][2]
+                batch = self.ctrl.u.shape[0]
+                observe_batch(self.ctrl.kernel, as_batch(y, batch), as_batch(aim, batch),
+                              as_batch(applied, batch),
+                              as_batch(applied if nxt is None else nxt, batch))
+            if observed is not None:
+                observed(j, aim)
+        j, y, applied, aim = backlog[-1]
+        engage_batch(self.ctrl.kernel, as_batch(y, self.ctrl.u.shape[0]))
         return self.ctrl.step(y, aim, applied)
 
     def coast(self, aim: float | np.ndarray) -> None:

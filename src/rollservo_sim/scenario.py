@@ -48,11 +48,18 @@ class RunParams:
     command_delay_periods: int = spec(
         0, "1", low=0, high=10, doc="the command computed from the sample at t_k acts from "
         "t_(k+d); d = 1 is the digital loop with one period for transport and computation")
+    max_command_age_periods: int = spec(
+        20, "1", low=0, high=200, doc="an answer that would first act when its sample is "
+        "older than this many periods is refused (counted), as a servo amplifier refuses "
+        "a stale timestamp; 0: only answers on time")
+    command_timeout_periods: int = spec(
+        20, "1", low=1, high=200, doc="the valve is de-energised (u = 0, spool at null) "
+        "while the command it holds answers a sample more than this many periods older "
+        "than the one due: no fresh command for that long")
     stale_command_fit_periods: int = spec(
-        40, "1", low=0, high=100, doc="a period whose command has not arrived (stale) gets "
-        "the line fitted to the newest this many answers, extended to it (at most this many "
-        "periods; 40 measured best, README 'Stale commands'); 0 or 1: the newest answer is "
-        "held, as a bare servo valve does")
+        0, "1", low=0, high=100, doc="NOT hardware, off by default: a period whose "
+        "command has not arrived gets the line fitted to the newest this many answers, "
+        "extended to it; 0 or 1: the newest answer is held, as a servo amplifier does")
 
 
 @dataclass(frozen=True)

@@ -6,10 +6,13 @@ Per sample k and rig, in this order (the loop the ROS nodes run over topics, whe
 
 1. `PlantLoop.measure`: the truth (`truth_rig`) and y_k (`sense_row`);
 2. `ControllerLoop.answer`: the controller's row kernel on (y_k, aim_k, applied), or
-   `coast_row` on a sample the controller misses; the answer is delivered at once
-   (it arrives ``late[k]`` periods later);
-3. `PlantLoop.advance`: `choose_command` (`extrapolated_command` over a stale period),
-   `accept_command`, `integrate_rig`.
+   `coast_row` on a sample the controller misses, or nothing on a sample a freeze holds;
+   at the first sample after a freeze, `ControllerLoop.catch_up` (`observe_row` through
+   the held samples, `engage_row`, the row kernel); the answer is delivered at once
+   (it arrives ``late[k]`` periods later; refused if `answer_too_old`);
+3. `PlantLoop.advance`: `choose_command` (held over a stale period, or
+   `extrapolated_command`; u = 0 past the command timeout), `accept_command`,
+   `integrate_rig`.
 
 Everything that does not depend on the loop's state — the reference, the aim, the sensor
 noise, the timing faults, the load forces at every RK4 stage — is computed per block of
@@ -27,7 +30,7 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from rollservo_controller.kernels import coast_row, controller_row
+from rollservo_controller.kernels import coast_row, controller_row, engage_row, observe_row
 from rollservo_controller.reference import reference_at, reference_data
 from rollservo_core.timeseries import TimeSeries
 from rollservo_plant.loading import after_step
@@ -35,9 +38,10 @@ from rollservo_plant.model import (ServoCylinder, accept_command, integrate_rig,
                                    stage_forces, truth_rig)
 from rollservo_plant.params import PlantParams
 from rollservo_plant.sensor import sense_row
-from rollservo_sim.loop import (ANSWERS_KEPT, ControllerLoop, PlantLoop, choose_command,
-                                disturbance_residual, extrapolated_command, keep_answer,
-                                run_metadata, sample_time)
+from rollservo_sim.loop import (ANSWERS_KEPT, COMMAND_ROW, ControllerLoop, PlantLoop,
+                                answer_too_old, choose_command, disturbance_residual,
+                                extrapolated_command, keep_answer, run_metadata,
+                                sample_time)
 from rollservo_sim.scenario import Scenario
 
 BLOCK = 4096
@@ -64,8 +68,14 @@ class RigState(NamedTuple):
     held_sample: np.ndarray
     held_u: np.ndarray
     stale_commands: np.ndarray
+    refused_commands: np.ndarray
+    timed_out_periods: np.ndarray
+    freeze_start: np.ndarray
+    """(N,) first sample of the freeze in progress (-1: none)."""
     command_delay: int
     stale_fit: int
+    max_age: int
+    timeout: int
     period: float
     substeps: int
 
@@ -77,6 +87,7 @@ class BlockInputs(NamedTuple):
     aim: np.ndarray
     late: np.ndarray
     missed: np.ndarray
+    frozen: np.ndarray
     spring_after: np.ndarray
     noise: np.ndarray
     """(N, n) sensor noise, m."""
@@ -85,15 +96,18 @@ class BlockInputs(NamedTuple):
     force_rate: np.ndarray
 
 
-class BlockLog(NamedTuple):
-    """Where a block's samples go: (N, ..., n) windows of the run's arrays, rig-major so
-    each rig writes its own contiguous rows."""
+class RunLog(NamedTuple):
+    """Where the samples go: the run's (N, ..., n) arrays, rig-major so each rig writes
+    its own contiguous rows, indexed by sample (a catch-up after a freeze reads and
+    writes samples of earlier blocks)."""
 
     truth: np.ndarray
     y: np.ndarray
     u: np.ndarray
     reference: np.ndarray
     estimate: np.ndarray
+    aim: np.ndarray
+    """(n,) the aim of every sample, m."""
 
 
 @numba.njit(cache=True)
@@ -116,6 +130,32 @@ def _prepare(t0, n, period, substeps, step_time, force_before, force_after, amps
     return t
 
 
+@numba.njit(cache=True, inline="always")
+def _log_controller(ctrl, log, i, k, has_estimate):
+    for q in range(4):
+        log.reference[i, q, k] = ctrl.td.out[i, q]
+    if has_estimate:
+        for q in range(4):
+            log.estimate[i, q, k] = ctrl.estimate[i, q]
+
+
+@numba.njit(cache=True, inline="always")
+def _catch_up(ctrl, rigs, log, i, k, y, aim, has_estimate):
+    """`ControllerLoop.catch_up` of rig `i` at sample k, the first after a freeze: the
+    held samples from ``freeze_start`` through ``observe_row``, then `engage_row` and the
+    answer to sample k (the caller keeps it)."""
+    d = rigs.command_delay
+    for m in range(rigs.freeze_start[i], k):
+        nxt = m + 1 + d
+        nxt_input = log.truth[i, COMMAND_ROW, nxt] if nxt < k else rigs.command[i]
+        observe_row(ctrl, i, log.y[i, m], log.aim[m], log.truth[i, COMMAND_ROW, m],
+                    nxt_input)
+        _log_controller(ctrl, log, i, m, has_estimate)
+    rigs.freeze_start[i] = -1
+    engage_row(ctrl, i, y)
+    controller_row(ctrl, i, y, aim, rigs.command[i], True)
+
+
 @numba.njit(cache=True, nogil=True)
 def _run_block(ctrl, rigs, inputs, log, first, stop):
     """Periods k0 .. k0 + n - 1 of rigs first .. stop - 1 (module docstring, steps 1-3);
@@ -123,6 +163,7 @@ def _run_block(ctrl, rigs, inputs, log, first, stop):
     n = inputs.aim.shape[0]
     h = rigs.period / rigs.substeps
     has_estimate = ctrl.estimate.shape[1] >= 4
+    d = rigs.command_delay
     for i in range(first, stop):
         s = rigs.state[i]
         c = rigs.coeffs[i]
@@ -133,31 +174,42 @@ def _run_block(ctrl, rigs, inputs, log, first, stop):
             k = inputs.k0 + j
             spring = rigs.spring_after[i] if inputs.spring_after[j] else rigs.spring_before[i]
             truth_rig(rigs.variant, c, s, rigs.command[i], inputs.force[j, 0, 0],
-                      inputs.force_rate[j, 0, 0], spring, log.truth[i], j)
+                      inputs.force_rate[j, 0, 0], spring, log.truth[i], k)
             y = sense_row(s[0], inputs.noise[i, j], rigs.quantisation, rigs.sensor_delay,
                           k, i)
-            if inputs.missed[j]:
+            answered = False
+            if inputs.frozen[j]:
+                if rigs.freeze_start[i] < 0:
+                    rigs.freeze_start[i] = k
+            elif rigs.freeze_start[i] >= 0:
+                _catch_up(ctrl, rigs, log, i, k, y, inputs.aim[j], has_estimate)
+                answered = True
+            elif inputs.missed[j]:
                 coast_row(ctrl, i, inputs.aim[j])
             else:
                 controller_row(ctrl, i, y, inputs.aim[j], rigs.command[i], True)
-                values[keep_answer(samples, arrivals, k, inputs.late[j])] = ctrl.u[i]
-            log.y[i, j] = y
-            log.u[i, j] = ctrl.u[i]
-            for q in range(4):
-                log.reference[i, q, j] = ctrl.td.out[i, q]
-            if has_estimate:
-                for q in range(4):
-                    log.estimate[i, q, j] = ctrl.estimate[i, q]
-            held, stale, _ = choose_command(k - rigs.command_delay, rigs.held_sample[i],
-                                            samples, arrivals)
+                answered = True
+            if answered:
+                if answer_too_old(k, inputs.late[j], k, d, rigs.max_age):
+                    rigs.refused_commands[i] += 1
+                else:
+                    values[keep_answer(samples, arrivals, k, inputs.late[j])] = ctrl.u[i]
+            log.y[i, k] = y
+            log.u[i, k] = ctrl.u[i]
+            _log_controller(ctrl, log, i, k, has_estimate)
+            wanted = k - d
+            held, stale, _ = choose_command(wanted, rigs.held_sample[i], samples, arrivals)
             if held != rigs.held_sample[i]:
                 rigs.held_sample[i] = held
                 rigs.held_u[i] = values[held % ANSWERS_KEPT]
             rigs.stale_commands[i] += stale
             u = rigs.held_u[i]
             if stale and held >= 0:
-                u = extrapolated_command(values, samples, arrivals, held,
-                                         k - rigs.command_delay, rigs.stale_fit)
+                u = extrapolated_command(values, samples, arrivals, held, wanted,
+                                         rigs.stale_fit)
+            if wanted >= 0 and wanted - held > rigs.timeout:
+                u = 0.0
+                rigs.timed_out_periods[i] += 1
             accept_command(u, rigs.command, rigs.rejected_commands, i)
             integrate_rig(rigs.variant, c, s, rigs.command[i], inputs.force[j],
                           inputs.force_rate[j], spring, h, rigs.substeps)
@@ -173,7 +225,9 @@ def _rig_state(plant: PlantLoop) -> RigState:
         plant.sensor.delay_ring(batch), np.full((batch, ANSWERS_KEPT), -1, dtype=np.int64),
         np.zeros((batch, ANSWERS_KEPT), dtype=np.int64), np.zeros((batch, ANSWERS_KEPT)),
         np.full(batch, -1, dtype=np.int64), np.zeros(batch), np.zeros(batch, dtype=np.int64),
-        int(plant.delay), int(plant.fit), float(plant.period_s), int(model.substeps))
+        np.zeros(batch, dtype=np.int64), np.zeros(batch, dtype=np.int64),
+        np.full(batch, -1, dtype=np.int64), int(plant.delay), int(plant.fit),
+        int(plant.max_age), int(plant.timeout), float(plant.period_s), int(model.substeps))
 
 
 def usable_cpus() -> int:
@@ -207,6 +261,7 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
     has_eso = ctrl.estimate is not None
     truth = np.empty((batch, len(ServoCylinder.TRUTH_ROWS), n))
     x_d = np.empty(n)
+    aims = np.empty(n)
     y_log = np.empty((batch, n))
     u_log = np.empty((batch, n))
     ref_log = np.empty((batch, 4, n))
@@ -219,23 +274,21 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
     parts = min(batch, usable_cpus() if threads is None else max(1, int(threads)))
     bounds = np.linspace(0, batch, parts + 1).round().astype(int)
     t = model.t
+    log = RunLog(truth, y_log, u_log, ref_log, z_log, aims)
     with ThreadPoolExecutor(parts) as pool:
         for k0 in range(0, n, BLOCK):
             m = min(BLOCK, n - k0)
-            aim = np.empty(m)
+            aim = aims[k0:k0 + m]
             spring_after = np.empty(m, dtype=np.bool_)
             force = np.empty((m, rigs.substeps, 3))
             force_rate = np.empty((m, rigs.substeps, 3))
             t = _prepare(t, m, T, rigs.substeps, step_time, force_before, force_after,
                          amps, omegas, phases, reference_data(scenario.reference), k0,
                          aim_offset, x_d[k0:k0 + m], aim, spring_after, force, force_rate)
-            late, missed = plant.faults.schedule(k0, m)
-            inputs = BlockInputs(k0, aim, late, missed, spring_after,
+            late, missed, frozen = plant.faults.schedule(k0, m)
+            inputs = BlockInputs(k0, aim, late, missed, frozen, spring_after,
                                  np.ascontiguousarray(plant.sensor.noise(m, batch).T),
                                  force, force_rate)
-            window = slice(k0, k0 + m)
-            log = BlockLog(truth[..., window], y_log[:, window], u_log[:, window],
-                           ref_log[..., window], z_log[..., window])
             if parts == 1:
                 _run_block(ctrl.kernel, rigs, inputs, log, 0, batch)
             else:
@@ -257,5 +310,7 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
     meta = {**run_metadata(scenario, controller, duration_s=n * T), "source": "offline"}
     return [TimeSeries(t_k, {"x_d": x_d, **{k: v[i] for k, v in out.items()}},
                        {**meta, "rig": i, "stale_commands": int(rigs.stale_commands[i]),
+                        "refused_old_commands": int(rigs.refused_commands[i]),
+                        "timed_out_periods": int(rigs.timed_out_periods[i]),
                         "rejected_commands": int(rigs.rejected_commands[i])})
             for i in range(batch)]

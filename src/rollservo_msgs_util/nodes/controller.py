@@ -11,7 +11,11 @@ the period that ended at t_k. It publishes the valve command with the sample's s
 the run's command token in ``header.frame_id``, the reference (x_d(t_k), TD outputs) and
 the ESO estimates, stamped the same. Samples that never came are predicted across
 (`ControllerLoop.coast`): their reference and estimate are published, no command answers
-them. Sample 0 starts a run: the controller restarts at the scenario's start position, as
+them. A controller that finds several samples waiting (it was stalled: a freeze, a host
+without real-time priority) takes them all, steps through the older ones with the commands
+the plant reports it applied, answers only the newest and re-engages bumplessly
+(`ControllerLoop.catch_up`; counted as ``caught_up_samples``): an answer to an old sample
+would act with the error it had then. Sample 0 starts a run: the controller restarts at the scenario's start position, as
 the plant does. Until it knows t0 (real time: the plant publishes it 50 ms before tick 0;
 lockstep: 0) a sample names no index and is rejected.
 
@@ -111,6 +115,9 @@ class ControllerNode(Node):
         self.rejected_parameters = 0
         self.missed_samples = 0
         self.repeated_answers = 0
+        self.caught_up_samples = 0
+        self.catch_ups = 0
+        self.frozen_samples = 0
         self._last_answer = None
         self.injected_missed_samples = 0
         self.resyncs = 0
@@ -133,7 +140,7 @@ class ControllerNode(Node):
                                               topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
         self.sub_position = self.create_subscription(
             topics.TYPES[topics.POSITION], topics.POSITION, self._on_sample,
-            topics.LOCKSTEP_CONTROL_SUB_QOS if self.lockstep else topics.CONTROL_SUB_QOS,
+            topics.LOCKSTEP_CONTROL_SUB_QOS if self.lockstep else topics.SAMPLE_SUB_QOS,
             raw=True)
         # raw: a setpoint flood costs the loop's thread a byte read per message, no
         # deserialisation (the rate limit rejects most of them anyway)
@@ -292,24 +299,70 @@ class ControllerNode(Node):
     def _on_sample(self, data: bytes) -> None:
         rx = self._last_rx_ns = time.monotonic_ns()
         self.stats.tick(rx)
+        waiting = [] if self.lockstep else self._take_waiting()
+        if not waiting:
+            self._on_one_sample(data, rx)
+            return
+        samples = [s for s in (self._parse(d) for d in [data, *waiting]) if s is not None]
+        samples.sort(key=lambda s: s[0])
+        consecutive = all(b[1] - a[1] == 1 for a, b in zip(samples, samples[1:]))
+        last = self._last_stamp_ns
+        if (len(samples) < 2 or not consecutive or samples[0][1] == 0 or last is None
+                or samples[0][0] <= last):  # a run starts, or not one stretch: one by one
+            for stamp, k, position in samples:
+                self._answer(stamp, k, position, rx)
+            return
+        self._close_gap(samples[0][0], samples[0][1], samples[0][2][0])
+        backlog = [(k, position[0], self._applied(position), self._aim(k))
+                   for _, k, position in samples]
+        u = self.loop.catch_up(backlog, self._publish_logs)
+        self.caught_up_samples += len(samples) - 1
+        self.catch_ups += 1
+        stamp, k, position = samples[-1]
+        self._last_stamp_ns = stamp
+        self._last_y = position[0]
+        self._publish_answer(stamp, k, backlog[-1][3], u, rx)
+
+    def _take_waiting(self) -> list[bytes]:
+        """Every sample that has arrived but not been handed to a callback yet."""
+        waiting = []
+        handle = self.sub_position.handle
+        with handle:
+            while (taken := handle.take_message(self.sub_position.msg_type, True)) is not None:
+                waiting.append(taken[0])
+        return waiting
+
+    def _parse(self, data: bytes):
+        """(stamp, k, position) of a valid sample, else None (counted)."""
         try:
             stamp, _, position = joint_state_from_cdr(data)
         except ValueError:
             self.rejected_samples += 1
-            return
+            return None
         if self.stamp_origin_ns is None:  # t0 not announced yet: no sample index
             self.samples_before_origin += 1
-            return
+            return None
         k = topics.sample_index(stamp, self.stamp_origin_ns, self.period_ns)
         if k is None or not position or not math.isfinite(position[0]):
             self.rejected_samples += 1
-            return
-        y = position[0]
+            return None
+        return stamp, k, position
+
+    @staticmethod
+    def _applied(position) -> float | None:
+        """The valve feedback of a sample: the command applied over the last period."""
+        applied = position[1] if len(position) > 1 else math.nan
+        return applied if math.isfinite(applied) else None
+
+    def _on_one_sample(self, data: bytes, rx: int) -> None:
+        sample = self._parse(data)
+        if sample is not None:
+            self._answer(*sample, rx)
+
+    def _close_gap(self, stamp: int, k: int, y: float) -> None:
+        """Before sample k: restart at a run's start, resync after a long gap or time
+        going back, or predict across the samples that never came."""
         last = self._last_stamp_ns
-        if stamp == last and self._last_answer is not None:  # a lockstep plant sent a
-            self.pub_command.publish(self._last_answer)  # sample again: the same answer
-            self.repeated_answers += 1
-            return
         if k == 0:  # a run starts: at rest at the start position, as the plant
             self.loop.reset()
             self.resyncs += 1
@@ -322,16 +375,33 @@ class ControllerNode(Node):
                 self.loop.coast(aim)
                 self._publish_logs(j, aim)
                 self.missed_samples += 1
+
+    def _answer(self, stamp: int, k: int, position, rx: int) -> None:
+        y = position[0]
+        if stamp == self._last_stamp_ns and self._last_answer is not None:  # a lockstep
+            self.pub_command.publish(self._last_answer)  # plant sent a sample again:
+            self.repeated_answers += 1  # the same answer
+            return
+        if not self.loop.frozen:  # (a freeze fault's samples are consecutive)
+            self._close_gap(stamp, k, y)
         self._last_stamp_ns = stamp
         self._last_y = y
         aim = self._aim(k)
-        applied = position[1] if len(position) > 1 else math.nan  # valve feedback
-        u = self.loop.answer(k, y, applied if math.isfinite(applied) else None, aim)
-        if u is None:  # a sample the scenario's timing faults take from the controller
-            self._publish_logs(k, aim)
+        caught_up = bool(self.loop.frozen)
+        u = self.loop.answer(k, y, self._applied(position), aim, self._publish_logs)
+        if u is None:
+            if self.loop.frozen:  # a freeze fault holds it: logged at the catch-up
+                self.frozen_samples += 1
+                return
+            self._publish_logs(k, aim)  # a sample the timing faults take away
             self.missed_samples += 1
             self.injected_missed_samples += 1
             return
+        if caught_up:
+            self.catch_ups += 1
+        self._publish_answer(stamp, k, aim, u, rx)
+
+    def _publish_answer(self, stamp: int, k: int, aim: float, u, rx: int) -> None:
         self._last_answer = self._msg_command.fill(stamp, (float(u[0]),))
         self.pub_command.publish(self._last_answer)
         self.compute.add(time.monotonic_ns() - rx)
@@ -378,6 +448,8 @@ class ControllerNode(Node):
             "missed_samples": self.missed_samples, "resyncs": self.resyncs,
             "injected_missed_samples": self.injected_missed_samples,
             "repeated_answers": self.repeated_answers,
+            "catch_ups": self.catch_ups, "caught_up_samples": self.caught_up_samples,
+            "frozen_samples": self.frozen_samples,
             "rebuilds": self.switches,
             "published_command": self.samples,
             "published_reference": self.published_references,

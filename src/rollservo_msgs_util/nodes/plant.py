@@ -4,9 +4,10 @@ Tick k (simulated time t_k = k T, T = ``scenario.control_period_s``):
 
 1. `PlantLoop.advance` (tick 0 only resets): integrate [t_(k-1), t_k] with the valve command
    that answers sample k-1-d (d = ``scenario.command_delay_periods``) — the offline
-   simulator's loop; if it has not arrived (a stale command), the newest is held, or with
-   ``scenario.stale_command_fit_periods`` the trend of the newest answers extended
-   (`rollservo_sim.loop.extrapolated_command`);
+   simulator's loop, a servo amplifier's rules: if it has not arrived (a stale command)
+   the newest is held; an answer older than ``scenario.max_command_age_periods`` is
+   refused; past ``scenario.command_timeout_periods`` without a fresh one the valve is
+   de-energised (`rollservo_sim.loop.PlantLoop`);
 2. publish the measured position y(t_k) with the command it applied over [t_(k-1), t_k]
    (what a servo valve's spool feedback reports), and the analysis truth, both stamped
    t0 + t_k on the ROS clock (`topics.sample_stamp_ns`).
@@ -99,8 +100,9 @@ class PlantNode(Node):
                                           read_only=True)
         self.scenario = scenario_from(self.sections.values, "ros parameters")
         self.declare_parameter("command_timeout_s", 0.020, ParameterDescriptor(
-            description="valve de-energised when no valid command for this long [s]; "
-                        "until then a stale period gets the commands' extended trend"))
+            description="valve de-energised when no valid command arrived for this long "
+                        "[s, wall time; raises the fail-safe fault]; until then the newest "
+                        "command is held"))
         self.declare_parameter("running", True, ParameterDescriptor(
             description="false: idle; setting true starts (or restarts) the run at t = 0"))
         self.declare_parameter("start_min_position_subscribers", 1, ParameterDescriptor(
@@ -460,6 +462,8 @@ class PlantNode(Node):
             "foreign_commands": self.foreign_commands,
             "command_writers": self.sub_command.get_publisher_count(),
             "stale_commands": self.loop.stale_commands, "lockstep": self.lockstep,
+            "refused_old_commands": self.loop.refused_old_commands,
+            "timed_out_periods": self.loop.timed_out_periods,
             "injected_late_commands": self.loop.injected_late_commands,
             "resent_samples": self.resent_samples,
             "fail_safe": self.fail_safe, "fail_safe_events": self.fail_safe_events,
