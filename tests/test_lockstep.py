@@ -74,3 +74,14 @@ def test_every_scenario_and_controller_gives_the_offline_metrics_in_lockstep(tmp
     unequal = {f"{s}/{c}": d for (s, c), d in results if d}
     assert not unequal, json.dumps(unequal, indent=1)
     assert len(results) == len(list_scenarios()) * len(CONTROLLERS) >= 50
+
+
+def test_a_controller_freeze_and_a_latency_burst_give_the_offline_metrics_in_lockstep(
+        tmp_path):
+    # the plant does not wait for the answers a freeze holds and runs ahead; the
+    # controller keeps every sample, steps through them at the freeze's end and answers
+    # the newest (a reader depth of 10 lost 16 of the 100 held samples)
+    scenario = str(ROOT / "tests" / "data" / "freeze_and_burst.yaml")
+    lockstep, stderr = _lockstep(tmp_path, scenario, "ntsmc_adrc", "--no-record")
+    assert not _differences(_offline(tmp_path, scenario, "ntsmc_adrc"), lockstep)
+    assert "untrustworthy" not in stderr  # the freeze's stale periods are the scenario's

@@ -124,6 +124,24 @@ def argument_problem(args: argparse.Namespace) -> str | None:
     return None
 
 
+def announce_realtime(priority: int) -> None:
+    """Say once, before the nodes start, when the real-time rig runs without SCHED_FIFO and
+    what that means (docs/realtime.md)."""
+    from rollservo_msgs_util.realtime import REALTIME_HELP, fifo_refusal
+
+    if priority <= 0:
+        print("rollservo-rig: --rt-priority 0: the loops run on the normal scheduler; a "
+              "busy host delays answers (the plant holds, the controller catches up; see "
+              "docs/realtime.md)", file=sys.stderr, flush=True)
+        return
+    refusal = fifo_refusal(priority)
+    if refusal is not None:
+        print(f"rollservo-rig: real-time priority {priority} is not granted here "
+              f"({refusal}): the loops run on the normal scheduler and a busy host delays "
+              f"answers. To {REALTIME_HELP}. --rt-priority 0 silences this.",
+              file=sys.stderr, flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.controller != "all" and args.controller not in CONTROLLERS:
@@ -153,6 +171,8 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         from rollservo_msgs_util.rig import run_rig
 
+        if not args.lockstep:
+            announce_realtime(args.rt_priority)
         return run_rig(args)
     except (ConfigError, ParameterError) as exc:
         print(f"error: {exc}", file=sys.stderr)

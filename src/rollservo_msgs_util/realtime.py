@@ -102,6 +102,33 @@ def lock_memory(prog: str) -> bool:
     return True
 
 
+def fifo_refusal(priority: int) -> str | None:
+    """Why SCHED_FIFO at `priority` is not granted to this process (None: it is), found by
+    asking for it on a short-lived thread that gives it back at once."""
+    result: list[str | None] = [None]
+
+    def attempt() -> None:
+        tid = threading.get_native_id()
+        try:
+            _set_fifo(tid, priority)
+        except (OSError, AttributeError) as exc:
+            result[0] = str(exc)
+        else:
+            _set_normal(tid)
+
+    thread = threading.Thread(target=attempt, name="rt-probe")
+    thread.start()
+    thread.join()
+    return result[0]
+
+
+REALTIME_HELP = ("grant it with an rtprio limit (/etc/security/limits.d: '@realtime - rtprio "
+                 "98', then join the group and log in again; check 'ulimit -r'), "
+                 "CAP_SYS_NICE (setcap, or a container's --cap-add=SYS_NICE and --ulimit "
+                 "rtprio=98), or run as root; see docs/realtime.md")
+"""What a user without real-time rights can do (printed by the launcher)."""
+
+
 def _set_fifo(tid: int, priority: int) -> None:
     os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
 

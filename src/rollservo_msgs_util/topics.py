@@ -112,6 +112,13 @@ LOCKSTEP_CONTROL_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
 """Control-loop readers in lockstep: reliable, because each sample and each answer is
 waited for (a best-effort sample dropped on a busy host, e.g. under a setpoint flood,
 would stop the loop; reliable repairs it within a heartbeat)."""
+LOCKSTEP_SAMPLE_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_ALL,
+                                     reliability=ReliabilityPolicy.RELIABLE,
+                                     durability=DurabilityPolicy.VOLATILE)
+"""The lockstep controller on position: as `LOCKSTEP_CONTROL_SUB_QOS`, but every sample
+kept: through a freeze fault the plant does not wait for answers and runs ahead, and a
+depth of 10 lost 16 of a 100 ms freeze's samples before the catch-up (the plant's
+acknowledgement pacing bounds how far ahead it gets)."""
 RECORD_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10000,
                             reliability=ReliabilityPolicy.RELIABLE,
                             durability=DurabilityPolicy.VOLATILE)

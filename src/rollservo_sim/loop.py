@@ -285,7 +285,7 @@ class PlantLoop:
             self.applied_u = np.zeros(self.batch)
             self.timed_out_periods += 1
         self.stale_commands += stale
-        self.injected_late_commands += late
+        self.injected_late_commands += late or (stale and self.faults.frozen(wanted))
 
     def advance(self, *, de_energised: bool = False) -> np.ndarray:
         """Integrate [t_k, t_(k+1)] with the chosen command (u = 0 if `de_energised`: the

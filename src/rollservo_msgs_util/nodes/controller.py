@@ -140,7 +140,7 @@ class ControllerNode(Node):
                                               topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
         self.sub_position = self.create_subscription(
             topics.TYPES[topics.POSITION], topics.POSITION, self._on_sample,
-            topics.LOCKSTEP_CONTROL_SUB_QOS if self.lockstep else topics.SAMPLE_SUB_QOS,
+            topics.LOCKSTEP_SAMPLE_SUB_QOS if self.lockstep else topics.SAMPLE_SUB_QOS,
             raw=True)
         # raw: a setpoint flood costs the loop's thread a byte read per message, no
         # deserialisation (the rate limit rejects most of them anyway)

@@ -1,0 +1,96 @@
+"""Faults without violence, offline: a controller freeze costs what the freeze itself costs
+(`rollservo_sim.stalls`, the freeze rows of docs/stall_matrix.md), and the plant behaves as
+a servo amplifier (hold, refuse old answers, de-energise past the timeout)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from rollservo_sim.loop import COMMAND_ROW, ControllerLoop, PlantLoop
+from rollservo_sim.scenario import load_scenario
+from rollservo_sim.stalls import FREEZES_S, Stall, stall_cell
+
+
+@pytest.mark.parametrize("controller", ["ntsmc_adrc", "ntsmc", "pid_ff", "ladrc"])
+@pytest.mark.parametrize("scenario", ["no_load_sine", "load_noise", "roll_eccentricity",
+                                      "strip_entry"])
+def test_a_freeze_recovers_without_saturation_or_overshoot(scenario, controller):
+    s = load_scenario(scenario)
+    for seconds in FREEZES_S:
+        cell = stall_cell(s, controller, Stall(seconds))
+        assert cell.recovers, cell
+        # the freeze costs what the cylinder drifts while it lasts, not more: the error
+        # added is at most the error it resumed from plus the overshoot allowance
+        assert cell.added_error_m <= abs(cell.error_at_resume_m) + 2e-6, cell
+
+
+def test_answering_the_whole_backlog_instead_saturates_the_valve(monkeypatch):
+    # the counterfactual the catch-up replaces: every held sample answered in turn, the
+    # answers arriving at once (the rig's behaviour before): the valve saturates
+    s = load_scenario("no_load_sine")
+    plant, loop = PlantLoop(s), ControllerLoop(s, "ntsmc_adrc")
+    start, periods = 3000, 300
+    applied = []
+    backlog = []
+    for k in range(start + periods + 300):
+        truth, y = plant.measure()
+        if start <= k < start + periods:
+            backlog.append((k, y, truth[COMMAND_ROW]))
+        else:
+            for j, yj, aj in backlog:  # each answered with the error it had then
+                plant.deliver(j, loop.answer(j, yj, aj))
+            backlog = []
+            plant.deliver(k, loop.answer(k, y, truth[COMMAND_ROW]))
+        applied.append(float(plant.advance()[0]))
+    assert max(map(abs, applied[start + periods:])) == 1.0
+    caught_up = stall_cell(s, "ntsmc_adrc", Stall(periods * 1e-3))
+    assert caught_up.max_command_recovery < 0.5
+
+
+def _plant(**run):
+    s = load_scenario("no_load_sine")
+    return PlantLoop(dataclasses.replace(s, run=dataclasses.replace(s.run, **run)))
+
+
+def test_an_answer_older_than_the_age_bound_is_refused_and_counted():
+    plant = _plant(max_command_age_periods=3)  # d = 1
+    for _ in range(10):
+        plant.advance()
+        plant.measure()
+    assert plant.deliver(9, 0.5)
+    assert plant.deliver(6, 0.2)  # would act 3 periods after its sample's due time
+    assert not plant.deliver(5, 0.1)
+    assert plant.refused_old_commands == 1
+
+
+def test_past_the_timeout_the_held_command_gives_way_to_a_de_energised_valve():
+    plant = _plant(command_timeout_periods=5)
+    plant.deliver(0, 0.3)
+    applied = []
+    for _ in range(10):
+        plant.measure()
+        applied.append(float(plant.advance()[0]))
+    # the answer to 0 acts over [t_1, t_2], then is held until it is 5 periods older
+    # than the one due (sample 6 at t_7), then u = 0
+    assert applied == [0.0] + [0.3] * 6 + [0.0] * 3
+    assert plant.timed_out_periods == 3
+
+
+def test_a_freeze_fault_holds_the_samples_and_the_catch_up_answers_the_newest_only():
+    s = load_scenario("load_noise")
+    s = dataclasses.replace(s, timing=Stall(0.02).timing(s.timing))
+    plant, loop = PlantLoop(s), ControllerLoop(s, "ntsmc_adrc")
+    start = 3000
+    assert [plant.expects_answer(k) for k in (start - 1, start, start + 19, start + 20)] \
+        == [True, False, False, True]
+    observed = []
+    for k in range(start, start + 20):
+        assert loop.answer(k, 0.0, 0.0, observed=lambda j, aim: observed.append(j)) is None
+    assert len(loop.frozen) == 20 and not observed
+    u = loop.answer(start + 20, 0.0, 0.0, observed=lambda j, aim: observed.append(j))
+    assert u is not None and not loop.frozen
+    assert observed == list(range(start, start + 20))  # each held one logged, once
+    assert not plant.deliver(start + 5, 0.1)  # a held sample is never answered
