@@ -44,6 +44,9 @@ SCRIPT = textwrap.dedent('''
                 loop.coast(aim)  # the plant holds a stale command
             elif k == 150:  # a gap beyond resync_gap_s: restart at the measured position
                 loop.reset(float(y[0]))
+            elif k == 250:  # a stalled controller's backlog: the catch-up
+                u = loop.catch_up([(j, float(y[0]), 0.0, aim) for j in (248, 249, 250)])
+                plant.deliver(k, float(u[0]))
             else:
                 u = loop.answer(k, float(y[0]), None if k % 2 else 0.0, aim)
                 if u is not None:
