@@ -35,11 +35,11 @@ def stepped_halves(scenario, controller, samples, plants=None):
         truth, y = plant.measure()
         u = loop.answer(k, y, truth[COMMAND_ROW], observed=observed)
         if u is not None:
-            plant.deliver(k, u)
+            plant.deliver(k, u, loop.packet(k))
         rows["x"].append(truth[5].copy())
         rows["command"].append(truth[COMMAND_ROW].copy())
         rows["y"].append(y.copy())
-        rows["u"].append(loop.ctrl.u.copy())
+        rows["u"].append(loop.ctrl.u.copy() if u is None else u.copy())  # the answer
         rows["reference"].append(loop.ctrl.reference.copy())
         if loop.ctrl.estimate is not None:
             rows["estimate"].append(loop.ctrl.estimate[:, :4].copy())
@@ -78,6 +78,7 @@ def test_the_compiled_loop_equals_the_halves_stepped_as_the_nodes_do(controller,
     assert plant.stale_commands > 0 and plant.faults.schedule(0, n)[1].any()
     assert plant.faults.schedule(0, n)[2].sum() == 30
     assert plant.refused_old_commands > 0 and plant.timed_out_periods > 0
+    assert plant.packet_commands > 0
     for column, key in (("x", "x"), ("y", "y"), ("u", "u")):
         np.testing.assert_array_equal(got[column], want[key][:, 0], err_msg=column)
     for j in range(4):
@@ -87,6 +88,7 @@ def test_the_compiled_loop_equals_the_halves_stepped_as_the_nodes_do(controller,
     assert got.meta["stale_commands"] == plant.stale_commands
     assert got.meta["refused_old_commands"] == plant.refused_old_commands
     assert got.meta["timed_out_periods"] == plant.timed_out_periods
+    assert got.meta["packet_commands"] == plant.packet_commands
 
 
 def test_a_batch_gives_the_same_rigs_whatever_the_thread_count():

@@ -53,10 +53,14 @@ def test_stamps_count_from_the_origin_and_earlier_ones_are_dropped():
     assert data.values[:, 0].tolist() == [0.0, 1.0, 2.0]
 
 
-def test_messages_of_different_lengths_are_refused():
-    raw = [_message(0, (1.0, 2.0), "0"), _message(1, (1.0,), "1")]
-    with pytest.raises(ValueError, match="message 1 has a position"):
-        decode_joint_states(raw)
+def test_messages_of_other_lengths_keep_the_first_ones_width():
+    # a valve command with a packet beside another writer's bare command: the values the
+    # first message has, nan where a message has fewer, the rest dropped
+    raw = [_message(0, (1.0, 2.0), "0"), _message(1, (3.0,), "1"),
+           _message(2, (4.0, 5.0, 6.0), "2")]
+    values = decode_joint_states(raw).values
+    np.testing.assert_array_equal(values, [[1.0, 2.0], [3.0, np.nan], [4.0, 5.0]])
+    assert decode_joint_states(raw, width=1).values.tolist() == [[1.0], [3.0], [4.0]]
 
 
 @pytest.mark.parametrize("value", [0.0004, -1.0, float("inf")])

@@ -70,6 +70,11 @@ def test_a_late_command_is_replaced_by_the_newest_earlier_one_that_arrived():
     assert plant.stale_commands == 3
 
 
+def _run(scenario: str = "no_load_sine", **run):
+    s = load_scenario(scenario)
+    return dataclasses.replace(s, run=dataclasses.replace(s.run, **run))
+
+
 def _fit(periods: int, scenario: str = "no_load_sine"):
     s = load_scenario(scenario)
     return dataclasses.replace(s, run=dataclasses.replace(
@@ -126,10 +131,11 @@ def test_answers_that_have_not_arrived_are_left_out_of_the_line():
     assert float(plant.measure()[0][COMMAND_ROW, 0]) == pytest.approx(0.09)
 
 
-def test_the_non_hardware_fit_bridges_a_stall_that_the_hold_pays_for(monkeypatch):
+def test_the_packets_bridge_a_stall_that_the_bare_hold_pays_for(monkeypatch):
     # the rig's worst events before the catch-up: the controller's answers stop for ~9
-    # periods and then all arrive at once (measured in a 10-minute rig bag); the default
-    # hold pays for it, the fit (an option, not hardware) does not
+    # periods and then all arrive at once (measured in a 10-minute rig bag). The plant
+    # plays out the packet of the newest answer it has; without packets it holds it
+    # (and the non-hardware fit extends the trend)
     stall = 9
 
     def stalls(self, start, count):  # the answers to 9 samples each second come at once
@@ -139,9 +145,13 @@ def test_the_non_hardware_fit_bridges_a_stall_that_the_hold_pays_for(monkeypatch
         none = np.zeros(count, dtype=np.bool_)
         return late.astype(np.int64), none, none
 
-    nominal = _error(_fit(40), "ntsmc_adrc")
+    nominal = _error(load_scenario("no_load_sine"), "ntsmc_adrc")
     monkeypatch.setattr(TimingFaults, "schedule", stalls)
-    fitted, held = _error(_fit(40), "ntsmc_adrc"), _error(_fit(0), "ntsmc_adrc")
+    packets = _error(load_scenario("no_load_sine"), "ntsmc_adrc")
+    held = _error(_run(command_packet_periods=0), "ntsmc_adrc")
+    fitted = _error(_run(command_packet_periods=0, stale_command_fit_periods=40),
+                    "ntsmc_adrc")
+    assert packets <= 1.01 * nominal, (packets, nominal)  # measured: equal to 1e-10
     assert fitted <= 1.3 * nominal, (fitted, nominal)
     assert held > 3 * nominal, (held, nominal)  # measured 37 nm against 5.8 nm
 

@@ -9,6 +9,7 @@ All of them smooth x_d with the same third-order TD, so they track the same traj
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Protocol
@@ -95,9 +96,12 @@ class Controller(Protocol):
     ``reference_lead_s``: how far beyond the time its command starts acting (t_k + d T)
     the controller wants the reference sampled, s (`rollservo_sim.loop.ControllerLoop.aim`).
     ``kernel``: its state and design as arrays (`rollservo_controller.kernels`).
+    ``predicts``: whether its packets carry a prediction from its model (`predict_row`),
+    or only its command repeated (a hold).
     """
 
     name: str
+    predicts: bool
     u: np.ndarray
     rejected_measurements: np.ndarray
     reference_lead_s: float
@@ -183,7 +187,11 @@ class PidFfKernel(NamedTuple):
 @numba.njit(cache=True, inline="always")
 def pid_ff_row(c, i, y, x_d, applied, use_applied):
     """PID on the TD reference with velocity feed-forward and conditional integration
-    (no wind-up while the valve saturates), for rig `i`."""
+    (no wind-up while the valve saturates), for rig `i`. Without a valid measurement (a
+    missed sample, a packet's prediction) the position is predicted with the model the
+    feed-forward inverts: the piston moves K_v u per unit command."""
+    if not math.isfinite(y):
+        c.last_y[i] += c.velocity_gain * c.u[i] * c.period
     y = accept_measurement(y, c.last_y, c.rejected_measurements, i)
     td_row(c.td, i, x_d, c.period)
     ref = c.td.out[i]
@@ -210,6 +218,7 @@ class _TdController(KernelController):
 
     name = ""
     reference_lead_s = 0.0
+    predicts = False
 
     def __init__(self, config: ControllerConfig, period_s: float, batch: int) -> None:
         if not period_s > 0.0:
@@ -247,6 +256,7 @@ class NtsmcAdrc(_TdController):
     """
 
     name = "ntsmc_adrc_paper"
+    predicts = True
 
     def __init__(self, config: ControllerConfig, period_s: float, batch: int = 1) -> None:
         super().__init__(config, period_s, batch)
@@ -275,6 +285,7 @@ class PidFeedForward(_TdController):
     (`pid_ff_row`)."""
 
     name = "pid_ff"
+    predicts = True  # with its K_v model of the valve and piston (`pid_ff_row`)
 
     def __init__(self, config: ControllerConfig, period_s: float, batch: int = 1) -> None:
         super().__init__(config, period_s, batch)

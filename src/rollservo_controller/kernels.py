@@ -87,6 +87,75 @@ def engage_row(kernel, i, y):
     engage_td_row(kernel.td, i, position, out[1], out[2])
 
 
+def predict_row(kernel, i, aims, out):
+    """The commands rig `i` would send over the next ``len(aims)`` samples if no
+    measurement came: the row kernel stepped with no measurement (the observer's time
+    update), no valve feedback and aims[m] as the aim of sample k + 1 + m, into out[m];
+    then every per-rig array of the kernel is put back as it was (compiled code only)."""
+    raise TypeError("predict_row runs inside compiled code; use predict_batch")
+
+
+def _array_paths(kernel_type, prefix: str = "kernel"):
+    """Access paths of every array of a kernel tuple type, nested tuples included."""
+    for name, field_type in zip(kernel_type.fields, kernel_type.types):
+        path = f"{prefix}.{name}"
+        if isinstance(field_type, numba.types.Array):
+            yield path, field_type.ndim
+        elif isinstance(field_type, numba.types.BaseNamedTuple):
+            yield from _array_paths(field_type, path)
+
+
+@overload(predict_row)
+def _predict_row_impl(kernel, i, aims, out):
+    # generated per kernel type: save what belongs to rig i of every array (a row of
+    # an (N, ...) array, a column of a (., N) one: saving more than the state, e.g. a
+    # design matrix that happens to be N wide, is harmless), step, put it back
+    saves, restores = [], []
+    for path, ndim in _array_paths(kernel):
+        if ndim == 1:
+            saves.append(f"    if {path}.shape[0] == n:\n"
+                         f"        buf[p] = {path}[i]\n        p += 1")
+            restores.append(f"    if {path}.shape[0] == n:\n"
+                            f"        {path}[i] = buf[p]\n        p += 1")
+        elif ndim == 2:
+            saves.append(f"    if {path}.shape[0] == n:\n"
+                         f"        for q in range({path}.shape[1]):\n"
+                         f"            buf[p] = {path}[i, q]\n            p += 1\n"
+                         f"    if {path}.shape[1] == n:\n"
+                         f"        for q in range({path}.shape[0]):\n"
+                         f"            buf[p] = {path}[q, i]\n            p += 1")
+            restores.append(f"    if {path}.shape[0] == n:\n"
+                            f"        for q in range({path}.shape[1]):\n"
+                            f"            {path}[i, q] = buf[p]\n            p += 1\n"
+                            f"    if {path}.shape[1] == n:\n"
+                            f"        for q in range({path}.shape[0]):\n"
+                            f"            {path}[q, i] = buf[p]\n            p += 1")
+    source = "\n".join([
+        "def impl(kernel, i, aims, out):",
+        "    n = kernel.u.shape[0]",
+        "    buf = np.empty(_SAVE_CAPACITY)",
+        "    p = 0", *saves,
+        "    for m in range(aims.shape[0]):",
+        "        controller_row(kernel, i, math.nan, aims[m], 0.0, False)",
+        "        out[m] = kernel.u[i]",
+        "    p = 0", *restores])
+    scope = {"np": np, "math": math, "controller_row": controller_row,
+             "_SAVE_CAPACITY": _SAVE_CAPACITY}
+    exec(source, scope)
+    return scope["impl"]
+
+
+_SAVE_CAPACITY = 4096
+"""Floats `predict_row` can save for one rig (every kernel here needs well under 200)."""
+
+
+@numba.njit(cache=True)
+def predict_batch(kernel, aims, out):
+    """`predict_row` for every rig: aims (H,) shared, out (N, H)."""
+    for i in range(out.shape[0]):
+        predict_row(kernel, i, aims, out[i])
+
+
 @numba.njit(cache=True)
 def observe_batch(kernel, y, x_d, applied, next_input):
     """`observe_row` for every rig: arrays of shape (N,)."""

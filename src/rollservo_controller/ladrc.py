@@ -261,6 +261,7 @@ class LinearAdrc(KernelController):
 
     name = "ladrc"
     reference_lead_s = 0.0
+    predicts = True
 
     def __init__(self, params: LadrcParams, td: TdParams, plant: PlantParams,
                  period_s: float, batch: int = 1) -> None:

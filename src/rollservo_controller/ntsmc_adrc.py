@@ -171,6 +171,7 @@ class ModelAssistedNtsmcAdrc(KernelController):
     """
 
     name = "ntsmc_adrc"
+    predicts = True  # its ZOH model of plant, valve and delay predicts the next commands
 
     def __init__(self, config: ModelNtsmcAdrcConfig, plant: PlantParams, period_s: float,
                  batch: int = 1, *, command_delay_periods: int | None = None,

@@ -149,6 +149,7 @@ class _TopicStream:
         self._time_parts: list[np.ndarray] = []
         self.received = self.late = 0
         self.newest_ns = -1  # the newest stamp read (relative to t0)
+        self.width: int | None = None  # position values kept: the first message's count
 
     def add(self, msg) -> None:
         self._raw.append(msg.data)
@@ -158,7 +159,8 @@ class _TopicStream:
 
     def decode(self) -> None:
         if self._raw:
-            data = decode_joint_states(self._raw)
+            data = decode_joint_states(self._raw, self.width)
+            self.width = data.values.shape[1]
             kept = data.stamps_ns >= self.origin_ns  # earlier: another run's
             part = data.shifted(self.origin_ns)
             self._data.append(part)

@@ -130,23 +130,24 @@ def _position_offset(buf: np.ndarray, start: int) -> tuple[int, int, int, int]:
 
 @njit(cache=True)
 def _decode(buf: np.ndarray, starts: np.ndarray, width: int, stamps: np.ndarray,
-            values: np.ndarray, hashes: np.ndarray) -> int:
-    """Fill the arrays; returns the index of the first message whose ``position`` does not
-    have `width` values (or -1)."""
+            values: np.ndarray, hashes: np.ndarray) -> None:
+    """Fill the arrays: the first `width` values of each ``position`` (nan where a message
+    has fewer)."""
     for i in range(len(starts)):
         stamp, o, count, h = _position_offset(buf, starts[i])
-        if count != width:
-            return i
         stamps[i] = stamp
         hashes[i] = h
-        values[i, :] = buf[o:o + 8 * width].view(np.float64)
-    return -1
+        n = min(count, width)
+        values[i, :n] = buf[o:o + 8 * n].view(np.float64)
+        values[i, n:] = np.nan
 
 
-def decode_joint_states(raw: Sequence[bytes]) -> TopicData:
+def decode_joint_states(raw: Sequence[bytes], width: int | None = None) -> TopicData:
     """Decode raw little-endian CDR ``sensor_msgs/JointState`` messages (as rmw publishes
-    them) into arrays, in one compiled pass: stamp, ``header.frame_id`` hash and
-    ``position[]``, which must have the same length in every message.
+    them) into arrays, in one compiled pass: stamp, ``header.frame_id`` hash and the first
+    `width` values of ``position[]`` (default: as many as the first message has; nan where
+    a message has fewer: a valve command without a packet beside commands with one, or
+    another writer's).
 
     rclpy's ``deserialize_message`` took ~25 us a message (an hour of the rig: 18 M).
     """
@@ -158,14 +159,12 @@ def decode_joint_states(raw: Sequence[bytes]) -> TopicData:
     starts = np.zeros(len(raw), dtype=np.int64)
     np.cumsum(lengths[:-1], out=starts[1:])
     buf = np.frombuffer(b"".join(raw), dtype=np.uint8)
-    width = _position_offset(buf, 0)[2]
+    if width is None:
+        width = _position_offset(buf, 0)[2]
     stamps = np.empty(len(raw), dtype=np.int64)
     hashes = np.empty(len(raw), dtype=np.int64)
     values = np.empty((len(raw), width))
-    bad = _decode(buf, starts, width, stamps, values, hashes)
-    if bad >= 0:
-        raise ValueError(f"JointState message {bad} has a position[] length other than "
-                         f"{width}")
+    _decode(buf, starts, width, stamps, values, hashes)
     return TopicData(stamps, values, hashes)
 
 

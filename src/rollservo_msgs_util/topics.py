@@ -79,6 +79,14 @@ after sample k (every node runs with ``use_sim_time``)."""
 
 POSITION_JOINT = "cylinder"
 VALVE_JOINT = "servo_valve"
+PACKET_JOINT = "servo_valve_predicted_{}"
+"""Names of a valve command's packet entries: position[m] is the command the controller
+predicts for the sample m periods after the one it answers (m = 1 .. H)."""
+
+
+def command_names(horizon: int) -> tuple[str, ...]:
+    """The names of a valve command with a packet of `horizon` predicted commands."""
+    return (VALVE_JOINT, *(PACKET_JOINT.format(m) for m in range(1, horizon + 1)))
 
 # "Named values" messages: JointState.name lists the quantities (unit in the name) and
 # JointState.position holds their values in the same order.

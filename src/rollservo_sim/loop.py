@@ -44,7 +44,7 @@ import numpy as np
 from numba.core.dispatcher import Dispatcher
 
 from rollservo_controller.controllers import Controller, coast, make_controller
-from rollservo_controller.kernels import engage_batch, observe_batch
+from rollservo_controller.kernels import engage_batch, observe_batch, predict_batch
 from rollservo_controller.reference import ReferenceParams, reference_position
 from rollservo_core.batch import as_batch
 from rollservo_sim.faults import TimingFaults
@@ -56,6 +56,11 @@ from rollservo_plant.sensor import PositionSensor
 
 COMMAND_ROW = ServoCylinder.TRUTH_ROWS.index("command")
 """Row of the truth array with the command applied over the last period."""
+EXPECT_APPLIED_AFTER = 2
+"""Periods in a row the plant applied another command than this controller sent before
+the controller takes the applied one as acting next (`ControllerLoop._sent_answer`): one
+late answer is followed by one on time (taking it cost ntsmc 12 % of its max error on
+timing_faults); a run of them is a stall or a latency burst."""
 ANSWERS_KEPT = 256
 """Answers the plant keeps by sample index (an answer older than this is never applied)."""
 
@@ -179,6 +184,7 @@ class PlantLoop:
         self.fit = run.stale_command_fit_periods
         self.max_age = run.max_command_age_periods
         self.timeout = run.command_timeout_periods
+        self.horizon = run.command_packet_periods
         params = list(plants) if plants is not None else [scenario.plant]
         self.batch = len(params)
         self.model = ServoCylinder(params, scenario.load, variant=run.plant_model,
@@ -199,10 +205,13 @@ class PlantLoop:
         self.stale_commands = 0
         self.refused_old_commands = 0
         self.timed_out_periods = 0
+        self.packet_commands = 0
         self.injected_late_commands = 0
         self._samples = np.full(ANSWERS_KEPT, -1, dtype=np.int64)
         self._arrivals = np.zeros(ANSWERS_KEPT, dtype=np.int64)
         self._values = np.zeros((ANSWERS_KEPT, self.batch))
+        self._packets = np.zeros((ANSWERS_KEPT, max(self.horizon, 1), self.batch))
+        self._packet_lengths = np.zeros(ANSWERS_KEPT, dtype=np.int64)
 
     def warm_up(self) -> float:
         """Load or compile every kernel a run can call: an answer on time, none (a stale
@@ -218,6 +227,10 @@ class PlantLoop:
             self.measure()
         cost = (time.perf_counter() - t0) / 200
         for _ in range(3):  # no answer: stale periods
+            self.advance()
+            self.measure()
+        self.deliver(self.k, 0.0, np.zeros((self.horizon, self.batch)))  # a packet,
+        for _ in range(3):  # played out
             self.advance()
             self.measure()
         self.deliver(self.k - 1, 0.0)  # a late answer
@@ -237,9 +250,12 @@ class PlantLoop:
         """Whether an answer to sample `j` will come (not a sample the controller misses)."""
         return j >= 0 and not self.faults.missed(j) and not self.faults.frozen(j)
 
-    def deliver(self, j: int, u: np.ndarray | float) -> bool:
-        """Keep the controller's answer to sample `j` (0 <= j <= k); False if refused:
-        not a sample answered, or too old (`answer_too_old`, counted)."""
+    def deliver(self, j: int, u: np.ndarray | float,
+                packet: np.ndarray | None = None) -> bool:
+        """Keep the controller's answer to sample `j` (0 <= j <= k), with its predicted
+        next commands `packet` ((m, N) or (m,), m <= ``command_packet_periods`` kept;
+        None: none); False if refused: not a sample answered, or too old
+        (`answer_too_old`, counted)."""
         if not 0 <= j <= self.k or self.faults.missed(j) or self.faults.frozen(j):
             return False
         late = self.faults.late(j)
@@ -248,6 +264,10 @@ class PlantLoop:
             return False
         slot = keep_answer(self._samples, self._arrivals, j, late)
         self._values[slot] = as_batch(u, self.batch)
+        length = 0 if packet is None else min(len(packet), self.horizon)
+        for m in range(length):
+            self._packets[slot, m] = as_batch(packet[m], self.batch)
+        self._packet_lengths[slot] = length
         return True
 
     def has_answer(self, j: int) -> bool:
@@ -265,10 +285,12 @@ class PlantLoop:
         return j < 0 or not self.expects_answer(j) or self.has_answer(j)
 
     def _choose(self) -> None:
-        """Hold the answer `choose_command` picks (extended over a stale period with the
-        trend fit, `extrapolated_command`; u = 0 past the command timeout); count stale
-        and made-late commands; ``command_age``: periods by which the held answer is
-        older than the wanted one (0: on time)."""
+        """Hold the answer `choose_command` picks; over a stale period play out its packet
+        (the command it predicted for the wanted sample, or its last one; counted in
+        ``packet_commands``) or, with the trend fit, extend the newest
+        (`extrapolated_command`); u = 0 past the command timeout; count stale and
+        made-late commands; ``command_age``: periods by which the held answer is older
+        than the wanted one (0: on time)."""
         wanted = self.wanted_sample
         chosen, stale, late = choose_command(wanted, self.held_sample, self._samples,
                                              self._arrivals)
@@ -277,13 +299,18 @@ class PlantLoop:
             self.held_sample = chosen
             self.held_u = self._values[chosen % ANSWERS_KEPT].copy()
         self.applied_u = self.held_u
-        if stale and chosen >= 0:
-            self.applied_u = np.array([
-                extrapolated_command(self._values[:, i], self._samples, self._arrivals,
-                                     chosen, wanted, self.fit) for i in range(self.batch)])
+        slot = chosen % ANSWERS_KEPT
         if self.command_age > self.timeout:
             self.applied_u = np.zeros(self.batch)
             self.timed_out_periods += 1
+        elif stale and chosen >= 0 and self.fit >= 2:
+            self.applied_u = np.array([
+                extrapolated_command(self._values[:, i], self._samples, self._arrivals,
+                                     chosen, wanted, self.fit) for i in range(self.batch)])
+        elif stale and chosen >= 0 and self._packet_lengths[slot]:
+            self.applied_u = self._packets[
+                slot, min(wanted - chosen, self._packet_lengths[slot]) - 1].copy()
+            self.packet_commands += 1
         self.stale_commands += stale
         self.injected_late_commands += late or (stale and self.faults.frozen(wanted))
 
@@ -322,6 +349,7 @@ class ControllerLoop:
             command_delay_periods=run.command_delay_periods,
             sensor_error_std_m=scenario.sensor.error_std_m)
         self.faults = TimingFaults(scenario.timing, run.seed, self.period_s)
+        self.horizon = run.command_packet_periods
         self.reset()
 
     def reset(self, position_m: float | np.ndarray | None = None) -> None:
@@ -329,6 +357,10 @@ class ControllerLoop:
         self.ctrl.reset(start_position(self.scenario.reference) if position_m is None
                         else position_m)
         self._frozen: list[tuple] = []  # samples held by a freeze fault
+        batch = self.ctrl.u.shape[0]
+        self._sent = np.zeros((ANSWERS_KEPT, batch))  # answers sent, by sample
+        self._sent_sample = np.full(ANSWERS_KEPT, -1, dtype=np.int64)
+        self._mismatches = np.zeros(batch, dtype=np.int64)  # periods in a row
 
     def warm_up(self) -> None:
         """Load or compile every kernel a run can call: the reference and the aim, a step
@@ -339,6 +371,7 @@ class ControllerLoop:
         for applied in (None, 0.0):
             self.ctrl.step(0.0, 1e-4, applied)
         self.coast(1e-4)
+        self.packet(0)
         self.catch_up([(1, 1e-4, 0.0, 1e-4), (2, 1e-4, 0.0, 1e-4)])
         self.reset(1e-4)
         self.ctrl.step(1e-4, 1e-4)
@@ -371,7 +404,29 @@ class ControllerLoop:
         if self.faults.missed(k):
             self.coast(aim)
             return None
-        return self.ctrl.step(y, aim, applied)
+        return self._sent_answer(k, self.ctrl.step(y, aim, applied), applied)
+
+    def _sent_answer(self, k: int, u: np.ndarray, applied) -> np.ndarray:
+        """Note `u` as the answer sent to sample k. If the plant reports it applied over
+        [t_(k-1), t_k] another command than this controller sent for that period (the
+        answer to sample k - 1 - d: late, refused or never sent), the controller assumes
+        the plant goes on applying that one (it holds, or plays a packet, until an answer
+        reaches it in time) rather than the answer just sent: `u` is still what is sent,
+        but the command the observer takes as acting next and the packet starts from is
+        the applied one (`rollservo_sim.simulator._expect_applied`, the same rule)."""
+        slot = k % ANSWERS_KEPT
+        self._sent[slot] = u
+        self._sent_sample[slot] = k
+        j = k - 1 - self.delay
+        if applied is not None and j >= 0:
+            applied = as_batch(applied, u.shape[0])
+            sent = self._sent[j % ANSWERS_KEPT]
+            other = (applied != sent) if self._sent_sample[j % ANSWERS_KEPT] == j \
+                else np.ones(u.shape[0], dtype=bool)
+            self._mismatches = np.where(other, self._mismatches + 1, 0)
+            held = self._mismatches >= EXPECT_APPLIED_AFTER
+            self.ctrl.u[held] = applied[held]
+        return u
 
     @property
     def frozen(self) -> list[tuple]:
@@ -405,7 +460,25 @@ class ControllerLoop:
                 observed(j, aim)
         j, y, applied, aim = backlog[-1]
         engage_batch(self.ctrl.kernel, as_batch(y, self.ctrl.u.shape[0]))
-        return self.ctrl.step(y, aim, applied)
+        return self._sent_answer(j, self.ctrl.step(y, aim, applied), applied)
+
+    def packet(self, k: int, aim: float | None = None) -> np.ndarray | None:
+        """The packet sent with the answer to sample k: (H, N) the commands the controller
+        predicts it would send for samples k + 1 .. k + H if no measurement came
+        (`predict_batch`: its observer's time update, the aims of those samples; `aim`
+        instead, held, for a user setpoint), H = ``command_packet_periods``; None if 0.
+        A controller without a model to predict with (``predicts`` false) sends its
+        command H times: the plant then holds it. Call it right after `answer` (it
+        leaves the controller as it was)."""
+        if not self.horizon:
+            return None
+        if not self.ctrl.predicts:  # no model to predict with: its answer, held
+            return np.repeat(self._sent[k % ANSWERS_KEPT][np.newaxis], self.horizon, axis=0)
+        aims = np.array([self.aim(k + m) if aim is None else aim
+                         for m in range(1, self.horizon + 1)])
+        out = np.empty((self.ctrl.u.shape[0], self.horizon))
+        predict_batch(self.ctrl.kernel, aims, out)
+        return out.T
 
     def coast(self, aim: float | np.ndarray) -> None:
         """Predict across a sample that never came (the plant holds the last command)."""

@@ -56,6 +56,10 @@ class RunParams:
         20, "1", low=1, high=200, doc="the valve is de-energised (u = 0, spool at null) "
         "while the command it holds answers a sample more than this many periods older "
         "than the one due: no fresh command for that long")
+    command_packet_periods: int = spec(
+        20, "1", low=0, high=64, doc="packetized predictive control: each answer carries "
+        "the controller's prediction of its next this many commands, which the plant plays "
+        "out while the answers after it are missing (then it holds the last); 0: off")
     stale_command_fit_periods: int = spec(
         0, "1", low=0, high=100, doc="NOT hardware, off by default: a period whose "
         "command has not arrived gets the line fitted to the newest this many answers, "

@@ -30,7 +30,8 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from rollservo_controller.kernels import coast_row, controller_row, engage_row, observe_row
+from rollservo_controller.kernels import (coast_row, controller_row, engage_row, observe_row,
+                                          predict_row)
 from rollservo_controller.reference import reference_at, reference_data
 from rollservo_core.timeseries import TimeSeries
 from rollservo_plant.loading import after_step
@@ -38,7 +39,8 @@ from rollservo_plant.model import (ServoCylinder, accept_command, integrate_rig,
                                    stage_forces, truth_rig)
 from rollservo_plant.params import PlantParams
 from rollservo_plant.sensor import sense_row
-from rollservo_sim.loop import (ANSWERS_KEPT, COMMAND_ROW, ControllerLoop, PlantLoop,
+from rollservo_sim.loop import (ANSWERS_KEPT, COMMAND_ROW, EXPECT_APPLIED_AFTER,
+                                ControllerLoop, PlantLoop,
                                 answer_too_old, choose_command, disturbance_residual,
                                 extrapolated_command, keep_answer, run_metadata,
                                 sample_time)
@@ -72,6 +74,18 @@ class RigState(NamedTuple):
     timed_out_periods: np.ndarray
     freeze_start: np.ndarray
     """(N,) first sample of the freeze in progress (-1: none)."""
+    answer_packets: np.ndarray
+    """(N, ANSWERS_KEPT, H) the packet of the answer in each ring slot."""
+    packet_lengths: np.ndarray
+    """(N, ANSWERS_KEPT) its length (0: none computed: never needed)."""
+    packet_commands: np.ndarray
+    sent: np.ndarray
+    """(N, ANSWERS_KEPT) the controller's answers by sample (`ControllerLoop._sent_answer`)."""
+    sent_sample: np.ndarray
+    mismatches: np.ndarray
+    horizon: int
+    predicts: bool
+    """The controller's packets carry its prediction (else its command, held)."""
     command_delay: int
     stale_fit: int
     max_age: int
@@ -88,6 +102,8 @@ class BlockInputs(NamedTuple):
     late: np.ndarray
     missed: np.ndarray
     frozen: np.ndarray
+    needs_packet: np.ndarray
+    """A later answer within the packet horizon may be missing: compute this packet."""
     spring_after: np.ndarray
     noise: np.ndarray
     """(N, n) sensor noise, m."""
@@ -107,22 +123,29 @@ class RunLog(NamedTuple):
     reference: np.ndarray
     estimate: np.ndarray
     aim: np.ndarray
-    """(n,) the aim of every sample, m."""
+    """(n + H,) the aim of every sample (and of H more, for the packets), m."""
+
+
+@numba.njit(cache=True)
+def _aims(period, reference, aim_offset, aim):
+    """The aim of every sample k: x_d(t_k + d T + lead) (`ControllerLoop.aim`)."""
+    kind, offset, amplitude, omega, ref_step = reference
+    for k in range(aim.shape[0]):
+        aim[k] = reference_at(kind, offset, amplitude, omega, ref_step,
+                              k * period + aim_offset[0] + aim_offset[1])
 
 
 @numba.njit(cache=True)
 def _prepare(t0, n, period, substeps, step_time, force_before, force_after, amps, omegas,
-             phases, reference, k0, aim_offset, x_d, aim, spring_after, force, force_rate):
-    """Plant time t_k (accumulated as `ServoCylinder.step` does), x_d(t_k), the aim and
-    the stage forces of n periods from t0; returns the time after them."""
+             phases, reference, k0, x_d, spring_after, force, force_rate):
+    """Plant time t_k (accumulated as `ServoCylinder.step` does), x_d(t_k) and the stage
+    forces of n periods from t0; returns the time after them."""
     kind, offset, amplitude, omega, ref_step = reference
     h = period / substeps
     t = t0
     for j in range(n):
         tk = (k0 + j) * period
         x_d[j] = reference_at(kind, offset, amplitude, omega, ref_step, tk)
-        aim[j] = reference_at(kind, offset, amplitude, omega, ref_step,
-                              tk + aim_offset[0] + aim_offset[1])
         spring_after[j] = after_step(t, step_time, False, True)
         stage_forces(t, h, substeps, after_step(t, step_time, force_before, force_after),
                      amps, omegas, phases, force[j], force_rate[j])
@@ -156,6 +179,23 @@ def _catch_up(ctrl, rigs, log, i, k, y, aim, has_estimate):
     controller_row(ctrl, i, y, aim, rigs.command[i], True)
 
 
+@numba.njit(cache=True, inline="always")
+def _expect_applied(ctrl, rigs, i, k, applied):
+    """`ControllerLoop._sent_answer` of rig `i`: note ``ctrl.u`` as the answer to sample k;
+    if the plant applied over [t_(k-1), t_k] another command than the answer to sample
+    k - 1 - d, the controller takes the applied one as the command acting next."""
+    slot = k % ANSWERS_KEPT
+    rigs.sent[i, slot] = ctrl.u[i]
+    rigs.sent_sample[i, slot] = k
+    j = k - 1 - rigs.command_delay
+    if j >= 0:
+        other = rigs.sent_sample[i, j % ANSWERS_KEPT] != j or \
+            applied != rigs.sent[i, j % ANSWERS_KEPT]
+        rigs.mismatches[i] = rigs.mismatches[i] + 1 if other else 0
+        if rigs.mismatches[i] >= EXPECT_APPLIED_AFTER:
+            ctrl.u[i] = applied
+
+
 @numba.njit(cache=True, nogil=True)
 def _run_block(ctrl, rigs, inputs, log, first, stop):
     """Periods k0 .. k0 + n - 1 of rigs first .. stop - 1 (module docstring, steps 1-3);
@@ -178,6 +218,7 @@ def _run_block(ctrl, rigs, inputs, log, first, stop):
             y = sense_row(s[0], inputs.noise[i, j], rigs.quantisation, rigs.sensor_delay,
                           k, i)
             answered = False
+            applied = rigs.command[i]  # over [t_(k-1), t_k]
             if inputs.frozen[j]:
                 if rigs.freeze_start[i] < 0:
                     rigs.freeze_start[i] = k
@@ -189,13 +230,23 @@ def _run_block(ctrl, rigs, inputs, log, first, stop):
             else:
                 controller_row(ctrl, i, y, inputs.aim[j], rigs.command[i], True)
                 answered = True
+            log.u[i, k] = ctrl.u[i]  # the answer (or the held command)
             if answered:
+                _expect_applied(ctrl, rigs, i, k, applied)
                 if answer_too_old(k, inputs.late[j], k, d, rigs.max_age):
                     rigs.refused_commands[i] += 1
                 else:
-                    values[keep_answer(samples, arrivals, k, inputs.late[j])] = ctrl.u[i]
+                    slot = keep_answer(samples, arrivals, k, inputs.late[j])
+                    values[slot] = log.u[i, k]
+                    rigs.packet_lengths[i, slot] = 0
+                    if rigs.horizon and inputs.needs_packet[j]:
+                        if rigs.predicts:
+                            predict_row(ctrl, i, log.aim[k + 1:k + 1 + rigs.horizon],
+                                        rigs.answer_packets[i, slot])
+                        else:  # `ControllerLoop.packet`: its answer, held
+                            rigs.answer_packets[i, slot, :] = log.u[i, k]
+                        rigs.packet_lengths[i, slot] = rigs.horizon
             log.y[i, k] = y
-            log.u[i, k] = ctrl.u[i]
             _log_controller(ctrl, log, i, k, has_estimate)
             wanted = k - d
             held, stale, _ = choose_command(wanted, rigs.held_sample[i], samples, arrivals)
@@ -204,18 +255,34 @@ def _run_block(ctrl, rigs, inputs, log, first, stop):
                 rigs.held_u[i] = values[held % ANSWERS_KEPT]
             rigs.stale_commands[i] += stale
             u = rigs.held_u[i]
-            if stale and held >= 0:
-                u = extrapolated_command(values, samples, arrivals, held, wanted,
-                                         rigs.stale_fit)
             if wanted >= 0 and wanted - held > rigs.timeout:
                 u = 0.0
                 rigs.timed_out_periods[i] += 1
+            elif stale and held >= 0:
+                slot = held % ANSWERS_KEPT
+                length = rigs.packet_lengths[i, slot]
+                if rigs.stale_fit >= 2:
+                    u = extrapolated_command(values, samples, arrivals, held, wanted,
+                                             rigs.stale_fit)
+                elif length:
+                    u = rigs.answer_packets[i, slot, min(wanted - held, length) - 1]
+                    rigs.packet_commands[i] += 1
             accept_command(u, rigs.command, rigs.rejected_commands, i)
             integrate_rig(rigs.variant, c, s, rigs.command[i], inputs.force[j],
                           inputs.force_rate[j], spring, h, rigs.substeps)
 
 
-def _rig_state(plant: PlantLoop) -> RigState:
+def _needs_packet(late: np.ndarray, missed: np.ndarray, frozen: np.ndarray, m: int,
+                  horizon: int) -> np.ndarray:
+    """(m,) whether the packet of each of m answers can be played: one of the `horizon`
+    answers after it is late, missed or held by a freeze (the fault schedule of m +
+    horizon samples). Only those are computed offline; the rest would never be read."""
+    faulty = np.concatenate([[0], np.cumsum((late > 0) | missed | frozen)])
+    j = np.arange(m)
+    return faulty[np.minimum(j + 1 + horizon, len(faulty) - 1)] - faulty[j + 1] > 0
+
+
+def _rig_state(plant: PlantLoop, predicts: bool) -> RigState:
     model, batch = plant.model, plant.batch
     _, _, _, before, after = model.schedule.stepped()
     return RigState(
@@ -226,7 +293,12 @@ def _rig_state(plant: PlantLoop) -> RigState:
         np.zeros((batch, ANSWERS_KEPT), dtype=np.int64), np.zeros((batch, ANSWERS_KEPT)),
         np.full(batch, -1, dtype=np.int64), np.zeros(batch), np.zeros(batch, dtype=np.int64),
         np.zeros(batch, dtype=np.int64), np.zeros(batch, dtype=np.int64),
-        np.full(batch, -1, dtype=np.int64), int(plant.delay), int(plant.fit),
+        np.full(batch, -1, dtype=np.int64),
+        np.zeros((batch, ANSWERS_KEPT, max(plant.horizon, 1))),
+        np.zeros((batch, ANSWERS_KEPT), dtype=np.int64), np.zeros(batch, dtype=np.int64),
+        np.zeros((batch, ANSWERS_KEPT)), np.full((batch, ANSWERS_KEPT), -1, dtype=np.int64),
+        np.zeros(batch, dtype=np.int64),
+        int(plant.horizon), bool(predicts), int(plant.delay), int(plant.fit),
         int(plant.max_age), int(plant.timeout), float(plant.period_s), int(model.substeps))
 
 
@@ -261,12 +333,12 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
     has_eso = ctrl.estimate is not None
     truth = np.empty((batch, len(ServoCylinder.TRUTH_ROWS), n))
     x_d = np.empty(n)
-    aims = np.empty(n)
+    aims = np.empty(n + plant.horizon)
     y_log = np.empty((batch, n))
     u_log = np.empty((batch, n))
     ref_log = np.empty((batch, 4, n))
     z_log = np.empty((batch, 4 if has_eso else 0, n))
-    rigs = _rig_state(plant)
+    rigs = _rig_state(plant, ctrl.predicts)
     model = plant.model
     step_time, force_before, force_after, _, _ = model.schedule.stepped()
     amps, omegas, phases = model.harmonics
@@ -274,6 +346,7 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
     parts = min(batch, usable_cpus() if threads is None else max(1, int(threads)))
     bounds = np.linspace(0, batch, parts + 1).round().astype(int)
     t = model.t
+    _aims(T, reference_data(scenario.reference), aim_offset, aims)
     log = RunLog(truth, y_log, u_log, ref_log, z_log, aims)
     with ThreadPoolExecutor(parts) as pool:
         for k0 in range(0, n, BLOCK):
@@ -284,9 +357,11 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
             force_rate = np.empty((m, rigs.substeps, 3))
             t = _prepare(t, m, T, rigs.substeps, step_time, force_before, force_after,
                          amps, omegas, phases, reference_data(scenario.reference), k0,
-                         aim_offset, x_d[k0:k0 + m], aim, spring_after, force, force_rate)
-            late, missed, frozen = plant.faults.schedule(k0, m)
-            inputs = BlockInputs(k0, aim, late, missed, frozen, spring_after,
+                         x_d[k0:k0 + m], spring_after, force, force_rate)
+            late, missed, frozen = plant.faults.schedule(k0, m + plant.horizon)
+            inputs = BlockInputs(k0, aim, late[:m], missed[:m], frozen[:m],
+                                 _needs_packet(late, missed, frozen, m, plant.horizon),
+                                 spring_after,
                                  np.ascontiguousarray(plant.sensor.noise(m, batch).T),
                                  force, force_rate)
             if parts == 1:
@@ -312,5 +387,6 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
                        {**meta, "rig": i, "stale_commands": int(rigs.stale_commands[i]),
                         "refused_old_commands": int(rigs.refused_commands[i]),
                         "timed_out_periods": int(rigs.timed_out_periods[i]),
+                        "packet_commands": int(rigs.packet_commands[i]),
                         "rejected_commands": int(rigs.rejected_commands[i])})
             for i in range(batch)]

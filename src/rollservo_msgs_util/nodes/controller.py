@@ -15,7 +15,10 @@ them. A controller that finds several samples waiting (it was stalled: a freeze,
 without real-time priority) takes them all, steps through the older ones with the commands
 the plant reports it applied, answers only the newest and re-engages bumplessly
 (`ControllerLoop.catch_up`; counted as ``caught_up_samples``): an answer to an old sample
-would act with the error it had then. Sample 0 starts a run: the controller restarts at the scenario's start position, as
+would act with the error it had then. With ``scenario.command_packet_periods`` H > 0 every
+command carries the controller's prediction of its next H commands (packetized predictive
+control, `ControllerLoop.packet`: position[1..H], names ``servo_valve_predicted_m``), which
+the plant plays out while the answers after it are late. Sample 0 starts a run: the controller restarts at the scenario's start position, as
 the plant does. Until it knows t0 (real time: the plant publishes it 50 ms before tick 0;
 lockstep: 0) a sample names no index and is rejected.
 
@@ -100,6 +103,7 @@ class ControllerNode(Node):
         self.add_post_set_parameters_callback(self._apply_params)
 
         self.scenario = scenario_from(self.sections.values, "ros parameters")
+        self._horizon = self.scenario.run.command_packet_periods  # fixed: the message's size
         self._warm_up()
         self._build_controller(0.0)
         self._last_stamp_ns: int | None = None
@@ -124,7 +128,8 @@ class ControllerNode(Node):
         self.switches = 0
         self.published_estimates = 0
         self.published_references = 0
-        self._msg_command = NamedValuesMessage((topics.VALVE_JOINT,), self._token)
+        self._msg_command = NamedValuesMessage(
+            topics.command_names(self._horizon), self._token)
         self._msg_reference = NamedValuesMessage(topics.REFERENCE_FIELDS)
         self._msg_estimate = NamedValuesMessage(topics.ESTIMATE_FIELDS)
         self.stats = LoopStats(self.period_s)
@@ -197,6 +202,9 @@ class ControllerNode(Node):
                         raise ParameterError("controller", "must be one of "
                                              f"{', '.join(CONTROLLERS)}, got {p.value!r}")
                     name = p.value
+                elif p.name == "scenario.command_packet_periods":
+                    raise ParameterError(p.name, "fixed for the run (the length of every "
+                                         "valve command message)")
                 elif p.name == "resync_gap_s":
                     if not isinstance(p.value, float) or not p.value > 0.0:
                         raise ParameterError("resync_gap_s", f"must be a float > 0, "
@@ -402,7 +410,9 @@ class ControllerNode(Node):
         self._publish_answer(stamp, k, aim, u, rx)
 
     def _publish_answer(self, stamp: int, k: int, aim: float, u, rx: int) -> None:
-        self._last_answer = self._msg_command.fill(stamp, (float(u[0]),))
+        packet = self.loop.packet(k, aim if self.envelope.target is not None else None)
+        values = (float(u[0]),) if packet is None else (float(u[0]), *packet[:, 0])
+        self._last_answer = self._msg_command.fill(stamp, values)
         self.pub_command.publish(self._last_answer)
         self.compute.add(time.monotonic_ns() - rx)
         self._publish_logs(k, aim)

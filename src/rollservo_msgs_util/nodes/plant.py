@@ -6,8 +6,9 @@ Tick k (simulated time t_k = k T, T = ``scenario.control_period_s``):
    that answers sample k-1-d (d = ``scenario.command_delay_periods``) — the offline
    simulator's loop, a servo amplifier's rules: if it has not arrived (a stale command)
    the newest is held; an answer older than ``scenario.max_command_age_periods`` is
-   refused; past ``scenario.command_timeout_periods`` without a fresh one the valve is
-   de-energised (`rollservo_sim.loop.PlantLoop`);
+   refused; while answers are late the newest answer's packet (its predicted next
+   commands) is played out; past ``scenario.command_timeout_periods`` without a fresh one
+   the valve is de-energised (`rollservo_sim.loop.PlantLoop`);
 2. publish the measured position y(t_k) with the command it applied over [t_(k-1), t_k]
    (what a servo valve's spool feedback reports), and the analysis truth, both stamped
    t0 + t_k on the ROS clock (`topics.sample_stamp_ns`).
@@ -154,6 +155,7 @@ class PlantNode(Node):
         self._reset_run()
         self._token = command_token()
         self.rejected_commands = 0
+        self.rejected_packets = 0
         self.foreign_commands = 0
         self.resent_samples = 0
         self.fail_safe_events = 0
@@ -253,8 +255,12 @@ class PlantNode(Node):
         rx = time.monotonic_ns() if rx is None else rx
         u = position[0] if position else math.nan
         j = topics.sample_index(stamp, self.stamp_origin_ns, self.period_ns)
+        packet = position[1:]
+        if packet and not all(math.isfinite(v) and abs(v) <= 1.0 for v in packet):
+            self.rejected_packets += 1  # the command itself may still be good
+            packet = ()
         if not (math.isfinite(u) and abs(u) <= 1.0 and j is not None and j < self.k
-                and self.loop.deliver(j, u)):
+                and self.loop.deliver(j, u, np.array(packet) if packet else None)):
             self.rejected_commands += 1
             return
         if self.k - j < _RING:
@@ -464,6 +470,8 @@ class PlantNode(Node):
             "stale_commands": self.loop.stale_commands, "lockstep": self.lockstep,
             "refused_old_commands": self.loop.refused_old_commands,
             "timed_out_periods": self.loop.timed_out_periods,
+            "packet_commands": self.loop.packet_commands,
+            "rejected_packets": self.rejected_packets,
             "injected_late_commands": self.loop.injected_late_commands,
             "resent_samples": self.resent_samples,
             "fail_safe": self.fail_safe, "fail_safe_events": self.fail_safe_events,
