@@ -28,13 +28,13 @@ PARALLEL_RUNS = 2
 
 
 def _lockstep(tmp: Path, scenario: str, controller: str, *extra: str) -> tuple[dict, str]:
-    out = tmp / f"{scenario}-{controller}.json"
+    out = tmp / f"{Path(scenario).stem}-{controller}.json"  # (a name, or a file's path)
     with reserve_domain() as domain:
         proc = subprocess.run(
             [sys.executable, str(ROOT / "run_rig.py"), "--lockstep", "--scenario", scenario,
              "--controller", controller, "--duration", str(DURATION_S), "--domain-id",
              str(domain), "--bag-dir", str(tmp / "bags"), "--log-dir",
-             str(tmp / f"logs-{scenario}-{controller}"), "--metrics-json", str(out), *extra],
+             str(tmp / f"logs-{Path(scenario).stem}-{controller}"), "--metrics-json", str(out), *extra],
             capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, f"{scenario}/{controller}: exit {proc.returncode}\n" \
                                  f"{proc.stderr[-3000:]}"
@@ -42,7 +42,7 @@ def _lockstep(tmp: Path, scenario: str, controller: str, *extra: str) -> tuple[d
 
 
 def _offline(tmp: Path, scenario: str, controller: str) -> dict:
-    out = tmp / f"{scenario}-{controller}-offline.json"
+    out = tmp / f"{Path(scenario).stem}-{controller}-offline.json"
     proc = subprocess.run(
         [sys.executable, str(ROOT / "run_rig.py"), "--offline", "--scenario", scenario,
          "--controller", controller, "--duration", str(DURATION_S), "--metrics-json",
