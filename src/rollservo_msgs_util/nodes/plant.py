@@ -259,9 +259,14 @@ class PlantNode(Node):
         if packet and not all(math.isfinite(v) and abs(v) <= 1.0 for v in packet):
             self.rejected_packets += 1  # the command itself may still be good
             packet = ()
-        if not (math.isfinite(u) and abs(u) <= 1.0 and j is not None and j < self.k
-                and self.loop.deliver(j, u, np.array(packet) if packet else None)):
+        if not (math.isfinite(u) and abs(u) <= 1.0 and j is not None and j < self.k):
             self.rejected_commands += 1
+            return
+        refused = self.loop.refused_old_commands
+        if not self.loop.deliver(j, u, np.array(packet) if packet else None):
+            # too old (counted by the loop as refused_old_commands), else not a sample
+            # that is answered
+            self.rejected_commands += self.loop.refused_old_commands == refused
             return
         if self.k - j < _RING:
             self.rtt.add(rx - self._pub_wall[j % _RING])
