@@ -103,6 +103,22 @@ def test_a_batch_gives_the_same_rigs_whatever_the_thread_count():
     assert not np.array_equal(one[0]["x"], one[2]["x"])  # the rigs do differ
 
 
+@pytest.mark.parametrize("controller", ["ntsmc_adrc", "ladrc"])
+def test_packets_of_a_batch_do_not_depend_on_the_thread_count(controller):
+    # faults make the rigs compute packets (a saved, stepped and restored state) while
+    # other threads step other rigs; 4 rigs: as many as the estimate's columns, the size
+    # at which restoring anything but the rig's own row would touch the others
+    s = faulty_scenario()
+    plants = [dataclasses.replace(s.plant, mass_kg=s.plant.mass_kg * f)
+              for f in (0.8, 0.9, 1.1, 1.3)]
+    one = simulate(s, controller, duration_s=0.4, plants=plants, threads=1)
+    two = simulate(s, controller, duration_s=0.4, plants=plants, threads=2)
+    assert min(rig.meta["packet_commands"] for rig in one) > 0
+    for a, b in zip(one, two):
+        for column in a.columns:
+            np.testing.assert_array_equal(a[column], b[column], err_msg=column)
+
+
 def test_a_rig_of_a_batch_is_the_rig_run_alone():
     s = load_scenario("roll_eccentricity")
     other = dataclasses.replace(s.plant, bulk_modulus_pa=s.plant.bulk_modulus_pa * 0.7)

@@ -22,7 +22,7 @@ import pytest
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.bag.reader import BagReader
 from rollservo_msgs_util.health import EXIT_DOMAIN_IN_USE, EXIT_UNTRUSTWORTHY
-from rollservo_msgs_util.report import plant_statuses
+from rollservo_msgs_util.report import build_report, plant_statuses
 from rollservo_msgs_util.rig import Rig
 from rollservo_msgs_util.series import decode_joint_states
 
@@ -202,3 +202,35 @@ def test_a_frozen_host_is_caught_up_without_fail_safe_or_stale_commands(tmp_path
     age = truth.values[in_freeze, topics.TRUTH_FIELDS.index("command_age_periods")]
     assert len(age) >= 100 and np.count_nonzero(age >= 1) <= len(age) // 4, \
         (np.count_nonzero(age >= 1), len(age), text[-3000:])
+
+
+@pytest.mark.realtime
+def test_a_frozen_controller_is_caught_up_without_saturation_or_overshoot(tmp_path,
+                                                                          domain_id):
+    """The controller alone stopped for 100 ms (SIGSTOP: a host without real-time priority
+    at its worst): the plant holds, plays the last packet and goes fail-safe; the resumed
+    controller steps through its backlog and re-engages bumplessly. Before, it answered the
+    backlog sample by sample and the valve went to -1 and +1 (-145 um from 37 um)."""
+    proc = _start_rig(tmp_path, domain_id, "--scenario", "load_noise", duration=6.0,
+                      lockstep=False)
+    before = _wait_ready(proc)
+    controller = _child(proc.pid, "rollservo_controller")
+    time.sleep(3.0)  # past the settle time
+    frozen_ns = time.time_ns()  # stamps are wall time (the ROS clock)
+    os.kill(controller, signal.SIGSTOP)
+    time.sleep(0.1)
+    os.kill(controller, signal.SIGCONT)
+    _, _, text = _problems(proc, before)
+    (bag,) = (tmp_path / "bags").iterdir()
+    report = build_report(bag, keep_series=True)
+    series = report.series
+    t_frozen = (frozen_ns - report.meta["stamp_origin_ns"]) * 1e-9
+    e, u = series["x_d"] - series["x"], series["u"]
+    window = (series.t >= t_frozen) & (series.t < t_frozen + 0.4)
+    k = np.flatnonzero(window)[np.argmax(np.abs(e[window]))]  # the resume: the peak
+    after = e[k:k + 500]
+    overshoot = max(0.0, after.max() if e[k] < 0 else -after.min())
+    assert abs(e[k]) > 10e-6, text[-3000:]  # the cylinder drifted while it was frozen
+    assert overshoot <= 0.25 * abs(e[k]) + 2e-6, (overshoot, e[k], text[-3000:])
+    assert np.abs(u[window]).max() < 1.0, text[-3000:]
+    assert report.metrics["max_abs_error_after_settle_m"] <= abs(e[k]) + 2e-6

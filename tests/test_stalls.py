@@ -22,18 +22,21 @@ def test_a_freeze_or_a_latency_burst_recovers_without_saturation_or_overshoot(sc
                                                                               controller):
     s = load_scenario(scenario)
     for stall in STALLS:
-        if (scenario, controller, stall) == ("roll_eccentricity", "pid_ff", Stall(0.2, 20)):
-            continue  # overshoots 8.4 um after 13 um (docs/stall_matrix.md): pinned below
         cell = stall_cell(s, controller, stall)
         assert cell.recovers, cell
 
 
-def test_pid_ff_overshoots_after_a_long_burst_on_roll_eccentricity():
-    # the one cell of the four controllers that misses the criterion (reported in
-    # docs/stall_matrix.md): its K_v model cannot predict the eccentricity, so a
-    # 20-period burst leaves 13 um, and the integral then overshoots; no saturation
-    cell = stall_cell(load_scenario("roll_eccentricity"), "pid_ff", Stall(0.2, 20))
-    assert not cell.saturates and cell.overshoot_m < 10e-6, cell
+@pytest.mark.parametrize("horizon, failing", [(0, 18), (20, 1)])
+def test_the_packet_horizon_is_the_one_measured_best(horizon, failing):
+    # docs/stall_matrix.md with command_packet_periods = 10 (the default): no cell of the
+    # four controllers fails; without packets 18 of 112 do, with 20 one (pid_ff's K_v
+    # prediction drifts over 20 periods of eccentricity: 8.4 um overshoot after 13 um)
+    fails = 0
+    for name in ("no_load_sine", "load_noise", "roll_eccentricity", "strip_entry"):
+        s = _run(name, command_packet_periods=horizon)
+        for controller in ("ntsmc_adrc", "ntsmc", "pid_ff", "ladrc"):
+            fails += sum(not stall_cell(s, controller, stall).recovers for stall in STALLS)
+    assert fails == failing
 
 
 def test_answering_the_whole_backlog_instead_saturates_the_valve(monkeypatch):
@@ -57,6 +60,11 @@ def test_answering_the_whole_backlog_instead_saturates_the_valve(monkeypatch):
     assert max(map(abs, applied[start + periods:])) == 1.0
     caught_up = stall_cell(s, "ntsmc_adrc", Stall(periods * 1e-3))
     assert caught_up.max_command_recovery < 0.5
+
+
+def _run(scenario: str, **run):
+    s = load_scenario(scenario)
+    return dataclasses.replace(s, run=dataclasses.replace(s.run, **run))
 
 
 def _plant(**run):
@@ -102,19 +110,21 @@ def test_while_answers_are_missing_the_plant_plays_the_packet_then_holds_its_las
 
 
 def test_a_packet_restores_every_controller_as_it_was():
-    s = load_scenario("load_noise")
+    # a batch of 3 rigs and a 2-period command delay: every per-rig array is rig-major
+    # (predict_row puts back each rig's row only)
+    s = _run("load_noise", command_delay_periods=2)
+    y = np.array([1.0, 2.0, 3.0]) * 1e-6
     for controller in ("ntsmc_adrc", "ntsmc", "pid_ff", "ladrc", "ntsmc_adrc_paper"):
-        loop = ControllerLoop(s, controller)
+        loop, twin = ControllerLoop(s, controller, 3), ControllerLoop(s, controller, 3)
         for k in range(50):
-            loop.answer(k, 1e-6 * k, 0.0)
-        twin = ControllerLoop(s, controller)
-        for k in range(50):
-            twin.answer(k, 1e-6 * k, 0.0)
+            loop.answer(k, y * k, 0.0)
+            twin.answer(k, y * k, 0.0)
         packet = loop.packet(49)
-        assert packet.shape == (s.run.command_packet_periods, 1)
+        assert packet.shape == (s.run.command_packet_periods, 3)
         assert np.all(np.abs(packet) <= 1.0) and np.ptp(packet) > 0.0  # a prediction
         # stepping on after the packet gives what a controller that never made one gives
-        assert np.array_equal(loop.answer(50, 5e-5, 0.0), twin.answer(50, 5e-5, 0.0))
+        for k in range(50, 60):
+            assert np.array_equal(loop.answer(k, y * 50, 0.01), twin.answer(k, y * 50, 0.01))
 
 
 def test_a_freeze_fault_holds_the_samples_and_the_catch_up_answers_the_newest_only():

@@ -107,42 +107,66 @@ def _array_paths(kernel_type, prefix: str = "kernel"):
 
 @overload(predict_row)
 def _predict_row_impl(kernel, i, aims, out):
-    # generated per kernel type: save what belongs to rig i of every array (a row of
-    # an (N, ...) array, a column of a (., N) one: saving more than the state, e.g. a
-    # design matrix that happens to be N wide, is harmless), step, put it back
-    saves, restores = [], []
-    for path, ndim in _array_paths(kernel):
-        if ndim == 1:
-            saves.append(f"    if {path}.shape[0] == n:\n"
-                         f"        buf[p] = {path}[i]\n        p += 1")
-            restores.append(f"    if {path}.shape[0] == n:\n"
-                            f"        {path}[i] = buf[p]\n        p += 1")
-        elif ndim == 2:
-            saves.append(f"    if {path}.shape[0] == n:\n"
-                         f"        for q in range({path}.shape[1]):\n"
-                         f"            buf[p] = {path}[i, q]\n            p += 1\n"
-                         f"    if {path}.shape[1] == n:\n"
-                         f"        for q in range({path}.shape[0]):\n"
-                         f"            buf[p] = {path}[q, i]\n            p += 1")
-            restores.append(f"    if {path}.shape[0] == n:\n"
-                            f"        for q in range({path}.shape[1]):\n"
-                            f"            {path}[i, q] = buf[p]\n            p += 1\n"
-                            f"    if {path}.shape[1] == n:\n"
-                            f"        for q in range({path}.shape[0]):\n"
-                            f"            {path}[q, i] = buf[p]\n            p += 1")
-    source = "\n".join([
-        "def impl(kernel, i, aims, out):",
-        "    n = kernel.u.shape[0]",
-        "    buf = np.empty(_SAVE_CAPACITY)",
-        "    p = 0", *saves,
-        "    for m in range(aims.shape[0]):",
-        "        controller_row(kernel, i, math.nan, aims[m], 0.0, False)",
-        "        out[m] = kernel.u[i]",
-        "    p = 0", *restores])
+    # generated per kernel type: save row i of every array whose first axis is the rigs'
+    # (every per-rig state is rig-major; a design array that happens to be N long is saved
+    # and written back unchanged), step, put them back. Rows only: rig i's part and nothing
+    # of another rig's, which a thread may be stepping meanwhile. Each array is read from
+    # the tuple once (reading it at every use tripled the compile time)
+    paths = list(_array_paths(kernel))
+    lines = ["def impl(kernel, i, aims, out):", "    n = kernel.u.shape[0]",
+             "    buf = np.empty(_SAVE_CAPACITY)", "    p = 0"]
+    lines += [f"    a{j} = {path}" for j, (path, _) in enumerate(paths)]
+    kind = ["1d" if ndim == 1 else "nd" for _, ndim in paths]
+    lines += [f"    p = _save_row_{kind[j]}(a{j}, i, n, buf, p)" for j in range(len(paths))]
+    lines += ["    for m in range(aims.shape[0]):",
+              "        controller_row(kernel, i, math.nan, aims[m], 0.0, False)",
+              "        out[m] = kernel.u[i]", "    p = 0"]
+    lines += [f"    p = _restore_row_{kind[j]}(a{j}, i, n, buf, p)"
+              for j in range(len(paths))]
     scope = {"np": np, "math": math, "controller_row": controller_row,
              "_SAVE_CAPACITY": _SAVE_CAPACITY}
-    exec(source, scope)
+    scope.update({name: globals()[name] for name in (
+        "_save_row_1d", "_restore_row_1d", "_save_row_nd", "_restore_row_nd")})
+    exec("\n".join(lines), scope)
     return scope["impl"]
+
+
+@numba.njit(cache=True)
+def _save_row_1d(a, i, n, buf, p):
+    """Append a[i] to `buf` at `p` if a's axis has the n rigs."""
+    if a.shape[0] != n:
+        return p
+    buf[p] = a[i]
+    return p + 1
+
+
+@numba.njit(cache=True)
+def _restore_row_1d(a, i, n, buf, p):
+    if a.shape[0] != n:
+        return p
+    a[i] = buf[p]
+    return p + 1
+
+
+@numba.njit(cache=True)
+def _save_row_nd(a, i, n, buf, p):
+    """Append row i of `a` (C-contiguous) to `buf` at `p` if its first axis has the n rigs."""
+    if a.shape[0] != n:
+        return p
+    row = a[i].reshape(a[i].size)
+    for q in range(row.shape[0]):
+        buf[p + q] = row[q]
+    return p + row.shape[0]
+
+
+@numba.njit(cache=True)
+def _restore_row_nd(a, i, n, buf, p):
+    if a.shape[0] != n:
+        return p
+    row = a[i].reshape(a[i].size)
+    for q in range(row.shape[0]):
+        row[q] = buf[p + q]
+    return p + row.shape[0]
 
 
 _SAVE_CAPACITY = 4096

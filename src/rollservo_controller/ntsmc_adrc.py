@@ -87,7 +87,7 @@ class ModelNtsmcAdrcKernel(NamedTuple):
     law: LawKernel
     surface: np.ndarray
     inputs: np.ndarray
-    """(d, N) the commands of the last d periods, oldest first (d: the command delay)."""
+    """(N, d) the commands of the last d periods, oldest first (d: the command delay)."""
     correction: np.ndarray
     """(n,) change of the observer state per unit change of the input d steps ago."""
     period: float
@@ -104,18 +104,18 @@ def model_ntsmc_adrc_row(c, i, y, x_d, applied, use_applied):
     """
     td_row(c.td, i, x_d, c.period)
     inputs = c.inputs
-    d = inputs.shape[0]
+    d = inputs.shape[1]
     if d:
         if use_applied:
             a = 1.0 if applied > 1.0 else (-1.0 if applied < -1.0 else applied)
-            du = a - inputs[0, i]
+            du = a - inputs[i, 0]
             if du != 0.0 and math.isfinite(du):
                 state = c.eso.state[i]
                 for j in range(state.shape[0]):
                     state[j] += du * c.correction[j]
         for j in range(d - 1):
-            inputs[j, i] = inputs[j + 1, i]
-        inputs[d - 1, i] = c.u[i]
+            inputs[i, j] = inputs[i, j + 1]
+        inputs[i, d - 1] = c.u[i]
     observer_row(c.eso, i, y, c.u[i])
     c.u[i], c.surface[i] = law_row(c.law, i, c.eso.state[i], c.td.out[i])
 
@@ -203,7 +203,7 @@ class ModelAssistedNtsmcAdrc(KernelController):
         self.kernel = ModelNtsmcAdrcKernel(
             self.u, self.rejected_measurements, self.eso.state, self.td.kernel,
             self.eso.kernel, self.law.kernel, self.surface,
-            np.zeros((self.command_delay_periods or 0, self.batch)), self._correction,
+            np.zeros((self.batch, self.command_delay_periods or 0)), self._correction,
             self.period_s)
 
     @property

@@ -85,6 +85,12 @@ class DomainInUseError(RuntimeError):
     """Another rig's nodes are on this ROS domain."""
 
 
+READY_TIMEOUT_S = 180.0
+"""Longest wait for the nodes to be ready. A first run after an install or an edit compiles
+every kernel each node warms up before it announces readiness: the controller's five
+controllers with their catch-up and packet kernels took 52 s of a core here, cached after."""
+
+
 class Rig(RecorderProcess):
     """Plant + controller processes, the bag recorder, the launcher's monitor node.
 
@@ -271,7 +277,7 @@ class Rig(RecorderProcess):
                 proc.wait()
         return proc.returncode
 
-    def wait_ready(self, timeout_s: float = 60.0) -> None:
+    def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> None:
         """Wait for discovery and matching, then start the plant (sim time 0)."""
         assert self.monitor is not None
         deadline = time.monotonic() + timeout_s

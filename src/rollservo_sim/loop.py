@@ -8,15 +8,17 @@ Sample k is taken at t_k = k T. The loop is two halves that only exchange messag
   ``scenario.max_command_age_periods`` after its sample's time), `advance` integrates
   [t_k, t_(k+1)] with the answer to sample k - d (d = ``scenario.command_delay_periods``).
   If that has not arrived (a stale command) the newest that has is held (zero-order
-  hold); once the held one answers a sample more than ``scenario.command_timeout_periods``
-  older than the one due, the valve is de-energised (u = 0); u = 0 before the first
-  answer. ``scenario.stale_command_fit_periods`` >= 2 extends the trend of the newest
+  hold), or, if it came with a packet, the command it predicted for the period is played
+  (then its last one held); once the held one answers a sample more than
+  ``scenario.command_timeout_periods`` older than the one due, the valve is de-energised
+  (u = 0); u = 0 before the first answer. ``scenario.stale_command_fit_periods`` >= 2 extends the trend of the newest
   answers instead of holding (`extrapolated_command`: not hardware, off by default).
 * `ControllerLoop` — the controller and its aim: `answer` runs
   ``Controller.step(y_k, x_d(t_k + d T + lead), applied)`` (it aims at the period its
   command acts in, plus the controller's ``reference_lead_s``; `applied` is the command
   the plant reports it applied over [t_(k-1), t_k]); a sample that never came is
-  predicted across (`coast`); a controller that fell behind (a freeze) steps through its
+  predicted across (`coast`); every answer can carry the controller's prediction of its
+  next commands (`packet`); a controller that fell behind (a freeze) steps through its
   backlog with the commands the plant applied, answers only the newest sample and
   re-engages bumplessly (`catch_up`).
 

@@ -57,7 +57,7 @@ class RunParams:
         "while the command it holds answers a sample more than this many periods older "
         "than the one due: no fresh command for that long")
     command_packet_periods: int = spec(
-        20, "1", low=0, high=64, doc="packetized predictive control: each answer carries "
+        10, "1", low=0, high=64, doc="packetized predictive control: each answer carries "
         "the controller's prediction of its next this many commands, which the plant plays "
         "out while the answers after it are missing (then it holds the last); 0: off")
     stale_command_fit_periods: int = spec(
