@@ -224,7 +224,8 @@ def test_a_frozen_controller_is_caught_up_without_saturation_or_overshoot(tmp_pa
     (bag,) = (tmp_path / "bags").iterdir()
     report = build_report(bag, keep_series=True)
     series = report.series
-    t_frozen = (frozen_ns - report.meta["stamp_origin_ns"]) * 1e-9
+    origin_ns = next(i["stamp_origin_ns"] for i in report.info if "stamp_origin_ns" in i)
+    t_frozen = (frozen_ns - origin_ns) * 1e-9  # the series' time axis starts at t0
     e, u = series["x_d"] - series["x"], series["u"]
     window = (series.t >= t_frozen) & (series.t < t_frozen + 0.4)
     k = np.flatnonzero(window)[np.argmax(np.abs(e[window]))]  # the resume: the peak
