@@ -1,12 +1,14 @@
-"""`rollservo_msgs_util.health.assess_run`: one rule per test, on the counters as the nodes
-publish them (strings from /diagnostics)."""
+"""`rollservo_msgs_util.health`: `assess_run` one rule per test, on the counters as the
+nodes publish them (strings from /diagnostics), and the launcher's `exit_code`."""
 
 from __future__ import annotations
 
 import pytest
 
 from rollservo_msgs_util import topics
-from rollservo_msgs_util.health import HealthLimits, assess_run
+from rollservo_msgs_util.health import (EXIT_NODE_FAILED, EXIT_OK, EXIT_RECORDING_FAILED,
+                                        EXIT_UNTRUSTWORTHY, HealthLimits, assess_run,
+                                        exit_code)
 
 TICKS = 10_000
 
@@ -123,3 +125,23 @@ def test_a_kernel_first_called_while_running_is_named_with_its_node():
 def test_missing_final_diagnostics_mean_unknown_counters():
     _, problems = _assess(controller={})
     assert "no final diagnostics from the controller: its counters are unknown" in problems
+
+
+def test_a_bag_missing_messages_makes_the_run_exit_4():
+    _, problems = _assess(bag=_bag(position=7))
+    assert exit_code(recording_ok=True, node_codes={"plant": 0, "controller": 0},
+                     problems=problems) == EXIT_UNTRUSTWORTHY
+
+
+def test_a_clean_run_exits_0():
+    _, problems = _assess()
+    assert exit_code(recording_ok=True, node_codes={"plant": 0, "controller": 0},
+                     problems=problems) == EXIT_OK
+
+
+def test_a_failed_recorder_then_a_failed_node_outrank_an_untrustworthy_run():
+    _, problems = _assess(bag=_bag(position=7))
+    assert exit_code(recording_ok=False, node_codes={"plant": 1},
+                     problems=problems) == EXIT_RECORDING_FAILED
+    assert exit_code(recording_ok=True, node_codes={"plant": 0, "controller": -9},
+                     problems=problems) == EXIT_NODE_FAILED

@@ -10,7 +10,7 @@ exits `EXIT_UNTRUSTWORTHY` when there is any.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -167,3 +167,15 @@ def assess_run(*, expected_ticks: int, plant: Mapping[str, Any],
         problems.append(f"{node} called kernel(s) with a new signature while running ({names}): "
                         "loaded or compiled inside the loop, which the warm-up should have done")
     return health, problems
+
+
+def exit_code(*, recording_ok: bool, node_codes: Mapping[str, int | None],
+              problems: Sequence[str]) -> int:
+    """The launcher's exit code of a run whose bag holds data: `EXIT_RECORDING_FAILED` if
+    the recorder failed, else `EXIT_NODE_FAILED` if a node exited with an error (or its code is unknown), else
+    `EXIT_UNTRUSTWORTHY` if `assess_run` found problems, else `EXIT_OK`."""
+    if not recording_ok:
+        return EXIT_RECORDING_FAILED
+    if any(code != 0 for code in node_codes.values()):
+        return EXIT_NODE_FAILED
+    return EXIT_UNTRUSTWORTHY if problems else EXIT_OK

@@ -43,9 +43,9 @@ from typing import Any
 from rollservo_core.config import CONFIG_DIR
 from rollservo_core.timeseries import TimeSeries
 from rollservo_msgs_util import topics
-from rollservo_msgs_util.health import (EXIT_DOMAIN_IN_USE, EXIT_NODE_FAILED, EXIT_OK,
-                                        EXIT_RECORDING_FAILED, EXIT_UNTRUSTWORTHY,
-                                        EXIT_USAGE, HealthLimits, assess_run)
+from rollservo_msgs_util.health import (EXIT_DOMAIN_IN_USE, EXIT_NODE_FAILED,
+                                        EXIT_RECORDING_FAILED, EXIT_USAGE, HealthLimits,
+                                        assess_run, exit_code)
 from rollservo_msgs_util.lifeline import launcher_env
 from rollservo_msgs_util.monitor import LAUNCHER_NODE, RigMonitor
 from rollservo_msgs_util.recorder_process import (RECORDER_READY_TIMEOUT_S, RecorderProcess,
@@ -511,16 +511,15 @@ def run_rig(args: argparse.Namespace, *,
         for s, h in previous.items():
             signal.signal(s, h)
         rig.close()
-    code = EXIT_OK
     result = rig.recorder_result
-    if result is not None and not result.ok:
+    recording_ok = result is None or result.ok
+    if not recording_ok:
         print(f"run_rig.py: recording failed, bag {result.bag} incomplete or missing: "
               f"{result.error}", file=sys.stderr)
-        code = EXIT_RECORDING_FAILED
     if report is None:
         print("run_rig.py: no data in the bag: nothing to compute metrics from",
               file=sys.stderr)
-        return code or EXIT_NODE_FAILED
+        return EXIT_NODE_FAILED if recording_ok else EXIT_RECORDING_FAILED
     metrics = {**report.metrics, "health": health, "problems": problems}
     if not rig.keep_bag:
         metrics.pop("bag", None)
@@ -537,18 +536,14 @@ def run_rig(args: argparse.Namespace, *,
               f"({sim / wall:.2f}x real time)", file=sys.stderr)
     if args.metrics_json:
         write_metrics_json(metrics, args.metrics_json)
-    if any(c != 0 for c in codes.values()):
-        code = code or EXIT_NODE_FAILED
     for line in problems:
         print(f"run_rig.py: untrustworthy run: {line}", file=sys.stderr)
-    if problems:
-        code = code or EXIT_UNTRUSTWORTHY
     if rig.keep_bag:
         complete = result is not None and result.ok and not any(
             p.startswith("bag incomplete") for p in problems)
         print(f"bag: {rig.record_dir} ({result.message_count if result else 0} messages"
               f"{'' if complete else ', INCOMPLETE'})")
-    return code
+    return exit_code(recording_ok=recording_ok, node_codes=codes, problems=problems)
 
 
 def build_report_or_none(rig: Rig):
