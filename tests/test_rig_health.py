@@ -15,13 +15,16 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.bag.reader import BagReader
-from rollservo_msgs_util.health import EXIT_DOMAIN_IN_USE, EXIT_UNTRUSTWORTHY
+from rollservo_msgs_util.health import (EXIT_DOMAIN_IN_USE, EXIT_UNTRUSTWORTHY, PUBLISHED_KEYS,
+                                        exit_code)
+from rollservo_msgs_util.recorder_process import RecorderResult
 from rollservo_msgs_util.report import build_report, plant_statuses
 from rollservo_msgs_util.rig import Rig
 from rollservo_msgs_util.series import decode_joint_states
@@ -90,6 +93,33 @@ def test_ctrl_c_mid_run_exits_4_and_says_the_run_was_cut_short(tmp_path, domain_
         "/rollservo/position"] == health["ticks"]
 
 
+def test_a_bag_holding_fewer_messages_than_published_makes_the_launcher_exit_4(tmp_path):
+    """The launcher's judgement of a finished run (`Rig.assess`, then `health.exit_code`)
+    on the counts its recorder reported: the rule the realtime test below sees a stopped
+    recorder trip, without the wall clock."""
+    published = {topics.POSITION: 9000, topics.TRUTH: 9000, topics.COMMAND: 9000,
+                 topics.REFERENCE: 9000, topics.ESTIMATE: 0}
+    plant = {"tick": "9000", "published_position": "9000", "published_truth": "9000"}
+    controller = {"published_command": "9000", "published_reference": "9000"}
+    recorded = {**published, topics.POSITION: 6123}
+    rig = Rig("no_load_sine", "pid_ff", 0, log_dir=tmp_path, duration_s=9.0)
+    try:
+        rig.monitor = SimpleNamespace(final={topics.PLANT_NODE: plant,
+                                             topics.CONTROLLER_NODE: controller})
+        rig.recorder_result = RecorderResult(
+            bag=tmp_path, ok=True, error=None, message_count=sum(recorded.values()),
+            topics={t: {"type": "x", "message_count": n} for t, n in recorded.items()})
+        health, problems = rig.assess()
+    finally:
+        rig.monitor = None
+        rig.close()
+    assert health["recorded"][topics.POSITION] == 6123
+    assert problems == [f"bag incomplete: {topics.POSITION} holds 6123 of 9000 published "
+                        "messages (2877 lost)"]
+    assert exit_code(recording_ok=True, node_codes={"plant": 0, "controller": 0},
+                     problems=problems) == EXIT_UNTRUSTWORTHY
+
+
 @pytest.mark.realtime
 def test_samples_missing_from_the_bag_exit_4_naming_topic_and_count(tmp_path, domain_id):
     proc = _start_rig(tmp_path, domain_id, duration=9.0, lockstep=False)
@@ -141,6 +171,7 @@ def test_a_complete_lockstep_run_exits_0_with_no_problem_and_every_count_complet
     assert code == 0 and m["problems"] == [] and lines == [], text[-3000:]
     health = m["health"]
     assert health["ticks"] == health["expected_ticks"] == 3000
+    assert sorted(health["published"]) == sorted(PUBLISHED_KEYS)
     for topic, n in health["published"].items():
         if topic != "/rollservo/eso_estimate":  # pid_ff has no observer
             assert n > 0
@@ -161,6 +192,7 @@ def test_a_stopped_recorder_pauses_a_lockstep_run_and_the_bag_loses_nothing(tmp_
     code, lines, text = _problems(proc, before)
     assert code == 0, text[-3000:]
     health = json.loads((tmp_path / "m.json").read_text())["health"]
+    assert sorted(health["published"]) == sorted(PUBLISHED_KEYS)
     for topic, n in health["published"].items():  # a resent sample and its repeated
         assert health["recorded"].get(topic, 0) >= n, topic  # answer are recorded twice
     assert health["ticks"] == 6000
@@ -171,7 +203,9 @@ def test_a_stopped_recorder_pauses_a_lockstep_run_and_the_bag_loses_nothing(tmp_
 def test_a_frozen_host_is_caught_up_without_fail_safe_or_stale_commands(tmp_path, domain_id):
     """Both nodes frozen for 120 ms (what a VM pause does): the plant catches the missed
     periods up paced by the controller's answers, so they see the commands they would have
-    seen on time — no fail-safe, no clock slip, no stale command from the freeze."""
+    seen on time — no fail-safe, no clock slip, no stale command from the freeze. (The
+    rule on a fake clock, tick by tick: tests/test_plant_node_clock.py; this checks it
+    holds with real processes frozen by the kernel.)"""
     proc = _start_rig(tmp_path, domain_id, duration=6.0, lockstep=False)
     before = _wait_ready(proc)
     nodes = [_child(proc.pid, "rollservo_plant"), _child(proc.pid, "rollservo_controller")]
@@ -209,8 +243,9 @@ def test_a_frozen_controller_is_caught_up_without_saturation_or_overshoot(tmp_pa
                                                                           domain_id):
     """The controller alone stopped for 100 ms (SIGSTOP: a host without real-time priority
     at its worst): the plant holds, plays the last packet and goes fail-safe; the resumed
-    controller steps through its backlog and re-engages bumplessly. Before, it answered the
-    backlog sample by sample and the valve went to -1 and +1 (-145 um from 37 um)."""
+    controller steps through its backlog and re-engages bumplessly (answering the backlog
+    sample by sample drove the valve to -1 and +1: -145 um from 37 um). The same fault,
+    seeded, offline and in lockstep: tests/test_stalls.py, tests/test_lockstep.py."""
     proc = _start_rig(tmp_path, domain_id, "--scenario", "load_noise", duration=6.0,
                       lockstep=False)
     before = _wait_ready(proc)
