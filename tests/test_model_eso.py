@@ -135,25 +135,28 @@ def test_reaching_gain_beyond_one_period_is_rejected():
         DiscreteNtsmcLaw(DiscreteNtsmcParams(reaching_gain_1_s=1500.0), eso.ad, eso.bd, T)
 
 
-def test_no_load_sine_tracks_within_one_percent():
-    """no_load_sine: 1 mm sine, k = 0, F_d = 75 kN cos t: max |x_d - x| after 2 s <= 1 % of
-    1 mm (measured 1.0 um, the TD-lag floor)."""
+def test_no_load_sine_tracks_to_a_few_nanometres():
+    """no_load_sine: 1 mm sine, k = 0, F_d = 75 kN cos t: max |x_d - x| after 2 s measured
+    5.76 nm (0.00058 %); bound 1.2x that."""
     m = compute_metrics(_closed_loop("no_load_sine", 8.0)[0])
     assert m["finite"]
-    assert m["max_abs_error_after_settle_m"] <= 0.01 * 1e-3
+    assert m["max_abs_error_after_settle_m"] <= 1.2 * 5.76e-9
 
 
-def test_loaded_sine_with_noise_tracks_within_two_percent():
+def test_loaded_sine_with_noise_meets_the_2_percent_target():
     """load_noise: 0.5 mm sine, k = 2.5e9, F_L = 2 MN, F_d = 11.94 kN cos 2 pi t, 1 um
-    noise (seed 3): max |x_d - x| after 2 s <= 2 % of 0.5 mm (measured 3.98 um)."""
+    noise drawn with seed 3 instead of the scenario's 1: max |x_d - x| after 2 s within the
+    accuracy target on load_noise (README "Honest result"), 2 % of 0.5 mm. Measured 1.03 um
+    (0.21 %); tests/test_guarded_figures.py bounds the scenario's own figure."""
     m = compute_metrics(_closed_loop("load_noise", 8.0, run={"seed": 3})[0])
     assert m["finite"]
     assert m["max_abs_error_after_settle_m"] <= 0.02 * 0.5e-3
 
 
 def test_step_settles_within_100_ms_without_overshoot():
-    """no_load_step (F_d = 75 kN cos t) with the 1 mm step at t = 0 from rest at 0: inside
-    the 2 % band from 100 ms on (measured 60 ms) and peak <= 1.05 mm (measured 1.0000003 mm).
+    """no_load_step (F_d = 75 kN cos t) with the 1 mm step at t = 0 from rest at 0, against
+    the accuracy targets (README "Honest result"): inside the 2 % band from 100 ms on
+    (measured 59 ms) and peak <= 1.05 mm (measured 1.0000004 mm).
     (compute_metrics takes the start of a step from x_d[0], already 1 mm at t = 0, hence
     computed here.)"""
     ts = _closed_loop("no_load_step", 0.3,
@@ -168,7 +171,8 @@ def test_step_settles_within_100_ms_without_overshoot():
 
 def test_no_load_sine_robust_to_plant_parameter_errors():
     """Observer and law use the nominal no_load_sine plant; the rigs have m, beta_e +/-30 %,
-    p_s +/-10 % (measured 1.0 um on every rig; bound 1 % of 1 mm)."""
+    p_s +/-10 %: max |x_d - x| after 2 s measured 1.86 nm (m + 30 %) and 9.12 nm (m - 30 %);
+    bound 1.2x the worst."""
     nominal = load_scenario("no_load_sine").plant
     changes = [dict(mass_kg=1950.0, bulk_modulus_pa=4.9e8, supply_pressure_pa=3.42e7),
                dict(mass_kg=1050.0, bulk_modulus_pa=9.1e8, supply_pressure_pa=4.18e7),
@@ -180,7 +184,7 @@ def test_no_load_sine_robust_to_plant_parameter_errors():
     for ts in runs:
         m = compute_metrics(ts)
         assert m["finite"]
-        assert m["max_abs_error_after_settle_m"] <= 0.01 * 1e-3
+        assert m["max_abs_error_after_settle_m"] <= 1.2 * 9.12e-9
 
 
 # ----------------------------------------------------------------------------------------

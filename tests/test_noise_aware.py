@@ -118,9 +118,12 @@ def test_ntsmc_adrc_leads_its_reference_by_the_td_lag_and_the_baselines_do_not()
         assert make_controller(name, cfg, T).reference_lead_s == 0.0
 
 
-def test_no_load_sine_is_tracked_without_the_td_lag_floor():
+def test_no_load_sine_meets_the_0_01_percent_target_without_the_td_lag_floor():
+    """The accuracy target on no_load_sine (README "Honest result"): max |e| after settle
+    <= 0.01 % of the amplitude, a tenth of the floor the TD's 1 ms lag leaves without the
+    reference lead (0.1 %). Measured 0.00058 %; tests/test_guarded_figures.py bounds the
+    figure itself."""
     scenario = load_scenario("no_load_sine")
-    # measured 0.00058 % (it was 0.0999 %: the TD's 1 ms lag); the issue asks <= 0.01 %
     assert _error(scenario, "ntsmc_adrc") <= 1e-4 * scenario.reference.amplitude_m
 
 

@@ -68,7 +68,10 @@ def test_ntsmc_adrc_beats_ntsmc_on_max_error_after_settle(no_load_sine):
             < no_load_sine["ntsmc"]["max_abs_error_after_settle_m"])
 
 
-def test_ntsmc_adrc_max_error_after_settle_is_within_3_percent(no_load_sine):
+def test_ntsmc_adrc_meets_the_papers_3_percent_on_no_load_sine(no_load_sine):
+    """The paper's claim (Fig. 7): NTSMC-ADRC's max tracking error below 0.03 of the sine's
+    amplitude. Measured 0.00058 % (5.76 nm of 1 mm); tests/test_guarded_figures.py bounds
+    the figure itself."""
     m = no_load_sine["ntsmc_adrc"]
     assert m["max_abs_error_after_settle_m"] <= 0.03 * m["amplitude_m"]
 

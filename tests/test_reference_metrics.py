@@ -1,28 +1,45 @@
 """Every shipped scenario x controller offline, against stored metrics: a change that
 only reorganises the closed loop (speed, layering) must leave every figure equal to
-1e-9 relative; one that means to change results re-stores them with
-`tools/reference_metrics.py` and says so."""
+1e-9 relative (`rollservo_sim.regression.agree`); one that means to change results
+re-stores them with `tools/reference_metrics.py` and says so."""
 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
 
-from rollservo_sim.regression import cases, run_case
+from rollservo_sim.regression import agree, cases, run_case, stored
 
 PATH = Path(__file__).resolve().parent / "data" / "reference_metrics.json"
 STORED = json.loads(PATH.read_text(encoding="utf-8"))
-ABSOLUTE = {"overshoot": 1e-14}
-"""An overshoot of a few 1e-7 of the step is (x - target) / h of positions equal to 10
-digits: its last bits are the positions' (one ulp of a 1 mm position is 2e-16 of h), and
-they differ by 2e-9 relative between this machine and the one that stored them (other
-figures by 1e-11)."""
 
 
 def test_the_stored_reference_covers_every_scenario_and_controller():
     assert sorted(STORED) == sorted(f"{s}/{c}" for s, c in cases())
+
+
+@pytest.mark.parametrize("value, kept", [(math.nan, None), (math.inf, "inf"),
+                                         (-math.inf, "-inf"), (1.5, 1.5)])
+def test_nan_is_stored_as_none_and_inf_as_a_string(value, kept):
+    assert json.loads(json.dumps(stored(value))) == kept
+
+
+@pytest.mark.parametrize("key, a, b, same", [
+    ("rms_error_m", 1.0, 1.0 + 1e-10, True),
+    ("rms_error_m", 1.0, 1.0 + 1e-8, False),
+    ("overshoot", 3e-7, 3e-7 + 1e-15, True),
+    ("settle_time_s", None, None, True),
+    ("settle_time_s", None, 0.05, False),
+    ("max_abs_error_m", "inf", "inf", True),
+    ("max_abs_error_m", "inf", "-inf", False),
+    ("max_abs_error_m", "inf", None, False),
+    ("max_abs_error_m", "inf", 1e300, False),
+])
+def test_figures_agree_to_1e_9_and_nan_and_inf_only_with_themselves(key, a, b, same):
+    assert agree(key, a, b) is same and agree(key, b, a) is same
 
 
 @pytest.mark.parametrize("scenario, controller", cases())
@@ -31,7 +48,4 @@ def test_offline_metrics_equal_the_stored_ones(scenario, controller):
     want = STORED[f"{scenario}/{controller}"]
     assert sorted(got) == sorted(want)
     for key, value in want.items():
-        if value is None:
-            assert got[key] is None, key
-        else:
-            assert got[key] == pytest.approx(value, rel=1e-9, abs=ABSOLUTE.get(key, 1e-18)), key
+        assert agree(key, got[key], value), (key, got[key], value)
