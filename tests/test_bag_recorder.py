@@ -169,40 +169,82 @@ def test_records_every_message_of_1khz_stream_and_late_topic(tmp_path, domain_id
     assert positions == [float(i) for i in range(3000)]
 
 
-def test_records_graph_type_hash_qos_and_send_time(tmp_path, domain_id, procs):
+def record_stream(procs, tmp_path: Path, domain: int, rate: float, duration: float
+                  ) -> tuple[Path, dict]:
+    """Record the publisher's stream, stop the recorder with SIGINT: (bag, sent counts)."""
     bag = tmp_path / "bag"
-    rec = start_recorder(procs, bag, domain_id)
+    rec = start_recorder(procs, bag, domain)
     rec.wait_line(lambda s: s.startswith("READY"))
-    sent_counts(start_publisher(procs, tmp_path, domain_id, 200, 0.5))
+    sent = sent_counts(start_publisher(procs, tmp_path, domain, rate, duration))
     rec.popen.send_signal(signal.SIGINT)
     assert rec.finish()[0] == 0
+    return bag, sent
+
+
+def test_records_graph_type_hash_qos_and_send_time(tmp_path, domain_id, procs):
+    bag, sent = record_stream(procs, tmp_path, domain_id, 200, 0.5)
     info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     topic = next(t["topic_metadata"] for t in info["topics_with_message_count"]
                  if t["topic_metadata"]["name"] == "/joint_states")
     assert topic["type_description_hash"] == type_description_hash("sensor_msgs/msg/JointState")
     assert topic["offered_qos_profiles"][0]["reliability"] == "reliable"
-    messages = list(BagReader(bag).messages(["/joint_states"]))
-    assert all(0 < m.log_time_ns - m.publish_time_ns < 1_000_000_000 for m in messages)
+    reader = BagReader(bag)
+    messages = list(reader.messages(["/joint_states"]))
+    assert len(messages) == sent["/joint_states"] == 100
+    # the send time: after the publisher stamped the message, before the recorder got it
+    stamps = [(h := reader.deserialize(m).header.stamp).sec * 10**9 + h.nanosec
+              for m in messages]
+    assert all(s <= m.publish_time_ns < m.log_time_ns for s, m in zip(stamps, messages))
     assert [m.sequence for m in messages] == list(range(1, len(messages) + 1))
 
 
-def test_kill_9_leaves_bag_readable_to_within_1s(tmp_path, domain_id, procs):
+@pytest.mark.realtime
+def test_a_message_is_recorded_within_1_s_of_its_send_time(tmp_path, domain_id, procs):
+    """Measured here: 1.8 ms at most."""
+    bag, sent = record_stream(procs, tmp_path, domain_id, 200, 0.5)
+    messages = list(BagReader(bag).messages(["/joint_states"]))
+    assert len(messages) == sent["/joint_states"] == 100
+    latency_ns = [m.log_time_ns - m.publish_time_ns for m in messages]
+    print(f"send to record: at most {max(latency_ns) / 1e6:.2f} ms")
+    assert max(latency_ns) < 1_000_000_000
+
+
+def kill_9_mid_stream(procs, tmp_path: Path, domain: int) -> tuple[Path, int]:
+    """Kill -9 the recorder 2 s into a 4 s 1 kHz stream: (bag, time of the kill, ns)."""
     bag = tmp_path / "bag"
-    rec = start_recorder(procs, bag, domain_id)
+    rec = start_recorder(procs, bag, domain)
     rec.wait_line(lambda s: s.startswith("READY"))
-    pub = start_publisher(procs, tmp_path, domain_id, 1000, 4.0)
+    pub = start_publisher(procs, tmp_path, domain, 1000, 4.0)
     pub.wait_line(lambda s: json.loads(s).get("progress", 0) >= 2000)
     kill_ns = time.time_ns()
     rec.popen.kill()
     rec.finish()
     pub.kill()
+    return bag, kill_ns
+
+
+def test_kill_9_leaves_bag_readable_with_every_message_up_to_its_last(tmp_path, domain_id,
+                                                                     procs):
+    bag, _ = kill_9_mid_stream(procs, tmp_path, domain_id)
     with pytest.warns(BagTruncatedWarning):
         reader = BagReader(bag)
     messages = list(reader.messages(["/joint_states"]))
     positions = [reader.deserialize(m).position[0] for m in messages]
-    assert positions == [float(i) for i in range(len(positions))]
-    assert kill_ns - messages[-1].log_time_ns < 1_000_000_000
+    assert positions and positions == [float(i) for i in range(len(positions))]
     assert reader.metadata["message_count"] <= reader.message_count
+
+
+@pytest.mark.realtime
+@pytest.mark.filterwarnings("ignore::rollservo_msgs_util.bag.BagTruncatedWarning")
+def test_kill_9_loses_at_most_the_last_second_of_messages(tmp_path, domain_id, procs):
+    """What the recorder had not flushed (every 0.5 s) is lost: here the last readable
+    message was received 484 ms before the kill."""
+    bag, kill_ns = kill_9_mid_stream(procs, tmp_path, domain_id)
+    messages = list(BagReader(bag).messages(["/joint_states"]))
+    assert messages
+    print(f"kill -9: last recorded message {(kill_ns - messages[-1].log_time_ns) / 1e6:.0f} "
+          f"ms before the kill")
+    assert kill_ns - messages[-1].log_time_ns < 1_000_000_000
 
 
 def test_sigterm_finalises_and_exclude_skips_topics(tmp_path, domain_id, procs):

@@ -25,6 +25,9 @@ from ros_helpers import RawSubscriber
 T0 = 1_700_000_000_000_000_000  # ns
 N = 1500
 PERIOD_NS = 1_000_000  # 1 kHz
+CLOCK_TICKS = (N - 1) * PERIOD_NS // 10_000_000 + 1
+"""/clock ticks of a replay at rate 1 (100 Hz of wall time) by the time its last message is
+due: 150."""
 
 def payload(i: int) -> bytes:
     return b"\x00\x01\x00\x00" + struct.pack("<d", i * 0.001)
@@ -94,18 +97,34 @@ def test_topics_option_replays_only_selected(bag, domain_id, subscriber_factory)
     assert proc.stdout.strip() == f"REPLAYED {N // 10} messages from {bag}"
 
 
-def test_clock_follows_bag_time(bag, domain_id, subscriber_factory):
-    sub = subscriber_factory(domain_id, {"/a": Float64, "/clock": Clock})
-    proc = replay(bag, domain_id, "--clock", "--topics", "/a")
+def replayed_clock_ns(bag: Path, domain: int, subscriber_factory) -> list[int]:
+    """/clock stamps (ns) of a replay of /a with ``--clock``: each tick carries the bag
+    time at which it went out."""
+    sub = subscriber_factory(domain, {"/a": Float64, "/clock": Clock})
+    proc = replay(bag, domain, "--clock", "--topics", "/a")
     assert proc.returncode == 0, proc.stderr
     sub.wait_count("/a", N)
+    sub.wait_count("/clock", CLOCK_TICKS)
     from rclpy.serialization import deserialize_message
 
     clocks = [deserialize_message(d, Clock).clock for d, _ in sub.got["/clock"]]
-    stamps = [c.sec * 10**9 + c.nanosec for c in clocks]
-    assert stamps == sorted(stamps)
-    assert T0 <= stamps[0] and stamps[-1] <= T0 + N * PERIOD_NS
-    assert len(stamps) == pytest.approx(100 * N * PERIOD_NS / 1e9, rel=0.2)  # 100 Hz
+    return [c.sec * 10**9 + c.nanosec for c in clocks]
+
+
+def test_clock_follows_bag_time(bag, domain_id, subscriber_factory):
+    stamps = replayed_clock_ns(bag, domain_id, subscriber_factory)
+    assert stamps == sorted(stamps) and T0 <= stamps[0]
+    assert len(stamps) >= CLOCK_TICKS  # every tick until the last message is due
+
+
+@pytest.mark.realtime
+def test_clock_ticks_at_100_hz_within_the_bags_time(bag, domain_id, subscriber_factory):
+    """Both need the replay on time: a tick the host held back past the last message's
+    time carries that later time, and a late replay ticks longer. Measured here: 150
+    ticks, the last at 1.490 s of bag time."""
+    stamps = replayed_clock_ns(bag, domain_id, subscriber_factory)
+    assert stamps[-1] <= T0 + N * PERIOD_NS
+    assert len(stamps) == pytest.approx(100 * N * PERIOD_NS / 1e9, rel=0.2)
 
 
 def test_missing_topic_is_one_line_error(bag, domain_id):

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
+import os
 import subprocess
 import sys
 import time
@@ -27,6 +27,7 @@ from rosbags.highlevel import AnyReader
 from rollservo_msgs_util import topics
 from rollservo_msgs_util.bag import BagReader, BagTruncatedWarning
 from rollservo_msgs_util.health import EXIT_RECORDING_FAILED
+from rollservo_msgs_util.lifeline import COMMAND_TOKEN_ENV
 from rollservo_msgs_util.rig import Rig
 from rollservo_msgs_util.report import build_report
 from conftest import reserve_domain
@@ -34,6 +35,8 @@ from ros_helpers import RawSubscriber
 
 ROOT = Path(__file__).resolve().parents[1]
 DURATION_S = 5.0
+RUN_TOKEN = "0123456789abcdef"
+"""The command token of the rigs `_run_rig` starts (`rollservo_msgs_util.lifeline`)."""
 RIG_TOPICS = (topics.POSITION, topics.TRUTH, topics.REFERENCE, topics.COMMAND,
               topics.ESTIMATE)
 
@@ -42,7 +45,8 @@ def _run_rig(tmp: Path, domain: int, *extra: str, duration: float = DURATION_S):
     return subprocess.run(
         [sys.executable, str(ROOT / "run_rig.py"), "--lockstep", "--duration", str(duration),
          "--domain-id", str(domain), "--log-dir", str(tmp / "logs"), *extra],
-        capture_output=True, text=True, timeout=300, cwd=tmp)
+        capture_output=True, text=True, timeout=300, cwd=tmp,
+        env={**os.environ, COMMAND_TOKEN_ENV: RUN_TOKEN})
 
 
 @pytest.fixture(scope="module")
@@ -167,8 +171,10 @@ def test_a_report_in_windows_of_500_samples_equals_the_one_of_the_whole_bag(run,
     windows = build_report(bag, keep_series=True)
     assert windows.metrics == whole.metrics
     assert windows.gaps == whole.gaps and windows.loss == whole.loss
+    assert windows.loss.keys() == set(RIG_TOPICS)
     assert all(c["late"] == 0 for c in windows.loss.values())
     assert windows.series.columns.keys() == whole.series.columns.keys()
+    assert whole.series.columns and len(whole.series) == whole.gaps["samples_aligned"] > 0
     assert all(np.array_equal(windows.series[c], whole.series[c])
                for c in whole.series.columns)
     for name in ("periods", "round_trip_publish", "round_trip_log"):
@@ -199,34 +205,46 @@ def test_bag_reads_with_mcap_reader_summary_schemas_and_channel_qos(run):
         assert n == summary.statistics.channel_message_counts[channels[topics.POSITION].id]
 
 
-@pytest.mark.realtime
-def test_replay_delivers_recorded_positions_at_recorded_rate_with_identical_bytes(
-        run, domain_id):
-    """The lockstep bag's time line is simulated time: replayed at 1 kHz of wall time."""
-    bag, _, _ = run
-    recorded = list(BagReader(bag).messages([topics.POSITION]))
-    rec_hz = (len(recorded) - 1) / ((recorded[-1].log_time_ns - recorded[0].log_time_ns) / 1e9)
-    sub = RawSubscriber(domain_id, {topics.POSITION: topics.TYPES[topics.POSITION]})
+def _replay_positions(bag: Path, domain: int, *extra: str) -> list[tuple[bytes, int]]:
+    """The position messages a replay of `bag` delivered: (bytes, rmw receive time ns)."""
+    recorded = BagReader(bag).topics[topics.POSITION].message_count
+    sub = RawSubscriber(domain, {topics.POSITION: topics.TYPES[topics.POSITION]})
     try:
         proc = subprocess.run(
             [sys.executable, "-m", "rollservo_msgs_util", "replay", str(bag), "--domain-id",
-             str(domain_id), "--wait-for-subscribers", "--topics", topics.POSITION],
+             str(domain), "--wait-for-subscribers", "--topics", topics.POSITION, *extra],
             capture_output=True, text=True, timeout=120)
         assert proc.returncode == 0, proc.stderr
-        deadline = time.monotonic() + 10.0
-        while len(sub.got[topics.POSITION]) < len(recorded) and time.monotonic() < deadline:
-            time.sleep(0.01)  # waiting on data: the Python executor may lag DDS
+        sub.wait_count(topics.POSITION, recorded)  # the Python executor may lag DDS
     finally:
         sub.close()
-    got = sub.got[topics.POSITION]
-    assert [d for d, _ in got] == [m.data for m in recorded]
-    times = [t for _, t in got]
+    return sub.got[topics.POSITION]
+
+
+def test_replay_delivers_recorded_positions_with_identical_bytes(run, domain_id):
+    """At 5x speed, its publisher's history holding the whole bag: nothing to lose."""
+    bag, _, _ = run
+    recorded = [m.data for m in BagReader(bag).messages([topics.POSITION])]
+    got = _replay_positions(bag, domain_id, "--rate", "5", "--queue-depth", "10000")
+    assert len(recorded) >= DURATION_S / 1e-3
+    assert [d for d, _ in got] == recorded
+
+
+@pytest.mark.realtime
+def test_replay_delivers_recorded_positions_at_recorded_rate(run, domain_id):
+    """The lockstep bag's time line is simulated time: replayed at 1 kHz of wall time."""
+    bag, _, _ = run
+    recorded = [m.log_time_ns for m in BagReader(bag).messages([topics.POSITION])]
+    rec_hz = (len(recorded) - 1) / ((recorded[-1] - recorded[0]) / 1e9)
+    times = [t for _, t in _replay_positions(bag, domain_id)]
     got_hz = (len(times) - 1) / ((times[-1] - times[0]) / 1e9)
     print(f"recorded {rec_hz:.1f} Hz, replayed {got_hz:.1f} Hz, {len(times)} messages")
     assert got_hz == pytest.approx(rec_hz, rel=0.1)
 
 
-def test_report_metrics_match_what_run_rig_printed_within_1_percent(run, tmp_path):
+def test_report_metrics_are_the_ones_run_rig_wrote_and_its_table_the_one_run_rig_printed(
+        run, tmp_path):
+    """Both are `build_report` of the same bag, written by `write_metrics_json`: equal."""
     bag, live, proc = run
     out = subprocess.run(
         [sys.executable, "-m", "rollservo_msgs_util", "report", str(bag), "--plots",
@@ -234,17 +252,10 @@ def test_report_metrics_match_what_run_rig_printed_within_1_percent(run, tmp_pat
         capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     rep = json.loads((tmp_path / "report.json").read_text())
-    compared = 0
-    for key, value in live.items():
-        if key in ("health", "problems"):  # what run_rig.py adds: the run's counters
-            continue
-        if isinstance(value, float) and math.isfinite(value):
-            assert rep[key] == pytest.approx(value, rel=0.01, abs=1e-12), key
-            compared += 1
-        else:
-            assert rep[key] == value, key
-    assert compared >= 8
-    assert live["samples"] == rep["samples"] >= 0.99 * DURATION_S / 1e-3
+    run_counters = ("health", "problems")  # what run_rig.py adds to the report's metrics
+    assert rep == {k: v for k, v in live.items() if k not in run_counters}
+    assert sum(isinstance(v, float) for v in rep.values()) >= 8
+    assert rep["samples"] >= 0.99 * DURATION_S / 1e-3
     assert "disturbance_estimate_rms_error" in rep  # ntsmc_adrc has an ESO
     # the printed table (stdout of run_rig.py) is the same table the report prints
     table = proc.stdout.splitlines()[:2]
@@ -287,12 +298,12 @@ def test_kill_9_of_the_recorder_leaves_bag_readable_to_within_1s_and_rig_runs_on
     print(f"kill -9: last recorded message {gap_s * 1e3:.0f} ms before the kill, "
           f"{len(messages)} messages readable")
     assert gap_s <= 1.0
+    assert len(messages) >= 50
     assert all(reader.deserialize(m) is not None for m in messages[-50:])
 
 
 @pytest.mark.realtime
-def test_real_time_stamps_are_wall_time_of_tick_0_plus_k_periods_and_frame_ids_hold_no_counter(
-        tmp_path, domain_id):
+def test_real_time_stamps_are_wall_time_of_tick_0_plus_k_periods(tmp_path, domain_id):
     from rclpy.serialization import deserialize_message
 
     bag = tmp_path / "bag"
@@ -323,12 +334,22 @@ def test_real_time_stamps_are_wall_time_of_tick_0_plus_k_periods_and_frame_ids_h
         # on the bag's time line: received a fraction of a period after its stamp
         late_ms = (np.array([m.log_time_ns for m in messages]) - stamps) / 1e6
         assert 0.0 < np.median(late_ms) < 5.0, (topic, np.median(late_ms))
-        frame_ids = {h.frame_id for h in headers}
-        assert frame_ids == ({rig.env["ROLLSERVO_COMMAND_TOKEN"]} if topic == topics.COMMAND
-                             else {""}), (topic, list(frame_ids)[:3])
     report = build_report(bag, keep_series=True)
     assert len(report.series) == answered[topics.REFERENCE] and report.series.t[0] == 0.0
+    assert report.loss.keys() == set(RIG_TOPICS)
     assert all(c["lost"] == 0 for c in report.loss.values()), report.loss
+
+
+def test_frame_ids_hold_no_counter_only_the_valve_commands_carry_the_run_token(run):
+    from rclpy.serialization import deserialize_message
+
+    bag, _, _ = run
+    reader = BagReader(bag)
+    for topic in RIG_TOPICS:
+        frame_ids = {deserialize_message(m.data, topics.TYPES[topic]).header.frame_id
+                     for m in reader.messages([topic])}
+        assert frame_ids == ({RUN_TOKEN} if topic == topics.COMMAND else {""}), \
+            (topic, sorted(frame_ids)[:3])
 
 
 def test_unwritable_bag_dir_refuses_to_start_the_rig_with_one_error_line(tmp_path, domain_id):

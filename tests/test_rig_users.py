@@ -4,7 +4,8 @@ a rogue valve-command publisher.
 Each test runs the real processes on its own reserved domain; outside clients are separate
 rclpy processes (the real ros2cli is not installable here). The rigs run in lockstep
 (simulated time), so what a user does is judged against the offline run bit for bit; the
-watchdog and setpoint-flood tests, which need the wall clock, are marked ``realtime``.
+tests that need the wall clock (how soon a killed launcher's rig is gone, the watchdog, the
+setpoint flood) are marked ``realtime``.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from rollservo_msgs_util.bag.reader import BagReader
 from rollservo_msgs_util.report import fail_safe_onsets, plant_statuses
 from rollservo_msgs_util.rig import Rig
 from rollservo_msgs_util.series import decode_joint_states
+from conftest import reserve_domain
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -84,21 +86,42 @@ def _bag_dir(tmp: Path) -> Path:
     return bag
 
 
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGHUP])
-def test_no_rig_process_outlives_a_killed_or_hung_up_launcher(tmp_path, domain_id, sig):
-    proc = _start_and_wait_ready(tmp_path, domain_id)
-    rig = _descendants(proc.pid)
+@pytest.fixture(scope="module", params=[signal.SIGKILL, signal.SIGHUP], ids=lambda s: s.name)
+def killed_launcher(request, tmp_path_factory):
+    """run_rig.py killed (or hung up) 1 s into its run, its rig waited for (at most 30 s),
+    then the launcher: (the rig's pids, those still running then, s from the signal until
+    none ran, bag dir)."""
+    tmp = tmp_path_factory.mktemp("killed_launcher")
+    with reserve_domain() as domain:
+        proc = _start_and_wait_ready(tmp, domain)
+        rig = _descendants(proc.pid)
+        time.sleep(1.0)  # mid-run
+        os.kill(proc.pid, request.param)
+        t0 = time.monotonic()
+        while _alive(rig) and time.monotonic() < t0 + 30.0:
+            time.sleep(0.01)
+        gone_after_s, running = time.monotonic() - t0, _alive(rig)
+        proc.wait(timeout=30)
+        return rig, running, gone_after_s, _bag_dir(tmp)
+
+
+def test_no_rig_process_outlives_a_killed_or_hung_up_launcher(killed_launcher):
+    rig, running, _, bag = killed_launcher
     assert len(rig) >= 3, rig  # recorder, plant, controller
-    time.sleep(1.0)  # mid-run
-    os.kill(proc.pid, sig)
-    t0 = time.monotonic()
-    proc.wait(timeout=30)
-    time.sleep(max(0.0, 2.0 - (time.monotonic() - t0)))
-    assert _alive(rig) == [], _alive(rig)
+    assert running == [], running
     # the recorder closed the bag on the way out: it reads to the end
-    reader = BagReader(_bag_dir(tmp_path))
+    reader = BagReader(bag)
     assert not reader.truncated
     assert sum(1 for _ in reader.messages([topics.POSITION])) > 100
+
+
+@pytest.mark.realtime
+def test_the_rig_of_a_killed_or_hung_up_launcher_is_gone_within_2_s(killed_launcher):
+    """Measured here: 0.7 s after SIGKILL, 0.9-1.1 s after SIGHUP (the launcher itself,
+    stopping the run in order and reporting it, exits after 1.8-2.3 s)."""
+    _, running, gone_after_s, _ = killed_launcher
+    print(f"every rig process gone {gone_after_s:.2f} s after the signal")
+    assert gone_after_s <= 2.0, running
 
 
 def test_a_closed_terminal_stops_the_run_loudly_not_silently(tmp_path, domain_id):
@@ -275,21 +298,17 @@ def test_a_setpoint_flood_is_rate_limited_and_keeps_the_valve_in_band(realtime_r
     received = int(ctrl["accepted_setpoints"]) + int(ctrl["rejected_setpoints"])
     assert int(ctrl["rejected_setpoints_too_frequent"]) == received - int(
         ctrl["accepted_setpoints"]) > 1000, ctrl
-    # (whether the loop keeps its 1 kHz beside a 5-7 kHz flood is measured, not asserted:
-    # on this host it does not always — README "Safety envelope")
-    # each accepted change is ramped at max_speed_m_s (0.02 m/s): the valve stays within
-    # what that speed needs (K_v = 25.67 mm/s per unit command) plus the loop's margin,
-    # wherever the loop ran on time. A host stall of the controller alone (5-15 ms, a few
-    # a minute on this VM) during a ramp leaves the plant holding a ramp command: offline,
-    # 10 ms of it overshoot to 0.97 and 15 ms saturate, whatever the setpoints (without
-    # stalls: 0.83), so the ticks within 50 ms after a stale one are judged apart
-    u, age = np.abs(_applied_command(rig)), _truth(rig, "command_age_periods")
-    after_stale = np.convolve(age > 0, np.ones(50), mode="full")[:len(age)] > 0
-    print(f"valve: max |u| {u.max():.3f}, {u[~after_stale].max():.3f} on time "
-          f"({after_stale.sum()} of {len(u)} ticks within 50 ms after a stale one)")
-    assert after_stale.sum() < 0.5 * len(u)  # 201-356 of 8000 here; 2176 on a host
-    # the hypervisor was taking CPU from (the band on time was 0.834 there too)
-    assert np.max(u[~after_stale]) <= 0.02 / 0.02567 + 0.15
+    # (what the flood costs the loop, stale commands and missed samples, is measured, not
+    # asserted: README "Safety envelope")
+    # each accepted change is ramped at max_speed_m_s (0.02 m/s): on every tick the valve
+    # stays within what that speed needs (K_v = 25.67 mm/s per unit command) plus the
+    # loop's margin; measured here, 5 runs: max |u| 0.834-0.838 over all 8000 ticks (0-9
+    # stale commands). A stall of the controller alone during a ramp leaves the plant
+    # holding a ramp command (offline: 10 ms of it overshoot to 0.97, 15 ms saturate).
+    u = np.abs(_applied_command(rig))
+    print(f"valve: max |u| {u.max():.3f} over {len(u)} ticks")
+    assert len(u) >= 0.99 * DURATION_S / 1e-3, len(u)  # the plant recorded every tick
+    assert np.max(u) <= 0.02 / 0.02567 + 0.15
 
 
 def _plant_diag_when(r: Rig, predicate, timeout_s: float = 20.0) -> dict[str, str]:
