@@ -26,6 +26,19 @@ def test_a_freeze_or_a_latency_burst_recovers_without_saturation_or_overshoot(sc
         assert cell.recovers, cell
 
 
+@pytest.mark.parametrize("controller, bound_m", [
+    ("ntsmc_adrc", 0.01e-6), ("pid_ff", 0.1e-6), ("ladrc", 0.01e-6), ("ntsmc", 0.35e-6)])
+def test_a_freeze_the_packet_covers_costs_next_to_nothing(controller, bound_m):
+    """1 and 10 ms: the plant plays the controller's own plan, and the controller answers on
+    without re-engaging. Measured added error: ntsmc_adrc and ladrc 0.000 um, pid_ff
+    0.003 / 0.062 um, ntsmc 0.25 / 0.29 um (its observer, not the re-engagement);
+    re-engaging after them cost pid_ff 0.82 um and ladrc 0.29 um."""
+    s = load_scenario("no_load_sine")
+    for seconds in (0.001, 0.010):
+        cell = stall_cell(s, controller, Stall(seconds))
+        assert cell.added_error_m <= bound_m, (seconds, cell)
+
+
 @pytest.mark.parametrize("horizon, failing", [(0, 18), (20, 1)])
 def test_the_packet_horizon_is_the_one_measured_best(horizon, failing):
     # docs/stall_matrix.md with command_packet_periods = 10 (the default): no cell of the

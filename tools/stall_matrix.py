@@ -23,9 +23,11 @@ HEADER = f"""# Stall matrix (offline)
 
 Written by `python tools/stall_matrix.py` (`rollservo_sim.stalls`): one fault at
 t = {STALL_AT_S:g} s per run, against the same run without it. A *freeze* is the controller
-answering nothing for that long (the plant holds its last command, then de-energises the
-valve after `command_timeout_periods`), then catching up (`ControllerLoop.catch_up`). A
-*burst* is every answer arriving k periods late for 200 ms.
+answering nothing for that long (the plant plays the packet of predicted commands that
+came with the last answer, then holds its last entry, then de-energises the valve after
+`command_timeout_periods`), then catching up (`ControllerLoop.catch_up`: re-engaged
+bumplessly if the freeze outlasted the packet). A *burst* is every answer arriving k
+periods late for 200 ms.
 
 Columns: the error x_d - x at the first sample after the fault (um), the overshoot (the
 largest error of the other sign within 0.5 s, um), max |u| applied in the 0.3 s after it,

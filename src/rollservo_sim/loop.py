@@ -374,7 +374,8 @@ class ControllerLoop:
             self.ctrl.step(0.0, 1e-4, applied)
         self.coast(1e-4)
         self.packet(0)
-        self.catch_up([(1, 1e-4, 0.0, 1e-4), (2, 1e-4, 0.0, 1e-4)])
+        # a backlog longer than the packet: observed, then re-engaged
+        self.catch_up([(j, 1e-4, 0.0, 1e-4) for j in range(1, self.horizon + 3)])
         self.reset(1e-4)
         self.ctrl.step(1e-4, 1e-4)
         self.reset()
@@ -441,9 +442,13 @@ class ControllerLoop:
         TD and the observer take each sample with the command the plant applied, the
         command held after sample j is the one the plant reports it applied over the
         period that sample j's answer would have acted in (`observe_row`), and
-        `observed(k, aim)` is called after each (to log it). Then the controller
-        re-engages bumplessly (`engage_row`: the reference it tracks restarts at the
-        estimated state and rejoins the real one smoothly) and answers the newest sample.
+        `observed(k, aim)` is called after each (to log it). Then, if the backlog outlasted
+        the packet the plant played meanwhile (more than ``command_packet_periods``
+        samples), the controller re-engages bumplessly (`engage_row`: the reference it
+        tracks restarts at the estimated state and rejoins the real one smoothly); within
+        the packet the plant followed the controller's own plan, and re-engaging would
+        only drop the reference's lead over the position (a 1 ms freeze cost pid_ff
+        0.82 um on no_load_sine that way). It answers the newest sample.
         An answer to an older sample would act at the plant after its time, with the
         error it had then: answering the whole backlog drove the valve to -1 and then +1
         after a 100 ms freeze on the rig (a 145 um overshoot from a 37 um error)."""
@@ -461,7 +466,8 @@ class ControllerLoop:
             if observed is not None:
                 observed(j, aim)
         j, y, applied, aim = backlog[-1]
-        engage_batch(self.ctrl.kernel, as_batch(y, self.ctrl.u.shape[0]))
+        if n - 1 > self.horizon:
+            engage_batch(self.ctrl.kernel, as_batch(y, self.ctrl.u.shape[0]))
         return self._sent_answer(j, self.ctrl.step(y, aim, applied), applied)
 
     def packet(self, k: int, aim: float | None = None) -> np.ndarray | None:

@@ -165,8 +165,8 @@ def _log_controller(ctrl, log, i, k, has_estimate):
 @numba.njit(cache=True, inline="always")
 def _catch_up(ctrl, rigs, log, i, k, y, aim, has_estimate):
     """`ControllerLoop.catch_up` of rig `i` at sample k, the first after a freeze: the
-    held samples from ``freeze_start`` through ``observe_row``, then `engage_row` and the
-    answer to sample k (the caller keeps it)."""
+    held samples from ``freeze_start`` through ``observe_row``, then `engage_row` if they
+    outlasted the packet horizon, and the answer to sample k (the caller keeps it)."""
     d = rigs.command_delay
     for m in range(rigs.freeze_start[i], k):
         nxt = m + 1 + d
@@ -174,8 +174,9 @@ def _catch_up(ctrl, rigs, log, i, k, y, aim, has_estimate):
         observe_row(ctrl, i, log.y[i, m], log.aim[m], log.truth[i, COMMAND_ROW, m],
                     nxt_input)
         _log_controller(ctrl, log, i, m, has_estimate)
+    if k - rigs.freeze_start[i] > rigs.horizon:  # longer than the packet played meanwhile
+        engage_row(ctrl, i, y)
     rigs.freeze_start[i] = -1
-    engage_row(ctrl, i, y)
     controller_row(ctrl, i, y, aim, rigs.command[i], True)
 
 
