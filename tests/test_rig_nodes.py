@@ -174,17 +174,21 @@ def test_an_outside_client_gets_the_samples_of_the_wall_clock_loop(rig, tmp_path
 
 def test_a_live_controller_switch_is_bumpless_and_the_bag_names_both(rig):
     """pid_ff -> ntsmc_adrc mid-run (``ros2 param set /rollservo_controller controller``):
-    the new controller starts from the measured position, the report splits the run at the
-    new run info (measured: max |e| after the switch 1.43 um while the new observer
-    settles, where ntsmc_adrc alone has 0.006 um; the bound is 20 um, 2 % of the
-    amplitude). When the switch lands depends on the
-    wall clock (the tick is seen on 1 Hz diagnostics; a fresh-clone CI run switched at
-    3.9 s), what follows it does not: 6 s leave at least a second after it."""
+    the new controller starts from the measured position and the report splits the run at
+    the new run info. Simulated time is paused for the switch (the lockstep plant stopped
+    with SIGSTOP once past 2.5 s), so it lands at the next sample wherever the host is.
+    Measured: max |e| after the switch 1.04-1.43 um while the new observer settles, for
+    switches between 2.5 and 3.9 s (ntsmc_adrc alone: 0.006 um); the bound is 2 um."""
     duration = 6.0
     r = rig(controller="pid_ff", duration_s=duration)
     _wait_diag(r, topics.PLANT_NODE, lambda v: int(v.get("tick", 0)) > 2500)
-    assert r.monitor.set_parameters(topics.CONTROLLER_NODE,
-                                    {"controller": "ntsmc_adrc"}) == [(True, "")]
+    plant = r.procs["plant"]
+    plant.send_signal(signal.SIGSTOP)
+    try:
+        assert r.monitor.set_parameters(topics.CONTROLLER_NODE,
+                                        {"controller": "ntsmc_adrc"}) == [(True, "")]
+    finally:
+        plant.send_signal(signal.SIGCONT)
     r.run_for(duration)
     report = r.report()
     ctrl = r.monitor.final[topics.CONTROLLER_NODE]
@@ -196,7 +200,7 @@ def test_a_live_controller_switch_is_bumpless_and_the_bag_names_both(rig):
     ts = report.series
     e = np.abs(ts["x"] - ts["x_d"])[ts.t >= switched]
     print(f"max |e| after the switch at {switched:.3f} s: {e.max() * 1e6:.3f} um")
-    assert len(e) > 100 and e.max() < 20e-6  # no jump: within 2 % of the 1 mm amplitude
+    assert len(e) > 100 and e.max() < 2e-6
 
 
 def test_a_lockstep_plant_whose_controller_dies_fails_the_run_with_a_clear_error(rig):
@@ -223,6 +227,8 @@ def test_a_lockstep_plant_whose_controller_dies_fails_the_run_with_a_clear_error
 
 @pytest.mark.realtime
 def test_killing_the_controller_puts_the_plant_in_fail_safe_and_restart_resumes(rig):
+    """The watchdog's timing in a running rig, and a restarted controller taken back
+    (the rule itself, on a fake clock: tests/test_plant_node_clock.py)."""
     r = rig(controller="pid_ff", lockstep=False)
     _wait_diag(r, topics.PLANT_NODE, lambda v: v.get("running") == "true")
     r.procs["controller"].kill()  # no goodbye: the plant only sees commands stop
@@ -241,7 +247,10 @@ def test_killing_the_controller_puts_the_plant_in_fail_safe_and_restart_resumes(
 @pytest.mark.realtime
 @pytest.mark.parametrize("controller", ["pid_ff", "ntsmc_adrc"])
 def test_tracking_over_dds_in_real_time_is_close_to_offline(rig, controller):
-    """(Lockstep equals offline exactly: tests/test_lockstep.py.)"""
+    """4 s on the wall clock track as offline: measured here, 4 runs, rig / offline max
+    error after settle 0.040-0.041 / 0.040 um (pid_ff), 0.005 / 0.005 um (ntsmc_adrc),
+    with 1-9 answers late (the packet covers them). Lockstep equals offline exactly:
+    tests/test_lockstep.py."""
     duration = 4.0
     r = rig(controller=controller, lockstep=False)
     r.run_for(duration)
@@ -251,4 +260,4 @@ def test_tracking_over_dds_in_real_time_is_close_to_offline(rig, controller):
     e_rig, e_off = rig_m["max_abs_error_after_settle_m"], off["max_abs_error_after_settle_m"]
     print(f"{controller}: rig {e_rig * 1e6:.3f} um, offline {e_off * 1e6:.3f} um, {gaps}")
     assert gaps["samples_aligned"] >= 0.99 * duration / r.scenario.run.control_period_s
-    assert e_rig <= 3.0 * e_off + 1e-6
+    assert e_rig <= 1.25 * e_off

@@ -70,7 +70,7 @@ def test_the_loop_runs_over_the_link_as_well_as_on_one_host(measured):
     one, two = measured["one_host_udp"], measured["two_hosts"]
     assert two["two_hosts"] and not one["two_hosts"]
     assert len(two["host_stalls"]) <= 1, two["problems"]  # the host's rate, not the link's
-    assert all(c["lost"] == 0 for c in two["loss"].values()), two["loss"]
+    assert two["loss"] and all(c["lost"] == 0 for c in two["loss"].values()), two["loss"]
     # what the link costs the loop is its round trip: the veth's hop adds tens of us to the
     # loopback's ~500 (p50 over the link 488-532 us, one host 429-535 us, 4 runs here). The
     # plant's periods in band are its timer's, which the host's load moves: 70.7-92.6 % on
@@ -78,9 +78,10 @@ def test_the_loop_runs_over_the_link_as_well_as_on_one_host(measured):
     # once on 81.8 against 90.5 %): printed by the bench, no evidence about the link
     assert two["round_trip_us"]["p50"] <= 1.5 * one["round_trip_us"]["p50"], \
         (two["round_trip_us"], one["round_trip_us"])
+    # the link does not cost tracking: max |e| 0.006 um over the link and on one host (2 runs)
     e_one = one["max_abs_error_outside_stalls_um"]
     e_two = two["max_abs_error_outside_stalls_um"]
-    assert e_two <= 3.0 * e_one + 1.0, (e_two, e_one)
+    assert e_two <= 1.5 * e_one, (e_two, e_one)
 
 
 @pytest.mark.realtime
@@ -96,5 +97,7 @@ def test_a_downed_link_passes_nothing_puts_the_plant_in_fail_safe_and_recovers(m
     assert timeout_ms <= fault["fail_safe_latency_ms"] <= timeout_ms + 20.0, fault
     assert math.isfinite(fault["recovered_after_s"]) and fault["recovered_after_s"] < 0.5, \
         fault  # no restart; the link's ARP retry is 50 ms (bench/two_hosts.py)
+    # tracking is back 0.5 s after the fail-safe clears: measured 0.006-0.010 um after
+    # outages of 0.05-5 s (2 runs), 0.006 um on one host without any
     one = measured["one_host_udp"]["max_abs_error_outside_stalls_um"]
-    assert fault["max_abs_error_after_um"] <= 3.0 * one + 1.0, (fault, one)
+    assert fault["max_abs_error_after_um"] <= 2.5 * one, (fault, one)
