@@ -4,7 +4,7 @@ Each test starts the real node processes through `rollservo_msgs_util.rig.Rig`, 
 on discovery (matched endpoints, never a fixed sleep) and checks one behaviour. Outside
 clients are separate rclpy processes. The wiring runs in lockstep (simulated time: what
 happens does not depend on how busy the host is); the tests marked ``realtime`` check what
-only the wall clock shows, by counts and order with generous bounds.
+only the wall clock shows (rates, the watchdog's real timing, tracking on the wall clock).
 """
 
 from __future__ import annotations
