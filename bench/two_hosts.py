@@ -206,7 +206,8 @@ def _link_figures(out: dict, report, bag: Path, duration: float) -> None:
         {"t_s": (t - t0) * 1e-9 - float(age) * 1e-3, "command_age_ms": float(age)}
         for t, age in onsets if not any(a <= t <= b for a, b in outages)]
     # the tracking error the link is answerable for: after settle, without the 0.5 s that
-    # follow each stall of the host (a single-process stall on this VM, README "Long runs")
+    # follow each stall of the host (a single-process stall on this VM, docs/benchmarks.md
+    # "Long runs")
     settled = series.t >= series.t[0] + out["metrics"]["settle_time_after_s"]
     for stall in out["host_stalls"]:
         settled &= ~((series.t >= stall["t_s"]) & (series.t < stall["t_s"] + 0.5))

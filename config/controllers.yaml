@@ -1,4 +1,4 @@
-# Controller gains (ROS 2 params file). Units in the key names; see README "Controllers".
+# Controller gains (ROS 2 params file). Units in the key names; see docs/control/controllers.md.
 /**:
   ros__parameters:
     controllers:
@@ -93,7 +93,7 @@
         current_estimator: true
         input_gain_scale: 1.0
         command_limit: 1.0
-      setpoint:                 # safety envelope of /rollservo/setpoint (README "Safety")
+      setpoint:                 # safety envelope of /rollservo/setpoint (docs/guide/rig.md "Safety envelope")
         min_position_m: -5.0e-3 # lowest accepted setpoint (also bounded by plant end stops)
         max_position_m: 5.0e-3  # highest accepted setpoint
         max_speed_m_s: 0.02     # the applied setpoint ramps no faster (valve limit 25.7 mm/s)

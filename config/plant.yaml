@@ -1,6 +1,6 @@
 # Hydraulic servo cylinder of the rolling mill: paper Table 1 in SI units (ROS 2 params file).
 # Units are in the key names. spool_max_m is our valve model (u in [-1, 1] -> x_v = u * spool_max_m);
-# Table 1's k_sv = 0.01 m^3/(V s) is a flow gain and is not used (see README, "paper flaws").
+# Table 1's k_sv = 0.01 m^3/(V s) is a flow gain and is not used (see docs/control/paper.md, the errata).
 /**:
   ros__parameters:
     plant:

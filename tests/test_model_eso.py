@@ -146,8 +146,8 @@ def test_no_load_sine_tracks_to_a_few_nanometres():
 def test_loaded_sine_with_noise_meets_the_2_percent_target():
     """load_noise: 0.5 mm sine, k = 2.5e9, F_L = 2 MN, F_d = 11.94 kN cos 2 pi t, 1 um
     noise drawn with seed 3 instead of the scenario's 1: max |x_d - x| after 2 s within the
-    accuracy target on load_noise (README "Honest result"), 2 % of 0.5 mm. Measured 1.03 um
-    (0.21 %); tests/test_guarded_figures.py bounds the scenario's own figure."""
+    accuracy target on load_noise (docs/control/paper.md "Honest result"), 2 % of 0.5 mm.
+    Measured 1.03 um (0.21 %); tests/test_guarded_figures.py bounds the scenario's own figure."""
     m = compute_metrics(_closed_loop("load_noise", 8.0, run={"seed": 3})[0])
     assert m["finite"]
     assert m["max_abs_error_after_settle_m"] <= 0.02 * 0.5e-3
@@ -155,8 +155,8 @@ def test_loaded_sine_with_noise_meets_the_2_percent_target():
 
 def test_step_settles_within_100_ms_without_overshoot():
     """no_load_step (F_d = 75 kN cos t) with the 1 mm step at t = 0 from rest at 0, against
-    the accuracy targets (README "Honest result"): inside the 2 % band from 100 ms on
-    (measured 59 ms) and peak <= 1.05 mm (measured 1.0000004 mm).
+    the accuracy targets (docs/control/paper.md "Honest result"): inside the 2 % band from
+    100 ms on (measured 59 ms) and peak <= 1.05 mm (measured 1.0000004 mm).
     (compute_metrics takes the start of a step from x_d[0], already 1 mm at t = 0, hence
     computed here.)"""
     ts = _closed_loop("no_load_step", 0.3,

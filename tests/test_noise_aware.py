@@ -1,7 +1,7 @@
 """Noise-aware NTSMC-ADRC: the Kalman observer (`steady_state_kalman`), the reference lead
 that removes the TD-lag floor, and the figures of the comparison with the baselines
 (offline, shipped scenarios and tuned gains; the bounds are the issue's, the margins are
-what was measured: README "Honest result")."""
+what was measured: docs/control/paper.md "Honest result")."""
 
 from __future__ import annotations
 
@@ -119,10 +119,10 @@ def test_ntsmc_adrc_leads_its_reference_by_the_td_lag_and_the_baselines_do_not()
 
 
 def test_no_load_sine_meets_the_0_01_percent_target_without_the_td_lag_floor():
-    """The accuracy target on no_load_sine (README "Honest result"): max |e| after settle
-    <= 0.01 % of the amplitude, a tenth of the floor the TD's 1 ms lag leaves without the
-    reference lead (0.1 %). Measured 0.00058 %; tests/test_guarded_figures.py bounds the
-    figure itself."""
+    """The accuracy target on no_load_sine (docs/control/paper.md "Honest result"): max |e|
+    after settle <= 0.01 % of the amplitude, a tenth of the floor the TD's 1 ms lag leaves
+    without the reference lead (0.1 %). Measured 0.00058 %; tests/test_guarded_figures.py
+    bounds the figure itself."""
     scenario = load_scenario("no_load_sine")
     assert _error(scenario, "ntsmc_adrc") <= 1e-4 * scenario.reference.amplitude_m
 
@@ -147,7 +147,8 @@ def test_on_the_mill_disturbances_ntsmc_adrc_is_as_accurate_as_the_baselines(sce
     for name in (*BASELINES, "ntsmc"):
         theirs = _error(scenario, name)
         # strip_entry holds still behind a 1 um quantiser: every controller sits at about
-        # half a quantum (ntsmc_adrc 0.540 um, ladrc 0.531 um), README "Honest result"
+        # half a quantum (ntsmc_adrc 0.540 um, ladrc 0.531 um), docs/control/paper.md
+        # "Honest result"
         slack = 1.05 if scenario_name == "strip_entry" and name == "ladrc" else 1.0
         assert ours <= slack * theirs, (name, ours, theirs)
 

@@ -198,8 +198,9 @@ ROGUE = textwrap.dedent('''
 def _client(r: Rig, tmp: Path, source: str, node_name: str, *args: str
             ) -> subprocess.Popen:
     """Start an outside client and the run once the rig has discovered it: a participant
-    joining mid-run still disturbs the loop in about half the runs here (README,
-    `bench/echo_join.py`) — that is measured there, not what these tests are about."""
+    joining mid-run still disturbs the loop in about half the runs here (docs/benchmarks.md
+    "Echo join", `bench/echo_join.py`) — that is measured there, not what these tests are
+    about."""
     script = tmp / "client.py"
     script.write_text(source)
     proc = subprocess.Popen([sys.executable, str(script), str(r.domain_id), *args],
@@ -299,7 +300,7 @@ def test_a_setpoint_flood_is_rate_limited_and_keeps_the_valve_in_band(realtime_r
     assert int(ctrl["rejected_setpoints_too_frequent"]) == received - int(
         ctrl["accepted_setpoints"]) > 1000, ctrl
     # (what the flood costs the loop, stale commands and missed samples, is measured, not
-    # asserted: README "Safety envelope")
+    # asserted: docs/guide/rig.md "Safety envelope")
     # each accepted change is ramped at max_speed_m_s (0.02 m/s): on every tick the valve
     # stays within what that speed needs (K_v = 25.67 mm/s per unit command) plus the
     # loop's margin; measured here, 5 runs: max |u| 0.834-0.838 over all 8000 ticks (0-9

@@ -52,7 +52,7 @@ def _bench(out: Path) -> dict:
 @pytest.fixture(scope="module")
 def measured(tmp_path_factory):
     """The bench's figures. A fail-safe in a run without outages is a stall of this host,
-    not of the link (README "Long runs": a few in 10 minutes; the bench lists them as
+    not of the link (docs/benchmarks.md "Long runs": a few in 10 minutes; the bench lists them as
     ``host_stalls``): such a measurement is taken once more, and the second one counts."""
     why = _why_not()
     if why:

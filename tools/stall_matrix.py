@@ -35,7 +35,7 @@ the error added over the fault and its recovery (um), and whether the recovery m
 criterion: no valve saturation that the run without the fault does not have, overshoot
 <= {OVERSHOOT_SHARE:.0%} of the error at resume + {OVERSHOOT_ALLOWANCE_M * 1e6:g} um.
 The printed paper law (`ntsmc_adrc_paper`) is reported, not held to it (it does not track
-at 1 ms, README "Honest result").
+at 1 ms, docs/control/paper.md "Honest result").
 
 """
 

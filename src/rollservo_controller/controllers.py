@@ -251,7 +251,7 @@ class NtsmcAdrc(_TdController):
     (`paper_ntsmc_adrc_row`).
 
     Registered as ``ntsmc_adrc_paper``; at a 1 ms period on the physical plant it does not
-    track (README, "Honest result"). ``ntsmc_adrc`` is the model-assisted form in
+    track (docs/control/paper.md, "Honest result"). ``ntsmc_adrc`` is the model-assisted form in
     `rollservo_controller.ntsmc_adrc`.
     """
 

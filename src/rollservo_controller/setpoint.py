@@ -18,7 +18,8 @@ from rollservo_core.params import spec
 
 @dataclass(frozen=True)
 class SetpointParams:
-    """Limits of the setpoint topic; defaults are this cylinder's (README "Safety")."""
+    """Limits of the setpoint topic; defaults are this cylinder's (docs/guide/rig.md, "Safety
+    envelope")."""
 
     min_position_m: float = spec(-5.0e-3, "m", doc="lowest accepted setpoint")
     max_position_m: float = spec(5.0e-3, "m", doc="highest accepted setpoint")

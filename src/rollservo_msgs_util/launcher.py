@@ -53,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "and use_sim_time on every node; as fast as the loop allows, and "
                           "the metrics equal --offline")
     rig.add_argument("--executor", choices=("events", "single"), default="events",
-                     help="rclpy executor of the nodes (README: why events)")
+                     help="rclpy executor of the nodes (docs/guide/rig.md: why events)")
     rig.add_argument("--rt-priority", type=int, default=20, choices=range(0, 99),
                      metavar="0..98",
                      help="SCHED_FIFO priority of the loop threads of plant and controller "

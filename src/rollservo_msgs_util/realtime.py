@@ -1,6 +1,6 @@
 """Real-time priority for the loop threads of a rig node, with a watchdog.
 
-Why only some threads (measured on this 2-core host, README "Real-time priority"): with the
+Why only some threads (measured on this 2-core host, docs/design/realtime_threads.md): with the
 whole process at SCHED_FIFO, every Fast DDS thread inherited it; when a reader fell behind,
 the writer's asynchronous send thread (``dds.asyn``) and the executor spun at real-time
 priority, starved the readers they were waiting for, and locked the host up. So only the

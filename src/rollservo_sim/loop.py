@@ -144,7 +144,7 @@ def extrapolated_command(values, samples, arrivals, held, wanted, fit):
     min(wanted, held + fit), clipped to [-1, 1]. With fewer than two such answers, or
     `fit` < 2, the held answer itself (a bare valve's zero-order hold). A host stall that
     delays the commands then costs what the commands' own curvature does, not their
-    slope (README "Stale commands")."""
+    slope (docs/design/timing_faults.md "Stale commands")."""
     u = values[held % ANSWERS_KEPT]
     if fit < 2:
         return u

@@ -1,6 +1,6 @@
 """Record every topic of a ROS domain into a rosbag2 MCAP bag.
 
-Design (measured on this 2-core machine, see ``README_SECTION.md``):
+Design (measured on this 2-core machine, see ``docs/guide/bags.md``, "Recorder behaviour"):
 
 * Raw subscriptions (serialized bytes, never deserialised or re-serialised), taken from a
   bare rcl wait set (`Recorder._take_ready`): the rclpy executors' per-message Python
