@@ -72,10 +72,11 @@ def test_acker_places_observer_poles():
 
 @pytest.mark.parametrize("current", [True, False])
 def test_observer_error_poles_at_exp_minus_wo_t(current):
-    eso = ModelAssistedESO(ModelEsoParams(current_estimator=current,
-                                          gain_design="pole_placement"), PlantParams(), T)
+    params = ModelEsoParams(current_estimator=current, gain_design="pole_placement")
+    eso = ModelAssistedESO(params, PlantParams(), T)
     # a quadruple pole splits by ~ eps^(1/4) under rounding; 1e-3 is far below any effect
-    np.testing.assert_allclose(np.abs(eso.error_poles()), math.exp(-2000.0 * T), atol=1e-3)
+    np.testing.assert_allclose(np.abs(eso.error_poles()), math.exp(-params.bandwidth_rad_s * T),
+                               atol=1e-3)
 
 
 def test_observer_converges_to_states_and_disturbance_of_known_plant():
@@ -195,8 +196,14 @@ VALVE = PlantParams(valve_natural_frequency_rad_s=628.3, valve_damping=0.7)
 VALVE_NO_LOAD = dataclasses.replace(VALVE, spring_stiffness_n_per_m=0.0)
 
 
+VALVE_LAW = DiscreteNtsmcParams(bandwidth_rad_s=2800.0, reaching_gain_1_s=700.0)
+"""The law's gains of this analysis: stiffer than the shipped ones (3556 rad/s, K 96.96 /s),
+under which the ideal-valve law is stable on the valve plant too (spectral radius 0.94)."""
+
+
 def _valve_ctl(nominal, **eso):
-    return ModelAssistedNtsmcAdrc(ModelNtsmcAdrcConfig(eso=ModelEsoParams(**eso)), nominal, T)
+    return ModelAssistedNtsmcAdrc(ModelNtsmcAdrcConfig(eso=ModelEsoParams(**eso),
+                                                       law=VALVE_LAW), nominal, T)
 
 
 def test_valve_model_adds_valve_and_delay_states_with_designed_error_poles():

@@ -38,7 +38,7 @@ from rollservo_plant.params import PlantParams
 class PidFfParams:
     """PID on the position error plus velocity feed-forward u_ff = x_d' / K_v."""
 
-    bandwidth_rad_s: float = spec(100.0, "rad/s", low=0.0, low_open=True,
+    bandwidth_rad_s: float = spec(247.8, "rad/s", low=0.0, low_open=True,
                                   doc="loop crossover; K_p = bandwidth / K_v")
     integral_time_s: float = spec(0.0, "s", low=0.0, doc="T_i; 0 disables the integral")
     derivative_time_s: float = spec(0.0, "s", low=0.0, doc="T_d; 0 disables the derivative")
@@ -59,7 +59,8 @@ class ControllerConfig:
     eso: EsoParams = field(default_factory=EsoParams)
     ntsmc_adrc: NtsmcParams = field(default_factory=NtsmcParams)
     ntsmc: DiscreteNtsmcParams = field(default_factory=lambda: DiscreteNtsmcParams(
-        compensate_disturbance=False, switching_gain_m_s3=1000.0, boundary_layer_m_s2=1e-9))
+        bandwidth_rad_s=3415.0, reaching_gain_1_s=847.4, compensate_disturbance=False,
+        switching_gain_m_s3=1000.0, boundary_layer_m_s2=1e-9))
     pid_ff: PidFfParams = field(default_factory=PidFfParams)
     ladrc: LadrcParams = field(default_factory=LadrcParams)
     setpoint: SetpointParams = field(default_factory=SetpointParams)

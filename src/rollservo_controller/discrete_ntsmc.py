@@ -154,7 +154,7 @@ class DiscreteNtsmcParams(TerminalExponents):
     unloaded; stable for b/b0 in [0.5, 1.8] (no load) and [0.5, 2] (loaded).
     """
 
-    bandwidth_rad_s: float = spec(2800.0, "rad/s", low=0.0, low_open=True,
+    bandwidth_rad_s: float = spec(3556.0, "rad/s", low=0.0, low_open=True,
                                   doc="w: natural frequency of the surface polynomial "
                                       "(default ~ the no-load hydraulic resonance)")
     damping: float = spec(0.7, "1", low=0.0, low_open=True,
@@ -162,7 +162,7 @@ class DiscreteNtsmcParams(TerminalExponents):
     linear_zone_m: float = spec(2.0e-5, "m", low=0.0, low_open=True,
                                 doc="eps1: |e1| below which sig^alpha1 is linear; "
                                     "eps2 = w eps1")
-    reaching_gain_1_s: float = spec(700.0, "1/s", low=0.0,
+    reaching_gain_1_s: float = spec(96.96, "1/s", low=0.0,
                                     doc="K in s(k+1) = (1 - K T) s(k) - M T sat(s/phi)")
     switching_gain_m_s3: float = spec(0.0, "m/s^3", low=0.0, doc="M of eq. 12")
     boundary_layer_m_s2: float = spec(0.05, "m/s^2", low=0.0, low_open=True,

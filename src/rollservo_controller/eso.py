@@ -61,14 +61,14 @@ def _eso_batch(eso, y, u, dt):
 class EsoParams:
     """Fourth-order ESO of eq. 9 with bandwidth parameterisation (s + w_o)^4."""
 
-    bandwidth_rad_s: float = spec(300.0, "rad/s", low=0.0, low_open=True, doc="w_o")
+    bandwidth_rad_s: float = spec(600.0, "rad/s", low=0.0, low_open=True, doc="w_o")
     input_gain_m_s3: float = spec(2.0e5, "m/s^3", low=0.0, low_open=True,
                                   doc="b0: jerk per unit valve command")
     fal_alpha2: float = spec(0.5, "1", low=0.0, low_open=True, high=1.0, doc="alpha_1 (z2)")
     fal_alpha3: float = spec(0.25, "1", low=0.0, low_open=True, high=1.0, doc="alpha_2 (z3)")
     fal_alpha4: float = spec(0.125, "1", low=0.0, low_open=True, high=1.0,
                              doc="alpha_3 (z4; eq. 9 prints alpha_2 here)")
-    fal_delta_m: float = spec(1.0e-5, "m", low=0.0, low_open=True, doc="linear zone of fal")
+    fal_delta_m: float = spec(1.0e-3, "m", low=0.0, low_open=True, doc="linear zone of fal")
     fal_normalised: bool = spec(True, doc="scale fal by delta^(1-alpha) so the ESO equals "
                                           "the linear (s + w_o)^4 observer for |e| <= delta")
 

@@ -82,9 +82,9 @@ from rollservo_plant.params import PlantParams
 class LadrcParams:
     """Linear ADRC of order n, bandwidth-parameterised (Gao 2003), ZOH-discretised LESO."""
 
-    bandwidth_rad_s: float = spec(100.0, "rad/s", low=0.0, low_open=True,
+    bandwidth_rad_s: float = spec(44.29, "rad/s", low=0.0, low_open=True,
                                   doc="w_c: controller gains from (s + w_c)^n")
-    observer_bandwidth_rad_s: float = spec(500.0, "rad/s", low=0.0, low_open=True,
+    observer_bandwidth_rad_s: float = spec(201.4, "rad/s", low=0.0, low_open=True,
                                            doc="w_o: LESO poles at the image of "
                                                "(s + w_o)^(n+1)")
     order: int = spec(1, "1", low=1, high=3,

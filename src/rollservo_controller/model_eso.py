@@ -117,7 +117,7 @@ class ModelEsoParams:
         doc="kalman: the design never assumes a sensor better than this (a real "
             "transducer's resolution; also keeps the gain finite for a noise-free "
             "simulated sensor)")
-    bandwidth_rad_s: float = spec(2000.0, "rad/s", low=0.0, low_open=True,
+    bandwidth_rad_s: float = spec(4000.0, "rad/s", low=0.0, low_open=True,
                                   doc="pole_placement: w_o, all four observer poles at "
                                       "exp(-w_o T)")
     current_estimator: bool = spec(True, doc="use y(k) in the estimate used at sample k "

@@ -118,9 +118,9 @@ class NtsmcParams(TerminalExponents):
     i.e. c1 = w^2 L^(1 - alpha1), c2 = 2 w (w L)^(1 - alpha2).
     """
 
-    bandwidth_rad_s: float = spec(60.0, "rad/s", low=0.0, low_open=True, doc="w")
+    bandwidth_rad_s: float = spec(150.0, "rad/s", low=0.0, low_open=True, doc="w")
     error_scale_m: float = spec(1.0e-4, "m", low=0.0, low_open=True, doc="L")
-    reaching_gain_1_s: float = spec(60.0, "1/s", low=0.0, doc="K in s' = -K s - M sw(s)")
+    reaching_gain_1_s: float = spec(150.0, "1/s", low=0.0, doc="K in s' = -K s - M sw(s)")
     switching_gain_m_s3: float = spec(0.5, "m/s^3", low=0.0, doc="M of eq. 12")
     boundary_layer_m_s2: float = spec(0.05, "m/s^2", low=0.0,
                                       doc="phi of sat(s/phi); 0 uses sgn(s) as printed")

@@ -130,7 +130,7 @@ class ModelNtsmcAdrcConfig:
     cancels (`ModelAssistedNtsmcAdrc`).
     """
 
-    td: TdParams = field(default_factory=lambda: TdParams(filter_factor_s=1.0e-3))
+    td: TdParams = field(default_factory=TdParams)
     eso: ModelEsoParams = field(default_factory=ModelEsoParams)
     law: DiscreteNtsmcParams = field(default_factory=DiscreteNtsmcParams)
 

@@ -148,7 +148,7 @@ class TdParams:
                              doc="r of the first fhan stage (acceleration limit)")
     speed2_m_s3: float = spec(100.0, "m/s^3", low=0.0, low_open=True,
                               doc="r of the second fhan stage (jerk limit; cascade only)")
-    filter_factor_s: float = spec(0.002, "s", low=0.0, low_open=True, doc="h of fhan")
+    filter_factor_s: float = spec(0.001, "s", low=0.0, low_open=True, doc="h of fhan")
     reengage_bandwidth_rad_s: float = spec(
         100.0, "rad/s", low=0.0, low_open=True,
         doc="after a stall the outputs start where the plant is and rejoin the TD's "
