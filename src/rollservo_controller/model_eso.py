@@ -157,9 +157,6 @@ class ModelEsoParams:
                                      doc="known transducer delay in periods: y(k) = "
                                          "x(k - D); adds D delay states (error poles at 0)")
 
-    def validate(self) -> None:
-        """All fields are range-checked by their specs."""
-
     def valve(self, plant: PlantParams) -> tuple[float, float]:
         """(w_v, zeta_v) of the valve model; w_v = 0 means an ideal valve."""
         if self.valve_model == "ideal":

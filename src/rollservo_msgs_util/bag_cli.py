@@ -19,6 +19,7 @@ from typing import Any
 
 from rollservo_msgs_util import MAX_DOMAIN_ID
 from rollservo_msgs_util.bag.errors import BagError
+from rollservo_msgs_util.bag.writer import DEFAULT_FLUSH_INTERVAL_S
 from rollservo_msgs_util.lifeline import die_with_launcher
 
 EXIT_OK = 0
@@ -63,10 +64,10 @@ def _parser() -> argparse.ArgumentParser:
     rec.add_argument("--foxglove-port", type=int, metavar="PORT",
                      help="also relay every recorded message to a Foxglove WebSocket "
                           "server on localhost:PORT (0: any free port)")
-    rec.add_argument("--flush-interval", type=float, default=0.5, metavar="S",
-                     help="longest time recorded messages stay in memory only, s "
-                          "(default 0.5; what a kill -9 can lose on top of the "
-                          "recorder's backlog)")
+    rec.add_argument("--flush-interval", type=float, default=DEFAULT_FLUSH_INTERVAL_S,
+                     metavar="S", help="longest time recorded messages stay in memory only, "
+                          f"s (default {DEFAULT_FLUSH_INTERVAL_S:g}; what a kill -9 can lose "
+                          "on top of the recorder's backlog)")
     rec.add_argument("--max-file-duration", type=float, default=0.0, metavar="S",
                      help="split the bag into MCAP files of S s each, as ros2 bag record's "
                           "--max-bag-duration (default 0: one file; memory then grows by "

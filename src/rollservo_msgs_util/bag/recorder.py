@@ -48,7 +48,7 @@ from rollservo_msgs_util.bag.errors import BagError
 from rollservo_msgs_util.bag.msgdefs import get_message_class, message_definition, \
     type_description_hash
 from rollservo_msgs_util.bag.qos import QosProfile
-from rollservo_msgs_util.bag.writer import Rosbag2McapWriter
+from rollservo_msgs_util.bag.writer import DEFAULT_FLUSH_INTERVAL_S, Rosbag2McapWriter
 from rollservo_msgs_util.realtime import LoopRealtime, lock_memory
 
 if TYPE_CHECKING:
@@ -161,7 +161,7 @@ class Recorder:
         compression: str = "auto",
         queue_depth: int = 1000,
         discovery_interval_s: float = 0.5,
-        flush_interval_s: float = 0.5,
+        flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
         max_file_duration_s: float = 0.0,
         rt_priority: int = 0,
         use_sim_time: bool = False,

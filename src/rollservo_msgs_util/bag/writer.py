@@ -49,6 +49,9 @@ from rollservo_msgs_util.bag.msgdefs import full_type_name, message_definition, 
     type_description_hash
 from rollservo_msgs_util.bag.qos import QosProfile, dump_qos_profiles
 
+DEFAULT_FLUSH_INTERVAL_S = 0.5
+"""Longest time written messages stay in memory only, s (what a kill -9 loses at most)."""
+
 LIBRARY = f"rollservo_msgs_util.bag; {LIBRARY_IDENTIFIER}"
 
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
@@ -105,7 +108,7 @@ class Rosbag2McapWriter:
         *,
         compression: str = "auto",
         chunk_size: int = 1024 * 1024,
-        flush_interval_s: float = 0.5,
+        flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
         max_file_duration_s: float = 0.0,
         custom_data: Mapping[str, str] | None = None,
     ) -> None:

@@ -31,8 +31,8 @@ configuration controls.
 Every gain and scenario value is a ROS parameter (same dotted names as ``config/``);
 ``ros2 param set`` is validated by the core and, when accepted, rebuilds the controller
 bumplessly: the new one starts from the last measured position with u = 0 and its TD
-re-converges to the reference, so the position never jumps. ``controller`` switches between
-ntsmc_adrc, ntsmc and pid_ff the same way.
+re-converges to the reference, so the position never jumps. ``controller`` switches to any
+of `rollservo_controller.controllers.CONTROLLERS` the same way.
 """
 
 from __future__ import annotations
