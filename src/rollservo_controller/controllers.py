@@ -304,6 +304,8 @@ class PidFeedForward(_TdController):
 
 
 CONTROLLERS = ("ntsmc_adrc", "ntsmc_adrc_paper", "ntsmc", "pid_ff", "ladrc")
+DEFAULT_CONTROLLER = "ntsmc_adrc"
+"""What a rig runs unless told otherwise (`--controller`, the node's ``controller``)."""
 
 
 def make_controller(name: str, config: ControllerConfig, period_s: float, batch: int = 1,

@@ -12,9 +12,10 @@ import argparse
 import os
 import sys
 
-from rollservo_controller.controllers import CONTROLLERS
+from rollservo_controller.controllers import CONTROLLERS, DEFAULT_CONTROLLER
 from rollservo_core.errors import ConfigError, ParameterError
-from rollservo_msgs_util import MAX_DOMAIN_ID
+from rollservo_msgs_util import DEFAULT_EXECUTOR, EXECUTORS, MAX_DOMAIN_ID
+from rollservo_msgs_util.health import HealthLimits
 from rollservo_sim.scenario import DEFAULT_SCENARIO, MAX_DURATION_S
 
 
@@ -24,7 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--scenario", default=DEFAULT_SCENARIO,
                         help="name in config/scenarios/ or path to a scenario YAML "
                              f"(default {DEFAULT_SCENARIO})")
-    parser.add_argument("--controller", default="ntsmc_adrc",
+    parser.add_argument("--controller", default=DEFAULT_CONTROLLER,
                         help=f"one of {', '.join(CONTROLLERS)}, or 'all' (offline only)")
     parser.add_argument("--duration", type=float, default=None, metavar="S",
                         help="override the scenario duration, s")
@@ -52,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="simulated time over ROS: the plant waits for each answer, /clock "
                           "and use_sim_time on every node; as fast as the loop allows, and "
                           "the metrics equal --offline")
-    rig.add_argument("--executor", choices=("events", "single"), default="events",
+    rig.add_argument("--executor", choices=EXECUTORS, default=DEFAULT_EXECUTOR,
                      help="rclpy executor of the nodes (docs/guide/rig.md: why events)")
     rig.add_argument("--rt-priority", type=int, default=20, choices=range(0, 99),
                      metavar="0..98",
@@ -72,10 +73,11 @@ def build_parser() -> argparse.ArgumentParser:
     rig.add_argument("--no-record", action="store_true",
                      help="keep no bag (the run is recorded to a temporary directory for "
                           "the metrics and deleted at exit)")
-    rig.add_argument("--max-loop-faults", type=float, default=0.01, metavar="FRACTION",
+    rig.add_argument("--max-loop-faults", type=float,
+                     default=HealthLimits.max_loop_fault_fraction, metavar="FRACTION",
                      help="stale commands + samples the controller missed, as a fraction "
                           "of the plant ticks, above which the run is untrustworthy "
-                          "(exit 4; default 0.01)")
+                          f"(exit 4; default {HealthLimits.max_loop_fault_fraction:g})")
     return parser
 
 

@@ -15,16 +15,9 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
+from rollservo_msgs_util import DEFAULT_EXECUTOR, EXECUTORS
 from rollservo_msgs_util.lifeline import die_with_launcher
 from rollservo_msgs_util.realtime import LoopRealtime, lock_memory, thread_ids
-
-EXECUTORS = ("events", "single")
-DEFAULT_EXECUTOR = "events"
-"""EventsExecutor: measured lower loop latency, jitter and CPU than SingleThreadedExecutor on
-this rig (see docs/guide/rig.md "Executor choice", the figures in docs/benchmarks.md, and
-bench/rig_timing.py). Its ``spin()`` busy-loops at
-100 % CPU in the rclpy 7.1.x wheel used here and does not return on shutdown, so the nodes
-drive it with ``spin_once(timeout)`` in `spin_until_stopped`, which idles at < 1 % CPU."""
 
 SPIN_TIMEOUT_S = 0.05
 """Longest wait inside one ``spin_once``; bounds the reaction to SIGINT/SIGTERM."""

@@ -44,7 +44,7 @@ import numpy as np
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 
-from rollservo_controller.controllers import CONTROLLERS
+from rollservo_controller.controllers import CONTROLLERS, DEFAULT_CONTROLLER
 from rollservo_controller.setpoint import SetpointEnvelope
 from rollservo_sim.loop import ControllerLoop, run_metadata, sample_time
 from rollservo_core.errors import ParameterError
@@ -77,7 +77,7 @@ class ControllerNode(Node):
         # scenario.*: timing, reference, the sensor's delay and the faults (as the plant's)
         sections = {**SCENARIO_SECTIONS, **PLANT_SECTIONS, **CONTROLLER_SECTIONS}
         self.sections = SectionParameters(self, sections)
-        self.declare_parameter("controller", "ntsmc_adrc", ParameterDescriptor(
+        self.declare_parameter("controller", DEFAULT_CONTROLLER, ParameterDescriptor(
             description=f"control law: {', '.join(CONTROLLERS)} (live switch, bumpless)"))
         self.declare_parameter("resync_gap_s", 0.02, ParameterDescriptor(
             description="a sample gap longer than this (or time going back) resets the "
