@@ -34,7 +34,8 @@ def _lockstep(tmp: Path, scenario: str, controller: str, *extra: str) -> tuple[d
             [sys.executable, str(ROOT / "run_rig.py"), "--lockstep", "--scenario", scenario,
              "--controller", controller, "--duration", str(DURATION_S), "--domain-id",
              str(domain), "--bag-dir", str(tmp / "bags"), "--log-dir",
-             str(tmp / f"logs-{Path(scenario).stem}-{controller}"), "--metrics-json", str(out), *extra],
+             str(tmp / f"logs-{Path(scenario).stem}-{controller}"), "--metrics-json", str(out),
+             *extra],
             capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, f"{scenario}/{controller}: exit {proc.returncode}\n" \
                                  f"{proc.stderr[-3000:]}"

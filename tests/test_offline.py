@@ -77,7 +77,8 @@ def test_ntsmc_adrc_meets_the_papers_3_percent_on_no_load_sine(no_load_sine):
 
 
 def test_ntsmc_adrc_moves_the_valve_less_than_ntsmc(no_load_sine):
-    assert no_load_sine["ntsmc_adrc"]["control_tv_per_s"] < no_load_sine["ntsmc"]["control_tv_per_s"]
+    tv = {name: m["control_tv_per_s"] for name, m in no_load_sine.items()}
+    assert tv["ntsmc_adrc"] < tv["ntsmc"]
 
 
 def test_every_controller_stays_finite(no_load_sine):

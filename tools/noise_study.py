@@ -6,9 +6,9 @@ controllers, nominal plant and the robustness sweep's plant draws (`rollservo_si
     python tools/noise_study.py --draws 0        # nominal plant only (seconds)
 
 Also prints the linear noise budget of ntsmc_adrc's reaching gain (`noise_budget`).
-Writes docs/<scenario>_noise_study.json, docs/figures/<scenario>_noise_study.png and the table between
-the ``<!-- noise-study:begin -->`` / ``<!-- noise-study:end -->`` markers of README.md
-(``--no-readme`` leaves README.md alone).
+Writes docs/<scenario>_noise_study.json, docs/figures/<scenario>_noise_study.png and the
+table between the ``<!-- noise-study:begin -->`` / ``<!-- noise-study:end -->`` markers of
+README.md (``--no-readme`` leaves README.md alone).
 """
 
 from __future__ import annotations

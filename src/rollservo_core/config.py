@@ -75,7 +75,8 @@ def deep_merge(target: dict[str, Any], update: Mapping[str, Any]) -> dict[str, A
 
 
 def flatten(params: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    """Nested mapping to ROS-style dotted names: ``{"plant": {"mass_kg": 1}}`` -> ``plant.mass_kg``."""
+    """Nested mapping to ROS-style dotted names: ``{"plant": {"mass_kg": 1}}`` ->
+    ``plant.mass_kg``."""
     flat: dict[str, Any] = {}
     for key, value in params.items():
         name = f"{prefix}{key}"

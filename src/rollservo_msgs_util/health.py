@@ -172,8 +172,9 @@ def assess_run(*, expected_ticks: int, plant: Mapping[str, Any],
 def exit_code(*, recording_ok: bool, node_codes: Mapping[str, int | None],
               problems: Sequence[str]) -> int:
     """The launcher's exit code of a run whose bag holds data: `EXIT_RECORDING_FAILED` if
-    the recorder failed, else `EXIT_NODE_FAILED` if a node exited with an error (or its code is unknown), else
-    `EXIT_UNTRUSTWORTHY` if `assess_run` found problems, else `EXIT_OK`."""
+    the recorder failed, else `EXIT_NODE_FAILED` if a node exited with an error (or its
+    code is unknown), else `EXIT_UNTRUSTWORTHY` if `assess_run` found problems, else
+    `EXIT_OK`."""
     if not recording_ok:
         return EXIT_RECORDING_FAILED
     if any(code != 0 for code in node_codes.values()):

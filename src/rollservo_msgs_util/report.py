@@ -1,7 +1,7 @@
 """Metrics and figures from a recorded rig bag (``python -m rollservo_msgs_util report``).
 
-The bag is read once in file order (after a short pass for the run info); its rig topics are aligned window of stamps after
-window (`rollservo_msgs_util.series.SeriesAligner`) into
+The bag is read once in file order (after a short pass for the run info); its rig topics
+are aligned window of stamps after window (`rollservo_msgs_util.series.SeriesAligner`) into
 `rollservo_sim.metrics.MetricsAccumulator`, the same sums as `compute_metrics` of an
 offline run, so a report equals the offline figures bit for bit and needs the same memory
 for a minute as for a night. Run metadata (scenario, controller, timing, reference, the

@@ -11,8 +11,9 @@ Sample k is taken at t_k = k T. The loop is two halves that only exchange messag
   hold), or, if it came with a packet, the command it predicted for the period is played
   (then its last one held); once the held one answers a sample more than
   ``scenario.command_timeout_periods`` older than the one due, the valve is de-energised
-  (u = 0); u = 0 before the first answer. ``scenario.stale_command_fit_periods`` >= 2 extends the trend of the newest
-  answers instead of holding (`extrapolated_command`: not hardware, off by default).
+  (u = 0); u = 0 before the first answer. ``scenario.stale_command_fit_periods`` >= 2
+  extends the trend of the newest answers instead of holding (`extrapolated_command`: not
+  hardware, off by default).
 * `ControllerLoop` — the controller and its aim: `answer` runs
   ``Controller.step(y_k, x_d(t_k + d T + lead), applied)`` (it aims at the period its
   command acts in, plus the controller's ``reference_lead_s``; `applied` is the command
@@ -86,7 +87,8 @@ def run_metadata(scenario: Scenario, controller: str, *, duration_s: float | Non
     load_step = LoadSchedule(load, [scenario.plant.spring_stiffness_n_per_m]).has_step
     return {"scenario": scenario.name, "controller": controller,
             "control_period_s": float(run.control_period_s),
-            "settle_time_s": float(run.settle_time_s), "duration_s": float(run.duration_s if duration_s is None else duration_s),
+            "settle_time_s": float(run.settle_time_s),
+            "duration_s": float(run.duration_s if duration_s is None else duration_s),
             "reference_kind": str(ref.kind), "step_time_s": float(ref.step_time_s),
             "amplitude_m": 0.0 if ref.kind == "constant" else abs(float(ref.amplitude_m)),
             "load_step_time_s": float(load.step_time_s) if load_step else None}

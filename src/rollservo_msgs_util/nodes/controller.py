@@ -19,8 +19,9 @@ would act with the error it had then. With ``scenario.command_packet_periods`` H
 command carries the controller's prediction of its next H commands (packetized predictive
 control, `ControllerLoop.packet`: position[1..H], names ``servo_valve_predicted_m``), which
 the plant plays out while the answers after it are late. Sample 0 starts a run: the
-controller restarts at the scenario's start position, as the plant does. Until it knows t0 (real time: the plant publishes it 50 ms before tick 0;
-lockstep: 0) a sample names no index and is rejected.
+controller restarts at the scenario's start position, as the plant does. Until it knows t0
+(real time: the plant publishes it 50 ms before tick 0; lockstep: 0) a sample names no
+index and is rejected.
 
 ``/rollservo/run_info`` (latched JSON, `rollservo_msgs_util.series.run_info`) carries the
 run metadata a report of a bag needs (scenario, controller, timing, reference, the model
