@@ -32,26 +32,9 @@ Options (`LadrcParams`), each a documented choice:
 * ``current_estimator``: use y(k) in the estimate used at sample k (no one-period
   measurement delay in the loop) or the one-step predictor.
 
-Why the default is order 1, model-free, ZOH, current estimator (measured, 6 s runs of
-``no_load_sine`` / ``load_noise``, max |e| after settle in % of amplitude, w_c / w_o in
-rad/s; grid w_c in {50, 100, 150, 234, 300, 600}, w_o in {3, 5, 10} w_c):
-
-=====================================  ===============  ===============================
-structure                              best (w_c, w_o)  result
-=====================================  ===============  ===============================
-order 1, model-free, ZOH, current      50, 150          0.10 / 0.25 (TV 1.4 /s loaded);
-                                                        every grid point <= 1.4 loaded
-order 1, model-assisted                same             identical (|alpha_1| < 1e-4 /s)
-order 2, model-free, ZOH, current      234, 702         0.12 / 0.24; 12 / 26 at 50, 150
-order 3, model-free, ZOH, current      300, 900         0.45 / 0.96; 7 / 87 at 600, 1800
-order 3, model-free, Euler, current    150, 750         4.6 / 6.3; 234 / 1170 diverges
-order 3, model-assisted, ZOH           600, 6000        0.10 no load but 14 loaded: the
-                                                        loaded valve gain b(p_l) is
-                                                        -24 %/+19 % off b0 and cancelling
-                                                        a2 x' leaves no margin for that
-=====================================  ===============  ===============================
-
-(The 0.10 % floor on the no-load sine is the TD's 1 ms lag, common to all controllers.)
+The default is order 1, model-free, ZOH, current estimator: the best of the structures
+compared in docs/control/controllers.md (order 1 to 3, model-free or model-assisted, ZOH or
+Euler, on ``no_load_sine`` and ``load_noise``).
 At 1 kHz the first-order model keeps the 445 Hz resonance out of the loop's design
 altogether: its bandwidths stay far below it, where the cylinder is an integrator.
 

@@ -20,6 +20,16 @@ RECOVERY_BAND_M = 5e-6
 """After a load step, the position counts as recovered once |e| stays below this, m."""
 
 
+CONSTANT_REFERENCE_SCALE_M = 1.0e-3
+"""What an error is judged against when the reference has no amplitude (constant), m."""
+
+
+def error_scale_m(amplitude_m: float) -> float:
+    """The amplitude an error is judged against, m: `amplitude_m`, or
+    `CONSTANT_REFERENCE_SCALE_M` for a constant reference (0)."""
+    return amplitude_m or CONSTANT_REFERENCE_SCALE_M
+
+
 SUM_BLOCK = 16384
 """Sums (rms, total variation) add the samples of each block of this many sample indices
 (k // SUM_BLOCK) with numpy and the blocks' sums with `math.fsum`: the result is the same

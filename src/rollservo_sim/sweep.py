@@ -62,7 +62,7 @@ from scipy import stats
 from tqdm import tqdm
 
 from rollservo_core.errors import ParameterError
-from rollservo_sim.metrics import compute_metrics
+from rollservo_sim.metrics import CONSTANT_REFERENCE_SCALE_M, compute_metrics, error_scale_m
 from rollservo_sim.scenario import Scenario
 from rollservo_plant.params import PlantParams
 
@@ -70,8 +70,6 @@ DISTRIBUTIONS = ("uniform", "log_uniform")
 EXECUTION_KEYS = ("wall_time_s", "workers", "scheduler", "compute_time_s",
                   "rig_seconds_per_compute_s")
 """Summary keys that describe how a sweep ran, not what it found."""
-CONSTANT_REFERENCE_SCALE_M = 1.0e-3
-"""Error scale of the stability bound when the reference has no amplitude (constant)."""
 
 
 @dataclass(frozen=True)
@@ -241,7 +239,7 @@ class SweepResult:
                                      f" (constant reference: x {CONSTANT_REFERENCE_SCALE_M:g}"
                                      " m)")),
             "stable_bound_m": self.stable_error_fraction
-            * (self.amplitude_m or CONSTANT_REFERENCE_SCALE_M),
+            * error_scale_m(self.amplitude_m),
             "stable_error_fraction": self.stable_error_fraction, "chunk": self.chunk,
             "workers": self.workers, "scheduler": self.scheduler,
             "uncertainty": [{"name": u.name, "field": u.field, "distribution": u.distribution,
@@ -374,7 +372,7 @@ def run_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int = 20
     for name in controllers:
         cols = table[name]
         finite = cols[:, 3] > 0.5
-        stable = stability(cols[:, 0], finite, amplitude or CONSTANT_REFERENCE_SCALE_M,
+        stable = stability(cols[:, 0], finite, error_scale_m(amplitude),
                            stable_error_fraction)
         results[name] = ControllerSweep(name, cols[:, 0].copy(), cols[:, 1].copy(),
                                         cols[:, 2].copy(), finite, stable, seconds[name])
@@ -431,7 +429,7 @@ def plot_sweep(result: SweepResult, out_dir: str | Path) -> list[Path]:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
-    amp = result.amplitude_m or CONSTANT_REFERENCE_SCALE_M
+    amp = error_scale_m(result.amplitude_m)
     unit = "% of amplitude" if result.amplitude_m else \
         f"% of {CONSTANT_REFERENCE_SCALE_M * 1e3:g} mm"
     bound = 100.0 * result.stable_error_fraction

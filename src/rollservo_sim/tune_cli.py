@@ -28,7 +28,7 @@ from pathlib import Path
 from rollservo_controller.controllers import CONTROLLERS
 from rollservo_core.config import CONFIG_DIR
 from rollservo_core.errors import ConfigError, ParameterError
-from rollservo_sim.metrics import compute_metrics, write_metrics_json
+from rollservo_sim.metrics import compute_metrics, error_scale_m, write_metrics_json
 from rollservo_sim.scenario import load_scenario
 from rollservo_sim.simulator import simulate
 from rollservo_sim.tuning import (TUNABLE, TUNING_SCENARIOS, Objective, format_value, tune,
@@ -160,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
                 e0 = m0["max_abs_error_after_settle_m"]
                 e1 = m1["max_abs_error_after_settle_m"]
                 # worse: > 5 % more error and by more than 0.01 % of the amplitude
-                worse = e1 > 1.05 * e0 and e1 - e0 > 1e-4 * (m0["amplitude_m"] or 1e-3)
+                worse = e1 > 1.05 * e0 and e1 - e0 > 1e-4 * error_scale_m(m0["amplitude_m"])
                 print(line + ("   WORSE" if worse else ""))
                 for r in report:
                     if r["controller"] == c:

@@ -50,6 +50,8 @@ import numpy as np
 
 from rollservo_core.errors import ParameterError
 from rollservo_core.params import replace as replace_params
+from rollservo_sim.metrics import error_scale_m
+from rollservo_sim.sweep import DEFAULT_UNCERTAINTY
 
 
 @dataclass(frozen=True)
@@ -110,18 +112,21 @@ TUNABLE: dict[str, tuple[TunableParameter, ...]] = {
 TUNING_SCENARIOS = ("tuning_no_load", "tuning_load", "tuning_mill")
 """Tuning scenarios in ``config/scenarios/`` (never used for the evaluation tables)."""
 
+def _box_corner(*ends: str) -> dict[str, float]:
+    """The factors at one corner of the sweep's uncertainty box: "low" or "high" for each
+    parameter of `DEFAULT_UNCERTAINTY`, in its order."""
+    return {u.field: getattr(u, end) for u, end in zip(DEFAULT_UNCERTAINTY, ends, strict=True)}
+
+
 ROBUST_CORNERS = (
     {},
-    {"mass_kg": 1.3, "bulk_modulus_pa": 0.7, "supply_pressure_pa": 0.9,
-     "discharge_coefficient": 0.8, "leakage_m5_per_n_s": 10.0},
-    {"mass_kg": 0.7, "bulk_modulus_pa": 1.3, "supply_pressure_pa": 1.1,
-     "discharge_coefficient": 1.2, "leakage_m5_per_n_s": 0.1},
-    {"mass_kg": 1.3, "bulk_modulus_pa": 1.3, "supply_pressure_pa": 1.1,
-     "discharge_coefficient": 1.2, "leakage_m5_per_n_s": 10.0},
-    {"mass_kg": 0.7, "bulk_modulus_pa": 0.7, "supply_pressure_pa": 0.9,
-     "discharge_coefficient": 0.8, "leakage_m5_per_n_s": 0.1},
+    _box_corner("high", "low", "high", "low", "low"),  # heavy, soft, leaky, weak: slowest
+    _box_corner("low", "high", "low", "high", "high"),  # the opposite: fastest
+    _box_corner("high", "high", "high", "high", "high"),
+    _box_corner("low", "low", "low", "low", "low"),
 )
-"""Multiplicative factors on the scenario plant: nominal and four corners of the sweep box."""
+"""Multiplicative factors on the scenario plant: nominal and four corners of the sweep box
+(mass, bulk modulus, leakage, supply pressure, valve gain)."""
 
 
 def robust_plants(nominal: Any, corners: Sequence[Mapping[str, float]] = ROBUST_CORNERS
@@ -322,8 +327,8 @@ def scenario_terms(controller: str, scenario: Any, values: Mapping[str, float],
                                                                         corners))
     except (ParameterError, ValueError) as exc:
         return str(exc)
-    amp = (abs(scenario.reference.amplitude_m) if scenario.reference.kind != "constant"
-           else 0.0) or 1.0e-3
+    amp = error_scale_m(abs(scenario.reference.amplitude_m)
+                        if scenario.reference.kind != "constant" else 0.0)
     worst_err, worst_tv, feasible = 0.0, 0.0, True
     for ts in series:
         err, tv, ok = objective.rig_terms(ts.t, ts["x"] - ts["x_d"], ts["u"], amp,
