@@ -301,7 +301,7 @@ def test_sim_time_log_times_stay_right_after_a_recorder_stall_longer_than_its_ta
     from std_msgs.msg import Header
 
     from rollservo_msgs_util.bag import recorder as recorder_module
-    from rollservo_msgs_util.node_main import wait_acknowledged
+    from rollservo_msgs_util.nodes.node_main import wait_acknowledged
 
     stalled = threading.Event()
     write = recorder_module.Rosbag2McapWriter.write

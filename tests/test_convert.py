@@ -8,7 +8,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.typesys import Stores, get_typestore
 from sensor_msgs.msg import JointState
 
-from rollservo_msgs_util.convert import (NamedValuesMessage, joint_state_cdr,
+from rollservo_msgs_util.ros.convert import (NamedValuesMessage, joint_state_cdr,
                                          joint_state_from_cdr)
 
 CASES = [("", ("cylinder", "servo_valve")), ("9f2c61d0a4b84e1e", ("servo_valve",)),

@@ -22,9 +22,9 @@ from sensor_msgs.msg import JointState
 from websockets.sync.client import connect
 
 from conftest import reserve_domain
-from rollservo_msgs_util import topics
+from rollservo_msgs_util.ros import topics
 from rollservo_msgs_util.bag.msgdefs import message_definition
-from rollservo_msgs_util.foxglove_live import SUBPROTOCOL
+from rollservo_msgs_util.bag.foxglove_live import SUBPROTOCOL
 
 ROOT = Path(__file__).resolve().parents[1]
 RIG_TOPICS = (topics.POSITION, topics.TRUTH, topics.REFERENCE, topics.COMMAND,

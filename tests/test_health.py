@@ -1,12 +1,12 @@
-"""`rollservo_msgs_util.health`: `assess_run` one rule per test, on the counters as the
+"""`rollservo_msgs_util.rig.health`: `assess_run` one rule per test, on the counters as the
 nodes publish them (strings from /diagnostics), and the launcher's `exit_code`."""
 
 from __future__ import annotations
 
 import pytest
 
-from rollservo_msgs_util import topics
-from rollservo_msgs_util.health import (EXIT_NODE_FAILED, EXIT_OK, EXIT_RECORDING_FAILED,
+from rollservo_msgs_util.ros import topics
+from rollservo_msgs_util.rig.health import (EXIT_NODE_FAILED, EXIT_OK, EXIT_RECORDING_FAILED,
                                         EXIT_UNTRUSTWORTHY, HealthLimits, assess_run,
                                         exit_code)
 

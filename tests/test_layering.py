@@ -15,6 +15,19 @@ entry points: ``python -m rollservo_plant`` runs ``rollservo_plant/__main__.py``
 the plant's shell (``rollservo_msgs_util.nodes.plant``). Nothing imports a ``__main__``
 (checked below), so it adds no edge to the import graph of the library; it is how the
 documented command lines and process names stay as they are.
+
+Inside the ROS shells every module belongs to one subpackage, by job, ranked lowest first:
+
+  0  ros     the ROS plumbing: topics, conversion, /diagnostics, parameters, real time,
+             the lifeline
+  1  bag     bags: writer, reader, recorder, replay, Foxglove relay, report, bag CLI
+  2  nodes   the plant and controller node shells and their main
+  2  rig     the launcher: rig, monitor, recorder process, health, rig CLI
+
+A module imports its own subpackage and those of a lower rank: nodes and rig share a rank
+and import neither each other (the launcher starts the nodes as processes). The package's
+top holds only ``__init__.py`` (constants every subpackage may import), ``__main__.py``
+and ``py.typed``: no flat module, and no import of one.
 """
 
 from __future__ import annotations
@@ -33,6 +46,12 @@ LAYERS = {
 }
 LAYER_NAMES = ("foundations", "algorithms", "simulation", "ROS shells")
 SHELLS = 3
+
+SHELLS_PACKAGE = "rollservo_msgs_util"
+SUBPACKAGES = {"ros": 0, "bag": 1, "nodes": 2, "rig": 2}
+"""Subpackages of the ROS shells and their rank (see the module docstring)."""
+TOP_FILES = ("__init__.py", "__main__.py", "py.typed")
+"""The only files at the top of the ROS shells package."""
 
 
 def _module_name(path: Path) -> str:
@@ -170,3 +189,99 @@ def _strongly_connected(edges: dict[str, dict[str, str]]) -> list[set[str]]:
         if v not in index:
             visit(v)
     return out
+
+
+# -- inside the ROS shells ----------------------------------------------------------------
+def _subpackage(module: str) -> str | None:
+    """The ROS shells' subpackage `module` is in (None: not in one)."""
+    parts = module.split(".")
+    if parts[0] == SHELLS_PACKAGE and len(parts) > 1 and parts[1] in SUBPACKAGES:
+        return parts[1]
+    return None
+
+
+def _imports_not_below(subpackage: str) -> list[str]:
+    """Imports by `subpackage`'s modules of another subpackage not ranked below it."""
+    rank = SUBPACKAGES[subpackage]
+    below = [s for s, r in SUBPACKAGES.items() if r < rank]  # lowest first
+    rule = f"{subpackage} may import only {', '.join(below)}" if below else \
+        f"{subpackage} imports no other subpackage"
+    return sorted({f"{_where(path, line)}: {module} imports {target} ({rule})"
+                   for path, module, line, target in _all_imports()
+                   if _subpackage(module) == subpackage and not _is_entry_point(path)
+                   and _subpackage(target) not in (None, subpackage)
+                   and SUBPACKAGES[_subpackage(target)] >= rank})
+
+
+def test_the_ros_shells_have_no_flat_module():
+    top = SRC / SHELLS_PACKAGE
+    bad = [f"{path.relative_to(SRC.parent)}:1: a flat module of {SHELLS_PACKAGE}; put it in "
+           f"one of its subpackages ({', '.join(SUBPACKAGES)})"
+           for path in sorted(top.iterdir())
+           if path.is_file() and path.name not in TOP_FILES
+           and not path.name.startswith(".")]  # an editor's swap file is no module
+    assert not bad, "files at the top of the ROS shells:\n" + "\n".join(bad)
+
+
+def test_every_subpackage_of_the_ros_shells_has_a_rank():
+    top = SRC / SHELLS_PACKAGE
+    found = {p.name for p in top.iterdir() if (p / "__init__.py").exists()}
+    assert found == set(SUBPACKAGES), (
+        f"subpackages of {SHELLS_PACKAGE} without a rank in tests/test_layering.py: "
+        f"{sorted(found - set(SUBPACKAGES))}; ranked but absent: "
+        f"{sorted(set(SUBPACKAGES) - found)}")
+
+
+def _names_bound_at_top(path: Path) -> set[str]:
+    names = set()
+    for node in ast.parse(path.read_text(encoding="utf-8"), str(path)).body:
+        targets = node.targets if isinstance(node, ast.Assign) else \
+            [node.target] if isinstance(node, ast.AnnAssign) else []
+        names.update(x.id for x in targets if isinstance(x, ast.Name))
+        if isinstance(node, (ast.FunctionDef, ast.ClassDef)):
+            names.add(node.name)
+    return names
+
+
+def test_no_module_imports_a_flat_module_of_the_ros_shells():
+    root = SRC / SHELLS_PACKAGE / "__init__.py"
+    constants = _names_bound_at_top(root)
+    bad = set()
+    for path in sorted(SRC.rglob("*.py")):
+        for line, target in _imports(path):
+            parts = target.split(".")
+            if parts[0] == SHELLS_PACKAGE and len(parts) > 1 \
+                    and parts[1] not in (*SUBPACKAGES, "__main__"):
+                bad.add(f"{_where(path, line)}: imports {target}")
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+            if isinstance(node, ast.ImportFrom) and not node.level \
+                    and node.module == SHELLS_PACKAGE:
+                for alias in node.names:
+                    if alias.name not in (*SUBPACKAGES, *constants):
+                        bad.add(f"{_where(path, node.lineno)}: imports {alias.name} from "
+                                f"{SHELLS_PACKAGE}, neither a subpackage nor a name of "
+                                f"its __init__")
+    assert not bad, (f"imports of a flat module of {SHELLS_PACKAGE} (only its __init__ and "
+                     "its subpackages may be imported):\n" + "\n".join(sorted(bad)))
+
+
+def test_the_ros_plumbing_imports_no_other_subpackage():
+    bad = _imports_not_below("ros")
+    assert not bad, "rollservo_msgs_util.ros imports a subpackage above it:\n" + "\n".join(bad)
+
+
+def test_bag_imports_only_the_ros_plumbing():
+    bad = _imports_not_below("bag")
+    assert not bad, "rollservo_msgs_util.bag imports a subpackage above it:\n" + "\n".join(bad)
+
+
+def test_nodes_import_only_ros_and_bag():
+    bad = _imports_not_below("nodes")
+    assert not bad, ("rollservo_msgs_util.nodes imports a subpackage not below it:\n"
+                     + "\n".join(bad))
+
+
+def test_rig_imports_only_ros_and_bag_not_the_nodes():
+    bad = _imports_not_below("rig")
+    assert not bad, ("rollservo_msgs_util.rig imports a subpackage not below it (it starts "
+                     "the nodes as processes):\n" + "\n".join(bad))

@@ -16,11 +16,11 @@ from collections import deque
 import pytest
 import rclpy
 
-from rollservo_msgs_util import topics
-from rollservo_msgs_util.convert import joint_state_cdr, joint_state_from_cdr
-from rollservo_msgs_util.lifeline import COMMAND_TOKEN_ENV
+from rollservo_msgs_util.ros import topics
+from rollservo_msgs_util.ros.convert import joint_state_cdr, joint_state_from_cdr
+from rollservo_msgs_util.ros.lifeline import COMMAND_TOKEN_ENV
 from rollservo_msgs_util.nodes import plant as plant_module
-from rollservo_msgs_util.rig import node_command
+from rollservo_msgs_util.rig.rig import node_command
 
 TOKEN = "0123456789abcdef"
 T_NS = 1_000_000  # the scenario's control period

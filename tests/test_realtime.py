@@ -1,4 +1,4 @@
-"""`rollservo_msgs_util.realtime`: only the threads asked for are real-time, and the
+"""`rollservo_msgs_util.ros.realtime`: only the threads asked for are real-time, and the
 watchdog takes real-time priority away from a thread that spins."""
 
 from __future__ import annotations
@@ -9,8 +9,8 @@ import time
 
 import pytest
 
-from rollservo_msgs_util import realtime
-from rollservo_msgs_util.realtime import LoopRealtime, thread_stats
+from rollservo_msgs_util.ros import realtime
+from rollservo_msgs_util.ros.realtime import LoopRealtime, thread_stats
 
 
 def _fifo_permitted() -> bool:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from rollservo_msgs_util.report import fail_safe_onsets
+from rollservo_msgs_util.bag.report import fail_safe_onsets
 
 
 def _status(on: bool, age_ms: str = "nan") -> dict[str, str]:

@@ -24,19 +24,19 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 
-from rollservo_msgs_util import topics
+from rollservo_msgs_util.ros import topics
 from rollservo_msgs_util.bag import BagReader, BagTruncatedWarning
-from rollservo_msgs_util.health import EXIT_RECORDING_FAILED
-from rollservo_msgs_util.lifeline import COMMAND_TOKEN_ENV
-from rollservo_msgs_util.rig import Rig
-from rollservo_msgs_util.report import build_report
+from rollservo_msgs_util.rig.health import EXIT_RECORDING_FAILED
+from rollservo_msgs_util.ros.lifeline import COMMAND_TOKEN_ENV
+from rollservo_msgs_util.rig.rig import Rig
+from rollservo_msgs_util.bag.report import build_report
 from conftest import reserve_domain
 from ros_helpers import RawSubscriber
 
 ROOT = Path(__file__).resolve().parents[1]
 DURATION_S = 5.0
 RUN_TOKEN = "0123456789abcdef"
-"""The command token of the rigs `_run_rig` starts (`rollservo_msgs_util.lifeline`)."""
+"""The command token of the rigs `_run_rig` starts (`rollservo_msgs_util.ros.lifeline`)."""
 RIG_TOPICS = (topics.POSITION, topics.TRUTH, topics.REFERENCE, topics.COMMAND,
               topics.ESTIMATE)
 
@@ -161,7 +161,7 @@ def test_a_report_in_windows_of_500_samples_equals_the_one_of_the_whole_bag(run,
                                                                            monkeypatch):
     """How an hours-long bag is read (window after window of stamps, memory bounded),
     shrunk to this 5 s bag: metrics, counts and every aligned sample bit for bit."""
-    from rollservo_msgs_util import report as report_module
+    from rollservo_msgs_util.bag import report as report_module
 
     bag, _, _ = run
     whole = build_report(bag, keep_series=True)
@@ -279,15 +279,15 @@ def test_kill_9_of_the_recorder_leaves_bag_readable_to_within_1s_and_rig_runs_on
         rig.wait_ready()
         rig.run_for(2.0)
         kill_ns = time.time_ns()
-        rig.procs["recorder"].kill()
-        rig.procs["recorder"].wait()
+        rig.recorder.proc.kill()
+        rig.recorder.proc.wait()
         at_kill = _plant_tick(rig)
         deadline = time.monotonic() + 30.0
         while _plant_tick(rig) < at_kill + 1000 and time.monotonic() < deadline:
             time.sleep(0.05)  # waiting on data (the plant's 1 Hz diagnostics)
         assert _plant_tick(rig) >= at_kill + 1000  # the loop kept running
         rig.stop()
-        assert rig.recorder_result is not None and not rig.recorder_result.ok
+        assert rig.recorder.result is not None and not rig.recorder.result.ok
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         reader = BagReader(bag)

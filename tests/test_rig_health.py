@@ -20,14 +20,14 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from rollservo_msgs_util import topics
+from rollservo_msgs_util.ros import topics
 from rollservo_msgs_util.bag.reader import BagReader
-from rollservo_msgs_util.health import (EXIT_DOMAIN_IN_USE, EXIT_UNTRUSTWORTHY, PUBLISHED_KEYS,
+from rollservo_msgs_util.rig.health import (EXIT_DOMAIN_IN_USE, EXIT_UNTRUSTWORTHY, PUBLISHED_KEYS,
                                         exit_code)
-from rollservo_msgs_util.recorder_process import RecorderResult
-from rollservo_msgs_util.report import build_report, plant_statuses
-from rollservo_msgs_util.rig import Rig
-from rollservo_msgs_util.series import decode_joint_states
+from rollservo_msgs_util.rig.recorder_process import RecorderResult
+from rollservo_msgs_util.bag.report import build_report, plant_statuses
+from rollservo_msgs_util.rig.rig import Rig
+from rollservo_msgs_util.bag.series import decode_joint_states
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -106,7 +106,7 @@ def test_a_bag_holding_fewer_messages_than_published_makes_the_launcher_exit_4(t
     try:
         rig.monitor = SimpleNamespace(final={topics.PLANT_NODE: plant,
                                              topics.CONTROLLER_NODE: controller})
-        rig.recorder_result = RecorderResult(
+        rig.recorder.result = RecorderResult(
             bag=tmp_path, ok=True, error=None, message_count=sum(recorded.values()),
             topics={t: {"type": "x", "message_count": n} for t, n in recorded.items()})
         health, problems = rig.assess()

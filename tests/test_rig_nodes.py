@@ -1,6 +1,6 @@
 """ROS 2 rig: plant and controller processes on their own reserved domain per test.
 
-Each test starts the real node processes through `rollservo_msgs_util.rig.Rig`, waits
+Each test starts the real node processes through `rollservo_msgs_util.rig.rig.Rig`, waits
 on discovery (matched endpoints, never a fixed sleep) and checks one behaviour. Outside
 clients are separate rclpy processes. The wiring runs in lockstep (simulated time: what
 happens does not depend on how busy the host is); the tests marked ``realtime`` check what
@@ -22,8 +22,8 @@ import pytest
 from rollservo_sim.metrics import compute_metrics
 from rollservo_sim.scenario import load_scenario
 from rollservo_sim.simulator import simulate
-from rollservo_msgs_util import topics
-from rollservo_msgs_util.rig import Rig
+from rollservo_msgs_util.ros import topics
+from rollservo_msgs_util.rig.rig import Rig
 
 RT = 20  # SCHED_FIFO priority; falls back to the normal scheduler when not permitted
 
@@ -64,7 +64,7 @@ CLIENT = textwrap.dedent('''
     from rclpy.parameter import Parameter
     from rcl_interfaces.srv import SetParameters, GetParameters
     from std_msgs.msg import Float64
-    from rollservo_msgs_util import topics
+    from rollservo_msgs_util.ros import topics
 
     rclpy.init(domain_id=int(sys.argv[1]))
     node = Node("outside_client")

@@ -24,11 +24,11 @@ import pytest
 
 from rollservo_sim.metrics import compute_metrics
 from rollservo_sim.simulator import simulate
-from rollservo_msgs_util import topics
+from rollservo_msgs_util.ros import topics
 from rollservo_msgs_util.bag.reader import BagReader
-from rollservo_msgs_util.report import fail_safe_onsets, plant_statuses
-from rollservo_msgs_util.rig import Rig
-from rollservo_msgs_util.series import decode_joint_states
+from rollservo_msgs_util.bag.report import fail_safe_onsets, plant_statuses
+from rollservo_msgs_util.rig.rig import Rig
+from rollservo_msgs_util.bag.series import decode_joint_states
 from conftest import reserve_domain
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -141,7 +141,7 @@ SETPOINTS = textwrap.dedent('''
     import json, sys, time
     import rclpy
     from rclpy.node import Node
-    from rollservo_msgs_util import topics
+    from rollservo_msgs_util.ros import topics
     rclpy.init(domain_id=int(sys.argv[1]))
     node = Node("outside_setpoints")
     count, values = int(sys.argv[2]), json.loads(sys.argv[3])
@@ -172,7 +172,7 @@ ROGUE = textwrap.dedent('''
     import sys, time
     import rclpy
     from rclpy.node import Node
-    from rollservo_msgs_util import topics
+    from rollservo_msgs_util.ros import topics
     rclpy.init(domain_id=int(sys.argv[1]))
     node = Node("rogue_valve")
     pub = node.create_publisher(topics.TYPES[topics.COMMAND], topics.COMMAND,

@@ -7,7 +7,7 @@ import pytest
 from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
 
-from rollservo_msgs_util.series import decode_joint_states, sample_loss
+from rollservo_msgs_util.bag.series import decode_joint_states, sample_loss
 
 
 def _message(k: int, values, frame_id: str, names=("a", "bb", "ccc")) -> bytes:
@@ -21,7 +21,7 @@ def _message(k: int, values, frame_id: str, names=("a", "bb", "ccc")) -> bytes:
 
 @pytest.mark.parametrize("frame_id", ["", "7", "cylinder_frame"])
 def test_stamps_values_and_frame_ids_equal_the_messages(frame_id):
-    from rollservo_msgs_util.series import frame_id_hash
+    from rollservo_msgs_util.bag.series import frame_id_hash
 
     rng = np.random.default_rng(1)
     values = rng.normal(size=(50, 3)) * 1e-3
@@ -68,14 +68,14 @@ def test_float64_from_cdr_reads_what_rclpy_serialised(value):
     from rclpy.serialization import serialize_message
     from std_msgs.msg import Float64
 
-    from rollservo_msgs_util.convert import float64_from_cdr
+    from rollservo_msgs_util.ros.convert import float64_from_cdr
 
     assert float64_from_cdr(serialize_message(Float64(data=value))) == value
     assert float64_from_cdr(b"\x00\x01\x00\x00") == float("inf")  # truncated: rejected
 
 
 def test_only_the_commands_carrying_the_runs_token_count_as_the_controllers():
-    from rollservo_msgs_util.series import frame_id_hash, paired_commands
+    from rollservo_msgs_util.bag.series import frame_id_hash, paired_commands
 
     token = "9f2c61d0a4b84e1e8d0c7a55b3e1f4aa"
     ids = [token, "", "rogue", token, token[:-1], "7"]
@@ -87,7 +87,7 @@ def test_only_the_commands_carrying_the_runs_token_count_as_the_controllers():
 
 
 def test_plant_info_reads_back_and_anything_else_is_a_value_error():
-    from rollservo_msgs_util.series import parse_plant_info, plant_info
+    from rollservo_msgs_util.bag.series import parse_plant_info, plant_info
 
     assert parse_plant_info(plant_info(1_797_472_651_000_000_000, 1e-3)) == (
         1_797_472_651_000_000_000, 1e-3)

@@ -9,7 +9,7 @@ import rclpy
 from rclpy.context import Context
 from std_msgs.msg import Float64
 
-from rollservo_msgs_util import topics
+from rollservo_msgs_util.ros import topics
 
 
 def _participant(domain: int, name: str):

@@ -3,7 +3,7 @@
      FASTRTPS_DEFAULT_PROFILES_FILE to this file for its processes).
 
      A lockstep node waits every LOCKSTEP_ACK_INTERVAL samples until its reliable readers
-     have acknowledged what it sent (rollservo_msgs_util.topics): a reader acknowledges when
+     have acknowledged what it sent (rollservo_msgs_util.ros.topics): a reader acknowledges when
      a writer's heartbeat asks, and the default heartbeat period is 3 s. 10 ms makes that
      wait a few ms. Nothing else is changed. -->
 <dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">

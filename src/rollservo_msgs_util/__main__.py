@@ -1,8 +1,9 @@
 """``python -m rollservo_msgs_util record|replay|info|report ...``: the bag command line
-(`rollservo_msgs_util.bag_cli`, also installed as ``rollservo-bag``)."""
+(`rollservo_msgs_util.bag.cli`, also installed as ``rollservo-bag``)."""
 
 import sys
 
-from rollservo_msgs_util.bag_cli import main
+from rollservo_msgs_util.bag.cli import main
 
-sys.exit(main())
+if __name__ == "__main__":
+    sys.exit(main())

@@ -49,10 +49,10 @@ from rollservo_msgs_util.bag.msgdefs import get_message_class, message_definitio
     type_description_hash
 from rollservo_msgs_util.bag.qos import QosProfile
 from rollservo_msgs_util.bag.writer import DEFAULT_FLUSH_INTERVAL_S, Rosbag2McapWriter
-from rollservo_msgs_util.realtime import LoopRealtime, lock_memory
+from rollservo_msgs_util.ros.realtime import LoopRealtime, lock_memory
 
 if TYPE_CHECKING:
-    from rollservo_msgs_util.foxglove_live import FoxgloveRelay
+    from rollservo_msgs_util.bag.foxglove_live import FoxgloveRelay
 
 NODE_NAME = "rollservo_bag_recorder"
 _DRAIN_QUIET_S = 0.05
@@ -136,14 +136,14 @@ class Recorder:
         > 0: split the bag into files of this much log time (`Rosbag2McapWriter`).
     rt_priority : int
         > 0: SCHED_FIFO for the Fast DDS reception and event threads only
-        (`rollservo_msgs_util.realtime`), so that DDS keeps acknowledging every sample into
+        (`rollservo_msgs_util.ros.realtime`), so that DDS keeps acknowledging every sample into
         the deep queues while the Python thread (normal scheduler) writes; with a
         writer's history of 1 s, a starved reception thread lost seconds of data.
     use_sim_time : bool
         Log times from /clock (lockstep) instead of the receive time.
     live : FoxgloveRelay, optional
         Also relay every recorded message, raw, to this Foxglove server
-        (`rollservo_msgs_util.foxglove_live`).
+        (`rollservo_msgs_util.bag.foxglove_live`).
 
     Examples
     --------

@@ -23,7 +23,7 @@ controller restarts at the scenario's start position, as the plant does. Until i
 (real time: the plant publishes it 50 ms before tick 0; lockstep: 0) a sample names no
 index and is rejected.
 
-``/rollservo/run_info`` (latched JSON, `rollservo_msgs_util.series.run_info`) carries the
+``/rollservo/run_info`` (latched JSON, `rollservo_msgs_util.bag.series.run_info`) carries the
 run metadata a report of a bag needs (scenario, controller, timing, reference, the model
 terms the controller knows, t0 as ``stamp_origin_ns``); it is republished when t0 is
 announced and on every accepted live change, with the stamp of the first sample the new
@@ -49,15 +49,15 @@ from rollservo_controller.controllers import CONTROLLERS, DEFAULT_CONTROLLER
 from rollservo_controller.setpoint import SetpointEnvelope
 from rollservo_sim.loop import ControllerLoop, run_metadata, sample_time
 from rollservo_core.errors import ParameterError
-from rollservo_msgs_util import topics
-from rollservo_msgs_util.convert import (NamedValuesMessage, float64_from_cdr,
+from rollservo_msgs_util.ros import topics
+from rollservo_msgs_util.ros.convert import (NamedValuesMessage, float64_from_cdr,
                                          joint_state_from_cdr)
-from rollservo_msgs_util.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
-from rollservo_msgs_util.lifeline import command_token
-from rollservo_msgs_util.node_main import wait_acknowledged
+from rollservo_msgs_util.ros.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
+from rollservo_msgs_util.ros.lifeline import command_token
+from rollservo_msgs_util.nodes.node_main import wait_acknowledged
 from rollservo_msgs_util.nodes.first_calls import FirstCallReport
-from rollservo_msgs_util.series import parse_plant_info, run_info
-from rollservo_msgs_util.ros_params import (CONTROLLER_SECTIONS, PLANT_SECTIONS,
+from rollservo_msgs_util.bag.series import parse_plant_info, run_info
+from rollservo_msgs_util.ros.ros_params import (CONTROLLER_SECTIONS, PLANT_SECTIONS,
                                             SCENARIO_SECTIONS,
                                             SectionParameters, rejection, scenario_from)
 

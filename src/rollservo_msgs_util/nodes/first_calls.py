@@ -1,5 +1,5 @@
 """The nodes' report of kernels first called while running, for /diagnostics (here, not in
-`rollservo_msgs_util.diagnostics`, which the launcher's monitor imports: the watch needs
+`rollservo_msgs_util.ros.diagnostics`, which the launcher's monitor imports: the watch needs
 the loops' kernels loaded)."""
 
 from __future__ import annotations

@@ -32,7 +32,7 @@ in lockstep.
 **Real time** (default): simulated time advances exactly T per tick and stays on the wall
 clock: tick k is due at
 t_0 + k T (t_0 = wall time of tick 0; `next_deadline_ns`, which the spin loop of
-`rollservo_msgs_util.node_main` sleeps until). Every tick that is due runs: after a stall
+`rollservo_msgs_util.nodes.node_main` sleeps until). Every tick that is due runs: after a stall
 (the host froze this loop, or both nodes) the missed ticks are caught up *paced by the
 controller* — a tick that is already overdue runs as soon as the command it applies
 (the answer to sample k-1-d) has arrived, or `CATCH_UP_WAIT` periods after the previous
@@ -63,15 +63,15 @@ import numpy as np
 from rclpy.node import Node
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 
-from rollservo_msgs_util import topics
-from rollservo_msgs_util.convert import (NamedValuesMessage, joint_state_from_cdr,
+from rollservo_msgs_util.ros import topics
+from rollservo_msgs_util.ros.convert import (NamedValuesMessage, joint_state_from_cdr,
                                          stamp_from_ns)
-from rollservo_msgs_util.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
-from rollservo_msgs_util.lifeline import command_token
-from rollservo_msgs_util.node_main import wait_acknowledged
+from rollservo_msgs_util.ros.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
+from rollservo_msgs_util.ros.lifeline import command_token
+from rollservo_msgs_util.nodes.node_main import wait_acknowledged
 from rollservo_msgs_util.nodes.first_calls import FirstCallReport
-from rollservo_msgs_util.series import plant_info
-from rollservo_msgs_util.ros_params import (PLANT_SECTIONS, SCENARIO_SECTIONS,
+from rollservo_msgs_util.bag.series import plant_info
+from rollservo_msgs_util.ros.ros_params import (PLANT_SECTIONS, SCENARIO_SECTIONS,
                                             SectionParameters, scenario_from)
 from rollservo_sim.loop import PlantLoop
 from rollservo_plant.model import ServoCylinder
@@ -273,7 +273,7 @@ class PlantNode(Node):
         self._cmd_rx_ns = rx
 
     def next_deadline_ns(self) -> int | None:
-        """Monotonic time tick k is due (`rollservo_msgs_util.node_main` waits for it)."""
+        """Monotonic time tick k is due (`rollservo_msgs_util.nodes.node_main` waits for it)."""
         if not self._running:
             return None
         k = self.k

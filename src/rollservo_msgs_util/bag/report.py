@@ -1,7 +1,7 @@
 """Metrics and figures from a recorded rig bag (``python -m rollservo_msgs_util report``).
 
 The bag is read once in file order (after a short pass for the run info); its rig topics
-are aligned window of stamps after window (`rollservo_msgs_util.series.SeriesAligner`) into
+are aligned window of stamps after window (`rollservo_msgs_util.bag.series.SeriesAligner`) into
 `rollservo_sim.metrics.MetricsAccumulator`, the same sums as `compute_metrics` of an
 offline run, so a report equals the offline figures bit for bit and needs the same memory
 for a minute as for a night. Run metadata (scenario, controller, timing, reference, the
@@ -28,12 +28,11 @@ import numpy as np
 
 from rollservo_sim.metrics import SUM_BLOCK, MetricsAccumulator
 from rollservo_core.timeseries import TimeSeries
-from rollservo_msgs_util import topics
+from rollservo_msgs_util.ros import topics
 from rollservo_msgs_util.bag.errors import BagError
 from rollservo_msgs_util.bag.reader import BagReader
-from rollservo_msgs_util.diagnostics import status_values
-from rollservo_msgs_util.health import counter
-from rollservo_msgs_util.series import (REQUIRED_TOPICS, SeriesAligner, TopicData,
+from rollservo_msgs_util.ros.diagnostics import counter, status_values
+from rollservo_msgs_util.bag.series import (REQUIRED_TOPICS, SeriesAligner, TopicData,
                                         decode_joint_states, paired_commands,
                                         parse_run_info, sample_loss)
 

@@ -20,7 +20,7 @@ from typing import Any
 from rollservo_msgs_util import MAX_DOMAIN_ID
 from rollservo_msgs_util.bag.errors import BagError
 from rollservo_msgs_util.bag.writer import DEFAULT_FLUSH_INTERVAL_S
-from rollservo_msgs_util.lifeline import die_with_launcher
+from rollservo_msgs_util.ros.lifeline import die_with_launcher
 
 EXIT_OK = 0
 EXIT_ERROR = 2
@@ -166,7 +166,7 @@ def _record(args: argparse.Namespace) -> int:
 
     live = None
     if args.foxglove_port is not None:
-        from rollservo_msgs_util.foxglove_live import FoxgloveRelay
+        from rollservo_msgs_util.bag.foxglove_live import FoxgloveRelay
 
         try:
             live = FoxgloveRelay(args.foxglove_port)
@@ -224,7 +224,7 @@ def _replay(args: argparse.Namespace) -> int:
 
 def _report(args: argparse.Namespace) -> int:
     from rollservo_sim.metrics import format_table, write_metrics_json
-    from rollservo_msgs_util.report import build_report, plot_timing, summary_lines
+    from rollservo_msgs_util.bag.report import build_report, plot_timing, summary_lines
 
     report = build_report(args.bag, duration_s=args.duration, keep_series=bool(args.plots))
     meta = report.meta

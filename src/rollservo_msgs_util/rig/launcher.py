@@ -15,7 +15,7 @@ import sys
 from rollservo_controller.controllers import CONTROLLERS, DEFAULT_CONTROLLER
 from rollservo_core.errors import ConfigError, ParameterError
 from rollservo_msgs_util import DEFAULT_EXECUTOR, EXECUTORS, MAX_DOMAIN_ID
-from rollservo_msgs_util.health import HealthLimits
+from rollservo_msgs_util.rig.health import HealthLimits
 from rollservo_sim.scenario import DEFAULT_SCENARIO, MAX_DURATION_S
 
 
@@ -129,7 +129,7 @@ def argument_problem(args: argparse.Namespace) -> str | None:
 def announce_realtime(priority: int) -> None:
     """Say once, before the nodes start, when the real-time rig runs without SCHED_FIFO and
     what that means (docs/realtime.md)."""
-    from rollservo_msgs_util.realtime import REALTIME_HELP, fifo_refusal
+    from rollservo_msgs_util.ros.realtime import REALTIME_HELP, fifo_refusal
 
     if priority <= 0:
         print("rollservo-rig: --rt-priority 0: the loops run on the normal scheduler; a "
@@ -171,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.controller == "all":
             print("error: --controller all needs --offline", file=sys.stderr)
             return 2
-        from rollservo_msgs_util.rig import run_rig
+        from rollservo_msgs_util.rig.rig import run_rig
 
         if not args.lockstep:
             announce_realtime(args.rt_priority)

@@ -16,8 +16,8 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
 from rollservo_msgs_util import DEFAULT_EXECUTOR, EXECUTORS
-from rollservo_msgs_util.lifeline import die_with_launcher
-from rollservo_msgs_util.realtime import LoopRealtime, lock_memory, thread_ids
+from rollservo_msgs_util.ros.lifeline import die_with_launcher
+from rollservo_msgs_util.ros.realtime import LoopRealtime, lock_memory, thread_ids
 
 SPIN_TIMEOUT_S = 0.05
 """Longest wait inside one ``spin_once``; bounds the reaction to SIGINT/SIGTERM."""
@@ -98,7 +98,7 @@ def parse_node_args(prog: str, args: Sequence[str] | None) -> argparse.Namespace
     parser.add_argument("--rt-priority", type=int, default=0, choices=range(0, 99),
                         metavar="0..98",
                         help="SCHED_FIFO priority of the loop threads only (the executor's; "
-                             "needs CAP_SYS_NICE; rollservo_msgs_util.realtime); 0 keeps the "
+                             "needs CAP_SYS_NICE; rollservo_msgs_util.ros.realtime); 0 keeps the "
                              "normal scheduler")
     return parser.parse_args(argv)
 

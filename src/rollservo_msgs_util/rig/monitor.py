@@ -7,7 +7,7 @@ from __future__ import annotations
 import threading
 from typing import Any
 
-from rollservo_msgs_util import topics
+from rollservo_msgs_util.ros import topics
 
 
 LAUNCHER_NODE = "rollservo_rig_launcher"
@@ -50,7 +50,7 @@ class RigMonitor:
         self._thread.start()
 
     def _on_diag(self, msg) -> None:
-        from rollservo_msgs_util.diagnostics import status_values
+        from rollservo_msgs_util.ros.diagnostics import status_values
         for st in msg.status:
             values = status_values(st)
             self.diagnostics[st.hardware_id] = (st.level, st.message, values)

@@ -1,6 +1,6 @@
 """Rig topics -> `TimeSeries`: how the rig topics of a recorded bag become one result.
 
-`rollservo_msgs_util.report` hands the decoded rig topics of a bag and its
+`rollservo_msgs_util.bag.report` hands the decoded rig topics of a bag and its
 ``/rollservo/run_info`` documents to `SeriesAligner`, window of stamps after window, so the
 metrics of a run of any length are computed in bounded memory.
 
@@ -28,7 +28,7 @@ from numba import njit
 
 from rollservo_sim.loop import disturbance_residual, sample_time
 from rollservo_core.timeseries import TimeSeries
-from rollservo_msgs_util import topics
+from rollservo_msgs_util.ros import topics
 
 RUN_INFO_VERSION = 1
 

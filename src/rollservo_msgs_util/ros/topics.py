@@ -47,7 +47,7 @@ topic but the valve command, where it carries the run's command token."""
 COMMAND = f"{NAMESPACE}/valve_command"
 """sensor_msgs/JointState, 1 kHz: normalised valve spool command u in [-1, 1], name
 ['servo_valve']; header.stamp is the stamp of the position sample it answers;
-header.frame_id = the run's command token (`rollservo_msgs_util.lifeline`): the plant
+header.frame_id = the run's command token (`rollservo_msgs_util.ros.lifeline`): the plant
 applies only commands that carry it."""
 TRUTH = f"{NAMESPACE}/analysis/plant_truth"
 """sensor_msgs/JointState, 1 kHz: TRUE plant signals for analysis only (never control);
@@ -62,7 +62,7 @@ SETPOINT = f"{NAMESPACE}/setpoint"
 (`rollservo_controller.setpoint`), TD-smoothed; NaN releases it to the scenario reference."""
 RUN_INFO = f"{NAMESPACE}/run_info"
 """std_msgs/String, latched: JSON run metadata published by the controller at start and on
-every accepted live change (`rollservo_msgs_util.series.run_info`): scenario, controller,
+every accepted live change (`rollservo_msgs_util.bag.series.run_info`): scenario, controller,
 control period, settle time, duration, reference kind/step time/amplitude, known_model
 (a1, a2, a3, b0), valid_from_stamp_ns."""
 DIAGNOSTICS = "/diagnostics"

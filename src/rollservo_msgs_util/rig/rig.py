@@ -14,14 +14,15 @@ readers, its truth topic the recorder, and its command topic a writer), so the b
 tick 0. The plant runs the scenario for its duration in simulated time and stops by itself
 (or Ctrl-C / SIGTERM stops the run); then the nodes are stopped (each publishes its final
 counters on /diagnostics), the recorder once the bag holds every published message, and the
-metrics are computed from the bag by `rollservo_msgs_util.report` — the same code as
+metrics are computed from the bag by `rollservo_msgs_util.bag.report` — the same code as
 ``report`` on a recorded bag. Nothing the launcher holds grows with the run.
 
-`rollservo_msgs_util.health.assess_run` judges the run from the final counters and the bag;
+`rollservo_msgs_util.rig.health.assess_run` judges the run from the final counters and the bag;
 ``run_rig.py`` exits non-zero with one line per reason when it cannot be trusted.
 
-The launcher's monitor node is `rollservo_msgs_util.monitor.RigMonitor`; starting,
-watching and finishing the recorder is `rollservo_msgs_util.recorder_process`.
+The launcher's monitor node is `rollservo_msgs_util.rig.monitor.RigMonitor`; the recorder
+is a `rollservo_msgs_util.rig.recorder_process.RecorderProcess` the rig holds
+(``rig.recorder``): it starts, watches and finishes it.
 """
 
 from __future__ import annotations
@@ -42,15 +43,16 @@ from typing import Any
 
 from rollservo_core.config import CONFIG_DIR
 from rollservo_core.timeseries import TimeSeries
-from rollservo_msgs_util import topics
-from rollservo_msgs_util.health import (EXIT_DOMAIN_IN_USE, EXIT_NODE_FAILED,
-                                        EXIT_RECORDING_FAILED, EXIT_USAGE, HealthLimits,
-                                        assess_run, exit_code)
-from rollservo_msgs_util.lifeline import launcher_env
-from rollservo_msgs_util.monitor import LAUNCHER_NODE, RigMonitor
-from rollservo_msgs_util.recorder_process import (RECORDER_READY_TIMEOUT_S, RecorderProcess,
-                                                  RecorderResult, RecordingError)
-from rollservo_msgs_util.ros_params import params_files
+from rollservo_msgs_util import DEFAULT_EXECUTOR
+from rollservo_msgs_util.rig.children import spawn_child, stop_child
+from rollservo_msgs_util.rig.health import (EXIT_DOMAIN_IN_USE, EXIT_NODE_FAILED,
+                                            EXIT_RECORDING_FAILED, EXIT_USAGE, PUBLISHED_KEYS,
+                                            HealthLimits, assess_run, exit_code)
+from rollservo_msgs_util.rig.monitor import LAUNCHER_NODE, RigMonitor
+from rollservo_msgs_util.rig.recorder_process import RecorderProcess, RecordingError
+from rollservo_msgs_util.ros import topics
+from rollservo_msgs_util.ros.lifeline import launcher_env
+from rollservo_msgs_util.ros.ros_params import params_files
 from rollservo_sim.metrics import format_table, write_metrics_json
 from rollservo_sim.scenario import load_scenario, resolve_scenario_path
 
@@ -67,7 +69,7 @@ WALL_LIMIT_FACTOR, WALL_LIMIT_EXTRA_S = 1.5, 10.0
 (and reported cut short)."""
 
 
-def node_command(package: str, scenario: str | Path, *, executor: str = "events",
+def node_command(package: str, scenario: str | Path, *, executor: str = DEFAULT_EXECUTOR,
                  params: dict[str, Any] | None = None, rt_priority: int = 0) -> list[str]:
     """argv that starts ``python -m <package>`` with the scenario's params files."""
     argv = [sys.executable, "-m", package, "--executor", executor,
@@ -91,8 +93,9 @@ every kernel each node warms up before it announces readiness: the controller's 
 controllers with their catch-up and packet kernels took 52 s of a core here, cached after."""
 
 
-class Rig(RecorderProcess):
-    """Plant + controller processes, the bag recorder, the launcher's monitor node.
+class Rig:
+    """Plant + controller processes, the bag recorder (`recorder`), the launcher's monitor
+    node (`monitor`).
 
     Parameters
     ----------
@@ -121,11 +124,19 @@ class Rig(RecorderProcess):
         ``--offline``.
     foxglove_port : int, optional
         Relay every recorded topic live to a Foxglove WebSocket server on this localhost
-        port (`rollservo_msgs_util.foxglove_live`; 0: any free port, see `foxglove_url`).
+        port (`rollservo_msgs_util.bag.foxglove_live`; 0: any free port, see
+        ``recorder.foxglove_url``).
+
+    Attributes
+    ----------
+    recorder : RecorderProcess
+        The bag recorder process (its outcome: ``recorder.result``).
+    procs : dict
+        The other processes by name: ``plant``, ``controller``, ``extra<i>``.
     """
 
     def __init__(self, scenario: str, controller: str, domain_id: int, *,
-                 executor: str = "events", rt_priority: int = 0,
+                 executor: str = DEFAULT_EXECUTOR, rt_priority: int = 0,
                  extra_commands: Sequence[Sequence[str]] = (),
                  log_dir: str | Path | None = None,
                  plant_params: dict[str, Any] | None = None,
@@ -143,7 +154,6 @@ class Rig(RecorderProcess):
         self.log_dir = Path(log_dir) if log_dir else None
         self.duration_s = duration_s
         self.lockstep = bool(lockstep)
-        self.foxglove_port = foxglove_port
         sim_time = {"use_sim_time": True, "lockstep": True} if lockstep else {}
         self.plant_params = {"running": False, "start_min_position_subscribers": 2,
                              "start_min_truth_subscribers": 1, **sim_time,
@@ -161,10 +171,6 @@ class Rig(RecorderProcess):
         self._tmp = Path(tempfile.mkdtemp(prefix="rollservo-rig-"))
         self.keep_bag = record_dir is not None
         self.record_dir = Path(record_dir).absolute() if record_dir else self._tmp / "bag"
-        self.recorder_result: RecorderResult | None = None
-        self._recorder_lines: list[str] = []
-        self._recorder_ready = threading.Event()
-        self._recorder_failure: str | None = None
         self._report = None
         # children get SIGTERM when this process ends, however it ends (lifeline)
         env = {**os.environ, "ROS_DOMAIN_ID": str(self.domain_id)}
@@ -175,6 +181,13 @@ class Rig(RecorderProcess):
             # care about latency
             env.setdefault("FASTDDS_BUILTIN_TRANSPORTS", topics.UDP_ONLY_TRANSPORTS)
         self.env = launcher_env(env)
+        self.recorder = RecorderProcess(
+            self.record_dir, domain_id=self.domain_id, env=self.env,
+            log_path=(self.log_dir or self._tmp) / "recorder.log",
+            summary_path=self._tmp / "summary.json",
+            rt_priority=max(self.rt_priority - 1, 0),  # below the loop
+            use_sim_time=self.lockstep, foxglove_port=foxglove_port,
+            stop_timeout_s=STOP_TIMEOUT_S)
         self.procs: dict[str, subprocess.Popen] = {}
         self.monitor: RigMonitor | None = None
         self._logs = []
@@ -184,25 +197,25 @@ class Rig(RecorderProcess):
         return self.scenario.run.control_period_s
 
     # -- processes ----------------------------------------------------------------------
-    def _spawn(self, name: str, argv: Sequence[str], *, stdout_pipe: bool = False,
-               stderr_path: Path | None = None,
-               env: dict[str, str] | None = None) -> subprocess.Popen:
-        out = err = None
-        if stderr_path is not None:
-            err = open(stderr_path, "ab")  # noqa: SIM115 - closed in stop
-            self._logs.append(err)
-        if self.log_dir is not None and stderr_path is None:
+    def _spawn(self, name: str, argv: Sequence[str]) -> subprocess.Popen:
+        out = None
+        if self.log_dir is not None:
             self.log_dir.mkdir(parents=True, exist_ok=True)
             out = open(self.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - closed in stop
             self._logs.append(out)
-        # own session: a terminal Ctrl-C reaches only the launcher, which stops the
-        # children in order (nodes first, recorder last)
-        proc = subprocess.Popen(list(argv), env=self.env if env is None else env,
-                                stdout=subprocess.PIPE if stdout_pipe else out,
-                                stderr=err if err else (subprocess.STDOUT if out else None),
-                                start_new_session=True)
+        proc = spawn_child(argv, env=self.env, stdout=out,
+                           stderr=subprocess.STDOUT if out else None)
         self.procs[name] = proc
         return proc
+
+    def published_counts(self) -> dict[str, int]:
+        """Messages each rig topic's publisher reported, final if the node has stopped."""
+        out = {}
+        for topic, (node, key) in PUBLISHED_KEYS.items():
+            values = (self.monitor.final.get(node) or self.monitor.values(node)
+                      if self.monitor else {})
+            out[topic] = int(float(values.get(key, 0)))
+        return out
 
     def plant_command(self) -> list[str]:
         return node_command("rollservo_plant", self.scenario_name, executor=self.executor,
@@ -238,23 +251,23 @@ class Rig(RecorderProcess):
         Raises DomainInUseError (nothing of this rig started) or RecordingError.
         """
         self.monitor = RigMonitor(self.domain_id)
-        self._start_recorder()
+        self.recorder.start()
         # another rig's participants answer a new one within discovery: watch the graph for
         # a fixed window while the recorder starts (what is looked for may not exist)
         window_end = time.monotonic() + DOMAIN_CHECK_WINDOW_S
-        ready_by = time.monotonic() + RECORDER_READY_TIMEOUT_S
+        ready_by = time.monotonic() + self.recorder.ready_timeout_s
         seen: set[str] = set()
-        while time.monotonic() < window_end or (not self._recorder_ready.is_set()
+        while time.monotonic() < window_end or (not self.recorder.wait_ready(0)
                                                 and time.monotonic() < ready_by):
             seen.update(self.foreign_rig_nodes())
-            self._recorder_ready.wait(0.05)
+            self.recorder.wait_ready(0.05)
         try:
             self.check_domain_free(sorted(seen))
         except DomainInUseError:
-            self.stop_process("recorder")
+            self.recorder.stop()
             shutil.rmtree(self.record_dir, ignore_errors=True)
             raise
-        self._check_recorder_ready()
+        self.recorder.check_ready()
         for i, argv in enumerate(self.extra_commands):
             self._spawn(f"extra{i}", argv)
         self._spawn("plant", self.plant_command())
@@ -265,17 +278,8 @@ class Rig(RecorderProcess):
         return self._spawn("controller", self.controller_command())
 
     def stop_process(self, name: str, sig: int = signal.SIGINT) -> int | None:
-        proc = self.procs.get(name)
-        if proc is None:
-            return None
-        if proc.poll() is None:
-            proc.send_signal(sig)
-            try:
-                proc.wait(STOP_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        return proc.returncode
+        """Stop process `name` of `procs` (killed after `STOP_TIMEOUT_S`); its exit code."""
+        return stop_child(self.procs.get(name), sig, STOP_TIMEOUT_S)
 
     def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> None:
         """Wait for discovery and matching, then start the plant (sim time 0)."""
@@ -306,8 +310,8 @@ class Rig(RecorderProcess):
             proc = self.procs.get(name)
             if proc is not None and proc.poll() is not None:
                 raise RuntimeError(f"{name} exited early with code {proc.returncode}")
-        if not self.recorder_alive():
-            raise RecordingError(self._recorder_error() or "the recorder exited")
+        if not self.recorder.alive():
+            raise RecordingError(self.recorder.error() or "the recorder exited")
         self.check_domain_free()
 
     # -- run ----------------------------------------------------------------------------
@@ -356,7 +360,7 @@ class Rig(RecorderProcess):
         for name in sorted(n for n in self.procs if n.startswith("extra")):
             codes[name] = self.stop_process(name)
         if self.monitor is not None:
-            self._finish_recorder()
+            self.recorder.finish(self.published_counts())
         for f in self._logs:
             f.close()
         self._logs.clear()
@@ -366,7 +370,7 @@ class Rig(RecorderProcess):
         """`BagReport` of the finished run (stops the rig first if it still runs); with
         `keep_series` it holds the aligned samples (memory grows with the run: a long
         run's report is made without)."""
-        from rollservo_msgs_util.report import build_report
+        from rollservo_msgs_util.bag.report import build_report
         if self._report is None or (keep_series and self._report.series is None):
             self.stop()
             self._report = build_report(self.record_dir, duration_s=self.duration_s,
@@ -375,7 +379,7 @@ class Rig(RecorderProcess):
 
     def timeseries(self, duration_s: float | None = None) -> tuple[TimeSeries, dict[str, int]]:
         """Aligned samples of the finished run from its bag, t < `duration_s`."""
-        from rollservo_msgs_util.report import build_report
+        from rollservo_msgs_util.bag.report import build_report
         if duration_s is None or duration_s == self.duration_s:
             report = self.report()
         else:
@@ -388,7 +392,7 @@ class Rig(RecorderProcess):
         """`health.assess_run` of the stopped run: (health counts, problems)."""
         duration = self.duration_s if self.duration_s is not None \
             else self.scenario.run.duration_s
-        result = self.recorder_result
+        result = self.recorder.result
         bag = None if result is None or not result.topics else \
             {t: int(v.get("message_count", 0)) for t, v in result.topics.items()}
         return assess_run(
@@ -399,8 +403,7 @@ class Rig(RecorderProcess):
 
     def close(self) -> None:
         for name in list(self.procs):
-            if name not in ("recorder",):
-                self.stop_process(name)
+            self.stop_process(name)
         self.stop()
         if self.monitor is not None:
             self.monitor.close()
@@ -454,7 +457,8 @@ def _start_and_run(rig: Rig, duration: float, stop: _StopRequest
         print(f"rig ready on ROS_DOMAIN_ID={rig.domain_id}: scenario {rig.scenario.name}, "
               f"controller {rig.controller}, {duration} s"
               + (f", recording {rig.record_dir}" if rig.keep_bag else "")
-              + (f", Foxglove live view on {rig.foxglove_url}" if rig.foxglove_url else ""),
+              + (f", Foxglove live view on {rig.recorder.foxglove_url}"
+                 if rig.recorder.foxglove_url else ""),
               file=sys.stderr)
         return None, rig.run_for(duration, stop)
     except DomainInUseError as exc:
@@ -476,7 +480,7 @@ def run_rig(args: argparse.Namespace, *,
     `extra_commands` (argv lists) are started before the nodes and stopped after them.
     Every topic is recorded to ``bag_dir_for(args.bag_dir)`` (``--no-record``: to a
     temporary bag deleted at exit); the metrics are computed from the bag. Exit codes:
-    see `rollservo_msgs_util.health` (0 ok, 1 node failed or no data, 2 bad arguments,
+    see `rollservo_msgs_util.rig.health` (0 ok, 1 node failed or no data, 2 bad arguments,
     3 recording failed, 4 run not trustworthy, 5 another rig on the domain).
     """
     try:
@@ -511,7 +515,7 @@ def run_rig(args: argparse.Namespace, *,
         for s, h in previous.items():
             signal.signal(s, h)
         rig.close()
-    result = rig.recorder_result
+    result = rig.recorder.result
     recording_ok = result is None or result.ok
     if not recording_ok:
         print(f"run_rig.py: recording failed, bag {result.bag} incomplete or missing: "

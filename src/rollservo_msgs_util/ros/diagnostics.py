@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -132,3 +133,17 @@ def array(stamp, statuses: list[DiagnosticStatus]) -> DiagnosticArray:
 def status_values(st: DiagnosticStatus) -> dict[str, str]:
     """{key: value} of a received DiagnosticStatus."""
     return {kv.key: kv.value for kv in st.values}
+
+
+def value_number(values: Mapping[str, Any], key: str) -> float:
+    """A /diagnostics value (`status_values`) as a float; nan if absent or not a number."""
+    try:
+        return float(values.get(key, "nan"))
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def counter(values: Mapping[str, Any], key: str) -> int | None:
+    """A node's /diagnostics counter as an int; None if it does not report it."""
+    value = value_number(values, key)
+    return int(value) if math.isfinite(value) else None

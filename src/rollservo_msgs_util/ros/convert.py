@@ -56,7 +56,7 @@ def joint_state_cdr(stamp_ns: int, frame_id: str, names: Sequence[str],
 def joint_state_from_cdr(data: bytes) -> tuple[int, str, tuple[float, ...]]:
     """(stamp ns, frame_id, position) of a serialised little-endian sensor_msgs/JointState
     from any writer: every length is checked, anything else is a ValueError. (Bags are
-    decoded in bulk by `rollservo_msgs_util.series.decode_joint_states`.)"""
+    decoded in bulk by `rollservo_msgs_util.bag.series.decode_joint_states`.)"""
     if data[:2] != b"\x00\x01":
         raise ValueError("not a little-endian CDR message")
 

@@ -1,7 +1,8 @@
 """Is a rig run trustworthy? Counters of the nodes and the bag -> health dict + problems.
 
-Pure Python (no ROS import), so every rule is unit-tested. `assess_run` takes the final
-/diagnostics values of the plant and the controller (strings, as received), the bag's
+Plain values in and out (no ROS node or message), so every rule is unit-tested.
+`assess_run` takes the final /diagnostics values of the plant and the controller (strings,
+as received, read with `rollservo_msgs_util.ros.diagnostics.counter`), the bag's
 per-topic message counts and what the launcher saw; it returns the counts that go into the
 metrics JSON (``health``) and one line per reason the run cannot be trusted. ``run_rig.py``
 exits `EXIT_UNTRUSTWORTHY` when there is any.
@@ -14,7 +15,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from rollservo_msgs_util import topics
+from rollservo_msgs_util.ros import topics
+from rollservo_msgs_util.ros.diagnostics import counter, value_number
 
 EXIT_OK = 0
 EXIT_NODE_FAILED = 1
@@ -56,19 +58,6 @@ class HealthLimits:
     max_sim_time_behind_s: float = 0.010
 
 
-def _number(values: Mapping[str, Any], key: str) -> float:
-    try:
-        return float(values.get(key, "nan"))
-    except (TypeError, ValueError):
-        return math.nan
-
-
-def counter(values: Mapping[str, Any], key: str) -> int | None:
-    """A node's /diagnostics counter as an int; None if it does not report it."""
-    value = _number(values, key)
-    return int(value) if math.isfinite(value) else None
-
-
 def _count(values: Mapping[str, Any], key: str) -> int:
     return counter(values, key) or 0
 
@@ -99,9 +88,9 @@ def assess_run(*, expected_ticks: int, plant: Mapping[str, Any],
         "published": published,
         "recorded": dict(bag_counts) if bag_counts is not None else None,
         "late_ticks": _count(plant, "late_ticks"),
-        "max_tick_lateness_ms": _number(plant, "max_tick_lateness_ms"),
+        "max_tick_lateness_ms": value_number(plant, "max_tick_lateness_ms"),
         "clock_slips": _count(plant, "clock_slips"),
-        "sim_time_behind_s": _number(plant, "sim_time_behind_s"),
+        "sim_time_behind_s": value_number(plant, "sim_time_behind_s"),
         "stale_commands": _count(plant, "stale_commands"),
         "injected_late_commands": _count(plant, "injected_late_commands"),
         "rejected_commands": _count(plant, "rejected_commands"),

@@ -1,0 +1,36 @@
+"""The launcher's child processes: each in its own session, stopped by a signal and killed
+if it does not exit in time."""
+
+from __future__ import annotations
+
+import subprocess
+from collections.abc import Mapping, Sequence
+from typing import IO
+
+
+def spawn_child(argv: Sequence[str], *, env: Mapping[str, str],
+                stdout: int | IO | None = None,
+                stderr: int | IO | None = None) -> subprocess.Popen:
+    """Start `argv` in its own session.
+
+    Own session: a terminal Ctrl-C reaches only the launcher, which stops the children in
+    order (nodes first, recorder last).
+    """
+    return subprocess.Popen(list(argv), env=env, stdout=stdout, stderr=stderr,
+                            start_new_session=True)
+
+
+def stop_child(proc: subprocess.Popen | None, sig: int, timeout_s: float) -> int | None:
+    """Send `sig` to `proc` if it still runs, kill it if it has not exited `timeout_s`
+    later; its exit code (None: no process)."""
+    if proc is None:
+        return None
+    if proc.poll() is None:
+        proc.send_signal(sig)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
+
