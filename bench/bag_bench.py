@@ -24,6 +24,8 @@ import threading
 import time
 from pathlib import Path
 
+import _page
+
 PUBLISHER = r'''
 import json, sys, time
 import rclpy
@@ -62,7 +64,8 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def bench_record(tmp: Path, domain: int, k: int, rate: float, duration: float) -> Path:
+def bench_record(tmp: Path, domain: int, k: int, rate: float, duration: float,
+                 figures: dict | None = None) -> Path:
     bag = tmp / "bench_bag"
     rec = subprocess.Popen([sys.executable, "-m", "rollservo_msgs_util", "record", "-o", str(bag),
                             "--domain-id", str(domain), "--summary-json", str(tmp / "s.json")],
@@ -82,6 +85,7 @@ def bench_record(tmp: Path, domain: int, k: int, rate: float, duration: float) -
     rec.communicate(timeout=30)
     summary = json.loads((tmp / "s.json").read_text())
     sent = report["sent_per_topic"]
+    bag_kib = sum(os.path.getsize(path) for path in summary["mcap"]) / 1024  # every split
     print(f"record: {k} topics x {rate:g} Hz x {duration:g} s (publisher loop "
           f"{report['elapsed_s']:.2f} s, acked={report['acked']})")
     for j in range(k):
@@ -89,11 +93,18 @@ def bench_record(tmp: Path, domain: int, k: int, rate: float, duration: float) -
         print(f"  /bench_{j}: sent {sent}, recorded {got}, lost {sent - got}")
     print(f"  recorder CPU {100 * (cpu1 - cpu0) / (wall1 - wall0):.0f} % of one core "
           f"while publishing ({wall1 - wall0:.2f} s); "
-          f"bag {os.path.getsize(summary['mcap']) / 1024:.0f} KiB")
+          f"bag {bag_kib:.0f} KiB")
+    if figures is not None:
+        figures.update(
+            topics=k, rate=rate, duration=duration, elapsed_s=report["elapsed_s"],
+            acked=report["acked"], sent=sent, wall_s=wall1 - wall0,
+            cpu_pct=100 * (cpu1 - cpu0) / (wall1 - wall0),
+            bag_kib=bag_kib,
+            recorded=[summary["topics"][f"/bench_{j}"]["message_count"] for j in range(k)])
     return bag
 
 
-def bench_replay(bag: Path, domain: int, rate: float) -> None:
+def bench_replay(bag: Path, domain: int, rate: float, figures: dict | None = None) -> None:
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
@@ -131,8 +142,36 @@ def bench_replay(bag: Path, domain: int, rate: float) -> None:
     print(f"replay --rate {rate:g}: received {len(got)}/{len(expected)}, bytes identical "
           f"{[d for d, _ in got] == expected}, {hz:.1f} Hz (bag {bag_hz:.1f} Hz x {rate:g} = "
           f"{bag_hz * rate:.1f} Hz)")
+    if figures is not None:
+        figures.setdefault("replay", []).append(dict(
+            rate=rate, received=len(got), expected=len(expected), hz=hz, bag_hz=bag_hz,
+            identical=[d for d, _ in got] == expected))
     node.destroy_node()
     context.try_shutdown()
+
+
+def render(f: dict, steal: float | None) -> str:
+    """The figures printed above as the page's section (`_page`)."""
+    k, sent = f["topics"], f["sent"]
+    rows = [[f"`/bench_{j}`", sent, got, sent - got] for j, got in enumerate(f["recorded"])]
+    rows.append([f"all {k}", k * sent, sum(f["recorded"]), k * sent - sum(f["recorded"])])
+    per_topic = f["bag_kib"] / (k * f["duration"])
+    return "\n\n".join([
+        _page.header(steal),
+        f"Record: {k} JointState topics × {f['rate']:g} Hz × {f['duration']:g} s (reliable, "
+        f"depth 1000) from one publisher process, recorded by the CLI recorder. Replay: the "
+        f"bag's `/bench_0` replayed (`--wait-for-subscribers`) into a raw subscriber; the "
+        f"rate from rmw receive timestamps.",
+        _page.table(["topic", "sent", "recorded", "lost"], rows),
+        _page.table(["recorder CPU while publishing", "bag (zstd)", "publisher loop"],
+                    [[f"{f['cpu_pct']:.0f} % of one core ({f['wall_s']:.2f} s)",
+                      f"{f['bag_kib']:.0f} KiB ({per_topic:.1f} KiB/s per topic)",
+                      f"{f['elapsed_s']:.2f} s, acked {f['acked']}"]]),
+        _page.table(["replay", "received", "bytes identical", "rate"],
+                    [[f"`--rate {r['rate']:g}`", f"{r['received']}/{r['expected']}",
+                      "yes" if r["identical"] else "**no**",
+                      f"{r['hz']:.1f} Hz (bag {r['bag_hz']:.1f} Hz × {r['rate']:g} = "
+                      f"{r['bag_hz'] * r['rate']:.1f} Hz)"] for r in f["replay"]])])
 
 
 def main() -> None:
@@ -141,11 +180,18 @@ def main() -> None:
     parser.add_argument("--rate", type=float, default=1000.0)
     parser.add_argument("--duration", type=float, default=10.0)
     parser.add_argument("--domain-id", type=int, default=201)
+    _page.add_flag(parser)
     args = parser.parse_args()
+    steal0 = _page.steal_s()
+    figures: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
-        bag = bench_record(Path(tmp), args.domain_id, args.topics, args.rate, args.duration)
+        bag = bench_record(Path(tmp), args.domain_id, args.topics, args.rate, args.duration,
+                           figures)
         for rate in (1.0, 2.0):
-            bench_replay(bag, args.domain_id, rate)
+            bench_replay(bag, args.domain_id, rate, figures)
+    if args.write_docs is not None:
+        _page.write_section(_page.section_name(__file__, args.write_docs),
+                            render(figures, _page.steal_since(steal0)))
 
 
 if __name__ == "__main__":

@@ -19,7 +19,9 @@ from pathlib import Path
 from rollservo_sim.metrics import compute_metrics
 from rollservo_sim.scenario import load_scenario
 from rollservo_sim.simulator import simulate
-from rollservo_msgs_util.rig import Rig
+from rollservo_msgs_util.rig.rig import Rig
+
+import _page
 
 
 def outside_env(env: dict[str, str]) -> dict[str, str]:
@@ -53,6 +55,38 @@ def trial(scenario: str, controller: str, duration: float, echo: bool) -> dict:
             "missing_commands": gaps["missing_valve_command"]}
 
 
+def _span(values, fmt: str = "{:g}", unit: str = "") -> str:
+    """min–max of `values` (one value if they are equal)."""
+    lo, hi = fmt.format(min(values)), fmt.format(max(values))
+    return (lo if lo == hi else f"{lo}–{hi}") + unit
+
+
+def render(args, e_off: float, results: list[dict], ok: int, steal: float | None) -> str:
+    """The figures printed above as the page's section (`_page`)."""
+    echo = "yes" if not args.no_echo else "no (the same trials without it)"
+    trials = [[i + 1, f"{r['error_m'] * 1e6:.3f}", f"{r['error_m'] / e_off:.2f}×",
+               r["missed"], r["missing_commands"], r["stale"], "; ".join(r["problems"])]
+              for i, r in enumerate(results)]
+    summary = [f"{ok} of {args.trials}",
+               _span([r["error_m"] / e_off for r in results], "{:.2f}", "×"),
+               _span([r["missed"] for r in results]),
+               _span([r["missing_commands"] for r in results]),
+               _span([r["stale"] for r in results])] if results else ["0 of 0"] + ["–"] * 4
+    return "\n\n".join([
+        _page.header(steal),
+        f"`{args.scenario}`, `{args.controller}`, {args.duration:g} s per trial, offline "
+        f"max \\|e\\| after settle {e_off * 1e6:.3f} µm; `bench/echo_like.py` joining mid-run "
+        f"(with Fast DDS's defaults, as an outside tool runs): {echo}. Target: within 1.3× "
+        f"the offline error and no command missing, every trial.",
+        _page.table(["trials within 1.3× offline, no command missing",
+                     "max |e| / offline", "missed samples", "commands missing",
+                     "stale commands"], [summary]),
+        "<details><summary>every trial</summary>\n\n"
+        + _page.table(["trial", "max |e| [µm]", "/ offline", "missed samples",
+                       "commands missing", "stale commands", "problems"], trials)
+        + "\n\n</details>"])
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--trials", type=int, default=4)
@@ -60,7 +94,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenario", default="load_noise")
     p.add_argument("--controller", default="ntsmc_adrc")
     p.add_argument("--no-echo", action="store_true", help="the same trials without it")
+    _page.add_flag(p)
     args = p.parse_args(argv)
+    steal0 = _page.steal_s()
+    results = []
     offline = compute_metrics(simulate(load_scenario(args.scenario), args.controller,
                                        duration_s=args.duration)[0])
     e_off = offline["max_abs_error_after_settle_m"]
@@ -69,6 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     ok = 0
     for i in range(args.trials):
         r = trial(args.scenario, args.controller, args.duration, not args.no_echo)
+        results.append(r)
         good = r["error_m"] <= 1.3 * e_off and r["missing_commands"] == 0
         ok += good
         print(f"trial {i + 1}: max |e| {r['error_m'] * 1e6:8.3f} um ({r['error_m'] / e_off:5.2f}x)"
@@ -77,6 +115,9 @@ def main(argv: list[str] | None = None) -> int:
         for line in r["problems"]:
             print(f"    {line}")
     print(f"{ok} of {args.trials} trials within 1.3x offline with no command missing")
+    if args.write_docs is not None:
+        _page.write_section(_page.section_name(__file__, args.write_docs),
+                            render(args, e_off, results, ok, _page.steal_since(steal0)))
     return 0
 
 

@@ -17,7 +17,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-from rollservo_msgs_util import topics
+from rollservo_msgs_util.ros import topics
 
 
 def to_yaml(msg, indent: str = "") -> str:

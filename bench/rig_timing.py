@@ -24,9 +24,12 @@ from pathlib import Path
 
 import numpy as np
 
-from rollservo_msgs_util import topics
-from rollservo_msgs_util.foxglove_live import SUBPROTOCOL
-from rollservo_msgs_util.rig import Rig
+from rollservo_msgs_util import DEFAULT_EXECUTOR, EXECUTORS
+from rollservo_msgs_util.ros import topics
+from rollservo_msgs_util.bag.foxglove_live import SUBPROTOCOL
+from rollservo_msgs_util.rig.rig import Rig
+
+import _page
 
 
 def foxglove_client(url: str, stop: threading.Event, counts: dict[str, int]) -> None:
@@ -52,12 +55,36 @@ def foxglove_client(url: str, stop: threading.Event, counts: dict[str, int]) -> 
         counts["channels"] = len(subscribed)
 
 
+def render(args, f: dict, steal: float | None) -> str:
+    """The figures printed above as the page's section (`_page`); `f` holds them."""
+    client = (f"; a Foxglove live-view client on every channel: {f['client']['channels']} "
+              f"channels, {f['client']['rate']:.0f} msg/s" if args.foxglove else "")
+    return "\n\n".join([
+        _page.header(steal),
+        f"{args.duration:g} s, executor {args.executor}, rt priority {args.rt_priority}, "
+        f"controller `{args.controller}`, recorder on, {args.echo} echo-like reader(s) of "
+        f"`{topics.POSITION}`{client}. Targets: ≥ 99.9 % of periods within 1 ms ± 0.2 ms, "
+        f"round trip p99 ≤ 500 µs (the bare rclpy ping-pong between two processes here: "
+        f"p99 364 µs). A stale command: the answer to sample k − 2 not back by tick k.",
+        _page.table(
+            ["periods within 1 ms ± 0.2 ms", "round trip p50 / p99 / max",
+             "in the controller p50 / p99", "stale commands", "late ticks",
+             "plant period p50 / p99 / max"],
+            [[f"{f['band']:.3f} % of {f['periods']}",
+              f"{f['rtt'][0]:.0f} / {f['rtt'][1]:.0f} / {f['rtt'][2]:.0f} µs",
+              f"{f['ctrl'][0]} / {f['ctrl'][1]} µs",
+              f"{f['stale']} ({100.0 * f['stale'] / max(f['ticks'], 1):.2f} %)",
+              f"{f['late']} of {f['ticks']}",
+              f"{f['period'][0]:.1f} / {f['period'][1]:.1f} / {f['period'][2]:.1f} µs"]]),
+        f"Published {f['counts']}; exit codes {f['codes']}."])
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--duration", type=float, default=30.0, help="simulated seconds")
     p.add_argument("--scenario", default="no_load_sine")
     p.add_argument("--controller", default="ntsmc_adrc")
-    p.add_argument("--executor", choices=("events", "single"), default="events")
+    p.add_argument("--executor", choices=EXECUTORS, default=DEFAULT_EXECUTOR)
     p.add_argument("--rt-priority", type=int, default=20)
     p.add_argument("--domain-id", type=int, default=None)
     p.add_argument("--echo", type=int, default=1, metavar="N",
@@ -66,7 +93,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--foxglove", action="store_true",
                    help="run the Foxglove live view and keep a client subscribed to every "
                         "channel during the run")
+    _page.add_flag(p)
     args = p.parse_args(argv)
+    steal0 = _page.steal_s()
     domain = args.domain_id if args.domain_id is not None else random.randint(1, 101)
     ctrl: dict[str, str] = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -85,7 +114,8 @@ def main(argv: list[str] | None = None) -> int:
             rig.wait_ready()
             if args.foxglove:
                 thread = threading.Thread(target=foxglove_client,
-                                          args=(rig.foxglove_url, stop, client), daemon=True)
+                                          args=(rig.recorder.foxglove_url, stop, client),
+                                          daemon=True)
                 thread.start()
                 started = time.monotonic()
             rig.run_for(args.duration)
@@ -123,6 +153,17 @@ def main(argv: list[str] | None = None) -> int:
           f"1 s window): p50 {ctrl.get('sample_to_command_us_p50', 'n/a')} us, p99 "
           f"{ctrl.get('sample_to_command_us_p99', 'n/a')} us")
     print(f"published {counts}; exit codes {codes}")
+    if args.write_docs is not None:
+        figures = {
+            "client": client, "band": band, "periods": len(periods), "ticks": ticks,
+            "late": late, "stale": stale, "counts": counts, "codes": codes,
+            "rtt": [np.percentile(rtt, 50), np.percentile(rtt, 99), rtt.max()],
+            "ctrl": [ctrl.get("sample_to_command_us_p50", "n/a"),
+                     ctrl.get("sample_to_command_us_p99", "n/a")],
+            "period": [np.percentile(periods, 50), np.percentile(periods, 99),
+                       periods.max()]}
+        _page.write_section(_page.section_name(__file__, args.write_docs),
+                            render(args, figures, _page.steal_since(steal0)))
     return 0
 
 

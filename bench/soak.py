@@ -26,6 +26,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import _page
+
 ROOT = Path(__file__).resolve().parents[1]
 ROLES = {"rollservo_plant": "plant", "rollservo_controller": "controller",
          "rollservo_msgs_util record": "recorder"}
@@ -92,6 +94,87 @@ def _offline_error(scenario: str, controller: str, duration: float) -> float:
     return compute_metrics(ts)["max_abs_error_after_settle_m"]
 
 
+def _met(ok: bool) -> str:
+    return "met" if ok else "**missed**"
+
+
+def render(args, f: dict) -> str:
+    """The figures printed above as the page's section (`_page`), with the soak's targets;
+    `f` holds the run's figures (rows sampled from /proc, metrics of `run_rig.py`)."""
+    h, m, rows, roles = f["metrics"]["health"], f["metrics"], f["rows"], f["roles"]
+    steady = [r for r in rows if r["t_s"] >= 60.0] or rows
+
+    def samples(key: str) -> list[float]:
+        return [r[key] for r in steady if key in r]
+
+    rss = []
+    for role in roles:
+        got = samples(f"{role}_rss_mb")
+        if got:
+            rss.append(f"{role} {min(got):.1f}–{max(got):.1f} (spread "
+                       f"{max(got) - min(got):.1f})")
+    cpu = [f"{role} {sum(v) / len(v):.1f} %" for role in ("plant", "controller", "recorder")
+           if (v := samples(f"{role}_cpu_pct"))]
+    both = [r.get("plant_cpu_pct", 0.0) + r.get("controller_cpu_pct", 0.0) for r in steady
+            if "plant_cpu_pct" in r]
+    recorded = h["recorded"] or {}
+    published = h["published"]
+    all_in = all(recorded.get(t, 0) == n for t, n in published.items())
+    faults = h["stale_commands"] + h["controller_missed_samples"]
+    fault_pct = 100.0 * faults / max(h["ticks"], 1)
+    ratio = f["rig_error"] / f["offline_error"]
+    if not both:
+        cpu_row = ["–", "≤ 100 %"]
+    else:
+        mean, peak = sum(both) / len(both), max(both)
+        cpu_row = [f"mean {mean:.1f} %, max {peak:.1f} % of one core per {args.interval:g} s "
+                   f"sample ({', '.join(cpu)})",
+                   "≤ 100 % — " + ("met" if peak <= 100.0 else
+                                   "met on the mean, not on every sample" if mean <= 100.0
+                                   else "**missed**")]
+    summary = [
+        ["exit code", f"{f['code']} ({'; '.join(m['problems']) or 'no problem found'})",
+         f"0 — {_met(f['code'] == 0)}"],
+        ["messages published → in the bag",
+         f"{'all' if all_in else 'not all'}: {sum(recorded.values())} of "
+         f"{sum(published.values())} on {len(published)} topics", f"all — {_met(all_in)}"],
+        ["fail-safe events", h["fail_safe_events"], f"0 — {_met(h['fail_safe_events'] == 0)}"],
+        ["simulated time behind the wall clock at the end",
+         f"{h['sim_time_behind_s'] * 1e3:.2f} ms ({h['clock_slips']} clock slips)",
+         f"≤ 10 ms — {_met(h['sim_time_behind_s'] <= 0.010)}"],
+        ["max |e| after settle", f"{f['rig_error'] * 1e6:.3f} µm vs "
+         f"{f['offline_error'] * 1e6:.3f} µm offline ({ratio:.2f}×)",
+         f"≤ 1.3× — {_met(ratio <= 1.3)}"],
+        ["RSS after the first minute, MB", "; ".join(rss) + f"; launcher peak (VmHWM, with "
+         f"the report after the run) {f['launcher_peak_mb']:.1f}", "flat within 20 MB"],
+        ["plant + controller CPU", *cpu_row],
+        ["late ticks / max lateness", f"{h['late_ticks']} / {h['max_tick_lateness_ms']:.1f} ms "
+         f"(ticks {h['ticks']} of {h['expected_ticks']})", "—"],
+        ["stale commands / missed samples", f"{h['stale_commands']} / "
+         f"{h['controller_missed_samples']} ({fault_pct:.2f} % of ticks)",
+         f"≤ 1 % — {_met(fault_pct <= 1.0)}"],
+        ["real-time demotions", h["rt_demotions"], "—"],
+        ["hypervisor steal", f"{f['steal_s']:.2f} s over the run "
+         f"({1e3 * f['steal_s'] / f['wall_s']:.0f} ms/s)", "—"]]
+    over_time = [[f"{r['t_s']:.0f}", f"{r['load1']:.2f}", f"{r['steal_ms_per_s']:.1f}",
+                  *(f"{r.get(f'{role}_cpu_pct', float('nan')):.0f} / "
+                    f"{r.get(f'{role}_rss_mb', float('nan')):.0f}" for role in roles)]
+                 for r in rows]
+    return "\n\n".join([
+        _page.header(f["steal_s"]),
+        f"`run_rig.py --scenario {args.scenario} --controller {args.controller} --duration "
+        f"{args.duration:g} --rt-priority {args.rt_priority}` with recording, every rig "
+        f"process sampled from /proc every {args.interval:g} s; {f['wall_s']:.0f} s of wall "
+        f"time.",
+        _page.table(["figure", "value", "target"], summary),
+        _page.table(["topic", "published", "recorded"],
+                    [[f"`{t}`", n, recorded.get(t, 0)] for t, n in published.items()]),
+        "<details><summary>over time</summary>\n\n"
+        + _page.table(["t [s]", "load", "steal [ms/s]",
+                       *(f"{role} CPU % / RSS MB" for role in roles)], over_time)
+        + "\n\n</details>"])
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--duration", type=float, default=600.0, help="simulated seconds")
@@ -102,6 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--domain-id", type=int, default=None)
     p.add_argument("--out", type=Path, default=None,
                    help="keep the bag, logs and metrics here (default: a temporary dir)")
+    _page.add_flag(p)
     args = p.parse_args(argv)
     domain = args.domain_id if args.domain_id is not None else random.randint(1, 101)
     out = args.out or Path(tempfile.mkdtemp(prefix="rollservo-soak-"))
@@ -199,6 +283,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"max |e| after settle: rig {rig * 1e6:.3f} um, offline {offline * 1e6:.3f} um, "
           f"ratio {rig / offline:.2f}")
     print("problems: " + ("; ".join(m["problems"]) if m["problems"] else "none"))
+    if args.write_docs is not None:
+        _page.write_section(_page.section_name(__file__, args.write_docs), render(args, dict(
+            metrics=m, rows=rows, roles=roles, code=code, wall_s=wall, steal_s=steal_total,
+            launcher_peak_mb=launcher_peak_mb, rig_error=rig, offline_error=offline)))
     return 0
 
 

@@ -36,7 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
-from rollservo_msgs_util import topics
+from rollservo_msgs_util.ros import topics
+
+import _page
 
 ARP_RETRY_MS = 50
 """``retrans_time_ms`` of the veth ends (Linux default 1000). When a downed link comes back,
@@ -107,7 +109,7 @@ def can_make_namespaces() -> str | None:
 
 def _inside(args) -> dict:
     """The rig, run from namespace A with the controller in namespace B."""
-    from rollservo_msgs_util.rig import Rig
+    from rollservo_msgs_util.rig.rig import Rig
     from rollservo_sim.metrics import compute_metrics
 
     prefix = ["ip", "netns", "exec", args.controller_ns] if args.controller_ns else []
@@ -163,8 +165,8 @@ def _sleep_until(t: float) -> None:
 def _link_figures(out: dict, report, bag: Path, duration: float) -> None:
     """Round trip and periods from /diagnostics and the bag; per-fault figures."""
     from rollservo_msgs_util.bag import BagReader
-    from rollservo_msgs_util.report import fail_safe_onsets, plant_statuses
-    from rollservo_msgs_util.series import stamp_origin_ns
+    from rollservo_msgs_util.bag.report import fail_safe_onsets, plant_statuses
+    from rollservo_msgs_util.bag.series import stamp_origin_ns
 
     reader = BagReader(bag)
     statuses = plant_statuses(reader)
@@ -294,6 +296,67 @@ def _print(name: str, r: dict) -> None:
               f"after link up, max |e| after recovery {f['max_abs_error_after_um']:.3f} um")
 
 
+def _length(s: float) -> str:
+    return f"{s * 1e3:g} ms" if s < 1.0 else f"{s:g} s"
+
+
+def render(args, results: dict, steal: float | None) -> str:
+    """The figures printed above as the page's section (`_page`): one row per
+    configuration, then the link faults, one row per outage length (" / " between runs of
+    the same length, in order)."""
+    names = {"one_host_shm": "one host, shared memory", "one_host_udp": "one host, UDPv4 "
+             "loopback", "two_hosts": "two hosts over the veth"}
+    rows = []
+    for key, name in names.items():
+        if key not in results:
+            continue
+        r = results[key]
+        rtt = r.get("round_trip_us", {})
+        rows.append([name, f"{r['start_to_ready_s']:.2f} s",
+                     f"{rtt.get('p50', float('nan')):.0f} / {rtt.get('p99', float('nan')):.0f}"
+                     f" µs", f"{r['periods_in_band'] * 100:.2f} %",
+                     f"{r['metrics']['max_abs_error_after_settle_m'] * 1e6:.3f} µm",
+                     r["health"]["fail_safe_events"], len(r["host_stalls"]) if not
+                     r["host_stalls"] else f"{len(r['host_stalls'])} (max |e| after settle "
+                     f"without 0.5 s after each: {r['max_abs_error_outside_stalls_um']:.3f} µm)"])
+    parts = [
+        _page.header(steal),
+        f"`{args.scenario}`, `{args.controller}`, {args.duration:g} s runs. Start → ready is "
+        f"the launcher's: process start, numba warm-up, discovery and matching; a stall of "
+        f"the host is a fail-safe without an outage.",
+        _page.table(["", "start → ready", "round trip p50 / p99", "periods within T ± 20 %",
+                     "max |e| after settle", "fail-safe events", "stalls of the host"], rows)]
+    faults = results.get("link_faults", {}).get("faults", [])
+    if faults:
+        by_length: dict[float, list[dict]] = {}
+        for f in faults:
+            by_length.setdefault(f["length_s"], []).append(f)
+
+        def cells(fs, fmt) -> str:
+            return " / ".join(fmt(f) for f in fs)
+        parts += [
+            f"Link faults, one run (`ip link set <veth A> down`, up again after the outage; "
+            f"{args.gap:g} s apart). Fail-safe after: the command age when the plant "
+            f"de-energised the valve.",
+            _page.table(
+                ["outage", "fail-safe after (command age)", "commands through while down",
+                 "commands answering a sample sent while down",
+                 "fail-safe cleared after link up",
+                 "max |e| from 0.5 s after that to the next fault"],
+                [[_length(length), cells(fs, lambda f: f"{f['fail_safe_latency_ms']:.1f}")
+                  + " ms", cells(fs, lambda f: f"{f['commands_during_outage']}"),
+                  cells(fs, lambda f: f"{len(f['late_answers'])}"),
+                  cells(fs, lambda f: f"{f['recovered_after_s'] * 1e3:.0f}") + " ms",
+                  cells(fs, lambda f: f"{f['max_abs_error_after_um']:.3f}") + " µm"]
+                 for length, fs in by_length.items()])]
+        stalls = results["link_faults"]["host_stalls"]
+        if stalls:
+            parts.append(f"Stalls of the host in the fault run (a fail-safe without an "
+                         f"outage): {len(stalls)}, at t = "
+                         + ", ".join(f"{st['t_s']:.3f} s" for st in stalls) + ".")
+    return "\n\n".join(parts)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenario", default="no_load_sine")
@@ -312,7 +375,9 @@ def main() -> int:
     ap.add_argument("--inside", help=argparse.SUPPRESS)
     ap.add_argument("--controller-ns", help=argparse.SUPPRESS)
     ap.add_argument("--veth", help=argparse.SUPPRESS)
+    _page.add_flag(ap)
     args = ap.parse_args()
+    steal0 = _page.steal_s()
     if args.inside:
         Path(args.inside).write_text(json.dumps(_inside(args), default=str))
         return 0
@@ -339,6 +404,9 @@ def main() -> int:
             _print("two hosts, link faults", results["link_faults"])
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1, default=str))
+    if args.write_docs is not None:
+        _page.write_section(_page.section_name(__file__, args.write_docs),
+                            render(args, results, _page.steal_since(steal0)))
     return 0
 
 
