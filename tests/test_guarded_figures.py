@@ -24,12 +24,11 @@ digits:
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import pytest
 
-from rollservo_sim.regression import cases, run_case
+from rollservo_sim.regression import cases, number, run_case
 
 PATH = Path(__file__).resolve().parent / "data" / "guarded_figures.json"
 BOUNDS = {case: bounds for case, bounds in json.loads(PATH.read_text(encoding="utf-8")).items()
@@ -49,14 +48,9 @@ def test_headline_figures_stay_within_their_bounds(scenario, controller):
     got = run_case(scenario, controller)
     bounds = BOUNDS[f"{scenario}/{controller}"]
     assert sorted(bounds) == sorted(key for key in FIGURES if key in got)
-    worse = [f"{scenario}/{controller} {key}: measured {_number(got[key]):.6g} "
+    worse = [f"{scenario}/{controller} {key}: measured {number(got[key]):.6g} "
              f"> bound {bound:.6g}"
              for key, bound in bounds.items()
-             if bound is not None and not _number(got[key]) <= bound]
+             if bound is not None and not number(got[key]) <= bound]
     if worse:
         pytest.fail("\n".join(worse), pytrace=False)
-
-
-def _number(value: float | str | None) -> float:
-    """A stored figure as a float (None is nan, "inf" / "-inf" infinite)."""
-    return math.nan if value is None else float(value)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from rollservo_sim.regression import agree, cases, run_case, stored
+from rollservo_sim.regression import agree, cases, number, run_case, stored
 
 PATH = Path(__file__).resolve().parent / "data" / "reference_metrics.json"
 STORED = json.loads(PATH.read_text(encoding="utf-8"))
@@ -25,6 +25,12 @@ def test_the_stored_reference_covers_every_scenario_and_controller():
                                          (-math.inf, "-inf"), (1.5, 1.5)])
 def test_nan_is_stored_as_none_and_inf_as_a_string(value, kept):
     assert json.loads(json.dumps(stored(value))) == kept
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf, 1.5, 0.0])
+def test_number_reads_back_what_stored_keeps(value):
+    back = number(json.loads(json.dumps(stored(value))))
+    assert back == value or (math.isnan(back) and math.isnan(value))
 
 
 @pytest.mark.parametrize("key, a, b, same", [

@@ -10,7 +10,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from rollservo_sim.loop import COMMAND_ROW, ControllerLoop, PlantLoop
+from rollservo_sim.loop import COMMAND_ROW, ControllerLoop, PlantLoop, reengages
 from rollservo_sim.scenario import load_scenario
 from rollservo_sim.stalls import STALLS, Stall, stall_cell
 
@@ -138,6 +138,14 @@ def test_a_packet_restores_every_controller_as_it_was():
         # stepping on after the packet gives what a controller that never made one gives
         for k in range(50, 60):
             assert np.array_equal(loop.answer(k, y * 50, 0.01), twin.answer(k, y * 50, 0.01))
+
+
+@pytest.mark.parametrize("held, horizon, engages", [(0, 0, False), (1, 0, True),
+                                                    (10, 10, False), (11, 10, True)])
+def test_the_catch_up_re_engages_only_after_a_freeze_longer_than_the_packet(held, horizon,
+                                                                           engages):
+    # the one rule of `ControllerLoop.catch_up` and the compiled loop's `_catch_up`
+    assert reengages(held, horizon) is engages
 
 
 def test_a_freeze_fault_holds_the_samples_and_the_catch_up_answers_the_newest_only():

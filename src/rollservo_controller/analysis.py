@@ -102,7 +102,7 @@ def _closed_loop(controller: ModelAssistedNtsmcAdrc, plant: PlantParams,
 
 
 def spectral_radius(m: np.ndarray) -> float:
-    """max |eig(m)|."""
+    """max ``|eig(m)|``."""
     return float(np.max(np.abs(np.linalg.eigvals(m))))
 
 
@@ -121,7 +121,7 @@ class NoiseResponse:
 
     @property
     def control_tv_per_s(self) -> float:
-        """Expected control TV (sum of |du| per second) per m of noise; du is Gaussian,
+        """Expected control TV (sum of ``|du|`` per second) per m of noise; du is Gaussian,
         so E|du| = sqrt(2 / pi) std(du)."""
         return math.sqrt(2.0 / math.pi) * self.command_step_std / self.period_s
 

@@ -83,7 +83,7 @@ class ControllerConfig:
             raise ParameterError(prefix + key, "unknown key; known keys: "
                                  + ", ".join(cls.SECTIONS), source)
         defaults = cls()
-        parts = {}
+        parts: dict[str, Any] = {}
         for name, kind in cls.SECTIONS.items():
             base = getattr(defaults, name).__dict__
             parts[name] = build(kind, {**base, **dict(values.get(name, {}) or {})},
@@ -106,12 +106,14 @@ class Controller(Protocol):
     u: np.ndarray
     rejected_measurements: np.ndarray
     reference_lead_s: float
-    kernel: tuple
+
+    @property
+    def kernel(self) -> tuple: ...
 
     def reset(self, position_m: float | np.ndarray = 0.0) -> None: ...
 
-    def step(self, y: np.ndarray, x_d: np.ndarray,
-             applied: np.ndarray | None = None) -> np.ndarray: ...
+    def step(self, y: np.ndarray | float, x_d: np.ndarray | float,
+             applied: np.ndarray | float | None = None) -> np.ndarray: ...
 
     @property
     def reference(self) -> np.ndarray: ...

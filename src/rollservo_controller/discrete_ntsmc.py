@@ -322,7 +322,9 @@ class DiscreteNtsmcLaw:
         self.period_s = float(period_s)
         self.ad = np.ascontiguousarray(ad, dtype=float)
         self.bd = np.ascontiguousarray(bd, dtype=float)
-        self.zeros = surface_zeros(params.bandwidth_rad_s, params.damping, period_s)
+        zeros = surface_zeros(params.bandwidth_rad_s, params.damping, period_s)
+        # 2 zeros; 4 with the valve states (the pair of the valve added below)
+        self.zeros: tuple[complex, ...] = zeros
         self.layout = layout
         self.physical = np.array([0, 1, 2], dtype=np.int64)
         self.valve_coefficients = np.zeros(2)
@@ -348,7 +350,7 @@ class DiscreteNtsmcLaw:
             self.model = np.array(layout.coefficients, dtype=float)
         else:
             self.c1d, self.c2d = discrete_surface_coefficients(self.ad[:3, :3], self.bd[:3],
-                                                               self.zeros)
+                                                               zeros)  # = self.zeros here
         self.eps1 = params.linear_zone_m
         self.eps2 = params.linear_zone_m * params.bandwidth_rad_s
         self.c1 = self.c1d * self.eps1 ** (1.0 - params.alpha1)

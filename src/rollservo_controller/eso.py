@@ -15,7 +15,7 @@ from rollservo_core.params import spec
 
 @numba.njit(cache=True, inline="always")
 def fal(e, alpha, delta):
-    """Eq. 10: |e|^alpha sign(e) outside [-delta, delta], e / delta^(1 - alpha) inside."""
+    """Eq. 10: ``|e|^alpha`` sign(e) outside [-delta, delta], e / delta^(1 - alpha) inside."""
     if abs(e) > delta:
         return (abs(e) ** alpha) * (1.0 if e > 0.0 else -1.0)
     return e / delta ** (1.0 - alpha)

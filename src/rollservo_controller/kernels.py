@@ -17,6 +17,8 @@ reports it applied over the period that just ended.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any
 
 import numba
 import numpy as np
@@ -25,7 +27,7 @@ from numba.extending import overload
 from rollservo_controller.td import engage_td_row
 from rollservo_core.batch import as_batch
 
-_ROWS: dict[type, object] = {}
+_ROWS: dict[type, Callable[..., Any]] = {}
 
 
 def register_row(kernel_type: type):
@@ -230,6 +232,10 @@ class KernelController:
     """Python face of a kernel controller: ``step`` runs `step_batch` on ``self.kernel``
     (needs ``batch``, ``u`` and ``kernel``)."""
 
+    batch: int
+    u: np.ndarray
+    kernel: tuple
+
     def step(self, y: np.ndarray | float, x_d: np.ndarray | float,
              applied: np.ndarray | float | None = None) -> np.ndarray:
         """One control period: measured position `y` (m), raw reference `x_d` (m) -> the
@@ -239,7 +245,7 @@ class KernelController:
         n = self.batch
         known = applied is not None
         step_batch(self.kernel, as_batch(y, n), as_batch(x_d, n),
-                   as_batch(applied, n) if known else np.zeros(n), known)
+                   as_batch(applied, n) if applied is not None else np.zeros(n), known)
         return self.u.copy()
 
 

@@ -20,9 +20,8 @@ Options (`LadrcParams`), each a documented choice:
   derivatives gives the lower orders (`reduced_model`). Order 1 is the hydraulic
   integrator ``x' = K_v u + f`` (``b0 = -b/a2 = K_v``, the valve's piston speed per unit
   command): at 1 kHz the 445 Hz resonance is then part of the unmodelled dynamics, which
-  the observer and law never try to move. Order 3 is the paper's structure; model-free it
-  must estimate ``a2 x'`` (~ -omega_h^2 x') as disturbance, which limits w_c to about
-  234 rad/s (ZOH) or 125 rad/s (Euler) at T = 1 ms (PAPER-NOTES).
+  the observer and law never try to move. Order 3 is the paper's structure; model-free
+  its observer estimates ``a2 x'`` (~ -omega_h^2 x') as part of the disturbance.
 * ``model_assisted``: put the known alpha_i of the reduced model into the observer and the
   law (z_(n+1) then is only the residual); off = the classical model-free LADRC.
 * ``discretisation``: ``zoh`` (exact zero-order-hold model of the chain, observer poles at
@@ -32,11 +31,8 @@ Options (`LadrcParams`), each a documented choice:
 * ``current_estimator``: use y(k) in the estimate used at sample k (no one-period
   measurement delay in the loop) or the one-step predictor.
 
-The default is order 1, model-free, ZOH, current estimator: the best of the structures
-compared in docs/control/controllers.md (order 1 to 3, model-free or model-assisted, ZOH or
-Euler, on ``no_load_sine`` and ``load_noise``).
-At 1 kHz the first-order model keeps the 445 Hz resonance out of the loop's design
-altogether: its bandwidths stay far below it, where the cylinder is an integrator.
+The default (`LadrcParams`) is order 1, model-free, ZOH, current estimator; how it was
+chosen: docs/control/controllers.md.
 
 The observer is fed the command actually applied (saturated, from the previous period).
 The ZOH model, matrix exponential and observer pole placement reuse `zoh_discretise` and
@@ -126,7 +122,7 @@ def reduced_model(plant: PlantParams, order: int) -> tuple[tuple[float, ...], fl
 
 
 def bandwidth_gains(bandwidth_rad_s: float, order: int) -> np.ndarray:
-    """(k_1..k_n): ``s^n + k_n s^(n-1) + ... + k_1 = (s + w)^n`` (k_1 multiplies e)."""
+    """(k_1..k_n): ``s^n + k_n s^(n-1) + … + k_1 = (s + w)^n`` (k_1 multiplies e)."""
     coeffs = np.poly(np.full(order, -bandwidth_rad_s))  # [1, k_n, ..., k_1]
     return np.ascontiguousarray(coeffs[1:][::-1], dtype=float)
 

@@ -53,7 +53,7 @@ def observer_row(eso, i, y, u):
     """One ZOH observer update of rig `i` (eq. 9 structure, eq. 10 fal shaping) with the
     measurement `y` (m) and the command `u` applied over the period that just ended.
 
-    A non-finite y or |y| > y_limit is rejected (prediction only); a non-finite u counts as
+    A non-finite y or ``|y|`` > y_limit is rejected (prediction only); a non-finite u counts as
     0; u is clipped to +/- u_limit. Rejections are counted per rig. y measures
     state[measured] (0: x1; with sensor-delay states the oldest delayed position).
     current: z(k|k) = zbar + L fal(y(k) - zbar_meas), zbar = Ad z(k-1|k-1) + Bd u(k-1).
@@ -266,8 +266,7 @@ class ModelAssistedESO:
     standard deviation ``disturbance_rate_m_s4 * T``, the measurement error white with
     the sensor's standard deviation (`measurement_noise_m`); the observer then weighs the
     model against the sensor by what is known of both, and a noisier sensor gives a
-    slower observer. On ``load_noise`` (1 um noise) it gave 1.41 um max error at a
-    control TV of 0.65 /s, against 4.0 um at 51 /s with pole placement (4000 rad/s).
+    slower observer.
 
     With ``gain_design: pole_placement``, ``L`` by Ackermann's formula (`acker`) so that
     the error dynamics ``Ad - Lp C`` (predictor)
@@ -299,7 +298,8 @@ class ModelAssistedESO:
     z : ndarray (N, 4)
         Estimates of x (m), x' (m/s), x'' (m/s^2) and the residual disturbance (m/s^3).
     ad, bd, gain : ndarray
-        ZOH model (4x4, 4) and observer gain (4,) in physical units.
+        ZOH model (n x n, n; `ObserverLayout.zoh`) and observer gain (n,) in physical
+        units, n = ``layout.size`` (4 without valve and delay states).
     innovation : ndarray (N,)
         Last innovation (m); 0 where the measurement was rejected.
     rejected_measurements, rejected_commands : ndarray (N,) of int
@@ -321,16 +321,7 @@ class ModelAssistedESO:
         wv, zv = params.valve(plant)
         self.layout = ObserverLayout((a1, a2, a3, self.input_gain_m_s3), wv, zv,
                                      int(params.sensor_delay_samples))
-        a = np.array([[0.0, 1.0, 0.0, 0.0],
-                      [0.0, 0.0, 1.0, 0.0],
-                      [a1, a2, a3, 1.0],
-                      [0.0, 0.0, 0.0, 0.0]])
-        b = np.array([0.0, 0.0, self.input_gain_m_s3, 0.0])
-        self.a_continuous, self.b_continuous = a, b
-        if self.layout.size == 4:
-            self.ad, self.bd = zoh_discretise(a, b, self.period_s)
-        else:
-            self.ad, self.bd = self.layout.zoh(self.period_s)
+        self.ad, self.bd = self.layout.zoh(self.period_s)
         self.gain = self._gain()
         n = self.layout.size
         self._alpha = np.ones(n)

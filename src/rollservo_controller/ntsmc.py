@@ -14,7 +14,7 @@ from rollservo_core.params import spec
 
 @numba.njit(cache=True, inline="always")
 def sig(e, a):
-    """sign(e) |e|^a, the real-valued power used for e^a in eq. 11 (works for e < 0)."""
+    """sign(e) ``|e|^a``, the real-valued power used for e^a in eq. 11 (works for e < 0)."""
     if e == 0.0:
         return 0.0
     return (abs(e) ** a) * (1.0 if e > 0.0 else -1.0)
@@ -22,7 +22,7 @@ def sig(e, a):
 
 @numba.njit(cache=True, inline="always")
 def reg_power(e, a, eps):
-    """|e|^a for a < 0, with |e| floored at eps > 0 (eq. 12's e^(alpha - 1) at e -> 0)."""
+    """``|e|^a`` for a < 0, with ``|e|`` floored at eps > 0 (eq. 12's e^(alpha - 1) at e -> 0)."""
     m = abs(e)
     if m < eps:
         m = eps
@@ -113,8 +113,8 @@ class TerminalExponents:
 class NtsmcParams(TerminalExponents):
     """NTSMC surface s = e3 + c2 sig(e2)^alpha2 + c1 sig(e1)^alpha1 and law (eq. 11–12).
 
-    ``c1``, ``c2`` follow from a bandwidth ``w`` and an error scale ``L``: at |e1| = L and
-    |e2| = w L the surface equals the linear e3 + 2 w e2 + w^2 e1 (double root at -w),
+    ``c1``, ``c2`` follow from a bandwidth ``w`` and an error scale ``L``: at ``|e1|`` = L and
+    ``|e2|`` = w L the surface equals the linear e3 + 2 w e2 + w^2 e1 (double root at -w),
     i.e. c1 = w^2 L^(1 - alpha1), c2 = 2 w (w L)^(1 - alpha2).
     """
 

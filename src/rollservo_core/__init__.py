@@ -35,4 +35,5 @@ def compiled_cache_dir() -> Path:
 if "NUMBA_CACHE_DIR" not in os.environ:
     os.environ["NUMBA_CACHE_DIR"] = str(compiled_cache_dir())
     if "numba.core.config" in sys.modules:  # numba imported first: tell it too
-        sys.modules["numba.core.config"].CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
+        # setattr: a plain ModuleType has no declared CACHE_DIR attribute
+        setattr(sys.modules["numba.core.config"], "CACHE_DIR", os.environ["NUMBA_CACHE_DIR"])

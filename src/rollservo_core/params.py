@@ -13,11 +13,19 @@ import functools
 import math
 import typing
 from collections.abc import Mapping
-from typing import Any, TypeVar
+from typing import Any, ClassVar, Protocol, TypeVar
 
 from rollservo_core.errors import ParameterError
 
-T = TypeVar("T")
+
+class DataclassInstance(Protocol):
+    """What `dataclasses.fields` and `dataclasses.asdict` take: an instance of a dataclass
+    (as typeshed's ``_typeshed.DataclassInstance``, which exists only in the stubs)."""
+
+    __dataclass_fields__: ClassVar[dict[str, dataclasses.Field[Any]]]
+
+
+T = TypeVar("T", bound=DataclassInstance)
 
 
 def spec(

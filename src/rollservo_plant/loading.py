@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
+from numpy.typing import ArrayLike
 
 from rollservo_core.errors import ParameterError
 from rollservo_core.params import spec
@@ -82,7 +83,7 @@ class LoadSchedule:
         Spring stiffness before the step, one per rig (N/m).
     """
 
-    def __init__(self, load: LoadParams, spring_n_per_m: np.ndarray) -> None:
+    def __init__(self, load: LoadParams, spring_n_per_m: ArrayLike) -> None:
         self.load = load
         self._spring_before = np.asarray(spring_n_per_m, dtype=float)
         after = load.spring_after_step_n_per_m

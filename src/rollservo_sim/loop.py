@@ -40,7 +40,7 @@ import math
 import sys
 import time
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, overload
 
 import numba
 import numpy as np
@@ -74,8 +74,13 @@ def start_position(reference: ReferenceParams) -> float:
     return float(x0) if math.isfinite(x0) else 0.0
 
 
-def sample_time(k: int, period_s: float) -> float:
-    """t_k = k T, s (the one expression every half uses, so they agree to the bit)."""
+@overload
+def sample_time(k: int, period_s: float) -> float: ...
+@overload
+def sample_time(k: np.ndarray, period_s: float) -> np.ndarray: ...
+def sample_time(k, period_s):
+    """t_k = k T, s, of a sample index or an array of them (the one expression every half
+    uses, so they agree to the bit)."""
     return k * period_s
 
 
@@ -118,6 +123,14 @@ def answer_too_old(j, late, k, delay, max_age):
     sample `k`, would first act when its sample is more than `max_age` periods older than
     the one due (k - `delay` at the next period): a servo amplifier refuses it."""
     return max(k, j + late) - delay - j > max_age
+
+
+@numba.njit(cache=True)
+def reengages(held, horizon):
+    """Whether a controller catching up after a freeze that held `held` samples re-engages
+    (`engage_row`): only if the freeze outlasted the packet the plant played meanwhile
+    (`horizon`: ``command_packet_periods``); `ControllerLoop.catch_up`."""
+    return held > horizon
 
 
 @numba.njit(cache=True)
@@ -268,9 +281,11 @@ class PlantLoop:
             return False
         slot = keep_answer(self._samples, self._arrivals, j, late)
         self._values[slot] = as_batch(u, self.batch)
-        length = 0 if packet is None else min(len(packet), self.horizon)
-        for m in range(length):
-            self._packets[slot, m] = as_batch(packet[m], self.batch)
+        length = 0
+        if packet is not None:
+            length = min(len(packet), self.horizon)
+            for m in range(length):
+                self._packets[slot, m] = as_batch(packet[m], self.batch)
         self._packet_lengths[slot] = length
         return True
 
@@ -468,7 +483,7 @@ class ControllerLoop:
             if observed is not None:
                 observed(j, aim)
         j, y, applied, aim = backlog[-1]
-        if n - 1 > self.horizon:
+        if reengages(n - 1, self.horizon):
             engage_batch(self.ctrl.kernel, as_batch(y, self.ctrl.u.shape[0]))
         return self._sent_answer(j, self.ctrl.step(y, aim, applied), applied)
 

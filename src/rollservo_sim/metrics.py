@@ -17,7 +17,7 @@ from rollservo_core.timeseries import TimeSeries
 SETTLE_BAND = 0.02
 """Settling band for steps, as a fraction of the step height."""
 RECOVERY_BAND_M = 5e-6
-"""After a load step, the position counts as recovered once |e| stays below this, m."""
+"""After a load step, the position counts as recovered once ``|e|`` stays below this, m."""
 
 
 CONSTANT_REFERENCE_SCALE_M = 1.0e-3
@@ -59,7 +59,9 @@ class _Stat:
     """Count, block-wise sum of squares and largest magnitude of one signal."""
 
     def __init__(self) -> None:
-        self.n, self.sums, self.peak = 0, [], math.nan
+        self.n = 0
+        self.sums: list[float] = []
+        self.peak = math.nan
 
     def add(self, values: np.ndarray) -> None:
         if len(values):
@@ -92,8 +94,10 @@ class MetricsAccumulator:
         self.step_s = float(meta.get("step_time_s", 0.0)) \
             if meta.get("reference_kind") == "step" else None
         self._pending: dict[str, np.ndarray] | None = None
-        self._block = None
-        self.first_t = self.last_t = self.last_u = None
+        self._block: np.int64 | None = None
+        self.first_t: float | None = None
+        self.last_t: float | None = None
+        self.last_u: float | None = None
         self.error, self.late, self.command = _Stat(), _Stat(), _Stat()
         self.estimate_error, self.disturbance = _Stat(), _Stat()
         self.has_estimate = True
@@ -101,7 +105,8 @@ class MetricsAccumulator:
         self.finite = True
         self.x_d_range = (math.inf, -math.inf)
         self.after_load, self.load_band = _Stat(), _Band()
-        self.step_start = self.step_target = None
+        self.step_start: float | None = None
+        self.step_target: float | None = None
         self.overshoot, self.step_band = -math.inf, _Band()
 
     def add(self, ts: TimeSeries) -> MetricsAccumulator:
@@ -135,6 +140,7 @@ class MetricsAccumulator:
         """Fold one whole block of rows into the sums."""
         t, x, x_d, u = rows["t"], rows["x"], rows["x_d"], rows["u"]
         e = x - x_d
+        assert self.first_t is not None  # set by `add` before its rows reach a block
         late = t >= self.first_t + self.settle_s
         self.error.add(e)
         self.late.add(e[late])
@@ -157,6 +163,7 @@ class MetricsAccumulator:
             if self.step_target is None and np.any(after):
                 self.step_target = float(x_d[after][0])
             if self.step_target is not None:
+                assert self.step_start is not None  # set with first_t when step_s is
                 height = self.step_target - self.step_start
                 xx = x[after]
                 if len(xx):
@@ -171,8 +178,10 @@ class MetricsAccumulator:
             self._take(self._pending)
             self._pending = None
         meta = self.meta
-        duration = (self.last_t - self.first_t + self.period_s) if self.first_t is not None \
-            else 0.0
+        duration = 0.0
+        if self.first_t is not None:
+            assert self.last_t is not None  # rows were added, so a block was taken
+            duration = self.last_t - self.first_t + self.period_s
         lo, hi = self.x_d_range
         m: dict[str, Any] = {
             "scenario": meta.get("scenario", ""),
@@ -202,8 +211,10 @@ class MetricsAccumulator:
             m["max_abs_error_after_load_step_m"] = self.after_load.peak
             m["load_recovery_time_s"] = self.load_band.time_after(load)
         if self.step_s is not None:
-            height = (self.step_target - self.step_start) if self.step_target is not None \
-                else 0.0
+            height = 0.0
+            if self.step_target is not None:
+                assert self.step_start is not None  # set with first_t when step_s is
+                height = self.step_target - self.step_start
             settled = height != 0.0
             m["settle_time_s"] = self.step_band.time_after(self.step_s) if settled \
                 else math.nan

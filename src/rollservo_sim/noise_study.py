@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from rollservo_controller.analysis import noise_response
+from rollservo_controller.ntsmc_adrc import ModelAssistedNtsmcAdrc
 from rollservo_sim.loop import ControllerLoop
 from rollservo_sim.metrics import compute_metrics
 from rollservo_sim.scenario import Scenario
@@ -97,8 +98,8 @@ def run_noise_study(scenario: Scenario, controllers: Sequence[str] = STUDY_CONTR
 
 
 def format_noise_table(study: NoiseStudy) -> str:
-    """Markdown table: per sigma, each controller's max |e| after settle (um) / TV (1/s)
-    on the nominal plant, and with draws the p95 / max of max |e| over the draws."""
+    """Markdown table: per sigma, each controller's max ``|e|`` after settle (um) / TV (1/s)
+    on the nominal plant, and with draws the p95 / max of max ``|e|`` over the draws."""
     names = study.controllers
     head = "| sensor noise sigma [um] | " + " | ".join(f"`{n}`" for n in names) + " |"
     lines = [head, "|---|" + "---|" * len(names)]
@@ -119,7 +120,7 @@ def format_noise_table(study: NoiseStudy) -> str:
 
 
 def plot_noise_study(study: NoiseStudy, path: str | Path) -> Path:
-    """Max |e| after settle and control TV against sigma (log-log), one line per
+    """Max ``|e|`` after settle and control TV against sigma (log-log), one line per
     controller (nominal plant solid, the draws' p95 dashed)."""
     import matplotlib.pyplot as plt
 
@@ -173,8 +174,9 @@ def noise_budget(scenario: Scenario, sigmas_m: Sequence[float] = STUDY_SIGMAS_M,
             law = dataclasses.replace(cfg.discrete_ntsmc, reaching_gain_1_s=float(gain))
             tuned = dataclasses.replace(noisy, controllers=dataclasses.replace(
                 cfg, discrete_ntsmc=law))
-            r = noise_response(ControllerLoop(tuned, "ntsmc_adrc").ctrl, tuned.plant,
-                               delay_samples=tuned.loop_delay_samples)
+            ctrl = ControllerLoop(tuned, "ntsmc_adrc").ctrl
+            assert isinstance(ctrl, ModelAssistedNtsmcAdrc)  # what make_controller builds
+            r = noise_response(ctrl, tuned.plant, delay_samples=tuned.loop_delay_samples)
             rows.append({"sigma_m": float(sigma), "reaching_gain_1_s": float(gain),
                          "control_tv_per_s": sigma * r.control_tv_per_s,
                          "position_std_m": sigma * r.position_std})

@@ -33,6 +33,12 @@ def stored(value: float) -> float | str | None:
     return float(value)
 
 
+def number(value: float | str | None) -> float:
+    """A stored figure as a float, the inverse of `stored`: None is nan, "inf" / "-inf"
+    infinite."""
+    return math.nan if value is None else float(value)
+
+
 def agree(key: str, a: float | str | None, b: float | str | None) -> bool:
     """Whether two stored values of metric `key` are the same figure: numbers to 1e-9
     relative (absolute `ABSOLUTE_TOLERANCE`, else 1e-18); nan (None) and +-inf only

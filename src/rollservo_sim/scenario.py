@@ -129,8 +129,9 @@ def load_scenario(name_or_path: str | Path = DEFAULT_SCENARIO, *,
         raise ParameterError(sorted(unknown)[0], "unknown section; expected scenario, plant, "
                              "controllers", src)
     body = _section(scenario_params, "scenario", src)
-    parts = {key: build(kind, _section(body, key, src), source=src, prefix=f"scenario.{key}.")
-             for key, kind in _SCENARIO_SECTIONS.items()}
+    parts: dict[str, Any] = {
+        key: build(kind, _section(body, key, src), source=src, prefix=f"scenario.{key}.")
+        for key, kind in _SCENARIO_SECTIONS.items()}
     run_values = {k: v for k, v in body.items() if k not in _SCENARIO_SECTIONS}
     run_values.setdefault("name", path.stem)
     run = build(RunParams, run_values, source=src, prefix="scenario.")

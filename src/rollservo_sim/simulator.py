@@ -42,8 +42,8 @@ from rollservo_plant.sensor import sense_row
 from rollservo_sim.loop import (ANSWERS_KEPT, COMMAND_ROW, EXPECT_APPLIED_AFTER,
                                 ControllerLoop, PlantLoop,
                                 answer_too_old, choose_command, disturbance_residual,
-                                extrapolated_command, keep_answer, run_metadata,
-                                sample_time)
+                                extrapolated_command, keep_answer, reengages,
+                                run_metadata, sample_time)
 from rollservo_sim.scenario import Scenario
 
 BLOCK = 4096
@@ -174,7 +174,7 @@ def _catch_up(ctrl, rigs, log, i, k, y, aim, has_estimate):
         observe_row(ctrl, i, log.y[i, m], log.aim[m], log.truth[i, COMMAND_ROW, m],
                     nxt_input)
         _log_controller(ctrl, log, i, m, has_estimate)
-    if k - rigs.freeze_start[i] > rigs.horizon:  # longer than the packet played meanwhile
+    if reengages(k - rigs.freeze_start[i], rigs.horizon):
         engage_row(ctrl, i, y)
     rigs.freeze_start[i] = -1
     controller_row(ctrl, i, y, aim, rigs.command[i], True)
@@ -330,64 +330,82 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
     plant = PlantLoop(scenario, plants)
     loop = ControllerLoop(scenario, controller, plant.batch)
     ctrl = loop.ctrl
-    batch = plant.batch
-    has_eso = ctrl.estimate is not None
-    truth = np.empty((batch, len(ServoCylinder.TRUTH_ROWS), n))
+    log = _run_log(plant.batch, n, plant.horizon, ctrl.estimate is not None)
     x_d = np.empty(n)
-    aims = np.empty(n + plant.horizon)
-    y_log = np.empty((batch, n))
-    u_log = np.empty((batch, n))
-    ref_log = np.empty((batch, 4, n))
-    z_log = np.empty((batch, 4 if has_eso else 0, n))
     rigs = _rig_state(plant, ctrl.predicts)
+    aim_offset = np.array([plant.delay * T, ctrl.reference_lead_s])
+    _aims(T, reference_data(scenario.reference), aim_offset, log.aim)
+    _run_blocks(scenario, plant, ctrl.kernel, rigs, log, x_d, threads)
+    meta = {**run_metadata(scenario, controller, duration_s=n * T), "source": "offline"}
+    return _series(log, x_d, ctrl, rigs, T, meta)
+
+
+def _run_log(batch: int, n: int, horizon: int, has_eso: bool) -> RunLog:
+    """The empty logs of n samples of `batch` rigs (z1..z4 only with an observer)."""
+    return RunLog(np.empty((batch, len(ServoCylinder.TRUTH_ROWS), n)), np.empty((batch, n)),
+                  np.empty((batch, n)), np.empty((batch, 4, n)),
+                  np.empty((batch, 4 if has_eso else 0, n)), np.empty(n + horizon))
+
+
+def _run_blocks(scenario: Scenario, plant: PlantLoop, kernel, rigs: RigState, log: RunLog,
+                x_d: np.ndarray, threads: int | None) -> None:
+    """Run the len(x_d) periods block by block (`_block_inputs`, `_run_block`), the rigs
+    split over `threads` threads (default `usable_cpus`); x_d(t_k) into `x_d`."""
+    batch = plant.batch
+    parts = min(batch, usable_cpus() if threads is None else max(1, int(threads)))
+    bounds = np.linspace(0, batch, parts + 1).round().astype(int)
+    t = plant.model.t
+    with ThreadPoolExecutor(parts) as pool:
+        for k0 in range(0, len(x_d), BLOCK):
+            m = min(BLOCK, len(x_d) - k0)
+            inputs, t = _block_inputs(scenario, plant, rigs, log.aim, x_d, k0, m, t)
+            if parts == 1:
+                _run_block(kernel, rigs, inputs, log, 0, batch)
+            else:
+                list(pool.map(lambda lo, hi: _run_block(kernel, rigs, inputs, log, lo, hi),
+                              bounds[:-1], bounds[1:]))
+
+
+def _block_inputs(scenario: Scenario, plant: PlantLoop, rigs: RigState, aims: np.ndarray,
+                  x_d: np.ndarray, k0: int, m: int, t: float) -> tuple[BlockInputs, float]:
+    """What periods k0 .. k0 + m - 1 need (`BlockInputs`; x_d(t_k) into `x_d`), from plant
+    time `t` on; and the plant time after them."""
     model = plant.model
     step_time, force_before, force_after, _, _ = model.schedule.stepped()
     amps, omegas, phases = model.harmonics
-    aim_offset = np.array([plant.delay * T, ctrl.reference_lead_s])
-    parts = min(batch, usable_cpus() if threads is None else max(1, int(threads)))
-    bounds = np.linspace(0, batch, parts + 1).round().astype(int)
-    t = model.t
-    _aims(T, reference_data(scenario.reference), aim_offset, aims)
-    log = RunLog(truth, y_log, u_log, ref_log, z_log, aims)
-    with ThreadPoolExecutor(parts) as pool:
-        for k0 in range(0, n, BLOCK):
-            m = min(BLOCK, n - k0)
-            aim = aims[k0:k0 + m]
-            spring_after = np.empty(m, dtype=np.bool_)
-            force = np.empty((m, rigs.substeps, 3))
-            force_rate = np.empty((m, rigs.substeps, 3))
-            t = _prepare(t, m, T, rigs.substeps, step_time, force_before, force_after,
-                         amps, omegas, phases, reference_data(scenario.reference), k0,
-                         x_d[k0:k0 + m], spring_after, force, force_rate)
-            late, missed, frozen = plant.faults.schedule(k0, m + plant.horizon)
-            inputs = BlockInputs(k0, aim, late[:m], missed[:m], frozen[:m],
-                                 _needs_packet(late, missed, frozen, m, plant.horizon),
-                                 spring_after,
-                                 np.ascontiguousarray(plant.sensor.noise(m, batch).T),
-                                 force, force_rate)
-            if parts == 1:
-                _run_block(ctrl.kernel, rigs, inputs, log, 0, batch)
-            else:
-                list(pool.map(lambda lo, hi: _run_block(ctrl.kernel, rigs, inputs, log,
-                                                        lo, hi), bounds[:-1], bounds[1:]))
-    rows = {name: truth[:, j] for j, name in enumerate(ServoCylinder.TRUTH_ROWS)}
-    out = {"x": rows["position_m"], "y": y_log, "u": u_log,
-           "p_l": rows["load_pressure_pa"]}
+    spring_after = np.empty(m, dtype=np.bool_)
+    force = np.empty((m, rigs.substeps, 3))
+    force_rate = np.empty((m, rigs.substeps, 3))
+    t = _prepare(t, m, plant.period_s, rigs.substeps, step_time, force_before, force_after,
+                 amps, omegas, phases, reference_data(scenario.reference), k0,
+                 x_d[k0:k0 + m], spring_after, force, force_rate)
+    late, missed, frozen = plant.faults.schedule(k0, m + plant.horizon)
+    inputs = BlockInputs(k0, aims[k0:k0 + m], late[:m], missed[:m], frozen[:m],
+                         _needs_packet(late, missed, frozen, m, plant.horizon), spring_after,
+                         np.ascontiguousarray(plant.sensor.noise(m, plant.batch).T),
+                         force, force_rate)
+    return inputs, t
+
+
+def _series(log: RunLog, x_d: np.ndarray, ctrl, rigs: RigState, period_s: float,
+            meta: dict) -> list[TimeSeries]:
+    """One `TimeSeries` per rig from the logs (`simulate`'s columns) and its counters."""
+    rows = {name: log.truth[:, j] for j, name in enumerate(ServoCylinder.TRUTH_ROWS)}
+    out = {"x": rows["position_m"], "y": log.y, "u": log.u, "p_l": rows["load_pressure_pa"]}
     for j in range(4):
-        out[f"r{j + 1}"] = ref_log[:, j]
-    if has_eso:
+        out[f"r{j + 1}"] = log.reference[:, j]
+    if log.estimate.shape[1]:
         for j in range(4):
-            out[f"z{j + 1}"] = z_log[:, j]
+            out[f"z{j + 1}"] = log.estimate[:, j]
         out["f"] = disturbance_residual(
             ctrl.known_model, jerk=rows["jerk_m_s3"], command=rows["command"],
             position=rows["position_m"], velocity=rows["velocity_m_s"],
             acceleration=rows["acceleration_m_s2"])
-    t_k = sample_time(np.arange(n), T)
-    meta = {**run_metadata(scenario, controller, duration_s=n * T), "source": "offline"}
+    t_k = sample_time(np.arange(len(x_d)), period_s)
     return [TimeSeries(t_k, {"x_d": x_d, **{k: v[i] for k, v in out.items()}},
                        {**meta, "rig": i, "stale_commands": int(rigs.stale_commands[i]),
                         "refused_old_commands": int(rigs.refused_commands[i]),
                         "timed_out_periods": int(rigs.timed_out_periods[i]),
                         "packet_commands": int(rigs.packet_commands[i]),
                         "rejected_commands": int(rigs.rejected_commands[i])})
-            for i in range(batch)]
+            for i in range(len(rigs.stale_commands))]

@@ -9,9 +9,9 @@ scheduled at `STALL_AT_S` (``scenario.timing``: ``controller_freeze_*`` or
   first the controller answers again; the burst's end);
 * ``overshoot_m``: the largest error of the other sign within `RECOVERY_S` after it (0 if
   none) — what the recovery adds beyond correcting the error it resumed from;
-* ``max_command_recovery``: max |u| applied from the resume over `COMMAND_WINDOW_S`
+* ``max_command_recovery``: max ``|u|`` applied from the resume over `COMMAND_WINDOW_S`
   (1: the valve saturated);
-* ``added_error_m``: max |e| from the fault's start to `RECOVERY_S` after its end, less
+* ``added_error_m``: max ``|e|`` from the fault's start to `RECOVERY_S` after its end, less
   the same without the fault.
 
 The criterion (`StallCell.recovers`): the valve does not saturate in the recovery where

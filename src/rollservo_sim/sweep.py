@@ -23,7 +23,7 @@ of N > M draws are the M draws of a sweep of M (prefix property), and the same s
 the same plants.
 
 A run is **stable** when every sample of the tracking error e = x - x_d and of the command u
-is finite *and* max |e| after the scenario's settle time is at most
+is finite *and* max ``|e|`` after the scenario's settle time is at most
 ``stable_error_fraction`` (default 0.5) times the reference amplitude (1 mm for a constant
 reference, which has none). Non-finite runs count with an infinite error in the
 percentiles (written as null in JSON).
@@ -149,7 +149,7 @@ class ControllerSweep:
 
 def stability(max_abs_error_after_settle_m: np.ndarray, finite: np.ndarray,
               amplitude_m: float, stable_error_fraction: float) -> np.ndarray:
-    """Boolean per draw: finite and max |e| after settle <= fraction * amplitude."""
+    """Boolean per draw: finite and max ``|e|`` after settle <= fraction * amplitude."""
     err = np.asarray(max_abs_error_after_settle_m, dtype=float)
     ok = np.asarray(finite, dtype=bool) & np.isfinite(err)
     return ok & (err <= stable_error_fraction * amplitude_m)
@@ -256,7 +256,7 @@ class SweepResult:
 def _chunk_metrics(scenario: Scenario, name: str, duration: float,
                    plants: Sequence[PlantParams], simulate_fn: Callable[..., Any] | None,
                    threads: int | None = 1) -> tuple[np.ndarray, float]:
-    """(rigs, 4) array of (max |e| after settle, rms e after settle, TV, finite) and the
+    """(rigs, 4) array of (max ``|e|`` after settle, rms e after settle, TV, finite) and the
     seconds it took; only these numbers leave the worker, never the time series.
     `threads`: of `simulate` (1 where processes or a cluster already fill the CPUs)."""
     if simulate_fn is None:
@@ -307,7 +307,7 @@ def run_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int = 20
     duration_s : float, optional
         Override the scenario duration.
     stable_error_fraction : float
-        Stability bound on max |e| after settle, as a fraction of the amplitude.
+        Stability bound on max ``|e|`` after settle, as a fraction of the amplitude.
     workers : int, optional
         Processes that simulate chunks in parallel (default `default_workers`), one
         thread each; 1 runs everything in this process, each chunk's rigs split over the
@@ -320,6 +320,30 @@ def run_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int = 20
     simulate_fn : callable, optional
         Replacement for `rollservo_sim.simulator.simulate` (tests; forces one worker).
     """
+    workers = _checked_workers(chunk, stable_error_fraction, workers)
+    uncertainty = tuple(uncertainty)
+    factors = draw_factors(draws, seed, uncertainty)
+    plants = perturbed_plants(scenario.plant, factors, uncertainty)
+    run = scenario.run
+    duration = run.duration_s if duration_s is None else float(duration_s)
+    amplitude = 0.0 if scenario.reference.kind == "constant" else \
+        abs(scenario.reference.amplitude_m)
+    rows = _ChunkRows(controllers, draws, progress)
+    tasks = [(name, lo, min(draws, lo + chunk)) for name in controllers
+             for lo in range(0, draws, chunk)]
+    start_all = time.perf_counter()
+    used = _run_chunks(tasks, rows.store, scenario, duration, plants, workers=workers,
+                       scheduler=scheduler, simulate_fn=simulate_fn)
+    rows.bar.close()
+    return SweepResult(scenario.name, seed, factors, uncertainty, amplitude, duration,
+                       run.settle_time_s, stable_error_fraction, chunk,
+                       rows.sweeps(error_scale_m(amplitude), stable_error_fraction),
+                       time.perf_counter() - start_all, used, scheduler)
+
+
+def _checked_workers(chunk: int, stable_error_fraction: float, workers: int | None) -> int:
+    """The worker processes `run_sweep` may use; `ParameterError` for a bad chunk size,
+    stability bound or worker count."""
     if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
         raise ParameterError("chunk", f"must be an integer >= 1, got {chunk!r}")
     if not stable_error_fraction > 0.0:
@@ -328,57 +352,69 @@ def run_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int = 20
     workers = default_workers() if workers is None else int(workers)
     if workers < 1:
         raise ParameterError("workers", f"must be >= 1, got {workers}")
-    uncertainty = tuple(uncertainty)
-    factors = draw_factors(draws, seed, uncertainty)
-    plants = perturbed_plants(scenario.plant, factors, uncertainty)
-    run = scenario.run
-    duration = run.duration_s if duration_s is None else float(duration_s)
-    amplitude = 0.0 if scenario.reference.kind == "constant" else \
-        abs(scenario.reference.amplitude_m)
-    bar = tqdm(total=len(controllers) * draws, file=progress, disable=progress is None,
-               unit="draw", dynamic_ncols=True, mininterval=0.0)  # every chunk shows
-    tasks = [(name, lo, min(draws, lo + chunk)) for name in controllers
-             for lo in range(0, draws, chunk)]
-    table = {name: np.empty((draws, 4)) for name in controllers}
-    seconds = {name: 0.0 for name in controllers}
-    start_all = time.perf_counter()
+    return workers
 
-    def store(task: tuple[str, int, int], rows: np.ndarray, took: float) -> None:
+
+class _ChunkRows:
+    """The per-draw rows of every controller as the chunks come in (`store`), with the
+    progress bar and the seconds each controller took."""
+
+    def __init__(self, controllers: Sequence[str], draws: int,
+                 progress: TextIO | None) -> None:
+        self.bar = tqdm(total=len(controllers) * draws, file=progress,
+                        disable=progress is None, unit="draw", dynamic_ncols=True,
+                        mininterval=0.0)  # every chunk shows
+        self.table = {name: np.empty((draws, 4)) for name in controllers}
+        self.seconds = {name: 0.0 for name in controllers}
+
+    def store(self, task: tuple[str, int, int], rows: np.ndarray, took: float) -> None:
+        """Keep the rows of one (controller, lo, hi) task, computed in `took` seconds."""
         name, lo, hi = task
-        table[name][lo:hi] = rows
-        seconds[name] += took
-        bar.set_postfix_str(name, refresh=False)
-        bar.update(hi - lo)
+        self.table[name][lo:hi] = rows
+        self.seconds[name] += took
+        self.bar.set_postfix_str(name, refresh=False)
+        self.bar.update(hi - lo)
 
+    def sweeps(self, scale_m: float, stable_error_fraction: float
+               ) -> dict[str, ControllerSweep]:
+        """Every controller's `ControllerSweep`; `scale_m`: the amplitude the stability
+        bound is a fraction of (`error_scale_m`)."""
+        results: dict[str, ControllerSweep] = {}
+        for name, cols in self.table.items():
+            finite = cols[:, 3] > 0.5
+            stable = stability(cols[:, 0], finite, scale_m, stable_error_fraction)
+            results[name] = ControllerSweep(name, cols[:, 0].copy(), cols[:, 1].copy(),
+                                            cols[:, 2].copy(), finite, stable,
+                                            self.seconds[name])
+        return results
+
+
+def _run_chunks(tasks: Sequence[tuple[str, int, int]],
+                store: Callable[[tuple[str, int, int], np.ndarray, float], None],
+                scenario: Scenario, duration: float, plants: Sequence[PlantParams], *,
+                workers: int, scheduler: str | None,
+                simulate_fn: Callable[..., Any] | None) -> int:
+    """Compute every (controller, lo, hi) task's `_chunk_metrics` and `store` it: on the
+    Dask `scheduler`, in this process (`simulate_fn`, or one worker), or in up to
+    `workers` processes; returns the number of workers used."""
     used = 1 if simulate_fn is not None else min(workers, len(tasks))
     if scheduler is not None:
         if simulate_fn is not None:
             raise ParameterError("scheduler", "cannot be combined with simulate_fn")
-        used = _run_on_dask(scheduler, tasks, store, scenario, duration, plants)
-    elif used == 1:
+        return _run_on_dask(scheduler, tasks, store, scenario, duration, plants)
+    if used == 1:
         for task in tasks:
             store(task, *_chunk_metrics(scenario, task[0], duration,
                                         plants[task[1]:task[2]], simulate_fn, None))
-    else:
-        methods = multiprocessing.get_all_start_methods()
-        ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
-        with ProcessPoolExecutor(max_workers=used, mp_context=ctx) as pool:
-            futures = {pool.submit(_chunk_metrics, scenario, t[0], duration,
-                                   plants[t[1]:t[2]], None): t for t in tasks}
-            for fut in as_completed(futures):
-                store(futures[fut], *fut.result())
-    bar.close()
-    results: dict[str, ControllerSweep] = {}
-    for name in controllers:
-        cols = table[name]
-        finite = cols[:, 3] > 0.5
-        stable = stability(cols[:, 0], finite, error_scale_m(amplitude),
-                           stable_error_fraction)
-        results[name] = ControllerSweep(name, cols[:, 0].copy(), cols[:, 1].copy(),
-                                        cols[:, 2].copy(), finite, stable, seconds[name])
-    return SweepResult(scenario.name, seed, factors, uncertainty, amplitude, duration,
-                       run.settle_time_s, stable_error_fraction, chunk, results,
-                       time.perf_counter() - start_all, used, scheduler)
+        return used
+    methods = multiprocessing.get_all_start_methods()
+    ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+    with ProcessPoolExecutor(max_workers=used, mp_context=ctx) as pool:
+        futures = {pool.submit(_chunk_metrics, scenario, t[0], duration,
+                               plants[t[1]:t[2]], None): t for t in tasks}
+        for fut in as_completed(futures):
+            store(futures[fut], *fut.result())
+    return used
 
 
 def _run_on_dask(scheduler: str, tasks: Sequence[tuple[str, int, int]],
@@ -399,7 +435,7 @@ def _run_on_dask(scheduler: str, tasks: Sequence[tuple[str, int, int]],
 
 
 def format_sweep_table(result: SweepResult) -> str:
-    """Text table: stable fraction, max |e| after settle percentiles (um, % of amplitude)."""
+    """Text table: stable fraction, max ``|e|`` after settle percentiles (um, % of amplitude)."""
     pct = bool(result.amplitude_m)
     head = ["controller", "stable", "p50 [um]", "p95 [um]", "max [um]"]
     head += ["p95 [%]", "max [%]"] if pct else []
@@ -423,7 +459,7 @@ def format_sweep_table(result: SweepResult) -> str:
 
 
 def plot_sweep(result: SweepResult, out_dir: str | Path) -> list[Path]:
-    """PNG per controller (histogram of max |e| after settle, % of amplitude) and an ECDF."""
+    """PNG per controller (histogram of max ``|e|`` after settle, % of amplitude) and an ECDF."""
     from rollservo_sim.plots import plt, save_png
 
     out_dir = Path(out_dir)
@@ -443,7 +479,7 @@ def plot_sweep(result: SweepResult, out_dir: str | Path) -> list[Path]:
         err = 100.0 * r.max_abs_error_after_settle_m / amp
         shown = np.clip(err[np.isfinite(err)], lo, hi)
         fig, ax = plt.subplots(figsize=(7, 3.8))
-        ax.hist(shown, bins=bins, color="C0", alpha=0.8)
+        ax.hist(shown, bins=bins.tolist(), color="C0", alpha=0.8)
         ax.axvline(bound, color="C3", ls="--", lw=1.0, label=f"stable bound {bound:g} %")
         s = result.controller_summary(name)
         n_inf = int(np.sum(~np.isfinite(err)))

@@ -31,8 +31,8 @@ from rollservo_core.errors import ConfigError, ParameterError
 from rollservo_sim.metrics import compute_metrics, error_scale_m, write_metrics_json
 from rollservo_sim.scenario import load_scenario
 from rollservo_sim.simulator import simulate
-from rollservo_sim.tuning import (TUNABLE, TUNING_SCENARIOS, Objective, format_value, tune,
-                                  write_tuned_values)
+from rollservo_sim.tuning import (TUNABLE, TUNING_SCENARIOS, Evaluation, Objective,
+                                  TuningResult, format_value, tune, write_tuned_values)
 
 EVALUATION_SCENARIOS = ("no_load_sine", "no_load_step", "load_noise", "roll_eccentricity",
                         "strip_entry")
@@ -58,7 +58,7 @@ def _cell(m: dict, key: str, scale: float = 1.0) -> str:
     return f"{v * scale:.3g}"
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rollservo-tune", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--controller", default="all",
@@ -79,92 +79,139 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scheduler", metavar="ADDRESS",
                         help="run each candidate's tuning scenarios as parallel tasks on the "
                              "Dask distributed scheduler at ADDRESS (e.g. tcp://host:8786)")
-    args = parser.parse_args(argv)
-    names = list(CONTROLLERS) if args.controller == "all" else [args.controller]
+    return parser
+
+
+def _controllers(choice: str) -> list[str] | None:
+    """The controllers `--controller` names; None (said why on stderr) if one of them has
+    no tuning parameters."""
+    names = list(CONTROLLERS) if choice == "all" else [choice]
     for name in names:
         if name not in TUNABLE:
             print(f"error: no tuning parameters for controller {name!r}; choose one of "
                   f"{', '.join(TUNABLE)}", file=sys.stderr)
-            return 2
+            return None
+    return names
+
+
+def _show(i: int, ev: Evaluation) -> None:
+    """Print evaluation `i` of the search (the `tune` callback)."""
+    vals = {k: v for k, v in ev.values.items() if not k.startswith("_")}
+    err = ev.error_fraction * 100.0
+    print(f"  #{i:2d}  {_fmt_values(vals)}  J = {ev.cost:.4g}  "
+          f"(max e {err:.3g} %, TV {ev.control_tv_per_s:.3g}/s, "
+          f"{'feasible' if ev.feasible else 'INFEASIBLE'}) {ev.note}", flush=True)
+
+
+def _tune_all(names: list[str], config_file: Path, objective: Objective,
+              args: argparse.Namespace) -> list[dict]:
+    """Tune each controller in turn (`_tune_one`); their report entries."""
+    start = time.perf_counter()
+    report = [_tune_one(name, config_file, objective, args) for name in names]
+    print(f"\ntuning wall time {time.perf_counter() - start:.1f} s")
+    return report
+
+
+def _tune_one(name: str, config_file: Path, objective: Objective,
+              args: argparse.Namespace) -> dict:
+    """Search `name`'s gains on the tuning scenarios, print the outcome, write the tuned
+    values into `config_file` if they improved (and not ``--dry-run``); its report entry."""
+    scenarios = [load_scenario(s, controllers_file=config_file) for s in TUNING_SCENARIOS]
+    print(f"\n== {name}: " + ", ".join(
+        f"{p.name} in [{format_value(p.low)}, {format_value(p.high)}]"
+        for p in TUNABLE[name]) + f"  (tuning scenarios {', '.join(TUNING_SCENARIOS)}, "
+        f"5 rigs each, seed {args.seed})", flush=True)
+    start = time.perf_counter()
+    result = tune(name, scenarios, objective=objective, seed=args.seed, n_init=args.n_init,
+                  max_evaluations=args.max_evals, callback=_show, scheduler=args.scheduler)
+    wall = time.perf_counter() - start
+    verdict = "improved" if result.improved else "kept configured values"
+    print(f"  -> {verdict}: J {result.default.cost:.4g} -> {result.best.cost:.4g}  "
+          f"{_fmt_values(result.tuned_values)}  "
+          f"({len(result.search.evaluations)} evaluations, {wall:.1f} s)")
+    written = bool(result.improved and not args.dry_run)
+    if written:
+        write_tuned_values(config_file, result.tuned_values)
+        print(f"  wrote {config_file}")
+    return _report_entry(name, result, written, wall)
+
+
+def _report_entry(name: str, result: TuningResult, written: bool, wall: float) -> dict:
+    """What ``--report-json`` keeps of one controller's tuning."""
+    return {"controller": name, "improved": result.improved, "written": written,
+            "configured": result.default.values, "configured_cost": result.default.cost,
+            "tuned": result.tuned_values, "tuned_cost": result.best.cost,
+            "tuned_feasible": result.best.feasible, "wall_time_s": wall,
+            "history": [{"values": ev.values, "cost": ev.cost, "feasible": ev.feasible,
+                         "error_fraction": ev.error_fraction,
+                         "control_tv_per_s": ev.control_tv_per_s}
+                        for ev in result.search.evaluations]}
+
+
+def _tuned_file(config_file: Path, before: Path, report: list[dict], dry_run: bool) -> Path:
+    """The params file with the tuned gains: `config_file` (written by `_tune_one`), or
+    with ``--dry-run`` a copy of `before` with what would have been written."""
+    if not dry_run:
+        return config_file
+    after_file = before.with_name("controllers_tuned.yaml")
+    shutil.copyfile(before, after_file)
+    for r in report:
+        if r["improved"]:
+            write_tuned_values(after_file, r["tuned"])
+    return after_file
+
+
+def _compare(names: list[str], before: Path, after: Path, report: list[dict]) -> None:
+    """Run the evaluation scenarios with the `before` and `after` params files, print both
+    per scenario and controller, and add them to the controllers' report entries."""
+    old = _evaluate(names, before)
+    new = _evaluate(names, after)
+    print("\nevaluation scenarios, before -> after (max |e| after settle in um and % "
+          "of amplitude, control TV in 1/s, step settle in s / overshoot in %):")
+    for (scn, c), m0 in old.items():
+        m1 = new[(scn, c)]
+        print(_comparison(scn, c, m0, m1))
+        for r in report:
+            if r["controller"] == c:
+                r.setdefault("evaluation", {})[scn] = {"before": m0, "after": m1}
+
+
+def _comparison(scn: str, c: str, m0: dict, m1: dict) -> str:
+    """One line of `_compare`: before -> after metrics, WORSE if the error grew (by > 5 %
+    and by more than 0.01 % of the amplitude)."""
+    key = "max_abs_error_after_settle"
+    line = (f"  {scn:17s} {c:17s} e {_cell(m0, key + '_m', 1e6)} -> "
+            f"{_cell(m1, key + '_m', 1e6)} um ({_cell(m0, key + '_pct')} -> "
+            f"{_cell(m1, key + '_pct')} %)   TV "
+            f"{_cell(m0, 'control_tv_per_s')} -> {_cell(m1, 'control_tv_per_s')}")
+    if "settle_time_s" in m0:
+        line += (f"   settle {_cell(m0, 'settle_time_s')} -> "
+                 f"{_cell(m1, 'settle_time_s')} s, overshoot "
+                 f"{_cell(m0, 'overshoot', 100)} -> {_cell(m1, 'overshoot', 100)}"
+                 " %")
+    e0 = m0["max_abs_error_after_settle_m"]
+    e1 = m1["max_abs_error_after_settle_m"]
+    worse = e1 > 1.05 * e0 and e1 - e0 > 1e-4 * error_scale_m(m0["amplitude_m"])
+    return line + ("   WORSE" if worse else "")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    names = _controllers(args.controller)
+    if names is None:
+        return 2
     objective = Objective(tv_weight_s=args.tv_weight)
     config_file = args.config.resolve()
+    if not config_file.is_file():
+        print(f"error: --config {args.config}: no such file", file=sys.stderr)
+        return 2
     before = Path(tempfile.mkdtemp(prefix="rollservo_tune_")) / "controllers_before.yaml"
     shutil.copyfile(config_file, before)
-    report = []
-    start_all = time.perf_counter()
     try:
-        for name in names:
-            scenarios = [load_scenario(s, controllers_file=config_file)
-                         for s in TUNING_SCENARIOS]
-            params = TUNABLE[name]
-            print(f"\n== {name}: " + ", ".join(
-                f"{p.name} in [{format_value(p.low)}, {format_value(p.high)}]"
-                for p in params) + f"  (tuning scenarios {', '.join(TUNING_SCENARIOS)}, "
-                f"5 rigs each, seed {args.seed})", flush=True)
-            start = time.perf_counter()
-
-            def show(i: int, ev) -> None:
-                vals = {k: v for k, v in ev.values.items() if not k.startswith("_")}
-                err = ev.error_fraction * 100.0
-                print(f"  #{i:2d}  {_fmt_values(vals)}  J = {ev.cost:.4g}  "
-                      f"(max e {err:.3g} %, TV {ev.control_tv_per_s:.3g}/s, "
-                      f"{'feasible' if ev.feasible else 'INFEASIBLE'}) {ev.note}", flush=True)
-
-            result = tune(name, scenarios, objective=objective, seed=args.seed,
-                          n_init=args.n_init, max_evaluations=args.max_evals, callback=show,
-                          scheduler=args.scheduler)
-            wall = time.perf_counter() - start
-            verdict = "improved" if result.improved else "kept configured values"
-            print(f"  -> {verdict}: J {result.default.cost:.4g} -> {result.best.cost:.4g}  "
-                  f"{_fmt_values(result.tuned_values)}  "
-                  f"({len(result.search.evaluations)} evaluations, {wall:.1f} s)")
-            if result.improved and not args.dry_run:
-                write_tuned_values(config_file, result.tuned_values)
-                print(f"  wrote {config_file}")
-            report.append({"controller": name, "improved": result.improved,
-                           "written": bool(result.improved and not args.dry_run),
-                           "configured": result.default.values,
-                           "configured_cost": result.default.cost,
-                           "tuned": result.tuned_values, "tuned_cost": result.best.cost,
-                           "tuned_feasible": result.best.feasible, "wall_time_s": wall,
-                           "history": [{"values": ev.values, "cost": ev.cost,
-                                        "feasible": ev.feasible,
-                                        "error_fraction": ev.error_fraction,
-                                        "control_tv_per_s": ev.control_tv_per_s}
-                                       for ev in result.search.evaluations]})
-        print(f"\ntuning wall time {time.perf_counter() - start_all:.1f} s")
+        report = _tune_all(names, config_file, objective, args)
         if not args.no_evaluate:
-            after_file = config_file
-            if args.dry_run:  # evaluate what would have been written
-                after_file = before.with_name("controllers_tuned.yaml")
-                shutil.copyfile(before, after_file)
-                for r in report:
-                    if r["improved"]:
-                        write_tuned_values(after_file, r["tuned"])
-            old = _evaluate(names, before)
-            new = _evaluate(names, after_file)
-            print("\nevaluation scenarios, before -> after (max |e| after settle in um and % "
-                  "of amplitude, control TV in 1/s, step settle in s / overshoot in %):")
-            for (scn, c), m0 in old.items():
-                m1 = new[(scn, c)]
-                key = "max_abs_error_after_settle"
-                line = (f"  {scn:17s} {c:17s} e {_cell(m0, key + '_m', 1e6)} -> "
-                        f"{_cell(m1, key + '_m', 1e6)} um ({_cell(m0, key + '_pct')} -> "
-                        f"{_cell(m1, key + '_pct')} %)   TV "
-                        f"{_cell(m0, 'control_tv_per_s')} -> {_cell(m1, 'control_tv_per_s')}")
-                if "settle_time_s" in m0:
-                    line += (f"   settle {_cell(m0, 'settle_time_s')} -> "
-                             f"{_cell(m1, 'settle_time_s')} s, overshoot "
-                             f"{_cell(m0, 'overshoot', 100)} -> {_cell(m1, 'overshoot', 100)}"
-                             " %")
-                e0 = m0["max_abs_error_after_settle_m"]
-                e1 = m1["max_abs_error_after_settle_m"]
-                # worse: > 5 % more error and by more than 0.01 % of the amplitude
-                worse = e1 > 1.05 * e0 and e1 - e0 > 1e-4 * error_scale_m(m0["amplitude_m"])
-                print(line + ("   WORSE" if worse else ""))
-                for r in report:
-                    if r["controller"] == c:
-                        r.setdefault("evaluation", {})[scn] = {"before": m0, "after": m1}
+            _compare(names, before, _tuned_file(config_file, before, report, args.dry_run),
+                     report)
     except (ConfigError, ParameterError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -16,7 +16,7 @@ The procedure (the same for ``ntsmc_adrc``, ``ntsmc_adrc_paper``, ``ntsmc``, ``p
    their limits); the controller keeps the nominal model, as in the sweep.
 4. **Objective** (`Objective`), worst case over the rigs, averaged over the scenarios:
 
-       J = mean_scenarios[ max_rigs(max |e| after settle) / amplitude
+       J = mean_scenarios[ max_rigs(max ``|e|`` after settle) / amplitude
                            + tv_weight * max_rigs(control TV) ]
 
    with ``tv_weight = 1e-4`` s (a control total variation of 10 /s costs as much as an error
@@ -25,8 +25,8 @@ The procedure (the same for ``ntsmc_adrc``, ``ntsmc_adrc_paper``, ``ntsmc``, ``p
    valve case of ``ntsmc_adrc``, which has its own valve-case gains) must not mask the
    others. The module defaults of `tune` (6 / 24) are for tests; ``rollservo-tune`` uses
    ``n_init = 8``, ``max_evaluations = 30``, seed 0. A candidate is **feasible** only if
-   on every rig all samples are finite, max |e| after settle <= 50 % of the amplitude and
-   |u| >= 0.99 on at most 5 % of the samples after settle (no bang-bang); infeasible
+   on every rig all samples are finite, max ``|e|`` after settle <= 50 % of the amplitude and
+   ``|u|`` >= 0.99 on at most 5 % of the samples after settle (no bang-bang); infeasible
    candidates cost ``10 + error`` so the search can still rank them.
 5. **Search** (`minimise`): the configured values first, then a seeded Latin hypercube of
    ``n_init`` points in the unit cube of the log-scaled parameters, then a compass
@@ -118,7 +118,7 @@ def _box_corner(*ends: str) -> dict[str, float]:
     return {u.field: getattr(u, end) for u, end in zip(DEFAULT_UNCERTAINTY, ends, strict=True)}
 
 
-ROBUST_CORNERS = (
+ROBUST_CORNERS: tuple[dict[str, float], ...] = (
     {},
     _box_corner("high", "low", "high", "low", "low"),  # heavy, soft, leaky, weak: slowest
     _box_corner("low", "high", "low", "high", "high"),  # the opposite: fastest
@@ -147,7 +147,7 @@ class Objective:
 
     def rig_terms(self, t: np.ndarray, e: np.ndarray, u: np.ndarray, amplitude_m: float,
                   settle_time_s: float, period_s: float) -> tuple[float, float, bool]:
-        """(max |e| after settle / amplitude, control TV 1/s, feasible) of one rig."""
+        """(max ``|e|`` after settle / amplitude, control TV 1/s, feasible) of one rig."""
         late = t >= t[0] + settle_time_s
         finite = bool(np.all(np.isfinite(e)) and np.all(np.isfinite(u)))
         if not finite or not late.any():
@@ -218,46 +218,72 @@ def minimise(evaluate: Callable[[np.ndarray], Evaluation], dims: int, *,
     if max_evaluations < 1:
         raise ParameterError("max_evaluations", f"must be >= 1, got {max_evaluations}")
     rng = np.random.default_rng(seed)
-    result = SearchResult()
-    seen: dict[tuple[float, ...], Evaluation] = {}
-
-    def key_of(x: np.ndarray) -> tuple[float, ...]:
-        return tuple(np.round(x, 9))
-
-    def run(x: np.ndarray) -> Evaluation | None:
-        x = np.clip(np.asarray(x, dtype=float), 0.0, 1.0)
-        k = key_of(x)
-        if k in seen:
-            return seen[k]
-        if len(result.evaluations) >= max_evaluations:
-            return None
-        ev = evaluate(x)
-        seen[k] = ev
-        result.evaluations.append(ev)
-        if callback is not None:
-            callback(len(result.evaluations), x, ev)
-        return ev
-
+    run = _Evaluations(evaluate, max_evaluations, callback)
     points = []
     if start is not None:
         start = np.clip(np.asarray(start, dtype=float), 0.0, 1.0)
         if start_evaluation is not None:
-            seen[key_of(start)] = start_evaluation
-            result.evaluations.append(start_evaluation)
+            run.record(start, start_evaluation)
         points.append(start)
     points += list(latin_hypercube(n_init, dims, rng))
     best_x, best_ev = None, None
-
-    def better(a: Evaluation, b: Evaluation | None) -> bool:
-        return b is None or (not a.feasible, a.cost) < (not b.feasible, b.cost)
-
     for x in points:
         ev = run(x)
-        if ev is not None and better(ev, best_ev):
+        if ev is not None and _better(ev, best_ev):
             best_x, best_ev = np.clip(x, 0.0, 1.0), ev
-    step = initial_step
-    while best_x is not None and step >= min_step and \
-            len(result.evaluations) < max_evaluations:
+    if best_x is not None and best_ev is not None:
+        _compass_search(run, best_x, best_ev, dims, initial_step, min_step)
+    return run.result
+
+
+class _Evaluations:
+    """The evaluations of `minimise`: each point of the unit cube (to 9 decimals) run
+    once, at most `limit` runs, recorded in order in `result` and passed to `callback`."""
+
+    def __init__(self, evaluate: Callable[[np.ndarray], Evaluation], limit: int,
+                 callback: Callable[[int, np.ndarray, Evaluation], None] | None) -> None:
+        self.evaluate = evaluate
+        self.limit = limit
+        self.callback = callback
+        self.result = SearchResult()
+        self.seen: dict[tuple[float, ...], Evaluation] = {}
+
+    @property
+    def exhausted(self) -> bool:
+        return len(self.result.evaluations) >= self.limit
+
+    def record(self, x: np.ndarray, ev: Evaluation) -> None:
+        """Keep `ev` as the result at `x` (in the cube)."""
+        self.seen[tuple(np.round(x, 9))] = ev
+        self.result.evaluations.append(ev)
+
+    def __call__(self, x: np.ndarray) -> Evaluation | None:
+        """The result at `x` (clipped to the cube): the known one, a new run, or None
+        once the runs are exhausted."""
+        x = np.clip(np.asarray(x, dtype=float), 0.0, 1.0)
+        known = self.seen.get(tuple(np.round(x, 9)))
+        if known is not None:
+            return known
+        if self.exhausted:
+            return None
+        ev = self.evaluate(x)
+        self.record(x, ev)
+        if self.callback is not None:
+            self.callback(len(self.result.evaluations), x, ev)
+        return ev
+
+
+def _better(a: Evaluation, b: Evaluation | None) -> bool:
+    """`a` beats `b` (None: nothing yet): feasible first, then the lower cost."""
+    return b is None or (not a.feasible, a.cost) < (not b.feasible, b.cost)
+
+
+def _compass_search(run: _Evaluations, best_x: np.ndarray, best_ev: Evaluation, dims: int,
+                    step: float, min_step: float) -> None:
+    """The compass search of `minimise` from `best_x`: each of the `dims` coordinates
+    +/- `step`, move to the first improvement, halve the step when none improves, until
+    it is below `min_step` or the runs are exhausted."""
+    while step >= min_step and not run.exhausted:
         moved = False
         for d in range(dims):
             for sign in (1.0, -1.0):
@@ -268,14 +294,13 @@ def minimise(evaluate: Callable[[np.ndarray], Evaluation], dims: int, *,
                 ev = run(trial)
                 if ev is None:
                     break
-                if better(ev, best_ev):
+                if _better(ev, best_ev):
                     best_x, best_ev, moved = trial, ev, True
                     break
             if moved:
                 break
         if not moved:
             step /= 2.0
-    return result
 
 
 def with_values(config: Any, values: Mapping[str, float]) -> Any:
@@ -319,7 +344,8 @@ def scenario_terms(controller: str, scenario: Any, values: Mapping[str, float],
     the message of a rejected parameter (e.g. K T > 1 in the discrete law). A task of its
     own (`rollservo_sim.cluster`): picklable arguments, small result."""
     if simulate_fn is None:
-        from rollservo_sim.simulator import simulate as simulate_fn
+        from rollservo_sim.simulator import simulate
+        simulate_fn = simulate
     try:
         run_scn = dataclasses.replace(scenario,
                                       controllers=with_values(scenario.controllers, values))
@@ -359,9 +385,10 @@ def evaluate_candidate(controller: str, scenarios: Sequence[Any], values: Mappin
     rejected = [t for t in terms if isinstance(t, str)]
     if rejected:
         return Evaluation(dict(values), math.inf, False, note=f"rejected: {rejected[0]}")
-    errs = [t[0] for t in terms]
-    tvs = [t[1] for t in terms]
-    feasible = all(t[2] for t in terms)
+    scored = [t for t in terms if not isinstance(t, str)]
+    errs = [t[0] for t in scored]
+    tvs = [t[1] for t in scored]
+    feasible = all(t[2] for t in scored)
     err, tv = float(np.mean(errs)), float(np.mean(tvs))
     return Evaluation(dict(values), objective.cost(err, tv, feasible), feasible, err, tv,
                       note=" ".join(f"{100 * e:.3g}%" for e in errs))

@@ -37,7 +37,14 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rollservo-bag",
                                      description="rosbag2-compatible MCAP bags")
     sub = parser.add_subparsers(dest="command", required=True)
+    _add_record(sub)
+    _add_replay(sub)
+    _add_info(sub)
+    _add_report(sub)
+    return parser
 
+
+def _add_record(sub: argparse._SubParsersAction) -> None:
     rec = sub.add_parser("record", help="record every topic of a ROS domain",
                          description="Record every topic of the domain (also ones appearing "
                          "later) until SIGINT/SIGTERM. Prints 'READY <bag dir>' when "
@@ -73,6 +80,8 @@ def _parser() -> argparse.ArgumentParser:
                           "--max-bag-duration (default 0: one file; memory then grows by "
                           "one chunk index entry per flush)")
 
+
+def _add_replay(sub: argparse._SubParsersAction) -> None:
     play = sub.add_parser("replay", help="republish a bag",
                           description="Republish recorded messages with recorded timing/QoS.")
     play.add_argument("bag", help="bag directory or .mcap file")
@@ -87,9 +96,13 @@ def _parser() -> argparse.ArgumentParser:
     play.add_argument("--queue-depth", type=int, default=1000,
                       help="publisher queue depth in messages (default 1000)")
 
+
+def _add_info(sub: argparse._SubParsersAction) -> None:
     info = sub.add_parser("info", help="summarise a bag (like ros2 bag info)")
     info.add_argument("bag", help="bag directory or .mcap file")
 
+
+def _add_report(sub: argparse._SubParsersAction) -> None:
     rep = sub.add_parser("report", help="metrics and figures of a recorded rig run",
                          description="Metrics of a rig bag (the same conversion and metrics "
                          "as run_rig.py's live output), message loss per rig topic, loop "
@@ -102,7 +115,6 @@ def _parser() -> argparse.ArgumentParser:
                      help="write the metrics as JSON (same keys as run_rig.py)")
     rep.add_argument("--duration", type=float, metavar="S",
                      help="only samples before S s (default: the run's duration from run_info)")
-    return parser
 
 
 def _size(n: int) -> str:
@@ -123,7 +135,8 @@ def _info(args: argparse.Namespace) -> int:
     from rollservo_msgs_util.bag.reader import BagReader
 
     bag = BagReader(args.bag)
-    start, end = bag.start_time_ns, bag.end_time_ns
+    start, end = bag.start_time_ns, bag.end_time_ns  # None both: no messages
+    span_ns = end - start if start is not None and end is not None else 0
     label = "Files:"
     lines = []
     for path in bag.files:
@@ -133,9 +146,9 @@ def _info(args: argparse.Namespace) -> int:
         f"{'Bag size:':<19}{_size(bag.size_bytes)}",
         f"{'Storage id:':<19}mcap",
         f"{'ROS Distro:':<19}{(bag.metadata or {}).get('ros_distro', 'unknown')}",
-        f"{'Duration:':<19}{((end - start) if start is not None else 0) / 1e9:.3f}s",
+        f"{'Duration:':<19}{span_ns / 1e9:.3f}s",
     ]
-    if start is not None:
+    if start is not None and end is not None:
         lines += [f"{'Start:':<19}{_stamp(start)}", f"{'End:':<19}{_stamp(end)}"]
     lines.append(f"{'Messages:':<19}{bag.message_count}")
     if bag.truncated:
@@ -243,6 +256,7 @@ def _report(args: argparse.Namespace) -> int:
         from rollservo_sim.plots import plot_comparison
 
         prefix = str(meta.get("scenario") or "run")
+        assert report.series is not None  # kept: keep_series=True with --plots
         try:
             paths = plot_comparison([report.series], args.plots, prefix=prefix)
             paths += plot_timing(report, args.plots, prefix=prefix)

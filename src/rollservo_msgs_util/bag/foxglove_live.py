@@ -12,6 +12,11 @@ server listens on localhost only. Foxglove: "Open connection" → "Foxglove WebS
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # foxglove itself is imported lazily, by FoxgloveRelay
+    from foxglove import Channel
+
 DEFAULT_PORT = 8765
 """Foxglove's default WebSocket port."""
 SUBPROTOCOL = "foxglove.sdk.v1"
@@ -32,7 +37,7 @@ class FoxgloveRelay:
 
         self._foxglove = foxglove
         self._server = foxglove.start_server(name="rollservo", host="127.0.0.1", port=port)
-        self._channels: dict[str, object] = {}
+        self._channels: dict[str, Channel] = {}
 
     @property
     def port(self) -> int:

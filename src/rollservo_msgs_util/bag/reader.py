@@ -27,9 +27,11 @@ from mcap.records import Channel, Chunk, Footer, Header, Message, Schema
 from mcap.stream_reader import breakup_chunk
 
 try:
-    from zstandard import ZstdError
+    from zstandard import ZstdError as _ZstdError
 except ImportError:  # mcap then cannot read zstd chunks either
-    ZstdError = McapError
+    ZstdError: type[Exception] = McapError
+else:
+    ZstdError = _ZstdError
 
 from rollservo_msgs_util.bag.errors import BagError, BagTruncatedWarning
 from rollservo_msgs_util.bag.metadata import METADATA_FILE, load_metadata_yaml

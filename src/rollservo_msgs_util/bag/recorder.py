@@ -282,8 +282,10 @@ class Recorder:
         if not recorded:
             time.sleep(timeout_s)
             return 0
-        with self._context.handle:
-            wait_set = _rclpy.WaitSet(len(recorded), 0, 0, 0, 0, 0, self._context.handle)
+        context_handle = self._context.handle
+        assert context_handle is not None  # set by rclpy.init in run()
+        with context_handle:
+            wait_set = _rclpy.WaitSet(len(recorded), 0, 0, 0, 0, 0, context_handle)
             wait_set.clear_entities()
             for r in recorded:
                 wait_set.add_subscription(r.subscription.handle)
@@ -326,8 +328,14 @@ class Recorder:
             if self._live is not None:
                 self._live.log(topic, data, received)
 
+    @property
+    def _running_node(self) -> Node:
+        """The node, created by `run` before the first graph poll (never reset to None)."""
+        assert self._node is not None, "recorder not running"
+        return self._node
+
     def _poll_graph(self) -> None:
-        node = self._node
+        node = self._running_node
         for topic, types in node.get_topic_names_and_types():
             if topic in self._skipped:
                 continue
@@ -345,7 +353,7 @@ class Recorder:
                 self._adapt_qos(topic, recorded, offers)
 
     def _start_topic(self, topic: str, types: list[str], endpoints: list[Any]) -> None:
-        logger = self._node.get_logger()
+        logger = self._running_node.get_logger()
         type_name = endpoints[0].topic_type or types[0]
         if len(set(types)) > 1:
             logger.warning(f"topic {topic} has several types {types}; recording {type_name}")
@@ -383,14 +391,14 @@ class Recorder:
             reliability=wanted.reliability if weaker_reliability else recorded.qos.reliability,
             durability=wanted.durability if weaker_durability else recorded.qos.durability,
         )
-        self._node.get_logger().warning(
+        self._running_node.get_logger().warning(
             f"a new publisher on {topic} offers weaker QoS; resubscribing "
             f"{qos.reliability.name.lower()}/{qos.durability.name.lower()}")
-        self._node.destroy_subscription(recorded.subscription)
+        self._running_node.destroy_subscription(recorded.subscription)
         recorded.qos = qos
         recorded.subscription = self._subscribe(topic, recorded.msg_class, qos)
 
     def _subscribe(self, topic: str, msg_class: type, qos: QoSProfile) -> Any:
         # taken by `_take_ready`, never by an executor: the callback is not called
-        return self._node.create_subscription(msg_class, topic, lambda *_: None, qos,
-                                              raw=True)
+        return self._running_node.create_subscription(msg_class, topic, lambda *_: None, qos,
+                                                      raw=True)

@@ -20,6 +20,7 @@ import rclpy
 from rclpy.context import Context
 from rclpy.duration import Duration
 from rclpy.node import Node
+from rclpy.publisher import Publisher
 from rclpy.qos import (
     DurabilityPolicy,
     HistoryPolicy,
@@ -37,8 +38,10 @@ from rollservo_msgs_util.bag.qos import QosProfile as BagQos
 from rollservo_msgs_util.bag.reader import BagReader
 
 NODE_NAME = "rollservo_bag_player"
-_POLICY_ENUMS = {"reliability": ReliabilityPolicy, "durability": DurabilityPolicy,
-                 "liveliness": LivelinessPolicy}
+_POLICY_ENUMS: dict[str, type[ReliabilityPolicy] | type[DurabilityPolicy]
+                    | type[LivelinessPolicy]] = {
+    "reliability": ReliabilityPolicy, "durability": DurabilityPolicy,
+    "liveliness": LivelinessPolicy}
 
 
 def _policy(kind: str, name: str):
@@ -189,7 +192,7 @@ class Player:
             node.destroy_node()
             context.try_shutdown()
 
-    def _play_once(self, publishers: dict, clock_pub) -> None:
+    def _play_once(self, publishers: dict[str, Publisher], clock_pub: Publisher | None) -> None:
         first_ns = None
         start = time.monotonic()
         next_clock = start
@@ -201,6 +204,7 @@ class Player:
                 now = time.monotonic()
                 if clock_pub is not None and now >= next_clock:
                     self._publish_clock(clock_pub, first_ns + (now - start) * self._rate * 1e9)
+                    assert self._clock_period_s is not None  # clock_pub exists only with it
                     next_clock += self._clock_period_s
                     continue
                 if now >= due or self._stop:
@@ -213,7 +217,7 @@ class Player:
             self.published[message.topic] += 1
 
     @staticmethod
-    def _publish_clock(clock_pub, bag_time_ns: float) -> None:
+    def _publish_clock(clock_pub: Publisher, bag_time_ns: float) -> None:
         sec, nsec = divmod(int(bag_time_ns), 10**9)
         msg = Clock()
         msg.clock.sec = sec

@@ -214,7 +214,7 @@ def _run_infos(reader: BagReader) -> list[dict[str, Any]]:
 def plant_statuses(reader: BagReader) -> list[tuple[int, dict[str, str]]]:
     """(stamp ns, key -> value) of each plant status on the bag's /diagnostics, in log
     order; the stamp is the plant's clock when it published (wall time in real time)."""
-    out = []
+    out: list[tuple[int, dict[str, str]]] = []
     for msg in reader.messages([topics.DIAGNOSTICS]):
         array = reader.deserialize(msg)
         stamp_ns = array.header.stamp.sec * 10**9 + array.header.stamp.nanosec
@@ -307,24 +307,49 @@ def build_report(bag: str | Path, *, duration_s: float | None = None,
     BagError
         Not a bag, a corrupt file, a missing rig topic or run_info, no aligned sample.
     """
+    reader = _open_rig_bag(bag)
+    infos = _run_infos(reader)
+    try:
+        report = _Report(infos, duration_s, keep_series)
+    except ValueError as err:
+        raise BagError(f"bag {reader.path}: {err}") from None
+    streams, counts = _read_and_align(reader, report)
+    silent = [t for t in REQUIRED_TOPICS if not streams[t].received]
+    if silent:
+        raise BagError(f"bag {reader.path}: no {silent[0]} messages")
+    gaps = report.aligner.gaps
+    if gaps["samples_aligned"] < 2:
+        raise BagError(f"bag {reader.path}: fewer than 2 aligned samples of "
+                       f"{', '.join(REQUIRED_TOPICS)}")
+    metrics = {**report.metrics.result(), "bag": str(reader.path)}
+    loss = _loss(report, streams, counts)
+    return BagReport(report.aligner.meta, metrics, gaps, loss, report.periods,
+                     report.rt_publish, report.rt_log, report.series(), reader.truncated,
+                     infos)
+
+
+def _open_rig_bag(bag: str | Path) -> BagReader:
+    """A reader of `bag`; BagError if it lacks a rig topic or the run info."""
     reader = BagReader(bag)
     needed = (*REQUIRED_TOPICS, topics.RUN_INFO)
     missing = [t for t in needed if t not in reader.topics]
     if missing:
         raise BagError(f"topic {missing[0]!r} is not in bag {reader.path} (not a rig bag? "
                        f"topics: {', '.join(sorted(reader.topics)) or 'none'})")
+    return reader
+
+
+def _read_and_align(reader: BagReader, report: _Report
+                    ) -> tuple[dict[str, _TopicStream], dict[str, dict[str, str]]]:
+    """Read the bag once in file order, aligning each window into `report` once the bag
+    holds positions `REPORT_LAG_S` past it: (the rig topics' streams, node -> its newest
+    /diagnostics values)."""
     from rclpy.serialization import deserialize_message
 
-    infos = _run_infos(reader)
-    try:
-        report = _Report(infos, duration_s, keep_series)
-    except ValueError as err:
-        raise BagError(f"bag {reader.path}: {err}") from None
-    origin = report.aligner.origin_ns
-    period_ns = report.aligner.period_ns
-    window_ns, lag_ns = REPORT_WINDOW * period_ns, int(REPORT_LAG_S * 1e9)
+    window_ns = REPORT_WINDOW * report.aligner.period_ns
+    lag_ns = int(REPORT_LAG_S * 1e9)
     optional = [t for t in (topics.ESTIMATE, topics.DIAGNOSTICS) if t in reader.topics]
-    streams = {t: _TopicStream(origin) for t in (*REQUIRED_TOPICS, *optional)
+    streams = {t: _TopicStream(report.aligner.origin_ns) for t in (*REQUIRED_TOPICS, *optional)
                if t != topics.DIAGNOSTICS}
     position = streams[topics.POSITION]
     counts: dict[str, dict[str, str]] = {}  # node -> its newest /diagnostics values
@@ -345,14 +370,13 @@ def build_report(bag: str | Path, *, duration_s: float | None = None,
         report.align(streams, None)
     except ValueError as err:
         raise BagError(f"bag {reader.path}: {err}") from None
-    silent = [t for t in REQUIRED_TOPICS if not streams[t].received]
-    if silent:
-        raise BagError(f"bag {reader.path}: no {silent[0]} messages")
-    gaps = report.aligner.gaps
-    if gaps["samples_aligned"] < 2:
-        raise BagError(f"bag {reader.path}: fewer than 2 aligned samples of "
-                       f"{', '.join(REQUIRED_TOPICS)}")
-    metrics = {**report.metrics.result(), "bag": str(reader.path)}
+    return streams, counts
+
+
+def _loss(report: _Report, streams: dict[str, _TopicStream],
+          counts: dict[str, dict[str, str]]) -> dict[str, dict[str, int]]:
+    """`BagReport.loss`: per rig topic, its samples received against those published."""
+    period_ns = report.aligner.period_ns
     loss = {}
     for topic, (node, key, every_sample) in SAMPLES_PUBLISHED.items():
         if topic in streams:
@@ -363,14 +387,13 @@ def build_report(bag: str | Path, *, duration_s: float | None = None,
                                          counter(counts.get(node, {}), key), span),
                            "late": stream.late}
     loss[topics.COMMAND]["other_writers"] = report.other_writers
-    return BagReport(report.aligner.meta, metrics, gaps, loss, report.periods,
-                     report.rt_publish, report.rt_log, report.series(), reader.truncated,
-                     infos)
+    return loss
 
 
 def _percentiles_us(hist: LatencyHistogram) -> str:
     if not len(hist):
         return "n/a"
+    assert hist.max_ns is not None  # set by the add that counted the first duration
     return (f"p50 {hist.percentile_us(50):.0f} / p99 {hist.percentile_us(99):.0f} / "
             f"max {hist.max_ns / 1e3:.0f} us")
 

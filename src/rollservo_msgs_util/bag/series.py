@@ -273,7 +273,7 @@ class SeriesAligner:
         self._seen_to_last = dict(self._seen)  # ... up to the last aligned sample
         self.samples = 0
         self.last_stamp_ns: int | None = None
-        names = []
+        names: list[str] = []
         for d in self.infos:
             if not names or names[-1] != d["controller"]:
                 names.append(str(d["controller"]))
@@ -296,10 +296,11 @@ class SeriesAligner:
         carry it; u is the newest paired command stamped at or before t_k, also from an
         earlier window (0 before the first).
         """
-        common = None
+        common: np.ndarray | None = None
         for name in ALIGNED_TOPICS:
             st = data[name].stamps_ns
             common = st if common is None else np.intersect1d(common, st)
+        assert common is not None  # ALIGNED_TOPICS is not empty
         stamps = np.unique(common)
         if self.duration_s is not None:
             stamps = stamps[stamps * 1e-9 < float(self.duration_s) - 0.5 * self.period_s]
@@ -356,7 +357,10 @@ class SeriesAligner:
         """``samples_aligned`` and ``missing_<topic>`` (stamps absent in [0, last aligned
         stamp]) of the windows so far."""
         gaps = {"samples_aligned": self.samples}
-        expected = self.last_stamp_ns // self.period_ns + 1 if self.samples else 0
+        expected = 0
+        if self.samples:
+            assert self.last_stamp_ns is not None  # set with the first sample
+            expected = self.last_stamp_ns // self.period_ns + 1
         for name in REQUIRED_TOPICS:
             seen = self._seen_to_last[name] if self.samples else 0
             gaps[f"missing_{name.rsplit('/', 1)[-1]}"] = max(0, expected - seen)

@@ -29,10 +29,11 @@ from __future__ import annotations
 import importlib.util
 import os
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
+from typing import BinaryIO, TypeVar
 
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, IndexType, Writer
 
@@ -53,6 +54,8 @@ DEFAULT_FLUSH_INTERVAL_S = 0.5
 """Longest time written messages stay in memory only, s (what a kill -9 loses at most)."""
 
 LIBRARY = f"rollservo_msgs_util.bag; {LIBRARY_IDENTIFIER}"
+
+_R = TypeVar("_R")
 
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}
@@ -131,7 +134,7 @@ class Rosbag2McapWriter:
         self._topics: dict[str, _Topic] = {}
         self._schemas: dict[str, int] = {}
         self._schema_texts: dict[str, bytes] = {}
-        self._file = None
+        self._file: BinaryIO | None = None
         self._mcap: Writer | None = None
         self._finished_files: list[FileMetadata] = []
         self._file_start_ns = UNSET_START_NS
@@ -279,7 +282,7 @@ class Rosbag2McapWriter:
                 log_time_ns - self._file_start_ns >= self._max_file_ns):
             self._guard(self._next_file)
         entry.count += 1
-        self._guard(lambda: self._mcap.add_message(
+        self._guard(lambda: self._writer.add_message(
             channel_id=entry.channel_id, log_time=log_time_ns, data=data,
             publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
             sequence=entry.count % 2**32))
@@ -301,7 +304,7 @@ class Rosbag2McapWriter:
             If the file cannot be written.
         """
         self._check_open()
-        self._guard(self._mcap.flush)
+        self._guard(self._writer.flush)
         self._guard(lambda: write_metadata_yaml(self.bag_dir, self._metadata()))
         self._pending = 0
         self._last_flush = time.monotonic()
@@ -362,35 +365,43 @@ class Rosbag2McapWriter:
                             self._file_end_ns - self._file_start_ns if started else 0,
                             self._file_count)
 
+    @property
+    def _writer(self) -> Writer:
+        """The MCAP writer of the current file (set by `_open_file`, never reset to None)."""
+        assert self._mcap is not None, "bag not open"
+        return self._mcap
+
     def _open_file(self) -> None:
         """Create `mcap_path`, write its header and every schema and channel so far."""
-        self._file = open(self.mcap_path, "xb")
-        self._mcap = Writer(self._file, chunk_size=self._chunk_size,
-                            compression=_COMPRESSION[self.compression],
-                            index_types=IndexType.ALL)
-        self._mcap.start(profile="ros2", library=LIBRARY)
+        self._file = file = open(self.mcap_path, "xb")
+        self._mcap = mcap = Writer(file, chunk_size=self._chunk_size,
+                                   compression=_COMPRESSION[self.compression],
+                                   index_types=IndexType.ALL)
+        mcap.start(profile="ros2", library=LIBRARY)
         for type_name in self._schema_texts:
             self._register_schema(type_name)
         for name, entry in self._topics.items():
             self._register_channel(name, entry)
-        self._file.flush()
+        file.flush()
 
     def _register_schema(self, type_name: str) -> None:
-        self._schemas[type_name] = self._mcap.register_schema(
+        self._schemas[type_name] = self._writer.register_schema(
             name=type_name, encoding="ros2msg", data=self._schema_texts[type_name])
 
     def _register_channel(self, name: str, entry: _Topic) -> None:
-        entry.channel_id = self._mcap.register_channel(
+        entry.channel_id = self._writer.register_channel(
             topic=name, message_encoding="cdr", schema_id=self._schemas[entry.meta.type],
             metadata=entry.channel_metadata)
 
     def _finish_file(self, meta: BagMetadata) -> None:
         """The ``rosbag2`` metadata record (`meta`) and the summary; synced and closed."""
-        self._mcap.add_metadata("rosbag2", {"serialized_metadata":
-                                            render_serialized_metadata(meta)})
-        self._mcap.finish()
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        self._writer.add_metadata("rosbag2", {"serialized_metadata":
+                                              render_serialized_metadata(meta)})
+        self._writer.finish()
+        file = self._file
+        assert file is not None, "bag file not open"  # reset only by _close_file / _fail
+        file.flush()
+        os.fsync(file.fileno())
         self._close_file()
 
     def _next_file(self) -> None:
@@ -407,7 +418,7 @@ class Rosbag2McapWriter:
         if self._failed:
             raise BagError(f"bag {self.bag_dir} had a write error and is unusable")
 
-    def _guard(self, action):
+    def _guard(self, action: Callable[[], _R]) -> _R:
         try:
             return action()
         except OSError as err:

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import math
 import time
+from typing import Any
 
 import numpy as np
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
@@ -54,6 +55,7 @@ from rollservo_msgs_util.ros.convert import (NamedValuesMessage, float64_from_cd
                                          joint_state_from_cdr)
 from rollservo_msgs_util.ros.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
 from rollservo_msgs_util.ros.lifeline import command_token
+from rollservo_msgs_util.ros.realtime import LoopRealtime
 from rollservo_msgs_util.nodes.node_main import wait_acknowledged
 from rollservo_msgs_util.nodes.first_calls import FirstCallReport
 from rollservo_msgs_util.bag.series import parse_plant_info, run_info
@@ -74,6 +76,22 @@ class ControllerNode(Node):
 
     def __init__(self) -> None:
         super().__init__(topics.CONTROLLER_NODE)
+        self._declare_parameters()
+        self.scenario = scenario_from(self.sections.values, "ros parameters")
+        self._horizon = self.scenario.run.command_packet_periods  # fixed: the message's size
+        self._warm_up()
+        self._build_controller(0.0)
+        self._set_up_state()
+        self._create_publishers()
+        self._create_subscriptions()
+        self._create_timers()
+        self.get_logger().info(f"ready: controller {self.controller_name}, "
+                               f"T = {self.period_s} s, reference {self.scenario.reference.kind}")
+
+    # -- set-up -------------------------------------------------------------------------
+    def _declare_parameters(self) -> None:
+        """The scenario, plant and controller sections (live) and the node's own
+        parameters; invalid values raise `ParameterError` naming the parameter."""
         # plant.*: the nominal model of the model-assisted controllers (the scenario's plant)
         # scenario.*: timing, reference, the sensor's delay and the faults (as the plant's)
         sections = {**SCENARIO_SECTIONS, **PLANT_SECTIONS, **CONTROLLER_SECTIONS}
@@ -99,14 +117,12 @@ class ControllerNode(Node):
         self.controller_name = name
         self._gap_ns = int(self.get_parameter("resync_gap_s").value * 1e9)
         self._pending: dict | None = None
-        self.realtime = None  # set by node_main (rt_demotions on /diagnostics)
+        self.realtime: LoopRealtime | None = None  # set by node_main: rt_demotions on /diagnostics
         self.add_on_set_parameters_callback(self._check_params)
         self.add_post_set_parameters_callback(self._apply_params)
 
-        self.scenario = scenario_from(self.sections.values, "ros parameters")
-        self._horizon = self.scenario.run.command_packet_periods  # fixed: the message's size
-        self._warm_up()
-        self._build_controller(0.0)
+    def _set_up_state(self) -> None:
+        """Where the run stands (t0, last sample), the run token, counters, messages."""
         self._last_stamp_ns: int | None = None
         self.stamp_origin_ns: int | None = 0 if self.lockstep else None  # t0 of the run
         self.samples_before_origin = 0
@@ -123,7 +139,7 @@ class ControllerNode(Node):
         self.caught_up_samples = 0
         self.catch_ups = 0
         self.frozen_samples = 0
-        self._last_answer = None
+        self._last_answer: bytes | None = None  # the newest command sent (a repeat's answer)
         self.injected_missed_samples = 0
         self.resyncs = 0
         self.switches = 0
@@ -136,6 +152,9 @@ class ControllerNode(Node):
         self.stats = LoopStats(self.period_s)
         self.compute = Samples()
 
+    def _create_publishers(self) -> None:
+        """The data and /diagnostics publishers, and the latched run info (published
+        now, revision 0)."""
         self.pub_command = self.create_publisher(topics.TYPES[topics.COMMAND], topics.COMMAND,
                                                  topics.DATA_PUB_QOS)
         self.pub_reference = self.create_publisher(topics.TYPES[topics.REFERENCE],
@@ -144,6 +163,12 @@ class ControllerNode(Node):
                                                   topics.ESTIMATE, topics.DATA_PUB_QOS)
         self.pub_diag = self.create_publisher(topics.TYPES[topics.DIAGNOSTICS],
                                               topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
+        self.pub_run_info = self.create_publisher(topics.TYPES[topics.RUN_INFO],
+                                                  topics.RUN_INFO, topics.LATCHED_QOS)
+        self._run_info_revision = 0
+        self._publish_run_info(0)
+
+    def _create_subscriptions(self) -> None:
         self.sub_position = self.create_subscription(
             topics.TYPES[topics.POSITION], topics.POSITION, self._on_sample,
             topics.LOCKSTEP_SAMPLE_SUB_QOS if self.lockstep else topics.SAMPLE_SUB_QOS,
@@ -153,20 +178,15 @@ class ControllerNode(Node):
         self.sub_setpoint = self.create_subscription(
             topics.TYPES[topics.SETPOINT], topics.SETPOINT, self._on_setpoint,
             topics.SETPOINT_QOS, raw=True)
-        self.pub_run_info = self.create_publisher(topics.TYPES[topics.RUN_INFO],
-                                                  topics.RUN_INFO, topics.LATCHED_QOS)
-        self._run_info_revision = 0
-        self._publish_run_info(0)
         self.sub_plant_info = self.create_subscription(
             topics.TYPES[topics.PLANT_INFO], topics.PLANT_INFO, self._on_plant_info,
             topics.LATCHED_QOS)
+
+    def _create_timers(self) -> None:
         self.first_calls = FirstCallReport(self.get_logger())  # after every warm-up
         self.diag_timer = self.create_timer(1.0, self._publish_diagnostics,
                                             clock=topics.wall_clock())
-        self.get_logger().info(f"ready: controller {self.controller_name}, "
-                               f"T = {self.period_s} s, reference {self.scenario.reference.kind}")
 
-    # -- set-up -------------------------------------------------------------------------
     def _warm_up(self) -> None:
         """Every controller's kernels loaded before announcing readiness (a live switch
         takes any of them), each path a run can take (`ControllerLoop.warm_up`)."""
@@ -341,7 +361,7 @@ class ControllerNode(Node):
                 waiting.append(taken[0])
         return waiting
 
-    def _parse(self, data: bytes):
+    def _parse(self, data: bytes) -> tuple[int, int, tuple[float, ...]] | None:
         """(stamp, k, position) of a valid sample, else None (counted)."""
         try:
             stamp, _, position = joint_state_from_cdr(data)
@@ -427,6 +447,8 @@ class ControllerNode(Node):
 
     def _publish_logs(self, k: int, aim: float) -> None:
         """Reference (x_d(t_k) and the TD outputs) and estimate of sample k."""
+        # only samples `_parse` indexed get here, and it needs t0 (never unset once known)
+        assert self.stamp_origin_ns is not None
         stamp = topics.sample_stamp_ns(self.stamp_origin_ns, k, self.period_ns)
         x_d = aim if self.envelope.target is not None else self.loop.reference(k)
         ref = self.ctrl.reference[0]
@@ -441,7 +463,7 @@ class ControllerNode(Node):
     # -- diagnostics --------------------------------------------------------------------
     def _publish_diagnostics(self, final: bool = False) -> None:
         now = time.monotonic_ns()
-        values = self.stats.window(now)
+        values: dict[str, Any] = self.stats.window(now)  # + strings, ints and bools
         values.update(self.compute.window("sample_to_command_us", 1e-3))
         values.update({
             "controller": self.controller_name, "samples": self.samples,

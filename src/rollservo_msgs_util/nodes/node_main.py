@@ -7,11 +7,13 @@ import gc
 import signal
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
+from typing import Protocol, cast
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.publisher import Publisher
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
@@ -25,6 +27,24 @@ SHUTDOWN_ACK_BUDGET_S = 0.5
 """Longest wait at shutdown for reliable readers to acknowledge the last messages (all
 publishers together): a node exits within 1 s of SIGINT/SIGTERM, whoever is still reading."""
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+class RigNodeHooks(Protocol):
+    """What `run_node` uses of a rig node besides the `Node` API (duck-typed: the nodes
+    subclass `Node` only; optional hooks ``failure`` and ``next_deadline_ns`` are looked up
+    with ``getattr``)."""
+
+    realtime: LoopRealtime | None
+
+    def on_shutdown(self) -> None: ...
+
+
+class DeadlineHooks(Protocol):
+    """A node with a ``next_deadline_ns()`` also has ``on_deadline`` (`spin_until_stopped`)."""
+
+    def next_deadline_ns(self) -> int | None: ...
+
+    def on_deadline(self, now: int) -> None: ...
 
 
 class _StopFlag:
@@ -43,7 +63,8 @@ class _StopFlag:
             raise KeyboardInterrupt
 
 
-def wait_acknowledged(publishers, timeout_s: float = SHUTDOWN_ACK_BUDGET_S) -> str | None:
+def wait_acknowledged(publishers: Iterable[Publisher],
+                      timeout_s: float = SHUTDOWN_ACK_BUDGET_S) -> str | None:
     """Wait until the reliable readers of `publishers` acknowledged all they were sent,
     within one shared `timeout_s` (lockstep pacing; at shutdown, so the last samples reach
     the launcher and the recorder before the writers go away); None, or the topic whose
@@ -68,6 +89,7 @@ def spin_until_stopped(executor, flag: _StopFlag, node: Node) -> None:
     deadline (or a message).
     """
     deadline_of = getattr(node, "next_deadline_ns", None)
+    deadline_node = cast(DeadlineHooks, node)  # typing only: on_deadline when deadline_of
     while not flag.stop and rclpy.ok() and not getattr(node, "failure", None):
         deadline = deadline_of() if deadline_of is not None else None
         if deadline is None:
@@ -78,7 +100,7 @@ def spin_until_stopped(executor, flag: _StopFlag, node: Node) -> None:
             executor.spin_once(timeout_sec=min(SPIN_TIMEOUT_S, wait_ns * 1e-9))
         now = time.monotonic_ns()
         if now >= deadline:
-            node.on_deadline(now)
+            deadline_node.on_deadline(now)
 
 
 def make_executor(kind: str):
@@ -109,7 +131,8 @@ def run_node(prog: str, factory: Callable[[], Node], args: Sequence[str] | None)
     # rclpy's own handlers raise KeyboardInterrupt at arbitrary points (even inside the
     # clean-up); a flag checked between spin_once calls gives an orderly stop instead.
     die_with_launcher()
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    rclpy.init(args=None if args is None else list(args),
+               signal_handler_options=SignalHandlerOptions.NO)
     flag = _StopFlag()
     node = None
     executor = None
@@ -125,13 +148,14 @@ def run_node(prog: str, factory: Callable[[], Node], args: Sequence[str] | None)
         # of the cyclic GC, whose full passes over it stalled the loop for 10-20 ms
         gc.freeze()
         lock_memory(prog)
-        realtime = node.realtime = LoopRealtime(options.rt_priority, prog)
+        realtime = cast(RigNodeHooks, node).realtime = LoopRealtime(options.rt_priority, prog)
         realtime.promote_loop(before)
         flag.spinning = True
         if not flag.stop:
             spin_until_stopped(executor, flag, node)
-        if getattr(node, "failure", None):
-            print(f"{prog}: {node.failure}", file=sys.stderr)
+        failure = getattr(node, "failure", None)
+        if failure:
+            print(f"{prog}: {failure}", file=sys.stderr)
             code = 1
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -143,7 +167,7 @@ def run_node(prog: str, factory: Callable[[], Node], args: Sequence[str] | None)
             realtime.stop()
         if node is not None:
             try:
-                node.on_shutdown()
+                cast(RigNodeHooks, node).on_shutdown()
             except Exception as exc:  # noqa: BLE001 - never hide the exit behind cleanup
                 print(f"{prog}: shutdown hook failed: {exc}", file=sys.stderr)
         flag.spinning = True  # a second signal must not break the clean-up

@@ -58,21 +58,24 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
 from rclpy.node import Node
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 
 from rollservo_msgs_util.ros import topics
 from rollservo_msgs_util.ros.convert import (NamedValuesMessage, joint_state_from_cdr,
                                          stamp_from_ns)
 from rollservo_msgs_util.ros.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
 from rollservo_msgs_util.ros.lifeline import command_token
+from rollservo_msgs_util.ros.realtime import LoopRealtime
 from rollservo_msgs_util.nodes.node_main import wait_acknowledged
 from rollservo_msgs_util.nodes.first_calls import FirstCallReport
 from rollservo_msgs_util.bag.series import plant_info
 from rollservo_msgs_util.ros.ros_params import (PLANT_SECTIONS, SCENARIO_SECTIONS,
-                                            SectionParameters, scenario_from)
+                                            SectionParameters, rejection, scenario_from)
+from rollservo_core.params import spec
 from rollservo_sim.loop import PlantLoop
 from rollservo_plant.model import ServoCylinder
 
@@ -86,10 +89,50 @@ MAX_CATCH_UP_TICKS = 250
 LOCKSTEP_RESEND_NS = 250_000_000
 """Lockstep: a sample not answered after this long (wall time) is sent again."""
 CATCH_UP_WAIT = 0.5
+"""While catching up, longest wait (periods) for a tick's command before it runs stale."""
 START_LEAD_NS = 50_000_000
 """Real time: tick 0 is due this long after the run starts, so /rollservo/plant_info (t0)
 reaches the controller before sample 0."""
-"""While catching up, longest wait (periods) for a tick's command before it runs stale."""
+
+
+@dataclass(frozen=True)
+class PlantNodeParams:
+    """The plant node's own ROS parameters (the scenario's are the ``scenario.*`` and
+    ``plant.*`` sections): not in ``config/``, set with ``-p`` or by the launcher.
+    Declared and validated by `SectionParameters` with the scenario's, under these plain
+    names; those in `FIXED_PARAMETERS` are read-only."""
+
+    command_timeout_s: float = spec(
+        0.020, "s", low=0.0, low_open=True, high=10.0, high_open=True,
+        doc="valve de-energised (fail-safe fault raised) when no valid command arrived "
+            "for this long of wall time; until then the newest command is held")
+    running: bool = spec(True, doc="false: idle; setting true starts (or restarts) the "
+                                   "run at t = 0")
+    start_min_position_subscribers: int = spec(
+        1, "1", low=0, doc="setting running:=true is refused until the position topic "
+                           "has this many matched readers and the command topic a "
+                           "matched writer")
+    start_min_truth_subscribers: int = spec(
+        0, "1", low=0, doc="setting running:=true is also refused until the truth topic "
+                           "has this many matched readers (a recorder that must see "
+                           "tick 0)")
+    timing_dump: str = spec("", doc="if set, write tick periods and round trips (npz) "
+                                    "here at exit")
+    run_duration_s: float = spec(
+        0.0, "s", low=0.0, doc="> 0: stop after this much simulated time and report "
+                               "complete on /diagnostics; 0: run until stopped")
+    lockstep: bool = spec(False, doc="true: tick k runs when the answer to sample k-1 is "
+                                     "here (simulated time as fast as the loop allows, "
+                                     "/clock published); false: real time")
+    lockstep_answer_timeout_s: float = spec(
+        10.0, "s", low=0.0, low_open=True, doc="lockstep: longest wait (wall time) for "
+                                               "the answer to a sample before the run fails")
+
+
+NODE_SECTIONS: dict[str, type] = {"": PlantNodeParams}
+"""The plant node's own parameters as a `SectionParameters` section (no prefix)."""
+FIXED_PARAMETERS = ("run_duration_s", "lockstep", "lockstep_answer_timeout_s")
+"""`PlantNodeParams` fields fixed for the run (declared read-only)."""
 
 
 class PlantNode(Node):
@@ -97,57 +140,57 @@ class PlantNode(Node):
 
     def __init__(self) -> None:
         super().__init__(topics.PLANT_NODE)
+        self._declare_parameters()
+        self._set_up_loop()
+        self._set_up_state()
+        self._create_publishers()
+        self._create_subscriptions()
+        self._create_timers()
+        run = self.scenario.run
+        self.get_logger().info(
+            f"ready: {'lockstep' if self.lockstep else 'real time'}, "
+            f"scenario {run.name!r}, model {run.plant_model}, T = {self.period_s} s, "
+            f"{run.plant_substeps} sub-steps, core tick {self._tick_cost * 1e6:.0f} us, "
+            f"{'running' if self._running else 'idle until running:=true'}")
+
+    # -- set-up -------------------------------------------------------------------------
+    @property
+    def params(self) -> PlantNodeParams:
+        """The node's own parameters, as last accepted."""
+        return self.node_params.values[""]
+
+    def _declare_parameters(self) -> None:
+        """The scenario (read-only sections) and the node's own `PlantNodeParams`;
+        invalid values raise `ParameterError` naming the parameter."""
         self.sections = SectionParameters(self, {**SCENARIO_SECTIONS, **PLANT_SECTIONS},
                                           read_only=True)
         self.scenario = scenario_from(self.sections.values, "ros parameters")
-        self.declare_parameter("command_timeout_s", 0.020, ParameterDescriptor(
-            description="valve de-energised when no valid command arrived for this long "
-                        "[s, wall time; raises the fail-safe fault]; until then the newest "
-                        "command is held"))
-        self.declare_parameter("running", True, ParameterDescriptor(
-            description="false: idle; setting true starts (or restarts) the run at t = 0"))
-        self.declare_parameter("start_min_position_subscribers", 1, ParameterDescriptor(
-            description="setting running:=true is refused until the position topic has this "
-                        "many matched readers and the command topic a matched writer"))
-        self.declare_parameter("start_min_truth_subscribers", 0, ParameterDescriptor(
-            description="setting running:=true is also refused until the truth topic has "
-                        "this many matched readers (a recorder that must see tick 0)"))
-        self.declare_parameter("timing_dump", "", ParameterDescriptor(
-            description="if set, write tick periods and round trips (npz) here at exit"))
-        self.declare_parameter("run_duration_s", 0.0, ParameterDescriptor(
-            description="> 0: stop after this much simulated time and report complete on "
-                        "/diagnostics [s]; 0: run until stopped", read_only=True))
-        self.declare_parameter("lockstep", False, ParameterDescriptor(
-            description="true: tick k runs when the answer to sample k-1 is here (simulated "
-                        "time as fast as the loop allows, /clock published); false: real "
-                        "time", read_only=True))
-        self.declare_parameter("lockstep_answer_timeout_s", 10.0, ParameterDescriptor(
-            description="lockstep: longest wait for the answer to a sample before the run "
-                        "fails [s, wall time]", read_only=True))
-        self.lockstep = bool(self.get_parameter("lockstep").value)
-        self._answer_timeout_ns = int(float(
-            self.get_parameter("lockstep_answer_timeout_s").value) * 1e9)
+        self.node_params = SectionParameters(self, NODE_SECTIONS, read_only=FIXED_PARAMETERS)
+        params = self.params
+        self.lockstep = params.lockstep
+        self._answer_timeout_ns = int(params.lockstep_answer_timeout_s * 1e9)
         self.failure: str | None = None  # set when the run fails; the node then exits 1
-        self._timeout_ns = int(self.get_parameter("command_timeout_s").value * 1e9)
-        self._running = bool(self.get_parameter("running").value)
-        self._dump = str(self.get_parameter("timing_dump").value)
-        self.realtime = None  # set by node_main (rt_demotions on /diagnostics)
+        self._timeout_ns = int(params.command_timeout_s * 1e9)
+        self._running = params.running
+        self._dump = params.timing_dump
+        self._pending: dict | None = None  # accepted by _check_params, for _apply_params
+        self.realtime: LoopRealtime | None = None  # set by node_main: rt_demotions on /diagnostics
         self.add_on_set_parameters_callback(self._check_params)
         self.add_post_set_parameters_callback(self._apply_params)
 
-        run = self.scenario.run
-        self.period_s = run.control_period_s
+    def _set_up_loop(self) -> None:
+        """The core loop (its kernels warmed up), the period and the run's length."""
+        self.period_s = self.scenario.run.control_period_s
         self.period_ns = int(round(self.period_s * 1e9))
         self.loop = PlantLoop(self.scenario)
         self._catch_up_wait_ns = int(CATCH_UP_WAIT * self.period_ns)
         self._tick_cost = self.loop.warm_up()
-        duration = float(self.get_parameter("run_duration_s").value)
-        if not (math.isfinite(duration) and duration >= 0.0):
-            raise ValueError(f"run_duration_s: must be >= 0, got {duration}")
-        self.run_ticks = int(round(duration / self.period_s))
+        self.run_ticks = int(round(self.params.run_duration_s / self.period_s))
         self._msg_position = NamedValuesMessage((topics.POSITION_JOINT, topics.VALVE_JOINT))
         self._msg_truth = NamedValuesMessage(topics.TRUTH_FIELDS)
 
+    def _set_up_state(self) -> None:
+        """Timing statistics, the run's state (`_reset_run`), the run token, counters."""
         self.stats = LoopStats(self.period_s, keep_all=bool(self._dump))
         self.rtt = Samples(keep_all=bool(self._dump))
         self.cmd_age = Samples()
@@ -161,7 +204,10 @@ class PlantNode(Node):
         self.fail_safe_events = 0
         self.fail_safe = False
         self._fault_latency_ms = math.nan
+        self._diagnostics_due = False
+        self._foreign_reported = 0
 
+    def _create_publishers(self) -> None:
         self.pub_position = self.create_publisher(topics.TYPES[topics.POSITION],
                                                   topics.POSITION, topics.DATA_PUB_QOS)
         self.pub_truth = self.create_publisher(topics.TYPES[topics.TRUTH], topics.TRUTH,
@@ -173,22 +219,18 @@ class PlantNode(Node):
         self.pub_clock = self.create_publisher(topics.TYPES[topics.CLOCK], topics.CLOCK,
                                                topics.CLOCK_QOS) if self.lockstep else None
         self._msg_clock = topics.TYPES[topics.CLOCK]()
+
+    def _create_subscriptions(self) -> None:
         self.sub_command = self.create_subscription(
             topics.TYPES[topics.COMMAND], topics.COMMAND, self._on_command,
             topics.LOCKSTEP_CONTROL_SUB_QOS if self.lockstep else topics.CONTROL_SUB_QOS,
             raw=True)
-        self._diagnostics_due = False
-        self._foreign_reported = 0
+
+    def _create_timers(self) -> None:
         self.first_calls = FirstCallReport(self.get_logger())  # after every warm-up
         self.diag_timer = self.create_timer(1.0, self._on_diagnostics_timer,
                                             clock=topics.wall_clock())
-        self.get_logger().info(
-            f"ready: {'lockstep' if self.lockstep else 'real time'}, "
-            f"scenario {run.name!r}, model {run.plant_model}, T = {self.period_s} s, "
-            f"{run.plant_substeps} sub-steps, core tick {self._tick_cost * 1e6:.0f} us, "
-            f"{'running' if self._running else 'idle until running:=true'}")
 
-    # -- set-up -------------------------------------------------------------------------
     def _reset_run(self) -> None:
         self.k = 0
         self.complete = False
@@ -207,34 +249,47 @@ class PlantNode(Node):
         self._cmd_rx_ns: int | None = None
         self._start_ns = time.monotonic_ns()
 
+    # -- parameters ---------------------------------------------------------------------
     def _check_params(self, params) -> SetParametersResult:
+        """Validate a `ros2 param set` of the node's own parameters (`PlantNodeParams`;
+        the scenario's are read-only); ``running:=true`` waits for the matched
+        endpoints."""
+        try:
+            values = self.node_params.candidate(params)
+        except ValueError as exc:
+            return rejection(exc)
         for p in params:
-            if p.name == "command_timeout_s" and not (
-                    isinstance(p.value, float) and 0.0 < p.value < 10.0):
-                return SetParametersResult(successful=False,
-                                           reason="command_timeout_s must be in (0, 10) s")
-            if p.name == "running" and not isinstance(p.value, bool):
-                return SetParametersResult(successful=False, reason="running must be a bool")
             if p.name == "running" and p.value and not self._running:
-                need = int(self.get_parameter("start_min_position_subscribers").value)
-                need_truth = int(self.get_parameter("start_min_truth_subscribers").value)
-                readers = self.pub_position.get_subscription_count()
-                truth = self.pub_truth.get_subscription_count()
-                writers = self.sub_command.get_publisher_count()
-                if readers < need or truth < need_truth or writers < 1:
-                    return SetParametersResult(successful=False, reason=(
-                        f"not matched yet: {readers}/{need} position readers, "
-                        f"{truth}/{need_truth} truth readers, {writers}/1 command writers"))
+                reason = self._not_matched()
+                if reason is not None:
+                    return SetParametersResult(successful=False, reason=reason)
+        self._pending = values
         return SetParametersResult(successful=True)
 
+    def _not_matched(self) -> str | None:
+        """Why a run cannot start yet (too few matched endpoints), or None."""
+        need = self.params.start_min_position_subscribers
+        need_truth = self.params.start_min_truth_subscribers
+        readers = self.pub_position.get_subscription_count()
+        truth = self.pub_truth.get_subscription_count()
+        writers = self.sub_command.get_publisher_count()
+        if readers < need or truth < need_truth or writers < 1:
+            return (f"not matched yet: {readers}/{need} position readers, "
+                    f"{truth}/{need_truth} truth readers, {writers}/1 command writers")
+        return None
+
     def _apply_params(self, params) -> None:
+        pending, self._pending = self._pending, None
+        if pending is None:
+            return
+        self.node_params.values = pending
         for p in params:
             if p.name == "command_timeout_s":
-                self._timeout_ns = int(p.value * 1e9)
+                self._timeout_ns = int(self.params.command_timeout_s * 1e9)
             elif p.name == "running":
-                if p.value and not self._running:
+                if self.params.running and not self._running:
                     self._reset_run()
-                self._running = bool(p.value)
+                self._running = self.params.running
 
     # -- loop ---------------------------------------------------------------------------
     def _on_command(self, data: bytes, rx: int | None = None) -> None:
@@ -287,6 +342,7 @@ class PlantNode(Node):
                 return 0
             return min(self._pub_wall[last % _RING] + self._answer_timeout_ns,
                        self._last_publish_ns + LOCKSTEP_RESEND_NS)
+        assert self._origin_ns is not None  # chosen for tick 0 (k > 0 here)
         due = self._origin_ns + k * self.period_ns
         if self.loop.next_command_ready():
             return due
@@ -345,7 +401,9 @@ class PlantNode(Node):
                 return
             self.loop.advance()
         if k and k % topics.LOCKSTEP_ACK_INTERVAL == 0:
-            slow = wait_acknowledged((self.pub_position, self.pub_truth, self.pub_clock),
+            # /clock has a publisher in lockstep only (always here)
+            slow = wait_acknowledged([p for p in (self.pub_position, self.pub_truth,
+                                                  self.pub_clock) if p is not None],
                                      self._answer_timeout_ns * 1e-9)
             if slow is not None:
                 self._fail(f"lockstep: the reliable readers of {slow} did not acknowledge "
@@ -359,6 +417,7 @@ class PlantNode(Node):
         self._publish_sample()
 
     def _realtime_tick(self, now: int) -> None:
+        assert self._origin_ns is not None  # chosen by next_deadline_ns for tick 0
         self.stats.tick(now)
         due = (now - self._origin_ns) // self.period_ns + 1  # ticks due by now
         behind = due - self.k

@@ -79,11 +79,20 @@ def assess_run(*, expected_ticks: int, plant: Mapping[str, Any],
     stopped_by : str, optional
         Why the launcher ended the run early (``"SIGINT"``, ``"the wall-clock limit"``, ...).
     """
-    ticks = _count(plant, "tick")
+    health = _health(expected_ticks, plant, controller, bag_counts, stopped_by)
+    problems = [*_completeness_problems(health, plant, controller),
+                *_command_problems(health, limits),
+                *_timing_problems(health, limits)]
+    return health, problems
+
+
+def _health(expected_ticks: int, plant: Mapping[str, Any], controller: Mapping[str, Any],
+            bag_counts: Mapping[str, int] | None, stopped_by: str | None) -> dict[str, Any]:
+    """The counts of the run that go into the metrics JSON (``health``)."""
     published = {t: _count(plant if node == topics.PLANT_NODE else controller, key)
                  for t, (node, key) in PUBLISHED_KEYS.items()}
-    health: dict[str, Any] = {
-        "expected_ticks": int(expected_ticks), "ticks": ticks,
+    return {
+        "expected_ticks": int(expected_ticks), "ticks": _count(plant, "tick"),
         "stopped_by": stopped_by,
         "published": published,
         "recorded": dict(bag_counts) if bag_counts is not None else None,
@@ -106,22 +115,37 @@ def assess_run(*, expected_ticks: int, plant: Mapping[str, Any],
                                                     (topics.CONTROLLER_NODE, controller))
                                if _count(values, "kernel_first_calls")},
     }
+
+
+def _completeness_problems(health: Mapping[str, Any], plant: Mapping[str, Any],
+                           controller: Mapping[str, Any]) -> list[str]:
+    """Is all of the run there: the final counters, every tick, every published message
+    in the bag?"""
     problems = []
     if not plant:
         problems.append("no final diagnostics from the plant: its counters are unknown")
     if not controller:
         problems.append("no final diagnostics from the controller: its counters are unknown")
+    ticks, expected_ticks = health["ticks"], health["expected_ticks"]
+    stopped_by = health["stopped_by"]
     if ticks < expected_ticks:
         why = f" (stopped by {stopped_by})" if stopped_by else ""
         problems.append(f"run cut short{why}: {ticks} of {expected_ticks} plant ticks")
     elif stopped_by:
         problems.append(f"run stopped by {stopped_by}")
+    bag_counts = health["recorded"]
     if bag_counts is not None:
-        for topic, n in published.items():
+        for topic, n in health["published"].items():
             got = int(bag_counts.get(topic, 0))
             if got < n:
                 problems.append(f"bag incomplete: {topic} holds {got} of {n} published "
                                 f"messages ({n - got} lost)")
+    return problems
+
+
+def _command_problems(health: Mapping[str, Any], limits: HealthLimits) -> list[str]:
+    """Did the plant get the paired controller's valid commands, in time?"""
+    problems = []
     if health["foreign_commands"]:
         problems.append(f"{health['foreign_commands']} valve command(s) from a writer other "
                         f"than the paired controller (no run token): rejected, but someone "
@@ -129,6 +153,7 @@ def assess_run(*, expected_ticks: int, plant: Mapping[str, Any],
     if health["fail_safe_events"]:
         problems.append(f"{health['fail_safe_events']} fail-safe event(s): the valve was "
                         "de-energised for lack of commands")
+    ticks = health["ticks"]
     stale = health["stale_commands"] - health["injected_late_commands"]
     missed = health["controller_missed_samples"] - health["injected_missed_samples"]
     faults = stale + missed
@@ -142,6 +167,13 @@ def assess_run(*, expected_ticks: int, plant: Mapping[str, Any],
     if health["rejected_commands"]:
         problems.append(f"{health['rejected_commands']} invalid valve command(s) rejected "
                         "by the plant")
+    return problems
+
+
+def _timing_problems(health: Mapping[str, Any], limits: HealthLimits) -> list[str]:
+    """Did the loops keep time: no clock slip, simulated time on the wall clock, no
+    demoted real-time thread, no kernel compiled inside the loop?"""
+    problems = []
     if health["clock_slips"]:
         problems.append(f"{health['clock_slips']} clock slip(s): the plant stalled for more "
                         "than it could catch up")
@@ -155,7 +187,7 @@ def assess_run(*, expected_ticks: int, plant: Mapping[str, Any],
     for node, names in health["kernel_first_calls"].items():
         problems.append(f"{node} called kernel(s) with a new signature while running ({names}): "
                         "loaded or compiled inside the loop, which the warm-up should have done")
-    return health, problems
+    return problems
 
 
 def exit_code(*, recording_ok: bool, node_codes: Mapping[str, int | None],

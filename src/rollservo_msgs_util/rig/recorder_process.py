@@ -158,9 +158,11 @@ class RecorderProcess:
         with open(self.log_path, "ab") as log:  # the child keeps its own descriptor
             proc = spawn_child(self.command(), env=env, stdout=subprocess.PIPE, stderr=log)
         self.proc = proc
+        stdout = proc.stdout
+        assert stdout is not None  # stdout=PIPE
 
         def read() -> None:
-            for line in proc.stdout:
+            for line in stdout:
                 text = line.decode(errors="replace").strip()
                 self._lines.append(text)
                 if text.startswith("READY"):
@@ -185,12 +187,14 @@ class RecorderProcess:
         """RecordingError if the recorder failed or never printed READY (after
         `wait_ready`); it is then finished (`result`)."""
         proc = self.proc
+        assert proc is not None, "check_ready before start"
         if not any(x.startswith("READY") for x in self._lines) or \
                 proc.poll() is not None:
             if proc.poll() is None:
                 self._failure = (f"no READY from the recorder within "
                                  f"{self.ready_timeout_s:g} s")
             self.finish({})  # before READY nothing is published: nothing to wait for
+            assert self.result is not None  # set by finish (proc started)
             raise RecordingError(self.result.error)
 
     def error(self) -> str | None:

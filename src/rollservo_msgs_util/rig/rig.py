@@ -39,7 +39,7 @@ import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import IO, TYPE_CHECKING, Any
 
 from rollservo_core.config import CONFIG_DIR
 from rollservo_core.timeseries import TimeSeries
@@ -55,6 +55,9 @@ from rollservo_msgs_util.ros.lifeline import launcher_env
 from rollservo_msgs_util.ros.ros_params import params_files
 from rollservo_sim.metrics import format_table, write_metrics_json
 from rollservo_sim.scenario import load_scenario, resolve_scenario_path
+
+if TYPE_CHECKING:  # imported where used: only reports need it
+    from rollservo_msgs_util.bag.report import BagReport
 
 
 LOCKSTEP_DDS_PROFILE = CONFIG_DIR / "dds" / "lockstep_fastdds.xml"
@@ -171,7 +174,7 @@ class Rig:
         self._tmp = Path(tempfile.mkdtemp(prefix="rollservo-rig-"))
         self.keep_bag = record_dir is not None
         self.record_dir = Path(record_dir).absolute() if record_dir else self._tmp / "bag"
-        self._report = None
+        self._report: BagReport | None = None
         # children get SIGTERM when this process ends, however it ends (lifeline)
         env = {**os.environ, "ROS_DOMAIN_ID": str(self.domain_id)}
         if lockstep:  # heartbeats that make the lockstep acknowledgement wait short
@@ -190,7 +193,7 @@ class Rig:
             stop_timeout_s=STOP_TIMEOUT_S)
         self.procs: dict[str, subprocess.Popen] = {}
         self.monitor: RigMonitor | None = None
-        self._logs = []
+        self._logs: list[IO[bytes]] = []  # the children's log files, closed in stop
 
     @property
     def period_s(self) -> float:
@@ -229,6 +232,7 @@ class Rig:
     # -- start --------------------------------------------------------------------------
     def foreign_rig_nodes(self) -> list[str]:
         """Rig nodes in this domain's graph that are not this rig's."""
+        assert self.monitor is not None  # from start
         counts = self.monitor.rig_nodes()
         ours = {LAUNCHER_NODE: 1}
         for proc_name, node in (("plant", topics.PLANT_NODE),
@@ -343,6 +347,7 @@ class Rig:
             time.sleep(0.1)
 
     def _wait_final_diagnostics(self, timeout_s: float = 3.0) -> None:
+        assert self.monitor is not None  # stop calls it only with one
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline and not all(
                 n in self.monitor.final for n in (topics.PLANT_NODE, topics.CONTROLLER_NODE)):
@@ -390,6 +395,7 @@ class Rig:
     def assess(self, *, stopped_by: str | None = None,
                limits: HealthLimits = HealthLimits()) -> tuple[dict[str, Any], list[str]]:
         """`health.assess_run` of the stopped run: (health counts, problems)."""
+        assert self.monitor is not None  # a started run's (kept until close)
         duration = self.duration_s if self.duration_s is not None \
             else self.scenario.run.duration_s
         result = self.recorder.result
@@ -484,17 +490,7 @@ def run_rig(args: argparse.Namespace, *,
     3 recording failed, 4 run not trustworthy, 5 another rig on the domain).
     """
     try:
-        scenario = load_scenario(args.scenario)
-        record_dir = None
-        if not getattr(args, "no_record", False):
-            record_dir = bag_dir_for(getattr(args, "bag_dir", None) or "bags", scenario.name)
-        duration = args.duration if args.duration is not None else scenario.run.duration_s
-        lockstep = bool(getattr(args, "lockstep", False))
-        rig = Rig(args.scenario, args.controller, args.domain_id, executor=args.executor,
-                  rt_priority=0 if lockstep else args.rt_priority,
-                  extra_commands=extra_commands, log_dir=args.log_dir,
-                  record_dir=record_dir, duration_s=duration, lockstep=lockstep,
-                  foxglove_port=getattr(args, "foxglove", None))
+        rig, duration = _rig_of(args, extra_commands)
     except ValueError as exc:
         print(f"run_rig.py: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -510,14 +506,41 @@ def run_rig(args: argparse.Namespace, *,
         health, problems = rig.assess(
             stopped_by=stopped_by,
             limits=HealthLimits(max_loop_fault_fraction=args.max_loop_faults))
+        assert rig.monitor is not None  # started: kept until close
         plant_final = dict(rig.monitor.final.get(topics.PLANT_NODE, {}))
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
         rig.close()
+    return _report_run(rig, args, codes, report, health, problems, plant_final)
+
+
+def _rig_of(args: argparse.Namespace,
+            extra_commands: Sequence[Sequence[str]]) -> tuple[Rig, float]:
+    """The `Rig` of ``run_rig.py``'s arguments and the run's duration (s); ValueError if
+    the scenario or the arguments are invalid."""
+    scenario = load_scenario(args.scenario)
+    record_dir = None
+    if not getattr(args, "no_record", False):
+        record_dir = bag_dir_for(getattr(args, "bag_dir", None) or "bags", scenario.name)
+    duration = args.duration if args.duration is not None else scenario.run.duration_s
+    lockstep = bool(getattr(args, "lockstep", False))
+    rig = Rig(args.scenario, args.controller, args.domain_id, executor=args.executor,
+              rt_priority=0 if lockstep else args.rt_priority,
+              extra_commands=extra_commands, log_dir=args.log_dir,
+              record_dir=record_dir, duration_s=duration, lockstep=lockstep,
+              foxglove_port=getattr(args, "foxglove", None))
+    return rig, duration
+
+
+def _report_run(rig: Rig, args: argparse.Namespace, codes: dict[str, int | None], report,
+                health: dict[str, Any], problems: list[str],
+                plant_final: dict[str, Any]) -> int:
+    """Print the stopped run's metrics, health, problems and bag (and write the metrics
+    JSON); returns the exit code."""
     result = rig.recorder.result
     recording_ok = result is None or result.ok
-    if not recording_ok:
+    if result is not None and not result.ok:  # not recording_ok
         print(f"run_rig.py: recording failed, bag {result.bag} incomplete or missing: "
               f"{result.error}", file=sys.stderr)
     if report is None:
@@ -528,16 +551,7 @@ def run_rig(args: argparse.Namespace, *,
     if not rig.keep_bag:
         metrics.pop("bag", None)
     print(format_table([metrics]))
-    print(f"plant ticks {health['ticks']}/{health['expected_ticks']}, late ticks "
-          f"{health['late_ticks']}, stale commands {health['stale_commands']}, controller "
-          f"missed samples {health['controller_missed_samples']}, fail-safe events "
-          f"{health['fail_safe_events']}, sim time behind "
-          f"{health['sim_time_behind_s'] * 1e3:.2f} ms; exit codes {codes}", file=sys.stderr)
-    if rig.lockstep:
-        wall = float(plant_final.get("run_wall_time_s", "nan"))
-        sim = float(plant_final.get("sim_time_s", "nan"))
-        print(f"lockstep: {sim:g} s simulated in {wall:.2f} s wall time "
-              f"({sim / wall:.2f}x real time)", file=sys.stderr)
+    _print_health(rig, health, codes, plant_final)
     if args.metrics_json:
         write_metrics_json(metrics, args.metrics_json)
     for line in problems:
@@ -548,6 +562,21 @@ def run_rig(args: argparse.Namespace, *,
         print(f"bag: {rig.record_dir} ({result.message_count if result else 0} messages"
               f"{'' if complete else ', INCOMPLETE'})")
     return exit_code(recording_ok=recording_ok, node_codes=codes, problems=problems)
+
+
+def _print_health(rig: Rig, health: dict[str, Any], codes: dict[str, int | None],
+                  plant_final: dict[str, Any]) -> None:
+    """The run's health summary on stderr (and the lockstep speed)."""
+    print(f"plant ticks {health['ticks']}/{health['expected_ticks']}, late ticks "
+          f"{health['late_ticks']}, stale commands {health['stale_commands']}, controller "
+          f"missed samples {health['controller_missed_samples']}, fail-safe events "
+          f"{health['fail_safe_events']}, sim time behind "
+          f"{health['sim_time_behind_s'] * 1e3:.2f} ms; exit codes {codes}", file=sys.stderr)
+    if rig.lockstep:
+        wall = float(plant_final.get("run_wall_time_s", "nan"))
+        sim = float(plant_final.get("sim_time_s", "nan"))
+        print(f"lockstep: {sim:g} s simulated in {wall:.2f} s wall time "
+              f"({sim / wall:.2f}x real time)", file=sys.stderr)
 
 
 def build_report_or_none(rig: Rig):

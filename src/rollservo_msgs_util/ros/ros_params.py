@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Collection, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -60,12 +60,13 @@ class SectionParameters:
         Node to declare on.
     sections : mapping of prefix -> dataclass
         E.g. ``{"plant.": PlantParams}``.
-    read_only : bool
-        Declare read-only (the plant: physics does not change mid-run).
+    read_only : bool or collection of str
+        Declare read-only (the plant: physics does not change mid-run); a collection:
+        only the parameters of these (full) names.
     """
 
     def __init__(self, node: Node, sections: Mapping[str, type], *,
-                 read_only: bool = False) -> None:
+                 read_only: bool | Collection[str] = False) -> None:
         self.node = node
         self.sections = dict(sections)
         self._fields: dict[str, tuple[str, str]] = {}
@@ -74,9 +75,10 @@ class SectionParameters:
                 full = prefix + name
                 self._fields[full] = (prefix, name)
                 text = f"{doc} [{unit}]" if unit else doc
+                fixed = read_only if isinstance(read_only, bool) else full in read_only
                 node.declare_parameter(full, default, ParameterDescriptor(
                     name=full, description=text.strip(), dynamic_typing=True,
-                    read_only=read_only))
+                    read_only=fixed))
         self.values: dict[str, Any] = {}
         for prefix, cls in self.sections.items():
             raw = {name: node.get_parameter(prefix + name).value
