@@ -7,7 +7,9 @@ import sys
 try:
     from rollservo_msgs_util.rig.launcher import main
 except ModuleNotFoundError as exc:
-    sys.exit(f"run_rig.py: {exc.name} is not installed; install the package first: "
-             "python -m pip install -e .")
+    sys.exit(
+        f"run_rig.py: {exc.name} is not installed; install the package first: "
+        "python -m pip install -e ."
+    )
 
 sys.exit(main())

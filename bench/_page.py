@@ -17,8 +17,10 @@ import shlex
 import sys
 from pathlib import Path
 
-PAGE = Path(os.environ.get("ROLLSERVO_BENCH_PAGE")
-            or Path(__file__).resolve().parents[1] / "docs" / "benchmarks.md")
+PAGE = Path(
+    os.environ.get("ROLLSERVO_BENCH_PAGE")
+    or Path(__file__).resolve().parents[1] / "docs" / "benchmarks.md"
+)
 """The page the scripts write (``ROLLSERVO_BENCH_PAGE`` overrides it, e.g. to try a script
 without touching the real page)."""
 MARKER = re.compile(r"<!-- (/?)bench:([A-Za-z0-9_.:-]+) -->")
@@ -33,9 +35,14 @@ class PageError(ValueError):
 def add_flag(parser) -> None:
     """``--write-docs [LABEL]`` on a script's argument parser."""
     parser.add_argument(
-        "--write-docs", nargs="?", const="", default=None, metavar="LABEL",
+        "--write-docs",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="LABEL",
         help="after printing, write the figures into this script's section of "
-             "docs/benchmarks.md (with LABEL: the section script:LABEL, one of several runs)")
+        "docs/benchmarks.md (with LABEL: the section script:LABEL, one of several runs)",
+    )
 
 
 def section_name(script_file: str, label: str) -> str:
@@ -55,26 +62,32 @@ def sections(text: str, path: str | Path = PAGE) -> dict[str, tuple[int, int]]:
         line = text.count("\n", 0, m.start()) + 1
         if not closing:
             if open_name is not None:
-                raise PageError(f"{path}:{line}: <!-- bench:{name} --> opens inside the "
-                                f"section <!-- bench:{open_name} --> (no closing marker)")
+                raise PageError(
+                    f"{path}:{line}: <!-- bench:{name} --> opens inside the "
+                    f"section <!-- bench:{open_name} --> (no closing marker)"
+                )
             if name in found:
                 raise PageError(f"{path}:{line}: <!-- bench:{name} --> appears twice")
             open_name, open_end = name, m.end()
         elif name != open_name:
-            raise PageError(f"{path}:{line}: <!-- /bench:{name} --> closes a section that "
-                            f"is not open" + (f" (open: <!-- bench:{open_name} -->)"
-                                              if open_name else ""))
+            raise PageError(
+                f"{path}:{line}: <!-- /bench:{name} --> closes a section that "
+                f"is not open" + (f" (open: <!-- bench:{open_name} -->)" if open_name else "")
+            )
         else:
             found[name] = (open_end, m.start())
             open_name = None
     if open_name is not None:
-        raise PageError(f"{path}: <!-- bench:{open_name} --> is never closed "
-                        f"(<!-- /bench:{open_name} --> missing)")
+        raise PageError(
+            f"{path}: <!-- bench:{open_name} --> is never closed "
+            f"(<!-- /bench:{open_name} --> missing)"
+        )
     return found
 
 
-def replace_section(text: str, name: str, body: str, path: str | Path = PAGE,
-                    title: str | None = None) -> str:
+def replace_section(
+    text: str, name: str, body: str, path: str | Path = PAGE, title: str | None = None
+) -> str:
     """`text` with section `name` holding `body`; a missing section is added at the end
     (under ``## title`` if given). Everything outside the section is kept byte for byte."""
     if not MARKER.fullmatch(f"<!-- bench:{name} -->"):
@@ -89,8 +102,7 @@ def replace_section(text: str, name: str, body: str, path: str | Path = PAGE,
     return f"{text}{sep}{head}<!-- bench:{name} -->{body}<!-- /bench:{name} -->\n"
 
 
-def write_section(name: str, body: str, path: str | Path = PAGE,
-                  title: str | None = None) -> None:
+def write_section(name: str, body: str, path: str | Path = PAGE, title: str | None = None) -> None:
     """Replace (or add) section `name` of the page at `path`."""
     path = Path(path)
     text = path.read_text() if path.exists() else ""
@@ -121,8 +133,11 @@ def machine() -> str:
         info = ""
     models = re.findall(r"^model name\s*:\s*(.+)$", info, re.M)
     count = len(re.findall(r"^processor\s*:", info, re.M)) or os.cpu_count()
-    parts = [f"{models[0].strip() if models else platform.machine()} × {count} CPUs",
-             f"kernel {platform.release()}", f"Python {platform.python_version()}"]
+    parts = [
+        f"{models[0].strip() if models else platform.machine()} × {count} CPUs",
+        f"kernel {platform.release()}",
+        f"Python {platform.python_version()}",
+    ]
     try:
         from importlib.metadata import PackageNotFoundError, version
 
@@ -150,6 +165,8 @@ def header(steal: float | None = None, argv: list[str] | None = None) -> str:
 
 def table(head: list[str], rows: list[list]) -> str:
     """A markdown table (``|`` in a cell is escaped)."""
+
     def cells(row):
         return "| " + " | ".join(str(c).replace("|", "\\|") for c in row) + " |"
+
     return "\n".join([cells(head), "|" + "---|" * len(head), *map(cells, rows)])

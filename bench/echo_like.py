@@ -38,8 +38,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--domain-id", type=int, required=True)
     p.add_argument("--duration", type=float, required=True, help="wall seconds")
     p.add_argument("--topic", default=topics.POSITION)
-    p.add_argument("--render-s", type=float, default=0.002,
-                   help="pause per message (a terminal renders a few hundred a second)")
+    p.add_argument(
+        "--render-s",
+        type=float,
+        default=0.002,
+        help="pause per message (a terminal renders a few hundred a second)",
+    )
     args = p.parse_args(argv)
     rclpy.init(domain_id=args.domain_id)
     node = Node("_ros2cli_echo_like")
@@ -49,8 +53,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.render_s:
             time.sleep(args.render_s)
 
-    node.create_subscription(topics.TYPES[args.topic], args.topic, show,
-                             QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+    node.create_subscription(
+        topics.TYPES[args.topic],
+        args.topic,
+        show,
+        QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE),
+    )
     end = time.monotonic() + args.duration
     try:
         while time.monotonic() < end:

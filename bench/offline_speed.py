@@ -73,51 +73,88 @@ def breakdown(scenario, controller: str, periods: int) -> dict[str, float]:
     ctrl_s = best_of(3, lambda: _controller_periods(periods, loop.ctrl.kernel, y, x_d))
     step_time, before, after, _, _ = model.schedule.stepped()
     m = simulator.BLOCK
-    out = [np.empty(m), np.empty(m, dtype=np.bool_), np.empty((m, substeps, 3)),
-           np.empty((m, substeps, 3))]  # x_d, spring_after, force, force_rate
+    out = [
+        np.empty(m),
+        np.empty(m, dtype=np.bool_),
+        np.empty((m, substeps, 3)),
+        np.empty((m, substeps, 3)),
+    ]  # x_d, spring_after, force, force_rate
 
     def prepare():
         for k0 in range(0, periods, m):
-            simulator._prepare(0.0, m, T, substeps, step_time, before, after,
-                               *model.harmonics, reference_data(scenario.reference), k0,
-                               *out)
+            simulator._prepare(
+                0.0,
+                m,
+                T,
+                substeps,
+                step_time,
+                before,
+                after,
+                *model.harmonics,
+                reference_data(scenario.reference),
+                k0,
+                *out,
+            )
+
     prepare()
     prep_s = best_of(3, prepare) * periods / (m * -(-periods // m))
-    total_s = best_of(3, lambda: simulate(scenario, controller,
-                                          duration_s=periods * T))
+    total_s = best_of(3, lambda: simulate(scenario, controller, duration_s=periods * T))
     us = 1e6 / periods
-    return {"plant RK4": plant_s * us, "controller row": ctrl_s * us,
-            "inputs per block": prep_s * us,
-            "rest (truth, sensor, choice, logs, Python)":
-                (total_s - plant_s - ctrl_s - prep_s) * us, "total": total_s * us}
+    return {
+        "plant RK4": plant_s * us,
+        "controller row": ctrl_s * us,
+        "inputs per block": prep_s * us,
+        "rest (truth, sensor, choice, logs, Python)": (total_s - plant_s - ctrl_s - prep_s) * us,
+        "total": total_s * us,
+    }
 
 
 def render(args, scenario, startup_s, single, batch, sweep, parts) -> str:
     """The figures printed above as the page's section (`_page`)."""
     T_ms = scenario.run.control_period_s * 1e3
-    rows = [[f"single rig, `{name}`", f"{wall:.3f}", f"{args.duration / wall:.0f}× real time, "
-             f"{wall / args.duration * 1e3:.2f} µs per control period", ""]
-            for name, wall in single]
+    rows = [
+        [
+            f"single rig, `{name}`",
+            f"{wall:.3f}",
+            f"{args.duration / wall:.0f}× real time, "
+            f"{wall / args.duration * 1e3:.2f} µs per control period",
+            "",
+        ]
+        for name, wall in single
+    ]
     for i, (threads, wall) in enumerate(batch):  # the target: on every CPU
         target = "1000 rig-s per wall s (200 rigs)" if i == len(batch) - 1 else ""
-        rows.append([f"batch of {args.batch} rigs, `ntsmc_adrc`, {threads} thread(s)",
-                     f"{wall:.3f}", f"{args.batch * args.duration / wall:.0f} rig-s per "
-                     f"wall s", target])
+        rows.append(
+            [
+                f"batch of {args.batch} rigs, `ntsmc_adrc`, {threads} thread(s)",
+                f"{wall:.3f}",
+                f"{args.batch * args.duration / wall:.0f} rig-s per wall s",
+                target,
+            ]
+        )
     if sweep is not None:
         result, n = sweep
         rig_s = args.sweep * result.duration_s * n
-        rows.append([f"sweep {n} controllers × {args.sweep} draws × {result.duration_s:g} s, "
-                     f"`load_noise`, {result.workers} worker processes",
-                     f"{result.wall_time_s:.1f}", f"{rig_s / result.wall_time_s:.0f} rig-s "
-                     f"per wall s", "5 s wall (200 draws)"])
-    return "\n\n".join([
-        _page.header(_page.steal_since(args.steal0)),
-        f"Scenario `{scenario.name}`, {args.duration:g} s simulated per run, T = {T_ms:g} "
-        f"ms, {scenario.run.plant_substeps} RK4 sub-steps per period, best of {args.runs}; "
-        f"startup (compile or load the kernels) {startup_s:.1f} s, not in the figures.",
-        _page.table(["run", "wall [s]", "figure", "target"], rows),
-        "One control period of the compiled loop (single rig, `ntsmc_adrc`), µs:",
-        _page.table(list(parts), [[f"{us:.2f}" for us in parts.values()]])])
+        rows.append(
+            [
+                f"sweep {n} controllers × {args.sweep} draws × {result.duration_s:g} s, "
+                f"`load_noise`, {result.workers} worker processes",
+                f"{result.wall_time_s:.1f}",
+                f"{rig_s / result.wall_time_s:.0f} rig-s per wall s",
+                "5 s wall (200 draws)",
+            ]
+        )
+    return "\n\n".join(
+        [
+            _page.header(_page.steal_since(args.steal0)),
+            f"Scenario `{scenario.name}`, {args.duration:g} s simulated per run, T = {T_ms:g} "
+            f"ms, {scenario.run.plant_substeps} RK4 sub-steps per period, best of {args.runs}; "
+            f"startup (compile or load the kernels) {startup_s:.1f} s, not in the figures.",
+            _page.table(["run", "wall [s]", "figure", "target"], rows),
+            "One control period of the compiled loop (single rig, `ntsmc_adrc`), µs:",
+            _page.table(list(parts), [[f"{us:.2f}" for us in parts.values()]]),
+        ]
+    )
 
 
 def main() -> int:
@@ -126,8 +163,13 @@ def main() -> int:
     parser.add_argument("--duration", type=float, default=10.0, help="simulated s per run")
     parser.add_argument("--batch", type=int, default=200, help="rigs in the batch run")
     parser.add_argument("--runs", type=int, default=3, help="best of this many runs")
-    parser.add_argument("--sweep", type=int, default=200, metavar="N",
-                        help="draws of the --controller all sweep on load_noise (0: skip)")
+    parser.add_argument(
+        "--sweep",
+        type=int,
+        default=200,
+        metavar="N",
+        help="draws of the --controller all sweep on load_noise (0: skip)",
+    )
     _page.add_flag(parser)
     args = parser.parse_args()
     args.steal0 = _page.steal_s()
@@ -137,41 +179,54 @@ def main() -> int:
         simulate(scenario, name, duration_s=0.01, plants=[scenario.plant] * 2)
     startup_s = time.perf_counter() - start
     print(f"startup (compile or load the kernels): {startup_s:.1f} s")
-    print(f"scenario {scenario.name}, {args.duration:g} s simulated, T = "
-          f"{scenario.run.control_period_s * 1e3:g} ms, {scenario.run.plant_substeps} RK4 "
-          f"sub-steps per period, best of {args.runs}")
+    print(
+        f"scenario {scenario.name}, {args.duration:g} s simulated, T = "
+        f"{scenario.run.control_period_s * 1e3:g} ms, {scenario.run.plant_substeps} RK4 "
+        f"sub-steps per period, best of {args.runs}"
+    )
     single, batch, sweep = [], [], None
     for name in CONTROLLERS:
-        wall = best_of(args.runs, lambda: simulate(scenario, name,
-                                                   duration_s=args.duration))
+        wall = best_of(args.runs, lambda: simulate(scenario, name, duration_s=args.duration))
         single.append((name, wall))
-        print(f"single rig  {name:16s} {wall:7.3f} s wall  {args.duration / wall:7.0f}x "
-              f"real time  {wall / args.duration * 1e3:5.2f} us per control period")
+        print(
+            f"single rig  {name:16s} {wall:7.3f} s wall  {args.duration / wall:7.0f}x "
+            f"real time  {wall / args.duration * 1e3:5.2f} us per control period"
+        )
     plants = [scenario.plant] * args.batch
     for threads in sorted({1, usable_cpus()}):
-        wall = best_of(args.runs, lambda: simulate(
-            scenario, "ntsmc_adrc", duration_s=args.duration, plants=plants,
-            threads=threads))
+        wall = best_of(
+            args.runs,
+            lambda: simulate(
+                scenario, "ntsmc_adrc", duration_s=args.duration, plants=plants, threads=threads
+            ),
+        )
         batch.append((threads, wall))
-        print(f"batch {args.batch:4d}  ntsmc_adrc  {threads} thread(s) {wall:7.3f} s wall  "
-              f"{args.batch * args.duration / wall:6.0f} rig-seconds per wall second")
+        print(
+            f"batch {args.batch:4d}  ntsmc_adrc  {threads} thread(s) {wall:7.3f} s wall  "
+            f"{args.batch * args.duration / wall:6.0f} rig-seconds per wall second"
+        )
     if args.sweep:
         from rollservo_sim.sweep import run_sweep
 
         result = run_sweep(load_scenario("load_noise"), CONTROLLERS, draws=args.sweep)
         sweep = (result, len(CONTROLLERS))
         rig_s = args.sweep * result.duration_s * len(CONTROLLERS)
-        print(f"sweep {args.sweep} draws x {len(CONTROLLERS)} controllers on load_noise: "
-              f"{result.wall_time_s:.1f} s wall, {rig_s / result.wall_time_s:.0f} rig-s per "
-              f"wall s ({result.workers} worker processes)")
+        print(
+            f"sweep {args.sweep} draws x {len(CONTROLLERS)} controllers on load_noise: "
+            f"{result.wall_time_s:.1f} s wall, {rig_s / result.wall_time_s:.0f} rig-s per "
+            f"wall s ({result.workers} worker processes)"
+        )
     print("\none control period of the compiled loop (single rig, ntsmc_adrc), us:")
-    parts = breakdown(scenario, "ntsmc_adrc",
-                      int(round(args.duration / scenario.run.control_period_s)))
+    parts = breakdown(
+        scenario, "ntsmc_adrc", int(round(args.duration / scenario.run.control_period_s))
+    )
     for part, us in parts.items():
         print(f"  {part:42s} {us:6.2f}")
     if args.write_docs is not None:
-        _page.write_section(_page.section_name(__file__, args.write_docs),
-                            render(args, scenario, startup_s, single, batch, sweep, parts))
+        _page.write_section(
+            _page.section_name(__file__, args.write_docs),
+            render(args, scenario, startup_s, single, batch, sweep, parts),
+        )
     return 0
 
 

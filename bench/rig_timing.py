@@ -49,34 +49,57 @@ def foxglove_client(url: str, stop: threading.Event, counts: dict[str, int]) -> 
             op = json.loads(message)
             if op.get("op") == "advertise":
                 new = [c["id"] for c in op["channels"] if c["id"] not in subscribed]
-                ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-                    {"id": cid, "channelId": cid} for cid in new]}))
+                ws.send(
+                    json.dumps(
+                        {
+                            "op": "subscribe",
+                            "subscriptions": [{"id": cid, "channelId": cid} for cid in new],
+                        }
+                    )
+                )
                 subscribed.update(new)
         counts["channels"] = len(subscribed)
 
 
 def render(args, f: dict, steal: float | None) -> str:
     """The figures printed above as the page's section (`_page`); `f` holds them."""
-    client = (f"; a Foxglove live-view client on every channel: {f['client']['channels']} "
-              f"channels, {f['client']['rate']:.0f} msg/s" if args.foxglove else "")
-    return "\n\n".join([
-        _page.header(steal),
-        f"{args.duration:g} s, executor {args.executor}, rt priority {args.rt_priority}, "
-        f"controller `{args.controller}`, recorder on, {args.echo} echo-like reader(s) of "
-        f"`{topics.POSITION}`{client}. Targets: ≥ 99.9 % of periods within 1 ms ± 0.2 ms, "
-        f"round trip p99 ≤ 500 µs (the bare rclpy ping-pong between two processes here: "
-        f"p99 364 µs). A stale command: the answer to sample k − 2 not back by tick k.",
-        _page.table(
-            ["periods within 1 ms ± 0.2 ms", "round trip p50 / p99 / max",
-             "in the controller p50 / p99", "stale commands", "late ticks",
-             "plant period p50 / p99 / max"],
-            [[f"{f['band']:.3f} % of {f['periods']}",
-              f"{f['rtt'][0]:.0f} / {f['rtt'][1]:.0f} / {f['rtt'][2]:.0f} µs",
-              f"{f['ctrl'][0]} / {f['ctrl'][1]} µs",
-              f"{f['stale']} ({100.0 * f['stale'] / max(f['ticks'], 1):.2f} %)",
-              f"{f['late']} of {f['ticks']}",
-              f"{f['period'][0]:.1f} / {f['period'][1]:.1f} / {f['period'][2]:.1f} µs"]]),
-        f"Published {f['counts']}; exit codes {f['codes']}."])
+    client = (
+        f"; a Foxglove live-view client on every channel: {f['client']['channels']} "
+        f"channels, {f['client']['rate']:.0f} msg/s"
+        if args.foxglove
+        else ""
+    )
+    return "\n\n".join(
+        [
+            _page.header(steal),
+            f"{args.duration:g} s, executor {args.executor}, rt priority {args.rt_priority}, "
+            f"controller `{args.controller}`, recorder on, {args.echo} echo-like reader(s) of "
+            f"`{topics.POSITION}`{client}. Targets: ≥ 99.9 % of periods within 1 ms ± 0.2 ms, "
+            f"round trip p99 ≤ 500 µs (the bare rclpy ping-pong between two processes here: "
+            f"p99 364 µs). A stale command: the answer to sample k − 2 not back by tick k.",
+            _page.table(
+                [
+                    "periods within 1 ms ± 0.2 ms",
+                    "round trip p50 / p99 / max",
+                    "in the controller p50 / p99",
+                    "stale commands",
+                    "late ticks",
+                    "plant period p50 / p99 / max",
+                ],
+                [
+                    [
+                        f"{f['band']:.3f} % of {f['periods']}",
+                        f"{f['rtt'][0]:.0f} / {f['rtt'][1]:.0f} / {f['rtt'][2]:.0f} µs",
+                        f"{f['ctrl'][0]} / {f['ctrl'][1]} µs",
+                        f"{f['stale']} ({100.0 * f['stale'] / max(f['ticks'], 1):.2f} %)",
+                        f"{f['late']} of {f['ticks']}",
+                        f"{f['period'][0]:.1f} / {f['period'][1]:.1f} / {f['period'][2]:.1f} µs",
+                    ]
+                ],
+            ),
+            f"Published {f['counts']}; exit codes {f['codes']}.",
+        ]
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -87,12 +110,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--executor", choices=EXECUTORS, default=DEFAULT_EXECUTOR)
     p.add_argument("--rt-priority", type=int, default=20)
     p.add_argument("--domain-id", type=int, default=None)
-    p.add_argument("--echo", type=int, default=1, metavar="N",
-                   help="outside readers like `ros2 topic echo` of the position topic "
-                        "(bench/echo_like.py) beside the rig")
-    p.add_argument("--foxglove", action="store_true",
-                   help="run the Foxglove live view and keep a client subscribed to every "
-                        "channel during the run")
+    p.add_argument(
+        "--echo",
+        type=int,
+        default=1,
+        metavar="N",
+        help="outside readers like `ros2 topic echo` of the position topic "
+        "(bench/echo_like.py) beside the rig",
+    )
+    p.add_argument(
+        "--foxglove",
+        action="store_true",
+        help="run the Foxglove live view and keep a client subscribed to every "
+        "channel during the run",
+    )
     _page.add_flag(p)
     args = p.parse_args(argv)
     steal0 = _page.steal_s()
@@ -100,22 +131,36 @@ def main(argv: list[str] | None = None) -> int:
     ctrl: dict[str, str] = {}
     with tempfile.TemporaryDirectory() as tmp:
         dump = Path(tmp) / "timing.npz"
-        echo = [sys.executable, str(Path(__file__).with_name("echo_like.py")),
-                "--domain-id", str(domain), "--duration", str(args.duration + 30.0)]
-        rig = Rig(args.scenario, args.controller, domain, executor=args.executor,
-                  rt_priority=args.rt_priority, log_dir=tmp,
-                  plant_params={"timing_dump": str(dump)},
-                  extra_commands=[echo] * args.echo,
-                  foxglove_port=0 if args.foxglove else None)
+        echo = [
+            sys.executable,
+            str(Path(__file__).with_name("echo_like.py")),
+            "--domain-id",
+            str(domain),
+            "--duration",
+            str(args.duration + 30.0),
+        ]
+        rig = Rig(
+            args.scenario,
+            args.controller,
+            domain,
+            executor=args.executor,
+            rt_priority=args.rt_priority,
+            log_dir=tmp,
+            plant_params={"timing_dump": str(dump)},
+            extra_commands=[echo] * args.echo,
+            foxglove_port=0 if args.foxglove else None,
+        )
         stop = threading.Event()
         client = {"messages": 0, "channels": 0}
         try:
             rig.start()
             rig.wait_ready()
             if args.foxglove:
-                thread = threading.Thread(target=foxglove_client,
-                                          args=(rig.recorder.foxglove_url, stop, client),
-                                          daemon=True)
+                thread = threading.Thread(
+                    target=foxglove_client,
+                    args=(rig.recorder.foxglove_url, stop, client),
+                    daemon=True,
+                )
                 thread.start()
                 started = time.monotonic()
             rig.run_for(args.duration)
@@ -134,36 +179,58 @@ def main(argv: list[str] | None = None) -> int:
         rtt = d["round_trip_ns"] * 1e-3
         ticks, late, stale = int(d["ticks"]), int(d["late_ticks"]), int(d["stale_commands"])
     band = float(np.mean(np.abs(periods - 1000.0) <= 200.0)) * 100.0
-    print(f"rig timing: {args.duration:g} s, executor {args.executor}, "
-          f"rt priority {args.rt_priority}, controller {args.controller}, recorder on, "
-          f"{args.echo} echo-like reader(s) of {topics.POSITION}"
-          + (", a Foxglove live-view client on every channel" if args.foxglove else ""))
+    print(
+        f"rig timing: {args.duration:g} s, executor {args.executor}, "
+        f"rt priority {args.rt_priority}, controller {args.controller}, recorder on, "
+        f"{args.echo} echo-like reader(s) of {topics.POSITION}"
+        + (", a Foxglove live-view client on every channel" if args.foxglove else "")
+    )
     if args.foxglove:
-        print(f"foxglove client: {client['channels']} channels, {client['messages']} "
-              f"messages, {client['rate']:.0f} msg/s")
-    print(f"plant period   p50 {np.percentile(periods, 50):8.1f} us  p99 "
-          f"{np.percentile(periods, 99):8.1f} us  max {periods.max():8.1f} us")
+        print(
+            f"foxglove client: {client['channels']} channels, {client['messages']} "
+            f"messages, {client['rate']:.0f} msg/s"
+        )
+    print(
+        f"plant period   p50 {np.percentile(periods, 50):8.1f} us  p99 "
+        f"{np.percentile(periods, 99):8.1f} us  max {periods.max():8.1f} us"
+    )
     print(f"within 1 ms +/- 0.2 ms: {band:.3f} % of {len(periods)} periods (target >= 99.9 %)")
-    print(f"late ticks {late} of {ticks}; stale commands (the answer to sample k - 2 not "
-          f"back by tick k) {stale} ({100.0 * stale / max(ticks, 1):.2f} %)")
-    print(f"position -> command round trip p50 {np.percentile(rtt, 50):7.1f} us  p99 "
-          f"{np.percentile(rtt, 99):7.1f} us  max {rtt.max():7.1f} us (target p99 <= 500 us; "
-          f"the bare rclpy ping-pong here: 364 us)")
-    print(f"  of which in the controller, sample received -> command published (its last "
-          f"1 s window): p50 {ctrl.get('sample_to_command_us_p50', 'n/a')} us, p99 "
-          f"{ctrl.get('sample_to_command_us_p99', 'n/a')} us")
+    print(
+        f"late ticks {late} of {ticks}; stale commands (the answer to sample k - 2 not "
+        f"back by tick k) {stale} ({100.0 * stale / max(ticks, 1):.2f} %)"
+    )
+    print(
+        f"position -> command round trip p50 {np.percentile(rtt, 50):7.1f} us  p99 "
+        f"{np.percentile(rtt, 99):7.1f} us  max {rtt.max():7.1f} us (target p99 <= 500 us; "
+        f"the bare rclpy ping-pong here: 364 us)"
+    )
+    print(
+        f"  of which in the controller, sample received -> command published (its last "
+        f"1 s window): p50 {ctrl.get('sample_to_command_us_p50', 'n/a')} us, p99 "
+        f"{ctrl.get('sample_to_command_us_p99', 'n/a')} us"
+    )
     print(f"published {counts}; exit codes {codes}")
     if args.write_docs is not None:
         figures = {
-            "client": client, "band": band, "periods": len(periods), "ticks": ticks,
-            "late": late, "stale": stale, "counts": counts, "codes": codes,
+            "client": client,
+            "band": band,
+            "periods": len(periods),
+            "ticks": ticks,
+            "late": late,
+            "stale": stale,
+            "counts": counts,
+            "codes": codes,
             "rtt": [np.percentile(rtt, 50), np.percentile(rtt, 99), rtt.max()],
-            "ctrl": [ctrl.get("sample_to_command_us_p50", "n/a"),
-                     ctrl.get("sample_to_command_us_p99", "n/a")],
-            "period": [np.percentile(periods, 50), np.percentile(periods, 99),
-                       periods.max()]}
-        _page.write_section(_page.section_name(__file__, args.write_docs),
-                            render(args, figures, _page.steal_since(steal0)))
+            "ctrl": [
+                ctrl.get("sample_to_command_us_p50", "n/a"),
+                ctrl.get("sample_to_command_us_p99", "n/a"),
+            ],
+            "period": [np.percentile(periods, 50), np.percentile(periods, 99), periods.max()],
+        }
+        _page.write_section(
+            _page.section_name(__file__, args.write_docs),
+            render(args, figures, _page.steal_since(steal0)),
+        )
     return 0
 
 

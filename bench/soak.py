@@ -29,8 +29,11 @@ from pathlib import Path
 import _page
 
 ROOT = Path(__file__).resolve().parents[1]
-ROLES = {"rollservo_plant": "plant", "rollservo_controller": "controller",
-         "rollservo_msgs_util record": "recorder"}
+ROLES = {
+    "rollservo_plant": "plant",
+    "rollservo_controller": "controller",
+    "rollservo_msgs_util record": "recorder",
+}
 _TICKS = os.sysconf("SC_CLK_TCK")
 _PAGE_MB = os.sysconf("SC_PAGE_SIZE") / 2**20
 
@@ -44,7 +47,7 @@ def _children(pid: int) -> list[int]:
             stat = Path(f"/proc/{entry}/stat").read_text()
         except OSError:
             continue
-        if int(stat[stat.rindex(")") + 2:].split()[1]) == pid:
+        if int(stat[stat.rindex(")") + 2 :].split()[1]) == pid:
             out.append(int(entry))
     return out
 
@@ -61,7 +64,7 @@ def _cpu_rss(pid: int) -> tuple[float, float] | None:
     """(CPU seconds, RSS MiB) of a process, None if it is gone."""
     try:
         fields = Path(f"/proc/{pid}/stat").read_text()
-        fields = fields[fields.rindex(")") + 2:].split()
+        fields = fields[fields.rindex(")") + 2 :].split()
         rss_pages = int(Path(f"/proc/{pid}/statm").read_text().split()[1])
     except (OSError, IndexError):
         return None
@@ -111,12 +114,17 @@ def render(args, f: dict) -> str:
     for role in roles:
         got = samples(f"{role}_rss_mb")
         if got:
-            rss.append(f"{role} {min(got):.1f}–{max(got):.1f} (spread "
-                       f"{max(got) - min(got):.1f})")
-    cpu = [f"{role} {sum(v) / len(v):.1f} %" for role in ("plant", "controller", "recorder")
-           if (v := samples(f"{role}_cpu_pct"))]
-    both = [r.get("plant_cpu_pct", 0.0) + r.get("controller_cpu_pct", 0.0) for r in steady
-            if "plant_cpu_pct" in r]
+            rss.append(f"{role} {min(got):.1f}–{max(got):.1f} (spread {max(got) - min(got):.1f})")
+    cpu = [
+        f"{role} {sum(v) / len(v):.1f} %"
+        for role in ("plant", "controller", "recorder")
+        if (v := samples(f"{role}_cpu_pct"))
+    ]
+    both = [
+        r.get("plant_cpu_pct", 0.0) + r.get("controller_cpu_pct", 0.0)
+        for r in steady
+        if "plant_cpu_pct" in r
+    ]
     recorded = h["recorded"] or {}
     published = h["published"]
     all_in = all(recorded.get(t, 0) == n for t, n in published.items())
@@ -127,52 +135,101 @@ def render(args, f: dict) -> str:
         cpu_row = ["–", "≤ 100 %"]
     else:
         mean, peak = sum(both) / len(both), max(both)
-        cpu_row = [f"mean {mean:.1f} %, max {peak:.1f} % of one core per {args.interval:g} s "
-                   f"sample ({', '.join(cpu)})",
-                   "≤ 100 % — " + ("met" if peak <= 100.0 else
-                                   "met on the mean, not on every sample" if mean <= 100.0
-                                   else "**missed**")]
+        cpu_row = [
+            f"mean {mean:.1f} %, max {peak:.1f} % of one core per {args.interval:g} s "
+            f"sample ({', '.join(cpu)})",
+            "≤ 100 % — "
+            + (
+                "met"
+                if peak <= 100.0
+                else "met on the mean, not on every sample"
+                if mean <= 100.0
+                else "**missed**"
+            ),
+        ]
     summary = [
-        ["exit code", f"{f['code']} ({'; '.join(m['problems']) or 'no problem found'})",
-         f"0 — {_met(f['code'] == 0)}"],
-        ["messages published → in the bag",
-         f"{'all' if all_in else 'not all'}: {sum(recorded.values())} of "
-         f"{sum(published.values())} on {len(published)} topics", f"all — {_met(all_in)}"],
+        [
+            "exit code",
+            f"{f['code']} ({'; '.join(m['problems']) or 'no problem found'})",
+            f"0 — {_met(f['code'] == 0)}",
+        ],
+        [
+            "messages published → in the bag",
+            f"{'all' if all_in else 'not all'}: {sum(recorded.values())} of "
+            f"{sum(published.values())} on {len(published)} topics",
+            f"all — {_met(all_in)}",
+        ],
         ["fail-safe events", h["fail_safe_events"], f"0 — {_met(h['fail_safe_events'] == 0)}"],
-        ["simulated time behind the wall clock at the end",
-         f"{h['sim_time_behind_s'] * 1e3:.2f} ms ({h['clock_slips']} clock slips)",
-         f"≤ 10 ms — {_met(h['sim_time_behind_s'] <= 0.010)}"],
-        ["max |e| after settle", f"{f['rig_error'] * 1e6:.3f} µm vs "
-         f"{f['offline_error'] * 1e6:.3f} µm offline ({ratio:.2f}×)",
-         f"≤ 1.3× — {_met(ratio <= 1.3)}"],
-        ["RSS after the first minute, MB", "; ".join(rss) + f"; launcher peak (VmHWM, with "
-         f"the report after the run) {f['launcher_peak_mb']:.1f}", "flat within 20 MB"],
+        [
+            "simulated time behind the wall clock at the end",
+            f"{h['sim_time_behind_s'] * 1e3:.2f} ms ({h['clock_slips']} clock slips)",
+            f"≤ 10 ms — {_met(h['sim_time_behind_s'] <= 0.010)}",
+        ],
+        [
+            "max |e| after settle",
+            f"{f['rig_error'] * 1e6:.3f} µm vs "
+            f"{f['offline_error'] * 1e6:.3f} µm offline ({ratio:.2f}×)",
+            f"≤ 1.3× — {_met(ratio <= 1.3)}",
+        ],
+        [
+            "RSS after the first minute, MB",
+            "; ".join(rss) + f"; launcher peak (VmHWM, with "
+            f"the report after the run) {f['launcher_peak_mb']:.1f}",
+            "flat within 20 MB",
+        ],
         ["plant + controller CPU", *cpu_row],
-        ["late ticks / max lateness", f"{h['late_ticks']} / {h['max_tick_lateness_ms']:.1f} ms "
-         f"(ticks {h['ticks']} of {h['expected_ticks']})", "—"],
-        ["stale commands / missed samples", f"{h['stale_commands']} / "
-         f"{h['controller_missed_samples']} ({fault_pct:.2f} % of ticks)",
-         f"≤ 1 % — {_met(fault_pct <= 1.0)}"],
+        [
+            "late ticks / max lateness",
+            f"{h['late_ticks']} / {h['max_tick_lateness_ms']:.1f} ms "
+            f"(ticks {h['ticks']} of {h['expected_ticks']})",
+            "—",
+        ],
+        [
+            "stale commands / missed samples",
+            f"{h['stale_commands']} / "
+            f"{h['controller_missed_samples']} ({fault_pct:.2f} % of ticks)",
+            f"≤ 1 % — {_met(fault_pct <= 1.0)}",
+        ],
         ["real-time demotions", h["rt_demotions"], "—"],
-        ["hypervisor steal", f"{f['steal_s']:.2f} s over the run "
-         f"({1e3 * f['steal_s'] / f['wall_s']:.0f} ms/s)", "—"]]
-    over_time = [[f"{r['t_s']:.0f}", f"{r['load1']:.2f}", f"{r['steal_ms_per_s']:.1f}",
-                  *(f"{r.get(f'{role}_cpu_pct', float('nan')):.0f} / "
-                    f"{r.get(f'{role}_rss_mb', float('nan')):.0f}" for role in roles)]
-                 for r in rows]
-    return "\n\n".join([
-        _page.header(f["steal_s"]),
-        f"`run_rig.py --scenario {args.scenario} --controller {args.controller} --duration "
-        f"{args.duration:g} --rt-priority {args.rt_priority}` with recording, every rig "
-        f"process sampled from /proc every {args.interval:g} s; {f['wall_s']:.0f} s of wall "
-        f"time.",
-        _page.table(["figure", "value", "target"], summary),
-        _page.table(["topic", "published", "recorded"],
-                    [[f"`{t}`", n, recorded.get(t, 0)] for t, n in published.items()]),
-        "<details><summary>over time</summary>\n\n"
-        + _page.table(["t [s]", "load", "steal [ms/s]",
-                       *(f"{role} CPU % / RSS MB" for role in roles)], over_time)
-        + "\n\n</details>"])
+        [
+            "hypervisor steal",
+            f"{f['steal_s']:.2f} s over the run ({1e3 * f['steal_s'] / f['wall_s']:.0f} ms/s)",
+            "—",
+        ],
+    ]
+    over_time = [
+        [
+            f"{r['t_s']:.0f}",
+            f"{r['load1']:.2f}",
+            f"{r['steal_ms_per_s']:.1f}",
+            *(
+                f"{r.get(f'{role}_cpu_pct', float('nan')):.0f} / "
+                f"{r.get(f'{role}_rss_mb', float('nan')):.0f}"
+                for role in roles
+            ),
+        ]
+        for r in rows
+    ]
+    return "\n\n".join(
+        [
+            _page.header(f["steal_s"]),
+            f"`run_rig.py --scenario {args.scenario} --controller {args.controller} --duration "
+            f"{args.duration:g} --rt-priority {args.rt_priority}` with recording, every rig "
+            f"process sampled from /proc every {args.interval:g} s; {f['wall_s']:.0f} s of wall "
+            f"time.",
+            _page.table(["figure", "value", "target"], summary),
+            _page.table(
+                ["topic", "published", "recorded"],
+                [[f"`{t}`", n, recorded.get(t, 0)] for t, n in published.items()],
+            ),
+            "<details><summary>over time</summary>\n\n"
+            + _page.table(
+                ["t [s]", "load", "steal [ms/s]", *(f"{role} CPU % / RSS MB" for role in roles)],
+                over_time,
+            )
+            + "\n\n</details>",
+        ]
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -183,19 +240,38 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rt-priority", type=int, default=20)
     p.add_argument("--interval", type=float, default=10.0, help="sampling period, s")
     p.add_argument("--domain-id", type=int, default=None)
-    p.add_argument("--out", type=Path, default=None,
-                   help="keep the bag, logs and metrics here (default: a temporary dir)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="keep the bag, logs and metrics here (default: a temporary dir)",
+    )
     _page.add_flag(p)
     args = p.parse_args(argv)
     domain = args.domain_id if args.domain_id is not None else random.randint(1, 101)
     out = args.out or Path(tempfile.mkdtemp(prefix="rollservo-soak-"))
     out.mkdir(parents=True, exist_ok=True)
     metrics_path = out / "metrics.json"
-    argv_rig = [sys.executable, str(ROOT / "run_rig.py"), "--scenario", args.scenario,
-                "--controller", args.controller, "--duration", str(args.duration),
-                "--domain-id", str(domain), "--rt-priority", str(args.rt_priority),
-                "--bag-dir", str(out / "bags"), "--metrics-json", str(metrics_path),
-                "--log-dir", str(out / "logs")]
+    argv_rig = [
+        sys.executable,
+        str(ROOT / "run_rig.py"),
+        "--scenario",
+        args.scenario,
+        "--controller",
+        args.controller,
+        "--duration",
+        str(args.duration),
+        "--domain-id",
+        str(domain),
+        "--rt-priority",
+        str(args.rt_priority),
+        "--bag-dir",
+        str(out / "bags"),
+        "--metrics-json",
+        str(metrics_path),
+        "--log-dir",
+        str(out / "logs"),
+    ]
     print(f"soak: {' '.join(argv_rig[1:])}", flush=True)
     with open(out / "run_rig.stdout", "wb") as so, open(out / "run_rig.stderr", "wb") as se:
         proc = subprocess.Popen(argv_rig, stdout=so, stderr=se)
@@ -218,8 +294,11 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             now = time.monotonic()
             steal = _steal_s()
-            row = {"t_s": now - t0, "load1": os.getloadavg()[0],
-                   "steal_ms_per_s": 1e3 * (steal - last_steal) / args.interval}
+            row = {
+                "t_s": now - t0,
+                "load1": os.getloadavg()[0],
+                "steal_ms_per_s": 1e3 * (steal - last_steal) / args.interval,
+            }
             last_steal = steal
             for role, pid in pids.items():
                 got = _cpu_rss(pid)
@@ -237,32 +316,52 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.monotonic() - t0
     steal_total = _steal_s() - steal0
     roles = [r for r in ("launcher", "recorder", "plant", "controller") if r in pids]
-    print(f"\nrun_rig.py exit code {code}, wall {wall:.0f} s, CPU stolen by the hypervisor "
-          f"{steal_total:.2f} s (bag, logs, metrics in {out})")
-    print("\n| t [s] | load | steal [ms/s] | "
-          + " | ".join(f"{r} CPU % / RSS MB" for r in roles) + " |")
+    print(
+        f"\nrun_rig.py exit code {code}, wall {wall:.0f} s, CPU stolen by the hypervisor "
+        f"{steal_total:.2f} s (bag, logs, metrics in {out})"
+    )
+    print(
+        "\n| t [s] | load | steal [ms/s] | "
+        + " | ".join(f"{r} CPU % / RSS MB" for r in roles)
+        + " |"
+    )
     print("|---|---|---|" + "---|" * len(roles))
     for row in rows:
-        cells = [f"{row.get(f'{r}_cpu_pct', float('nan')):.0f} / "
-                 f"{row.get(f'{r}_rss_mb', float('nan')):.0f}" for r in roles]
-        print(f"| {row['t_s']:.0f} | {row['load1']:.2f} | {row['steal_ms_per_s']:.1f} | "
-              + " | ".join(cells) + " |")
+        cells = [
+            f"{row.get(f'{r}_cpu_pct', float('nan')):.0f} / "
+            f"{row.get(f'{r}_rss_mb', float('nan')):.0f}"
+            for r in roles
+        ]
+        print(
+            f"| {row['t_s']:.0f} | {row['load1']:.2f} | {row['steal_ms_per_s']:.1f} | "
+            + " | ".join(cells)
+            + " |"
+        )
     steady = [r for r in rows if r["t_s"] >= 60.0] or rows
     print("\nafter the first minute:")
     for role in roles:
         cpu = [r[f"{role}_cpu_pct"] for r in steady if f"{role}_cpu_pct" in r]
         rss = [r[f"{role}_rss_mb"] for r in steady if f"{role}_rss_mb" in r]
         if cpu and rss:
-            print(f"  {role:10s} CPU mean {sum(cpu) / len(cpu):5.1f} % max {max(cpu):5.1f} %"
-                  f"  RSS {min(rss):6.1f} .. {max(rss):6.1f} MB (spread "
-                  f"{max(rss) - min(rss):.1f} MB)")
-    print(f"  launcher peak RSS (VmHWM, with the report it computes after the run) "
-          f"{launcher_peak_mb:.1f} MB")
-    both = [r.get("plant_cpu_pct", 0.0) + r.get("controller_cpu_pct", 0.0) for r in steady
-            if "plant_cpu_pct" in r]
+            print(
+                f"  {role:10s} CPU mean {sum(cpu) / len(cpu):5.1f} % max {max(cpu):5.1f} %"
+                f"  RSS {min(rss):6.1f} .. {max(rss):6.1f} MB (spread "
+                f"{max(rss) - min(rss):.1f} MB)"
+            )
+    print(
+        f"  launcher peak RSS (VmHWM, with the report it computes after the run) "
+        f"{launcher_peak_mb:.1f} MB"
+    )
+    both = [
+        r.get("plant_cpu_pct", 0.0) + r.get("controller_cpu_pct", 0.0)
+        for r in steady
+        if "plant_cpu_pct" in r
+    ]
     if both:
-        print(f"  plant + controller CPU mean {sum(both) / len(both):.1f} %, max "
-              f"{max(both):.1f} % of one core (budget: 100 %, half of this 2-core host)")
+        print(
+            f"  plant + controller CPU mean {sum(both) / len(both):.1f} %, max "
+            f"{max(both):.1f} % of one core (budget: 100 %, half of this 2-core host)"
+        )
     if not metrics_path.exists():
         print("no metrics written:")
         print((out / "run_rig.stderr").read_text()[-3000:])
@@ -272,21 +371,39 @@ def main(argv: list[str] | None = None) -> int:
     print("\n| topic | published | recorded |\n|---|---|---|")
     for topic, n in h["published"].items():
         print(f"| {topic} | {n} | {(h['recorded'] or {}).get(topic, 0)} |")
-    print(f"\nticks {h['ticks']}/{h['expected_ticks']}, late ticks {h['late_ticks']}, max tick "
-          f"lateness {h['max_tick_lateness_ms']:.2f} ms, clock slips {h['clock_slips']}, "
-          f"stale commands {h['stale_commands']}, controller missed samples "
-          f"{h['controller_missed_samples']}, fail-safe events {h['fail_safe_events']}, "
-          f"sim time behind {h['sim_time_behind_s'] * 1e3:.2f} ms, rt demotions "
-          f"{h['rt_demotions']}")
+    print(
+        f"\nticks {h['ticks']}/{h['expected_ticks']}, late ticks {h['late_ticks']}, max tick "
+        f"lateness {h['max_tick_lateness_ms']:.2f} ms, clock slips {h['clock_slips']}, "
+        f"stale commands {h['stale_commands']}, controller missed samples "
+        f"{h['controller_missed_samples']}, fail-safe events {h['fail_safe_events']}, "
+        f"sim time behind {h['sim_time_behind_s'] * 1e3:.2f} ms, rt demotions "
+        f"{h['rt_demotions']}"
+    )
     offline = _offline_error(args.scenario, args.controller, args.duration)
     rig = m["max_abs_error_after_settle_m"]
-    print(f"max |e| after settle: rig {rig * 1e6:.3f} um, offline {offline * 1e6:.3f} um, "
-          f"ratio {rig / offline:.2f}")
+    print(
+        f"max |e| after settle: rig {rig * 1e6:.3f} um, offline {offline * 1e6:.3f} um, "
+        f"ratio {rig / offline:.2f}"
+    )
     print("problems: " + ("; ".join(m["problems"]) if m["problems"] else "none"))
     if args.write_docs is not None:
-        _page.write_section(_page.section_name(__file__, args.write_docs), render(args, dict(
-            metrics=m, rows=rows, roles=roles, code=code, wall_s=wall, steal_s=steal_total,
-            launcher_peak_mb=launcher_peak_mb, rig_error=rig, offline_error=offline)))
+        _page.write_section(
+            _page.section_name(__file__, args.write_docs),
+            render(
+                args,
+                dict(
+                    metrics=m,
+                    rows=rows,
+                    roles=roles,
+                    code=code,
+                    wall_s=wall,
+                    steal_s=steal_total,
+                    launcher_peak_mb=launcher_peak_mb,
+                    rig_error=rig,
+                    offline_error=offline,
+                ),
+            ),
+        )
     return 0
 
 

@@ -43,8 +43,10 @@ def reserve_domain() -> Iterator[int]:
         finally:
             sock.close()
         return
-    raise RuntimeError(f"every ROS domain id in {DOMAIN_IDS.start}..{DOMAIN_IDS.stop - 1} "
-                       f"is reserved on this host")
+    raise RuntimeError(
+        f"every ROS domain id in {DOMAIN_IDS.start}..{DOMAIN_IDS.stop - 1} "
+        f"is reserved on this host"
+    )
 
 
 @pytest.fixture
@@ -63,6 +65,8 @@ def domains() -> Iterator[callable]:
 
 def pytest_configure(config) -> None:
     config.addinivalue_line(
-        "markers", "realtime: judges the wall clock (rates, latencies, the watchdog's real "
-        "timing); a failure is run once more after the rest of the suite")
+        "markers",
+        "realtime: judges the wall clock (rates, latencies, the watchdog's real "
+        "timing); a failure is run once more after the rest of the suite",
+    )
     config.pluginmanager.register(RealtimeRetry(), "realtime_retry")

@@ -93,8 +93,7 @@ class RealtimeRetry:
         failure = call.excinfo.exconly().splitlines()[0][:300] if report.failed else ""
         if not self.rerunning:
             if report.failed:
-                self.records[item.nodeid] = Record(item.nodeid, [
-                    Attempt("failed", rate, failure)])
+                self.records[item.nodeid] = Record(item.nodeid, [Attempt("failed", rate, failure)])
                 self.pending.append(item)
                 report.outcome = "rerun"
             return report
@@ -137,13 +136,19 @@ class RealtimeRetry:
             runs = "; ".join(
                 f"{'first' if i == 0 else 're-run'}: {a.outcome}, host steal "
                 f"{a.steal_s_per_s * 1e3:.1f} ms/s" + (f" ({a.failure})" if a.failure else "")
-                for i, a in enumerate(record.attempts))
+                for i, a in enumerate(record.attempts)
+            )
             terminalreporter.write_line(f"{record.nodeid}: {runs}")
         if self.unjudged:
-            verdict = (f"the run fails: more than {MAX_UNJUDGED}"
-                       if len(self.unjudged) > MAX_UNJUDGED else f"at most {MAX_UNJUDGED} "
-                       "allowed")
+            verdict = (
+                f"the run fails: more than {MAX_UNJUDGED}"
+                if len(self.unjudged) > MAX_UNJUDGED
+                else f"at most {MAX_UNJUDGED} allowed"
+            )
             terminalreporter.write_line(
                 f"{len(self.unjudged)} realtime test(s) failed twice, the second time on a "
                 f"contended host (steal > {CONTENDED_STEAL_S_PER_S * 1e3:.0f} ms/s): "
-                f"not judged ({verdict})", yellow=True, bold=True)
+                f"not judged ({verdict})",
+                yellow=True,
+                bold=True,
+            )

@@ -14,8 +14,14 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 class RawSubscriber:
     """Raw reliable subscriptions collecting (bytes, rmw receive time ns) per topic."""
 
-    def __init__(self, domain: int, topics: dict[str, type], *, depth: int = 10000,
-                 name: str = "test_raw_subscriber") -> None:
+    def __init__(
+        self,
+        domain: int,
+        topics: dict[str, type],
+        *,
+        depth: int = 10000,
+        name: str = "test_raw_subscriber",
+    ) -> None:
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain)
         self.node = rclpy.create_node(name, context=self.context)
@@ -23,8 +29,12 @@ class RawSubscriber:
         qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
         for topic, cls in topics.items():
             self.node.create_subscription(
-                cls, topic, lambda data, info, t=topic: self.got[t].append(
-                    (data, info["received_timestamp"])), qos, raw=True)
+                cls,
+                topic,
+                lambda data, info, t=topic: self.got[t].append((data, info["received_timestamp"])),
+                qos,
+                raw=True,
+            )
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self._stop = False

@@ -32,8 +32,12 @@ def make_bag(bag_dir: Path, n: int = 100) -> Path:
 
 
 def cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "rollservo_msgs_util", *args],
-                          capture_output=True, text=True, timeout=60)
+    return subprocess.run(
+        [sys.executable, "-m", "rollservo_msgs_util", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
 
 
 def test_reads_in_log_time_order_with_deserialisation(tmp_path):
@@ -93,7 +97,7 @@ def test_corrupt_chunk_in_complete_file(tmp_path):
         chunk = make_reader(f).get_summary().chunk_indexes[0]
     data = bytearray(path.read_bytes())
     middle = chunk.chunk_start_offset + chunk.chunk_length - 20
-    data[middle:middle + 8] = b"\xff" * 8
+    data[middle : middle + 8] = b"\xff" * 8
     path.write_bytes(bytes(data))
     reader = BagReader(tmp_path / "bag")
     with pytest.raises(BagError, match="corrupt MCAP file .*bag_0.mcap"):
@@ -103,8 +107,9 @@ def test_corrupt_chunk_in_complete_file(tmp_path):
 def test_other_storage_is_refused(tmp_path):
     make_bag(tmp_path / "bag")
     meta = tmp_path / "bag" / "metadata.yaml"
-    meta.write_text(meta.read_text().replace("storage_identifier: mcap",
-                                             "storage_identifier: sqlite3"))
+    meta.write_text(
+        meta.read_text().replace("storage_identifier: mcap", "storage_identifier: sqlite3")
+    )
     with pytest.raises(BagError, match="uses storage 'sqlite3'"):
         BagReader(tmp_path / "bag")
 
@@ -113,8 +118,10 @@ def test_info_prints_summary(tmp_path):
     proc = cli("info", str(make_bag(tmp_path / "bag")))
     assert proc.returncode == 0, proc.stderr
     assert "Messages:          100" in proc.stdout
-    assert ("Topic: /a | Type: std_msgs/msg/Float64 | Count: 50 | Serialization Format: cdr"
-            in proc.stdout)
+    assert (
+        "Topic: /a | Type: std_msgs/msg/Float64 | Count: 50 | Serialization Format: cdr"
+        in proc.stdout
+    )
 
 
 @pytest.mark.parametrize("kind", ["junk", "not_a_bag", "missing"])

@@ -69,12 +69,14 @@ node.destroy_node()
 rclpy.shutdown()
 '''
 
+
 class Proc:
     """A subprocess whose stdout lines are collected by a thread."""
 
     def __init__(self, args: list[str], **kwargs) -> None:
-        self.popen = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                      text=True, **kwargs)
+        self.popen = subprocess.Popen(
+            args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs
+        )
         self.lines: queue.Queue[str] = queue.Queue()
         self.stdout: list[str] = []
         self._stderr: list[str] = []
@@ -125,8 +127,22 @@ def procs():
 def start_recorder(procs, bag: Path, domain: int, *extra: str, **kwargs) -> Proc:
     """Start the CLI recorder; its summary JSON goes to ``<tmp dir>/summary.json``."""
     summary = next(p for p in bag.parents if p.is_dir()) / "summary.json"
-    rec = Proc([sys.executable, "-m", "rollservo_msgs_util", "record", "--output", str(bag),
-                "--domain-id", str(domain), "--summary-json", str(summary), *extra], **kwargs)
+    rec = Proc(
+        [
+            sys.executable,
+            "-m",
+            "rollservo_msgs_util",
+            "record",
+            "--output",
+            str(bag),
+            "--domain-id",
+            str(domain),
+            "--summary-json",
+            str(summary),
+            *extra,
+        ],
+        **kwargs,
+    )
     procs.append(rec)
     return rec
 
@@ -169,8 +185,9 @@ def test_records_every_message_of_1khz_stream_and_late_topic(tmp_path, domain_id
     assert positions == [float(i) for i in range(3000)]
 
 
-def record_stream(procs, tmp_path: Path, domain: int, rate: float, duration: float
-                  ) -> tuple[Path, dict]:
+def record_stream(
+    procs, tmp_path: Path, domain: int, rate: float, duration: float
+) -> tuple[Path, dict]:
     """Record the publisher's stream, stop the recorder with SIGINT: (bag, sent counts)."""
     bag = tmp_path / "bag"
     rec = start_recorder(procs, bag, domain)
@@ -184,16 +201,18 @@ def record_stream(procs, tmp_path: Path, domain: int, rate: float, duration: flo
 def test_records_graph_type_hash_qos_and_send_time(tmp_path, domain_id, procs):
     bag, sent = record_stream(procs, tmp_path, domain_id, 200, 0.5)
     info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
-    topic = next(t["topic_metadata"] for t in info["topics_with_message_count"]
-                 if t["topic_metadata"]["name"] == "/joint_states")
+    topic = next(
+        t["topic_metadata"]
+        for t in info["topics_with_message_count"]
+        if t["topic_metadata"]["name"] == "/joint_states"
+    )
     assert topic["type_description_hash"] == type_description_hash("sensor_msgs/msg/JointState")
     assert topic["offered_qos_profiles"][0]["reliability"] == "reliable"
     reader = BagReader(bag)
     messages = list(reader.messages(["/joint_states"]))
     assert len(messages) == sent["/joint_states"] == 100
     # the send time: after the publisher stamped the message, before the recorder got it
-    stamps = [(h := reader.deserialize(m).header.stamp).sec * 10**9 + h.nanosec
-              for m in messages]
+    stamps = [(h := reader.deserialize(m).header.stamp).sec * 10**9 + h.nanosec for m in messages]
     assert all(s <= m.publish_time_ns < m.log_time_ns for s, m in zip(stamps, messages))
     assert [m.sequence for m in messages] == list(range(1, len(messages) + 1))
 
@@ -223,8 +242,7 @@ def kill_9_mid_stream(procs, tmp_path: Path, domain: int) -> tuple[Path, int]:
     return bag, kill_ns
 
 
-def test_kill_9_leaves_bag_readable_with_every_message_up_to_its_last(tmp_path, domain_id,
-                                                                     procs):
+def test_kill_9_leaves_bag_readable_with_every_message_up_to_its_last(tmp_path, domain_id, procs):
     bag, _ = kill_9_mid_stream(procs, tmp_path, domain_id)
     with pytest.warns(BagTruncatedWarning):
         reader = BagReader(bag)
@@ -242,8 +260,10 @@ def test_kill_9_loses_at_most_the_last_second_of_messages(tmp_path, domain_id, p
     bag, kill_ns = kill_9_mid_stream(procs, tmp_path, domain_id)
     messages = list(BagReader(bag).messages(["/joint_states"]))
     assert messages
-    print(f"kill -9: last recorded message {(kill_ns - messages[-1].log_time_ns) / 1e6:.0f} "
-          f"ms before the kill")
+    print(
+        f"kill -9: last recorded message {(kill_ns - messages[-1].log_time_ns) / 1e6:.0f} "
+        f"ms before the kill"
+    )
     assert kill_ns - messages[-1].log_time_ns < 1_000_000_000
 
 
@@ -269,8 +289,9 @@ def _limit_file_size() -> None:
 
 def test_write_failure_stops_with_one_line_error(tmp_path, domain_id, procs):
     bag = tmp_path / "bag"
-    rec = start_recorder(procs, bag, domain_id, "--compression", "none",
-                         preexec_fn=_limit_file_size)
+    rec = start_recorder(
+        procs, bag, domain_id, "--compression", "none", preexec_fn=_limit_file_size
+    )
     rec.wait_line(lambda s: s.startswith("READY"))
     start_publisher(procs, tmp_path, domain_id, 1000, 3.0)
     code, err = rec.finish(timeout=60)
@@ -285,12 +306,16 @@ def test_uncreatable_bag_dir_is_one_line_error(tmp_path, domain_id, procs):
     rec = start_recorder(procs, tmp_path / "file" / "bag", domain_id)
     code, err = rec.finish()
     assert code == 2 and "Traceback" not in err
-    assert err.strip().splitlines()[-1].startswith(
-        f"error: cannot create bag {tmp_path / 'file' / 'bag'}: Not a directory")
+    assert (
+        err.strip()
+        .splitlines()[-1]
+        .startswith(f"error: cannot create bag {tmp_path / 'file' / 'bag'}: Not a directory")
+    )
 
 
 def test_sim_time_log_times_stay_right_after_a_recorder_stall_longer_than_its_take(
-        tmp_path, domain_id, monkeypatch):
+    tmp_path, domain_id, monkeypatch
+):
     """A recorder that falls more than one take (`_TAKE_BATCH`) behind still gives each
     message the newest /clock that arrived before it (seen in CI: 102 ms late in lockstep;
     with a CPU-heavy job beside, a topic taken before /clock arrived was 1-3 ms late)."""
@@ -314,8 +339,9 @@ def test_sim_time_log_times_stay_right_after_a_recorder_stall_longer_than_its_ta
 
     monkeypatch.setattr(recorder_module.Rosbag2McapWriter, "write", write_stalling_once)
     bag = tmp_path / "bag"
-    rec = recorder_module.Recorder(bag, domain_id=domain_id, use_sim_time=True,
-                                   discovery_interval_s=0.05)
+    rec = recorder_module.Recorder(
+        bag, domain_id=domain_id, use_sim_time=True, discovery_interval_s=0.05
+    )
     context = Context()
     rclpy.init(context=context, domain_id=domain_id)
     node = rclpy.create_node("sim_time_publisher", context=context)
@@ -345,9 +371,11 @@ def test_sim_time_log_times_stay_right_after_a_recorder_stall_longer_than_its_ta
         context.try_shutdown()
     assert not thread.is_alive()
     reader = BagReader(bag)
-    late = [m.log_time_ns - (h := reader.deserialize(m).stamp).sec * 10**9 - h.nanosec
-            for m in reader.messages(["/x"])]
+    late = [
+        m.log_time_ns - (h := reader.deserialize(m).stamp).sec * 10**9 - h.nanosec
+        for m in reader.messages(["/x"])
+    ]
     assert len(late) == n
     # /clock = t_k arrived before sample k, /clock = t_(k+1) after it; equal receive times
     # put sample k first (t_(k-1))
-    assert set(late) <= {-10**6, 0}, sorted(set(late))[-5:]
+    assert set(late) <= {-(10**6), 0}, sorted(set(late))[-5:]

@@ -29,6 +29,7 @@ CLOCK_TICKS = (N - 1) * PERIOD_NS // 10_000_000 + 1
 """/clock ticks of a replay at rate 1 (100 Hz of wall time) by the time its last message is
 due: 150."""
 
+
 def payload(i: int) -> bytes:
     return b"\x00\x01\x00\x00" + struct.pack("<d", i * 0.001)
 
@@ -68,9 +69,21 @@ def subscriber_factory():
 
 def replay(bag: Path, domain: int, *extra: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "rollservo_msgs_util", "replay", str(bag), "--domain-id",
-         str(domain), "--wait-for-subscribers", *extra],
-        capture_output=True, text=True, timeout=60)
+        [
+            sys.executable,
+            "-m",
+            "rollservo_msgs_util",
+            "replay",
+            str(bag),
+            "--domain-id",
+            str(domain),
+            "--wait-for-subscribers",
+            *extra,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
 
 
 @pytest.mark.realtime
@@ -130,22 +143,30 @@ def test_clock_ticks_at_100_hz_within_the_bags_time(bag, domain_id, subscriber_f
 def test_missing_topic_is_one_line_error(bag, domain_id):
     proc = replay(bag, domain_id, "--topics", "/nope")
     assert proc.returncode == 2
-    assert proc.stderr.startswith("error: topic '/nope' is not in bag") and \
-        proc.stderr.count("\n") == 1
+    assert (
+        proc.stderr.startswith("error: topic '/nope' is not in bag")
+        and proc.stderr.count("\n") == 1
+    )
 
 
 def test_publisher_qos_uses_agreeing_offers():
-    offer = BagQos(history="unknown", depth=0, reliability="best_effort",
-                   durability="transient_local")
+    offer = BagQos(
+        history="unknown", depth=0, reliability="best_effort", durability="transient_local"
+    )
     qos = publisher_qos([offer, offer], queue_depth=7)
-    assert (qos.reliability, qos.durability, qos.depth) == \
-        (ReliabilityPolicy.BEST_EFFORT, DurabilityPolicy.TRANSIENT_LOCAL, 7)
+    assert (qos.reliability, qos.durability, qos.depth) == (
+        ReliabilityPolicy.BEST_EFFORT,
+        DurabilityPolicy.TRANSIENT_LOCAL,
+        7,
+    )
 
 
 def test_publisher_qos_falls_back_to_default_when_offers_differ():
     qos = publisher_qos([BagQos(reliability="best_effort"), BagQos()], queue_depth=7)
-    assert (qos.reliability, qos.durability) == \
-        (ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
+    assert (qos.reliability, qos.durability) == (
+        ReliabilityPolicy.RELIABLE,
+        DurabilityPolicy.VOLATILE,
+    )
 
 
 def test_loop_repeats_until_sigint(bag, domain_id, subscriber_factory):
@@ -153,9 +174,25 @@ def test_loop_repeats_until_sigint(bag, domain_id, subscriber_factory):
 
     sub = subscriber_factory(domain_id, {"/b": Float64})
     proc = subprocess.Popen(
-        [sys.executable, "-m", "rollservo_msgs_util", "replay", str(bag), "--domain-id",
-         str(domain_id), "--wait-for-subscribers", "--topics", "/b", "--rate", "10", "--loop"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        [
+            sys.executable,
+            "-m",
+            "rollservo_msgs_util",
+            "replay",
+            str(bag),
+            "--domain-id",
+            str(domain_id),
+            "--wait-for-subscribers",
+            "--topics",
+            "/b",
+            "--rate",
+            "10",
+            "--loop",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         sub.wait_count("/b", 3 * N // 10, timeout=30)
         proc.send_signal(signal.SIGINT)
@@ -164,5 +201,5 @@ def test_loop_repeats_until_sigint(bag, domain_id, subscriber_factory):
         proc.kill()
     assert proc.returncode == 0 and "Traceback" not in err, err
     one_pass = [payload(-i) for i in range(0, N, 10)]
-    assert [d for d, _ in sub.got["/b"][:3 * N // 10]] == 3 * one_pass
+    assert [d for d, _ in sub.got["/b"][: 3 * N // 10]] == 3 * one_pass
     assert int(out.split()[1]) >= 3 * N // 10

@@ -18,10 +18,14 @@ from mcap.reader import make_reader
 from rclpy.serialization import deserialize_message
 from rosbags.highlevel import AnyReader
 
-from rollservo_msgs_util.bag import BagError, BagReader, BagTruncatedWarning, QosProfile, \
-    Rosbag2McapWriter
-from rollservo_msgs_util.bag.msgdefs import DELIMITER, message_definition, \
-    type_description_hash
+from rollservo_msgs_util.bag import (
+    BagError,
+    BagReader,
+    BagTruncatedWarning,
+    QosProfile,
+    Rosbag2McapWriter,
+)
+from rollservo_msgs_util.bag.msgdefs import DELIMITER, message_definition, type_description_hash
 
 T0 = 1_700_000_000_000_000_000  # ns
 RECORDED_QOS = QosProfile(history="unknown", depth=0)
@@ -112,8 +116,12 @@ def write_bag(bag_dir: Path, **kwargs) -> dict[str, list[bytes]]:
             for topic, (_, make, n) in TOPICS.items():
                 if i < n:
                     data = make(i)
-                    bag.write(topic, data, log_time_ns=T0 + k * 1_000_000,
-                              publish_time_ns=T0 + k * 1_000_000 - 500)
+                    bag.write(
+                        topic,
+                        data,
+                        log_time_ns=T0 + k * 1_000_000,
+                        publish_time_ns=T0 + k * 1_000_000 - 500,
+                    )
                     sent[topic].append(data)
                     k += 1
     return sent
@@ -145,8 +153,11 @@ def test_rosbags_sees_recorded_qos_and_type(tmp_path):
         connection = next(c for c in reader.connections if c.topic == "/joint_states")
         assert connection.msgtype == "sensor_msgs/msg/JointState"
         qos = connection.ext.offered_qos_profiles[0]
-        assert (qos.reliability.name, qos.durability.name, qos.history.name) == \
-            ("RELIABLE", "VOLATILE", "UNKNOWN")
+        assert (qos.reliability.name, qos.durability.name, qos.history.name) == (
+            "RELIABLE",
+            "VOLATILE",
+            "UNKNOWN",
+        )
 
 
 def test_metadata_yaml_counts_equal_mcap_statistics(tmp_path):
@@ -155,17 +166,21 @@ def test_metadata_yaml_counts_equal_mcap_statistics(tmp_path):
     info = info["rosbag2_bagfile_information"]
     with open(tmp_path / "bag" / "bag_0.mcap", "rb") as f:
         summary = make_reader(f).get_summary()
-    by_topic = {c.topic: summary.statistics.channel_message_counts.get(c.id, 0)
-                for c in summary.channels.values()}
-    yaml_counts = {t["topic_metadata"]["name"]: t["message_count"]
-                   for t in info["topics_with_message_count"]}
+    by_topic = {
+        c.topic: summary.statistics.channel_message_counts.get(c.id, 0)
+        for c in summary.channels.values()
+    }
+    yaml_counts = {
+        t["topic_metadata"]["name"]: t["message_count"] for t in info["topics_with_message_count"]
+    }
     assert yaml_counts == by_topic == {t: n for t, (_, _, n) in TOPICS.items()}
     assert info["message_count"] == summary.statistics.message_count == 87
     assert info["files"][0]["message_count"] == 87
     start = summary.statistics.message_start_time
     assert info["starting_time"]["nanoseconds_since_epoch"] == start
-    assert info["duration"]["nanoseconds"] == (summary.statistics.message_end_time
-                                               - summary.statistics.message_start_time)
+    assert info["duration"]["nanoseconds"] == (
+        summary.statistics.message_end_time - summary.statistics.message_start_time
+    )
 
 
 def test_a_split_bag_is_complete_files_that_together_hold_every_message(tmp_path):
@@ -179,8 +194,10 @@ def test_a_split_bag_is_complete_files_that_together_hold_every_message(tmp_path
             summary = make_reader(f).get_summary()
         assert sorted(c.topic for c in summary.channels.values()) == sorted(TOPICS)
         assert summary.statistics.message_count == entry["message_count"]
-        assert summary.statistics.message_start_time == \
-            entry["starting_time"]["nanoseconds_since_epoch"]
+        assert (
+            summary.statistics.message_start_time
+            == entry["starting_time"]["nanoseconds_since_epoch"]
+        )
     assert [f["message_count"] for f in info["files"]] == [20, 20, 20, 20, 7]
     assert info["message_count"] == 87
     got: dict[str, list[bytes]] = {t: [] for t in TOPICS}
@@ -212,10 +229,13 @@ def test_mcap_header_schemas_and_channels(tmp_path):
         type_name = summary.schemas[channel.schema_id].name
         assert channel.message_encoding == "cdr"
         assert channel.metadata["topic_type_hash"] == type_description_hash(type_name)
-        assert yaml.safe_load(channel.metadata["offered_qos_profiles"])[0]["reliability"] == \
-            "reliable"
-    assert all(ci.compression == "zstd" and ci.message_index_length > 0
-               for ci in summary.chunk_indexes)
+        assert (
+            yaml.safe_load(channel.metadata["offered_qos_profiles"])[0]["reliability"]
+            == "reliable"
+        )
+    assert all(
+        ci.compression == "zstd" and ci.message_index_length > 0 for ci in summary.chunk_indexes
+    )
 
 
 def test_channel_qos_string_layout(tmp_path):
@@ -228,14 +248,19 @@ def test_channel_qos_string_layout(tmp_path):
         "  lifespan:\n    sec: 9223372036\n    nsec: 854775807\n"
         "  liveliness: automatic\n"
         "  liveliness_lease_duration:\n    sec: 9223372036\n    nsec: 854775807\n"
-        "  avoid_ros_namespace_conventions: false")
+        "  avoid_ros_namespace_conventions: false"
+    )
 
 
 def test_ros2msg_schema_has_each_dependency_once_depth_first():
     text = message_definition("diagnostic_msgs/msg/DiagnosticArray")
     headers = [block.split("\n", 1)[0] for block in text.split("\n" + DELIMITER)[1:]]
-    assert headers == ["MSG: diagnostic_msgs/DiagnosticStatus", "MSG: diagnostic_msgs/KeyValue",
-                       "MSG: std_msgs/Header", "MSG: builtin_interfaces/Time"]
+    assert headers == [
+        "MSG: diagnostic_msgs/DiagnosticStatus",
+        "MSG: diagnostic_msgs/KeyValue",
+        "MSG: std_msgs/Header",
+        "MSG: builtin_interfaces/Time",
+    ]
     main = Path(__import__("sys").prefix, "share/diagnostic_msgs/msg/DiagnosticArray.msg")
     assert text.startswith(main.read_text())
 
@@ -247,13 +272,26 @@ def test_metadata_yaml_is_rosbag2_jazzy_layout(tmp_path):
         bag.add_topic("/unused", "std_msgs/msg/Float64")
         bag.write("/x", float64_cdr(1.0), log_time_ns=T0)
         bag.write("/x", float64_cdr(2.0), log_time_ns=T0 + 2_500)
-    qos = "\n".join("          " + line for line in [
-        "- history: unknown", "  depth: 0", "  reliability: reliable", "  durability: volatile",
-        "  deadline:", "    sec: 9223372036", "    nsec: 854775807",
-        "  lifespan:", "    sec: 9223372036", "    nsec: 854775807",
-        "  liveliness: automatic",
-        "  liveliness_lease_duration:", "    sec: 9223372036", "    nsec: 854775807",
-        "  avoid_ros_namespace_conventions: false"])
+    qos = "\n".join(
+        "          " + line
+        for line in [
+            "- history: unknown",
+            "  depth: 0",
+            "  reliability: reliable",
+            "  durability: volatile",
+            "  deadline:",
+            "    sec: 9223372036",
+            "    nsec: 854775807",
+            "  lifespan:",
+            "    sec: 9223372036",
+            "    nsec: 854775807",
+            "  liveliness: automatic",
+            "  liveliness_lease_duration:",
+            "    sec: 9223372036",
+            "    nsec: 854775807",
+            "  avoid_ros_namespace_conventions: false",
+        ]
+    )
     h = type_description_hash("std_msgs/msg/Float64")
     expected = f"""rosbag2_bagfile_information:
   version: 9
@@ -339,7 +377,7 @@ def test_truncated_file_reads_up_to_last_complete_chunk(tmp_path):
     with open(mcap, "rb") as f:
         third_chunk = make_reader(f).get_summary().chunk_indexes[2]
     data = mcap.read_bytes()
-    cut.write_bytes(data[:third_chunk.chunk_start_offset + third_chunk.chunk_length // 2])
+    cut.write_bytes(data[: third_chunk.chunk_start_offset + third_chunk.chunk_length // 2])
     with pytest.warns(BagTruncatedWarning, match="truncated"):
         reader = BagReader(cut)
     assert reader.truncated
@@ -399,8 +437,12 @@ def test_write_failure_is_one_line_bag_error(tmp_path):
     import subprocess
     import sys
 
-    proc = subprocess.run([sys.executable, "-c", FULL_DISK_SCRIPT, str(tmp_path / "bag")],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-c", FULL_DISK_SCRIPT, str(tmp_path / "bag")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 3, proc.stderr
     assert proc.stdout.strip().startswith(f"writing bag {tmp_path / 'bag'} failed: File too large")
     assert proc.stdout.count("\n") == 1

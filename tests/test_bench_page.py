@@ -63,13 +63,13 @@ def test_replace_the_last_section_keeps_the_tail():
     start, end = page.sections(new)["b:run_1"]
     assert new[start:end] == "\nonly this\n"
     assert new.endswith("<!-- /bench:b:run_1 -->\nTrailing text without a final newline")
-    assert new[:start] == TEXT[:page.sections(TEXT)["b:run_1"][0]]
+    assert new[:start] == TEXT[: page.sections(TEXT)["b:run_1"][0]]
 
 
 def test_missing_section_is_created_at_the_end():
     new = page.replace_section(TEXT, "c", "figures of c")
     assert new.startswith(TEXT)
-    assert new[len(TEXT):] == "\n\n<!-- bench:c -->\nfigures of c\n<!-- /bench:c -->\n"
+    assert new[len(TEXT) :] == "\n\n<!-- bench:c -->\nfigures of c\n<!-- /bench:c -->\n"
     titled = page.replace_section("# Page\n", "c", "x", title="Section c")
     assert titled == "# Page\n\n## Section c\n\n<!-- bench:c -->\nx\n<!-- /bench:c -->\n"
     assert page.replace_section("", "c", "x") == "<!-- bench:c -->\nx\n<!-- /bench:c -->\n"
@@ -81,19 +81,27 @@ def test_write_section_file(tmp_path):
     page.write_section("a", "written", path)
     assert path.read_text() == page.replace_section(TEXT, "a", "written")
     page.write_section("new", "added", tmp_path / "absent.md")
-    assert (tmp_path / "absent.md").read_text() == \
-        "<!-- bench:new -->\nadded\n<!-- /bench:new -->\n"
+    assert (
+        tmp_path / "absent.md"
+    ).read_text() == "<!-- bench:new -->\nadded\n<!-- /bench:new -->\n"
 
 
-@pytest.mark.parametrize("text, marker", [
-    ("x\n<!-- bench:a -->\nfigures\n", "<!-- bench:a -->"),  # never closed
-    ("x\n<!-- /bench:a -->\n", "<!-- /bench:a -->"),  # closed, never opened
-    ("<!-- bench:a -->\n<!-- bench:b -->\n<!-- /bench:b -->\n<!-- /bench:a -->\n",
-     "<!-- bench:b -->"),  # nested
-    ("<!-- bench:a -->\n<!-- /bench:b -->\n", "<!-- /bench:b -->"),  # closes another
-    ("<!-- bench:a -->\n<!-- /bench:a -->\n<!-- bench:a -->\n<!-- /bench:a -->\n",
-     "<!-- bench:a -->"),  # twice
-])
+@pytest.mark.parametrize(
+    "text, marker",
+    [
+        ("x\n<!-- bench:a -->\nfigures\n", "<!-- bench:a -->"),  # never closed
+        ("x\n<!-- /bench:a -->\n", "<!-- /bench:a -->"),  # closed, never opened
+        (
+            "<!-- bench:a -->\n<!-- bench:b -->\n<!-- /bench:b -->\n<!-- /bench:a -->\n",
+            "<!-- bench:b -->",
+        ),  # nested
+        ("<!-- bench:a -->\n<!-- /bench:b -->\n", "<!-- /bench:b -->"),  # closes another
+        (
+            "<!-- bench:a -->\n<!-- /bench:a -->\n<!-- bench:a -->\n<!-- /bench:a -->\n",
+            "<!-- bench:a -->",
+        ),  # twice
+    ],
+)
 def test_unbalanced_markers_are_an_error_naming_file_and_marker(tmp_path, text, marker):
     path = tmp_path / "benchmarks.md"
     path.write_text(text)

@@ -26,6 +26,7 @@ def stepped_halves(scenario, controller, samples, plants=None):
     plant = PlantLoop(scenario, plants)
     loop = ControllerLoop(scenario, controller, plant.batch)
     rows = {name: [] for name in ("x", "y", "u", "reference", "estimate", "command")}
+
     def observed(j, aim):  # a sample stepped through by a catch-up: logged then
         rows["reference"][j] = loop.ctrl.reference.copy()
         if loop.ctrl.estimate is not None:
@@ -55,20 +56,32 @@ def faulty_scenario():
     s = load_scenario("strip_entry")
     noisy = load_scenario("timing_faults")
     return dataclasses.replace(
-        s, run=dataclasses.replace(s.run, command_delay_periods=2, seed=5,
-                                   max_command_age_periods=1, command_timeout_periods=25),
+        s,
+        run=dataclasses.replace(
+            s.run,
+            command_delay_periods=2,
+            seed=5,
+            max_command_age_periods=1,
+            command_timeout_periods=25,
+        ),
         load=dataclasses.replace(s.load, step_time_s=0.25),
         sensor=dataclasses.replace(s.sensor, noise_std_m=0.5e-6, delay_samples=2),
-        timing=dataclasses.replace(noisy.timing, late_command_fraction=0.2,
-                                   late_command_max_periods=2, missed_sample_fraction=0.05,
-                                   controller_freeze_s=0.03, controller_freeze_at_s=0.1,
-                                   latency_burst_s=0.02, latency_burst_periods=4,
-                                   latency_burst_at_s=0.2))
+        timing=dataclasses.replace(
+            noisy.timing,
+            late_command_fraction=0.2,
+            late_command_max_periods=2,
+            missed_sample_fraction=0.05,
+            controller_freeze_s=0.03,
+            controller_freeze_at_s=0.1,
+            latency_burst_s=0.02,
+            latency_burst_periods=4,
+            latency_burst_at_s=0.2,
+        ),
+    )
 
 
 @pytest.mark.parametrize("controller", CONTROLLERS)
-def test_the_compiled_loop_equals_the_halves_stepped_as_the_nodes_do(controller,
-                                                                     monkeypatch):
+def test_the_compiled_loop_equals_the_halves_stepped_as_the_nodes_do(controller, monkeypatch):
     monkeypatch.setattr(simulator, "BLOCK", 37)  # cross many block boundaries
     s = faulty_scenario()
     n = 400
@@ -93,8 +106,7 @@ def test_the_compiled_loop_equals_the_halves_stepped_as_the_nodes_do(controller,
 
 def test_a_batch_gives_the_same_rigs_whatever_the_thread_count():
     s = load_scenario("load_noise")
-    plants = [dataclasses.replace(s.plant, mass_kg=s.plant.mass_kg * f)
-              for f in (0.8, 1.0, 1.3)]
+    plants = [dataclasses.replace(s.plant, mass_kg=s.plant.mass_kg * f) for f in (0.8, 1.0, 1.3)]
     one = simulate(s, "ntsmc_adrc", duration_s=0.3, plants=plants, threads=1)
     three = simulate(s, "ntsmc_adrc", duration_s=0.3, plants=plants, threads=3)
     for a, b in zip(one, three):
@@ -109,8 +121,9 @@ def test_packets_of_a_batch_do_not_depend_on_the_thread_count(controller):
     # other threads step other rigs; 4 rigs: as many as the estimate's columns, the size
     # at which restoring anything but the rig's own row would touch the others
     s = faulty_scenario()
-    plants = [dataclasses.replace(s.plant, mass_kg=s.plant.mass_kg * f)
-              for f in (0.8, 0.9, 1.1, 1.3)]
+    plants = [
+        dataclasses.replace(s.plant, mass_kg=s.plant.mass_kg * f) for f in (0.8, 0.9, 1.1, 1.3)
+    ]
     one = simulate(s, controller, duration_s=0.4, plants=plants, threads=1)
     two = simulate(s, controller, duration_s=0.4, plants=plants, threads=2)
     assert min(rig.meta["packet_commands"] for rig in one) > 0
@@ -129,14 +142,16 @@ def test_a_rig_of_a_batch_is_the_rig_run_alone():
 
 def _cache_dir(env):
     code = "import os, rollservo_core; print(os.environ['NUMBA_CACHE_DIR'])"
-    return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
-                          text=True, check=True).stdout.strip()
+    return subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+    ).stdout.strip()
 
 
 def test_compiled_kernels_are_cached_under_a_hash_of_the_source_unless_the_user_says():
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
     env["PYTHONPATH"] = str(ROOT / "src")
     import rollservo_core
+
     assert _cache_dir(env) == str(rollservo_core.compiled_cache_dir())
     assert Path(_cache_dir(env)).parent.name == "numba"
     assert _cache_dir({**env, "NUMBA_CACHE_DIR": "/tmp/mine"}) == "/tmp/mine"

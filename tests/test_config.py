@@ -20,8 +20,17 @@ def _write(tmp_path: Path, extra: str) -> Path:
     return path
 
 
-@pytest.mark.parametrize("name", ["no_load_sine", "no_load_step", "load_noise",
-                                  "paper_third_order", "roll_eccentricity", "strip_entry"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "no_load_sine",
+        "no_load_step",
+        "load_noise",
+        "paper_third_order",
+        "roll_eccentricity",
+        "strip_entry",
+    ],
+)
 def test_shipped_scenarios_load(name):
     assert load_scenario(name).name == name
 
@@ -42,14 +51,19 @@ BAD = [
     ("    plant: {mass_kgs: 1.0}\n", "plant.mass_kgs", "unknown key"),
     ("    controllers: {ntsmc_adrc: {p: 4, q: 3}}\n", "controllers.ntsmc_adrc.p", "odd"),
     ("    controllers: {ntsmc_adrc: {p: 7, q: 3}}\n", "controllers.ntsmc_adrc.p", r"\(1, 2\)"),
-    ("    controllers: {eso: {bandwidth_rad_s: 0.0}}\n", "controllers.eso.bandwidth_rad_s",
-     "must be >"),
-    ("    controllers: {eso: {bandwidth_rad_s: -5.0}}\n", "controllers.eso.bandwidth_rad_s",
-     "must be >"),
+    (
+        "    controllers: {eso: {bandwidth_rad_s: 0.0}}\n",
+        "controllers.eso.bandwidth_rad_s",
+        "must be >",
+    ),
+    (
+        "    controllers: {eso: {bandwidth_rad_s: -5.0}}\n",
+        "controllers.eso.bandwidth_rad_s",
+        "must be >",
+    ),
     ("    controllers: {td: {form: magic}}\n", "controllers.td.form", "one of"),
     ("    controllers: {ntsmc_adrc: {p: 5.5}}\n", "controllers.ntsmc_adrc.p", "integer"),
-    ("    plant: {end_stop_min_m: 0.01, end_stop_max_m: 0.0}\n", "plant.end_stop_min_m",
-     "below"),
+    ("    plant: {end_stop_min_m: 0.01, end_stop_max_m: 0.0}\n", "plant.end_stop_min_m", "below"),
     ("    plant: {spool_stroke_limit_m: .nan}\n", "plant.spool_stroke_limit_m", "finite"),
 ]
 
@@ -64,12 +78,21 @@ def test_bad_parameter_names_the_key_and_the_file(tmp_path, extra, key, reason):
 
 
 LOAD_BAD = [
-    ("      load: {eccentricity_amplitudes_n: [1.0e5, .nan]}\n",
-     "scenario.load.eccentricity_amplitudes_n[1]", "finite"),
-    ("      load: {eccentricity_amplitudes_n: 5.0}\n",
-     "scenario.load.eccentricity_amplitudes_n", "list"),
-    ("      load: {eccentricity_amplitudes_n: [1.0, 2.0], eccentricity_phases_rad: [0.0]}\n",
-     "scenario.load.eccentricity_phases_rad", "one phase per"),
+    (
+        "      load: {eccentricity_amplitudes_n: [1.0e5, .nan]}\n",
+        "scenario.load.eccentricity_amplitudes_n[1]",
+        "finite",
+    ),
+    (
+        "      load: {eccentricity_amplitudes_n: 5.0}\n",
+        "scenario.load.eccentricity_amplitudes_n",
+        "list",
+    ),
+    (
+        "      load: {eccentricity_amplitudes_n: [1.0, 2.0], eccentricity_phases_rad: [0.0]}\n",
+        "scenario.load.eccentricity_phases_rad",
+        "one phase per",
+    ),
     ("      sensor: {delay_samples: -1}\n", "scenario.sensor.delay_samples", ">= 0"),
 ]
 

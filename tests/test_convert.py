@@ -8,11 +8,18 @@ from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.typesys import Stores, get_typestore
 from sensor_msgs.msg import JointState
 
-from rollservo_msgs_util.ros.convert import (NamedValuesMessage, joint_state_cdr,
-                                         joint_state_from_cdr)
+from rollservo_msgs_util.ros.convert import (
+    NamedValuesMessage,
+    joint_state_cdr,
+    joint_state_from_cdr,
+)
 
-CASES = [("", ("cylinder", "servo_valve")), ("9f2c61d0a4b84e1e", ("servo_valve",)),
-         ("", ("x_d_m", "r1_m", "r2_m_s", "r3_m_s2", "r4_m_s3")), ("ab", ())]
+CASES = [
+    ("", ("cylinder", "servo_valve")),
+    ("9f2c61d0a4b84e1e", ("servo_valve",)),
+    ("", ("x_d_m", "r1_m", "r2_m_s", "r3_m_s2", "r4_m_s3")),
+    ("ab", ()),
+]
 TYPE = "sensor_msgs/msg/JointState"
 
 
@@ -45,13 +52,18 @@ def test_parsing_gives_the_stamp_frame_id_and_values_of_a_serialised_message(fra
     position = np.linspace(-1.0, 1.0, len(names))
     msg = _message(5_000_001_000, frame_id, names, position)
     assert joint_state_from_cdr(serialize_message(msg)) == (
-        5_000_001_000, frame_id, tuple(position))
+        5_000_001_000,
+        frame_id,
+        tuple(position),
+    )
 
 
 def test_a_filled_message_equals_one_serialised_whole():
     out = NamedValuesMessage(("a", "bb"), "tok")
-    assert out.fill(7_000_000_123, (0.5, -2.0)) == joint_state_cdr(
-        7_000_000_123, "tok", ("a", "bb"), (0.5, -2.0))[0]
+    assert (
+        out.fill(7_000_000_123, (0.5, -2.0))
+        == joint_state_cdr(7_000_000_123, "tok", ("a", "bb"), (0.5, -2.0))[0]
+    )
     assert out.data == out.fill(7_000_000_123, (0.5, -2.0))
 
 

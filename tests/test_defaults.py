@@ -27,8 +27,9 @@ def _differences(default, packaged, prefix: str) -> list[str]:
 
 def test_the_controller_defaults_are_the_packaged_gains():
     path = CONFIG_DIR / "controllers.yaml"
-    packaged = ControllerConfig.from_mapping(read_params_file(path)["controllers"],
-                                             source=str(path), prefix="controllers.")
+    packaged = ControllerConfig.from_mapping(
+        read_params_file(path)["controllers"], source=str(path), prefix="controllers."
+    )
     assert _differences(ControllerConfig(), packaged, "controllers.") == []
 
 

@@ -17,8 +17,9 @@ def test_fal_inside_the_linear_zone_is_linear_and_continuous_at_delta():
 def test_eso_converges_to_states_and_disturbance_of_a_known_plant():
     # x''' = b0 u + f with f = 40 + 20 sin(2t) m/s^3, a chirp-like input u
     b0, dt = 2.0e5, 1e-3
-    eso = ExtendedStateObserver(EsoParams(bandwidth_rad_s=400.0, input_gain_m_s3=b0,
-                                          fal_delta_m=1e-3))
+    eso = ExtendedStateObserver(
+        EsoParams(bandwidth_rad_s=400.0, input_gain_m_s3=b0, fal_delta_m=1e-3)
+    )
     x = np.zeros(3)
     worst = np.zeros(4)
     for k in range(6000):

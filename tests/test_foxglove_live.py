@@ -27,8 +27,7 @@ from rollservo_msgs_util.bag.msgdefs import message_definition
 from rollservo_msgs_util.bag.foxglove_live import SUBPROTOCOL
 
 ROOT = Path(__file__).resolve().parents[1]
-RIG_TOPICS = (topics.POSITION, topics.TRUTH, topics.REFERENCE, topics.COMMAND,
-              topics.ESTIMATE)
+RIG_TOPICS = (topics.POSITION, topics.TRUTH, topics.REFERENCE, topics.COMMAND, topics.ESTIMATE)
 MESSAGE_DATA = 0x01
 """Opcode of a binary message frame: u8 opcode, u32 subscription id, u64 log time, data."""
 
@@ -63,9 +62,24 @@ def _advertised(ws, wanted: set[str], timeout_s: float = 10.0) -> dict[str, dict
 def test_the_live_view_advertises_every_rig_topic_and_streams_position_at_1_khz(tmp_path):
     with reserve_domain() as domain:
         proc = subprocess.Popen(
-            [sys.executable, str(ROOT / "run_rig.py"), "--duration", "12", "--foxglove", "0",
-             "--no-record", "--domain-id", str(domain), "--log-dir", str(tmp_path / "logs")],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+            [
+                sys.executable,
+                str(ROOT / "run_rig.py"),
+                "--duration",
+                "12",
+                "--foxglove",
+                "0",
+                "--no-record",
+                "--domain-id",
+                str(domain),
+                "--log-dir",
+                str(tmp_path / "logs"),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=tmp_path,
+        )
         try:
             url = _wait_url(proc)
             with connect(url, subprotocols=[SUBPROTOCOL], open_timeout=10) as ws:
@@ -77,8 +91,11 @@ def test_the_live_view_advertises_every_rig_topic_and_streams_position_at_1_khz(
                     assert channel["schemaName"] == "sensor_msgs/msg/JointState"
                     assert channel["schema"] == message_definition(channel["schemaName"])
                 position = channels[topics.POSITION]["id"]
-                ws.send(json.dumps({"op": "subscribe",
-                                    "subscriptions": [{"id": 7, "channelId": position}]}))
+                ws.send(
+                    json.dumps(
+                        {"op": "subscribe", "subscriptions": [{"id": 7, "channelId": position}]}
+                    )
+                )
                 frames, received_ns, start = [], [], None
                 while start is None or time.monotonic() - start < 3.0:
                     message = ws.recv(timeout=5)
@@ -102,22 +119,27 @@ def test_the_live_view_advertises_every_rig_topic_and_streams_position_at_1_khz(
     # live: each sample relayed a fraction of a period after its stamp, not queued up (the
     # rate is the plant's: on a loaded host it runs late and catches up, the view with it)
     lag_ms = np.median(np.subtract(received_ns, stamps)) / 1e6
-    print(f"position over the live view: {len(frames)} messages in {elapsed:.2f} s "
-          f"({(len(frames) - 1) / elapsed:.0f} msg/s), median {lag_ms:.2f} ms after its stamp")
+    print(
+        f"position over the live view: {len(frames)} messages in {elapsed:.2f} s "
+        f"({(len(frames) - 1) / elapsed:.0f} msg/s), median {lag_ms:.2f} ms after its stamp"
+    )
     assert len(frames) >= 1000 and 0.0 < lag_ms < 20.0
 
 
 def test_the_layout_plots_only_fields_the_rig_publishes():
     layout = json.loads((ROOT / "docs" / "foxglove_layout.json").read_text())
-    fields = {topics.POSITION: 2, topics.COMMAND: 1, topics.TRUTH: len(topics.TRUTH_FIELDS),
-              topics.REFERENCE: len(topics.REFERENCE_FIELDS),
-              topics.ESTIMATE: len(topics.ESTIMATE_FIELDS)}
+    fields = {
+        topics.POSITION: 2,
+        topics.COMMAND: 1,
+        topics.TRUTH: len(topics.TRUTH_FIELDS),
+        topics.REFERENCE: len(topics.REFERENCE_FIELDS),
+        topics.ESTIMATE: len(topics.ESTIMATE_FIELDS),
+    }
     (script,) = layout["userNodes"].values()
     output = script["sourceCode"].split('export const output = "', 1)[1].split('"', 1)[0]
     inputs = script["sourceCode"].split("export const inputs = [", 1)[1].split("]", 1)[0]
     assert {t.strip(' "') for t in inputs.split(",")} <= set(fields)
-    paths = [p["value"] for panel in layout["configById"].values()
-             for p in panel.get("paths", [])]
+    paths = [p["value"] for panel in layout["configById"].values() for p in panel.get("paths", [])]
     assert len(paths) >= 8
     for path in paths:
         topic, field = path.split(".", 1)

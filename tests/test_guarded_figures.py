@@ -31,11 +31,20 @@ import pytest
 from rollservo_sim.regression import cases, number, run_case
 
 PATH = Path(__file__).resolve().parent / "data" / "guarded_figures.json"
-BOUNDS = {case: bounds for case, bounds in json.loads(PATH.read_text(encoding="utf-8")).items()
-          if not case.startswith("_")}
-FIGURES = ("max_abs_error_after_settle_m", "rms_error_after_settle_m", "control_tv_per_s",
-           "settle_time_s", "overshoot", "max_abs_error_after_load_step_m",
-           "load_recovery_time_s")
+BOUNDS = {
+    case: bounds
+    for case, bounds in json.loads(PATH.read_text(encoding="utf-8")).items()
+    if not case.startswith("_")
+}
+FIGURES = (
+    "max_abs_error_after_settle_m",
+    "rms_error_after_settle_m",
+    "control_tv_per_s",
+    "settle_time_s",
+    "overshoot",
+    "max_abs_error_after_load_step_m",
+    "load_recovery_time_s",
+)
 """The guarded figures, each where the scenario has it."""
 
 
@@ -48,9 +57,10 @@ def test_headline_figures_stay_within_their_bounds(scenario, controller):
     got = run_case(scenario, controller)
     bounds = BOUNDS[f"{scenario}/{controller}"]
     assert sorted(bounds) == sorted(key for key in FIGURES if key in got)
-    worse = [f"{scenario}/{controller} {key}: measured {number(got[key]):.6g} "
-             f"> bound {bound:.6g}"
-             for key, bound in bounds.items()
-             if bound is not None and not number(got[key]) <= bound]
+    worse = [
+        f"{scenario}/{controller} {key}: measured {number(got[key]):.6g} > bound {bound:.6g}"
+        for key, bound in bounds.items()
+        if bound is not None and not number(got[key]) <= bound
+    ]
     if worse:
         pytest.fail("\n".join(worse), pytrace=False)

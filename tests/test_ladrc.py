@@ -14,8 +14,7 @@ import math
 import numpy as np
 import pytest
 
-from rollservo_controller.ladrc import (LadrcParams, LinearAdrc, bandwidth_gains,
-                                        reduced_model)
+from rollservo_controller.ladrc import LadrcParams, LinearAdrc, bandwidth_gains, reduced_model
 from rollservo_controller.td import TdParams
 from rollservo_core.errors import ParameterError
 from rollservo_sim.metrics import compute_metrics
@@ -33,30 +32,39 @@ def _max_error_after(params: LadrcParams, duration_s: float = 3.0, settle_s: flo
     """Max |x_d - x| after `settle_s` of ladrc with `params` and `TD` on no_load_sine
     (1 mm sine, k = 0, F_d = 75 kN cos t)."""
     sc = load_scenario("no_load_sine")
-    sc = dataclasses.replace(sc, run=dataclasses.replace(sc.run, settle_time_s=settle_s),
-                             controllers=dataclasses.replace(sc.controllers, ladrc=params,
-                                                             td=TD))
+    sc = dataclasses.replace(
+        sc,
+        run=dataclasses.replace(sc.run, settle_time_s=settle_s),
+        controllers=dataclasses.replace(sc.controllers, ladrc=params, td=TD),
+    )
     m = compute_metrics(simulate(sc, "ladrc", duration_s=duration_s)[0])
     assert m["finite"]
     return m["max_abs_error_after_settle_m"]
 
 
-@pytest.mark.parametrize("order, expected", [
-    (1, [50.0]),
-    (2, [2500.0, 100.0]),
-    (3, [125000.0, 7500.0, 150.0]),
-])
+@pytest.mark.parametrize(
+    "order, expected",
+    [
+        (1, [50.0]),
+        (2, [2500.0, 100.0]),
+        (3, [125000.0, 7500.0, 150.0]),
+    ],
+)
 def test_feedback_gains_are_the_binomial_coefficients_of_the_bandwidth(order, expected):
     np.testing.assert_allclose(bandwidth_gains(50.0, order), expected)
 
 
 @pytest.mark.parametrize("order", [1, 2, 3])
-@pytest.mark.parametrize("discretisation, current", [("zoh", True), ("zoh", False),
-                                                     ("euler", False)])
-def test_observer_error_poles_sit_at_the_discrete_image_of_w_o(order, discretisation,
-                                                               current):
-    p = LadrcParams(order=order, discretisation=discretisation, current_estimator=current,
-                    observer_bandwidth_rad_s=400.0)
+@pytest.mark.parametrize(
+    "discretisation, current", [("zoh", True), ("zoh", False), ("euler", False)]
+)
+def test_observer_error_poles_sit_at_the_discrete_image_of_w_o(order, discretisation, current):
+    p = LadrcParams(
+        order=order,
+        discretisation=discretisation,
+        current_estimator=current,
+        observer_bandwidth_rad_s=400.0,
+    )
     ctl = LinearAdrc(p, TD, PlantParams(), T)
     c = np.zeros(order + 1)
     c[0] = 1.0
@@ -83,8 +91,7 @@ def test_exact_leso_is_stable_where_the_euler_leso_is_not():
     measured 5.7 um (ZOH) and 1.1 mm, the valve saturated (Euler)."""
     base = dict(order=3, bandwidth_rad_s=234.0, observer_bandwidth_rad_s=1170.0)
     zoh = _max_error_after(LadrcParams(**base, discretisation="zoh"))
-    euler = _max_error_after(LadrcParams(**base, discretisation="euler",
-                                         current_estimator=False))
+    euler = _max_error_after(LadrcParams(**base, discretisation="euler", current_estimator=False))
     assert zoh <= 0.02e-3
     assert euler >= 0.5e-3
 
@@ -118,14 +125,17 @@ def test_never_returns_nan_or_leaves_the_valve_range_for_garbage_input():
     assert all(ctl.rejected_measurements.sum() > 0 for ctl in ctls)
 
 
-@pytest.mark.parametrize("values, match", [
-    ({"order": 0}, "order"),
-    ({"order": 4}, "order"),
-    ({"discretisation": "tustin"}, "discretisation"),
-    ({"bandwidth_rad_s": -1.0}, "bandwidth_rad_s"),
-    ({"observer_bandwidth_rad_s": 0.0}, "observer_bandwidth_rad_s"),
-    ({"command_limit": 1.5}, "command_limit"),
-])
+@pytest.mark.parametrize(
+    "values, match",
+    [
+        ({"order": 0}, "order"),
+        ({"order": 4}, "order"),
+        ({"discretisation": "tustin"}, "discretisation"),
+        ({"bandwidth_rad_s": -1.0}, "bandwidth_rad_s"),
+        ({"observer_bandwidth_rad_s": 0.0}, "observer_bandwidth_rad_s"),
+        ({"command_limit": 1.5}, "command_limit"),
+    ],
+)
 def test_bad_parameters_are_rejected_by_name(values, match):
     with pytest.raises(ParameterError, match=match):
         build(LadrcParams, values)
@@ -133,5 +143,9 @@ def test_bad_parameters_are_rejected_by_name(values, match):
 
 def test_euler_observer_beyond_its_stability_limit_is_rejected():
     with pytest.raises(ParameterError, match="observer_bandwidth_rad_s"):
-        LinearAdrc(LadrcParams(discretisation="euler", observer_bandwidth_rad_s=2500.0), TD,
-                   PlantParams(), T)
+        LinearAdrc(
+            LadrcParams(discretisation="euler", observer_bandwidth_rad_s=2500.0),
+            TD,
+            PlantParams(),
+            T,
+        )

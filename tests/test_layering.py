@@ -69,13 +69,16 @@ def _imports(path: Path):
                 yield node.lineno, alias.name
         elif isinstance(node, ast.ImportFrom):
             if node.level:
-                base = package[:len(package) - node.level + 1]
+                base = package[: len(package) - node.level + 1]
                 target = ".".join(base + ([node.module] if node.module else []))
             else:
                 target = node.module
             folder = SRC / target.replace(".", "/")
-            submodules = [a.name for a in node.names  # from package import submodule
-                          if (folder / f"{a.name}.py").exists() or (folder / a.name).is_dir()]
+            submodules = [
+                a.name
+                for a in node.names  # from package import submodule
+                if (folder / f"{a.name}.py").exists() or (folder / a.name).is_dir()
+            ]
             if len(submodules) < len(node.names):
                 yield node.lineno, target
             for name in submodules:
@@ -115,8 +118,10 @@ def test_no_module_imports_a_higher_layer():
         if mine is None or theirs is None or _is_entry_point(path):
             continue
         if theirs > mine:
-            bad.append(f"{_where(path, line)}: {module} ({LAYER_NAMES[mine]}) imports "
-                       f"{target} ({LAYER_NAMES[theirs]})")
+            bad.append(
+                f"{_where(path, line)}: {module} ({LAYER_NAMES[mine]}) imports "
+                f"{target} ({LAYER_NAMES[theirs]})"
+            )
     assert not bad, "imports of a higher layer:\n" + "\n".join(sorted(set(bad)))
 
 
@@ -129,30 +134,44 @@ def test_no_import_cycle_between_packages():
     cycles = _strongly_connected(edges)
     detail = []
     for group in cycles:
-        detail.append(" <-> ".join(sorted(group)) + ": " + "; ".join(
-            f"{a} -> {b} ({where})" for a in sorted(group)
-            for b, where in sorted(edges.get(a, {}).items()) if b in group))
+        detail.append(
+            " <-> ".join(sorted(group))
+            + ": "
+            + "; ".join(
+                f"{a} -> {b} ({where})"
+                for a in sorted(group)
+                for b, where in sorted(edges.get(a, {}).items())
+                if b in group
+            )
+        )
     assert not cycles, "packages that import each other:\n" + "\n".join(detail)
 
 
 def test_no_module_imports_an_entry_point():
-    bad = [f"{_where(path, line)}: {module} imports {target}"
-           for path, module, line, target in _all_imports()
-           if target.split(".")[-1] == "__main__"]
+    bad = [
+        f"{_where(path, line)}: {module} imports {target}"
+        for path, module, line, target in _all_imports()
+        if target.split(".")[-1] == "__main__"
+    ]
     assert not bad, "a __main__ must stay an entry point only:\n" + "\n".join(bad)
 
 
 def _is_ros(module: str) -> bool:
     top = module.split(".")[0]
-    return top in ("rclpy", "rosidl_runtime_py", "rosbag2_py") or \
-        top.endswith(("_msgs", "_interfaces", "_srvs"))
+    return top in ("rclpy", "rosidl_runtime_py", "rosbag2_py") or top.endswith(
+        ("_msgs", "_interfaces", "_srvs")
+    )
 
 
 def test_only_the_ros_shells_import_ros():
-    bad = [f"{_where(path, line)}: {module} ({LAYER_NAMES[_layer(module)]}) imports {target}"
-           for path, module, line, target in _all_imports()
-           if _layer(module) is not None and _layer(module) < SHELLS and _is_ros(target)
-           and not _is_entry_point(path)]
+    bad = [
+        f"{_where(path, line)}: {module} ({LAYER_NAMES[_layer(module)]}) imports {target}"
+        for path, module, line, target in _all_imports()
+        if _layer(module) is not None
+        and _layer(module) < SHELLS
+        and _is_ros(target)
+        and not _is_entry_point(path)
+    ]
     assert not bad, "ROS below the shell layer:\n" + "\n".join(bad)
 
 
@@ -204,22 +223,31 @@ def _imports_not_below(subpackage: str) -> list[str]:
     """Imports by `subpackage`'s modules of another subpackage not ranked below it."""
     rank = SUBPACKAGES[subpackage]
     below = [s for s, r in SUBPACKAGES.items() if r < rank]  # lowest first
-    rule = f"{subpackage} may import only {', '.join(below)}" if below else \
-        f"{subpackage} imports no other subpackage"
-    return sorted({f"{_where(path, line)}: {module} imports {target} ({rule})"
-                   for path, module, line, target in _all_imports()
-                   if _subpackage(module) == subpackage and not _is_entry_point(path)
-                   and _subpackage(target) not in (None, subpackage)
-                   and SUBPACKAGES[_subpackage(target)] >= rank})
+    rule = (
+        f"{subpackage} may import only {', '.join(below)}"
+        if below
+        else f"{subpackage} imports no other subpackage"
+    )
+    return sorted(
+        {
+            f"{_where(path, line)}: {module} imports {target} ({rule})"
+            for path, module, line, target in _all_imports()
+            if _subpackage(module) == subpackage
+            and not _is_entry_point(path)
+            and _subpackage(target) not in (None, subpackage)
+            and SUBPACKAGES[_subpackage(target)] >= rank
+        }
+    )
 
 
 def test_the_ros_shells_have_no_flat_module():
     top = SRC / SHELLS_PACKAGE
-    bad = [f"{path.relative_to(SRC.parent)}:1: a flat module of {SHELLS_PACKAGE}; put it in "
-           f"one of its subpackages ({', '.join(SUBPACKAGES)})"
-           for path in sorted(top.iterdir())
-           if path.is_file() and path.name not in TOP_FILES
-           and not path.name.startswith(".")]  # an editor's swap file is no module
+    bad = [
+        f"{path.relative_to(SRC.parent)}:1: a flat module of {SHELLS_PACKAGE}; put it in "
+        f"one of its subpackages ({', '.join(SUBPACKAGES)})"
+        for path in sorted(top.iterdir())
+        if path.is_file() and path.name not in TOP_FILES and not path.name.startswith(".")
+    ]  # an editor's swap file is no module
     assert not bad, "files at the top of the ROS shells:\n" + "\n".join(bad)
 
 
@@ -229,14 +257,20 @@ def test_every_subpackage_of_the_ros_shells_has_a_rank():
     assert found == set(SUBPACKAGES), (
         f"subpackages of {SHELLS_PACKAGE} without a rank in tests/test_layering.py: "
         f"{sorted(found - set(SUBPACKAGES))}; ranked but absent: "
-        f"{sorted(set(SUBPACKAGES) - found)}")
+        f"{sorted(set(SUBPACKAGES) - found)}"
+    )
 
 
 def _names_bound_at_top(path: Path) -> set[str]:
     names = set()
     for node in ast.parse(path.read_text(encoding="utf-8"), str(path)).body:
-        targets = node.targets if isinstance(node, ast.Assign) else \
-            [node.target] if isinstance(node, ast.AnnAssign) else []
+        targets = (
+            node.targets
+            if isinstance(node, ast.Assign)
+            else [node.target]
+            if isinstance(node, ast.AnnAssign)
+            else []
+        )
         names.update(x.id for x in targets if isinstance(x, ast.Name))
         if isinstance(node, (ast.FunctionDef, ast.ClassDef)):
             names.add(node.name)
@@ -250,19 +284,29 @@ def test_no_module_imports_a_flat_module_of_the_ros_shells():
     for path in sorted(SRC.rglob("*.py")):
         for line, target in _imports(path):
             parts = target.split(".")
-            if parts[0] == SHELLS_PACKAGE and len(parts) > 1 \
-                    and parts[1] not in (*SUBPACKAGES, "__main__"):
+            if (
+                parts[0] == SHELLS_PACKAGE
+                and len(parts) > 1
+                and parts[1] not in (*SUBPACKAGES, "__main__")
+            ):
                 bad.add(f"{_where(path, line)}: imports {target}")
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
-            if isinstance(node, ast.ImportFrom) and not node.level \
-                    and node.module == SHELLS_PACKAGE:
+            if (
+                isinstance(node, ast.ImportFrom)
+                and not node.level
+                and node.module == SHELLS_PACKAGE
+            ):
                 for alias in node.names:
                     if alias.name not in (*SUBPACKAGES, *constants):
-                        bad.add(f"{_where(path, node.lineno)}: imports {alias.name} from "
-                                f"{SHELLS_PACKAGE}, neither a subpackage nor a name of "
-                                f"its __init__")
-    assert not bad, (f"imports of a flat module of {SHELLS_PACKAGE} (only its __init__ and "
-                     "its subpackages may be imported):\n" + "\n".join(sorted(bad)))
+                        bad.add(
+                            f"{_where(path, node.lineno)}: imports {alias.name} from "
+                            f"{SHELLS_PACKAGE}, neither a subpackage nor a name of "
+                            f"its __init__"
+                        )
+    assert not bad, (
+        f"imports of a flat module of {SHELLS_PACKAGE} (only its __init__ and "
+        "its subpackages may be imported):\n" + "\n".join(sorted(bad))
+    )
 
 
 def test_the_ros_plumbing_imports_no_other_subpackage():
@@ -277,11 +321,14 @@ def test_bag_imports_only_the_ros_plumbing():
 
 def test_nodes_import_only_ros_and_bag():
     bad = _imports_not_below("nodes")
-    assert not bad, ("rollservo_msgs_util.nodes imports a subpackage not below it:\n"
-                     + "\n".join(bad))
+    assert not bad, "rollservo_msgs_util.nodes imports a subpackage not below it:\n" + "\n".join(
+        bad
+    )
 
 
 def test_rig_imports_only_ros_and_bag_not_the_nodes():
     bad = _imports_not_below("rig")
-    assert not bad, ("rollservo_msgs_util.rig imports a subpackage not below it (it starts "
-                     "the nodes as processes):\n" + "\n".join(bad))
+    assert not bad, (
+        "rollservo_msgs_util.rig imports a subpackage not below it (it starts "
+        "the nodes as processes):\n" + "\n".join(bad)
+    )

@@ -31,35 +31,73 @@ def _lockstep(tmp: Path, scenario: str, controller: str, *extra: str) -> tuple[d
     out = tmp / f"{Path(scenario).stem}-{controller}.json"  # (a name, or a file's path)
     with reserve_domain() as domain:
         proc = subprocess.run(
-            [sys.executable, str(ROOT / "run_rig.py"), "--lockstep", "--scenario", scenario,
-             "--controller", controller, "--duration", str(DURATION_S), "--domain-id",
-             str(domain), "--bag-dir", str(tmp / "bags"), "--log-dir",
-             str(tmp / f"logs-{Path(scenario).stem}-{controller}"), "--metrics-json", str(out),
-             *extra],
-            capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, f"{scenario}/{controller}: exit {proc.returncode}\n" \
-                                 f"{proc.stderr[-3000:]}"
+            [
+                sys.executable,
+                str(ROOT / "run_rig.py"),
+                "--lockstep",
+                "--scenario",
+                scenario,
+                "--controller",
+                controller,
+                "--duration",
+                str(DURATION_S),
+                "--domain-id",
+                str(domain),
+                "--bag-dir",
+                str(tmp / "bags"),
+                "--log-dir",
+                str(tmp / f"logs-{Path(scenario).stem}-{controller}"),
+                "--metrics-json",
+                str(out),
+                *extra,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+    assert proc.returncode == 0, (
+        f"{scenario}/{controller}: exit {proc.returncode}\n{proc.stderr[-3000:]}"
+    )
     return json.loads(out.read_text()), proc.stderr
 
 
 def _offline(tmp: Path, scenario: str, controller: str) -> dict:
     out = tmp / f"{Path(scenario).stem}-{controller}-offline.json"
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "run_rig.py"), "--offline", "--scenario", scenario,
-         "--controller", controller, "--duration", str(DURATION_S), "--metrics-json",
-         str(out)], capture_output=True, text=True, timeout=600)
+        [
+            sys.executable,
+            str(ROOT / "run_rig.py"),
+            "--offline",
+            "--scenario",
+            scenario,
+            "--controller",
+            controller,
+            "--duration",
+            str(DURATION_S),
+            "--metrics-json",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(out.read_text())
 
 
 def _differences(offline: dict, lockstep: dict) -> dict:
     """Keys of the offline metrics whose lockstep value is not the same number."""
+
     def same(a, b):
         if isinstance(a, float) and isinstance(b, float):
             return a == b or (math.isnan(a) and math.isnan(b))
         return a == b
-    return {k: (v, lockstep.get(k)) for k, v in offline.items()
-            if k != "source" and not same(v, lockstep.get(k))}
+
+    return {
+        k: (v, lockstep.get(k))
+        for k, v in offline.items()
+        if k != "source" and not same(v, lockstep.get(k))
+    }
 
 
 def test_every_scenario_and_controller_gives_the_offline_metrics_in_lockstep(tmp_path):
@@ -77,8 +115,7 @@ def test_every_scenario_and_controller_gives_the_offline_metrics_in_lockstep(tmp
     assert len(results) == len(list_scenarios()) * len(CONTROLLERS) >= 50
 
 
-def test_a_controller_freeze_and_a_latency_burst_give_the_offline_metrics_in_lockstep(
-        tmp_path):
+def test_a_controller_freeze_and_a_latency_burst_give_the_offline_metrics_in_lockstep(tmp_path):
     # the plant does not wait for the answers a freeze holds and runs ahead; the
     # controller keeps every sample, steps through them at the freeze's end and answers
     # the newest (a reader depth of 10 lost 16 of the 100 held samples)

@@ -40,15 +40,20 @@ def test_metadata_gives_a_constant_reference_amplitude_0_and_names_a_load_step()
     s = load_scenario("strip_entry")
     meta = run_metadata(s, "pid_ff")
     assert meta["load_step_time_s"] == s.load.step_time_s and math.isfinite(
-        meta["load_step_time_s"])
-    const = dataclasses.replace(s, reference=dataclasses.replace(s.reference,
-                                                                 kind="constant"))
+        meta["load_step_time_s"]
+    )
+    const = dataclasses.replace(s, reference=dataclasses.replace(s.reference, kind="constant"))
     assert run_metadata(const, "pid_ff")["amplitude_m"] == 0.0
     assert run_metadata(load_scenario("no_load_sine"), "pid_ff")["load_step_time_s"] is None
 
 
 def test_the_residual_is_the_jerk_left_over_by_the_known_model():
-    r = disturbance_residual((1.0, 2.0, 3.0, 4.0), jerk=np.array([100.0]),
-                             command=np.array([2.0]), position=np.array([1.0]),
-                             velocity=np.array([1.0]), acceleration=np.array([1.0]))
+    r = disturbance_residual(
+        (1.0, 2.0, 3.0, 4.0),
+        jerk=np.array([100.0]),
+        command=np.array([2.0]),
+        position=np.array([1.0]),
+        velocity=np.array([1.0]),
+        acceleration=np.array([1.0]),
+    )
     assert r.tolist() == [100.0 - 8.0 - 1.0 - 2.0 - 3.0]

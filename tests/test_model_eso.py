@@ -15,8 +15,11 @@ import math
 import numpy as np
 import pytest
 
-from rollservo_controller.discrete_ntsmc import (DiscreteNtsmcLaw, DiscreteNtsmcParams,
-                                                 surface_coefficients)
+from rollservo_controller.discrete_ntsmc import (
+    DiscreteNtsmcLaw,
+    DiscreteNtsmcParams,
+    surface_coefficients,
+)
 from rollservo_controller.model_eso import ModelAssistedESO, ModelEsoParams
 from rollservo_controller.ntsmc_adrc import ModelAssistedNtsmcAdrc, ModelNtsmcAdrcConfig
 from rollservo_core.discrete import acker, expm, zoh_discretise
@@ -38,8 +41,10 @@ def _closed_loop(name, duration_s, *, plants=None, **parts):
     keyword in `parts` (run, reference, load, sensor) maps to the fields replaced in that
     part of the scenario. One `TimeSeries` per rig in `plants` (default the nominal one)."""
     sc = load_scenario(name)
-    sc = dataclasses.replace(sc, **{key: dataclasses.replace(getattr(sc, key), **fields)
-                                    for key, fields in parts.items()})
+    sc = dataclasses.replace(
+        sc,
+        **{key: dataclasses.replace(getattr(sc, key), **fields) for key, fields in parts.items()},
+    )
     return simulate(sc, "ntsmc_adrc", duration_s=duration_s, plants=plants)
 
 
@@ -75,8 +80,9 @@ def test_observer_error_poles_at_exp_minus_wo_t(current):
     params = ModelEsoParams(current_estimator=current, gain_design="pole_placement")
     eso = ModelAssistedESO(params, PlantParams(), T)
     # a quadruple pole splits by ~ eps^(1/4) under rounding; 1e-3 is far below any effect
-    np.testing.assert_allclose(np.abs(eso.error_poles()), math.exp(-params.bandwidth_rad_s * T),
-                               atol=1e-3)
+    np.testing.assert_allclose(
+        np.abs(eso.error_poles()), math.exp(-params.bandwidth_rad_s * T), atol=1e-3
+    )
 
 
 def test_observer_converges_to_states_and_disturbance_of_known_plant():
@@ -85,8 +91,9 @@ def test_observer_converges_to_states_and_disturbance_of_known_plant():
     z4 estimates the residual of the jerk not explained by the nominal a1..a3, b0 model:
     the disturbance d plus the valve-gain change (b(p_l) - b0) u of eq. 1.
     """
-    plant = ServoCylinder(NO_LOAD, LoadParams(disturbance_amplitude_n=75e3),
-                          variant="third_order", substeps=10)
+    plant = ServoCylinder(
+        NO_LOAD, LoadParams(disturbance_amplitude_n=75e3), variant="third_order", substeps=10
+    )
     eso = ModelAssistedESO(ModelEsoParams(), NO_LOAD, T)
     a1, a2, a3 = NO_LOAD.third_order_coefficients()
     b0 = NO_LOAD.input_gain_m_per_s3
@@ -96,12 +103,21 @@ def test_observer_converges_to_states_and_disturbance_of_known_plant():
     for k in range(1500):
         eso.step(plant.position_m, u_prev)
         tr = plant.truth()
-        residual = (tr.jerk_m_s3[0] - a1 * tr.position_m[0] - a2 * tr.velocity_m_s[0]
-                    - a3 * tr.acceleration_m_s2[0] - b0 * u_prev)
+        residual = (
+            tr.jerk_m_s3[0]
+            - a1 * tr.position_m[0]
+            - a2 * tr.velocity_m_s[0]
+            - a3 * tr.acceleration_m_s2[0]
+            - b0 * u_prev
+        )
         if k * T >= 0.5:
-            errs.append([eso.z[0, 1] - tr.velocity_m_s[0],
-                         eso.z[0, 2] - tr.acceleration_m_s2[0],
-                         eso.z[0, 3] - residual])
+            errs.append(
+                [
+                    eso.z[0, 1] - tr.velocity_m_s[0],
+                    eso.z[0, 2] - tr.acceleration_m_s2[0],
+                    eso.z[0, 3] - residual,
+                ]
+            )
         u_prev = 0.02 * math.sin(3.0 * k * T)
         plant.step(u_prev, T)
     errs = np.abs(np.array(errs)).max(axis=0)
@@ -160,8 +176,9 @@ def test_step_settles_within_100_ms_without_overshoot():
     100 ms on (measured 59 ms) and peak <= 1.05 mm (measured 1.0000004 mm).
     (compute_metrics takes the start of a step from x_d[0], already 1 mm at t = 0, hence
     computed here.)"""
-    ts = _closed_loop("no_load_step", 0.3,
-                      reference={"offset_m": 0.0, "amplitude_m": 1e-3, "step_time_s": 0.0})[0]
+    ts = _closed_loop(
+        "no_load_step", 0.3, reference={"offset_m": 0.0, "amplitude_m": 1e-3, "step_time_s": 0.0}
+    )[0]
     x = ts["x"]
     assert x[0] == 0.0 and np.all(ts["x_d"] == 1e-3)
     outside = np.nonzero(np.abs(x - 1e-3) > 0.02e-3)[0]
@@ -175,10 +192,12 @@ def test_no_load_sine_robust_to_plant_parameter_errors():
     p_s +/-10 %: max |x_d - x| after 2 s measured 1.86 nm (m + 30 %) and 9.12 nm (m - 30 %);
     bound 1.2x the worst."""
     nominal = load_scenario("no_load_sine").plant
-    changes = [dict(mass_kg=1950.0, bulk_modulus_pa=4.9e8, supply_pressure_pa=3.42e7),
-               dict(mass_kg=1050.0, bulk_modulus_pa=9.1e8, supply_pressure_pa=4.18e7),
-               dict(mass_kg=1950.0, bulk_modulus_pa=9.1e8, supply_pressure_pa=3.42e7),
-               dict(mass_kg=1050.0, bulk_modulus_pa=4.9e8, supply_pressure_pa=4.18e7)]
+    changes = [
+        dict(mass_kg=1950.0, bulk_modulus_pa=4.9e8, supply_pressure_pa=3.42e7),
+        dict(mass_kg=1050.0, bulk_modulus_pa=9.1e8, supply_pressure_pa=4.18e7),
+        dict(mass_kg=1950.0, bulk_modulus_pa=9.1e8, supply_pressure_pa=3.42e7),
+        dict(mass_kg=1050.0, bulk_modulus_pa=4.9e8, supply_pressure_pa=4.18e7),
+    ]
     rigs = [dataclasses.replace(nominal, **c) for c in changes]
     runs = _closed_loop("no_load_sine", 8.0, plants=rigs)
     assert len(runs) == len(rigs)
@@ -202,15 +221,17 @@ under which the ideal-valve law is stable on the valve plant too (spectral radiu
 
 
 def _valve_ctl(nominal, **eso):
-    return ModelAssistedNtsmcAdrc(ModelNtsmcAdrcConfig(eso=ModelEsoParams(**eso),
-                                                       law=VALVE_LAW), nominal, T)
+    return ModelAssistedNtsmcAdrc(
+        ModelNtsmcAdrcConfig(eso=ModelEsoParams(**eso), law=VALVE_LAW), nominal, T
+    )
 
 
 def test_valve_model_adds_valve_and_delay_states_with_designed_error_poles():
     ideal = ModelAssistedESO(ModelEsoParams(), PlantParams(), T)
     assert ideal.layout.size == 4  # ideal valve: the original fourth-order observer
-    eso = ModelAssistedESO(ModelEsoParams(sensor_delay_samples=2,
-                                          gain_design="pole_placement"), VALVE, T)
+    eso = ModelAssistedESO(
+        ModelEsoParams(sensor_delay_samples=2, gain_design="pole_placement"), VALVE, T
+    )
     assert eso.layout.size == 8 and eso.layout.measured == 7 and eso.z.shape == (1, 4)
     got = np.sort(np.abs(eso.error_poles()))
     want = np.sort(np.abs(np.r_[eso._design_poles(), 0.0]))
@@ -232,15 +253,17 @@ def test_n_state_surface_places_the_u_to_s_zeros():
     proj = (np.eye(5) - np.outer(b, c) / (c @ b)) @ a
     eig = np.linalg.eigvals(proj)
     eig = eig[np.argsort(np.abs(eig))][1:]
-    np.testing.assert_allclose(np.sort_complex(eig), np.sort_complex(np.array(zeros)),
-                               atol=1e-6)
+    np.testing.assert_allclose(np.sort_complex(eig), np.sort_complex(np.array(zeros)), atol=1e-6)
 
 
-@pytest.mark.parametrize("nominal, true_base, factors", [
-    (VALVE, VALVE, (0.7, 0.76, 1.0, 1.19, 1.3)),        # loaded, b(p_l)/b0 of u > 0 / u < 0
-    (VALVE_NO_LOAD, VALVE_NO_LOAD, (0.9, 1.0, 1.1)),    # no load (supply pressure +/-10 %)
-    (VALVE_NO_LOAD, VALVE, (0.76, 1.19)),               # strip entry: model unloaded
-])
+@pytest.mark.parametrize(
+    "nominal, true_base, factors",
+    [
+        (VALVE, VALVE, (0.7, 0.76, 1.0, 1.19, 1.3)),  # loaded, b(p_l)/b0 of u > 0 / u < 0
+        (VALVE_NO_LOAD, VALVE_NO_LOAD, (0.9, 1.0, 1.1)),  # no load (supply pressure +/-10 %)
+        (VALVE_NO_LOAD, VALVE, (0.76, 1.19)),  # strip entry: model unloaded
+    ],
+)
 def test_valve_aware_loop_is_stable_for_valve_and_gain_errors(nominal, true_base, factors):
     """Linear closed loop (ZOH plant + valve + 0/1-sample delay + observer + law): the
     plant's valve at 0.7 / 1 / 1.3 times the nominal natural frequency, the valve gain
@@ -264,10 +287,14 @@ def eccentricity():
     """roll_eccentricity (100 Hz valve, 1 um quantisation, 1-sample delay), plant valve at
     0.7 / 1 / 1.3 times the nominal w_v; the controllers keep the nominal 628.3 rad/s."""
     sc = load_scenario("roll_eccentricity")
-    plants = [dataclasses.replace(sc.plant, valve_natural_frequency_rad_s=628.3 * f)
-              for f in (0.7, 1.0, 1.3)]
-    return {name: [compute_metrics(ts) for ts in simulate(sc, name, plants=plants)]
-            for name in ("ntsmc_adrc", "ntsmc", "pid_ff")}
+    plants = [
+        dataclasses.replace(sc.plant, valve_natural_frequency_rad_s=628.3 * f)
+        for f in (0.7, 1.0, 1.3)
+    ]
+    return {
+        name: [compute_metrics(ts) for ts in simulate(sc, name, plants=plants)]
+        for name in ("ntsmc_adrc", "ntsmc", "pid_ff")
+    }
 
 
 def test_ntsmc_adrc_holds_roll_eccentricity_with_valve_dynamics(eccentricity):

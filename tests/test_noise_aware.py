@@ -77,28 +77,44 @@ def test_a_zero_noise_variance_is_rejected():
 def test_the_observer_takes_the_scenario_sensor_error_a_declared_one_and_a_floor():
     sensor = SensorParams(noise_std_m=1e-6, quantisation_m=1e-6)
     assert sensor.error_std_m == pytest.approx(math.hypot(1e-6, 1e-6 / math.sqrt(12)))
-    scenario_noise = make_controller("ntsmc_adrc", load_scenario().controllers, T,
-                                     sensor_error_std_m=sensor.error_std_m)
+    scenario_noise = make_controller(
+        "ntsmc_adrc", load_scenario().controllers, T, sensor_error_std_m=sensor.error_std_m
+    )
     assert scenario_noise.eso.measurement_noise_m == sensor.error_std_m
-    declared = ModelAssistedESO(ModelEsoParams(measurement_noise_m=3e-6), PlantParams(), T,
-                                sensor_error_std_m=sensor.error_std_m)
+    declared = ModelAssistedESO(
+        ModelEsoParams(measurement_noise_m=3e-6),
+        PlantParams(),
+        T,
+        sensor_error_std_m=sensor.error_std_m,
+    )
     assert declared.measurement_noise_m == 3e-6
     noise_free = ModelAssistedESO(ModelEsoParams(), PlantParams(), T)
     assert noise_free.measurement_noise_m == ModelEsoParams().min_measurement_noise_m
 
 
 def test_a_noisier_sensor_gives_a_slower_observer():
-    slowest = [np.max(np.abs(ModelAssistedESO(ModelEsoParams(), PlantParams(), T,
-                                              sensor_error_std_m=s).error_poles()))
-               for s in (0.1e-6, 1e-6, 10e-6)]
+    slowest = [
+        np.max(
+            np.abs(
+                ModelAssistedESO(
+                    ModelEsoParams(), PlantParams(), T, sensor_error_std_m=s
+                ).error_poles()
+            )
+        )
+        for s in (0.1e-6, 1e-6, 10e-6)
+    ]
     assert slowest[0] < slowest[1] < slowest[2] < 1.0
 
 
 def test_the_kalman_observer_beats_pole_placement_under_noise():
     scenario = load_scenario("load_noise")
     cfg = scenario.controllers
-    placed = dataclasses.replace(scenario, controllers=dataclasses.replace(
-        cfg, model_eso=dataclasses.replace(cfg.model_eso, gain_design="pole_placement")))
+    placed = dataclasses.replace(
+        scenario,
+        controllers=dataclasses.replace(
+            cfg, model_eso=dataclasses.replace(cfg.model_eso, gain_design="pole_placement")
+        ),
+    )
     kalman, pole = _metrics(scenario, "ntsmc_adrc"), _metrics(placed, "ntsmc_adrc")
     # measured 1.41 vs 4.0 um, TV 0.65 vs 51 /s
     assert kalman["max_abs_error_after_settle_m"] < 0.5 * pole["max_abs_error_after_settle_m"]
@@ -162,8 +178,9 @@ def test_the_load_noise_sweep_finds_ntsmc_adrc_stable_in_at_least_99_percent():
 
 
 def test_the_noise_study_has_a_row_per_sigma_and_controller():
-    study = run_noise_study(load_scenario("load_noise"), ["ntsmc_adrc", "ladrc"],
-                            [0.5e-6, 2e-6], draws=0)
+    study = run_noise_study(
+        load_scenario("load_noise"), ["ntsmc_adrc", "ladrc"], [0.5e-6, 2e-6], draws=0
+    )
     assert study.sigmas_m == [0.5e-6, 2e-6] and study.controllers == ["ntsmc_adrc", "ladrc"]
     noisy, calm = study.row(2e-6, "ladrc"), study.row(0.5e-6, "ladrc")
     assert noisy["max_abs_error_after_settle_m"] > calm["max_abs_error_after_settle_m"]
@@ -177,15 +194,21 @@ def test_the_linear_noise_response_predicts_the_simulated_valve_activity():
 
     base = load_scenario("no_load_sine")  # noise only: hold still, no load disturbance
     scenario = dataclasses.replace(
-        with_sensor_noise(base, 1e-6), reference=ReferenceParams(kind="constant"),
-        load=dataclasses.replace(base.load, disturbance_amplitude_n=0.0))
+        with_sensor_noise(base, 1e-6),
+        reference=ReferenceParams(kind="constant"),
+        load=dataclasses.replace(base.load, disturbance_amplitude_n=0.0),
+    )
     ts = simulate(scenario, "ntsmc_adrc")[0]
     after = ts.t >= scenario.run.settle_time_s
-    predicted = noise_response(ControllerLoop(scenario, "ntsmc_adrc").ctrl, scenario.plant,
-                               delay_samples=scenario.loop_delay_samples)
+    predicted = noise_response(
+        ControllerLoop(scenario, "ntsmc_adrc").ctrl,
+        scenario.plant,
+        delay_samples=scenario.loop_delay_samples,
+    )
     # measured: TV 0.618 vs 0.621 /s, position std 0.316 vs 0.323 um
     assert compute_metrics(ts)["control_tv_per_s"] == pytest.approx(
-        1e-6 * predicted.control_tv_per_s, rel=0.1)
+        1e-6 * predicted.control_tv_per_s, rel=0.1
+    )
     assert np.std(ts["x"][after]) == pytest.approx(1e-6 * predicted.position_std, rel=0.1)
     assert np.std(ts["u"][after]) == pytest.approx(1e-6 * predicted.command_std, rel=0.1)
 

@@ -36,8 +36,9 @@ def test_law_never_returns_nan_or_inf(law, boundary_layer):
     errors = rng.choice([-1.0, 0.0, 1.0], size=(n, 3)) * scales
     errors[:50] = 0.0  # exact zeros, where e^(alpha - 1) is singular
     law_fn = NtsmcLaw(NtsmcParams(law=law, boundary_layer_m_s2=boundary_layer), 2e5, n)
-    out = law_fn(errors[:, 0], errors[:, 1], errors[:, 2], rng.normal(size=n),
-                 rng.normal(size=n) * 1e4)
+    out = law_fn(
+        errors[:, 0], errors[:, 1], errors[:, 2], rng.normal(size=n), rng.normal(size=n) * 1e4
+    )
     assert np.isfinite(out).all()
 
 

@@ -12,9 +12,18 @@ from rollservo_sim.scenario import load_scenario
 from rollservo_sim.simulator import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
-REQUIRED_KEYS = {"scenario", "controller", "samples", "max_abs_error_m", "rms_error_m",
-                 "max_abs_error_after_settle_m", "rms_error_after_settle_m", "amplitude_m",
-                 "control_tv_per_s", "disturbance_estimate_rms_error"}
+REQUIRED_KEYS = {
+    "scenario",
+    "controller",
+    "samples",
+    "max_abs_error_m",
+    "rms_error_m",
+    "max_abs_error_after_settle_m",
+    "rms_error_after_settle_m",
+    "amplitude_m",
+    "control_tv_per_s",
+    "disturbance_estimate_rms_error",
+}
 
 
 @pytest.fixture(scope="module")
@@ -25,10 +34,24 @@ def no_load_sine():
 
 def test_run_rig_offline_writes_the_metrics_json(tmp_path):
     out = tmp_path / "m.json"
-    proc = subprocess.run([sys.executable, str(ROOT / "run_rig.py"), "--offline", "--scenario",
-                           "no_load_sine", "--controller", "ntsmc_adrc", "--duration", "3",
-                           "--metrics-json", str(out)], capture_output=True, text=True,
-                          timeout=120)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "run_rig.py"),
+            "--offline",
+            "--scenario",
+            "no_load_sine",
+            "--controller",
+            "ntsmc_adrc",
+            "--duration",
+            "3",
+            "--metrics-json",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr
     metrics = json.loads(out.read_text())
     assert REQUIRED_KEYS <= set(metrics)
@@ -38,8 +61,12 @@ def test_run_rig_offline_writes_the_metrics_json(tmp_path):
 def test_run_rig_reports_a_bad_scenario_in_one_line(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("/**:\n  ros__parameters:\n    plant: {mass_kg: -1.0}\n", encoding="utf-8")
-    proc = subprocess.run([sys.executable, str(ROOT / "run_rig.py"), "--offline", "--scenario",
-                           str(bad)], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "run_rig.py"), "--offline", "--scenario", str(bad)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0
     assert "plant.mass_kg" in proc.stderr and str(bad) in proc.stderr
@@ -64,8 +91,10 @@ def test_industrial_baseline_tracks_the_no_load_sine(no_load_sine):
 
 
 def test_ntsmc_adrc_beats_ntsmc_on_max_error_after_settle(no_load_sine):
-    assert (no_load_sine["ntsmc_adrc"]["max_abs_error_after_settle_m"]
-            < no_load_sine["ntsmc"]["max_abs_error_after_settle_m"])
+    assert (
+        no_load_sine["ntsmc_adrc"]["max_abs_error_after_settle_m"]
+        < no_load_sine["ntsmc"]["max_abs_error_after_settle_m"]
+    )
 
 
 def test_ntsmc_adrc_meets_the_papers_3_percent_on_no_load_sine(no_load_sine):

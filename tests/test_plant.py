@@ -69,8 +69,9 @@ def test_batch_rigs_follow_their_own_parameters():
 
 def test_third_order_variant_refuses_load_steps():
     with pytest.raises(PlantError, match="third_order"):
-        ServoCylinder(NO_LOAD, LoadParams(force_after_step_n=1e6, step_time_s=1.0),
-                      variant="third_order")
+        ServoCylinder(
+            NO_LOAD, LoadParams(force_after_step_n=1e6, step_time_s=1.0), variant="third_order"
+        )
 
 
 def test_same_seed_gives_bit_identical_measurements():
@@ -93,19 +94,26 @@ def _run(params, load=LoadParams(), command=0.01, periods=200):
 
 def test_servo_valve_dynamics_delay_the_spool():
     ideal = ServoCylinder(NO_LOAD, LoadParams())
-    slow = ServoCylinder(dataclasses.replace(NO_LOAD, valve_natural_frequency_rad_s=300.0),
-                         LoadParams())
+    slow = ServoCylinder(
+        dataclasses.replace(NO_LOAD, valve_natural_frequency_rad_s=300.0), LoadParams()
+    )
     ideal.step(0.5, 1e-3)
     slow.step(0.5, 1e-3)
     assert ideal.truth().spool_m[0] == pytest.approx(0.5e-3)
     assert 0.0 < slow.truth().spool_m[0] < 0.1e-3
-    assert _run(dataclasses.replace(NO_LOAD, valve_natural_frequency_rad_s=300.0),
-                command=0.5).truth().spool_m[0] == pytest.approx(0.5e-3, rel=1e-3)
+    assert _run(
+        dataclasses.replace(NO_LOAD, valve_natural_frequency_rad_s=300.0), command=0.5
+    ).truth().spool_m[0] == pytest.approx(0.5e-3, rel=1e-3)
 
 
 def test_spool_stroke_limit_caps_the_flow():
-    limited = _run(dataclasses.replace(NO_LOAD, valve_natural_frequency_rad_s=2000.0,
-                                       spool_stroke_limit_m=0.2e-3), command=1.0, periods=50)
+    limited = _run(
+        dataclasses.replace(
+            NO_LOAD, valve_natural_frequency_rad_s=2000.0, spool_stroke_limit_m=0.2e-3
+        ),
+        command=1.0,
+        periods=50,
+    )
     assert limited.truth().spool_m[0] == pytest.approx(0.2e-3)
     free_speed = NO_LOAD.flow_gain_m2_per_s * 0.2e-3 / NO_LOAD.piston_area_m2
     assert limited.truth().velocity_m_s[0] == pytest.approx(free_speed, rel=1e-2)
@@ -114,8 +122,12 @@ def test_spool_stroke_limit_caps_the_flow():
 def test_null_leakage_bleeds_the_load_pressure_at_null():
     load = LoadParams(force_n=2e6)
     tight = _run(PlantParams(), load, command=0.0, periods=500)
-    leaky = _run(dataclasses.replace(PlantParams(), valve_null_leakage_m5_per_n_s=1.5e-12),
-                 load, command=0.0, periods=500)
+    leaky = _run(
+        dataclasses.replace(PlantParams(), valve_null_leakage_m5_per_n_s=1.5e-12),
+        load,
+        command=0.0,
+        periods=500,
+    )
     assert leaky.position_m[0] < tight.position_m[0] - 1e-6  # the load pushes it back
 
 
@@ -141,5 +153,8 @@ def test_sensor_delay_returns_the_sample_from_k_periods_ago():
 
 def test_third_order_variant_refuses_realism_options():
     with pytest.raises(PlantError, match="physical"):
-        ServoCylinder(dataclasses.replace(NO_LOAD, valve_natural_frequency_rad_s=600.0),
-                      LoadParams(), variant="third_order")
+        ServoCylinder(
+            dataclasses.replace(NO_LOAD, valve_natural_frequency_rad_s=600.0),
+            LoadParams(),
+            variant="third_order",
+        )

@@ -55,7 +55,9 @@ class DrivenPlant:
         self.truth: list[tuple[float, ...]] = []  # per tick: topics.TRUTH_FIELDS
         publish = node.pub_truth.publish
         node.pub_truth.publish = lambda data: (
-            self.truth.append(joint_state_from_cdr(data)[2]), publish(data))
+            self.truth.append(joint_state_from_cdr(data)[2]),
+            publish(data),
+        )
 
     def _tick(self) -> int:
         """Deliver the answers that arrive before the node's next deadline, then run that
@@ -91,9 +93,10 @@ def plant(monkeypatch, domain_id):
     monkeypatch.setenv(COMMAND_TOKEN_ENV, TOKEN)
     clock = FakeClock()
     monkeypatch.setattr(plant_module, "time", clock)
-    argv = node_command("rollservo_plant", "no_load_sine",
-                        params={"command_timeout_s": TIMEOUT_MS * 1e-3})
-    rclpy.init(args=argv[argv.index("--ros-args"):], domain_id=domain_id)
+    argv = node_command(
+        "rollservo_plant", "no_load_sine", params={"command_timeout_s": TIMEOUT_MS * 1e-3}
+    )
+    rclpy.init(args=argv[argv.index("--ros-args") :], domain_id=domain_id)
     node = plant_module.PlantNode()
     try:
         driven = DrivenPlant(node, clock)
@@ -111,8 +114,10 @@ def _first_fail_safe_tick(plant: DrivenPlant, ticks: int, **run) -> int:
         plant.run(1, **run)
         if plant.node.fail_safe:
             return n
-    raise AssertionError(f"no fail-safe within {ticks} ticks: {plant.node.fail_safe_events} "
-                         f"events, {plant.node.foreign_commands} foreign commands")
+    raise AssertionError(
+        f"no fail-safe within {ticks} ticks: {plant.node.fail_safe_events} "
+        f"events, {plant.node.foreign_commands} foreign commands"
+    )
 
 
 def test_without_commands_the_valve_is_de_energised_after_the_timeout_and_recovers(plant):

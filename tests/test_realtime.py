@@ -22,8 +22,9 @@ def _fifo_permitted() -> bool:
     return True
 
 
-needs_fifo = pytest.mark.skipif(not _fifo_permitted(),
-                                reason="SCHED_FIFO not permitted (needs root/CAP_SYS_NICE)")
+needs_fifo = pytest.mark.skipif(
+    not _fifo_permitted(), reason="SCHED_FIFO not permitted (needs root/CAP_SYS_NICE)"
+)
 
 
 def _policy(tid: int) -> int:

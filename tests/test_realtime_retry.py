@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import pytest
 
-CONFTEST = '''
+CONFTEST = """
 import os
 import pytest
 from realtime_retry import RealtimeRetry
@@ -30,7 +30,7 @@ def log(tmp_path_factory):
 def pytest_configure(config):
     config.addinivalue_line("markers", "realtime: wall clock")
     config.pluginmanager.register(RealtimeRetry(lambda: STOLEN[0]), "realtime_retry")
-'''
+"""
 
 
 @pytest.fixture
@@ -45,27 +45,37 @@ def _order(pytester) -> list[str]:
 
 def _run(pytester, source: str):
     pytester.makepyfile(test_inner=source)
-    return pytester.runpytest("-p", "no:cacheprovider",
-                              f"--basetemp={pytester.path.parent / 'basetemp'}")
+    return pytester.runpytest(
+        "-p", "no:cacheprovider", f"--basetemp={pytester.path.parent / 'basetemp'}"
+    )
 
 
 def test_a_realtime_test_that_fails_on_a_quiet_host_fails_the_run(suite):
-    result = _run(suite, '''
+    result = _run(
+        suite,
+        """
 import pytest
 
 @pytest.mark.realtime
 def test_slow():
     assert False, "too slow"
-''')
+""",
+    )
     assert result.ret == pytest.ExitCode.TESTS_FAILED
     assert result.parseoutcomes() == dict(failed=1, rerun=1)
-    result.stdout.fnmatch_lines(["*test_slow: first: failed, host steal 0.0 ms/s "
-                                 "(AssertionError: too slow*); re-run: failed, host steal "
-                                 "0.0 ms/s (AssertionError: too slow*"])
+    result.stdout.fnmatch_lines(
+        [
+            "*test_slow: first: failed, host steal 0.0 ms/s "
+            "(AssertionError: too slow*); re-run: failed, host steal "
+            "0.0 ms/s (AssertionError: too slow*"
+        ]
+    )
 
 
 def test_one_that_fails_once_and_passes_the_re_run_after_the_rest_passes_and_is_listed(suite):
-    result = _run(suite, '''
+    result = _run(
+        suite,
+        """
 import pytest
 
 TRIES = []
@@ -78,16 +88,20 @@ def test_flaky(log):
 
 def test_later(log):
     log("later")
-''')
+""",
+    )
     assert result.ret == pytest.ExitCode.OK
     assert result.parseoutcomes() == dict(passed=2, rerun=1)
     assert _order(suite) == ["flaky", "later", "flaky"]
-    result.stdout.fnmatch_lines(["*realtime tests run twice*",
-                                 "*test_flaky: first: failed*late ticks*; re-run: passed*"])
+    result.stdout.fnmatch_lines(
+        ["*realtime tests run twice*", "*test_flaky: first: failed*late ticks*; re-run: passed*"]
+    )
 
 
 def test_a_re_run_that_fails_on_a_contended_host_is_unjudged_and_said_in_the_last_line(suite):
-    result = _run(suite, '''
+    result = _run(
+        suite,
+        """
 import pytest
 from conftest import steal
 
@@ -95,16 +109,23 @@ from conftest import steal
 def test_contended():
     steal(0.5)
     assert False
-''')
+""",
+    )
     assert result.ret == pytest.ExitCode.OK
     assert result.parseoutcomes() == dict(rerun=1, unjudged=1)
     assert "1 unjudged" in result.stdout.lines[-1]
-    result.stdout.fnmatch_lines(["*re-run: failed, host steal 500.0 ms/s*",
-                                 "1 realtime test(s) failed twice*not judged (at most 2*"])
+    result.stdout.fnmatch_lines(
+        [
+            "*re-run: failed, host steal 500.0 ms/s*",
+            "1 realtime test(s) failed twice*not judged (at most 2*",
+        ]
+    )
 
 
 def test_more_than_two_unjudged_tests_fail_the_run(suite):
-    result = _run(suite, '''
+    result = _run(
+        suite,
+        """
 import pytest
 from conftest import steal
 
@@ -113,14 +134,17 @@ from conftest import steal
 def test_contended(case):
     steal(0.5)
     assert False
-''')
+""",
+    )
     assert result.ret == pytest.ExitCode.TESTS_FAILED
     assert result.parseoutcomes() == dict(rerun=3, unjudged=3)
     result.stdout.fnmatch_lines(["3 realtime test(s) failed twice*the run fails: more than 2)"])
 
 
 def test_a_realtime_setup_error_is_neither_re_run_nor_excused(suite):
-    result = _run(suite, '''
+    result = _run(
+        suite,
+        """
 import pytest
 from conftest import steal
 
@@ -133,21 +157,25 @@ def rig(log):
 @pytest.mark.realtime
 def test_needs_rig(rig):
     pass
-''')
+""",
+    )
     assert result.ret == pytest.ExitCode.TESTS_FAILED
     assert result.parseoutcomes() == dict(errors=1)
     assert _order(suite) == ["setup"]
 
 
 def test_a_test_not_marked_realtime_is_never_re_run(suite):
-    result = _run(suite, '''
+    result = _run(
+        suite,
+        """
 from conftest import steal
 
 def test_logic(log):
     log("logic")
     steal(0.5)
     assert False
-''')
+""",
+    )
     assert result.ret == pytest.ExitCode.TESTS_FAILED
     assert result.parseoutcomes() == dict(failed=1)
     assert _order(suite) == ["logic"]

@@ -37,16 +37,29 @@ ROOT = Path(__file__).resolve().parents[1]
 DURATION_S = 5.0
 RUN_TOKEN = "0123456789abcdef"
 """The command token of the rigs `_run_rig` starts (`rollservo_msgs_util.ros.lifeline`)."""
-RIG_TOPICS = (topics.POSITION, topics.TRUTH, topics.REFERENCE, topics.COMMAND,
-              topics.ESTIMATE)
+RIG_TOPICS = (topics.POSITION, topics.TRUTH, topics.REFERENCE, topics.COMMAND, topics.ESTIMATE)
 
 
 def _run_rig(tmp: Path, domain: int, *extra: str, duration: float = DURATION_S):
     return subprocess.run(
-        [sys.executable, str(ROOT / "run_rig.py"), "--lockstep", "--duration", str(duration),
-         "--domain-id", str(domain), "--log-dir", str(tmp / "logs"), *extra],
-        capture_output=True, text=True, timeout=300, cwd=tmp,
-        env={**os.environ, COMMAND_TOKEN_ENV: RUN_TOKEN})
+        [
+            sys.executable,
+            str(ROOT / "run_rig.py"),
+            "--lockstep",
+            "--duration",
+            str(duration),
+            "--domain-id",
+            str(domain),
+            "--log-dir",
+            str(tmp / "logs"),
+            *extra,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp,
+        env={**os.environ, COMMAND_TOKEN_ENV: RUN_TOKEN},
+    )
 
 
 @pytest.fixture(scope="module")
@@ -55,8 +68,9 @@ def run(tmp_path_factory):
     process)."""
     tmp = tmp_path_factory.mktemp("rig_bag")
     with reserve_domain() as domain:
-        proc = _run_rig(tmp, domain, "--bag-dir", str(tmp / "bags"),
-                        "--metrics-json", str(tmp / "live.json"))
+        proc = _run_rig(
+            tmp, domain, "--bag-dir", str(tmp / "bags"), "--metrics-json", str(tmp / "live.json")
+        )
     assert proc.returncode == 0, proc.stderr[-3000:]
     line = [x for x in proc.stdout.splitlines() if x.startswith("bag: ")][-1]
     bag = Path(line.split()[1])
@@ -72,8 +86,9 @@ def test_bag_opens_with_rosbags_every_message_deserialises_and_counts_match(run)
             reader.deserialize(raw, conn.msgtype)
             counts[conn.topic] = counts.get(conn.topic, 0) + 1
     meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
-    listed = {t["topic_metadata"]["name"]: t["message_count"]
-              for t in meta["topics_with_message_count"]}
+    listed = {
+        t["topic_metadata"]["name"]: t["message_count"] for t in meta["topics_with_message_count"]
+    }
     with open(bag / meta["relative_file_paths"][0], "rb") as f:
         stats = make_reader(f).get_summary().statistics
         with open(bag / meta["relative_file_paths"][0], "rb") as g:
@@ -90,9 +105,11 @@ def _plain(value):
     it (rosbags: dataclasses and numpy arrays; mcap-ros2-support: slotted objects, lists,
     bytes)."""
     if dataclasses.is_dataclass(value):  # rosbags also lists the type's constants
-        return {f.name: _plain(getattr(value, f.name))  # (UPPER_CASE) and __msgtype__
-                for f in dataclasses.fields(value)
-                if not (f.name.isupper() or f.name.startswith("__"))}
+        return {
+            f.name: _plain(getattr(value, f.name))  # (UPPER_CASE) and __msgtype__
+            for f in dataclasses.fields(value)
+            if not (f.name.isupper() or f.name.startswith("__"))
+        }
     if hasattr(value, "__slots__") and not isinstance(value, (str, bytes)):
         return {name: _plain(getattr(value, name)) for name in value.__slots__}
     if isinstance(value, (list, tuple, np.ndarray, bytes, bytearray)):
@@ -105,13 +122,17 @@ def _plain(value):
 def test_foxglove_decoder_reads_every_message_to_the_values_rosbags_reads(run):
     bag, _, _ = run
     with AnyReader([bag]) as reader:
-        want = [(conn.topic, t, _plain(reader.deserialize(raw, conn.msgtype)))
-                for conn, t, raw in reader.messages()]
+        want = [
+            (conn.topic, t, _plain(reader.deserialize(raw, conn.msgtype)))
+            for conn, t, raw in reader.messages()
+        ]
     with open(next(bag.glob("*.mcap")), "rb") as f:
-        got = [(channel.topic, message.log_time, _plain(decoded))
-               for _, channel, message, decoded in make_reader(
-                   f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
-                       log_time_order=True)]
+        got = [
+            (channel.topic, message.log_time, _plain(decoded))
+            for _, channel, message, decoded in make_reader(
+                f, decoder_factories=[DecoderFactory()]
+            ).iter_decoded_messages(log_time_order=True)
+        ]
     assert len(got) == len(want) > 5000
     assert sorted(got, key=repr) == sorted(want, key=repr)
     position = next(m for topic, _, m in got if topic == topics.POSITION)
@@ -135,7 +156,8 @@ def test_position_holds_one_message_per_plant_tick_and_no_rig_topic_loses_any(ru
 
 
 def test_a_bag_without_the_last_samples_reports_them_lost_from_the_final_diagnostics(
-        run, tmp_path):
+    run, tmp_path
+):
     """No counter in frame_id: the count comes from the publisher's last /diagnostics."""
     from rollservo_msgs_util.bag.writer import Rosbag2McapWriter
 
@@ -144,8 +166,13 @@ def test_a_bag_without_the_last_samples_reports_them_lost_from_the_final_diagnos
     positions = reader.topics[topics.POSITION].message_count
     with Rosbag2McapWriter(tmp_path / "cut") as out:
         for info in reader.topics.values():
-            out.add_topic(info.name, info.type, info.offered_qos_profiles,
-                          info.type_description_hash, info.message_definition)
+            out.add_topic(
+                info.name,
+                info.type,
+                info.offered_qos_profiles,
+                info.type_description_hash,
+                info.message_definition,
+            )
         seen = 0
         for m in reader.messages():
             if m.topic == topics.POSITION:
@@ -157,8 +184,7 @@ def test_a_bag_without_the_last_samples_reports_them_lost_from_the_final_diagnos
     assert loss["lost"] == 25 and loss["published"] == positions, loss
 
 
-def test_a_report_in_windows_of_500_samples_equals_the_one_of_the_whole_bag(run,
-                                                                           monkeypatch):
+def test_a_report_in_windows_of_500_samples_equals_the_one_of_the_whole_bag(run, monkeypatch):
     """How an hours-long bag is read (window after window of stamps, memory bounded),
     shrunk to this 5 s bag: metrics, counts and every aligned sample bit for bit."""
     from rollservo_msgs_util.bag import report as report_module
@@ -175,8 +201,7 @@ def test_a_report_in_windows_of_500_samples_equals_the_one_of_the_whole_bag(run,
     assert all(c["late"] == 0 for c in windows.loss.values())
     assert windows.series.columns.keys() == whole.series.columns.keys()
     assert whole.series.columns and len(whole.series) == whole.gaps["samples_aligned"] > 0
-    assert all(np.array_equal(windows.series[c], whole.series[c])
-               for c in whole.series.columns)
+    assert all(np.array_equal(windows.series[c], whole.series[c]) for c in whole.series.columns)
     for name in ("periods", "round_trip_publish", "round_trip_log"):
         a, b = getattr(windows, name), getattr(whole, name)
         assert np.array_equal(a.counts, b.counts) and a.max_ns == b.max_ns, name
@@ -211,9 +236,23 @@ def _replay_positions(bag: Path, domain: int, *extra: str) -> list[tuple[bytes, 
     sub = RawSubscriber(domain, {topics.POSITION: topics.TYPES[topics.POSITION]})
     try:
         proc = subprocess.run(
-            [sys.executable, "-m", "rollservo_msgs_util", "replay", str(bag), "--domain-id",
-             str(domain), "--wait-for-subscribers", "--topics", topics.POSITION, *extra],
-            capture_output=True, text=True, timeout=120)
+            [
+                sys.executable,
+                "-m",
+                "rollservo_msgs_util",
+                "replay",
+                str(bag),
+                "--domain-id",
+                str(domain),
+                "--wait-for-subscribers",
+                "--topics",
+                topics.POSITION,
+                *extra,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert proc.returncode == 0, proc.stderr
         sub.wait_count(topics.POSITION, recorded)  # the Python executor may lag DDS
     finally:
@@ -243,13 +282,26 @@ def test_replay_delivers_recorded_positions_at_recorded_rate(run, domain_id):
 
 
 def test_report_metrics_are_the_ones_run_rig_wrote_and_its_table_the_one_run_rig_printed(
-        run, tmp_path):
+    run, tmp_path
+):
     """Both are `build_report` of the same bag, written by `write_metrics_json`: equal."""
     bag, live, proc = run
     out = subprocess.run(
-        [sys.executable, "-m", "rollservo_msgs_util", "report", str(bag), "--plots",
-         str(tmp_path / "plots"), "--metrics-json", str(tmp_path / "report.json")],
-        capture_output=True, text=True, timeout=120)
+        [
+            sys.executable,
+            "-m",
+            "rollservo_msgs_util",
+            "report",
+            str(bag),
+            "--plots",
+            str(tmp_path / "plots"),
+            "--metrics-json",
+            str(tmp_path / "report.json"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 0, out.stderr
     rep = json.loads((tmp_path / "report.json").read_text())
     run_counters = ("health", "problems")  # what run_rig.py adds to the report's metrics
@@ -261,8 +313,10 @@ def test_report_metrics_are_the_ones_run_rig_wrote_and_its_table_the_one_run_rig
     table = proc.stdout.splitlines()[:2]
     assert "\n".join(table) in out.stdout
     names = sorted(p.name for p in (tmp_path / "plots").glob("*.png"))
-    assert names == sorted(f"no_load_sine_{n}.png" for n in (
-        "tracking", "error", "control", "disturbance", "loop_period", "round_trip"))
+    assert names == sorted(
+        f"no_load_sine_{n}.png"
+        for n in ("tracking", "error", "control", "disturbance", "loop_period", "round_trip")
+    )
 
 
 def _plant_tick(rig: Rig) -> int:
@@ -270,11 +324,18 @@ def _plant_tick(rig: Rig) -> int:
 
 
 @pytest.mark.realtime
-def test_kill_9_of_the_recorder_leaves_bag_readable_to_within_1s_and_rig_runs_on(tmp_path,
-                                                                                 domain_id):
+def test_kill_9_of_the_recorder_leaves_bag_readable_to_within_1s_and_rig_runs_on(
+    tmp_path, domain_id
+):
     bag = tmp_path / "bag"
-    with Rig("no_load_sine", "pid_ff", domain_id, rt_priority=20, log_dir=tmp_path / "logs",
-             record_dir=bag) as rig:
+    with Rig(
+        "no_load_sine",
+        "pid_ff",
+        domain_id,
+        rt_priority=20,
+        log_dir=tmp_path / "logs",
+        record_dir=bag,
+    ) as rig:
         rig.start()
         rig.wait_ready()
         rig.run_for(2.0)
@@ -295,8 +356,10 @@ def test_kill_9_of_the_recorder_leaves_bag_readable_to_within_1s_and_rig_runs_on
     assert any(issubclass(w.category, BagTruncatedWarning) for w in caught)
     last = max(m.log_time_ns for m in messages)
     gap_s = (kill_ns - last) / 1e9
-    print(f"kill -9: last recorded message {gap_s * 1e3:.0f} ms before the kill, "
-          f"{len(messages)} messages readable")
+    print(
+        f"kill -9: last recorded message {gap_s * 1e3:.0f} ms before the kill, "
+        f"{len(messages)} messages readable"
+    )
     assert gap_s <= 1.0
     assert len(messages) >= 50
     assert all(reader.deserialize(m) is not None for m in messages[-50:])
@@ -307,15 +370,23 @@ def test_real_time_stamps_are_wall_time_of_tick_0_plus_k_periods(tmp_path, domai
     from rclpy.serialization import deserialize_message
 
     bag = tmp_path / "bag"
-    with Rig("no_load_sine", "ntsmc_adrc", domain_id, rt_priority=20,
-             log_dir=tmp_path / "logs", record_dir=bag, duration_s=2.0) as rig:
+    with Rig(
+        "no_load_sine",
+        "ntsmc_adrc",
+        domain_id,
+        rt_priority=20,
+        log_dir=tmp_path / "logs",
+        record_dir=bag,
+        duration_s=2.0,
+    ) as rig:
         rig.start()
         rig.wait_ready()
         rig.run_for(2.0)
         rig.stop()
     reader = BagReader(bag)
-    plant_info = [json.loads(reader.deserialize(m).data)
-                  for m in reader.messages([topics.PLANT_INFO])]
+    plant_info = [
+        json.loads(reader.deserialize(m).data) for m in reader.messages([topics.PLANT_INFO])
+    ]
     assert len(plant_info) == 1 and plant_info[0]["control_period_s"] == 1e-3
     t0 = plant_info[0]["stamp_origin_ns"]
     infos = [json.loads(reader.deserialize(m).data) for m in reader.messages([topics.RUN_INFO])]
@@ -346,16 +417,27 @@ def test_frame_ids_hold_no_counter_only_the_valve_commands_carry_the_run_token(r
     bag, _, _ = run
     reader = BagReader(bag)
     for topic in RIG_TOPICS:
-        frame_ids = {deserialize_message(m.data, topics.TYPES[topic]).header.frame_id
-                     for m in reader.messages([topic])}
-        assert frame_ids == ({RUN_TOKEN} if topic == topics.COMMAND else {""}), \
-            (topic, sorted(frame_ids)[:3])
+        frame_ids = {
+            deserialize_message(m.data, topics.TYPES[topic]).header.frame_id
+            for m in reader.messages([topic])
+        }
+        assert frame_ids == ({RUN_TOKEN} if topic == topics.COMMAND else {""}), (
+            topic,
+            sorted(frame_ids)[:3],
+        )
 
 
 def test_unwritable_bag_dir_refuses_to_start_the_rig_with_one_error_line(tmp_path, domain_id):
     (tmp_path / "file").write_text("not a directory")
-    proc = _run_rig(tmp_path, domain_id, "--bag-dir", str(tmp_path / "file" / "bags"),
-                    "--controller", "pid_ff", duration=1.0)
+    proc = _run_rig(
+        tmp_path,
+        domain_id,
+        "--bag-dir",
+        str(tmp_path / "file" / "bags"),
+        "--controller",
+        "pid_ff",
+        duration=1.0,
+    )
     assert proc.returncode == EXIT_RECORDING_FAILED, proc.stderr[-3000:]
     assert "Traceback" not in proc.stderr
     errors = [x for x in proc.stderr.splitlines() if x.startswith("run_rig.py:")]
@@ -368,13 +450,17 @@ def test_unwritable_bag_dir_refuses_to_start_the_rig_with_one_error_line(tmp_pat
 def test_a_lockstep_bag_has_one_time_line_stamps_clock_and_log_times(run):
     bag, _, _ = run
     from rclpy.serialization import deserialize_message
+
     reader = BagReader(bag)
-    clock = [deserialize_message(m.data, topics.TYPES[topics.CLOCK])
-             for m in reader.messages([topics.CLOCK])]
+    clock = [
+        deserialize_message(m.data, topics.TYPES[topics.CLOCK])
+        for m in reader.messages([topics.CLOCK])
+    ]
     clock_ns = [c.clock.sec * 10**9 + c.clock.nanosec for c in clock]
     positions = list(reader.messages([topics.POSITION]))
-    position_stamps = [deserialize_message(m.data, topics.TYPES[topics.POSITION]).header.stamp
-                       for m in positions]
+    position_stamps = [
+        deserialize_message(m.data, topics.TYPES[topics.POSITION]).header.stamp for m in positions
+    ]
     stamp_ns = [s.sec * 10**9 + s.nanosec for s in position_stamps]
     assert clock_ns == stamp_ns == [k * 10**6 for k in range(len(stamp_ns))]
     # recorded at the newest simulated time that arrived before it: /clock = t_k follows
@@ -382,11 +468,14 @@ def test_a_lockstep_bag_has_one_time_line_stamps_clock_and_log_times(run):
     # sample so (before the recorder's take-order fix: up to 31 ms late). Only a delivery
     # that lagged behind /clock's (a DDS repair) may be later: a few, by less than 0.1 s.
     late = np.array([m.log_time_ns - s for m, s in zip(positions, stamp_ns)])
-    outside = late[(late != -10**6) & (late != 0)]
-    assert len(outside) <= 5 and np.all((outside > 0) & (outside <= 100 * 10**6)), \
-        np.unique(late, return_counts=True)
-    diag = [deserialize_message(m.data, topics.TYPES[topics.DIAGNOSTICS])
-            for m in reader.messages([topics.DIAGNOSTICS])]
+    outside = late[(late != -(10**6)) & (late != 0)]
+    assert len(outside) <= 5 and np.all((outside > 0) & (outside <= 100 * 10**6)), np.unique(
+        late, return_counts=True
+    )
+    diag = [
+        deserialize_message(m.data, topics.TYPES[topics.DIAGNOSTICS])
+        for m in reader.messages([topics.DIAGNOSTICS])
+    ]
     diag_ns = [d.header.stamp.sec * 10**9 + d.header.stamp.nanosec for d in diag]
     assert max(diag_ns) <= stamp_ns[-1] + 10**6  # diagnostics on simulated time too
     assert sum(1 for d in diag_ns if 0 < d) >= 2
@@ -395,18 +484,35 @@ def test_a_lockstep_bag_has_one_time_line_stamps_clock_and_log_times(run):
 def test_replay_of_a_lockstep_bag_with_clock_publishes_its_simulated_time(run, domain_id):
     bag, _, _ = run
     from rosgraph_msgs.msg import Clock
-    sub = RawSubscriber(domain_id, {topics.CLOCK: Clock,
-                                    topics.POSITION: topics.TYPES[topics.POSITION]})
+
+    sub = RawSubscriber(
+        domain_id, {topics.CLOCK: Clock, topics.POSITION: topics.TYPES[topics.POSITION]}
+    )
     try:
         proc = subprocess.run(
-            [sys.executable, "-m", "rollservo_msgs_util", "replay", str(bag), "--domain-id",
-             str(domain_id), "--wait-for-subscribers", "--clock", "--topics",
-             topics.POSITION], capture_output=True, text=True, timeout=120)
+            [
+                sys.executable,
+                "-m",
+                "rollservo_msgs_util",
+                "replay",
+                str(bag),
+                "--domain-id",
+                str(domain_id),
+                "--wait-for-subscribers",
+                "--clock",
+                "--topics",
+                topics.POSITION,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert proc.returncode == 0, proc.stderr
         sub.wait_count(topics.CLOCK, 100)
     finally:
         sub.close()
     from rclpy.serialization import deserialize_message
+
     times = [deserialize_message(d, Clock).clock for d, _ in sub.got[topics.CLOCK]]
     ns = [t.sec * 10**9 + t.nanosec for t in times]
     assert len(ns) >= 100 and ns == sorted(ns)

@@ -22,8 +22,12 @@ import pytest
 
 from rollservo_msgs_util.ros import topics
 from rollservo_msgs_util.bag.reader import BagReader
-from rollservo_msgs_util.rig.health import (EXIT_DOMAIN_IN_USE, EXIT_UNTRUSTWORTHY, PUBLISHED_KEYS,
-                                        exit_code)
+from rollservo_msgs_util.rig.health import (
+    EXIT_DOMAIN_IN_USE,
+    EXIT_UNTRUSTWORTHY,
+    PUBLISHED_KEYS,
+    exit_code,
+)
 from rollservo_msgs_util.rig.recorder_process import RecorderResult
 from rollservo_msgs_util.bag.report import build_report, plant_statuses
 from rollservo_msgs_util.rig.rig import Rig
@@ -32,14 +36,31 @@ from rollservo_msgs_util.bag.series import decode_joint_states
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _start_rig(tmp: Path, domain: int, *extra: str, duration: float = 4.0,
-               lockstep: bool = True):
+def _start_rig(tmp: Path, domain: int, *extra: str, duration: float = 4.0, lockstep: bool = True):
     return subprocess.Popen(
-        [sys.executable, str(ROOT / "run_rig.py"), *(["--lockstep"] if lockstep else []),
-         "--controller", "pid_ff", "--duration",
-         str(duration), "--domain-id", str(domain), "--log-dir", str(tmp / "logs"),
-         "--bag-dir", str(tmp / "bags"), "--metrics-json", str(tmp / "m.json"), *extra],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp)
+        [
+            sys.executable,
+            str(ROOT / "run_rig.py"),
+            *(["--lockstep"] if lockstep else []),
+            "--controller",
+            "pid_ff",
+            "--duration",
+            str(duration),
+            "--domain-id",
+            str(domain),
+            "--log-dir",
+            str(tmp / "logs"),
+            "--bag-dir",
+            str(tmp / "bags"),
+            "--metrics-json",
+            str(tmp / "m.json"),
+            *extra,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp,
+    )
 
 
 def _wait_ready(proc: subprocess.Popen, timeout_s: float = 90.0) -> list[str]:
@@ -64,7 +85,7 @@ def _child(parent: int, needle: str) -> int:
             cmd = Path(f"/proc/{entry}/cmdline").read_bytes().replace(b"\0", b" ").decode()
         except OSError:
             continue
-        if int(stat[stat.rindex(")") + 2:].split()[1]) == parent and needle in cmd:
+        if int(stat[stat.rindex(")") + 2 :].split()[1]) == parent and needle in cmd:
             return int(entry)
     raise AssertionError(f"no child of {parent} runs {needle!r}")
 
@@ -89,35 +110,51 @@ def test_ctrl_c_mid_run_exits_4_and_says_the_run_was_cut_short(tmp_path, domain_
     assert 0 < health["ticks"] < 30000
     assert health["stopped_by"] == "SIGINT"
     # every message published before the stop is in the bag
-    assert health["recorded"]["/rollservo/position"] == health["published"][
-        "/rollservo/position"] == health["ticks"]
+    assert (
+        health["recorded"]["/rollservo/position"]
+        == health["published"]["/rollservo/position"]
+        == health["ticks"]
+    )
 
 
 def test_a_bag_holding_fewer_messages_than_published_makes_the_launcher_exit_4(tmp_path):
     """The launcher's judgement of a finished run (`Rig.assess`, then `health.exit_code`)
     on the counts its recorder reported: the rule the realtime test below sees a stopped
     recorder trip, without the wall clock."""
-    published = {topics.POSITION: 9000, topics.TRUTH: 9000, topics.COMMAND: 9000,
-                 topics.REFERENCE: 9000, topics.ESTIMATE: 0}
+    published = {
+        topics.POSITION: 9000,
+        topics.TRUTH: 9000,
+        topics.COMMAND: 9000,
+        topics.REFERENCE: 9000,
+        topics.ESTIMATE: 0,
+    }
     plant = {"tick": "9000", "published_position": "9000", "published_truth": "9000"}
     controller = {"published_command": "9000", "published_reference": "9000"}
     recorded = {**published, topics.POSITION: 6123}
     rig = Rig("no_load_sine", "pid_ff", 0, log_dir=tmp_path, duration_s=9.0)
     try:
-        rig.monitor = SimpleNamespace(final={topics.PLANT_NODE: plant,
-                                             topics.CONTROLLER_NODE: controller})
+        rig.monitor = SimpleNamespace(
+            final={topics.PLANT_NODE: plant, topics.CONTROLLER_NODE: controller}
+        )
         rig.recorder.result = RecorderResult(
-            bag=tmp_path, ok=True, error=None, message_count=sum(recorded.values()),
-            topics={t: {"type": "x", "message_count": n} for t, n in recorded.items()})
+            bag=tmp_path,
+            ok=True,
+            error=None,
+            message_count=sum(recorded.values()),
+            topics={t: {"type": "x", "message_count": n} for t, n in recorded.items()},
+        )
         health, problems = rig.assess()
     finally:
         rig.monitor = None
         rig.close()
     assert health["recorded"][topics.POSITION] == 6123
-    assert problems == [f"bag incomplete: {topics.POSITION} holds 6123 of 9000 published "
-                        "messages (2877 lost)"]
-    assert exit_code(recording_ok=True, node_codes={"plant": 0, "controller": 0},
-                     problems=problems) == EXIT_UNTRUSTWORTHY
+    assert problems == [
+        f"bag incomplete: {topics.POSITION} holds 6123 of 9000 published messages (2877 lost)"
+    ]
+    assert (
+        exit_code(recording_ok=True, node_codes={"plant": 0, "controller": 0}, problems=problems)
+        == EXIT_UNTRUSTWORTHY
+    )
 
 
 @pytest.mark.realtime
@@ -134,22 +171,45 @@ def test_samples_missing_from_the_bag_exit_4_naming_topic_and_count(tmp_path, do
     missing = [x for x in lines if "bag incomplete: /rollservo/position holds" in x]
     assert len(missing) == 1, text[-3000:]
     health = json.loads((tmp_path / "m.json").read_text())["health"]
-    assert health["recorded"]["/rollservo/position"] < health["published"][
-        "/rollservo/position"] == 9000
+    assert (
+        health["recorded"]["/rollservo/position"]
+        < health["published"]["/rollservo/position"]
+        == 9000
+    )
     assert "INCOMPLETE" in text
 
 
-def test_a_second_rig_on_the_same_domain_refuses_to_start_and_the_first_runs_on(tmp_path,
-                                                                               domain_id):
+def test_a_second_rig_on_the_same_domain_refuses_to_start_and_the_first_runs_on(
+    tmp_path, domain_id
+):
     domain = domain_id
-    with Rig("no_load_sine", "pid_ff", domain, log_dir=tmp_path / "first",
-             duration_s=60.0, lockstep=True) as first:
+    with Rig(
+        "no_load_sine",
+        "pid_ff",
+        domain,
+        log_dir=tmp_path / "first",
+        duration_s=60.0,
+        lockstep=True,
+    ) as first:
         first.start()
         first.wait_ready()
         second = subprocess.run(
-            [sys.executable, str(ROOT / "run_rig.py"), "--duration", "2", "--domain-id",
-             str(domain), "--log-dir", str(tmp_path / "second"), "--no-record"],
-            capture_output=True, text=True, timeout=120, cwd=tmp_path)
+            [
+                sys.executable,
+                str(ROOT / "run_rig.py"),
+                "--duration",
+                "2",
+                "--domain-id",
+                str(domain),
+                "--log-dir",
+                str(tmp_path / "second"),
+                "--no-record",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            cwd=tmp_path,
+        )
         assert second.returncode == EXIT_DOMAIN_IN_USE, second.stderr[-3000:]
         errors = [x for x in second.stderr.splitlines() if x.startswith("run_rig.py:")]
         assert len(errors) == 1, second.stderr[-3000:]
@@ -164,7 +224,8 @@ def test_a_second_rig_on_the_same_domain_refuses_to_start_and_the_first_runs_on(
 
 
 def test_a_complete_lockstep_run_exits_0_with_no_problem_and_every_count_complete(
-        tmp_path, domain_id):
+    tmp_path, domain_id
+):
     proc = _start_rig(tmp_path, domain_id, duration=3.0)
     code, lines, text = _problems(proc, [])
     m = json.loads((tmp_path / "m.json").read_text())
@@ -178,8 +239,7 @@ def test_a_complete_lockstep_run_exits_0_with_no_problem_and_every_count_complet
         assert health["recorded"].get(topic, 0) >= n, topic  # + resent samples
 
 
-def test_a_stopped_recorder_pauses_a_lockstep_run_and_the_bag_loses_nothing(tmp_path,
-                                                                             domain_id):
+def test_a_stopped_recorder_pauses_a_lockstep_run_and_the_bag_loses_nothing(tmp_path, domain_id):
     """The real-time twin of this loses samples (the test above); in lockstep the loop
     waits for the recorder's acknowledgements, so nothing is lost."""
     proc = _start_rig(tmp_path, domain_id, duration=6.0)
@@ -234,20 +294,23 @@ def test_a_frozen_host_is_caught_up_without_fail_safe_or_stale_commands(tmp_path
     truth = decode_joint_states([m.data for m in reader.messages([topics.TRUTH])])
     in_freeze = (truth.stamps_ns >= frozen_ns) & (truth.stamps_ns < thawed_ns)
     age = truth.values[in_freeze, topics.TRUTH_FIELDS.index("command_age_periods")]
-    assert len(age) >= 100 and np.count_nonzero(age >= 1) <= len(age) // 4, \
-        (np.count_nonzero(age >= 1), len(age), text[-3000:])
+    assert len(age) >= 100 and np.count_nonzero(age >= 1) <= len(age) // 4, (
+        np.count_nonzero(age >= 1),
+        len(age),
+        text[-3000:],
+    )
 
 
 @pytest.mark.realtime
-def test_a_frozen_controller_is_caught_up_without_saturation_or_overshoot(tmp_path,
-                                                                          domain_id):
+def test_a_frozen_controller_is_caught_up_without_saturation_or_overshoot(tmp_path, domain_id):
     """The controller alone stopped for 100 ms (SIGSTOP: a host without real-time priority
     at its worst): the plant holds, plays the last packet and goes fail-safe; the resumed
     controller steps through its backlog and re-engages bumplessly (answering the backlog
     sample by sample drove the valve to -1 and +1: -145 um from 37 um). The same fault,
     seeded, offline and in lockstep: tests/test_stalls.py, tests/test_lockstep.py."""
-    proc = _start_rig(tmp_path, domain_id, "--scenario", "load_noise", duration=6.0,
-                      lockstep=False)
+    proc = _start_rig(
+        tmp_path, domain_id, "--scenario", "load_noise", duration=6.0, lockstep=False
+    )
     before = _wait_ready(proc)
     controller = _child(proc.pid, "rollservo_controller")
     time.sleep(3.0)  # past the settle time
@@ -264,7 +327,7 @@ def test_a_frozen_controller_is_caught_up_without_saturation_or_overshoot(tmp_pa
     e, u = series["x_d"] - series["x"], series["u"]
     window = (series.t >= t_frozen) & (series.t < t_frozen + 0.4)
     k = np.flatnonzero(window)[np.argmax(np.abs(e[window]))]  # the resume: the peak
-    after = e[k:k + 500]
+    after = e[k : k + 500]
     overshoot = max(0.0, after.max() if e[k] < 0 else -after.min())
     assert abs(e[k]) > 10e-6, text[-3000:]  # the cylinder drifted while it was frozen
     assert overshoot <= 0.25 * abs(e[k]) + 2e-6, (overshoot, e[k], text[-3000:])

@@ -33,12 +33,20 @@ def rig(tmp_path, domains):
     rigs = []
 
     def factory(scenario="no_load_sine", controller="pid_ff", *, lockstep=True, **kw):
-        r = Rig(scenario, controller, domains(), rt_priority=0 if lockstep else RT,
-                log_dir=tmp_path, lockstep=lockstep, **kw)
+        r = Rig(
+            scenario,
+            controller,
+            domains(),
+            rt_priority=0 if lockstep else RT,
+            log_dir=tmp_path,
+            lockstep=lockstep,
+            **kw,
+        )
         rigs.append(r)
         r.start()
         r.wait_ready()
         return r
+
     yield factory
     for r in rigs:
         codes = r.stop()
@@ -53,11 +61,12 @@ def _wait_diag(r: Rig, node: str, predicate, timeout_s: float = 10.0):
         if entry is not None and predicate(entry[2]):
             return entry
         time.sleep(0.01)
-    raise AssertionError(f"{node} diagnostics never satisfied the condition: "
-                         f"{r.monitor.diagnostics.get(node)}")
+    raise AssertionError(
+        f"{node} diagnostics never satisfied the condition: {r.monitor.diagnostics.get(node)}"
+    )
 
 
-CLIENT = textwrap.dedent('''
+CLIENT = textwrap.dedent("""
     import json, math, sys, time
     import rclpy
     from rclpy.node import Node
@@ -126,20 +135,24 @@ CLIENT = textwrap.dedent('''
     ex.shutdown()
     node.destroy_node()
     rclpy.try_shutdown()
-''')
+""")
 
 
 def _client(r: Rig, tmp_path, target: float) -> dict:
     script = tmp_path / "client.py"
     script.write_text(CLIENT)
-    proc = subprocess.run([sys.executable, str(script), str(r.domain_id), str(target)],
-                          capture_output=True, text=True, timeout=120, env=r.env)
+    proc = subprocess.run(
+        [sys.executable, str(script), str(r.domain_id), str(target)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=r.env,
+    )
     assert proc.returncode == 0, proc.stderr
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def _every_sample_in_order(stamps_ns: list[int], period_ns: int, *, repeats: bool = False
-                           ) -> bool:
+def _every_sample_in_order(stamps_ns: list[int], period_ns: int, *, repeats: bool = False) -> bool:
     """Consecutive stamps one period apart (`repeats`: a sample may also come twice, as a
     lockstep plant sends a sample again that was not answered in time)."""
     steps = {period_ns, 0} if repeats else {period_ns}
@@ -185,8 +198,9 @@ def test_a_live_controller_switch_is_bumpless_and_the_bag_names_both(rig):
     plant = r.procs["plant"]
     plant.send_signal(signal.SIGSTOP)
     try:
-        assert r.monitor.set_parameters(topics.CONTROLLER_NODE,
-                                        {"controller": "ntsmc_adrc"}) == [(True, "")]
+        assert r.monitor.set_parameters(topics.CONTROLLER_NODE, {"controller": "ntsmc_adrc"}) == [
+            (True, "")
+        ]
     finally:
         plant.send_signal(signal.SIGCONT)
     r.run_for(duration)

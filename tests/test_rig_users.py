@@ -42,7 +42,7 @@ def _descendants(pid: int) -> list[int]:
                 stat = Path(f"/proc/{entry}/stat").read_text()
             except OSError:
                 continue
-            ppid = int(stat[stat.rindex(")") + 2:].split()[1])
+            ppid = int(stat[stat.rindex(")") + 2 :].split()[1])
             children.setdefault(ppid, []).append(int(entry))
     found, todo = [], [pid]
     while todo:
@@ -66,13 +66,28 @@ def _alive(pids: list[int]) -> list[str]:
     return out
 
 
-def _start_and_wait_ready(tmp: Path, domain: int, duration: float = 60.0
-                          ) -> subprocess.Popen:
+def _start_and_wait_ready(tmp: Path, domain: int, duration: float = 60.0) -> subprocess.Popen:
     proc = subprocess.Popen(
-        [sys.executable, str(ROOT / "run_rig.py"), "--lockstep", "--controller", "pid_ff",
-         "--duration", str(duration), "--domain-id", str(domain), "--log-dir",
-         str(tmp / "logs"), "--bag-dir", str(tmp / "bags")],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp)
+        [
+            sys.executable,
+            str(ROOT / "run_rig.py"),
+            "--lockstep",
+            "--controller",
+            "pid_ff",
+            "--duration",
+            str(duration),
+            "--domain-id",
+            str(domain),
+            "--log-dir",
+            str(tmp / "logs"),
+            "--bag-dir",
+            str(tmp / "bags"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp,
+    )
     lines = []
     while line := proc.stderr.readline():
         lines.append(line)
@@ -137,7 +152,7 @@ def test_a_closed_terminal_stops_the_run_loudly_not_silently(tmp_path, domain_id
 
 # -- setpoints and rogue writers: an outside rclpy process beside a Rig ------------------
 
-SETPOINTS = textwrap.dedent('''
+SETPOINTS = textwrap.dedent("""
     import json, sys, time
     import rclpy
     from rclpy.node import Node
@@ -166,9 +181,9 @@ SETPOINTS = textwrap.dedent('''
     time.sleep(0.5)  # let the last ones arrive
     node.destroy_node()
     rclpy.try_shutdown()
-''')
+""")
 
-ROGUE = textwrap.dedent('''
+ROGUE = textwrap.dedent("""
     import sys, time
     import rclpy
     from rclpy.node import Node
@@ -192,20 +207,23 @@ ROGUE = textwrap.dedent('''
     while time.monotonic() < end:
         ex.spin_once(timeout_sec=0.05)
     print("answered", flush=True)
-''')
+""")
 
 
-def _client(r: Rig, tmp: Path, source: str, node_name: str, *args: str
-            ) -> subprocess.Popen:
+def _client(r: Rig, tmp: Path, source: str, node_name: str, *args: str) -> subprocess.Popen:
     """Start an outside client and the run once the rig has discovered it: a participant
     joining mid-run still disturbs the loop in about half the runs here (docs/benchmarks.md
     "Echo join", `bench/echo_join.py`) — that is measured there, not what these tests are
     about."""
     script = tmp / "client.py"
     script.write_text(source)
-    proc = subprocess.Popen([sys.executable, str(script), str(r.domain_id), *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=r.env)
+    proc = subprocess.Popen(
+        [sys.executable, str(script), str(r.domain_id), *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=r.env,
+    )
     deadline = time.monotonic() + 30.0
     while node_name not in r.monitor.node.get_node_names() and time.monotonic() < deadline:
         time.sleep(0.02)
@@ -225,16 +243,23 @@ DURATION_S = 8.0
 
 @pytest.fixture
 def rig(tmp_path, domain_id):
-    with Rig("no_load_sine", "pid_ff", domain_id, log_dir=tmp_path, duration_s=DURATION_S,
-             lockstep=True) as r:
+    with Rig(
+        "no_load_sine", "pid_ff", domain_id, log_dir=tmp_path, duration_s=DURATION_S, lockstep=True
+    ) as r:
         r.start()  # the run itself starts in `_client`, once the client is discovered
         yield r
 
 
 @pytest.fixture
 def realtime_rig(tmp_path, domain_id):
-    with Rig("no_load_sine", "pid_ff", domain_id, rt_priority=20, log_dir=tmp_path,
-             duration_s=DURATION_S) as r:
+    with Rig(
+        "no_load_sine",
+        "pid_ff",
+        domain_id,
+        rt_priority=20,
+        log_dir=tmp_path,
+        duration_s=DURATION_S,
+    ) as r:
         r.start()
         yield r
 
@@ -266,16 +291,19 @@ def _applied_command(r: Rig) -> np.ndarray:
     return _truth(r, "applied_command")
 
 
-def test_a_1_m_setpoint_is_rejected_with_one_line_and_the_cylinder_does_not_move(rig,
-                                                                                tmp_path):
+def test_a_1_m_setpoint_is_rejected_with_one_line_and_the_cylinder_does_not_move(rig, tmp_path):
     _finish(_client(rig, tmp_path, SETPOINTS, "outside_setpoints", "1", "[1.0]"))
     rig.run_for(DURATION_S)
     ctrl = _final(rig, topics.CONTROLLER_NODE)
     assert int(ctrl["rejected_setpoints_outside_limits"]) == 1, ctrl
     assert int(ctrl["accepted_setpoints"]) == 0, ctrl
     log = (tmp_path / "controller.log").read_text()
-    assert log.count("setpoint 1.0 m rejected (outside limits): the accepted window is "
-                     "[-0.005, 0.005] m") == 1, log
+    assert (
+        log.count(
+            "setpoint 1.0 m rejected (outside limits): the accepted window is [-0.005, 0.005] m"
+        )
+        == 1
+    ), log
     # the cylinder kept following the scenario's 1 mm sine: the run is the offline one
     assert _rig_metrics(rig) == _offline_metrics(rig)
 
@@ -285,20 +313,26 @@ def test_a_setpoint_flood_is_rate_limited_and_keeps_the_valve_in_band(realtime_r
     """On the wall clock: in lockstep the loop keeps the controller so busy that only a few
     dozen of the flood's messages reach it (measured: 39 of 20 000), no flood at all."""
     rig = realtime_rig
-    out = _finish(_client(rig, tmp_path, SETPOINTS, "outside_setpoints", "20000",
-                          "[0.2e-3, -0.2e-3]"))
+    out = _finish(
+        _client(rig, tmp_path, SETPOINTS, "outside_setpoints", "20000", "[0.2e-3, -0.2e-3]")
+    )
     flood = json.loads(out.strip().splitlines()[-1])
     rig.run_for(DURATION_S)
     plant, ctrl = _final(rig, topics.PLANT_NODE), _final(rig, topics.CONTROLLER_NODE)
-    print(f"flood: {flood}, {ctrl['accepted_setpoints']} accepted, "
-          f"{ctrl['rejected_setpoints_too_frequent']} rate-limited; stale commands "
-          f"{plant['stale_commands']}, missed samples {ctrl['missed_samples']}")
+    print(
+        f"flood: {flood}, {ctrl['accepted_setpoints']} accepted, "
+        f"{ctrl['rejected_setpoints_too_frequent']} rate-limited; stale commands "
+        f"{plant['stale_commands']}, missed samples {ctrl['missed_samples']}"
+    )
     assert flood["rate_hz"] > 2000  # a real flood
     seconds = 20000 / flood["rate_hz"] + 0.5
     assert 1 <= int(ctrl["accepted_setpoints"]) <= seconds * 20 + 2  # max_rate_hz 20
     received = int(ctrl["accepted_setpoints"]) + int(ctrl["rejected_setpoints"])
-    assert int(ctrl["rejected_setpoints_too_frequent"]) == received - int(
-        ctrl["accepted_setpoints"]) > 1000, ctrl
+    assert (
+        int(ctrl["rejected_setpoints_too_frequent"])
+        == received - int(ctrl["accepted_setpoints"])
+        > 1000
+    ), ctrl
     # (what the flood costs the loop, stale commands and missed samples, is measured, not
     # asserted: docs/guide/rig.md "Safety envelope")
     # each accepted change is ramped at max_speed_m_s (0.02 m/s): on every tick the valve
@@ -319,8 +353,10 @@ def _plant_diag_when(r: Rig, predicate, timeout_s: float = 20.0) -> dict[str, st
         if entry is not None and predicate(entry[2]):
             return entry[2]
         time.sleep(0.01)
-    raise AssertionError(f"plant diagnostics never met the condition: "
-                         f"{r.monitor.diagnostics.get(topics.PLANT_NODE)}")
+    raise AssertionError(
+        f"plant diagnostics never met the condition: "
+        f"{r.monitor.diagnostics.get(topics.PLANT_NODE)}"
+    )
 
 
 def test_a_rogue_valve_publisher_changes_nothing_and_is_reported(rig, tmp_path):

@@ -36,12 +36,20 @@ def test_a_sample_no_message_carries_counts_as_lost_and_a_repeat_as_a_duplicate(
     raw = [_message(k, (0.0,), "", names=("x",)) for k in (0, 1, 2, 4, 4)]
     data = decode_joint_states(raw)
     assert sample_loss(len(data), len(np.unique(data.stamps_ns)), published=5) == {
-        "received": 5, "published": 5, "lost": 1, "duplicates": 1}
+        "received": 5,
+        "published": 5,
+        "lost": 1,
+        "duplicates": 1,
+    }
 
 
 def test_without_the_publishers_count_the_span_of_the_stamps_shows_a_gap():
     assert sample_loss(3, 3, None, span=13 - 10 + 1) == {
-        "received": 3, "published": 4, "lost": 1, "duplicates": 0}
+        "received": 3,
+        "published": 4,
+        "lost": 1,
+        "duplicates": 0,
+    }
 
 
 def test_stamps_count_from_the_origin_and_earlier_ones_are_dropped():
@@ -56,8 +64,11 @@ def test_stamps_count_from_the_origin_and_earlier_ones_are_dropped():
 def test_messages_of_other_lengths_keep_the_first_ones_width():
     # a valve command with a packet beside another writer's bare command: the values the
     # first message has, nan where a message has fewer, the rest dropped
-    raw = [_message(0, (1.0, 2.0), "0"), _message(1, (3.0,), "1"),
-           _message(2, (4.0, 5.0, 6.0), "2")]
+    raw = [
+        _message(0, (1.0, 2.0), "0"),
+        _message(1, (3.0,), "1"),
+        _message(2, (4.0, 5.0, 6.0), "2"),
+    ]
     values = decode_joint_states(raw).values
     np.testing.assert_array_equal(values, [[1.0, 2.0], [3.0, np.nan], [4.0, 5.0]])
     assert decode_joint_states(raw, width=1).values.tolist() == [[1.0], [3.0], [4.0]]
@@ -90,8 +101,14 @@ def test_plant_info_reads_back_and_anything_else_is_a_value_error():
     from rollservo_msgs_util.bag.series import parse_plant_info, plant_info
 
     assert parse_plant_info(plant_info(1_797_472_651_000_000_000, 1e-3)) == (
-        1_797_472_651_000_000_000, 1e-3)
-    for text in ("", "[]", '{"stamp_origin_ns": 1}', '{"stamp_origin_ns": "x", '
-                 '"control_period_s": 0.001}'):
+        1_797_472_651_000_000_000,
+        1e-3,
+    )
+    for text in (
+        "",
+        "[]",
+        '{"stamp_origin_ns": 1}',
+        '{"stamp_origin_ns": "x", "control_period_s": 0.001}',
+    ):
         with pytest.raises(ValueError, match="not a plant info"):
             parse_plant_info(text)

@@ -66,8 +66,10 @@ def test_plant_end_stops_narrow_the_window():
 
 def test_an_inverted_window_in_a_config_names_the_key_and_the_file(tmp_path):
     bad = tmp_path / "bad.yaml"
-    bad.write_text("/**:\n  ros__parameters:\n    controllers:\n      setpoint:\n"
-                   "        min_position_m: 0.01\n        max_position_m: -0.01\n")
+    bad.write_text(
+        "/**:\n  ros__parameters:\n    controllers:\n      setpoint:\n"
+        "        min_position_m: 0.01\n        max_position_m: -0.01\n"
+    )
     with pytest.raises(ParameterError) as err:
         load_scenario("no_load_sine", controllers_file=bad)
     assert "controllers.setpoint.min_position_m" in str(err.value), err.value

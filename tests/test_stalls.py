@@ -16,18 +16,22 @@ from rollservo_sim.stalls import STALLS, Stall, stall_cell
 
 
 @pytest.mark.parametrize("controller", ["ntsmc_adrc", "ntsmc", "pid_ff", "ladrc"])
-@pytest.mark.parametrize("scenario", ["no_load_sine", "load_noise", "roll_eccentricity",
-                                      "strip_entry"])
-def test_a_freeze_or_a_latency_burst_recovers_without_saturation_or_overshoot(scenario,
-                                                                              controller):
+@pytest.mark.parametrize(
+    "scenario", ["no_load_sine", "load_noise", "roll_eccentricity", "strip_entry"]
+)
+def test_a_freeze_or_a_latency_burst_recovers_without_saturation_or_overshoot(
+    scenario, controller
+):
     s = load_scenario(scenario)
     for stall in STALLS:
         cell = stall_cell(s, controller, stall)
         assert cell.recovers, cell
 
 
-@pytest.mark.parametrize("controller, bound_m", [
-    ("ntsmc_adrc", 0.01e-6), ("pid_ff", 0.1e-6), ("ladrc", 0.01e-6), ("ntsmc", 0.35e-6)])
+@pytest.mark.parametrize(
+    "controller, bound_m",
+    [("ntsmc_adrc", 0.01e-6), ("pid_ff", 0.1e-6), ("ladrc", 0.01e-6), ("ntsmc", 0.35e-6)],
+)
 def test_a_freeze_the_packet_covers_costs_next_to_nothing(controller, bound_m):
     """1 and 10 ms: the plant plays the controller's own plan, and the controller answers on
     without re-engaging. Measured added error: ntsmc_adrc and ladrc 0.000 um, pid_ff
@@ -70,7 +74,7 @@ def test_answering_the_whole_backlog_instead_saturates_the_valve(monkeypatch):
             backlog = []
             plant.deliver(k, loop.answer(k, y, truth[COMMAND_ROW]))
         applied.append(float(plant.advance()[0]))
-    assert max(map(abs, applied[start + periods:])) == 1.0
+    assert max(map(abs, applied[start + periods :])) == 1.0
     caught_up = stall_cell(s, "ntsmc_adrc", Stall(periods * 1e-3))
     assert caught_up.max_command_recovery < 0.5
 
@@ -140,10 +144,12 @@ def test_a_packet_restores_every_controller_as_it_was():
             assert np.array_equal(loop.answer(k, y * 50, 0.01), twin.answer(k, y * 50, 0.01))
 
 
-@pytest.mark.parametrize("held, horizon, engages", [(0, 0, False), (1, 0, True),
-                                                    (10, 10, False), (11, 10, True)])
-def test_the_catch_up_re_engages_only_after_a_freeze_longer_than_the_packet(held, horizon,
-                                                                           engages):
+@pytest.mark.parametrize(
+    "held, horizon, engages", [(0, 0, False), (1, 0, True), (10, 10, False), (11, 10, True)]
+)
+def test_the_catch_up_re_engages_only_after_a_freeze_longer_than_the_packet(
+    held, horizon, engages
+):
     # the one rule of `ControllerLoop.catch_up` and the compiled loop's `_catch_up`
     assert reengages(held, horizon) is engages
 
@@ -153,8 +159,12 @@ def test_a_freeze_fault_holds_the_samples_and_the_catch_up_answers_the_newest_on
     s = dataclasses.replace(s, timing=Stall(0.02).timing(s.timing))
     plant, loop = PlantLoop(s), ControllerLoop(s, "ntsmc_adrc")
     start = 3000
-    assert [plant.expects_answer(k) for k in (start - 1, start, start + 19, start + 20)] \
-        == [True, False, False, True]
+    assert [plant.expects_answer(k) for k in (start - 1, start, start + 19, start + 20)] == [
+        True,
+        False,
+        False,
+        True,
+    ]
     observed = []
     for k in range(start, start + 20):
         assert loop.answer(k, 0.0, 0.0, observed=lambda j, aim: observed.append(j)) is None

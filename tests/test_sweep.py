@@ -14,15 +14,27 @@ import pytest
 
 from rollservo_core.errors import ParameterError
 from rollservo_sim.scenario import load_scenario
-from rollservo_sim.sweep import (DEFAULT_UNCERTAINTY, Uncertainty,
-                                 draw_factors, percentiles, perturbed_plants,
-                                 rank_correlations, run_sweep, stability)
+from rollservo_sim.sweep import (
+    DEFAULT_UNCERTAINTY,
+    Uncertainty,
+    draw_factors,
+    percentiles,
+    perturbed_plants,
+    rank_correlations,
+    run_sweep,
+    stability,
+)
 from rollservo_core.timeseries import TimeSeries
 from rollservo_plant.params import PlantParams
 
 ROOT = Path(__file__).resolve().parents[1]
-SUMMARY_KEYS = {"draws", "stable_fraction", "max_abs_error_after_settle_m_p50",
-                "max_abs_error_after_settle_m_p95", "max_abs_error_after_settle_m_max"}
+SUMMARY_KEYS = {
+    "draws",
+    "stable_fraction",
+    "max_abs_error_after_settle_m_p50",
+    "max_abs_error_after_settle_m_p95",
+    "max_abs_error_after_settle_m_max",
+}
 
 
 def _fake_simulate(scenario, controller, *, duration_s=None, plants=None):
@@ -32,10 +44,13 @@ def _fake_simulate(scenario, controller, *, duration_s=None, plants=None):
     out = []
     for p in plants:
         amp = 1e-3 if p.mass_kg > 1.1 * nominal else 1e-6
-        out.append(TimeSeries(t, {"x_d": np.zeros_like(t), "x": amp * np.sin(10.0 * t),
-                                  "u": np.zeros_like(t)},
-                              {"settle_time_s": 2.0, "control_period_s": 1e-3,
-                               "amplitude_m": 1e-3}))
+        out.append(
+            TimeSeries(
+                t,
+                {"x_d": np.zeros_like(t), "x": amp * np.sin(10.0 * t), "u": np.zeros_like(t)},
+                {"settle_time_s": 2.0, "control_period_s": 1e-3, "amplitude_m": 1e-3},
+            )
+        )
     return out
 
 
@@ -69,14 +84,17 @@ def test_valve_gain_scales_the_discharge_coefficient_only():
     assert plant.mass_kg == nominal.mass_kg
 
 
-@pytest.mark.parametrize("err, finite, stable", [
-    (1e-6, True, True),
-    (0.5e-3, True, True),        # exactly at the bound (50 % of 1 mm)
-    (0.51e-3, True, False),
-    (1e-6, False, False),        # a non-finite sample anywhere
-    (math.inf, True, False),
-    (math.nan, True, False),
-])
+@pytest.mark.parametrize(
+    "err, finite, stable",
+    [
+        (1e-6, True, True),
+        (0.5e-3, True, True),  # exactly at the bound (50 % of 1 mm)
+        (0.51e-3, True, False),
+        (1e-6, False, False),  # a non-finite sample anywhere
+        (math.inf, True, False),
+        (math.nan, True, False),
+    ],
+)
 def test_stability_is_finite_and_error_within_half_the_amplitude(err, finite, stable):
     got = stability(np.array([err]), np.array([finite]), 1e-3, 0.5)
     assert bool(got[0]) is stable
@@ -84,8 +102,7 @@ def test_stability_is_finite_and_error_within_half_the_amplitude(err, finite, st
 
 def test_summary_has_the_required_keys_and_the_stable_fraction_of_the_synthetic_case():
     scenario = load_scenario("no_load_sine")
-    result = run_sweep(scenario, ["pid_ff"], draws=40, seed=5, chunk=7,
-                       simulate_fn=_fake_simulate)
+    result = run_sweep(scenario, ["pid_ff"], draws=40, seed=5, chunk=7, simulate_fn=_fake_simulate)
     summary = result.summary()
     mass = draw_factors(40, 5)[:, 0]
     assert SUMMARY_KEYS <= set(summary) and SUMMARY_KEYS <= set(summary["controllers"]["pid_ff"])
@@ -100,12 +117,15 @@ def test_bad_draw_counts_are_rejected(draws):
         draw_factors(draws, 0)
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(field="mass", distribution="uniform", low=0.7, high=1.3), "field"),
-    (dict(field="mass_kg", distribution="normal", low=0.7, high=1.3), "distribution"),
-    (dict(field="mass_kg", distribution="uniform", low=0.0, high=1.3), "low"),
-    (dict(field="mass_kg", distribution="log_uniform", low=2.0, high=1.0), "low"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(field="mass", distribution="uniform", low=0.7, high=1.3), "field"),
+        (dict(field="mass_kg", distribution="normal", low=0.7, high=1.3), "distribution"),
+        (dict(field="mass_kg", distribution="uniform", low=0.0, high=1.3), "low"),
+        (dict(field="mass_kg", distribution="log_uniform", low=2.0, high=1.0), "low"),
+    ],
+)
 def test_bad_uncertainty_definitions_are_rejected(kwargs, match):
     with pytest.raises(ParameterError, match=match):
         Uncertainty("x", **kwargs)
@@ -114,18 +134,35 @@ def test_bad_uncertainty_definitions_are_rejected(kwargs, match):
 def test_a_sweep_draws_its_progress_on_the_stream_it_is_given_and_ends_the_line():
     stream = io.StringIO()
     scenario = load_scenario("no_load_sine")
-    run_sweep(scenario, ["pid_ff"], draws=4, chunk=2, workers=1, duration_s=0.05,
-              progress=stream)
+    run_sweep(scenario, ["pid_ff"], draws=4, chunk=2, workers=1, duration_s=0.05, progress=stream)
     text = stream.getvalue()
     assert "2/4" in text and "4/4" in text and "pid_ff" in text and text.endswith("\n")
 
 
 def test_run_rig_sweep_writes_the_summary_and_one_png_per_controller(tmp_path):
     out = tmp_path / "sweep.json"
-    proc = subprocess.run([sys.executable, str(ROOT / "run_rig.py"), "--offline", "--sweep",
-                           "4", "--scenario", "no_load_sine", "--controller", "pid_ff",
-                           "--duration", "2.2", "--metrics-json", str(out), "--plots",
-                           str(tmp_path)], capture_output=True, text=True, timeout=180)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "run_rig.py"),
+            "--offline",
+            "--sweep",
+            "4",
+            "--scenario",
+            "no_load_sine",
+            "--controller",
+            "pid_ff",
+            "--duration",
+            "2.2",
+            "--metrics-json",
+            str(out),
+            "--plots",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(out.read_text())
     assert SUMMARY_KEYS <= set(summary) and summary["draws"] == 4

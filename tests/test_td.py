@@ -6,12 +6,12 @@ from rollservo_controller.td import TdParams, ThirdOrderTD, fhan
 # r = 1, h = 0.1 -> d = 0.1, d0 = 0.01; values computed by hand from eq. 8
 FHAN_CASES = [
     # (x1 - v, x2, expected)   branch
-    (1.0, 0.0, -1.0),          # |y| > d0, |a| > d: a0 = sqrt(0.01 + 8) -> a = 1.365 -> -r
-    (-1.0, 0.0, 1.0),          # same with y < 0: needs sign(y) in a = x2 + (a0 - d)/2 sign(y)
+    (1.0, 0.0, -1.0),  # |y| > d0, |a| > d: a0 = sqrt(0.01 + 8) -> a = 1.365 -> -r
+    (-1.0, 0.0, 1.0),  # same with y < 0: needs sign(y) in a = x2 + (a0 - d)/2 sign(y)
     (0.02, -0.05, -0.802776),  # |y| > d0, |a| <= d: y = 0.015, a = -0.05 + 0.130278
-    (-0.02, 0.05, 0.802776),   # mirror image
-    (0.005, 0.0, -0.5),        # |y| <= d0: a = y / h = 0.05 -> -r a / d
-    (0.015, -0.1, 0.5),        # |y| <= d0: y = 0.005, a = -0.1 + 0.05
+    (-0.02, 0.05, 0.802776),  # mirror image
+    (0.005, 0.0, -0.5),  # |y| <= d0: a = y / h = 0.05 -> -r a / d
+    (0.015, -0.1, 0.5),  # |y| <= d0: y = 0.005, a = -0.1 + 0.05
 ]
 
 
@@ -47,8 +47,9 @@ def test_printed_third_order_td_diverges_on_sin_t():
 
 
 def test_cascade_td_tracks_value_and_two_derivatives_of_a_sine():
-    worst, _ = _run_sine("cascade", 1e-3, 8.0, speed_m_s2=1.0, speed2_m_s3=100.0,
-                         filter_factor_s=1e-3)
+    worst, _ = _run_sine(
+        "cascade", 1e-3, 8.0, speed_m_s2=1.0, speed2_m_s3=100.0, filter_factor_s=1e-3
+    )
     assert worst[0] < 0.005 and worst[1] < 0.005 and worst[2] < 0.01
 
 

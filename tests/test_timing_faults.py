@@ -15,8 +15,9 @@ from rollservo_sim.metrics import compute_metrics
 from rollservo_sim.scenario import load_scenario
 from rollservo_sim.simulator import simulate
 
-FAULTS = TimingFaultParams(late_command_fraction=0.05, late_command_max_periods=1,
-                           missed_sample_fraction=0.01)
+FAULTS = TimingFaultParams(
+    late_command_fraction=0.05, late_command_max_periods=1, missed_sample_fraction=0.01
+)
 
 
 def _with(scenario: str, faults: TimingFaultParams):
@@ -56,8 +57,10 @@ class _Faults:
 
 
 def test_a_late_command_is_replaced_by_the_newest_earlier_one_that_arrived():
-    s = dataclasses.replace(load_scenario("no_load_sine"), run=dataclasses.replace(
-        load_scenario("no_load_sine").run, command_delay_periods=0))
+    s = dataclasses.replace(
+        load_scenario("no_load_sine"),
+        run=dataclasses.replace(load_scenario("no_load_sine").run, command_delay_periods=0),
+    )
     plant = PlantLoop(s)
     plant.faults = _Faults(late=[0, 0, 1, 0, 2, 0, 0, 0], missed=[0, 0, 0, 0, 0, 1, 0, 0])
     applied = []
@@ -77,8 +80,9 @@ def _run(scenario: str = "no_load_sine", **run):
 
 def _fit(periods: int, scenario: str = "no_load_sine"):
     s = load_scenario(scenario)
-    return dataclasses.replace(s, run=dataclasses.replace(
-        s.run, stale_command_fit_periods=periods))
+    return dataclasses.replace(
+        s, run=dataclasses.replace(s.run, stale_command_fit_periods=periods)
+    )
 
 
 def _applied_over_a_stall(fit: int, answers, stalled_from: int, periods: int):
@@ -149,8 +153,7 @@ def test_the_packets_bridge_a_stall_that_the_bare_hold_pays_for(monkeypatch):
     monkeypatch.setattr(TimingFaults, "schedule", stalls)
     packets = _error(load_scenario("no_load_sine"), "ntsmc_adrc")
     held = _error(_run(command_packet_periods=0), "ntsmc_adrc")
-    fitted = _error(_run(command_packet_periods=0, stale_command_fit_periods=40),
-                    "ntsmc_adrc")
+    fitted = _error(_run(command_packet_periods=0, stale_command_fit_periods=40), "ntsmc_adrc")
     assert packets <= 1.01 * nominal, (packets, nominal)  # measured: equal to 1e-10
     assert fitted <= 1.3 * nominal, (fitted, nominal)
     assert held > 3 * nominal, (held, nominal)  # measured 37 nm against 5.8 nm
@@ -162,9 +165,17 @@ def test_reporting_the_command_that_was_assumed_changes_nothing():
     from rollservo_controller.controllers import make_controller
 
     s = load_scenario("load_noise")
-    told, not_told = (make_controller("ntsmc_adrc", s.controllers, 1e-3, plant=s.plant,
-                                      loop_delay_samples=s.loop_delay_samples,
-                                      command_delay_periods=1) for _ in range(2))
+    told, not_told = (
+        make_controller(
+            "ntsmc_adrc",
+            s.controllers,
+            1e-3,
+            plant=s.plant,
+            loop_delay_samples=s.loop_delay_samples,
+            command_delay_periods=1,
+        )
+        for _ in range(2)
+    )
     rng = np.random.default_rng(1)
     u_told, u_not = [], []
     for k in range(300):
@@ -180,8 +191,10 @@ def _error(scenario, controller: str) -> float:
     return compute_metrics(simulate(scenario, controller)[0])["max_abs_error_after_settle_m"]
 
 
-@pytest.mark.parametrize("controller, allowance_m", [
-    ("ntsmc_adrc", 5e-9), ("ntsmc", 0.4e-6), ("pid_ff", 5e-9), ("ladrc", 5e-9)])
+@pytest.mark.parametrize(
+    "controller, allowance_m",
+    [("ntsmc_adrc", 5e-9), ("ntsmc", 0.4e-6), ("pid_ff", 5e-9), ("ladrc", 5e-9)],
+)
 def test_controllers_predict_across_missed_samples(controller, allowance_m):
     # 1 % of samples never reach the controller; dropping them instead of predicting cost
     # pid_ff 16x, ladrc 295x and ntsmc_adrc 250x its max error here (ladrc's is 3 nm,
@@ -189,8 +202,9 @@ def test_controllers_predict_across_missed_samples(controller, allowance_m):
     # 1e-9 m/s^2) answers each coast with a kick: 0.33 um with the prediction (0.84 um
     # dropping), against 0.056 um without faults
     nominal = _error(load_scenario("no_load_sine"), controller)
-    missed = _error(_with("no_load_sine", TimingFaultParams(missed_sample_fraction=0.01)),
-                    controller)
+    missed = _error(
+        _with("no_load_sine", TimingFaultParams(missed_sample_fraction=0.01)), controller
+    )
     assert missed <= 1.3 * nominal + allowance_m, (missed, nominal)
 
 

@@ -28,19 +28,22 @@ def _wait(predicate, timeout_s: float = 10.0) -> bool:
 
 
 def test_a_publisher_matched_to_the_recorder_alone_does_not_reach_the_controller(domain_id):
-    made = [_participant(domain_id, name) for name in
-            ("outside_client", "rollservo_bag_recorder", topics.CONTROLLER_NODE)]
+    made = [
+        _participant(domain_id, name)
+        for name in ("outside_client", "rollservo_bag_recorder", topics.CONTROLLER_NODE)
+    ]
     (_, client), (_, recorder), (_, controller) = made
     try:
         pub = client.create_publisher(Float64, topics.SETPOINT, topics.SETPOINT_QOS)
-        recorder.create_subscription(Float64, topics.SETPOINT, lambda _: None,
-                                     topics.SETPOINT_QOS)
+        recorder.create_subscription(Float64, topics.SETPOINT, lambda _: None, topics.SETPOINT_QOS)
         assert _wait(lambda: pub.get_subscription_count() == 1)
         assert not topics.reaches_node(client, pub, topics.SETPOINT, topics.CONTROLLER_NODE)
-        controller.create_subscription(Float64, topics.SETPOINT, lambda _: None,
-                                       topics.SETPOINT_QOS)
-        assert _wait(lambda: topics.reaches_node(client, pub, topics.SETPOINT,
-                                                 topics.CONTROLLER_NODE))
+        controller.create_subscription(
+            Float64, topics.SETPOINT, lambda _: None, topics.SETPOINT_QOS
+        )
+        assert _wait(
+            lambda: topics.reaches_node(client, pub, topics.SETPOINT, topics.CONTROLLER_NODE)
+        )
         assert pub.get_subscription_count() == 2
     finally:
         for context, node in made:

@@ -18,8 +18,9 @@ SLOW = "bandwidth_rad_s: 30.0"
 @pytest.fixture
 def config(tmp_path):
     path = tmp_path / "controllers.yaml"
-    head, pid_ff = (CONFIG_DIR / "controllers.yaml").read_text(encoding="utf-8").split(
-        "pid_ff:", 1)
+    head, pid_ff = (
+        (CONFIG_DIR / "controllers.yaml").read_text(encoding="utf-8").split("pid_ff:", 1)
+    )
     configured = pid_ff.split("\n", 2)[1].strip()
     assert configured.startswith("bandwidth_rad_s:")
     path.write_text(head + "pid_ff:" + pid_ff.replace(configured, SLOW, 1), encoding="utf-8")
@@ -27,8 +28,19 @@ def config(tmp_path):
 
 
 def _tune(config, *extra):
-    return main(["--controller", "pid_ff", "--max-evals", "4", "--n-init", "2",
-                 "--config", str(config), *extra])
+    return main(
+        [
+            "--controller",
+            "pid_ff",
+            "--max-evals",
+            "4",
+            "--n-init",
+            "2",
+            "--config",
+            str(config),
+            *extra,
+        ]
+    )
 
 
 def test_an_unknown_controller_is_refused(capsys, config):
@@ -38,8 +50,9 @@ def test_an_unknown_controller_is_refused(capsys, config):
 
 def test_an_invalid_params_file_is_an_error_not_a_traceback(capsys, tmp_path, config):
     bad = tmp_path / "bad.yaml"
-    bad.write_text(config.read_text(encoding="utf-8").replace(SLOW, "bandwidth_rad_s: -1.0"),
-                   encoding="utf-8")
+    bad.write_text(
+        config.read_text(encoding="utf-8").replace(SLOW, "bandwidth_rad_s: -1.0"), encoding="utf-8"
+    )
     assert _tune(bad) == 2
     assert capsys.readouterr().err.startswith("error: controllers.pid_ff.bandwidth_rad_s")
 
@@ -65,10 +78,13 @@ def test_a_dry_run_writes_nothing_and_evaluates_what_it_would_write(capsys, tmp_
     assert entry["configured"] == {"pid_ff.bandwidth_rad_s": 30.0}
     assert entry["tuned_cost"] < entry["configured_cost"]
     assert sorted(entry["evaluation"]) == sorted(
-        ["no_load_sine", "no_load_step", "load_noise", "roll_eccentricity", "strip_entry"])
+        ["no_load_sine", "no_load_step", "load_noise", "roll_eccentricity", "strip_entry"]
+    )
     before_after = entry["evaluation"]["no_load_sine"]
-    assert (before_after["after"]["max_abs_error_after_settle_m"]
-            < before_after["before"]["max_abs_error_after_settle_m"])
+    assert (
+        before_after["after"]["max_abs_error_after_settle_m"]
+        < before_after["before"]["max_abs_error_after_settle_m"]
+    )
 
 
 def test_an_improvement_is_written_into_the_params_file(capsys, config):

@@ -13,8 +13,15 @@ from rollservo_core.config import read_params_file
 from rollservo_core.errors import ParameterError
 from rollservo_sim.scenario import load_scenario
 from rollservo_core.timeseries import TimeSeries
-from rollservo_sim.tuning import (TUNABLE, Evaluation, Objective, TunableParameter,
-                                  minimise, tune, update_params_text)
+from rollservo_sim.tuning import (
+    TUNABLE,
+    Evaluation,
+    Objective,
+    TunableParameter,
+    minimise,
+    tune,
+    update_params_text,
+)
 
 
 def _quadratic(optimum: float):
@@ -23,6 +30,7 @@ def _quadratic(optimum: float):
     def evaluate(x: np.ndarray) -> Evaluation:
         calls.append(float(x[0]))
         return Evaluation({"u": float(x[0])}, (float(x[0]) - optimum) ** 2, True)
+
     return evaluate, calls
 
 
@@ -35,9 +43,11 @@ def test_search_finds_the_minimum_of_a_one_dimensional_function():
 
 def test_search_never_prefers_an_infeasible_point():
     """Cost falls towards u = 1, but only u <= 0.3 is feasible: the best is at the edge."""
+
     def evaluate(x: np.ndarray) -> Evaluation:
         u = float(x[0])
         return Evaluation({"u": u}, 1.0 - u, u <= 0.3)
+
     best = minimise(evaluate, 1, seed=0, n_init=5, max_evaluations=30).best
     assert best.feasible and 0.25 <= best.values["u"] <= 0.3
 
@@ -64,12 +74,15 @@ def test_bad_parameter_bounds_are_rejected(low, high):
         TunableParameter("pid_ff", "bandwidth_rad_s", low, high)
 
 
-@pytest.mark.parametrize("err, tv, feasible, expected", [
-    (0.01, 10.0, True, 0.011),
-    (0.01, 10.0, False, 10.01),
-    (math.inf, 1.0, False, math.inf),
-    (0.01, math.nan, True, math.inf),
-])
+@pytest.mark.parametrize(
+    "err, tv, feasible, expected",
+    [
+        (0.01, 10.0, True, 0.011),
+        (0.01, 10.0, False, 10.01),
+        (math.inf, 1.0, False, math.inf),
+        (0.01, math.nan, True, math.inf),
+    ],
+)
 def test_objective_adds_the_weighted_tv_and_penalises_infeasible(err, tv, feasible, expected):
     assert Objective(tv_weight_s=1e-4).cost(err, tv, feasible) == pytest.approx(expected)
 
@@ -92,18 +105,22 @@ def test_every_controller_has_tunable_gains_that_exist_in_the_config():
 
 def test_tune_finds_the_gain_that_minimises_a_synthetic_error():
     """Fake plant: max error = (1 + ln(bw / 150)^2) um; the search must land near 150."""
+
     def fake_simulate(scenario, controller, *, duration_s=None, plants=None):
         bw = scenario.controllers.pid_ff.bandwidth_rad_s
         t = np.arange(0.0, 2.0, 1e-3)
         e = 1e-6 * (1.0 + math.log(bw / 150.0) ** 2) * np.sin(20.0 * t)
-        return [TimeSeries(t, {"x_d": np.zeros_like(t), "x": e, "u": np.zeros_like(t)})
-                for _ in plants]
+        return [
+            TimeSeries(t, {"x_d": np.zeros_like(t), "x": e, "u": np.zeros_like(t)}) for _ in plants
+        ]
 
-    scenario = dataclasses.replace(load_scenario("no_load_sine"),
-                                   run=dataclasses.replace(load_scenario("no_load_sine").run,
-                                                           settle_time_s=0.5))
-    result = tune("pid_ff", [scenario], seed=0, n_init=4, max_evaluations=25,
-                  simulate_fn=fake_simulate)
+    scenario = dataclasses.replace(
+        load_scenario("no_load_sine"),
+        run=dataclasses.replace(load_scenario("no_load_sine").run, settle_time_s=0.5),
+    )
+    result = tune(
+        "pid_ff", [scenario], seed=0, n_init=4, max_evaluations=25, simulate_fn=fake_simulate
+    )
     assert result.improved
     assert result.tuned_values["pid_ff.bandwidth_rad_s"] == pytest.approx(150.0, rel=0.1)
 
@@ -120,8 +137,9 @@ TEXT = """/**:
 
 
 def test_writing_tuned_values_keeps_comments_and_adds_missing_keys(tmp_path):
-    new = update_params_text(TEXT, {"pid_ff.bandwidth_rad_s": 123.456,
-                                    "ladrc.bandwidth_rad_s": 80.0})
+    new = update_params_text(
+        TEXT, {"pid_ff.bandwidth_rad_s": 123.456, "ladrc.bandwidth_rad_s": 80.0}
+    )
     assert "        bandwidth_rad_s: 123.5  # loop crossover\n" in new
     assert "# industrial baseline" in new and "feedforward: true" in new
     path = tmp_path / "c.yaml"

@@ -27,8 +27,9 @@ FAULTS = (0.05, 0.5, 5.0)
 def _why_not() -> str | None:
     if os.geteuid() != 0:
         return "needs root to create network namespaces (ip netns add)"
-    probe = subprocess.run(["ip", "netns", "add", f"rsprobe{os.getpid()}"],
-                           capture_output=True, text=True)
+    probe = subprocess.run(
+        ["ip", "netns", "add", f"rsprobe{os.getpid()}"], capture_output=True, text=True
+    )
     if probe.returncode != 0:
         return f"cannot create network namespaces here: {probe.stderr.strip()}"
     subprocess.run(["ip", "netns", "delete", f"rsprobe{os.getpid()}"], capture_output=True)
@@ -38,9 +39,25 @@ def _why_not() -> str | None:
 def _bench(out: Path) -> dict:
     with reserve_domain() as domain:
         proc = subprocess.run(
-            [sys.executable, str(BENCH), "--no-shm", "--duration", "6", "--gap", "3",
-             "--faults", *map(str, FAULTS), "--domain-id", str(domain), "--json", str(out)],
-            capture_output=True, text=True, timeout=600)
+            [
+                sys.executable,
+                str(BENCH),
+                "--no-shm",
+                "--duration",
+                "6",
+                "--gap",
+                "3",
+                "--faults",
+                *map(str, FAULTS),
+                "--domain-id",
+                str(domain),
+                "--json",
+                str(out),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
     print(proc.stdout)
     assert proc.returncode == 0, proc.stderr[-3000:]
     names = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
@@ -76,8 +93,10 @@ def test_the_loop_runs_over_the_link_as_well_as_on_one_host(measured):
     # plant's periods in band are its timer's, which the host's load moves: 70.7-92.6 % on
     # one host and 73.9-89.2 % over the link in 6 s runs at 29-96 ms/s of steal (CI failed
     # once on 81.8 against 90.5 %): printed by the bench, no evidence about the link
-    assert two["round_trip_us"]["p50"] <= 1.5 * one["round_trip_us"]["p50"], \
-        (two["round_trip_us"], one["round_trip_us"])
+    assert two["round_trip_us"]["p50"] <= 1.5 * one["round_trip_us"]["p50"], (
+        two["round_trip_us"],
+        one["round_trip_us"],
+    )
     # the link does not cost tracking: max |e| 0.006 um over the link and on one host (2 runs)
     e_one = one["max_abs_error_outside_stalls_um"]
     e_two = two["max_abs_error_outside_stalls_um"]
@@ -86,8 +105,7 @@ def test_the_loop_runs_over_the_link_as_well_as_on_one_host(measured):
 
 @pytest.mark.realtime
 @pytest.mark.parametrize("index", range(len(FAULTS)))
-def test_a_downed_link_passes_nothing_puts_the_plant_in_fail_safe_and_recovers(measured,
-                                                                               index):
+def test_a_downed_link_passes_nothing_puts_the_plant_in_fail_safe_and_recovers(measured, index):
     run = measured["link_faults"]
     fault = run["faults"][index]
     assert fault["length_s"] == FAULTS[index]
@@ -95,8 +113,9 @@ def test_a_downed_link_passes_nothing_puts_the_plant_in_fail_safe_and_recovers(m
     assert fault["fail_safe"], fault
     timeout_ms = 20.0  # the plant's command_timeout_s
     assert timeout_ms <= fault["fail_safe_latency_ms"] <= timeout_ms + 20.0, fault
-    assert math.isfinite(fault["recovered_after_s"]) and fault["recovered_after_s"] < 0.5, \
-        fault  # no restart; the link's ARP retry is 50 ms (bench/two_hosts.py)
+    assert math.isfinite(fault["recovered_after_s"]) and fault["recovered_after_s"] < 0.5, (
+        fault
+    )  # no restart; the link's ARP retry is 50 ms (bench/two_hosts.py)
     # tracking is back 0.5 s after the fail-safe clears: measured 0.006-0.010 um after
     # outages of 0.05-5 s (2 runs), 0.006 um on one host without any
     one = measured["one_host_udp"]["max_abs_error_outside_stalls_um"]

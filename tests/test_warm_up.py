@@ -19,7 +19,7 @@ import pytest
 
 from rollservo_sim.scenario import list_scenarios
 
-SCRIPT = textwrap.dedent('''
+SCRIPT = textwrap.dedent("""
     import json, sys
     from rollservo_controller.controllers import CONTROLLERS
     from rollservo_sim.loop import ControllerLoop, KernelFirstCalls, PlantLoop
@@ -54,13 +54,17 @@ SCRIPT = textwrap.dedent('''
             plant.advance(de_energised=200 <= k < 230)  # the fail-safe
     after = watch.signatures()
     print(json.dumps({name: [before[name], after[name]] for name in watch.since()}))
-''')
+""")
 
 
 def _first_calls(scenario: str, warm: bool) -> dict[str, list[int]]:
     """Kernels a run called with a signature not seen before: name -> [before, after]."""
-    proc = subprocess.run([sys.executable, "-c", SCRIPT, scenario, "warm" if warm else "cold"],
-                          capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-c", SCRIPT, scenario, "warm" if warm else "cold"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
@@ -88,6 +92,7 @@ def test_a_node_names_a_kernel_first_called_after_ready_and_logs_it_once():
     import numpy as np
     from rollservo_controller.reference import reference_at
     from rollservo_msgs_util.nodes.first_calls import FirstCallReport
+
     args = (np.int16(0), *np.zeros(5, dtype=np.float32))  # a signature no run uses
     assert tuple(map(numba.typeof, args)) not in reference_at.signatures
     logger = _Logger()

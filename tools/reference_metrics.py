@@ -43,8 +43,11 @@ def changes(old: Reference, new: Reference) -> list[str]:
         for key in sorted(old[case].keys() | new[case].keys()):
             a, b = old[case].get(key, ABSENT), new[case].get(key, ABSENT)
             if not agree(key, a, b):
-                relative = (f" ({100 * (b - a) / abs(a):+.3g} %)"
-                            if isinstance(a, float) and isinstance(b, float) and a else "")
+                relative = (
+                    f" ({100 * (b - a) / abs(a):+.3g} %)"
+                    if isinstance(a, float) and isinstance(b, float) and a
+                    else ""
+                )
                 lines.append(f"{case} {key}: {_shown(a)} -> {_shown(b)}{relative}")
     return lines
 
@@ -68,8 +71,12 @@ def _stored() -> Reference:
 def _stored_at(rev: str) -> Reference | None:
     """The reference as committed at git revision `rev`; None (said why) if there is none."""
     try:
-        proc = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:{NAME}"],
-                              capture_output=True, text=True, check=False)
+        proc = subprocess.run(
+            ["git", "-C", str(ROOT), "show", f"{rev}:{NAME}"],
+            capture_output=True,
+            text=True,
+            check=False,
+        )
     except FileNotFoundError:
         print(f"{NAME}: git is not available, no diff against {rev}")
         return None
@@ -82,12 +89,18 @@ def _stored_at(rev: str) -> Reference | None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     mode = parser.add_mutually_exclusive_group()
-    mode.add_argument("--check", action="store_true",
-                      help="compute and print the changes against the stored file; exit 1 "
-                           "if there are any; write nothing")
-    mode.add_argument("--diff-git", metavar="REV",
-                      help="print the changes from the file as committed at git revision REV "
-                           "to the working copy; compute nothing")
+    mode.add_argument(
+        "--check",
+        action="store_true",
+        help="compute and print the changes against the stored file; exit 1 "
+        "if there are any; write nothing",
+    )
+    mode.add_argument(
+        "--diff-git",
+        metavar="REV",
+        help="print the changes from the file as committed at git revision REV "
+        "to the working copy; compute nothing",
+    )
     args = parser.parse_args(argv)
     if args.diff_git:
         old = _stored_at(args.diff_git)

@@ -18,8 +18,14 @@ from rollservo_sim.simulator import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 
-SCENARIOS = ("no_load_sine", "no_load_step", "load_noise", "paper_third_order",
-             "roll_eccentricity", "strip_entry")
+SCENARIOS = (
+    "no_load_sine",
+    "no_load_step",
+    "load_noise",
+    "paper_third_order",
+    "roll_eccentricity",
+    "strip_entry",
+)
 """Paper section 4 (the first four) and the rolling-mill scenarios; not the tuning ones."""
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 

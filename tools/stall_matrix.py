@@ -14,8 +14,13 @@ from pathlib import Path
 
 from rollservo_controller.controllers import CONTROLLERS
 from rollservo_sim.scenario import load_scenario
-from rollservo_sim.stalls import (OVERSHOOT_ALLOWANCE_M, OVERSHOOT_SHARE, STALL_AT_S, STALLS,
-                                  stall_cell)
+from rollservo_sim.stalls import (
+    OVERSHOOT_ALLOWANCE_M,
+    OVERSHOOT_SHARE,
+    STALL_AT_S,
+    STALLS,
+    stall_cell,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ("no_load_sine", "load_noise", "roll_eccentricity", "strip_entry")
@@ -47,16 +52,21 @@ def main() -> int:
     lines = [HEADER]
     for name in SCENARIOS:
         scenario = load_scenario(name)
-        lines += [f"## {name}\n", "| controller | fault | error at resume, um | overshoot, um "
-                  "| max \\|u\\| recovery | added error, um | recovers |",
-                  "|---|---|---:|---:|---:|---:|---|"]
+        lines += [
+            f"## {name}\n",
+            "| controller | fault | error at resume, um | overshoot, um "
+            "| max \\|u\\| recovery | added error, um | recovers |",
+            "|---|---|---:|---:|---:|---:|---|",
+        ]
         for controller in CONTROLLERS:
             for stall in STALLS:
                 c = stall_cell(scenario, controller, stall)
-                lines.append(f"| {controller} | {stall.label} | {c.error_at_resume_m * 1e6:.1f} "
-                             f"| {c.overshoot_m * 1e6:.1f} | {c.max_command_recovery:.3f} "
-                             f"| {c.added_error_m * 1e6:.1f} "
-                             f"| {'yes' if c.recovers else '**no**'} |")
+                lines.append(
+                    f"| {controller} | {stall.label} | {c.error_at_resume_m * 1e6:.1f} "
+                    f"| {c.overshoot_m * 1e6:.1f} | {c.max_command_recovery:.3f} "
+                    f"| {c.added_error_m * 1e6:.1f} "
+                    f"| {'yes' if c.recovers else '**no**'} |"
+                )
                 print(lines[-1], flush=True)
         lines.append("")
     args.out.write_text("\n".join(lines) + "\n", encoding="utf-8")

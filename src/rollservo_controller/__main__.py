@@ -9,6 +9,7 @@ from collections.abc import Sequence
 def main(args: Sequence[str] | None = None) -> int:
     from rollservo_msgs_util.nodes.controller import ControllerNode
     from rollservo_msgs_util.nodes.node_main import run_node
+
     return run_node("rollservo_controller", ControllerNode, args)
 
 

@@ -22,8 +22,14 @@ def law_gain(controller: ModelAssistedNtsmcAdrc) -> np.ndarray:
     n = controller.eso.layout.size
     gain = np.zeros(n)
     ref = np.zeros((1, 4))
-    law = DiscreteNtsmcLaw(controller.law.params, controller.law.ad, controller.law.bd,
-                           controller.period_s, 1, layout=controller.law.layout)
+    law = DiscreteNtsmcLaw(
+        controller.law.params,
+        controller.law.ad,
+        controller.law.bd,
+        controller.period_s,
+        1,
+        layout=controller.law.layout,
+    )
     probe = 1.0e-12  # far inside every linear zone
     for j in range(n):
         z = np.zeros((1, n))
@@ -32,8 +38,13 @@ def law_gain(controller: ModelAssistedNtsmcAdrc) -> np.ndarray:
     return gain
 
 
-def closed_loop_matrix(controller: ModelAssistedNtsmcAdrc, plant: PlantParams, *,
-                       delay_samples: int = 0, gain_factor: float = 1.0) -> np.ndarray:
+def closed_loop_matrix(
+    controller: ModelAssistedNtsmcAdrc,
+    plant: PlantParams,
+    *,
+    delay_samples: int = 0,
+    gain_factor: float = 1.0,
+) -> np.ndarray:
     """Transition matrix of true ZOH plant + sensor delay + observer + law (linear zone).
 
     The true plant is eq. 5 of `plant` (its own a1..a3) with the valve gain
@@ -45,8 +56,9 @@ def closed_loop_matrix(controller: ModelAssistedNtsmcAdrc, plant: PlantParams, *
     return _closed_loop(controller, plant, delay_samples, gain_factor)[0]
 
 
-def _closed_loop(controller: ModelAssistedNtsmcAdrc, plant: PlantParams,
-                 delay_samples: int, gain_factor: float) -> tuple[np.ndarray, np.ndarray]:
+def _closed_loop(
+    controller: ModelAssistedNtsmcAdrc, plant: PlantParams, delay_samples: int, gain_factor: float
+) -> tuple[np.ndarray, np.ndarray]:
     """`closed_loop_matrix` M and the column g through which white measurement noise v
     enters, ``x(k+1) = M x(k) + g v(k)`` (v reaches z(k) through L, u(k) through the law
     and the plant through the held u(k))."""
@@ -126,8 +138,13 @@ class NoiseResponse:
         return math.sqrt(2.0 / math.pi) * self.command_step_std / self.period_s
 
 
-def noise_response(controller: ModelAssistedNtsmcAdrc, plant: PlantParams, *,
-                   delay_samples: int = 0, gain_factor: float = 1.0) -> NoiseResponse:
+def noise_response(
+    controller: ModelAssistedNtsmcAdrc,
+    plant: PlantParams,
+    *,
+    delay_samples: int = 0,
+    gain_factor: float = 1.0,
+) -> NoiseResponse:
     """Steady-state response of the loop of `closed_loop_matrix` to white measurement
     noise: the valve activity and position jitter a sensor's noise costs with these
     observer and law gains, i.e. what noise level they can afford. Needs a stable loop."""
@@ -145,5 +162,6 @@ def noise_response(controller: ModelAssistedNtsmcAdrc, plant: PlantParams, *,
     big = m.shape[0]
     du = (m - np.eye(big))[-1]  # u(k) - u(k-1) = (M - I)[u row] x(k) + g_u v(k)
     step_var = du @ cov @ du + g[-1] ** 2
-    return NoiseResponse(math.sqrt(cov[0, 0]), math.sqrt(cov[-1, -1]), math.sqrt(step_var),
-                         controller.period_s)
+    return NoiseResponse(
+        math.sqrt(cov[0, 0]), math.sqrt(cov[-1, -1]), math.sqrt(step_var), controller.period_s
+    )

@@ -21,8 +21,13 @@ from rollservo_core.batch import as_batch
 
 from rollservo_controller.errors import ControllerError
 from rollservo_controller.eso import EsoKernel, EsoParams, ExtendedStateObserver, eso_row
-from rollservo_controller.kernels import (KernelController, accept_measurement,
-                                          coast_batch, register_row, saturate)
+from rollservo_controller.kernels import (
+    KernelController,
+    accept_measurement,
+    coast_batch,
+    register_row,
+    saturate,
+)
 from rollservo_controller.ladrc import LadrcParams, LinearAdrc
 from rollservo_controller.discrete_ntsmc import DiscreteNtsmcParams
 from rollservo_controller.ntsmc_adrc import ModelAssistedNtsmcAdrc, ModelNtsmcAdrcConfig
@@ -38,14 +43,21 @@ from rollservo_plant.params import PlantParams
 class PidFfParams:
     """PID on the position error plus velocity feed-forward u_ff = x_d' / K_v."""
 
-    bandwidth_rad_s: float = spec(247.8, "rad/s", low=0.0, low_open=True,
-                                  doc="loop crossover; K_p = bandwidth / K_v")
+    bandwidth_rad_s: float = spec(
+        247.8, "rad/s", low=0.0, low_open=True, doc="loop crossover; K_p = bandwidth / K_v"
+    )
     integral_time_s: float = spec(0.0, "s", low=0.0, doc="T_i; 0 disables the integral")
     derivative_time_s: float = spec(0.0, "s", low=0.0, doc="T_d; 0 disables the derivative")
-    derivative_filter_s: float = spec(0.002, "s", low=0.0, low_open=True,
-                                      doc="first-order filter on the derivative")
-    velocity_gain_m_s: float = spec(0.02567, "m/s", low=0.0, low_open=True,
-                                    doc="K_v: piston speed per unit command (K_q x_v,max/A_p)")
+    derivative_filter_s: float = spec(
+        0.002, "s", low=0.0, low_open=True, doc="first-order filter on the derivative"
+    )
+    velocity_gain_m_s: float = spec(
+        0.02567,
+        "m/s",
+        low=0.0,
+        low_open=True,
+        doc="K_v: piston speed per unit command (K_q x_v,max/A_p)",
+    )
     feedforward: bool = spec(True, doc="add x_d' / K_v")
 
 
@@ -58,36 +70,54 @@ class ControllerConfig:
     discrete_ntsmc: DiscreteNtsmcParams = field(default_factory=DiscreteNtsmcParams)
     eso: EsoParams = field(default_factory=EsoParams)
     ntsmc_adrc: NtsmcParams = field(default_factory=NtsmcParams)
-    ntsmc: DiscreteNtsmcParams = field(default_factory=lambda: DiscreteNtsmcParams(
-        bandwidth_rad_s=3415.0, reaching_gain_1_s=847.4, compensate_disturbance=False,
-        switching_gain_m_s3=1000.0, boundary_layer_m_s2=1e-9))
+    ntsmc: DiscreteNtsmcParams = field(
+        default_factory=lambda: DiscreteNtsmcParams(
+            bandwidth_rad_s=3415.0,
+            reaching_gain_1_s=847.4,
+            compensate_disturbance=False,
+            switching_gain_m_s3=1000.0,
+            boundary_layer_m_s2=1e-9,
+        )
+    )
     pid_ff: PidFfParams = field(default_factory=PidFfParams)
     ladrc: LadrcParams = field(default_factory=LadrcParams)
     setpoint: SetpointParams = field(default_factory=SetpointParams)
 
-    SECTIONS = {"td": TdParams, "model_eso": ModelEsoParams,
-                "discrete_ntsmc": DiscreteNtsmcParams, "eso": EsoParams,
-                "ntsmc_adrc": NtsmcParams,
-                "ntsmc": DiscreteNtsmcParams, "pid_ff": PidFfParams,
-                "ladrc": LadrcParams, "setpoint": SetpointParams}
+    SECTIONS = {
+        "td": TdParams,
+        "model_eso": ModelEsoParams,
+        "discrete_ntsmc": DiscreteNtsmcParams,
+        "eso": EsoParams,
+        "ntsmc_adrc": NtsmcParams,
+        "ntsmc": DiscreteNtsmcParams,
+        "pid_ff": PidFfParams,
+        "ladrc": LadrcParams,
+        "setpoint": SetpointParams,
+    }
 
     @classmethod
-    def from_mapping(cls, values: Mapping[str, Any], *, source: str | None = None,
-                     prefix: str = "") -> ControllerConfig:
+    def from_mapping(
+        cls, values: Mapping[str, Any], *, source: str | None = None, prefix: str = ""
+    ) -> ControllerConfig:
         """Validated config from a nested mapping; errors name ``prefix`` + key and `source`."""
         from rollservo_core.errors import ParameterError
 
         unknown = set(values) - set(cls.SECTIONS)
         if unknown:
             key = sorted(unknown)[0]
-            raise ParameterError(prefix + key, "unknown key; known keys: "
-                                 + ", ".join(cls.SECTIONS), source)
+            raise ParameterError(
+                prefix + key, "unknown key; known keys: " + ", ".join(cls.SECTIONS), source
+            )
         defaults = cls()
         parts: dict[str, Any] = {}
         for name, kind in cls.SECTIONS.items():
             base = getattr(defaults, name).__dict__
-            parts[name] = build(kind, {**base, **dict(values.get(name, {}) or {})},
-                                source=source, prefix=f"{prefix}{name}.")
+            parts[name] = build(
+                kind,
+                {**base, **dict(values.get(name, {}) or {})},
+                source=source,
+                prefix=f"{prefix}{name}.",
+            )
         return cls(**parts)
 
 
@@ -112,8 +142,12 @@ class Controller(Protocol):
 
     def reset(self, position_m: float | np.ndarray = 0.0) -> None: ...
 
-    def step(self, y: np.ndarray | float, x_d: np.ndarray | float,
-             applied: np.ndarray | float | None = None) -> np.ndarray: ...
+    def step(
+        self,
+        y: np.ndarray | float,
+        x_d: np.ndarray | float,
+        applied: np.ndarray | float | None = None,
+    ) -> np.ndarray: ...
 
     @property
     def reference(self) -> np.ndarray: ...
@@ -156,8 +190,9 @@ def paper_ntsmc_adrc_row(c, i, y, x_d, applied, use_applied):
     ref = c.td.out[i]
     eso_row(c.eso, i, y, c.u[i], c.period)
     z = c.eso.z[i]
-    u, c.surface[i] = ntsmc_law_row(c.law, z[0] - ref[0], z[1] - ref[1], z[2] - ref[2],
-                                    ref[c.jerk_column], z[3])
+    u, c.surface[i] = ntsmc_law_row(
+        c.law, z[0] - ref[0], z[1] - ref[1], z[2] - ref[2], ref[c.jerk_column], z[3]
+    )
     c.u[i], diverged = saturate(u)
     if diverged:  # never hand nan/inf to the valve: restart the estimator instead
         c.recoveries[i] += 1
@@ -274,9 +309,18 @@ class NtsmcAdrc(_TdController):
         self.surface = np.zeros(self.batch)
         self.recoveries = np.zeros(self.batch, dtype=np.int64)
         self.kernel = PaperNtsmcAdrcKernel(
-            self.u, self.rejected_measurements, self.eso.z, self.td.kernel, self._last_y,
-            self.recoveries, self.eso.kernel, self.law.kernel,
-            2 if self.law.params.law == "printed" else 3, self.surface, self.period_s)
+            self.u,
+            self.rejected_measurements,
+            self.eso.z,
+            self.td.kernel,
+            self._last_y,
+            self.recoveries,
+            self.eso.kernel,
+            self.law.kernel,
+            2 if self.law.params.law == "printed" else 3,
+            self.surface,
+            self.period_s,
+        )
 
     @property
     def estimate(self) -> np.ndarray:
@@ -299,10 +343,22 @@ class PidFeedForward(_TdController):
         super().reset(position_m)
         p = self.params
         self.kernel = PidFfKernel(
-            self.u, self.rejected_measurements, np.zeros((self.batch, 0)), self.td.kernel,
-            self._last_y, np.zeros(self.batch), np.zeros(self.batch), np.zeros(self.batch),
-            p.bandwidth_rad_s / p.velocity_gain_m_s, p.velocity_gain_m_s, p.feedforward,
-            p.derivative_time_s, p.derivative_filter_s, p.integral_time_s, self.period_s)
+            self.u,
+            self.rejected_measurements,
+            np.zeros((self.batch, 0)),
+            self.td.kernel,
+            self._last_y,
+            np.zeros(self.batch),
+            np.zeros(self.batch),
+            np.zeros(self.batch),
+            p.bandwidth_rad_s / p.velocity_gain_m_s,
+            p.velocity_gain_m_s,
+            p.feedforward,
+            p.derivative_time_s,
+            p.derivative_filter_s,
+            p.integral_time_s,
+            self.period_s,
+        )
 
 
 CONTROLLERS = ("ntsmc_adrc", "ntsmc_adrc_paper", "ntsmc", "pid_ff", "ladrc")
@@ -310,11 +366,17 @@ DEFAULT_CONTROLLER = "ntsmc_adrc"
 """What a rig runs unless told otherwise (`--controller`, the node's ``controller``)."""
 
 
-def make_controller(name: str, config: ControllerConfig, period_s: float, batch: int = 1,
-                    *, plant: PlantParams | None = None,
-                    loop_delay_samples: int | None = None,
-                    command_delay_periods: int | None = None,
-                    sensor_error_std_m: float = 0.0) -> Controller:
+def make_controller(
+    name: str,
+    config: ControllerConfig,
+    period_s: float,
+    batch: int = 1,
+    *,
+    plant: PlantParams | None = None,
+    loop_delay_samples: int | None = None,
+    command_delay_periods: int | None = None,
+    sensor_error_std_m: float = 0.0,
+) -> Controller:
     """Build controller `name` (one of `CONTROLLERS`).
 
     `plant` is the nominal model from which ``ntsmc_adrc`` and ``ntsmc`` build their
@@ -330,21 +392,34 @@ def make_controller(name: str, config: ControllerConfig, period_s: float, batch:
     disturbance.
     """
     if loop_delay_samples is not None:
-        config = dataclasses.replace(config, model_eso=dataclasses.replace(
-            config.model_eso, sensor_delay_samples=int(loop_delay_samples)))
+        config = dataclasses.replace(
+            config,
+            model_eso=dataclasses.replace(
+                config.model_eso, sensor_delay_samples=int(loop_delay_samples)
+            ),
+        )
     if name == "ntsmc_adrc":
-        model = ModelNtsmcAdrcConfig(td=config.td, eso=config.model_eso,
-                                     law=config.discrete_ntsmc)
-        return ModelAssistedNtsmcAdrc(model, plant or PlantParams(), period_s, batch,
-                                      command_delay_periods=command_delay_periods,
-                                      sensor_error_std_m=sensor_error_std_m)
+        model = ModelNtsmcAdrcConfig(td=config.td, eso=config.model_eso, law=config.discrete_ntsmc)
+        return ModelAssistedNtsmcAdrc(
+            model,
+            plant or PlantParams(),
+            period_s,
+            batch,
+            command_delay_periods=command_delay_periods,
+            sensor_error_std_m=sensor_error_std_m,
+        )
     if name == "ntsmc_adrc_paper":
         return NtsmcAdrc(config, period_s, batch)
     if name == "ntsmc":
         model = ModelNtsmcAdrcConfig(td=config.td, eso=config.model_eso, law=config.ntsmc)
-        ctrl = ModelAssistedNtsmcAdrc(model, plant or PlantParams(), period_s, batch,
-                                      command_delay_periods=command_delay_periods,
-                                      sensor_error_std_m=sensor_error_std_m)
+        ctrl = ModelAssistedNtsmcAdrc(
+            model,
+            plant or PlantParams(),
+            period_s,
+            batch,
+            command_delay_periods=command_delay_periods,
+            sensor_error_std_m=sensor_error_std_m,
+        )
         ctrl.name = "ntsmc"
         return ctrl
     if name == "pid_ff":

@@ -72,7 +72,7 @@ def law_row(law, i, zi, r):
     e1 = zi[0] - r[0]
     e2 = zi[1] - r[1]
     e3 = zi[2] - r[2]
-    s = e3 + c2 * fal(e2, a2, eps2) + c1 * fal(e1, a1, eps1)          # eq. 11
+    s = e3 + c2 * fal(e2, a2, eps2) + c1 * fal(e1, a1, eps1)  # eq. 11
     g1 = c1 * _fal_slope(e1, a1, eps1)
     g2 = c2 * _fal_slope(e2, a2, eps2)
     # one-step ZOH prediction without control: known model terms (a1..a3) and z4
@@ -91,15 +91,14 @@ def law_row(law, i, zi, r):
     de1 = (zp[0] - rp0) - e1
     de2 = (zp[1] - rp1) - e2
     de3 = (zp[2] - rp2) - e3
-    free = g1 * de1 + g2 * de2 + de3                                    # ~ T s'_free
+    free = g1 * de1 + g2 * de2 + de3  # ~ T s'_free
     den = g1 * bd[phys[0]] + g2 * bd[phys[1]] + bd[phys[2]]
     if npx == 5:
         # valve reference: the spool that makes the model produce the reference jerk
         # (v1_r = (r''' - a.r - z4) / b0), its rate taken as 0
         model, cv = law.model, law.valve_coefficients
         dist = zi[3] if law.compensate else 0.0
-        v1r = (r[3] - model[0] * r[0] - model[1] * r[1] - model[2] * r[2] - dist) \
-            / model[3]
+        v1r = (r[3] - model[0] * r[0] - model[1] * r[1] - model[2] * r[2] - dist) / model[3]
         v1rp = (r[3] - model[0] * rp0 - model[1] * rp1 - model[2] * rp2 - dist) / model[3]
         e4 = zi[4] - v1r
         e5 = zi[5]
@@ -108,7 +107,7 @@ def law_row(law, i, zi, r):
         den += cv[0] * bd[phys[3]] + cv[1] * bd[phys[4]]
     x = s / law.boundary_layer
     sat = 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
-    target = -t * law.reaching_gain * s - t * law.switching_gain * sat   # reaching law
+    target = -t * law.reaching_gain * s - t * law.switching_gain * sat  # reaching law
     u = (target - free) / den
     if not math.isfinite(u):
         u = 0.0
@@ -154,40 +153,61 @@ class DiscreteNtsmcParams(TerminalExponents):
     unloaded; stable for b/b0 in [0.5, 1.8] (no load) and [0.5, 2] (loaded).
     """
 
-    bandwidth_rad_s: float = spec(3556.0, "rad/s", low=0.0, low_open=True,
-                                  doc="w: natural frequency of the surface polynomial "
-                                      "(default ~ the no-load hydraulic resonance)")
-    damping: float = spec(0.7, "1", low=0.0, low_open=True,
-                          doc="zeta of p^2 + 2 zeta w p + w^2")
-    linear_zone_m: float = spec(2.0e-5, "m", low=0.0, low_open=True,
-                                doc="eps1: |e1| below which sig^alpha1 is linear; "
-                                    "eps2 = w eps1")
-    reaching_gain_1_s: float = spec(96.96, "1/s", low=0.0,
-                                    doc="K in s(k+1) = (1 - K T) s(k) - M T sat(s/phi)")
+    bandwidth_rad_s: float = spec(
+        3556.0,
+        "rad/s",
+        low=0.0,
+        low_open=True,
+        doc="w: natural frequency of the surface polynomial "
+        "(default ~ the no-load hydraulic resonance)",
+    )
+    damping: float = spec(0.7, "1", low=0.0, low_open=True, doc="zeta of p^2 + 2 zeta w p + w^2")
+    linear_zone_m: float = spec(
+        2.0e-5,
+        "m",
+        low=0.0,
+        low_open=True,
+        doc="eps1: |e1| below which sig^alpha1 is linear; eps2 = w eps1",
+    )
+    reaching_gain_1_s: float = spec(
+        96.96, "1/s", low=0.0, doc="K in s(k+1) = (1 - K T) s(k) - M T sat(s/phi)"
+    )
     switching_gain_m_s3: float = spec(0.0, "m/s^3", low=0.0, doc="M of eq. 12")
-    boundary_layer_m_s2: float = spec(0.05, "m/s^2", low=0.0, low_open=True,
-                                      doc="phi of sat(s/phi), replaces sgn(s)")
-    command_limit: float = spec(1.0, "1", low=0.0, low_open=True, high=1.0,
-                                doc="|u| limit (normalised valve command)")
-    compensate_disturbance: bool = spec(True, doc="use -z4 (eq. 12); false: the NTSMC "
-                                                  "baseline without compensation")
-    valve_surface: str = spec("plant", choices=("plant", "parameters"),
-                              doc="with a valve model: the hydraulic pair of surface zeros "
-                                  "at the nominal plant's own hydraulic poles (plant: the "
-                                  "law leaves the resonance alone) or at bandwidth_rad_s / "
-                                  "damping (parameters)")
-    valve_reaching_gain_1_s: float = spec(100.0, "1/s", low=0.0,
-                                          doc="K used instead of reaching_gain_1_s with a "
-                                              "valve model")
+    boundary_layer_m_s2: float = spec(
+        0.05, "m/s^2", low=0.0, low_open=True, doc="phi of sat(s/phi), replaces sgn(s)"
+    )
+    command_limit: float = spec(
+        1.0, "1", low=0.0, low_open=True, high=1.0, doc="|u| limit (normalised valve command)"
+    )
+    compensate_disturbance: bool = spec(
+        True, doc="use -z4 (eq. 12); false: the NTSMC baseline without compensation"
+    )
+    valve_surface: str = spec(
+        "plant",
+        choices=("plant", "parameters"),
+        doc="with a valve model: the hydraulic pair of surface zeros "
+        "at the nominal plant's own hydraulic poles (plant: the "
+        "law leaves the resonance alone) or at bandwidth_rad_s / "
+        "damping (parameters)",
+    )
+    valve_reaching_gain_1_s: float = spec(
+        100.0, "1/s", low=0.0, doc="K used instead of reaching_gain_1_s with a valve model"
+    )
     valve_zero_frequency_rad_s: float = spec(
-        2000.0, "rad/s", low=0.0, doc="with a valve model: natural frequency of the two "
-                                      "extra surface zeros (0: the nominal valve's w_v)")
-    valve_zero_damping: float = spec(0.7, "1", low=0.0,
-                                     doc="their damping (0: the nominal valve's zeta)")
+        2000.0,
+        "rad/s",
+        low=0.0,
+        doc="with a valve model: natural frequency of the two "
+        "extra surface zeros (0: the nominal valve's w_v)",
+    )
+    valve_zero_damping: float = spec(
+        0.7, "1", low=0.0, doc="their damping (0: the nominal valve's zeta)"
+    )
 
 
-def discrete_surface_coefficients(ad3: np.ndarray, bd3: np.ndarray,
-                                  zeros: tuple[complex, complex]) -> tuple[float, float]:
+def discrete_surface_coefficients(
+    ad3: np.ndarray, bd3: np.ndarray, zeros: tuple[complex, complex]
+) -> tuple[float, float]:
     """(c1d, c2d) so that ``s = c1d e1 + c2d e2 + e3`` has its u -> s zeros at `zeros`.
 
     The numerator of ``c (zI - Ad)^-1 Bd`` is ``c adj(zI - Ad) Bd``; with Faddeev-LeVerrier
@@ -217,8 +237,9 @@ def discrete_surface_coefficients(ad3: np.ndarray, bd3: np.ndarray,
     return float(sol[0]), float(sol[1])
 
 
-def surface_coefficients(ad: np.ndarray, bd: np.ndarray, zeros, unit_index: int = 2,
-                         scale: np.ndarray | None = None) -> np.ndarray:
+def surface_coefficients(
+    ad: np.ndarray, bd: np.ndarray, zeros, unit_index: int = 2, scale: np.ndarray | None = None
+) -> np.ndarray:
     """c with ``c[unit_index] = 1`` so that ``s = c x`` has its u -> s zeros at `zeros`.
 
     n-state form of `discrete_surface_coefficients` (n - 1 zeros): the numerator
@@ -254,8 +275,9 @@ def surface_coefficients(ad: np.ndarray, bd: np.ndarray, zeros, unit_index: int 
     return c / c[unit_index]
 
 
-def hydraulic_zeros(coefficients: tuple[float, float, float],
-                    period_s: float) -> tuple[complex, complex]:
+def hydraulic_zeros(
+    coefficients: tuple[float, float, float], period_s: float
+) -> tuple[complex, complex]:
     """exp(T p) for the complex pole pair of ``s^3 - a3 s^2 - a2 s - a1`` (eq. 5's own
     hydraulic resonance; a real pair if the model has no complex poles)."""
     a1, a2, a3 = coefficients
@@ -265,8 +287,9 @@ def hydraulic_zeros(coefficients: tuple[float, float, float],
     return complex(z[0]), complex(z[1])
 
 
-def surface_zeros(bandwidth_rad_s: float, damping: float, period_s: float) -> tuple[complex,
-                                                                                   complex]:
+def surface_zeros(
+    bandwidth_rad_s: float, damping: float, period_s: float
+) -> tuple[complex, complex]:
     """exp(T r) for the roots r of ``p^2 + 2 zeta w p + w^2`` (eq. 11's Hurwitz polynomial)."""
     roots = np.roots([1.0, 2.0 * damping * bandwidth_rad_s, bandwidth_rad_s**2])
     z = np.exp(roots.astype(complex) * period_s)
@@ -311,13 +334,22 @@ class DiscreteNtsmcLaw:
     batch : int
     """
 
-    def __init__(self, params: DiscreteNtsmcParams, ad: np.ndarray, bd: np.ndarray,
-                 period_s: float, batch: int = 1, *,
-                 layout: ObserverLayout | None = None) -> None:
+    def __init__(
+        self,
+        params: DiscreteNtsmcParams,
+        ad: np.ndarray,
+        bd: np.ndarray,
+        period_s: float,
+        batch: int = 1,
+        *,
+        layout: ObserverLayout | None = None,
+    ) -> None:
         if params.reaching_gain_1_s * period_s > 1.0:
-            raise ParameterError("reaching_gain_1_s",
-                                 f"K T must be <= 1 for the discrete reaching law, got "
-                                 f"{params.reaching_gain_1_s * period_s:g}")
+            raise ParameterError(
+                "reaching_gain_1_s",
+                f"K T must be <= 1 for the discrete reaching law, got "
+                f"{params.reaching_gain_1_s * period_s:g}",
+            )
         self.params = params
         self.period_s = float(period_s)
         self.ad = np.ascontiguousarray(ad, dtype=float)
@@ -332,9 +364,11 @@ class DiscreteNtsmcLaw:
         self.reaching_gain_1_s = params.reaching_gain_1_s
         if layout is not None and layout.valve:
             if params.valve_reaching_gain_1_s * period_s > 1.0:
-                raise ParameterError("valve_reaching_gain_1_s",
-                                     f"K T must be <= 1 for the discrete reaching law, got "
-                                     f"{params.valve_reaching_gain_1_s * period_s:g}")
+                raise ParameterError(
+                    "valve_reaching_gain_1_s",
+                    f"K T must be <= 1 for the discrete reaching law, got "
+                    f"{params.valve_reaching_gain_1_s * period_s:g}",
+                )
             self.reaching_gain_1_s = params.valve_reaching_gain_1_s
             if params.valve_surface == "plant":
                 self.zeros = hydraulic_zeros(layout.coefficients[:3], period_s)
@@ -343,24 +377,41 @@ class DiscreteNtsmcLaw:
             self.zeros = self.zeros + surface_zeros(wv, zv, period_s)
             self.physical = layout.physical
             ph = self.physical
-            c = surface_coefficients(self.ad[np.ix_(ph, ph)], self.bd[ph], self.zeros,
-                                     scale=layout.scale(period_s)[ph])
+            c = surface_coefficients(
+                self.ad[np.ix_(ph, ph)], self.bd[ph], self.zeros, scale=layout.scale(period_s)[ph]
+            )
             self.c1d, self.c2d = float(c[0]), float(c[1])
             self.valve_coefficients = np.ascontiguousarray(c[3:5])
             self.model = np.array(layout.coefficients, dtype=float)
         else:
-            self.c1d, self.c2d = discrete_surface_coefficients(self.ad[:3, :3], self.bd[:3],
-                                                               zeros)  # = self.zeros here
+            self.c1d, self.c2d = discrete_surface_coefficients(
+                self.ad[:3, :3], self.bd[:3], zeros
+            )  # = self.zeros here
         self.eps1 = params.linear_zone_m
         self.eps2 = params.linear_zone_m * params.bandwidth_rad_s
         self.c1 = self.c1d * self.eps1 ** (1.0 - params.alpha1)
         self.c2 = self.c2d * self.eps2 ** (1.0 - params.alpha2)
         self._out = np.zeros((batch, 2))
         self.kernel = LawKernel(
-            self.ad, self.bd, self.period_s, self.c1, self.c2, params.alpha1, params.alpha2,
-            self.eps1, self.eps2, self.reaching_gain_1_s, params.switching_gain_m_s3,
-            params.boundary_layer_m_s2, params.command_limit, params.compensate_disturbance,
-            self.physical, self.valve_coefficients, self.model, np.zeros((batch, 5)))
+            self.ad,
+            self.bd,
+            self.period_s,
+            self.c1,
+            self.c2,
+            params.alpha1,
+            params.alpha2,
+            self.eps1,
+            self.eps2,
+            self.reaching_gain_1_s,
+            params.switching_gain_m_s3,
+            params.boundary_layer_m_s2,
+            params.command_limit,
+            params.compensate_disturbance,
+            self.physical,
+            self.valve_coefficients,
+            self.model,
+            np.zeros((batch, 5)),
+        )
 
     def __call__(self, z: np.ndarray, ref: np.ndarray) -> np.ndarray:
         """(N, 2): saturated command u and surface value s, from z (N, 4) and ref (N, 4)."""

@@ -62,15 +62,20 @@ class EsoParams:
     """Fourth-order ESO of eq. 9 with bandwidth parameterisation (s + w_o)^4."""
 
     bandwidth_rad_s: float = spec(600.0, "rad/s", low=0.0, low_open=True, doc="w_o")
-    input_gain_m_s3: float = spec(2.0e5, "m/s^3", low=0.0, low_open=True,
-                                  doc="b0: jerk per unit valve command")
+    input_gain_m_s3: float = spec(
+        2.0e5, "m/s^3", low=0.0, low_open=True, doc="b0: jerk per unit valve command"
+    )
     fal_alpha2: float = spec(0.5, "1", low=0.0, low_open=True, high=1.0, doc="alpha_1 (z2)")
     fal_alpha3: float = spec(0.25, "1", low=0.0, low_open=True, high=1.0, doc="alpha_2 (z3)")
-    fal_alpha4: float = spec(0.125, "1", low=0.0, low_open=True, high=1.0,
-                             doc="alpha_3 (z4; eq. 9 prints alpha_2 here)")
+    fal_alpha4: float = spec(
+        0.125, "1", low=0.0, low_open=True, high=1.0, doc="alpha_3 (z4; eq. 9 prints alpha_2 here)"
+    )
     fal_delta_m: float = spec(1.0e-3, "m", low=0.0, low_open=True, doc="linear zone of fal")
-    fal_normalised: bool = spec(True, doc="scale fal by delta^(1-alpha) so the ESO equals "
-                                          "the linear (s + w_o)^4 observer for |e| <= delta")
+    fal_normalised: bool = spec(
+        True,
+        doc="scale fal by delta^(1-alpha) so the ESO equals "
+        "the linear (s + w_o)^4 observer for |e| <= delta",
+    )
 
     def validate(self) -> None:
         """The Euler-discretised ESO at 1 ms needs w_o T < 2 (poles at 1 - w_o T)."""
@@ -103,8 +108,14 @@ class ExtendedStateObserver:
         """Estimates at rest at `position_m`, zero disturbance."""
         self.z = np.zeros((self.batch, 4))
         self.z[:, 0] = position_m
-        self.kernel = EsoKernel(self.z, self._beta, self._alpha, self.params.fal_delta_m,
-                                self._scale, self.params.input_gain_m_s3)
+        self.kernel = EsoKernel(
+            self.z,
+            self._beta,
+            self._alpha,
+            self.params.fal_delta_m,
+            self._scale,
+            self.params.input_gain_m_s3,
+        )
 
     def step(self, y: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
         """Update with measurement `y` (m) and the command `u` applied since; returns z."""

@@ -32,9 +32,11 @@ _ROWS: dict[type, Callable[..., Any]] = {}
 
 def register_row(kernel_type: type):
     """Decorator: the compiled function that steps one rig of a `kernel_type` tuple."""
+
     def register(row):
         _ROWS[kernel_type] = row
         return row
+
     return register
 
 
@@ -49,6 +51,7 @@ def _controller_row_impl(kernel, i, y, x_d, applied, use_applied):
 
     def impl(kernel, i, y, x_d, applied, use_applied):
         row(kernel, i, y, x_d, applied, use_applied)
+
     return impl
 
 
@@ -115,20 +118,34 @@ def _predict_row_impl(kernel, i, aims, out):
     # of another rig's, which a thread may be stepping meanwhile. Each array is read from
     # the tuple once (reading it at every use tripled the compile time)
     paths = list(_array_paths(kernel))
-    lines = ["def impl(kernel, i, aims, out):", "    n = kernel.u.shape[0]",
-             "    buf = np.empty(_SAVE_CAPACITY)", "    p = 0"]
+    lines = [
+        "def impl(kernel, i, aims, out):",
+        "    n = kernel.u.shape[0]",
+        "    buf = np.empty(_SAVE_CAPACITY)",
+        "    p = 0",
+    ]
     lines += [f"    a{j} = {path}" for j, (path, _) in enumerate(paths)]
     kind = ["1d" if ndim == 1 else "nd" for _, ndim in paths]
     lines += [f"    p = _save_row_{kind[j]}(a{j}, i, n, buf, p)" for j in range(len(paths))]
-    lines += ["    for m in range(aims.shape[0]):",
-              "        controller_row(kernel, i, math.nan, aims[m], 0.0, False)",
-              "        out[m] = kernel.u[i]", "    p = 0"]
-    lines += [f"    p = _restore_row_{kind[j]}(a{j}, i, n, buf, p)"
-              for j in range(len(paths))]
-    scope = {"np": np, "math": math, "controller_row": controller_row,
-             "_SAVE_CAPACITY": _SAVE_CAPACITY}
-    scope.update({name: globals()[name] for name in (
-        "_save_row_1d", "_restore_row_1d", "_save_row_nd", "_restore_row_nd")})
+    lines += [
+        "    for m in range(aims.shape[0]):",
+        "        controller_row(kernel, i, math.nan, aims[m], 0.0, False)",
+        "        out[m] = kernel.u[i]",
+        "    p = 0",
+    ]
+    lines += [f"    p = _restore_row_{kind[j]}(a{j}, i, n, buf, p)" for j in range(len(paths))]
+    scope = {
+        "np": np,
+        "math": math,
+        "controller_row": controller_row,
+        "_SAVE_CAPACITY": _SAVE_CAPACITY,
+    }
+    scope.update(
+        {
+            name: globals()[name]
+            for name in ("_save_row_1d", "_restore_row_1d", "_save_row_nd", "_restore_row_nd")
+        }
+    )
     exec("\n".join(lines), scope)
     return scope["impl"]
 
@@ -236,16 +253,25 @@ class KernelController:
     u: np.ndarray
     kernel: tuple
 
-    def step(self, y: np.ndarray | float, x_d: np.ndarray | float,
-             applied: np.ndarray | float | None = None) -> np.ndarray:
+    def step(
+        self,
+        y: np.ndarray | float,
+        x_d: np.ndarray | float,
+        applied: np.ndarray | float | None = None,
+    ) -> np.ndarray:
         """One control period: measured position `y` (m), raw reference `x_d` (m) -> the
         normalised valve command u in [-1, 1], (N,) (a new array). `applied`: the command
         the plant reports it applied over the period that just ended, if known (used by
         the controllers that model the command delay)."""
         n = self.batch
         known = applied is not None
-        step_batch(self.kernel, as_batch(y, n), as_batch(x_d, n),
-                   as_batch(applied, n) if applied is not None else np.zeros(n), known)
+        step_batch(
+            self.kernel,
+            as_batch(y, n),
+            as_batch(x_d, n),
+            as_batch(applied, n) if applied is not None else np.zeros(n),
+            known,
+        )
         return self.u.copy()
 
 

@@ -61,25 +61,42 @@ from rollservo_plant.params import PlantParams
 class LadrcParams:
     """Linear ADRC of order n, bandwidth-parameterised (Gao 2003), ZOH-discretised LESO."""
 
-    bandwidth_rad_s: float = spec(44.29, "rad/s", low=0.0, low_open=True,
-                                  doc="w_c: controller gains from (s + w_c)^n")
-    observer_bandwidth_rad_s: float = spec(201.4, "rad/s", low=0.0, low_open=True,
-                                           doc="w_o: LESO poles at the image of "
-                                               "(s + w_o)^(n+1)")
-    order: int = spec(1, "1", low=1, high=3,
-                      doc="n: order of the reduced eq. 5 model in the LESO (1: x' = K_v u "
-                          "+ f, 3: x''' = b u + f)")
-    model_assisted: bool = spec(False, doc="known alpha_i of the reduced eq. 5 model in "
-                                           "LESO and law (false: model-free LADRC)")
-    discretisation: str = spec("zoh", choices=("zoh", "euler"),
-                               doc="zoh: exact, poles exp(-w_o T); euler: forward Euler, "
-                                   "poles 1 - w_o T")
-    current_estimator: bool = spec(True, doc="use y(k) in the estimate used at sample k "
-                                             "(false: one-step predictor)")
-    input_gain_scale: float = spec(1.0, "1", low=0.0, low_open=True,
-                                   doc="b0 = scale * the reduced model's b at p_l = 0")
-    command_limit: float = spec(1.0, "1", low=0.0, low_open=True, high=1.0,
-                                doc="|u| limit (normalised valve command)")
+    bandwidth_rad_s: float = spec(
+        44.29, "rad/s", low=0.0, low_open=True, doc="w_c: controller gains from (s + w_c)^n"
+    )
+    observer_bandwidth_rad_s: float = spec(
+        201.4,
+        "rad/s",
+        low=0.0,
+        low_open=True,
+        doc="w_o: LESO poles at the image of (s + w_o)^(n+1)",
+    )
+    order: int = spec(
+        1,
+        "1",
+        low=1,
+        high=3,
+        doc="n: order of the reduced eq. 5 model in the LESO (1: x' = K_v u "
+        "+ f, 3: x''' = b u + f)",
+    )
+    model_assisted: bool = spec(
+        False,
+        doc="known alpha_i of the reduced eq. 5 model in LESO and law (false: model-free LADRC)",
+    )
+    discretisation: str = spec(
+        "zoh",
+        choices=("zoh", "euler"),
+        doc="zoh: exact, poles exp(-w_o T); euler: forward Euler, poles 1 - w_o T",
+    )
+    current_estimator: bool = spec(
+        True, doc="use y(k) in the estimate used at sample k (false: one-step predictor)"
+    )
+    input_gain_scale: float = spec(
+        1.0, "1", low=0.0, low_open=True, doc="b0 = scale * the reduced model's b at p_l = 0"
+    )
+    command_limit: float = spec(
+        1.0, "1", low=0.0, low_open=True, high=1.0, doc="|u| limit (normalised valve command)"
+    )
 
     def validate(self) -> None:
         """Euler LESO poles 1 - w_o T must lie inside the unit circle (checked at build)."""
@@ -181,7 +198,7 @@ def ladrc_row(c, i, y, x_d, applied, use_applied):
         s[r] = zbar[r] + gain[r] * eps
     if valid_y:
         c.y_prev[i] = y
-    acc = ref[n] - s[n]                                   # r^(n) - z_(n+1)
+    acc = ref[n] - s[n]  # r^(n) - z_(n+1)
     for j in range(n):
         acc += c.feedback_gains[j] * (ref[j] - s[j]) - c.alphas[j] * s[j]
     u = acc / c.input_gain
@@ -242,8 +259,14 @@ class LinearAdrc(KernelController):
     reference_lead_s = 0.0
     predicts = True
 
-    def __init__(self, params: LadrcParams, td: TdParams, plant: PlantParams,
-                 period_s: float, batch: int = 1) -> None:
+    def __init__(
+        self,
+        params: LadrcParams,
+        td: TdParams,
+        plant: PlantParams,
+        period_s: float,
+        batch: int = 1,
+    ) -> None:
         if not (period_s > 0.0 and math.isfinite(period_s)):
             raise ParameterError("period_s", f"must be finite and > 0, got {period_s}")
         if batch < 1:
@@ -269,9 +292,10 @@ class LinearAdrc(KernelController):
             self.ad, self.bd = np.eye(n + 1) + a * t, bvec * t
             pole = 1.0 - params.observer_bandwidth_rad_s * t
             if not -1.0 < pole < 1.0:
-                raise ParameterError("observer_bandwidth_rad_s",
-                                     f"Euler LESO needs 0 < w_o T < 2, got "
-                                     f"{params.observer_bandwidth_rad_s * t:g}")
+                raise ParameterError(
+                    "observer_bandwidth_rad_s",
+                    f"Euler LESO needs 0 < w_o T < 2, got {params.observer_bandwidth_rad_s * t:g}",
+                )
         self.ad = np.ascontiguousarray(self.ad)
         self.bd = np.ascontiguousarray(self.bd)
         self.gain = self._observer_gain(pole)
@@ -305,11 +329,24 @@ class LinearAdrc(KernelController):
         self.recoveries = np.zeros(self.batch, dtype=np.int64)
         p = self.params
         self.kernel = LadrcKernel(
-            self.u, self.rejected_measurements,
-            self.z if p.order == 3 else np.zeros((self.batch, 0)), self.td.kernel,
-            self.recoveries, self.z, self.z[:, 0].copy(), np.zeros_like(self.z), self.ad,
-            self.bd, self.gain, self.feedback_gains, self.alphas, self.input_gain,
-            p.current_estimator, p.command_limit, self.period_s)
+            self.u,
+            self.rejected_measurements,
+            self.z if p.order == 3 else np.zeros((self.batch, 0)),
+            self.td.kernel,
+            self.recoveries,
+            self.z,
+            self.z[:, 0].copy(),
+            np.zeros_like(self.z),
+            self.ad,
+            self.bd,
+            self.gain,
+            self.feedback_gains,
+            self.alphas,
+            self.input_gain,
+            p.current_estimator,
+            p.command_limit,
+            self.period_s,
+        )
 
     @property
     def reference(self) -> np.ndarray:

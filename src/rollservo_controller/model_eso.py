@@ -100,62 +100,126 @@ class ModelEsoParams:
     observer (eq. 5); these fields only set the observer dynamics.
     """
 
-    gain_design: str = spec("kalman", choices=("kalman", "pole_placement"),
-                            doc="kalman: steady-state Kalman gain from the sensor noise "
-                                "and the disturbance rate (below); pole_placement: all "
-                                "error poles at exp(-w_o T) (bandwidth_rad_s)")
+    gain_design: str = spec(
+        "kalman",
+        choices=("kalman", "pole_placement"),
+        doc="kalman: steady-state Kalman gain from the sensor noise "
+        "and the disturbance rate (below); pole_placement: all "
+        "error poles at exp(-w_o T) (bandwidth_rad_s)",
+    )
     disturbance_rate_m_s4: float = spec(
-        1.0e5, "m/s^4", low=0.0, low_open=True,
+        1.0e5,
+        "m/s^4",
+        low=0.0,
+        low_open=True,
         doc="kalman: expected rate of change of the residual disturbance z4 (random "
-            "walk: its change over one period has standard deviation rate * T)")
+        "walk: its change over one period has standard deviation rate * T)",
+    )
     measurement_noise_m: float = spec(
-        0.0, "m", low=0.0, doc="kalman: standard deviation of the position measurement "
-                               "error; 0 = the scenario sensor's (noise_std_m and "
-                               "quantisation_m / sqrt(12))")
+        0.0,
+        "m",
+        low=0.0,
+        doc="kalman: standard deviation of the position measurement "
+        "error; 0 = the scenario sensor's (noise_std_m and "
+        "quantisation_m / sqrt(12))",
+    )
     min_measurement_noise_m: float = spec(
-        1.0e-7, "m", low=0.0, low_open=True,
+        1.0e-7,
+        "m",
+        low=0.0,
+        low_open=True,
         doc="kalman: the design never assumes a sensor better than this (a real "
-            "transducer's resolution; also keeps the gain finite for a noise-free "
-            "simulated sensor)")
-    bandwidth_rad_s: float = spec(4000.0, "rad/s", low=0.0, low_open=True,
-                                  doc="pole_placement: w_o, all four observer poles at "
-                                      "exp(-w_o T)")
-    current_estimator: bool = spec(True, doc="use y(k) in the estimate used at sample k "
-                                             "(False: one-step predictor, y(k-1))")
-    fal_alpha2: float = spec(1.0, "1", low=0.0, low_open=True, high=1.0,
-                             doc="eq. 10 exponent on the z2 innovation (1: linear)")
-    fal_alpha3: float = spec(1.0, "1", low=0.0, low_open=True, high=1.0,
-                             doc="eq. 10 exponent on the z3 innovation (1: linear)")
-    fal_alpha4: float = spec(1.0, "1", low=0.0, low_open=True, high=1.0,
-                             doc="eq. 10 exponent on the z4 innovation (1: linear)")
-    fal_delta_m: float = spec(1.0e-5, "m", low=0.0, low_open=True,
-                              doc="linear zone of fal; normalised so the observer is "
-                                  "the linear pole-placed one for |innovation| <= delta")
-    measurement_limit_m: float = spec(1.0, "m", low=0.0, low_open=True,
-                                      doc="|y| above this is treated as invalid")
-    command_limit: float = spec(1.0, "1", low=0.0, low_open=True,
-                                doc="the applied command is clipped to +/- this (the valve "
-                                    "cannot apply more; keeps the estimate bounded)")
-    valve_model: str = spec("plant", choices=("plant", "ideal", "explicit"),
-                            doc="servo-valve dynamics in the observer/law model: plant = "
-                                "the nominal PlantParams' valve_natural_frequency_rad_s / "
-                                "valve_damping (0: ideal); ideal = x_v = u x_v,max; "
-                                "explicit = the two keys below")
-    valve_natural_frequency_rad_s: float = spec(0.0, "rad/s", low=0.0,
-                                                doc="nominal valve w_v for valve_model "
-                                                    "explicit (0: ideal valve)")
-    valve_damping: float = spec(0.7, "1", low=0.0, low_open=True,
-                                doc="nominal valve zeta for valve_model explicit")
-    valve_bandwidth_rad_s: float = spec(1000.0, "rad/s", low=0.0,
-                                        doc="w_o used instead of bandwidth_rad_s with a "
-                                            "valve model (0: bandwidth_rad_s)")
-    valve_error_poles: str = spec("bandwidth", choices=("valve", "bandwidth"),
-                                  doc="estimation-error poles of the two valve states: at "
-                                      "the nominal valve's own poles exp(T p_v), or at "
-                                      "exp(-w_o T) with the others")
-    sensor_delay_samples: int = spec(0, "1", low=0, high=10,
-                                     doc="known transducer delay in periods: y(k) = "
-                                         "x(k - D); adds D delay states (error poles at 0)")
+        "transducer's resolution; also keeps the gain finite for a noise-free "
+        "simulated sensor)",
+    )
+    bandwidth_rad_s: float = spec(
+        4000.0,
+        "rad/s",
+        low=0.0,
+        low_open=True,
+        doc="pole_placement: w_o, all four observer poles at exp(-w_o T)",
+    )
+    current_estimator: bool = spec(
+        True, doc="use y(k) in the estimate used at sample k (False: one-step predictor, y(k-1))"
+    )
+    fal_alpha2: float = spec(
+        1.0,
+        "1",
+        low=0.0,
+        low_open=True,
+        high=1.0,
+        doc="eq. 10 exponent on the z2 innovation (1: linear)",
+    )
+    fal_alpha3: float = spec(
+        1.0,
+        "1",
+        low=0.0,
+        low_open=True,
+        high=1.0,
+        doc="eq. 10 exponent on the z3 innovation (1: linear)",
+    )
+    fal_alpha4: float = spec(
+        1.0,
+        "1",
+        low=0.0,
+        low_open=True,
+        high=1.0,
+        doc="eq. 10 exponent on the z4 innovation (1: linear)",
+    )
+    fal_delta_m: float = spec(
+        1.0e-5,
+        "m",
+        low=0.0,
+        low_open=True,
+        doc="linear zone of fal; normalised so the observer is "
+        "the linear pole-placed one for |innovation| <= delta",
+    )
+    measurement_limit_m: float = spec(
+        1.0, "m", low=0.0, low_open=True, doc="|y| above this is treated as invalid"
+    )
+    command_limit: float = spec(
+        1.0,
+        "1",
+        low=0.0,
+        low_open=True,
+        doc="the applied command is clipped to +/- this (the valve "
+        "cannot apply more; keeps the estimate bounded)",
+    )
+    valve_model: str = spec(
+        "plant",
+        choices=("plant", "ideal", "explicit"),
+        doc="servo-valve dynamics in the observer/law model: plant = "
+        "the nominal PlantParams' valve_natural_frequency_rad_s / "
+        "valve_damping (0: ideal); ideal = x_v = u x_v,max; "
+        "explicit = the two keys below",
+    )
+    valve_natural_frequency_rad_s: float = spec(
+        0.0, "rad/s", low=0.0, doc="nominal valve w_v for valve_model explicit (0: ideal valve)"
+    )
+    valve_damping: float = spec(
+        0.7, "1", low=0.0, low_open=True, doc="nominal valve zeta for valve_model explicit"
+    )
+    valve_bandwidth_rad_s: float = spec(
+        1000.0,
+        "rad/s",
+        low=0.0,
+        doc="w_o used instead of bandwidth_rad_s with a valve model (0: bandwidth_rad_s)",
+    )
+    valve_error_poles: str = spec(
+        "bandwidth",
+        choices=("valve", "bandwidth"),
+        doc="estimation-error poles of the two valve states: at "
+        "the nominal valve's own poles exp(T p_v), or at "
+        "exp(-w_o T) with the others",
+    )
+    sensor_delay_samples: int = spec(
+        0,
+        "1",
+        low=0,
+        high=10,
+        doc="known transducer delay in periods: y(k) = "
+        "x(k - D); adds D delay states (error poles at 0)",
+    )
 
     def valve(self, plant: PlantParams) -> tuple[float, float]:
         """(w_v, zeta_v) of the valve model; w_v = 0 means an ideal valve."""
@@ -306,21 +370,30 @@ class ModelAssistedESO:
         Non-finite / out-of-range y (prediction only) and non-finite u (taken as 0).
     """
 
-    def __init__(self, params: ModelEsoParams, plant: PlantParams, period_s: float,
-                 batch: int = 1, *, sensor_error_std_m: float = 0.0) -> None:
+    def __init__(
+        self,
+        params: ModelEsoParams,
+        plant: PlantParams,
+        period_s: float,
+        batch: int = 1,
+        *,
+        sensor_error_std_m: float = 0.0,
+    ) -> None:
         if not (period_s > 0.0 and math.isfinite(period_s)):
             raise ParameterError("period_s", f"must be finite and > 0, got {period_s}")
         self.params = params
-        self.measurement_noise_m = max(params.measurement_noise_m or sensor_error_std_m,
-                                       params.min_measurement_noise_m)
+        self.measurement_noise_m = max(
+            params.measurement_noise_m or sensor_error_std_m, params.min_measurement_noise_m
+        )
         self.plant = plant
         self.period_s = float(period_s)
         self.batch = int(batch)
         a1, a2, a3 = plant.third_order_coefficients()
         self.input_gain_m_s3 = plant.input_gain_m_per_s3
         wv, zv = params.valve(plant)
-        self.layout = ObserverLayout((a1, a2, a3, self.input_gain_m_s3), wv, zv,
-                                     int(params.sensor_delay_samples))
+        self.layout = ObserverLayout(
+            (a1, a2, a3, self.input_gain_m_s3), wv, zv, int(params.sensor_delay_samples)
+        )
         self.ad, self.bd = self.layout.zoh(self.period_s)
         self.gain = self._gain()
         n = self.layout.size
@@ -368,7 +441,7 @@ class ModelAssistedESO:
         red = slice(0, n - 1)
         a_r = ad_s[red, red]
         if self.params.current_estimator:
-            c_r = (c @ ad_s)[red]   # = the row of w_(D-1) (or x1 for D = 1)
+            c_r = (c @ ad_s)[red]  # = the row of w_(D-1) (or x1 for D = 1)
             l_r = acker(a_r, c_r, poles)
             gain_s = np.append(l_r, 1.0)
         else:  # predictor: y(k) = w_D(k); w_D(k+1) = w_(D-1)(k) carries the information
@@ -379,8 +452,7 @@ class ModelAssistedESO:
             gain_s = ad_s @ np.append(l_r, 1.0)
         return gain_s / scale
 
-    def _kalman_gain(self, ad_s: np.ndarray, c: np.ndarray, scale: np.ndarray
-                     ) -> np.ndarray:
+    def _kalman_gain(self, ad_s: np.ndarray, c: np.ndarray, scale: np.ndarray) -> np.ndarray:
         """Steady-state Kalman gain (scaled coordinates) of the same ZOH model: z4 a random
         walk whose change per period has standard deviation ``disturbance_rate_m_s4 * T``,
         the measurement error white with standard deviation `measurement_noise_m`; the
@@ -388,7 +460,7 @@ class ModelAssistedESO:
         n = self.layout.size
         q = np.zeros((n, n))
         q[3, 3] = (self.params.disturbance_rate_m_s4 * self.period_s * scale[3]) ** 2
-        _, gain_s = steady_state_kalman(ad_s, c, q, self.measurement_noise_m ** 2)
+        _, gain_s = steady_state_kalman(ad_s, c, q, self.measurement_noise_m**2)
         return gain_s if self.params.current_estimator else ad_s @ gain_s
 
     def reset(self, position_m: np.ndarray | float = 0.0) -> None:
@@ -396,18 +468,29 @@ class ModelAssistedESO:
         self.state = np.zeros((self.batch, self.layout.size))
         self.state[:, 0] = position_m
         if self.layout.delay:
-            self.state[:, self.layout.size - self.layout.delay:] = \
-                self.state[:, :1]
+            self.state[:, self.layout.size - self.layout.delay :] = self.state[:, :1]
         self._y_prev = self.state[:, 0].copy()
         self.innovation = np.zeros(self.batch)
         self.rejected_measurements = np.zeros(self.batch, dtype=np.int64)
         self.rejected_commands = np.zeros(self.batch, dtype=np.int64)
         p = self.params
         self.kernel = ObserverKernel(
-            self.state, self._y_prev, self.innovation, self.rejected_measurements,
-            self.rejected_commands, np.zeros_like(self.state), self.ad, self.bd, self.gain,
-            self._alpha, p.fal_delta_m, p.current_estimator, p.measurement_limit_m,
-            p.command_limit, self.layout.measured)
+            self.state,
+            self._y_prev,
+            self.innovation,
+            self.rejected_measurements,
+            self.rejected_commands,
+            np.zeros_like(self.state),
+            self.ad,
+            self.bd,
+            self.gain,
+            self._alpha,
+            p.fal_delta_m,
+            p.current_estimator,
+            p.measurement_limit_m,
+            p.command_limit,
+            self.layout.measured,
+        )
 
     def step(self, y: np.ndarray | float, u_applied: np.ndarray | float) -> np.ndarray:
         """Advance one period.
@@ -426,8 +509,7 @@ class ModelAssistedESO:
             ``z`` (a view; current form: estimate at this sample given y up to now;
             predictor form: estimate at this sample given y up to the previous one).
         """
-        _observer_batch(self.kernel, as_batch(y, self.batch),
-                        as_batch(u_applied, self.batch))
+        _observer_batch(self.kernel, as_batch(y, self.batch), as_batch(u_applied, self.batch))
         return self.z
 
     def input_correction(self, steps: int) -> np.ndarray:

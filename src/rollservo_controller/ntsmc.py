@@ -26,7 +26,7 @@ def reg_power(e, a, eps):
     m = abs(e)
     if m < eps:
         m = eps
-    return m ** a
+    return m**a
 
 
 @numba.njit(cache=True, inline="always")
@@ -122,12 +122,17 @@ class NtsmcParams(TerminalExponents):
     error_scale_m: float = spec(1.0e-4, "m", low=0.0, low_open=True, doc="L")
     reaching_gain_1_s: float = spec(150.0, "1/s", low=0.0, doc="K in s' = -K s - M sw(s)")
     switching_gain_m_s3: float = spec(0.5, "m/s^3", low=0.0, doc="M of eq. 12")
-    boundary_layer_m_s2: float = spec(0.05, "m/s^2", low=0.0,
-                                      doc="phi of sat(s/phi); 0 uses sgn(s) as printed")
-    regularisation_m: float = spec(1.0e-6, "m", low=0.0, low_open=True,
-                                   doc="|e| floor in e^(alpha-1); e2 uses w times it")
-    law: str = spec("derived", choices=("derived", "printed"),
-                    doc="derived: sign-consistent with eq. 14; printed: eq. 12 as printed")
+    boundary_layer_m_s2: float = spec(
+        0.05, "m/s^2", low=0.0, doc="phi of sat(s/phi); 0 uses sgn(s) as printed"
+    )
+    regularisation_m: float = spec(
+        1.0e-6, "m", low=0.0, low_open=True, doc="|e| floor in e^(alpha-1); e2 uses w times it"
+    )
+    law: str = spec(
+        "derived",
+        choices=("derived", "printed"),
+        doc="derived: sign-consistent with eq. 14; printed: eq. 12 as printed",
+    )
 
 
 class NtsmcLaw:
@@ -141,10 +146,18 @@ class NtsmcLaw:
         self.c2 = 2.0 * w * (w * big_l) ** (1.0 - params.alpha2)
         self._out = np.zeros((batch, 2))
         self.kernel = NtsmcKernel(
-            input_gain_m_s3, self.c1, self.c2, params.alpha1, params.alpha2,
-            params.regularisation_m, params.regularisation_m * params.bandwidth_rad_s,
-            params.switching_gain_m_s3, params.reaching_gain_1_s, params.boundary_layer_m_s2,
-            params.law == "printed")
+            input_gain_m_s3,
+            self.c1,
+            self.c2,
+            params.alpha1,
+            params.alpha2,
+            params.regularisation_m,
+            params.regularisation_m * params.bandwidth_rad_s,
+            params.switching_gain_m_s3,
+            params.reaching_gain_1_s,
+            params.boundary_layer_m_s2,
+            params.law == "printed",
+        )
 
     def __call__(self, e1, e2, e3, jerk_ref, f_hat) -> np.ndarray:
         """(N, 2): raw command u and surface value s."""

@@ -66,11 +66,19 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from rollservo_controller.discrete_ntsmc import (DiscreteNtsmcLaw, DiscreteNtsmcParams,
-                                                 LawKernel, law_row)
+from rollservo_controller.discrete_ntsmc import (
+    DiscreteNtsmcLaw,
+    DiscreteNtsmcParams,
+    LawKernel,
+    law_row,
+)
 from rollservo_controller.kernels import KernelController, register_row
-from rollservo_controller.model_eso import (ModelAssistedESO, ModelEsoParams,
-                                            ObserverKernel, observer_row)
+from rollservo_controller.model_eso import (
+    ModelAssistedESO,
+    ModelEsoParams,
+    ObserverKernel,
+    observer_row,
+)
 from rollservo_controller.td import TdKernel, TdParams, ThirdOrderTD, td_row
 from rollservo_plant.params import PlantParams
 
@@ -173,24 +181,34 @@ class ModelAssistedNtsmcAdrc(KernelController):
     name = "ntsmc_adrc"
     predicts = True  # its ZOH model of plant, valve and delay predicts the next commands
 
-    def __init__(self, config: ModelNtsmcAdrcConfig, plant: PlantParams, period_s: float,
-                 batch: int = 1, *, command_delay_periods: int | None = None,
-                 sensor_error_std_m: float = 0.0) -> None:
+    def __init__(
+        self,
+        config: ModelNtsmcAdrcConfig,
+        plant: PlantParams,
+        period_s: float,
+        batch: int = 1,
+        *,
+        command_delay_periods: int | None = None,
+        sensor_error_std_m: float = 0.0,
+    ) -> None:
         self.config = config
         self.period_s = float(period_s)
         self.batch = int(batch)
         self.command_delay_periods = command_delay_periods
         self.td = ThirdOrderTD(config.td, batch)
         self.reference_lead_s = self.td.lag_s(self.period_s)
-        self.eso = ModelAssistedESO(config.eso, plant, period_s, batch,
-                                    sensor_error_std_m=sensor_error_std_m)
-        self.law = DiscreteNtsmcLaw(config.law, self.eso.ad, self.eso.bd, period_s, batch,
-                                    layout=self.eso.layout)
+        self.eso = ModelAssistedESO(
+            config.eso, plant, period_s, batch, sensor_error_std_m=sensor_error_std_m
+        )
+        self.law = DiscreteNtsmcLaw(
+            config.law, self.eso.ad, self.eso.bd, period_s, batch, layout=self.eso.layout
+        )
         a1, a2, a3 = plant.third_order_coefficients()
         self.known_model = (a1, a2, a3, self.eso.input_gain_m_s3)
         lag = command_delay_periods or 0
-        self._correction = (self.eso.input_correction(lag) if lag
-                            else np.zeros(self.eso.layout.size))
+        self._correction = (
+            self.eso.input_correction(lag) if lag else np.zeros(self.eso.layout.size)
+        )
         self.reset()
 
     def reset(self, position_m: float | np.ndarray = 0.0) -> None:
@@ -201,10 +219,17 @@ class ModelAssistedNtsmcAdrc(KernelController):
         self.surface = np.zeros(self.batch)
         self.rejected_measurements = self.eso.rejected_measurements
         self.kernel = ModelNtsmcAdrcKernel(
-            self.u, self.rejected_measurements, self.eso.state, self.td.kernel,
-            self.eso.kernel, self.law.kernel, self.surface,
-            np.zeros((self.batch, self.command_delay_periods or 0)), self._correction,
-            self.period_s)
+            self.u,
+            self.rejected_measurements,
+            self.eso.state,
+            self.td.kernel,
+            self.eso.kernel,
+            self.law.kernel,
+            self.surface,
+            np.zeros((self.batch, self.command_delay_periods or 0)),
+            self._correction,
+            self.period_s,
+        )
 
     @property
     def reference(self) -> np.ndarray:

@@ -40,5 +40,10 @@ def reference_position(params: ReferenceParams, t: float) -> float:
 
 def reference_data(params: ReferenceParams) -> tuple[int, float, float, float, float]:
     """The leading arguments of `reference_at` for `params`."""
-    return (REFERENCE_KINDS.index(params.kind), params.offset_m, params.amplitude_m,
-            params.angular_frequency_rad_s, params.step_time_s)
+    return (
+        REFERENCE_KINDS.index(params.kind),
+        params.offset_m,
+        params.amplitude_m,
+        params.angular_frequency_rad_s,
+        params.step_time_s,
+    )

@@ -23,11 +23,17 @@ class SetpointParams:
 
     min_position_m: float = spec(-5.0e-3, "m", doc="lowest accepted setpoint")
     max_position_m: float = spec(5.0e-3, "m", doc="highest accepted setpoint")
-    max_speed_m_s: float = spec(0.02, "m/s", low=0.0, low_open=True,
-                                doc="applied setpoint ramps at most this fast (the valve's "
-                                    "no-load piston speed at |u| = 1 is 25.7 mm/s)")
-    max_rate_hz: float = spec(20.0, "Hz", low=0.0, low_open=True,
-                              doc="setpoint messages accepted at most this often")
+    max_speed_m_s: float = spec(
+        0.02,
+        "m/s",
+        low=0.0,
+        low_open=True,
+        doc="applied setpoint ramps at most this fast (the valve's "
+        "no-load piston speed at |u| = 1 is 25.7 mm/s)",
+    )
+    max_rate_hz: float = spec(
+        20.0, "Hz", low=0.0, low_open=True, doc="setpoint messages accepted at most this often"
+    )
 
     def validate(self) -> None:
         if not self.min_position_m < self.max_position_m:
@@ -46,11 +52,14 @@ class SetpointEnvelope:
 
     REASONS = ("not_finite", "outside_limits", "too_frequent")
 
-    def __init__(self, params: SetpointParams,
-                 end_stops_m: tuple[float, float] = (-math.inf, math.inf)) -> None:
+    def __init__(
+        self, params: SetpointParams, end_stops_m: tuple[float, float] = (-math.inf, math.inf)
+    ) -> None:
         self.params = params
-        self.window_m = (max(params.min_position_m, end_stops_m[0]),
-                         min(params.max_position_m, end_stops_m[1]))
+        self.window_m = (
+            max(params.min_position_m, end_stops_m[0]),
+            min(params.max_position_m, end_stops_m[1]),
+        )
         self.accepted = 0
         self.rejected = dict.fromkeys(self.REASONS, 0)
         self.reset()

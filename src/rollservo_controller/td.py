@@ -142,17 +142,30 @@ def _td_batch(td, v, dt):
 class TdParams:
     """Third-order tracking differentiator of the reference x_d."""
 
-    form: str = spec("cascade", choices=("cascade", "printed"),
-                     doc="cascade: convergent default; printed: eq. 7 as printed")
-    speed_m_s2: float = spec(1.0, "m/s^2", low=0.0, low_open=True,
-                             doc="r of the first fhan stage (acceleration limit)")
-    speed2_m_s3: float = spec(100.0, "m/s^3", low=0.0, low_open=True,
-                              doc="r of the second fhan stage (jerk limit; cascade only)")
+    form: str = spec(
+        "cascade",
+        choices=("cascade", "printed"),
+        doc="cascade: convergent default; printed: eq. 7 as printed",
+    )
+    speed_m_s2: float = spec(
+        1.0, "m/s^2", low=0.0, low_open=True, doc="r of the first fhan stage (acceleration limit)"
+    )
+    speed2_m_s3: float = spec(
+        100.0,
+        "m/s^3",
+        low=0.0,
+        low_open=True,
+        doc="r of the second fhan stage (jerk limit; cascade only)",
+    )
     filter_factor_s: float = spec(0.001, "s", low=0.0, low_open=True, doc="h of fhan")
     reengage_bandwidth_rad_s: float = spec(
-        100.0, "rad/s", low=0.0, low_open=True,
+        100.0,
+        "rad/s",
+        low=0.0,
+        low_open=True,
         doc="after a stall the outputs start where the plant is and rejoin the TD's "
-            "through an offset with a triple pole here (bumpless re-engagement)")
+        "through an offset with a triple pole here (bumpless re-engagement)",
+    )
 
 
 class ThirdOrderTD:
@@ -179,9 +192,16 @@ class ThirdOrderTD:
         self._out[:, 0] = value
         blend = np.zeros((self.batch, 4))
         blend[:, 3] = -1.0
-        self.kernel = TdKernel(state, self._out, p.form == "printed", p.speed_m_s2,
-                               p.speed2_m_s3, p.filter_factor_s, blend,
-                               p.reengage_bandwidth_rad_s)
+        self.kernel = TdKernel(
+            state,
+            self._out,
+            p.form == "printed",
+            p.speed_m_s2,
+            p.speed2_m_s3,
+            p.filter_factor_s,
+            blend,
+            p.reengage_bandwidth_rad_s,
+        )
 
     def step(self, v: np.ndarray, dt: float) -> np.ndarray:
         """Advance by `dt` towards input `v` (a non-finite v holds); returns (N, 4) outputs."""

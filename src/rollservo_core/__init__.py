@@ -16,8 +16,13 @@ import os
 import sys
 from pathlib import Path
 
-PACKAGES = ("rollservo_core", "rollservo_plant", "rollservo_controller", "rollservo_sim",
-            "rollservo_msgs_util")
+PACKAGES = (
+    "rollservo_core",
+    "rollservo_plant",
+    "rollservo_controller",
+    "rollservo_sim",
+    "rollservo_msgs_util",
+)
 
 
 def compiled_cache_dir() -> Path:

@@ -24,7 +24,8 @@ class _ParamsLoader(yaml.SafeLoader):
 _ParamsLoader.add_implicit_resolver(
     "tag:yaml.org,2002:float",
     re.compile(r"^[-+]?(?:\d+\.?\d*|\.\d+)[eE][-+]?\d+$"),
-    list("-+0123456789."))
+    list("-+0123456789."),
+)
 
 CONFIG_DIR = Path(str(importlib.resources.files("rollservo_config")))
 """The shipped configuration (``config/`` of the source tree, installed as the package

@@ -64,8 +64,7 @@ def expm(a: np.ndarray) -> np.ndarray:
     return e
 
 
-def zoh_discretise(a: np.ndarray, b: np.ndarray, period_s: float) -> tuple[np.ndarray,
-                                                                            np.ndarray]:
+def zoh_discretise(a: np.ndarray, b: np.ndarray, period_s: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact zero-order-hold discretisation ``x(k+1) = Ad x(k) + Bd u(k)``.
 
     Uses ``expm([[A, B], [0, 0]] T) = [[Ad, Bd], [0, I]]`` (Van Loan), so ``A`` need not
@@ -120,9 +119,15 @@ def acker(a: np.ndarray, c: np.ndarray, poles: np.ndarray) -> np.ndarray:
     return phi @ np.linalg.solve(obs, en)
 
 
-def steady_state_kalman(a: np.ndarray, c: np.ndarray, process_cov: np.ndarray,
-                        noise_var: float, *, tol: float = 1e-12,
-                        max_iter: int = 100) -> tuple[np.ndarray, np.ndarray]:
+def steady_state_kalman(
+    a: np.ndarray,
+    c: np.ndarray,
+    process_cov: np.ndarray,
+    noise_var: float,
+    *,
+    tol: float = 1e-12,
+    max_iter: int = 100,
+) -> tuple[np.ndarray, np.ndarray]:
     """Steady-state Kalman filter of ``x(k+1) = A x + w``, ``y = C x + v`` (single output).
 
     Returns ``(P, L)``: the a-priori error covariance, the stabilising solution of the

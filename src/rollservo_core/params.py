@@ -113,15 +113,17 @@ def check_value(cls: type, name: str, value: Any) -> Any:
     return _check_number(name, value, meta, int if kind is int else float)
 
 
-def build(cls: type[T], values: Mapping[str, Any], *, source: str | None = None,
-          prefix: str = "") -> T:
+def build(
+    cls: type[T], values: Mapping[str, Any], *, source: str | None = None, prefix: str = ""
+) -> T:
     """Build a validated `cls` from a flat mapping; errors name ``prefix + key`` and `source`.
 
     Missing keys take the field default; unknown keys and bad values raise `ParameterError`.
     """
     if not isinstance(values, Mapping):
-        raise ParameterError(prefix.rstrip(".") or cls.__name__,
-                             f"expected a mapping, got {values!r}", source)
+        raise ParameterError(
+            prefix.rstrip(".") or cls.__name__, f"expected a mapping, got {values!r}", source
+        )
     kwargs = {}
     for key, value in values.items():
         try:
@@ -149,5 +151,7 @@ def replace(obj: T, **changes: Any) -> T:
 
 def describe(cls: type) -> list[tuple[str, Any, str, str]]:
     """(name, default, unit, doc) of every field, for documentation and ROS declarations."""
-    return [(f.name, f.default, f.metadata.get("unit", ""), f.metadata.get("doc", ""))
-            for f in dataclasses.fields(cls)]
+    return [
+        (f.name, f.default, f.metadata.get("unit", ""), f.metadata.get("doc", ""))
+        for f in dataclasses.fields(cls)
+    ]

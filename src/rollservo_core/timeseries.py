@@ -13,9 +13,13 @@ COLUMNS = {
     "x": "true cylinder position, m",
     "y": "measured position, m",
     "u": "valve command, 1",
-    "r1": "TD position, m", "r2": "TD velocity, m/s", "r3": "TD acceleration, m/s^2",
+    "r1": "TD position, m",
+    "r2": "TD velocity, m/s",
+    "r3": "TD acceleration, m/s^2",
     "r4": "TD jerk, m/s^3",
-    "z1": "ESO position, m", "z2": "ESO velocity, m/s", "z3": "ESO acceleration, m/s^2",
+    "z1": "ESO position, m",
+    "z2": "ESO velocity, m/s",
+    "z3": "ESO acceleration, m/s^2",
     "z4": "ESO total disturbance, m/s^3",
     "f": "true total disturbance in the ESO's sense, m/s^3",
     "p_l": "load pressure, Pa",
@@ -36,8 +40,7 @@ class TimeSeries:
     def __post_init__(self) -> None:
         for name, values in self.columns.items():
             if len(values) != len(self.t):
-                raise ValueError(f"column {name!r} has {len(values)} samples, t has "
-                                 f"{len(self.t)}")
+                raise ValueError(f"column {name!r} has {len(values)} samples, t has {len(self.t)}")
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.columns[name]
@@ -49,7 +52,14 @@ class TimeSeries:
         return len(self.t)
 
     @classmethod
-    def from_mapping(cls, t: np.ndarray, columns: Mapping[str, np.ndarray],
-                     meta: Mapping[str, Any] | None = None) -> TimeSeries:
-        return cls(np.asarray(t, float), {k: np.asarray(v, float) for k, v in columns.items()},
-                   dict(meta or {}))
+    def from_mapping(
+        cls,
+        t: np.ndarray,
+        columns: Mapping[str, np.ndarray],
+        meta: Mapping[str, Any] | None = None,
+    ) -> TimeSeries:
+        return cls(
+            np.asarray(t, float),
+            {k: np.asarray(v, float) for k, v in columns.items()},
+            dict(meta or {}),
+        )

@@ -9,6 +9,7 @@ from collections.abc import Sequence
 def main(args: Sequence[str] | None = None) -> int:
     from rollservo_msgs_util.nodes.node_main import run_node
     from rollservo_msgs_util.nodes.plant import PlantNode
+
     return run_node("rollservo_plant", PlantNode, args)
 
 

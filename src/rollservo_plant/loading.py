@@ -25,27 +25,30 @@ class LoadParams:
     """Load schedule of one scenario, SI units."""
 
     force_n: float = spec(0.0, "N", doc="load force F_L before the step")
-    force_after_step_n: float = spec(math.nan, "N", off=math.nan,
-                                     doc="F_L after step_time_s (nan: no step)")
-    spring_after_step_n_per_m: float = spec(math.nan, "N/m", off=math.nan,
-                                            doc="spring k after step_time_s (nan: no change)")
-    step_time_s: float = spec(math.inf, "s", low=0.0, off=math.inf,
-                              doc="time of the load step")
+    force_after_step_n: float = spec(
+        math.nan, "N", off=math.nan, doc="F_L after step_time_s (nan: no step)"
+    )
+    spring_after_step_n_per_m: float = spec(
+        math.nan, "N/m", off=math.nan, doc="spring k after step_time_s (nan: no change)"
+    )
+    step_time_s: float = spec(math.inf, "s", low=0.0, off=math.inf, doc="time of the load step")
     disturbance_amplitude_n: float = spec(0.0, "N", doc="F_d = A cos(w t + phi)")
     disturbance_angular_frequency_rad_s: float = spec(1.0, "rad/s", low=0.0)
     disturbance_phase_rad: float = spec(0.0, "rad")
-    eccentricity_frequency_hz: float = spec(0.0, "Hz", low=0.0,
-                                            doc="roll rotation frequency f_r")
+    eccentricity_frequency_hz: float = spec(0.0, "Hz", low=0.0, doc="roll rotation frequency f_r")
     eccentricity_amplitudes_n: tuple[float, ...] = spec(
-        (), "N", doc="A_k of F_e = sum_k A_k cos(2 pi k f_r t + phi_k), k = 1, 2, ...")
+        (), "N", doc="A_k of F_e = sum_k A_k cos(2 pi k f_r t + phi_k), k = 1, 2, ..."
+    )
     eccentricity_phases_rad: tuple[float, ...] = spec((), "rad", doc="phi_k (default 0)")
 
     def validate(self) -> None:
         """Harmonic phases, when given, match the amplitudes (nan marks 'no step')."""
-        if self.eccentricity_phases_rad and (len(self.eccentricity_phases_rad)
-                                             != len(self.eccentricity_amplitudes_n)):
-            raise ParameterError("eccentricity_phases_rad",
-                                 "needs one phase per entry of eccentricity_amplitudes_n")
+        if self.eccentricity_phases_rad and (
+            len(self.eccentricity_phases_rad) != len(self.eccentricity_amplitudes_n)
+        ):
+            raise ParameterError(
+                "eccentricity_phases_rad", "needs one phase per entry of eccentricity_amplitudes_n"
+            )
 
 
 @numba.njit(cache=True, inline="always")
@@ -66,8 +69,9 @@ def after_step(t, step_time, before, after):
     return after if t >= step_time else before
 
 
-def paper_jerk_to_force_amplitude(jerk_amplitude_m_s3: float, angular_frequency_rad_s: float,
-                                  mass_kg: float) -> float:
+def paper_jerk_to_force_amplitude(
+    jerk_amplitude_m_s3: float, angular_frequency_rad_s: float, mass_kg: float
+) -> float:
     """Force amplitude (N) of ``F_d = A cos(w t)`` that produces ``d = D sin(w t)`` (m/s^3)."""
     return mass_kg * jerk_amplitude_m_s3 / angular_frequency_rad_s
 
@@ -87,18 +91,20 @@ class LoadSchedule:
         self.load = load
         self._spring_before = np.asarray(spring_n_per_m, dtype=float)
         after = load.spring_after_step_n_per_m
-        self._spring_after = self._spring_before if math.isnan(after) else np.full_like(
-            self._spring_before, after)
-        self._force_after = load.force_n if math.isnan(load.force_after_step_n) else \
-            load.force_after_step_n
+        self._spring_after = (
+            self._spring_before if math.isnan(after) else np.full_like(self._spring_before, after)
+        )
+        self._force_after = (
+            load.force_n if math.isnan(load.force_after_step_n) else load.force_after_step_n
+        )
         self._harmonics = self.harmonics()
 
     @property
     def has_step(self) -> bool:
         """True when F_L or k changes at ``step_time_s``."""
         return math.isfinite(self.load.step_time_s) and (
-            self._force_after != self.load.force_n
-            or self._spring_after is not self._spring_before)
+            self._force_after != self.load.force_n or self._spring_after is not self._spring_before
+        )
 
     def load_force(self, t: float) -> float:
         """F_L(t) in N."""
@@ -109,10 +115,14 @@ class LoadSchedule:
         p = self.load
         amps = [p.disturbance_amplitude_n, *p.eccentricity_amplitudes_n]
         w_r = 2.0 * math.pi * p.eccentricity_frequency_hz
-        omegas = [p.disturbance_angular_frequency_rad_s,
-                  *(w_r * (k + 1) for k in range(len(p.eccentricity_amplitudes_n)))]
-        phases = [p.disturbance_phase_rad, *(p.eccentricity_phases_rad
-                                             or [0.0] * len(p.eccentricity_amplitudes_n))]
+        omegas = [
+            p.disturbance_angular_frequency_rad_s,
+            *(w_r * (k + 1) for k in range(len(p.eccentricity_amplitudes_n))),
+        ]
+        phases = [
+            p.disturbance_phase_rad,
+            *(p.eccentricity_phases_rad or [0.0] * len(p.eccentricity_amplitudes_n)),
+        ]
         return np.array(amps, float), np.array(omegas, float), np.array(phases, float)
 
     def disturbance_force(self, t: float) -> float:
@@ -125,11 +135,19 @@ class LoadSchedule:
 
     def spring(self, t: float) -> np.ndarray:
         """k(t) per rig in N/m."""
-        return self._spring_after if after_step(t, self.load.step_time_s, False, True) \
+        return (
+            self._spring_after
+            if after_step(t, self.load.step_time_s, False, True)
             else self._spring_before
+        )
 
     def stepped(self) -> tuple[float, float, float, np.ndarray, np.ndarray]:
         """(step time s, F_L before and after N, k before and after per rig N/m): the
         schedule as data for compiled code (`after_step`)."""
-        return (float(self.load.step_time_s), float(self.load.force_n),
-                float(self._force_after), self._spring_before, self._spring_after)
+        return (
+            float(self.load.step_time_s),
+            float(self.load.force_n),
+            float(self._force_after),
+            self._spring_before,
+            self._spring_after,
+        )

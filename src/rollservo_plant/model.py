@@ -31,14 +31,44 @@ MODEL_VARIANTS = {"physical": PHYSICAL, "third_order": THIRD_ORDER}
 STATES = 5
 
 # Columns of the coefficient matrix handed to the compiled kernels.
-_COEFF_FIELDS = ("mass_kg", "viscous_damping_n_s_per_m", "bulk_modulus_pa", "volume_m3",
-                 "piston_area_m2", "leakage_m5_per_n_s", "discharge_coefficient",
-                 "area_gradient_m", "oil_density_kg_per_m3", "supply_pressure_pa",
-                 "spool_max_m", "valve_natural_frequency_rad_s", "valve_damping",
-                 "spool_stroke_limit_m", "valve_null_leakage_m5_per_n_s",
-                 "end_stop_min_m", "end_stop_max_m")
-_M, _BP, _BETA, _VOL, _AP, _CT, _CD, _W, _RHO, _PS, _XVMAX, _WV, _ZV, _XVLIM, _KNULL, \
-    _XMIN, _XMAX = range(len(_COEFF_FIELDS))
+_COEFF_FIELDS = (
+    "mass_kg",
+    "viscous_damping_n_s_per_m",
+    "bulk_modulus_pa",
+    "volume_m3",
+    "piston_area_m2",
+    "leakage_m5_per_n_s",
+    "discharge_coefficient",
+    "area_gradient_m",
+    "oil_density_kg_per_m3",
+    "supply_pressure_pa",
+    "spool_max_m",
+    "valve_natural_frequency_rad_s",
+    "valve_damping",
+    "spool_stroke_limit_m",
+    "valve_null_leakage_m5_per_n_s",
+    "end_stop_min_m",
+    "end_stop_max_m",
+)
+(
+    _M,
+    _BP,
+    _BETA,
+    _VOL,
+    _AP,
+    _CT,
+    _CD,
+    _W,
+    _RHO,
+    _PS,
+    _XVMAX,
+    _WV,
+    _ZV,
+    _XVLIM,
+    _KNULL,
+    _XMIN,
+    _XMAX,
+) = range(len(_COEFF_FIELDS))
 
 
 @numba.njit(cache=True, inline="always")
@@ -68,8 +98,8 @@ def _derivative(variant, c, s0, s1, s2, s3, s4, u, force, force_rate, spring):
     m, bp, beta, vol, ap, ct = c[_M], c[_BP], c[_BETA], c[_VOL], c[_AP], c[_CT]
     x_v = _spool(c, s3, u)
     if variant == PHYSICAL:  # states x, x', p_l
-        d1 = (ap * s2 - bp * s1 - spring * s0 - force) / m                        # eq. 4
-        d2 = 4.0 * beta / vol * (_load_flow(c, x_v, s2) - ap * s1 - ct * s2)     # eq. 2
+        d1 = (ap * s2 - bp * s1 - spring * s0 - force) / m  # eq. 4
+        d2 = 4.0 * beta / vol * (_load_flow(c, x_v, s2) - ap * s1 - ct * s2)  # eq. 2
     else:  # states x, x', x''
         k4 = 4.0 * beta / vol
         a1 = -k4 * ct * spring / m
@@ -118,8 +148,9 @@ def stage_forces(t0, h, substeps, load_force, amps, omegas, phases, f, fr):
         else:
             f[0, 0], fr[0, 0] = external_force(t0, load_force, amps, omegas, phases)
         for q in (1, 2):
-            f[j, q], fr[j, q] = external_force(t0 + (j + 0.5 * q) * h, load_force, amps,
-                                                omegas, phases)
+            f[j, q], fr[j, q] = external_force(
+                t0 + (j + 0.5 * q) * h, load_force, amps, omegas, phases
+            )
 
 
 @numba.njit(cache=True, inline="always")
@@ -138,29 +169,77 @@ def integrate_rig(variant, c, s, u, f, fr, spring, h, substeps):
     command `u` held and the forces `f`, `fr` of `stage_forces`."""
     s0, s1, s2, s3, s4 = s[0], s[1], s[2], s[3], s[4]
     for j in range(substeps):
-        a0, a1, a2, a3, a4 = _derivative(variant, c, s0, s1, s2, s3, s4, u, f[j, 0],
-                                         fr[j, 0], spring)
+        a0, a1, a2, a3, a4 = _derivative(
+            variant, c, s0, s1, s2, s3, s4, u, f[j, 0], fr[j, 0], spring
+        )
         b0, b1, b2, b3, b4 = _derivative(
-            variant, c, s0 + 0.5 * h * a0, s1 + 0.5 * h * a1, s2 + 0.5 * h * a2,
-            s3 + 0.5 * h * a3, s4 + 0.5 * h * a4, u, f[j, 1], fr[j, 1], spring)
+            variant,
+            c,
+            s0 + 0.5 * h * a0,
+            s1 + 0.5 * h * a1,
+            s2 + 0.5 * h * a2,
+            s3 + 0.5 * h * a3,
+            s4 + 0.5 * h * a4,
+            u,
+            f[j, 1],
+            fr[j, 1],
+            spring,
+        )
         c0, c1, c2, c3, c4 = _derivative(
-            variant, c, s0 + 0.5 * h * b0, s1 + 0.5 * h * b1, s2 + 0.5 * h * b2,
-            s3 + 0.5 * h * b3, s4 + 0.5 * h * b4, u, f[j, 1], fr[j, 1], spring)
+            variant,
+            c,
+            s0 + 0.5 * h * b0,
+            s1 + 0.5 * h * b1,
+            s2 + 0.5 * h * b2,
+            s3 + 0.5 * h * b3,
+            s4 + 0.5 * h * b4,
+            u,
+            f[j, 1],
+            fr[j, 1],
+            spring,
+        )
         d0, d1, d2, d3, d4 = _derivative(
-            variant, c, s0 + h * c0, s1 + h * c1, s2 + h * c2, s3 + h * c3, s4 + h * c4, u,
-            f[j, 2], fr[j, 2], spring)
+            variant,
+            c,
+            s0 + h * c0,
+            s1 + h * c1,
+            s2 + h * c2,
+            s3 + h * c3,
+            s4 + h * c4,
+            u,
+            f[j, 2],
+            fr[j, 2],
+            spring,
+        )
         s0, s1, s2, s3, s4 = _constrain(
-            variant, c, s0 + h / 6.0 * (a0 + 2.0 * b0 + 2.0 * c0 + d0),
+            variant,
+            c,
+            s0 + h / 6.0 * (a0 + 2.0 * b0 + 2.0 * c0 + d0),
             s1 + h / 6.0 * (a1 + 2.0 * b1 + 2.0 * c1 + d1),
             s2 + h / 6.0 * (a2 + 2.0 * b2 + 2.0 * c2 + d2),
             s3 + h / 6.0 * (a3 + 2.0 * b3 + 2.0 * c3 + d3),
-            s4 + h / 6.0 * (a4 + 2.0 * b4 + 2.0 * c4 + d4))
+            s4 + h / 6.0 * (a4 + 2.0 * b4 + 2.0 * c4 + d4),
+        )
     s[0], s[1], s[2], s[3], s[4] = s0, s1, s2, s3, s4
 
 
 @numba.njit(cache=True)
-def _integrate(variant, coeffs, state, requested, command, rejected, t0, dt, substeps,
-               load_force, spring, amps, omegas, phases):
+def _integrate(
+    variant,
+    coeffs,
+    state,
+    requested,
+    command,
+    rejected,
+    t0,
+    dt,
+    substeps,
+    load_force,
+    spring,
+    amps,
+    omegas,
+    phases,
+):
     """Accept valid commands, then advance every rig by `dt` with RK4 sub-steps (in place).
 
     A requested command that is not finite or outside [-1, 1] is counted in `rejected` and
@@ -174,16 +253,16 @@ def _integrate(variant, coeffs, state, requested, command, rejected, t0, dt, sub
     fr = np.empty((substeps, 3))
     stage_forces(t0, h, substeps, load_force, amps, omegas, phases, f, fr)
     for i in range(n):
-        integrate_rig(variant, coeffs[i], state[i], command[i], f, fr, spring[i], h,
-                      substeps)
+        integrate_rig(variant, coeffs[i], state[i], command[i], f, fr, spring[i], h, substeps)
 
 
 @numba.njit(cache=True)
 def truth_rig(variant, c, s, u, force, force_rate, spring, out, i):
     """Column `i` of `out` (rows in `ServoCylinder.TRUTH_ROWS` order) from one rig's state
     `s` and command `u`."""
-    _, d1, d2, _, _ = _derivative(variant, c, s[0], s[1], s[2], s[3], s[4], u, force,
-                                  force_rate, spring)
+    _, d1, d2, _, _ = _derivative(
+        variant, c, s[0], s[1], s[2], s[3], s[4], u, force, force_rate, spring
+    )
     m, bp, ap = c[_M], c[_BP], c[_AP]
     if variant == PHYSICAL:
         out[0, i], out[1, i], out[3, i] = s[1], d1, s[2]
@@ -239,11 +318,18 @@ class ServoCylinder:
     is held and ``rejected_commands`` counts them per rig.
     """
 
-    def __init__(self, params: PlantParams | Sequence[PlantParams], load: LoadParams,
-                 *, variant: str = "physical", substeps: int = 10) -> None:
+    def __init__(
+        self,
+        params: PlantParams | Sequence[PlantParams],
+        load: LoadParams,
+        *,
+        variant: str = "physical",
+        substeps: int = 10,
+    ) -> None:
         if variant not in MODEL_VARIANTS:
-            raise PlantError(f"model variant must be one of {', '.join(MODEL_VARIANTS)}, "
-                             f"got {variant!r}")
+            raise PlantError(
+                f"model variant must be one of {', '.join(MODEL_VARIANTS)}, got {variant!r}"
+            )
         if substeps < 1:
             raise PlantError(f"substeps must be >= 1, got {substeps}")
         self.params = [params] if isinstance(params, PlantParams) else list(params)
@@ -254,11 +340,15 @@ class ServoCylinder:
         self.schedule = LoadSchedule(load, [p.spring_stiffness_n_per_m for p in self.params])
         if variant == "third_order":
             if self.schedule.has_step:
-                raise PlantError("the third_order variant needs a smooth load; "
-                                 "use variant physical for load steps")
+                raise PlantError(
+                    "the third_order variant needs a smooth load; "
+                    "use variant physical for load steps"
+                )
             if any(p.has_realism_options for p in self.params):
-                raise PlantError("valve dynamics, stroke limit, null leakage and end stops "
-                                 "need variant physical")
+                raise PlantError(
+                    "valve dynamics, stroke limit, null leakage and end stops "
+                    "need variant physical"
+                )
         self.harmonics = self.schedule.harmonics()
         self.batch = len(self.params)
         self.reset()
@@ -277,10 +367,20 @@ class ServoCylinder:
 
     def step(self, command: np.ndarray | float, dt: float) -> None:
         """Hold `command` (normalised, [-1, 1]) for `dt` seconds and integrate."""
-        _integrate(self.variant_id, self.coeffs, self.state, as_batch(command, self.batch),
-                   self.command, self.rejected_commands, self.t, dt, self.substeps,
-                   self.schedule.load_force(self.t), self.schedule.spring(self.t),
-                   *self.harmonics)
+        _integrate(
+            self.variant_id,
+            self.coeffs,
+            self.state,
+            as_batch(command, self.batch),
+            self.command,
+            self.rejected_commands,
+            self.t,
+            dt,
+            self.substeps,
+            self.schedule.load_force(self.t),
+            self.schedule.spring(self.t),
+            *self.harmonics,
+        )
         self.t += dt
 
     @property
@@ -288,8 +388,16 @@ class ServoCylinder:
         """True cylinder position x per rig, m."""
         return self.state[:, 0]
 
-    TRUTH_ROWS = ("velocity_m_s", "acceleration_m_s2", "jerk_m_s3", "load_pressure_pa",
-                  "disturbance_m_s3", "position_m", "command", "spool_m")
+    TRUTH_ROWS = (
+        "velocity_m_s",
+        "acceleration_m_s2",
+        "jerk_m_s3",
+        "load_pressure_pa",
+        "disturbance_m_s3",
+        "position_m",
+        "command",
+        "spool_m",
+    )
     """Row order of `truth_array`."""
 
     def truth_array(self, out: np.ndarray | None = None) -> np.ndarray:
@@ -297,8 +405,16 @@ class ServoCylinder:
         t, sched = self.t, self.schedule
         out = np.empty((len(self.TRUTH_ROWS), self.batch)) if out is None else out
         force, force_rate = external_force(t, sched.load_force(t), *self.harmonics)
-        _truth(self.variant_id, self.coeffs, self.state, self.command, force, force_rate,
-               sched.spring(t), out)
+        _truth(
+            self.variant_id,
+            self.coeffs,
+            self.state,
+            self.command,
+            force,
+            force_rate,
+            sched.spring(t),
+            out,
+        )
         return out
 
     def truth(self) -> PlantTruth:

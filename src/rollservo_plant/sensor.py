@@ -17,8 +17,9 @@ class SensorParams:
 
     noise_std_m: float = spec(0.0, "m", low=0.0)
     quantisation_m: float = spec(0.0, "m", low=0.0, doc="0 disables quantisation")
-    delay_samples: int = spec(0, "1", low=0, high=100,
-                              doc="transport delay of the transducer in control periods")
+    delay_samples: int = spec(
+        0, "1", low=0, high=100, doc="transport delay of the transducer in control periods"
+    )
 
     @property
     def error_std_m(self) -> float:
@@ -78,11 +79,12 @@ class PositionSensor:
         parts = []
         while samples > 0:
             if self._next >= len(self._noise) or self._noise.shape[1] != batch:
-                self._noise = self._rng.normal(0.0, self.params.noise_std_m,
-                                               size=(self._BLOCK, batch))
+                self._noise = self._rng.normal(
+                    0.0, self.params.noise_std_m, size=(self._BLOCK, batch)
+                )
                 self._next = 0
             take = min(samples, len(self._noise) - self._next)
-            parts.append(self._noise[self._next:self._next + take])
+            parts.append(self._noise[self._next : self._next + take])
             self._next += take
             samples -= take
         return parts[0] if len(parts) == 1 else np.concatenate(parts)
@@ -98,7 +100,13 @@ class PositionSensor:
         x = np.asarray(position_m, dtype=float)
         batch = x.shape[0]
         y = np.empty(batch)
-        _sense_batch(x, self.noise(1, batch)[0], self.params.quantisation_m,
-                     self.delay_ring(batch), self.k, y)
+        _sense_batch(
+            x,
+            self.noise(1, batch)[0],
+            self.params.quantisation_m,
+            self.delay_ring(batch),
+            self.k,
+            y,
+        )
         self.k += 1
         return y

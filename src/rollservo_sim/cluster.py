@@ -25,18 +25,21 @@ def connect(scheduler: str) -> Any:
     try:
         from distributed import Client
     except ImportError as exc:  # pragma: no cover - the test extra installs it
-        raise ParameterError("scheduler", "needs Dask distributed: pip install "
-                             "'rollservo[dask]'") from exc
+        raise ParameterError(
+            "scheduler", "needs Dask distributed: pip install 'rollservo[dask]'"
+        ) from exc
     try:
         return Client(scheduler, timeout=CONNECT_TIMEOUT_S)
     except OSError as exc:
-        raise ParameterError("scheduler", f"cannot reach {scheduler} within "
-                             f"{CONNECT_TIMEOUT_S:g} s: {exc}") from exc
+        raise ParameterError(
+            "scheduler", f"cannot reach {scheduler} within {CONNECT_TIMEOUT_S:g} s: {exc}"
+        ) from exc
 
 
 @contextmanager
-def task_runner(scheduler: str | None
-                ) -> Iterator[Callable[[Callable[..., Any], Sequence[tuple]], list[Any]]]:
+def task_runner(
+    scheduler: str | None,
+) -> Iterator[Callable[[Callable[..., Any], Sequence[tuple]], list[Any]]]:
     """Yields ``run(fn, args_list)``: ``[fn(*args) for args in args_list]``, in this
     process (`scheduler` None) or as parallel tasks on the cluster (one client for the
     whole block); results in the order of `args_list`."""
@@ -44,6 +47,7 @@ def task_runner(scheduler: str | None
         yield lambda fn, args_list: [fn(*args) for args in args_list]
         return
     with connect(scheduler) as client:
+
         def run(fn: Callable[..., Any], args_list: Sequence[tuple]) -> list[Any]:
             futures = [client.submit(fn, *args, pure=False) for args in args_list]
             return client.gather(futures)

@@ -31,42 +31,57 @@ class TimingFaultParams:
     """Fractions of samples hit, how late a late command is (uniform in 1..max), and the
     controller freezes and latency bursts."""
 
-    late_command_fraction: float = spec(0.0, "1", low=0.0, high=1.0,
-                                        doc="commands that arrive late")
-    late_command_max_periods: int = spec(1, "1", low=1, high=100,
-                                         doc="a late command is 1..this many periods late")
-    missed_sample_fraction: float = spec(0.0, "1", low=0.0, high=0.5,
-                                         doc="position samples the controller never gets")
-    controller_freeze_s: float = spec(0.0, "s", low=0.0, high=1.0,
-                                      doc="length of each controller freeze (0: none)")
-    controller_freeze_at_s: float = spec(math.inf, "s", low=0.0, off=math.inf,
-                                         doc="one freeze starting at this time (inf: none)")
-    controller_freeze_rate_hz: float = spec(0.0, "1/s", low=0.0, high=10.0,
-                                            doc="seeded freezes, mean number per second")
-    latency_burst_s: float = spec(0.0, "s", low=0.0, high=2.0,
-                                  doc="length of each latency burst (0: none)")
-    latency_burst_periods: int = spec(5, "1", low=1, high=100,
-                                      doc="during a burst every answer is this many "
-                                          "periods late")
-    latency_burst_at_s: float = spec(math.inf, "s", low=0.0, off=math.inf,
-                                     doc="one burst starting at this time (inf: none)")
-    latency_burst_rate_hz: float = spec(0.0, "1/s", low=0.0, high=10.0,
-                                        doc="seeded bursts, mean number per second")
+    late_command_fraction: float = spec(
+        0.0, "1", low=0.0, high=1.0, doc="commands that arrive late"
+    )
+    late_command_max_periods: int = spec(
+        1, "1", low=1, high=100, doc="a late command is 1..this many periods late"
+    )
+    missed_sample_fraction: float = spec(
+        0.0, "1", low=0.0, high=0.5, doc="position samples the controller never gets"
+    )
+    controller_freeze_s: float = spec(
+        0.0, "s", low=0.0, high=1.0, doc="length of each controller freeze (0: none)"
+    )
+    controller_freeze_at_s: float = spec(
+        math.inf, "s", low=0.0, off=math.inf, doc="one freeze starting at this time (inf: none)"
+    )
+    controller_freeze_rate_hz: float = spec(
+        0.0, "1/s", low=0.0, high=10.0, doc="seeded freezes, mean number per second"
+    )
+    latency_burst_s: float = spec(
+        0.0, "s", low=0.0, high=2.0, doc="length of each latency burst (0: none)"
+    )
+    latency_burst_periods: int = spec(
+        5, "1", low=1, high=100, doc="during a burst every answer is this many periods late"
+    )
+    latency_burst_at_s: float = spec(
+        math.inf, "s", low=0.0, off=math.inf, doc="one burst starting at this time (inf: none)"
+    )
+    latency_burst_rate_hz: float = spec(
+        0.0, "1/s", low=0.0, high=10.0, doc="seeded bursts, mean number per second"
+    )
 
     @property
     def freezes(self) -> bool:
         return self.controller_freeze_s > 0.0 and (
-            math.isfinite(self.controller_freeze_at_s) or self.controller_freeze_rate_hz > 0.0)
+            math.isfinite(self.controller_freeze_at_s) or self.controller_freeze_rate_hz > 0.0
+        )
 
     @property
     def bursts(self) -> bool:
         return self.latency_burst_s > 0.0 and (
-            math.isfinite(self.latency_burst_at_s) or self.latency_burst_rate_hz > 0.0)
+            math.isfinite(self.latency_burst_at_s) or self.latency_burst_rate_hz > 0.0
+        )
 
     @property
     def active(self) -> bool:
-        return (self.late_command_fraction > 0.0 or self.missed_sample_fraction > 0.0
-                or self.freezes or self.bursts)
+        return (
+            self.late_command_fraction > 0.0
+            or self.missed_sample_fraction > 0.0
+            or self.freezes
+            or self.bursts
+        )
 
 
 class TimingFaults:
@@ -89,26 +104,28 @@ class TimingFaults:
         self._burst_periods = int(round(params.latency_burst_s / period_s))
         self._freeze_rate = params.controller_freeze_rate_hz * period_s  # per sample
         self._burst_rate = params.latency_burst_rate_hz * period_s
-        self._freeze_at = self._start(params.controller_freeze_at_s, period_s,
-                                      self._freeze_periods)
-        self._burst_at = self._start(params.latency_burst_at_s, period_s,
-                                     self._burst_periods)
+        self._freeze_at = self._start(
+            params.controller_freeze_at_s, period_s, self._freeze_periods
+        )
+        self._burst_at = self._start(params.latency_burst_at_s, period_s, self._burst_periods)
 
     @staticmethod
     def _start(at_s: float, period_s: float, periods: int) -> int:
         """Sample index of a scheduled event (-1: none)."""
         return int(round(at_s / period_s)) if periods and math.isfinite(at_s) else -1
 
-    def _windows(self, rng, rate: float, periods: int, scheduled: int, k0: int,
-                 flags: np.ndarray) -> None:
+    def _windows(
+        self, rng, rate: float, periods: int, scheduled: int, k0: int, flags: np.ndarray
+    ) -> None:
         """Mark the samples of every event window [a, a + periods) within this block."""
         if not periods:
             return
         starts = []
         if rate > 0.0:
             count = rng.poisson(rate * self.BLOCK)
-            starts = [int(a) for a in rng.integers(0, self.BLOCK, count)
-                      if a + periods < self.BLOCK]  # seeded: within the block
+            starts = [
+                int(a) for a in rng.integers(0, self.BLOCK, count) if a + periods < self.BLOCK
+            ]  # seeded: within the block
         if scheduled >= 0:
             starts.append(scheduled - k0)
         for a in starts:
@@ -122,25 +139,27 @@ class TimingFaults:
             p = self.params
             rng = np.random.default_rng([self.seed, 0x7173, block])
             late = rng.random(self.BLOCK) < p.late_command_fraction
-            self._late = np.where(late, rng.integers(1, p.late_command_max_periods + 1,
-                                                     self.BLOCK), 0)
+            self._late = np.where(
+                late, rng.integers(1, p.late_command_max_periods + 1, self.BLOCK), 0
+            )
             self._missed = rng.random(self.BLOCK) < p.missed_sample_fraction
             if block == 0:
                 self._missed[0] = False
             k0 = block * self.BLOCK
-            events = np.random.default_rng([self.seed, 0x5ca1, block])
+            events = np.random.default_rng([self.seed, 0x5CA1, block])
             self._frozen = np.zeros(self.BLOCK, dtype=np.bool_)
-            self._windows(events, self._freeze_rate, self._freeze_periods,
-                          self._freeze_at, k0, self._frozen)
+            self._windows(
+                events, self._freeze_rate, self._freeze_periods, self._freeze_at, k0, self._frozen
+            )
             resumes = np.zeros(self.BLOCK, dtype=np.bool_)  # the sample a freeze ends at
             resumes[1:] = self._frozen[:-1] & ~self._frozen[1:]
             resumes[0] = self._freeze_at >= 0 and self._freeze_at + self._freeze_periods == k0
             self._missed &= ~(self._frozen | resumes)
             burst = np.zeros(self.BLOCK, dtype=np.bool_)
-            self._windows(events, self._burst_rate, self._burst_periods, self._burst_at,
-                          k0, burst)
-            self._late = np.where(burst, np.maximum(self._late, p.latency_burst_periods),
-                                  self._late)
+            self._windows(events, self._burst_rate, self._burst_periods, self._burst_at, k0, burst)
+            self._late = np.where(
+                burst, np.maximum(self._late, p.latency_burst_periods), self._late
+            )
             self._block = block
         return i
 
@@ -179,8 +198,8 @@ class TimingFaults:
             i = self._load(k)
             take = min(self.BLOCK - i, start + count - k)
             window = slice(k - start, k - start + take)
-            late[window] = self._late[i:i + take]
-            missed[window] = self._missed[i:i + take]
-            frozen[window] = self._frozen[i:i + take]
+            late[window] = self._late[i : i + take]
+            missed[window] = self._missed[i : i + take]
+            frozen[window] = self._frozen[i : i + take]
             k += take
         return late, missed, frozen

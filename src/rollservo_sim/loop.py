@@ -84,23 +84,29 @@ def sample_time(k, period_s):
     return k * period_s
 
 
-def run_metadata(scenario: Scenario, controller: str, *, duration_s: float | None = None
-                 ) -> dict[str, Any]:
+def run_metadata(
+    scenario: Scenario, controller: str, *, duration_s: float | None = None
+) -> dict[str, Any]:
     """What a report of a run needs besides the samples (JSON-ready); `duration_s`
     overrides the scenario's."""
     ref, run, load = scenario.reference, scenario.run, scenario.load
     load_step = LoadSchedule(load, [scenario.plant.spring_stiffness_n_per_m]).has_step
-    return {"scenario": scenario.name, "controller": controller,
-            "control_period_s": float(run.control_period_s),
-            "settle_time_s": float(run.settle_time_s),
-            "duration_s": float(run.duration_s if duration_s is None else duration_s),
-            "reference_kind": str(ref.kind), "step_time_s": float(ref.step_time_s),
-            "amplitude_m": 0.0 if ref.kind == "constant" else abs(float(ref.amplitude_m)),
-            "load_step_time_s": float(load.step_time_s) if load_step else None}
+    return {
+        "scenario": scenario.name,
+        "controller": controller,
+        "control_period_s": float(run.control_period_s),
+        "settle_time_s": float(run.settle_time_s),
+        "duration_s": float(run.duration_s if duration_s is None else duration_s),
+        "reference_kind": str(ref.kind),
+        "step_time_s": float(ref.step_time_s),
+        "amplitude_m": 0.0 if ref.kind == "constant" else abs(float(ref.amplitude_m)),
+        "load_step_time_s": float(load.step_time_s) if load_step else None,
+    }
 
 
-def disturbance_residual(known_model: Sequence[float], *, jerk, command, position,
-                         velocity, acceleration):
+def disturbance_residual(
+    known_model: Sequence[float], *, jerk, command, position, velocity, acceleration
+):
     """What z4 estimates: x''' - b0 u - a1 x - a2 x' - a3 x'' (u held since t_(k-1)),
     with (a1, a2, a3, b0) = ``known_model``, the terms the controller compensates itself."""
     a1, a2, a3, b0 = (np.asarray(v, dtype=float) for v in known_model)
@@ -192,8 +198,7 @@ class PlantLoop:
         A batch of rigs with these parameters (default: one nominal rig).
     """
 
-    def __init__(self, scenario: Scenario, plants: Sequence[PlantParams] | None = None
-                 ) -> None:
+    def __init__(self, scenario: Scenario, plants: Sequence[PlantParams] | None = None) -> None:
         run = scenario.run
         self.scenario = scenario
         self.period_s = run.control_period_s
@@ -204,8 +209,9 @@ class PlantLoop:
         self.horizon = run.command_packet_periods
         params = list(plants) if plants is not None else [scenario.plant]
         self.batch = len(params)
-        self.model = ServoCylinder(params, scenario.load, variant=run.plant_model,
-                                   substeps=run.plant_substeps)
+        self.model = ServoCylinder(
+            params, scenario.load, variant=run.plant_model, substeps=run.plant_substeps
+        )
         self.sensor = PositionSensor(scenario.sensor, run.seed)
         self.faults = TimingFaults(scenario.timing, run.seed, self.period_s)
         self.reset()
@@ -267,8 +273,7 @@ class PlantLoop:
         """Whether an answer to sample `j` will come (not a sample the controller misses)."""
         return j >= 0 and not self.faults.missed(j) and not self.faults.frozen(j)
 
-    def deliver(self, j: int, u: np.ndarray | float,
-                packet: np.ndarray | None = None) -> bool:
+    def deliver(self, j: int, u: np.ndarray | float, packet: np.ndarray | None = None) -> bool:
         """Keep the controller's answer to sample `j` (0 <= j <= k), with its predicted
         next commands `packet` ((m, N) or (m,), m <= ``command_packet_periods`` kept;
         None: none); False if refused: not a sample answered, or too old
@@ -311,8 +316,9 @@ class PlantLoop:
         made-late commands; ``command_age``: periods by which the held answer is older
         than the wanted one (0: on time)."""
         wanted = self.wanted_sample
-        chosen, stale, late = choose_command(wanted, self.held_sample, self._samples,
-                                             self._arrivals)
+        chosen, stale, late = choose_command(
+            wanted, self.held_sample, self._samples, self._arrivals
+        )
         self.command_age = wanted - chosen if wanted >= 0 else 0
         if chosen != self.held_sample:
             self.held_sample = chosen
@@ -323,12 +329,18 @@ class PlantLoop:
             self.applied_u = np.zeros(self.batch)
             self.timed_out_periods += 1
         elif stale and chosen >= 0 and self.fit >= 2:
-            self.applied_u = np.array([
-                extrapolated_command(self._values[:, i], self._samples, self._arrivals,
-                                     chosen, wanted, self.fit) for i in range(self.batch)])
+            self.applied_u = np.array(
+                [
+                    extrapolated_command(
+                        self._values[:, i], self._samples, self._arrivals, chosen, wanted, self.fit
+                    )
+                    for i in range(self.batch)
+                ]
+            )
         elif stale and chosen >= 0 and self._packet_lengths[slot]:
             self.applied_u = self._packets[
-                slot, min(wanted - chosen, self._packet_lengths[slot]) - 1].copy()
+                slot, min(wanted - chosen, self._packet_lengths[slot]) - 1
+            ].copy()
             self.packet_commands += 1
         self.stale_commands += stale
         self.injected_late_commands += late or (stale and self.faults.frozen(wanted))
@@ -363,18 +375,24 @@ class ControllerLoop:
         self.period_s = run.control_period_s
         self.delay = run.command_delay_periods
         self.ctrl: Controller = make_controller(
-            controller, scenario.controllers, self.period_s, batch, plant=scenario.plant,
+            controller,
+            scenario.controllers,
+            self.period_s,
+            batch,
+            plant=scenario.plant,
             loop_delay_samples=scenario.loop_delay_samples,
             command_delay_periods=run.command_delay_periods,
-            sensor_error_std_m=scenario.sensor.error_std_m)
+            sensor_error_std_m=scenario.sensor.error_std_m,
+        )
         self.faults = TimingFaults(scenario.timing, run.seed, self.period_s)
         self.horizon = run.command_packet_periods
         self.reset()
 
     def reset(self, position_m: float | np.ndarray | None = None) -> None:
         """Restart the controller at rest at `position_m` (default: the start position)."""
-        self.ctrl.reset(start_position(self.scenario.reference) if position_m is None
-                        else position_m)
+        self.ctrl.reset(
+            start_position(self.scenario.reference) if position_m is None else position_m
+        )
         self._frozen: list[tuple] = []  # samples held by a freeze fault
         batch = self.ctrl.u.shape[0]
         self._sent = np.zeros((ANSWERS_KEPT, batch))  # answers sent, by sample
@@ -407,8 +425,14 @@ class ControllerLoop:
         t = sample_time(k, self.period_s) + self.delay * self.period_s
         return reference_position(self.scenario.reference, t + self.ctrl.reference_lead_s)
 
-    def answer(self, k: int, y: np.ndarray | float, applied: np.ndarray | float | None,
-               aim: float | None = None, observed=None) -> np.ndarray | None:
+    def answer(
+        self,
+        k: int,
+        y: np.ndarray | float,
+        applied: np.ndarray | float | None,
+        aim: float | None = None,
+        observed=None,
+    ) -> np.ndarray | None:
         """The command answering sample k (measured `y`, m; `applied`: the command the
         plant applied over [t_(k-1), t_k], or None if not known), aiming at `aim` (default
         `aim(k)`); None if sample k is one the controller misses (it coasts instead) or
@@ -441,8 +465,11 @@ class ControllerLoop:
         if applied is not None and j >= 0:
             applied = as_batch(applied, u.shape[0])
             sent = self._sent[j % ANSWERS_KEPT]
-            other = (applied != sent) if self._sent_sample[j % ANSWERS_KEPT] == j \
+            other = (
+                (applied != sent)
+                if self._sent_sample[j % ANSWERS_KEPT] == j
                 else np.ones(u.shape[0], dtype=bool)
+            )
             self._mismatches = np.where(other, self._mismatches + 1, 0)
             held = self._mismatches >= EXPECT_APPLIED_AFTER
             self.ctrl.u[held] = applied[held]
@@ -477,9 +504,13 @@ class ControllerLoop:
             else:
                 nxt = backlog[min(idx + 1 + self.delay, n - 1)][2]
                 batch = self.ctrl.u.shape[0]
-                observe_batch(self.ctrl.kernel, as_batch(y, batch), as_batch(aim, batch),
-                              as_batch(applied, batch),
-                              as_batch(applied if nxt is None else nxt, batch))
+                observe_batch(
+                    self.ctrl.kernel,
+                    as_batch(y, batch),
+                    as_batch(aim, batch),
+                    as_batch(applied, batch),
+                    as_batch(applied if nxt is None else nxt, batch),
+                )
             if observed is not None:
                 observed(j, aim)
         j, y, applied, aim = backlog[-1]
@@ -499,8 +530,9 @@ class ControllerLoop:
             return None
         if not self.ctrl.predicts:  # no model to predict with: its answer, held
             return np.repeat(self._sent[k % ANSWERS_KEPT][np.newaxis], self.horizon, axis=0)
-        aims = np.array([self.aim(k + m) if aim is None else aim
-                         for m in range(1, self.horizon + 1)])
+        aims = np.array(
+            [self.aim(k + m) if aim is None else aim for m in range(1, self.horizon + 1)]
+        )
         out = np.empty((self.ctrl.u.shape[0], self.horizon))
         predict_batch(self.ctrl.kernel, aims, out)
         return out.T
@@ -518,11 +550,13 @@ class KernelFirstCalls:
     the warm-up missed."""
 
     def __init__(self) -> None:
-        self._kernels = {f"{obj.py_func.__module__}.{obj.py_func.__name__}": obj
-                         for module_name, module in list(sys.modules.items())
-                         if module_name.startswith("rollservo")
-                         for obj in list(vars(module).values())
-                         if isinstance(obj, Dispatcher)}  # named where defined, once
+        self._kernels = {
+            f"{obj.py_func.__module__}.{obj.py_func.__name__}": obj
+            for module_name, module in list(sys.modules.items())
+            if module_name.startswith("rollservo")
+            for obj in list(vars(module).values())
+            if isinstance(obj, Dispatcher)
+        }  # named where defined, once
         self._signatures = self.signatures()
 
     def signatures(self) -> dict[str, int]:

@@ -87,12 +87,12 @@ class MetricsAccumulator:
 
     def __init__(self, meta: dict[str, Any], *, settle_time_s: float | None = None) -> None:
         self.meta = meta
-        self.settle_s = meta.get("settle_time_s", 2.0) if settle_time_s is None \
-            else settle_time_s
+        self.settle_s = meta.get("settle_time_s", 2.0) if settle_time_s is None else settle_time_s
         self.period_s = float(meta.get("control_period_s", 0.0))
         self.load_step_s = meta.get("load_step_time_s")
-        self.step_s = float(meta.get("step_time_s", 0.0)) \
-            if meta.get("reference_kind") == "step" else None
+        self.step_s = (
+            float(meta.get("step_time_s", 0.0)) if meta.get("reference_kind") == "step" else None
+        )
         self._pending: dict[str, np.ndarray] | None = None
         self._block: np.int64 | None = None
         self.first_t: float | None = None
@@ -121,16 +121,18 @@ class MetricsAccumulator:
         if self.first_t is None:
             self.first_t = float(ts.t[0])
             if self.step_s is not None:
-                self.step_start = float(ts["x_d"][0] if ts.t[0] < self.step_s
-                                        else ts["x"][0])
+                self.step_start = float(ts["x_d"][0] if ts.t[0] < self.step_s else ts["x"][0])
         period = self.period_s if self.period_s > 0 else 1.0
         blocks = np.floor_divide(np.rint(ts.t / period).astype(np.int64), SUM_BLOCK)
         cuts = np.flatnonzero(np.diff(blocks)) + 1
         for lo, hi in zip((0, *cuts), (*cuts, len(blocks))):
             part = {k: v[lo:hi] for k, v in cols.items()}
             if self._pending is not None and blocks[lo] == self._block:
-                part = {k: np.concatenate((self._pending[k], v)) for k, v in part.items()
-                        if k in self._pending}
+                part = {
+                    k: np.concatenate((self._pending[k], v))
+                    for k, v in part.items()
+                    if k in self._pending
+                }
             elif self._pending is not None:
                 self._take(self._pending)
             self._pending, self._block = part, blocks[lo]
@@ -149,8 +151,10 @@ class MetricsAccumulator:
         self.tv_sums.append(float(np.sum(np.abs(np.diff(np.concatenate((previous, u)))))))
         self.last_u, self.last_t = float(u[-1]), float(t[-1])
         self.finite = self.finite and bool(np.all(np.isfinite(e)) and np.all(np.isfinite(u)))
-        self.x_d_range = (min(self.x_d_range[0], float(np.min(x_d))),
-                          max(self.x_d_range[1], float(np.max(x_d))))
+        self.x_d_range = (
+            min(self.x_d_range[0], float(np.min(x_d))),
+            max(self.x_d_range[1], float(np.max(x_d))),
+        )
         if self.has_estimate and "z4" in rows:
             self.estimate_error.add((rows["z4"] - rows["f"])[late])
             self.disturbance.add(rows["f"][late])
@@ -167,10 +171,12 @@ class MetricsAccumulator:
                 height = self.step_target - self.step_start
                 xx = x[after]
                 if len(xx):
-                    self.overshoot = max(self.overshoot, float(np.max(
-                        (xx - self.step_target) * np.sign(height))))
-                self.step_band.add(t[after], np.abs(xx - self.step_target)
-                                   > SETTLE_BAND * abs(height))
+                    self.overshoot = max(
+                        self.overshoot, float(np.max((xx - self.step_target) * np.sign(height)))
+                    )
+                self.step_band.add(
+                    t[after], np.abs(xx - self.step_target) > SETTLE_BAND * abs(height)
+                )
 
     def result(self) -> dict[str, Any]:
         """The metrics dict (JSON-ready): errors in m, control total variation in 1/s."""
@@ -200,14 +206,19 @@ class MetricsAccumulator:
             "finite": self.finite,
         }
         amp = m["amplitude_m"]
-        m["max_abs_error_after_settle_pct"] = 100.0 * m["max_abs_error_after_settle_m"] / amp \
-            if amp else math.nan
+        m["max_abs_error_after_settle_pct"] = (
+            100.0 * m["max_abs_error_after_settle_m"] / amp if amp else math.nan
+        )
         if self.has_estimate and self.first_t is not None:
             m["disturbance_estimate_rms_error"] = self.estimate_error.rms
             m["disturbance_rms"] = self.disturbance.rms
         load = self.load_step_s
-        if load is not None and math.isfinite(load) and self.first_t is not None \
-                and self.first_t <= load <= self.last_t:
+        if (
+            load is not None
+            and math.isfinite(load)
+            and self.first_t is not None
+            and self.first_t <= load <= self.last_t
+        ):
             m["max_abs_error_after_load_step_m"] = self.after_load.peak
             m["load_recovery_time_s"] = self.load_band.time_after(load)
         if self.step_s is not None:
@@ -216,8 +227,7 @@ class MetricsAccumulator:
                 assert self.step_start is not None  # set with first_t when step_s is
                 height = self.step_target - self.step_start
             settled = height != 0.0
-            m["settle_time_s"] = self.step_band.time_after(self.step_s) if settled \
-                else math.nan
+            m["settle_time_s"] = self.step_band.time_after(self.step_s) if settled else math.nan
             m["overshoot"] = max(0.0, self.overshoot) / abs(height) if settled else math.nan
         return m
 
@@ -230,6 +240,7 @@ def compute_metrics(ts: TimeSeries, *, settle_time_s: float | None = None) -> di
 
 def write_metrics_json(metrics: dict[str, Any] | list[dict[str, Any]], path: str | Path) -> None:
     """Write metrics as JSON (nan written as null)."""
+
     def clean(obj: Any) -> Any:
         if isinstance(obj, float) and not math.isfinite(obj):
             return None
@@ -238,6 +249,7 @@ def write_metrics_json(metrics: dict[str, Any] | list[dict[str, Any]], path: str
         if isinstance(obj, list):
             return [clean(v) for v in obj]
         return obj
+
     Path(path).write_text(json.dumps(clean(metrics), indent=2) + "\n", encoding="utf-8")
 
 

@@ -63,37 +63,68 @@ class NoiseStudy:
         return list(dict.fromkeys(r["controller"] for r in self.rows))
 
     def to_json(self) -> dict[str, Any]:
-        return {"scenario": self.scenario, "amplitude_m": self.amplitude_m,
-                "draws": self.draws, "seed": self.seed, "rows": self.rows}
+        return {
+            "scenario": self.scenario,
+            "amplitude_m": self.amplitude_m,
+            "draws": self.draws,
+            "seed": self.seed,
+            "rows": self.rows,
+        }
 
 
-def run_noise_study(scenario: Scenario, controllers: Sequence[str] = STUDY_CONTROLLERS,
-                    sigmas_m: Sequence[float] = STUDY_SIGMAS_M, *, draws: int = 0,
-                    seed: int = 0, workers: int | None = None,
-                    progress: TextIO | None = None) -> NoiseStudy:
+def run_noise_study(
+    scenario: Scenario,
+    controllers: Sequence[str] = STUDY_CONTROLLERS,
+    sigmas_m: Sequence[float] = STUDY_SIGMAS_M,
+    *,
+    draws: int = 0,
+    seed: int = 0,
+    workers: int | None = None,
+    progress: TextIO | None = None,
+) -> NoiseStudy:
     """Run the study (see the module docstring); `draws` = 0 skips the mismatch part."""
     study = NoiseStudy(scenario.name, abs(float(scenario.reference.amplitude_m)), draws, seed)
     for sigma in sigmas_m:
         noisy = with_sensor_noise(scenario, sigma)
-        sweep = (run_sweep(noisy, controllers, draws=draws, seed=seed, workers=workers)
-                 .summary()["controllers"] if draws else {})
+        sweep = (
+            run_sweep(noisy, controllers, draws=draws, seed=seed, workers=workers).summary()[
+                "controllers"
+            ]
+            if draws
+            else {}
+        )
         for name in controllers:
             m = compute_metrics(simulate(noisy, name)[0])
-            row = {"sigma_m": float(sigma), "controller": name,
-                   "max_abs_error_after_settle_m": m["max_abs_error_after_settle_m"],
-                   "rms_error_after_settle_m": m["rms_error_after_settle_m"],
-                   "control_tv_per_s": m["control_tv_per_s"]}
+            row = {
+                "sigma_m": float(sigma),
+                "controller": name,
+                "max_abs_error_after_settle_m": m["max_abs_error_after_settle_m"],
+                "rms_error_after_settle_m": m["rms_error_after_settle_m"],
+                "control_tv_per_s": m["control_tv_per_s"],
+            }
             if draws:
                 s = sweep[name]
-                row.update({k: s[k] for k in (
-                    "stable_fraction", "max_abs_error_after_settle_m_p50",
-                    "max_abs_error_after_settle_m_p95", "max_abs_error_after_settle_m_max",
-                    "control_tv_per_s_p50")})
+                row.update(
+                    {
+                        k: s[k]
+                        for k in (
+                            "stable_fraction",
+                            "max_abs_error_after_settle_m_p50",
+                            "max_abs_error_after_settle_m_p95",
+                            "max_abs_error_after_settle_m_max",
+                            "control_tv_per_s_p50",
+                        )
+                    }
+                )
             study.rows.append(row)
             if progress is not None:
-                print(f"sigma {sigma * 1e6:g} um  {name:10s}  max |e| "
-                      f"{row['max_abs_error_after_settle_m'] * 1e6:.3g} um  TV "
-                      f"{row['control_tv_per_s']:.3g} /s", file=progress, flush=True)
+                print(
+                    f"sigma {sigma * 1e6:g} um  {name:10s}  max |e| "
+                    f"{row['max_abs_error_after_settle_m'] * 1e6:.3g} um  TV "
+                    f"{row['control_tv_per_s']:.3g} /s",
+                    file=progress,
+                    flush=True,
+                )
     return study
 
 
@@ -107,13 +138,18 @@ def format_noise_table(study: NoiseStudy) -> str:
         cells = []
         for n in names:
             r = study.row(sigma, n)
-            cell = (f"{r['max_abs_error_after_settle_m'] * 1e6:.3g} / "
-                    f"{r['control_tv_per_s']:.3g}")
+            cell = f"{r['max_abs_error_after_settle_m'] * 1e6:.3g} / {r['control_tv_per_s']:.3g}"
             if study.draws:
-                cell += (f" ({r['max_abs_error_after_settle_m_p95'] * 1e6:.3g} / "
-                         f"{r['max_abs_error_after_settle_m_max'] * 1e6:.3g}"
-                         + ("" if r["stable_fraction"] == 1.0 else
-                            f", {100 * r['stable_fraction']:.3g} % stable") + ")")
+                cell += (
+                    f" ({r['max_abs_error_after_settle_m_p95'] * 1e6:.3g} / "
+                    f"{r['max_abs_error_after_settle_m_max'] * 1e6:.3g}"
+                    + (
+                        ""
+                        if r["stable_fraction"] == 1.0
+                        else f", {100 * r['stable_fraction']:.3g} % stable"
+                    )
+                    + ")"
+                )
             cells.append(cell)
         lines.append(f"| {sigma * 1e6:g} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -130,17 +166,25 @@ def plot_noise_study(study: NoiseStudy, path: str | Path) -> Path:
     sig = [s * 1e6 for s in study.sigmas_m]
     for n in study.controllers:
         rows = [study.row(s, n) for s in study.sigmas_m]
-        line, = ax_e.loglog(sig, [r["max_abs_error_after_settle_m"] * 1e6 for r in rows],
-                            "o-", label=n)
+        (line,) = ax_e.loglog(
+            sig, [r["max_abs_error_after_settle_m"] * 1e6 for r in rows], "o-", label=n
+        )
         if study.draws:
-            ax_e.loglog(sig, [r["max_abs_error_after_settle_m_p95"] * 1e6 for r in rows],
-                        "--", color=line.get_color(), lw=1)
+            ax_e.loglog(
+                sig,
+                [r["max_abs_error_after_settle_m_p95"] * 1e6 for r in rows],
+                "--",
+                color=line.get_color(),
+                lw=1,
+            )
         ax_tv.loglog(sig, [r["control_tv_per_s"] for r in rows], "o-", label=n)
     ax_e.set_xlabel("sensor noise sigma [um]")
     ax_e.set_ylabel("max |e| after settle [um]")
-    ax_e.set_title(f"{study.scenario}: tracking error"
-                   + (f" (dashed: p95 of {study.draws} plant draws)" if study.draws else ""),
-                   fontsize=9)
+    ax_e.set_title(
+        f"{study.scenario}: tracking error"
+        + (f" (dashed: p95 of {study.draws} plant draws)" if study.draws else ""),
+        fontsize=9,
+    )
     ax_tv.set_xlabel("sensor noise sigma [um]")
     ax_tv.set_ylabel("control TV [1/s]")
     ax_tv.set_title("valve activity (nominal plant)", fontsize=9)
@@ -159,9 +203,11 @@ def write_noise_study(study: NoiseStudy, path: str | Path) -> Path:
     return path
 
 
-def noise_budget(scenario: Scenario, sigmas_m: Sequence[float] = STUDY_SIGMAS_M,
-                 reaching_gains_1_s: Sequence[float] = (30.0, 100.0, 300.0, 1000.0)
-                 ) -> list[dict[str, float]]:
+def noise_budget(
+    scenario: Scenario,
+    sigmas_m: Sequence[float] = STUDY_SIGMAS_M,
+    reaching_gains_1_s: Sequence[float] = (30.0, 100.0, 300.0, 1000.0),
+) -> list[dict[str, float]]:
     """What each reaching gain K of ``ntsmc_adrc`` can afford: the linear closed loop's
     response to the sensor noise (`rollservo_controller.analysis.noise_response`, nominal
     plant, valve gain b0) at each sigma, with the observer designed for that sigma as it
@@ -172,14 +218,20 @@ def noise_budget(scenario: Scenario, sigmas_m: Sequence[float] = STUDY_SIGMAS_M,
         for gain in reaching_gains_1_s:
             cfg = noisy.controllers
             law = dataclasses.replace(cfg.discrete_ntsmc, reaching_gain_1_s=float(gain))
-            tuned = dataclasses.replace(noisy, controllers=dataclasses.replace(
-                cfg, discrete_ntsmc=law))
+            tuned = dataclasses.replace(
+                noisy, controllers=dataclasses.replace(cfg, discrete_ntsmc=law)
+            )
             ctrl = ControllerLoop(tuned, "ntsmc_adrc").ctrl
             assert isinstance(ctrl, ModelAssistedNtsmcAdrc)  # what make_controller builds
             r = noise_response(ctrl, tuned.plant, delay_samples=tuned.loop_delay_samples)
-            rows.append({"sigma_m": float(sigma), "reaching_gain_1_s": float(gain),
-                         "control_tv_per_s": sigma * r.control_tv_per_s,
-                         "position_std_m": sigma * r.position_std})
+            rows.append(
+                {
+                    "sigma_m": float(sigma),
+                    "reaching_gain_1_s": float(gain),
+                    "control_tv_per_s": sigma * r.control_tv_per_s,
+                    "position_std_m": sigma * r.position_std,
+                }
+            )
     return rows
 
 
@@ -188,11 +240,18 @@ def format_noise_budget(rows: Sequence[Mapping[str, float]]) -> str:
     jitter (um, standard deviation)."""
     gains = list(dict.fromkeys(r["reaching_gain_1_s"] for r in rows))
     sigmas = list(dict.fromkeys(r["sigma_m"] for r in rows))
-    lines = ["| sensor noise sigma [um] | " + " | ".join(f"K = {k:g} /s" for k in gains)
-             + " |", "|---|" + "---|" * len(gains)]
+    lines = [
+        "| sensor noise sigma [um] | " + " | ".join(f"K = {k:g} /s" for k in gains) + " |",
+        "|---|" + "---|" * len(gains),
+    ]
     for sigma in sigmas:
-        cells = [next(f"{r['control_tv_per_s']:.3g} / {r['position_std_m'] * 1e6:.3g}"
-                      for r in rows if r["sigma_m"] == sigma and r["reaching_gain_1_s"] == k)
-                 for k in gains]
+        cells = [
+            next(
+                f"{r['control_tv_per_s']:.3g} / {r['position_std_m'] * 1e6:.3g}"
+                for r in rows
+                if r["sigma_m"] == sigma and r["reaching_gain_1_s"] == k
+            )
+            for k in gains
+        ]
         lines.append(f"| {sigma * 1e6:g} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

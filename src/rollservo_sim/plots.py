@@ -25,8 +25,9 @@ def _label(ts: TimeSeries) -> str:
     return str(ts.meta.get("controller", "?"))
 
 
-def plot_comparison(series: Sequence[TimeSeries], out_dir: str | Path, *,
-                    prefix: str | None = None) -> list[Path]:
+def plot_comparison(
+    series: Sequence[TimeSeries], out_dir: str | Path, *, prefix: str | None = None
+) -> list[Path]:
     """Tracking, error, control and disturbance-estimate figures; returns the PNG paths."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -63,8 +64,7 @@ def plot_comparison(series: Sequence[TimeSeries], out_dir: str | Path, *,
 
     with_eso = [ts for ts in series if "z4" in ts]
     if with_eso:
-        fig, axes = plt.subplots(len(with_eso), 1, figsize=(8, 3 * len(with_eso)),
-                                 squeeze=False)
+        fig, axes = plt.subplots(len(with_eso), 1, figsize=(8, 3 * len(with_eso)), squeeze=False)
         for ax, ts in zip(axes[:, 0], with_eso):
             ax.plot(ts.t, ts["f"], lw=0.8, color="0.6", label="true f (x''' - b0 u)")
             ax.plot(ts.t, ts["z4"], lw=1.0, label="ESO z4")

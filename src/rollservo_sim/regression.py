@@ -13,10 +13,19 @@ from rollservo_sim.metrics import compute_metrics
 from rollservo_sim.scenario import list_scenarios, load_scenario
 from rollservo_sim.simulator import simulate
 
-KEYS = ("max_abs_error_m", "rms_error_m", "max_abs_error_after_settle_m",
-        "rms_error_after_settle_m", "control_tv_per_s", "max_abs_command",
-        "settle_time_s", "overshoot", "max_abs_error_after_load_step_m",
-        "load_recovery_time_s", "disturbance_estimate_rms_error")
+KEYS = (
+    "max_abs_error_m",
+    "rms_error_m",
+    "max_abs_error_after_settle_m",
+    "rms_error_after_settle_m",
+    "control_tv_per_s",
+    "max_abs_command",
+    "settle_time_s",
+    "overshoot",
+    "max_abs_error_after_load_step_m",
+    "load_recovery_time_s",
+    "disturbance_estimate_rms_error",
+)
 """The metrics kept (those a scenario has)."""
 ABSOLUTE_TOLERANCE = {"overshoot": 1e-14}
 """An overshoot of a few 1e-7 of the step is (x - target) / h of positions equal to 10

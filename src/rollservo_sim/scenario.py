@@ -46,24 +46,49 @@ class RunParams:
     seed: int = spec(1, "1", low=0, doc="measurement-noise seed")
     settle_time_s: float = spec(2.0, "s", low=0.0, doc="metrics '_after_settle' start")
     command_delay_periods: int = spec(
-        0, "1", low=0, high=10, doc="the command computed from the sample at t_k acts from "
-        "t_(k+d); d = 1 is the digital loop with one period for transport and computation")
+        0,
+        "1",
+        low=0,
+        high=10,
+        doc="the command computed from the sample at t_k acts from "
+        "t_(k+d); d = 1 is the digital loop with one period for transport and computation",
+    )
     max_command_age_periods: int = spec(
-        20, "1", low=0, high=200, doc="an answer that would first act when its sample is "
+        20,
+        "1",
+        low=0,
+        high=200,
+        doc="an answer that would first act when its sample is "
         "older than this many periods is refused (counted), as a servo amplifier refuses "
-        "a stale timestamp; 0: only answers on time")
+        "a stale timestamp; 0: only answers on time",
+    )
     command_timeout_periods: int = spec(
-        20, "1", low=1, high=200, doc="the valve is de-energised (u = 0, spool at null) "
+        20,
+        "1",
+        low=1,
+        high=200,
+        doc="the valve is de-energised (u = 0, spool at null) "
         "while the command it holds answers a sample more than this many periods older "
-        "than the one due: no fresh command for that long")
+        "than the one due: no fresh command for that long",
+    )
     command_packet_periods: int = spec(
-        10, "1", low=0, high=64, doc="packetized predictive control: each answer carries "
+        10,
+        "1",
+        low=0,
+        high=64,
+        doc="packetized predictive control: each answer carries "
         "the controller's prediction of its next this many commands, which the plant plays "
-        "out while the answers after it are missing (then it holds the last); 0: off")
+        "out while the answers after it are missing (then it holds the last); 0: off",
+    )
     stale_command_fit_periods: int = spec(
-        0, "1", low=0, high=100, doc="NOT hardware, off by default: a period whose "
+        0,
+        "1",
+        low=0,
+        high=100,
+        doc="NOT hardware, off by default: a period whose "
         "command has not arrived gets the line fitted to the newest this many answers, "
-        "extended to it; 0 or 1: the newest answer is held, as a servo amplifier does")
+        "extended to it; 0 or 1: the newest answer is held, as a servo amplifier does",
+    )
 
 
 @dataclass(frozen=True)
@@ -89,8 +114,12 @@ class Scenario:
         return self.sensor.delay_samples + self.run.command_delay_periods
 
 
-_SCENARIO_SECTIONS = {"reference": ReferenceParams, "load": LoadParams, "sensor": SensorParams,
-                      "timing": TimingFaultParams}
+_SCENARIO_SECTIONS = {
+    "reference": ReferenceParams,
+    "load": LoadParams,
+    "sensor": SensorParams,
+    "timing": TimingFaultParams,
+}
 
 
 def resolve_scenario_path(name_or_path: str | Path) -> Path:
@@ -114,43 +143,62 @@ def _section(params: Mapping[str, Any], key: str, source: str) -> dict[str, Any]
     return dict(value)
 
 
-def load_scenario(name_or_path: str | Path = DEFAULT_SCENARIO, *,
-                  plant_file: str | Path | None = None,
-                  controllers_file: str | Path | None = None) -> Scenario:
+def load_scenario(
+    name_or_path: str | Path = DEFAULT_SCENARIO,
+    *,
+    plant_file: str | Path | None = None,
+    controllers_file: str | Path | None = None,
+) -> Scenario:
     """Load and validate a scenario; any error names the key and the file."""
     path = resolve_scenario_path(name_or_path)
     plant_file = Path(plant_file) if plant_file else CONFIG_DIR / "plant.yaml"
-    controllers_file = Path(controllers_file) if controllers_file else \
-        CONFIG_DIR / "controllers.yaml"
+    controllers_file = (
+        Path(controllers_file) if controllers_file else CONFIG_DIR / "controllers.yaml"
+    )
     scenario_params = read_params_file(path)
     src = str(path)
     unknown = set(scenario_params) - {"scenario", "plant", "controllers"}
     if unknown:
-        raise ParameterError(sorted(unknown)[0], "unknown section; expected scenario, plant, "
-                             "controllers", src)
+        raise ParameterError(
+            sorted(unknown)[0], "unknown section; expected scenario, plant, controllers", src
+        )
     body = _section(scenario_params, "scenario", src)
     parts: dict[str, Any] = {
         key: build(kind, _section(body, key, src), source=src, prefix=f"scenario.{key}.")
-        for key, kind in _SCENARIO_SECTIONS.items()}
+        for key, kind in _SCENARIO_SECTIONS.items()
+    }
     run_values = {k: v for k, v in body.items() if k not in _SCENARIO_SECTIONS}
     run_values.setdefault("name", path.stem)
     run = build(RunParams, run_values, source=src, prefix="scenario.")
 
-    plant = build(PlantParams, _section(read_params_file(plant_file), "plant", str(plant_file)),
-                  source=str(plant_file), prefix="plant.")
+    plant = build(
+        PlantParams,
+        _section(read_params_file(plant_file), "plant", str(plant_file)),
+        source=str(plant_file),
+        prefix="plant.",
+    )
     overrides = _section(scenario_params, "plant", src)
     if overrides:
         plant = build(PlantParams, {**plant.__dict__, **overrides}, source=src, prefix="plant.")
 
     gains = _section(read_params_file(controllers_file), "controllers", str(controllers_file))
-    controllers = ControllerConfig.from_mapping(gains, source=str(controllers_file),
-                                                prefix="controllers.")
+    controllers = ControllerConfig.from_mapping(
+        gains, source=str(controllers_file), prefix="controllers."
+    )
     gain_overrides = _section(scenario_params, "controllers", src)
     if gain_overrides:
         merged = deep_merge(deep_merge({}, gains), gain_overrides)
         controllers = ControllerConfig.from_mapping(merged, source=src, prefix="controllers.")
-    return Scenario(run, parts["reference"], parts["load"], parts["sensor"], plant,
-                    controllers, src, parts["timing"])
+    return Scenario(
+        run,
+        parts["reference"],
+        parts["load"],
+        parts["sensor"],
+        plant,
+        controllers,
+        src,
+        parts["timing"],
+    )
 
 
 def list_scenarios() -> list[str]:

@@ -30,20 +30,40 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from rollservo_controller.kernels import (coast_row, controller_row, engage_row, observe_row,
-                                          predict_row)
+from rollservo_controller.kernels import (
+    coast_row,
+    controller_row,
+    engage_row,
+    observe_row,
+    predict_row,
+)
 from rollservo_controller.reference import reference_at, reference_data
 from rollservo_core.timeseries import TimeSeries
 from rollservo_plant.loading import after_step
-from rollservo_plant.model import (ServoCylinder, accept_command, integrate_rig,
-                                   stage_forces, truth_rig)
+from rollservo_plant.model import (
+    ServoCylinder,
+    accept_command,
+    integrate_rig,
+    stage_forces,
+    truth_rig,
+)
 from rollservo_plant.params import PlantParams
 from rollservo_plant.sensor import sense_row
-from rollservo_sim.loop import (ANSWERS_KEPT, COMMAND_ROW, EXPECT_APPLIED_AFTER,
-                                ControllerLoop, PlantLoop,
-                                answer_too_old, choose_command, disturbance_residual,
-                                extrapolated_command, keep_answer, reengages,
-                                run_metadata, sample_time)
+from rollservo_sim.loop import (
+    ANSWERS_KEPT,
+    COMMAND_ROW,
+    EXPECT_APPLIED_AFTER,
+    ControllerLoop,
+    PlantLoop,
+    answer_too_old,
+    choose_command,
+    disturbance_residual,
+    extrapolated_command,
+    keep_answer,
+    reengages,
+    run_metadata,
+    sample_time,
+)
 from rollservo_sim.scenario import Scenario
 
 BLOCK = 4096
@@ -131,13 +151,30 @@ def _aims(period, reference, aim_offset, aim):
     """The aim of every sample k: x_d(t_k + d T + lead) (`ControllerLoop.aim`)."""
     kind, offset, amplitude, omega, ref_step = reference
     for k in range(aim.shape[0]):
-        aim[k] = reference_at(kind, offset, amplitude, omega, ref_step,
-                              k * period + aim_offset[0] + aim_offset[1])
+        aim[k] = reference_at(
+            kind, offset, amplitude, omega, ref_step, k * period + aim_offset[0] + aim_offset[1]
+        )
 
 
 @numba.njit(cache=True)
-def _prepare(t0, n, period, substeps, step_time, force_before, force_after, amps, omegas,
-             phases, reference, k0, x_d, spring_after, force, force_rate):
+def _prepare(
+    t0,
+    n,
+    period,
+    substeps,
+    step_time,
+    force_before,
+    force_after,
+    amps,
+    omegas,
+    phases,
+    reference,
+    k0,
+    x_d,
+    spring_after,
+    force,
+    force_rate,
+):
     """Plant time t_k (accumulated as `ServoCylinder.step` does), x_d(t_k) and the stage
     forces of n periods from t0; returns the time after them."""
     kind, offset, amplitude, omega, ref_step = reference
@@ -147,8 +184,17 @@ def _prepare(t0, n, period, substeps, step_time, force_before, force_after, amps
         tk = (k0 + j) * period
         x_d[j] = reference_at(kind, offset, amplitude, omega, ref_step, tk)
         spring_after[j] = after_step(t, step_time, False, True)
-        stage_forces(t, h, substeps, after_step(t, step_time, force_before, force_after),
-                     amps, omegas, phases, force[j], force_rate[j])
+        stage_forces(
+            t,
+            h,
+            substeps,
+            after_step(t, step_time, force_before, force_after),
+            amps,
+            omegas,
+            phases,
+            force[j],
+            force_rate[j],
+        )
         t += period
     return t
 
@@ -171,8 +217,7 @@ def _catch_up(ctrl, rigs, log, i, k, y, aim, has_estimate):
     for m in range(rigs.freeze_start[i], k):
         nxt = m + 1 + d
         nxt_input = log.truth[i, COMMAND_ROW, nxt] if nxt < k else rigs.command[i]
-        observe_row(ctrl, i, log.y[i, m], log.aim[m], log.truth[i, COMMAND_ROW, m],
-                    nxt_input)
+        observe_row(ctrl, i, log.y[i, m], log.aim[m], log.truth[i, COMMAND_ROW, m], nxt_input)
         _log_controller(ctrl, log, i, m, has_estimate)
     if reengages(k - rigs.freeze_start[i], rigs.horizon):
         engage_row(ctrl, i, y)
@@ -190,8 +235,9 @@ def _expect_applied(ctrl, rigs, i, k, applied):
     rigs.sent_sample[i, slot] = k
     j = k - 1 - rigs.command_delay
     if j >= 0:
-        other = rigs.sent_sample[i, j % ANSWERS_KEPT] != j or \
-            applied != rigs.sent[i, j % ANSWERS_KEPT]
+        other = (
+            rigs.sent_sample[i, j % ANSWERS_KEPT] != j or applied != rigs.sent[i, j % ANSWERS_KEPT]
+        )
         rigs.mismatches[i] = rigs.mismatches[i] + 1 if other else 0
         if rigs.mismatches[i] >= EXPECT_APPLIED_AFTER:
             ctrl.u[i] = applied
@@ -214,10 +260,18 @@ def _run_block(ctrl, rigs, inputs, log, first, stop):
         for j in range(n):
             k = inputs.k0 + j
             spring = rigs.spring_after[i] if inputs.spring_after[j] else rigs.spring_before[i]
-            truth_rig(rigs.variant, c, s, rigs.command[i], inputs.force[j, 0, 0],
-                      inputs.force_rate[j, 0, 0], spring, log.truth[i], k)
-            y = sense_row(s[0], inputs.noise[i, j], rigs.quantisation, rigs.sensor_delay,
-                          k, i)
+            truth_rig(
+                rigs.variant,
+                c,
+                s,
+                rigs.command[i],
+                inputs.force[j, 0, 0],
+                inputs.force_rate[j, 0, 0],
+                spring,
+                log.truth[i],
+                k,
+            )
+            y = sense_row(s[0], inputs.noise[i, j], rigs.quantisation, rigs.sensor_delay, k, i)
             answered = False
             applied = rigs.command[i]  # over [t_(k-1), t_k]
             if inputs.frozen[j]:
@@ -242,8 +296,12 @@ def _run_block(ctrl, rigs, inputs, log, first, stop):
                     rigs.packet_lengths[i, slot] = 0
                     if rigs.horizon and inputs.needs_packet[j]:
                         if rigs.predicts:
-                            predict_row(ctrl, i, log.aim[k + 1:k + 1 + rigs.horizon],
-                                        rigs.answer_packets[i, slot])
+                            predict_row(
+                                ctrl,
+                                i,
+                                log.aim[k + 1 : k + 1 + rigs.horizon],
+                                rigs.answer_packets[i, slot],
+                            )
                         else:  # `ControllerLoop.packet`: its answer, held
                             rigs.answer_packets[i, slot, :] = log.u[i, k]
                         rigs.packet_lengths[i, slot] = rigs.horizon
@@ -263,18 +321,29 @@ def _run_block(ctrl, rigs, inputs, log, first, stop):
                 slot = held % ANSWERS_KEPT
                 length = rigs.packet_lengths[i, slot]
                 if rigs.stale_fit >= 2:
-                    u = extrapolated_command(values, samples, arrivals, held, wanted,
-                                             rigs.stale_fit)
+                    u = extrapolated_command(
+                        values, samples, arrivals, held, wanted, rigs.stale_fit
+                    )
                 elif length:
                     u = rigs.answer_packets[i, slot, min(wanted - held, length) - 1]
                     rigs.packet_commands[i] += 1
             accept_command(u, rigs.command, rigs.rejected_commands, i)
-            integrate_rig(rigs.variant, c, s, rigs.command[i], inputs.force[j],
-                          inputs.force_rate[j], spring, h, rigs.substeps)
+            integrate_rig(
+                rigs.variant,
+                c,
+                s,
+                rigs.command[i],
+                inputs.force[j],
+                inputs.force_rate[j],
+                spring,
+                h,
+                rigs.substeps,
+            )
 
 
-def _needs_packet(late: np.ndarray, missed: np.ndarray, frozen: np.ndarray, m: int,
-                  horizon: int) -> np.ndarray:
+def _needs_packet(
+    late: np.ndarray, missed: np.ndarray, frozen: np.ndarray, m: int, horizon: int
+) -> np.ndarray:
     """(m,) whether the packet of each of m answers can be played: one of the `horizon`
     answers after it is late, missed or held by a freeze (the fault schedule of m +
     horizon samples). Only those are computed offline; the rest would never be read."""
@@ -287,20 +356,39 @@ def _rig_state(plant: PlantLoop, predicts: bool) -> RigState:
     model, batch = plant.model, plant.batch
     _, _, _, before, after = model.schedule.stepped()
     return RigState(
-        model.variant_id, model.coeffs, model.state, model.command,
-        model.rejected_commands, np.ascontiguousarray(before, dtype=float),
-        np.ascontiguousarray(after, dtype=float), float(plant.sensor.params.quantisation_m),
-        plant.sensor.delay_ring(batch), np.full((batch, ANSWERS_KEPT), -1, dtype=np.int64),
-        np.zeros((batch, ANSWERS_KEPT), dtype=np.int64), np.zeros((batch, ANSWERS_KEPT)),
-        np.full(batch, -1, dtype=np.int64), np.zeros(batch), np.zeros(batch, dtype=np.int64),
-        np.zeros(batch, dtype=np.int64), np.zeros(batch, dtype=np.int64),
+        model.variant_id,
+        model.coeffs,
+        model.state,
+        model.command,
+        model.rejected_commands,
+        np.ascontiguousarray(before, dtype=float),
+        np.ascontiguousarray(after, dtype=float),
+        float(plant.sensor.params.quantisation_m),
+        plant.sensor.delay_ring(batch),
+        np.full((batch, ANSWERS_KEPT), -1, dtype=np.int64),
+        np.zeros((batch, ANSWERS_KEPT), dtype=np.int64),
+        np.zeros((batch, ANSWERS_KEPT)),
+        np.full(batch, -1, dtype=np.int64),
+        np.zeros(batch),
+        np.zeros(batch, dtype=np.int64),
+        np.zeros(batch, dtype=np.int64),
+        np.zeros(batch, dtype=np.int64),
         np.full(batch, -1, dtype=np.int64),
         np.zeros((batch, ANSWERS_KEPT, max(plant.horizon, 1))),
-        np.zeros((batch, ANSWERS_KEPT), dtype=np.int64), np.zeros(batch, dtype=np.int64),
-        np.zeros((batch, ANSWERS_KEPT)), np.full((batch, ANSWERS_KEPT), -1, dtype=np.int64),
+        np.zeros((batch, ANSWERS_KEPT), dtype=np.int64),
         np.zeros(batch, dtype=np.int64),
-        int(plant.horizon), bool(predicts), int(plant.delay), int(plant.fit),
-        int(plant.max_age), int(plant.timeout), float(plant.period_s), int(model.substeps))
+        np.zeros((batch, ANSWERS_KEPT)),
+        np.full((batch, ANSWERS_KEPT), -1, dtype=np.int64),
+        np.zeros(batch, dtype=np.int64),
+        int(plant.horizon),
+        bool(predicts),
+        int(plant.delay),
+        int(plant.fit),
+        int(plant.max_age),
+        int(plant.timeout),
+        float(plant.period_s),
+        int(model.substeps),
+    )
 
 
 def usable_cpus() -> int:
@@ -311,9 +399,14 @@ def usable_cpus() -> int:
         return os.cpu_count() or 1
 
 
-def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = None,
-             plants: Sequence[PlantParams] | None = None,
-             threads: int | None = None) -> list[TimeSeries]:
+def simulate(
+    scenario: Scenario,
+    controller: str,
+    *,
+    duration_s: float | None = None,
+    plants: Sequence[PlantParams] | None = None,
+    threads: int | None = None,
+) -> list[TimeSeries]:
     """Run `controller` on `scenario`; one `TimeSeries` per rig.
 
     The loop of the ROS nodes (`rollservo_sim.loop`), compiled (module docstring).
@@ -342,13 +435,25 @@ def simulate(scenario: Scenario, controller: str, *, duration_s: float | None = 
 
 def _run_log(batch: int, n: int, horizon: int, has_eso: bool) -> RunLog:
     """The empty logs of n samples of `batch` rigs (z1..z4 only with an observer)."""
-    return RunLog(np.empty((batch, len(ServoCylinder.TRUTH_ROWS), n)), np.empty((batch, n)),
-                  np.empty((batch, n)), np.empty((batch, 4, n)),
-                  np.empty((batch, 4 if has_eso else 0, n)), np.empty(n + horizon))
+    return RunLog(
+        np.empty((batch, len(ServoCylinder.TRUTH_ROWS), n)),
+        np.empty((batch, n)),
+        np.empty((batch, n)),
+        np.empty((batch, 4, n)),
+        np.empty((batch, 4 if has_eso else 0, n)),
+        np.empty(n + horizon),
+    )
 
 
-def _run_blocks(scenario: Scenario, plant: PlantLoop, kernel, rigs: RigState, log: RunLog,
-                x_d: np.ndarray, threads: int | None) -> None:
+def _run_blocks(
+    scenario: Scenario,
+    plant: PlantLoop,
+    kernel,
+    rigs: RigState,
+    log: RunLog,
+    x_d: np.ndarray,
+    threads: int | None,
+) -> None:
     """Run the len(x_d) periods block by block (`_block_inputs`, `_run_block`), the rigs
     split over `threads` threads (default `usable_cpus`); x_d(t_k) into `x_d`."""
     batch = plant.batch
@@ -362,12 +467,25 @@ def _run_blocks(scenario: Scenario, plant: PlantLoop, kernel, rigs: RigState, lo
             if parts == 1:
                 _run_block(kernel, rigs, inputs, log, 0, batch)
             else:
-                list(pool.map(lambda lo, hi: _run_block(kernel, rigs, inputs, log, lo, hi),
-                              bounds[:-1], bounds[1:]))
+                list(
+                    pool.map(
+                        lambda lo, hi: _run_block(kernel, rigs, inputs, log, lo, hi),
+                        bounds[:-1],
+                        bounds[1:],
+                    )
+                )
 
 
-def _block_inputs(scenario: Scenario, plant: PlantLoop, rigs: RigState, aims: np.ndarray,
-                  x_d: np.ndarray, k0: int, m: int, t: float) -> tuple[BlockInputs, float]:
+def _block_inputs(
+    scenario: Scenario,
+    plant: PlantLoop,
+    rigs: RigState,
+    aims: np.ndarray,
+    x_d: np.ndarray,
+    k0: int,
+    m: int,
+    t: float,
+) -> tuple[BlockInputs, float]:
     """What periods k0 .. k0 + m - 1 need (`BlockInputs`; x_d(t_k) into `x_d`), from plant
     time `t` on; and the plant time after them."""
     model = plant.model
@@ -376,19 +494,43 @@ def _block_inputs(scenario: Scenario, plant: PlantLoop, rigs: RigState, aims: np
     spring_after = np.empty(m, dtype=np.bool_)
     force = np.empty((m, rigs.substeps, 3))
     force_rate = np.empty((m, rigs.substeps, 3))
-    t = _prepare(t, m, plant.period_s, rigs.substeps, step_time, force_before, force_after,
-                 amps, omegas, phases, reference_data(scenario.reference), k0,
-                 x_d[k0:k0 + m], spring_after, force, force_rate)
+    t = _prepare(
+        t,
+        m,
+        plant.period_s,
+        rigs.substeps,
+        step_time,
+        force_before,
+        force_after,
+        amps,
+        omegas,
+        phases,
+        reference_data(scenario.reference),
+        k0,
+        x_d[k0 : k0 + m],
+        spring_after,
+        force,
+        force_rate,
+    )
     late, missed, frozen = plant.faults.schedule(k0, m + plant.horizon)
-    inputs = BlockInputs(k0, aims[k0:k0 + m], late[:m], missed[:m], frozen[:m],
-                         _needs_packet(late, missed, frozen, m, plant.horizon), spring_after,
-                         np.ascontiguousarray(plant.sensor.noise(m, plant.batch).T),
-                         force, force_rate)
+    inputs = BlockInputs(
+        k0,
+        aims[k0 : k0 + m],
+        late[:m],
+        missed[:m],
+        frozen[:m],
+        _needs_packet(late, missed, frozen, m, plant.horizon),
+        spring_after,
+        np.ascontiguousarray(plant.sensor.noise(m, plant.batch).T),
+        force,
+        force_rate,
+    )
     return inputs, t
 
 
-def _series(log: RunLog, x_d: np.ndarray, ctrl, rigs: RigState, period_s: float,
-            meta: dict) -> list[TimeSeries]:
+def _series(
+    log: RunLog, x_d: np.ndarray, ctrl, rigs: RigState, period_s: float, meta: dict
+) -> list[TimeSeries]:
     """One `TimeSeries` per rig from the logs (`simulate`'s columns) and its counters."""
     rows = {name: log.truth[:, j] for j, name in enumerate(ServoCylinder.TRUTH_ROWS)}
     out = {"x": rows["position_m"], "y": log.y, "u": log.u, "p_l": rows["load_pressure_pa"]}
@@ -398,14 +540,27 @@ def _series(log: RunLog, x_d: np.ndarray, ctrl, rigs: RigState, period_s: float,
         for j in range(4):
             out[f"z{j + 1}"] = log.estimate[:, j]
         out["f"] = disturbance_residual(
-            ctrl.known_model, jerk=rows["jerk_m_s3"], command=rows["command"],
-            position=rows["position_m"], velocity=rows["velocity_m_s"],
-            acceleration=rows["acceleration_m_s2"])
+            ctrl.known_model,
+            jerk=rows["jerk_m_s3"],
+            command=rows["command"],
+            position=rows["position_m"],
+            velocity=rows["velocity_m_s"],
+            acceleration=rows["acceleration_m_s2"],
+        )
     t_k = sample_time(np.arange(len(x_d)), period_s)
-    return [TimeSeries(t_k, {"x_d": x_d, **{k: v[i] for k, v in out.items()}},
-                       {**meta, "rig": i, "stale_commands": int(rigs.stale_commands[i]),
-                        "refused_old_commands": int(rigs.refused_commands[i]),
-                        "timed_out_periods": int(rigs.timed_out_periods[i]),
-                        "packet_commands": int(rigs.packet_commands[i]),
-                        "rejected_commands": int(rigs.rejected_commands[i])})
-            for i in range(len(rigs.stale_commands))]
+    return [
+        TimeSeries(
+            t_k,
+            {"x_d": x_d, **{k: v[i] for k, v in out.items()}},
+            {
+                **meta,
+                "rig": i,
+                "stale_commands": int(rigs.stale_commands[i]),
+                "refused_old_commands": int(rigs.refused_commands[i]),
+                "timed_out_periods": int(rigs.timed_out_periods[i]),
+                "packet_commands": int(rigs.packet_commands[i]),
+                "rejected_commands": int(rigs.rejected_commands[i]),
+            },
+        )
+        for i in range(len(rigs.stale_commands))
+    ]

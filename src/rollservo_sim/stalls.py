@@ -58,11 +58,15 @@ class Stall:
 
     def timing(self, base: TimingFaultParams) -> TimingFaultParams:
         if self.periods:
-            return dataclasses.replace(base, latency_burst_s=self.seconds,
-                                       latency_burst_periods=self.periods,
-                                       latency_burst_at_s=STALL_AT_S)
-        return dataclasses.replace(base, controller_freeze_s=self.seconds,
-                                   controller_freeze_at_s=STALL_AT_S)
+            return dataclasses.replace(
+                base,
+                latency_burst_s=self.seconds,
+                latency_burst_periods=self.periods,
+                latency_burst_at_s=STALL_AT_S,
+            )
+        return dataclasses.replace(
+            base, controller_freeze_s=self.seconds, controller_freeze_at_s=STALL_AT_S
+        )
 
 
 STALLS = tuple(Stall(s) for s in FREEZES_S) + tuple(Stall(s, p) for p, s in BURSTS)
@@ -89,7 +93,8 @@ class StallCell:
     @property
     def recovers(self) -> bool:
         return not self.saturates and self.overshoot_m <= (
-            OVERSHOOT_SHARE * abs(self.error_at_resume_m) + OVERSHOOT_ALLOWANCE_M)
+            OVERSHOOT_SHARE * abs(self.error_at_resume_m) + OVERSHOOT_ALLOWANCE_M
+        )
 
 
 def _error(ts: TimeSeries) -> np.ndarray:
@@ -112,7 +117,13 @@ def stall_cell(scenario: Scenario, controller: str, stall: Stall) -> StallCell:
     e_resume = float(e[resume])
     tail = e[after]
     overshoot = float(max(0.0, tail.max() if e_resume < 0 else -tail.min()))
-    return StallCell(scenario.name, controller, stall, e_resume, overshoot,
-                     float(np.abs(with_fault["u"][command]).max()),
-                     float(np.abs(without["u"][command]).max()),
-                     float(np.abs(e[whole]).max() - np.abs(e0[whole]).max()))
+    return StallCell(
+        scenario.name,
+        controller,
+        stall,
+        e_resume,
+        overshoot,
+        float(np.abs(with_fault["u"][command]).max()),
+        float(np.abs(without["u"][command]).max()),
+        float(np.abs(e[whole]).max() - np.abs(e0[whole]).max()),
+    )

@@ -67,8 +67,13 @@ from rollservo_sim.scenario import Scenario
 from rollservo_plant.params import PlantParams
 
 DISTRIBUTIONS = ("uniform", "log_uniform")
-EXECUTION_KEYS = ("wall_time_s", "workers", "scheduler", "compute_time_s",
-                  "rig_seconds_per_compute_s")
+EXECUTION_KEYS = (
+    "wall_time_s",
+    "workers",
+    "scheduler",
+    "compute_time_s",
+    "rig_seconds_per_compute_s",
+)
 """Summary keys that describe how a sweep ran, not what it found."""
 
 
@@ -84,15 +89,19 @@ class Uncertainty:
 
     def __post_init__(self) -> None:
         if self.field not in {f.name for f in dataclasses.fields(PlantParams)}:
-            raise ParameterError(f"uncertainty.{self.name}.field",
-                                 f"not a PlantParams field: {self.field!r}")
+            raise ParameterError(
+                f"uncertainty.{self.name}.field", f"not a PlantParams field: {self.field!r}"
+            )
         if self.distribution not in DISTRIBUTIONS:
-            raise ParameterError(f"uncertainty.{self.name}.distribution",
-                                 f"must be one of {', '.join(DISTRIBUTIONS)}, "
-                                 f"got {self.distribution!r}")
+            raise ParameterError(
+                f"uncertainty.{self.name}.distribution",
+                f"must be one of {', '.join(DISTRIBUTIONS)}, got {self.distribution!r}",
+            )
         if not (0.0 < self.low <= self.high and math.isfinite(self.high)):
-            raise ParameterError(f"uncertainty.{self.name}.low",
-                                 f"need 0 < low <= high < inf, got {self.low}, {self.high}")
+            raise ParameterError(
+                f"uncertainty.{self.name}.low",
+                f"need 0 < low <= high < inf, got {self.low}, {self.high}",
+            )
 
     def factor(self, unit_draw: np.ndarray) -> np.ndarray:
         """Map uniform draws in [0, 1) to factors in [low, high)."""
@@ -112,8 +121,9 @@ DEFAULT_UNCERTAINTY = (
 """The issue's ranges: mass +/-30 %, beta_e +/-30 %, C_t x0.1..x10, p_s +/-10 %, K_q +/-20 %."""
 
 
-def draw_factors(draws: int, seed: int,
-                 uncertainty: Sequence[Uncertainty] = DEFAULT_UNCERTAINTY) -> np.ndarray:
+def draw_factors(
+    draws: int, seed: int, uncertainty: Sequence[Uncertainty] = DEFAULT_UNCERTAINTY
+) -> np.ndarray:
     """(draws, len(uncertainty)) multiplicative factors; row i is draw i (prefix-stable)."""
     if isinstance(draws, bool) or not isinstance(draws, (int, np.integer)) or draws < 1:
         raise ParameterError("draws", f"must be an integer >= 1, got {draws!r}")
@@ -121,14 +131,15 @@ def draw_factors(draws: int, seed: int,
     return np.column_stack([u.factor(unit[:, j]) for j, u in enumerate(uncertainty)])
 
 
-def perturbed_plants(nominal: PlantParams, factors: np.ndarray,
-                     uncertainty: Sequence[Uncertainty] = DEFAULT_UNCERTAINTY
-                     ) -> list[PlantParams]:
+def perturbed_plants(
+    nominal: PlantParams,
+    factors: np.ndarray,
+    uncertainty: Sequence[Uncertainty] = DEFAULT_UNCERTAINTY,
+) -> list[PlantParams]:
     """One `PlantParams` per row of `factors`: the nominal fields times the factors."""
     plants = []
     for row in np.atleast_2d(factors):
-        changes = {u.field: getattr(nominal, u.field) * float(f)
-                   for u, f in zip(uncertainty, row)}
+        changes = {u.field: getattr(nominal, u.field) * float(f) for u, f in zip(uncertainty, row)}
         plants.append(dataclasses.replace(nominal, **changes))
     return plants
 
@@ -147,8 +158,12 @@ class ControllerSweep:
     """Seconds spent simulating this controller (summed over chunks and workers)."""
 
 
-def stability(max_abs_error_after_settle_m: np.ndarray, finite: np.ndarray,
-              amplitude_m: float, stable_error_fraction: float) -> np.ndarray:
+def stability(
+    max_abs_error_after_settle_m: np.ndarray,
+    finite: np.ndarray,
+    amplitude_m: float,
+    stable_error_fraction: float,
+) -> np.ndarray:
     """Boolean per draw: finite and max ``|e|`` after settle <= fraction * amplitude."""
     err = np.asarray(max_abs_error_after_settle_m, dtype=float)
     ok = np.asarray(finite, dtype=bool) & np.isfinite(err)
@@ -160,19 +175,21 @@ def percentiles(values: np.ndarray, key: str) -> dict[str, float]:
     interpolation, so diverged draws (inf) give inf, not nan between two infs."""
     v = np.where(np.isfinite(values), values, np.inf)
     p50, p95 = np.percentile(v, [50, 95], method="inverted_cdf")
-    return {f"{key}_p50": float(p50), f"{key}_p95": float(p95),
-            f"{key}_max": float(np.max(v))}
+    return {f"{key}_p50": float(p50), f"{key}_p95": float(p95), f"{key}_max": float(np.max(v))}
 
 
-def rank_correlations(factors: np.ndarray, errors: np.ndarray, names: Sequence[str]
-                      ) -> dict[str, float] | None:
+def rank_correlations(
+    factors: np.ndarray, errors: np.ndarray, names: Sequence[str]
+) -> dict[str, float] | None:
     """Spearman rank correlation of each factor column with the errors (inf for a diverged
     draw; ties share their average rank, so the result does not depend on draw order);
     None when the errors do not vary or there are fewer than 3 draws."""
     if len(errors) < 3 or len(np.unique(errors)) < 2:
         return None
-    return {name: float(stats.spearmanr(factors[:, j], errors).statistic)
-            for j, name in enumerate(names)}
+    return {
+        name: float(stats.spearmanr(factors[:, j], errors).statistic)
+        for j, name in enumerate(names)
+    }
 
 
 @dataclass
@@ -201,49 +218,79 @@ class SweepResult:
         """Keys: draws, stable_fraction, ..._p50/_p95/_max of the error (m and %), TV, time."""
         r = self.controllers[name]
         amp = self.amplitude_m
-        out: dict[str, Any] = {"draws": self.draws,
-                               "stable_fraction": float(np.mean(r.stable)),
-                               "finite_fraction": float(np.mean(r.finite))}
-        out.update(percentiles(r.max_abs_error_after_settle_m,
-                                "max_abs_error_after_settle_m"))
+        out: dict[str, Any] = {
+            "draws": self.draws,
+            "stable_fraction": float(np.mean(r.stable)),
+            "finite_fraction": float(np.mean(r.finite)),
+        }
+        out.update(percentiles(r.max_abs_error_after_settle_m, "max_abs_error_after_settle_m"))
         if amp:
-            out.update(percentiles(100.0 * r.max_abs_error_after_settle_m / amp,
-                                    "max_abs_error_after_settle_pct"))
+            out.update(
+                percentiles(
+                    100.0 * r.max_abs_error_after_settle_m / amp, "max_abs_error_after_settle_pct"
+                )
+            )
         out.update(percentiles(r.rms_error_after_settle_m, "rms_error_after_settle_m"))
         out.update(percentiles(r.control_tv_per_s, "control_tv_per_s"))
-        worst = int(np.argmax(np.where(np.isfinite(r.max_abs_error_after_settle_m),
-                                       r.max_abs_error_after_settle_m, np.inf)))
-        out["worst_draw"] = {"index": worst, **{u.name: float(self.factors[worst, j])
-                                                for j, u in enumerate(self.uncertainty)}}
+        worst = int(
+            np.argmax(
+                np.where(
+                    np.isfinite(r.max_abs_error_after_settle_m),
+                    r.max_abs_error_after_settle_m,
+                    np.inf,
+                )
+            )
+        )
+        out["worst_draw"] = {
+            "index": worst,
+            **{u.name: float(self.factors[worst, j]) for j, u in enumerate(self.uncertainty)},
+        }
         # Spearman rank correlation of each factor with the error: which uncertainty hurts
-        err = np.where(np.isfinite(r.max_abs_error_after_settle_m),
-                       r.max_abs_error_after_settle_m, np.inf)
-        correlation = rank_correlations(self.factors, err,
-                                        [u.name for u in self.uncertainty])
+        err = np.where(
+            np.isfinite(r.max_abs_error_after_settle_m), r.max_abs_error_after_settle_m, np.inf
+        )
+        correlation = rank_correlations(self.factors, err, [u.name for u in self.uncertainty])
         if correlation is not None:
             out["error_rank_correlation"] = correlation
         out["compute_time_s"] = r.compute_time_s
-        out["rig_seconds_per_compute_s"] = (self.draws * self.duration_s / r.compute_time_s
-                                            if r.compute_time_s > 0 else math.nan)
+        out["rig_seconds_per_compute_s"] = (
+            self.draws * self.duration_s / r.compute_time_s if r.compute_time_s > 0 else math.nan
+        )
         return out
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready summary; with one controller its keys are also at the top level."""
         out: dict[str, Any] = {
-            "scenario": self.scenario, "draws": self.draws, "seed": self.seed,
-            "duration_s": self.duration_s, "settle_time_s": self.settle_time_s,
+            "scenario": self.scenario,
+            "draws": self.draws,
+            "seed": self.seed,
+            "duration_s": self.duration_s,
+            "settle_time_s": self.settle_time_s,
             "amplitude_m": self.amplitude_m,
-            "stable_definition": (f"all e and u finite and max |e| after {self.settle_time_s:g}"
-                                  f" s <= {self.stable_error_fraction:g} x amplitude"
-                                  + ("" if self.amplitude_m else
-                                     f" (constant reference: x {CONSTANT_REFERENCE_SCALE_M:g}"
-                                     " m)")),
-            "stable_bound_m": self.stable_error_fraction
-            * error_scale_m(self.amplitude_m),
-            "stable_error_fraction": self.stable_error_fraction, "chunk": self.chunk,
-            "workers": self.workers, "scheduler": self.scheduler,
-            "uncertainty": [{"name": u.name, "field": u.field, "distribution": u.distribution,
-                             "low": u.low, "high": u.high} for u in self.uncertainty],
+            "stable_definition": (
+                f"all e and u finite and max |e| after {self.settle_time_s:g}"
+                f" s <= {self.stable_error_fraction:g} x amplitude"
+                + (
+                    ""
+                    if self.amplitude_m
+                    else f" (constant reference: x {CONSTANT_REFERENCE_SCALE_M:g} m)"
+                )
+            ),
+            "stable_bound_m": self.stable_error_fraction * error_scale_m(self.amplitude_m),
+            "stable_error_fraction": self.stable_error_fraction,
+            "chunk": self.chunk,
+            "workers": self.workers,
+            "scheduler": self.scheduler,
+            "uncertainty": [
+                {
+                    "name": u.name,
+                    "field": u.field,
+                    "distribution": u.distribution,
+                    "low": u.low,
+                    "high": u.high,
+                }
+                for u in self.uncertainty
+            ],
             "wall_time_s": self.wall_time_s,
             "controllers": {name: self.controller_summary(name) for name in self.controllers},
         }
@@ -253,14 +300,20 @@ class SweepResult:
         return out
 
 
-def _chunk_metrics(scenario: Scenario, name: str, duration: float,
-                   plants: Sequence[PlantParams], simulate_fn: Callable[..., Any] | None,
-                   threads: int | None = 1) -> tuple[np.ndarray, float]:
+def _chunk_metrics(
+    scenario: Scenario,
+    name: str,
+    duration: float,
+    plants: Sequence[PlantParams],
+    simulate_fn: Callable[..., Any] | None,
+    threads: int | None = 1,
+) -> tuple[np.ndarray, float]:
     """(rigs, 4) array of (max ``|e|`` after settle, rms e after settle, TV, finite) and the
     seconds it took; only these numbers leave the worker, never the time series.
     `threads`: of `simulate` (1 where processes or a cluster already fill the CPUs)."""
     if simulate_fn is None:
         from rollservo_sim.simulator import simulate
+
         simulate_fn = functools.partial(simulate, threads=threads)
     start = time.perf_counter()
     series = simulate_fn(scenario, name, duration_s=duration, plants=plants)
@@ -268,9 +321,12 @@ def _chunk_metrics(scenario: Scenario, name: str, duration: float,
     for i, ts in enumerate(series):
         m = compute_metrics(ts)
         ok = bool(m["finite"])
-        out[i] = (m["max_abs_error_after_settle_m"] if ok else math.inf,
-                  m["rms_error_after_settle_m"] if ok else math.inf,
-                  m["control_tv_per_s"], float(ok))
+        out[i] = (
+            m["max_abs_error_after_settle_m"] if ok else math.inf,
+            m["rms_error_after_settle_m"] if ok else math.inf,
+            m["control_tv_per_s"],
+            float(ok),
+        )
     del series
     return out, time.perf_counter() - start
 
@@ -282,13 +338,21 @@ def default_workers() -> int:
     return max(1, min(4, usable_cpus()))
 
 
-def run_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int = 200,
-              seed: int = 0, chunk: int = 50, duration_s: float | None = None,
-              stable_error_fraction: float = 0.5,
-              uncertainty: Sequence[Uncertainty] = DEFAULT_UNCERTAINTY,
-              workers: int | None = None, scheduler: str | None = None,
-              progress: TextIO | None = None,
-              simulate_fn: Callable[..., Any] | None = None) -> SweepResult:
+def run_sweep(
+    scenario: Scenario,
+    controllers: Sequence[str],
+    *,
+    draws: int = 200,
+    seed: int = 0,
+    chunk: int = 50,
+    duration_s: float | None = None,
+    stable_error_fraction: float = 0.5,
+    uncertainty: Sequence[Uncertainty] = DEFAULT_UNCERTAINTY,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    progress: TextIO | None = None,
+    simulate_fn: Callable[..., Any] | None = None,
+) -> SweepResult:
     """Simulate every controller on `draws` perturbed plants of `scenario`.
 
     Parameters
@@ -326,19 +390,40 @@ def run_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int = 20
     plants = perturbed_plants(scenario.plant, factors, uncertainty)
     run = scenario.run
     duration = run.duration_s if duration_s is None else float(duration_s)
-    amplitude = 0.0 if scenario.reference.kind == "constant" else \
-        abs(scenario.reference.amplitude_m)
+    amplitude = (
+        0.0 if scenario.reference.kind == "constant" else abs(scenario.reference.amplitude_m)
+    )
     rows = _ChunkRows(controllers, draws, progress)
-    tasks = [(name, lo, min(draws, lo + chunk)) for name in controllers
-             for lo in range(0, draws, chunk)]
+    tasks = [
+        (name, lo, min(draws, lo + chunk)) for name in controllers for lo in range(0, draws, chunk)
+    ]
     start_all = time.perf_counter()
-    used = _run_chunks(tasks, rows.store, scenario, duration, plants, workers=workers,
-                       scheduler=scheduler, simulate_fn=simulate_fn)
+    used = _run_chunks(
+        tasks,
+        rows.store,
+        scenario,
+        duration,
+        plants,
+        workers=workers,
+        scheduler=scheduler,
+        simulate_fn=simulate_fn,
+    )
     rows.bar.close()
-    return SweepResult(scenario.name, seed, factors, uncertainty, amplitude, duration,
-                       run.settle_time_s, stable_error_fraction, chunk,
-                       rows.sweeps(error_scale_m(amplitude), stable_error_fraction),
-                       time.perf_counter() - start_all, used, scheduler)
+    return SweepResult(
+        scenario.name,
+        seed,
+        factors,
+        uncertainty,
+        amplitude,
+        duration,
+        run.settle_time_s,
+        stable_error_fraction,
+        chunk,
+        rows.sweeps(error_scale_m(amplitude), stable_error_fraction),
+        time.perf_counter() - start_all,
+        used,
+        scheduler,
+    )
 
 
 def _checked_workers(chunk: int, stable_error_fraction: float, workers: int | None) -> int:
@@ -347,8 +432,9 @@ def _checked_workers(chunk: int, stable_error_fraction: float, workers: int | No
     if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
         raise ParameterError("chunk", f"must be an integer >= 1, got {chunk!r}")
     if not stable_error_fraction > 0.0:
-        raise ParameterError("stable_error_fraction",
-                             f"must be > 0, got {stable_error_fraction!r}")
+        raise ParameterError(
+            "stable_error_fraction", f"must be > 0, got {stable_error_fraction!r}"
+        )
     workers = default_workers() if workers is None else int(workers)
     if workers < 1:
         raise ParameterError("workers", f"must be >= 1, got {workers}")
@@ -359,11 +445,15 @@ class _ChunkRows:
     """The per-draw rows of every controller as the chunks come in (`store`), with the
     progress bar and the seconds each controller took."""
 
-    def __init__(self, controllers: Sequence[str], draws: int,
-                 progress: TextIO | None) -> None:
-        self.bar = tqdm(total=len(controllers) * draws, file=progress,
-                        disable=progress is None, unit="draw", dynamic_ncols=True,
-                        mininterval=0.0)  # every chunk shows
+    def __init__(self, controllers: Sequence[str], draws: int, progress: TextIO | None) -> None:
+        self.bar = tqdm(
+            total=len(controllers) * draws,
+            file=progress,
+            disable=progress is None,
+            unit="draw",
+            dynamic_ncols=True,
+            mininterval=0.0,
+        )  # every chunk shows
         self.table = {name: np.empty((draws, 4)) for name in controllers}
         self.seconds = {name: 0.0 for name in controllers}
 
@@ -375,25 +465,36 @@ class _ChunkRows:
         self.bar.set_postfix_str(name, refresh=False)
         self.bar.update(hi - lo)
 
-    def sweeps(self, scale_m: float, stable_error_fraction: float
-               ) -> dict[str, ControllerSweep]:
+    def sweeps(self, scale_m: float, stable_error_fraction: float) -> dict[str, ControllerSweep]:
         """Every controller's `ControllerSweep`; `scale_m`: the amplitude the stability
         bound is a fraction of (`error_scale_m`)."""
         results: dict[str, ControllerSweep] = {}
         for name, cols in self.table.items():
             finite = cols[:, 3] > 0.5
             stable = stability(cols[:, 0], finite, scale_m, stable_error_fraction)
-            results[name] = ControllerSweep(name, cols[:, 0].copy(), cols[:, 1].copy(),
-                                            cols[:, 2].copy(), finite, stable,
-                                            self.seconds[name])
+            results[name] = ControllerSweep(
+                name,
+                cols[:, 0].copy(),
+                cols[:, 1].copy(),
+                cols[:, 2].copy(),
+                finite,
+                stable,
+                self.seconds[name],
+            )
         return results
 
 
-def _run_chunks(tasks: Sequence[tuple[str, int, int]],
-                store: Callable[[tuple[str, int, int], np.ndarray, float], None],
-                scenario: Scenario, duration: float, plants: Sequence[PlantParams], *,
-                workers: int, scheduler: str | None,
-                simulate_fn: Callable[..., Any] | None) -> int:
+def _run_chunks(
+    tasks: Sequence[tuple[str, int, int]],
+    store: Callable[[tuple[str, int, int], np.ndarray, float], None],
+    scenario: Scenario,
+    duration: float,
+    plants: Sequence[PlantParams],
+    *,
+    workers: int,
+    scheduler: str | None,
+    simulate_fn: Callable[..., Any] | None,
+) -> int:
     """Compute every (controller, lo, hi) task's `_chunk_metrics` and `store` it: on the
     Dask `scheduler`, in this process (`simulate_fn`, or one worker), or in up to
     `workers` processes; returns the number of workers used."""
@@ -404,22 +505,33 @@ def _run_chunks(tasks: Sequence[tuple[str, int, int]],
         return _run_on_dask(scheduler, tasks, store, scenario, duration, plants)
     if used == 1:
         for task in tasks:
-            store(task, *_chunk_metrics(scenario, task[0], duration,
-                                        plants[task[1]:task[2]], simulate_fn, None))
+            store(
+                task,
+                *_chunk_metrics(
+                    scenario, task[0], duration, plants[task[1] : task[2]], simulate_fn, None
+                ),
+            )
         return used
     methods = multiprocessing.get_all_start_methods()
     ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
     with ProcessPoolExecutor(max_workers=used, mp_context=ctx) as pool:
-        futures = {pool.submit(_chunk_metrics, scenario, t[0], duration,
-                               plants[t[1]:t[2]], None): t for t in tasks}
+        futures = {
+            pool.submit(_chunk_metrics, scenario, t[0], duration, plants[t[1] : t[2]], None): t
+            for t in tasks
+        }
         for fut in as_completed(futures):
             store(futures[fut], *fut.result())
     return used
 
 
-def _run_on_dask(scheduler: str, tasks: Sequence[tuple[str, int, int]],
-                 store: Callable[[tuple[str, int, int], np.ndarray, float], None],
-                 scenario: Scenario, duration: float, plants: Sequence[PlantParams]) -> int:
+def _run_on_dask(
+    scheduler: str,
+    tasks: Sequence[tuple[str, int, int]],
+    store: Callable[[tuple[str, int, int], np.ndarray, float], None],
+    scenario: Scenario,
+    duration: float,
+    plants: Sequence[PlantParams],
+) -> int:
     """Submit every (controller, chunk) task to the Dask scheduler at `scheduler`, store
     the results as they complete; returns the number of workers the cluster had."""
     from distributed import as_completed as completed
@@ -427,8 +539,12 @@ def _run_on_dask(scheduler: str, tasks: Sequence[tuple[str, int, int]],
     from rollservo_sim.cluster import connect
 
     with connect(scheduler) as client:
-        futures = {client.submit(_chunk_metrics, scenario, t[0], duration,
-                                 plants[t[1]:t[2]], None, pure=False): t for t in tasks}
+        futures = {
+            client.submit(
+                _chunk_metrics, scenario, t[0], duration, plants[t[1] : t[2]], None, pure=False
+            ): t
+            for t in tasks
+        }
         for fut in completed(futures):
             store(futures[fut], *fut.result())
         return max(1, len(client.scheduler_info().get("workers", {})))
@@ -466,11 +582,16 @@ def plot_sweep(result: SweepResult, out_dir: str | Path) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
     amp = error_scale_m(result.amplitude_m)
-    unit = "% of amplitude" if result.amplitude_m else \
-        f"% of {CONSTANT_REFERENCE_SCALE_M * 1e3:g} mm"
+    unit = (
+        "% of amplitude" if result.amplitude_m else f"% of {CONSTANT_REFERENCE_SCALE_M * 1e3:g} mm"
+    )
     bound = 100.0 * result.stable_error_fraction
-    finite_all = np.concatenate([r.max_abs_error_after_settle_m[np.isfinite(
-        r.max_abs_error_after_settle_m)] for r in result.controllers.values()])
+    finite_all = np.concatenate(
+        [
+            r.max_abs_error_after_settle_m[np.isfinite(r.max_abs_error_after_settle_m)]
+            for r in result.controllers.values()
+        ]
+    )
     pos = finite_all[finite_all > 0]
     lo = max(1e-6, 100.0 * pos.min() / amp / 1.5) if len(pos) else 1e-3
     hi = max(bound * 4.0, 100.0 * pos.max() / amp * 1.5) if len(pos) else bound * 4.0
@@ -483,53 +604,84 @@ def plot_sweep(result: SweepResult, out_dir: str | Path) -> list[Path]:
         ax.axvline(bound, color="C3", ls="--", lw=1.0, label=f"stable bound {bound:g} %")
         s = result.controller_summary(name)
         n_inf = int(np.sum(~np.isfinite(err)))
-        title = (f"{result.scenario}, {name}: {result.draws} draws, stable "
-                 f"{100.0 * s['stable_fraction']:.1f} %"
-                 + (f", {n_inf} non-finite" if n_inf else ""))
-        ax.set(xscale="log", xlabel=f"max |e| after settle [{unit}]",
-               ylabel="draws", title=title)
+        title = (
+            f"{result.scenario}, {name}: {result.draws} draws, stable "
+            f"{100.0 * s['stable_fraction']:.1f} %" + (f", {n_inf} non-finite" if n_inf else "")
+        )
+        ax.set(xscale="log", xlabel=f"max |e| after settle [{unit}]", ylabel="draws", title=title)
         ax.legend()
         ax.grid(alpha=0.3)
         paths.append(save_png(fig, out_dir / f"{result.scenario}_sweep_{name}.png"))
     fig, ax = plt.subplots(figsize=(7, 4))
     for name, r in result.controllers.items():
-        err = np.sort(np.where(np.isfinite(r.max_abs_error_after_settle_m),
-                               100.0 * r.max_abs_error_after_settle_m / amp, hi))
-        ax.step(np.clip(err, lo, hi), np.arange(1, len(err) + 1) / len(err), where="post",
-                label=name)
+        err = np.sort(
+            np.where(
+                np.isfinite(r.max_abs_error_after_settle_m),
+                100.0 * r.max_abs_error_after_settle_m / amp,
+                hi,
+            )
+        )
+        ax.step(
+            np.clip(err, lo, hi), np.arange(1, len(err) + 1) / len(err), where="post", label=name
+        )
     ax.axvline(bound, color="k", ls="--", lw=0.8)
-    ax.set(xscale="log", xlabel=f"max |e| after settle [{unit}]",
-           ylabel="fraction of draws", title=f"{result.scenario}: error distribution, "
-                                              f"{result.draws} draws")
+    ax.set(
+        xscale="log",
+        xlabel=f"max |e| after settle [{unit}]",
+        ylabel="fraction of draws",
+        title=f"{result.scenario}: error distribution, {result.draws} draws",
+    )
     ax.legend()
     ax.grid(alpha=0.3)
     paths.append(save_png(fig, out_dir / f"{result.scenario}_sweep_cdf.png"))
     return paths
 
 
-def main_sweep(scenario: Scenario, controllers: Sequence[str], *, draws: int, seed: int = 0,
-               chunk: int = 50, duration_s: float | None = None, workers: int | None = None,
-               scheduler: str | None = None,
-               metrics_json: str | None = None, plots: str | None = None,
-               stream: TextIO = sys.stdout, progress: TextIO | None = sys.stderr) -> int:
+def main_sweep(
+    scenario: Scenario,
+    controllers: Sequence[str],
+    *,
+    draws: int,
+    seed: int = 0,
+    chunk: int = 50,
+    duration_s: float | None = None,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    metrics_json: str | None = None,
+    plots: str | None = None,
+    stream: TextIO = sys.stdout,
+    progress: TextIO | None = sys.stderr,
+) -> int:
     """What ``run_rig.py --offline --sweep N`` does: run, print, write JSON and PNGs."""
     from rollservo_sim.metrics import write_metrics_json
 
-    result = run_sweep(scenario, controllers, draws=draws, seed=seed, chunk=chunk,
-                       duration_s=duration_s, workers=workers, scheduler=scheduler,
-                       progress=progress)
+    result = run_sweep(
+        scenario,
+        controllers,
+        draws=draws,
+        seed=seed,
+        chunk=chunk,
+        duration_s=duration_s,
+        workers=workers,
+        scheduler=scheduler,
+        progress=progress,
+    )
     summary = result.summary()
-    print(f"sweep {scenario.name}: {result.draws} draws (seed {seed}), "
-          f"{result.duration_s:g} s each, stable = {summary['stable_definition']}",
-          file=stream)
+    print(
+        f"sweep {scenario.name}: {result.draws} draws (seed {seed}), "
+        f"{result.duration_s:g} s each, stable = {summary['stable_definition']}",
+        file=stream,
+    )
     print(format_sweep_table(result), file=stream)
     rig_s = result.draws * result.duration_s * len(controllers)
-    print(f"wall time {result.wall_time_s:.1f} s for {len(controllers)} controller(s) x "
-          f"{result.draws} draws x {result.duration_s:g} s ({rig_s / result.wall_time_s:.0f} "
-          f"rig-s per wall s, {result.workers} "
-          + (f"Dask worker(s) at {scheduler}" if scheduler else "worker process(es)")
-          + f", chunks of {chunk})",
-          file=stream)
+    print(
+        f"wall time {result.wall_time_s:.1f} s for {len(controllers)} controller(s) x "
+        f"{result.draws} draws x {result.duration_s:g} s ({rig_s / result.wall_time_s:.0f} "
+        f"rig-s per wall s, {result.workers} "
+        + (f"Dask worker(s) at {scheduler}" if scheduler else "worker process(es)")
+        + f", chunks of {chunk})",
+        file=stream,
+    )
     if metrics_json:
         write_metrics_json(summary, metrics_json)
     if plots:

@@ -31,11 +31,24 @@ from rollservo_core.errors import ConfigError, ParameterError
 from rollservo_sim.metrics import compute_metrics, error_scale_m, write_metrics_json
 from rollservo_sim.scenario import load_scenario
 from rollservo_sim.simulator import simulate
-from rollservo_sim.tuning import (TUNABLE, TUNING_SCENARIOS, Evaluation, Objective,
-                                  TuningResult, format_value, tune, write_tuned_values)
+from rollservo_sim.tuning import (
+    TUNABLE,
+    TUNING_SCENARIOS,
+    Evaluation,
+    Objective,
+    TuningResult,
+    format_value,
+    tune,
+    write_tuned_values,
+)
 
-EVALUATION_SCENARIOS = ("no_load_sine", "no_load_step", "load_noise", "roll_eccentricity",
-                        "strip_entry")
+EVALUATION_SCENARIOS = (
+    "no_load_sine",
+    "no_load_step",
+    "load_noise",
+    "roll_eccentricity",
+    "strip_entry",
+)
 
 
 def _fmt_values(values: dict[str, float]) -> str:
@@ -59,26 +72,47 @@ def _cell(m: dict, key: str, scale: float = 1.0) -> str:
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="rollservo-tune", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--controller", default="all",
-                        help=f"one of {', '.join(CONTROLLERS)}, or all (default)")
-    parser.add_argument("--config", type=Path, default=CONFIG_DIR / "controllers.yaml",
-                        help="controllers params file to start from and write into")
+    parser = argparse.ArgumentParser(
+        prog="rollservo-tune",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument(
+        "--controller", default="all", help=f"one of {', '.join(CONTROLLERS)}, or all (default)"
+    )
+    parser.add_argument(
+        "--config",
+        type=Path,
+        default=CONFIG_DIR / "controllers.yaml",
+        help="controllers params file to start from and write into",
+    )
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--max-evals", type=int, default=30,
-                        help="objective evaluations per controller (incl. the configured)")
+    parser.add_argument(
+        "--max-evals",
+        type=int,
+        default=30,
+        help="objective evaluations per controller (incl. the configured)",
+    )
     parser.add_argument("--n-init", type=int, default=8, help="Latin-hypercube points")
-    parser.add_argument("--tv-weight", type=float, default=Objective().tv_weight_s,
-                        help="objective weight of the control TV, s (fraction of amplitude "
-                             "per 1/s)")
+    parser.add_argument(
+        "--tv-weight",
+        type=float,
+        default=Objective().tv_weight_s,
+        help="objective weight of the control TV, s (fraction of amplitude per 1/s)",
+    )
     parser.add_argument("--dry-run", action="store_true", help="do not write the config")
-    parser.add_argument("--no-evaluate", action="store_true",
-                        help="skip the before/after run on the evaluation scenarios")
+    parser.add_argument(
+        "--no-evaluate",
+        action="store_true",
+        help="skip the before/after run on the evaluation scenarios",
+    )
     parser.add_argument("--report-json", type=Path, help="write the search history as JSON")
-    parser.add_argument("--scheduler", metavar="ADDRESS",
-                        help="run each candidate's tuning scenarios as parallel tasks on the "
-                             "Dask distributed scheduler at ADDRESS (e.g. tcp://host:8786)")
+    parser.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run each candidate's tuning scenarios as parallel tasks on the "
+        "Dask distributed scheduler at ADDRESS (e.g. tcp://host:8786)",
+    )
     return parser
 
 
@@ -88,8 +122,11 @@ def _controllers(choice: str) -> list[str] | None:
     names = list(CONTROLLERS) if choice == "all" else [choice]
     for name in names:
         if name not in TUNABLE:
-            print(f"error: no tuning parameters for controller {name!r}; choose one of "
-                  f"{', '.join(TUNABLE)}", file=sys.stderr)
+            print(
+                f"error: no tuning parameters for controller {name!r}; choose one of "
+                f"{', '.join(TUNABLE)}",
+                file=sys.stderr,
+            )
             return None
     return names
 
@@ -98,13 +135,17 @@ def _show(i: int, ev: Evaluation) -> None:
     """Print evaluation `i` of the search (the `tune` callback)."""
     vals = {k: v for k, v in ev.values.items() if not k.startswith("_")}
     err = ev.error_fraction * 100.0
-    print(f"  #{i:2d}  {_fmt_values(vals)}  J = {ev.cost:.4g}  "
-          f"(max e {err:.3g} %, TV {ev.control_tv_per_s:.3g}/s, "
-          f"{'feasible' if ev.feasible else 'INFEASIBLE'}) {ev.note}", flush=True)
+    print(
+        f"  #{i:2d}  {_fmt_values(vals)}  J = {ev.cost:.4g}  "
+        f"(max e {err:.3g} %, TV {ev.control_tv_per_s:.3g}/s, "
+        f"{'feasible' if ev.feasible else 'INFEASIBLE'}) {ev.note}",
+        flush=True,
+    )
 
 
-def _tune_all(names: list[str], config_file: Path, objective: Objective,
-              args: argparse.Namespace) -> list[dict]:
+def _tune_all(
+    names: list[str], config_file: Path, objective: Objective, args: argparse.Namespace
+) -> list[dict]:
     """Tune each controller in turn (`_tune_one`); their report entries."""
     start = time.perf_counter()
     report = [_tune_one(name, config_file, objective, args) for name in names]
@@ -112,23 +153,39 @@ def _tune_all(names: list[str], config_file: Path, objective: Objective,
     return report
 
 
-def _tune_one(name: str, config_file: Path, objective: Objective,
-              args: argparse.Namespace) -> dict:
+def _tune_one(
+    name: str, config_file: Path, objective: Objective, args: argparse.Namespace
+) -> dict:
     """Search `name`'s gains on the tuning scenarios, print the outcome, write the tuned
     values into `config_file` if they improved (and not ``--dry-run``); its report entry."""
     scenarios = [load_scenario(s, controllers_file=config_file) for s in TUNING_SCENARIOS]
-    print(f"\n== {name}: " + ", ".join(
-        f"{p.name} in [{format_value(p.low)}, {format_value(p.high)}]"
-        for p in TUNABLE[name]) + f"  (tuning scenarios {', '.join(TUNING_SCENARIOS)}, "
-        f"5 rigs each, seed {args.seed})", flush=True)
+    print(
+        f"\n== {name}: "
+        + ", ".join(
+            f"{p.name} in [{format_value(p.low)}, {format_value(p.high)}]" for p in TUNABLE[name]
+        )
+        + f"  (tuning scenarios {', '.join(TUNING_SCENARIOS)}, "
+        f"5 rigs each, seed {args.seed})",
+        flush=True,
+    )
     start = time.perf_counter()
-    result = tune(name, scenarios, objective=objective, seed=args.seed, n_init=args.n_init,
-                  max_evaluations=args.max_evals, callback=_show, scheduler=args.scheduler)
+    result = tune(
+        name,
+        scenarios,
+        objective=objective,
+        seed=args.seed,
+        n_init=args.n_init,
+        max_evaluations=args.max_evals,
+        callback=_show,
+        scheduler=args.scheduler,
+    )
     wall = time.perf_counter() - start
     verdict = "improved" if result.improved else "kept configured values"
-    print(f"  -> {verdict}: J {result.default.cost:.4g} -> {result.best.cost:.4g}  "
-          f"{_fmt_values(result.tuned_values)}  "
-          f"({len(result.search.evaluations)} evaluations, {wall:.1f} s)")
+    print(
+        f"  -> {verdict}: J {result.default.cost:.4g} -> {result.best.cost:.4g}  "
+        f"{_fmt_values(result.tuned_values)}  "
+        f"({len(result.search.evaluations)} evaluations, {wall:.1f} s)"
+    )
     written = bool(result.improved and not args.dry_run)
     if written:
         write_tuned_values(config_file, result.tuned_values)
@@ -138,14 +195,27 @@ def _tune_one(name: str, config_file: Path, objective: Objective,
 
 def _report_entry(name: str, result: TuningResult, written: bool, wall: float) -> dict:
     """What ``--report-json`` keeps of one controller's tuning."""
-    return {"controller": name, "improved": result.improved, "written": written,
-            "configured": result.default.values, "configured_cost": result.default.cost,
-            "tuned": result.tuned_values, "tuned_cost": result.best.cost,
-            "tuned_feasible": result.best.feasible, "wall_time_s": wall,
-            "history": [{"values": ev.values, "cost": ev.cost, "feasible": ev.feasible,
-                         "error_fraction": ev.error_fraction,
-                         "control_tv_per_s": ev.control_tv_per_s}
-                        for ev in result.search.evaluations]}
+    return {
+        "controller": name,
+        "improved": result.improved,
+        "written": written,
+        "configured": result.default.values,
+        "configured_cost": result.default.cost,
+        "tuned": result.tuned_values,
+        "tuned_cost": result.best.cost,
+        "tuned_feasible": result.best.feasible,
+        "wall_time_s": wall,
+        "history": [
+            {
+                "values": ev.values,
+                "cost": ev.cost,
+                "feasible": ev.feasible,
+                "error_fraction": ev.error_fraction,
+                "control_tv_per_s": ev.control_tv_per_s,
+            }
+            for ev in result.search.evaluations
+        ],
+    }
 
 
 def _tuned_file(config_file: Path, before: Path, report: list[dict], dry_run: bool) -> Path:
@@ -166,8 +236,10 @@ def _compare(names: list[str], before: Path, after: Path, report: list[dict]) ->
     per scenario and controller, and add them to the controllers' report entries."""
     old = _evaluate(names, before)
     new = _evaluate(names, after)
-    print("\nevaluation scenarios, before -> after (max |e| after settle in um and % "
-          "of amplitude, control TV in 1/s, step settle in s / overshoot in %):")
+    print(
+        "\nevaluation scenarios, before -> after (max |e| after settle in um and % "
+        "of amplitude, control TV in 1/s, step settle in s / overshoot in %):"
+    )
     for (scn, c), m0 in old.items():
         m1 = new[(scn, c)]
         print(_comparison(scn, c, m0, m1))
@@ -180,15 +252,19 @@ def _comparison(scn: str, c: str, m0: dict, m1: dict) -> str:
     """One line of `_compare`: before -> after metrics, WORSE if the error grew (by > 5 %
     and by more than 0.01 % of the amplitude)."""
     key = "max_abs_error_after_settle"
-    line = (f"  {scn:17s} {c:17s} e {_cell(m0, key + '_m', 1e6)} -> "
-            f"{_cell(m1, key + '_m', 1e6)} um ({_cell(m0, key + '_pct')} -> "
-            f"{_cell(m1, key + '_pct')} %)   TV "
-            f"{_cell(m0, 'control_tv_per_s')} -> {_cell(m1, 'control_tv_per_s')}")
+    line = (
+        f"  {scn:17s} {c:17s} e {_cell(m0, key + '_m', 1e6)} -> "
+        f"{_cell(m1, key + '_m', 1e6)} um ({_cell(m0, key + '_pct')} -> "
+        f"{_cell(m1, key + '_pct')} %)   TV "
+        f"{_cell(m0, 'control_tv_per_s')} -> {_cell(m1, 'control_tv_per_s')}"
+    )
     if "settle_time_s" in m0:
-        line += (f"   settle {_cell(m0, 'settle_time_s')} -> "
-                 f"{_cell(m1, 'settle_time_s')} s, overshoot "
-                 f"{_cell(m0, 'overshoot', 100)} -> {_cell(m1, 'overshoot', 100)}"
-                 " %")
+        line += (
+            f"   settle {_cell(m0, 'settle_time_s')} -> "
+            f"{_cell(m1, 'settle_time_s')} s, overshoot "
+            f"{_cell(m0, 'overshoot', 100)} -> {_cell(m1, 'overshoot', 100)}"
+            " %"
+        )
     e0 = m0["max_abs_error_after_settle_m"]
     e1 = m1["max_abs_error_after_settle_m"]
     worse = e1 > 1.05 * e0 and e1 - e0 > 1e-4 * error_scale_m(m0["amplitude_m"])
@@ -210,8 +286,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         report = _tune_all(names, config_file, objective, args)
         if not args.no_evaluate:
-            _compare(names, before, _tuned_file(config_file, before, report, args.dry_run),
-                     report)
+            _compare(names, before, _tuned_file(config_file, before, report, args.dry_run), report)
     except (ConfigError, ParameterError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -66,9 +66,10 @@ class TunableParameter:
 
     def __post_init__(self) -> None:
         if not (0.0 < self.low < self.high and math.isfinite(self.high)):
-            raise ParameterError(f"{self.section}.{self.key}",
-                                 f"bounds need 0 < low < high < inf, got {self.low}, "
-                                 f"{self.high}")
+            raise ParameterError(
+                f"{self.section}.{self.key}",
+                f"bounds need 0 < low < high < inf, got {self.low}, {self.high}",
+            )
 
     @property
     def name(self) -> str:
@@ -94,23 +95,32 @@ TUNABLE: dict[str, tuple[TunableParameter, ...]] = {
     # Kalman observer's disturbance rate (its bandwidth against the sensor noise), reaching
     # gain (position bandwidth; K T <= 1), surface frequency; model_eso is shared with
     # ntsmc, which is tuned after it with model_eso fixed
-    "ntsmc_adrc": (TunableParameter("model_eso", "disturbance_rate_m_s4", 1.0e3, 1.0e8),
-                   TunableParameter("discrete_ntsmc", "reaching_gain_1_s", 5.0, 1000.0),
-                   TunableParameter("discrete_ntsmc", "bandwidth_rad_s", 400.0, 10000.0)),
+    "ntsmc_adrc": (
+        TunableParameter("model_eso", "disturbance_rate_m_s4", 1.0e3, 1.0e8),
+        TunableParameter("discrete_ntsmc", "reaching_gain_1_s", 5.0, 1000.0),
+        TunableParameter("discrete_ntsmc", "bandwidth_rad_s", 400.0, 10000.0),
+    ),
     # Euler fal ESO (w_o T < 2), surface bandwidth, reaching gain (paper form)
-    "ntsmc_adrc_paper": (TunableParameter("eso", "bandwidth_rad_s", 100.0, 1900.0),
-                         TunableParameter("ntsmc_adrc", "bandwidth_rad_s", 10.0, 600.0),
-                         TunableParameter("ntsmc_adrc", "reaching_gain_1_s", 10.0, 600.0)),
+    "ntsmc_adrc_paper": (
+        TunableParameter("eso", "bandwidth_rad_s", 100.0, 1900.0),
+        TunableParameter("ntsmc_adrc", "bandwidth_rad_s", 10.0, 600.0),
+        TunableParameter("ntsmc_adrc", "reaching_gain_1_s", 10.0, 600.0),
+    ),
     # same observer (model_eso, tuned with ntsmc_adrc) and law as ntsmc_adrc, without -z4
-    "ntsmc": (TunableParameter("ntsmc", "reaching_gain_1_s", 5.0, 1000.0),
-              TunableParameter("ntsmc", "bandwidth_rad_s", 400.0, 10000.0)),
+    "ntsmc": (
+        TunableParameter("ntsmc", "reaching_gain_1_s", 5.0, 1000.0),
+        TunableParameter("ntsmc", "bandwidth_rad_s", 400.0, 10000.0),
+    ),
     "pid_ff": (TunableParameter("pid_ff", "bandwidth_rad_s", 10.0, 600.0),),
-    "ladrc": (TunableParameter("ladrc", "bandwidth_rad_s", 10.0, 600.0),
-              TunableParameter("ladrc", "observer_bandwidth_rad_s", 30.0, 3000.0)),
+    "ladrc": (
+        TunableParameter("ladrc", "bandwidth_rad_s", 10.0, 600.0),
+        TunableParameter("ladrc", "observer_bandwidth_rad_s", 30.0, 3000.0),
+    ),
 }
 
 TUNING_SCENARIOS = ("tuning_no_load", "tuning_load", "tuning_mill")
 """Tuning scenarios in ``config/scenarios/`` (never used for the evaluation tables)."""
+
 
 def _box_corner(*ends: str) -> dict[str, float]:
     """The factors at one corner of the sweep's uncertainty box: "low" or "high" for each
@@ -129,11 +139,14 @@ ROBUST_CORNERS: tuple[dict[str, float], ...] = (
 (mass, bulk modulus, leakage, supply pressure, valve gain)."""
 
 
-def robust_plants(nominal: Any, corners: Sequence[Mapping[str, float]] = ROBUST_CORNERS
-                  ) -> list[Any]:
+def robust_plants(
+    nominal: Any, corners: Sequence[Mapping[str, float]] = ROBUST_CORNERS
+) -> list[Any]:
     """The nominal `PlantParams` scaled by each corner's factors."""
-    return [dataclasses.replace(nominal, **{k: getattr(nominal, k) * f for k, f in c.items()})
-            for c in corners]
+    return [
+        dataclasses.replace(nominal, **{k: getattr(nominal, k) * f for k, f in c.items()})
+        for c in corners
+    ]
 
 
 @dataclass(frozen=True)
@@ -145,8 +158,15 @@ class Objective:
     saturation_fraction: float = 0.05
     unstable_penalty: float = 10.0
 
-    def rig_terms(self, t: np.ndarray, e: np.ndarray, u: np.ndarray, amplitude_m: float,
-                  settle_time_s: float, period_s: float) -> tuple[float, float, bool]:
+    def rig_terms(
+        self,
+        t: np.ndarray,
+        e: np.ndarray,
+        u: np.ndarray,
+        amplitude_m: float,
+        settle_time_s: float,
+        period_s: float,
+    ) -> tuple[float, float, bool]:
         """(max ``|e|`` after settle / amplitude, control TV 1/s, feasible) of one rig."""
         late = t >= t[0] + settle_time_s
         finite = bool(np.all(np.isfinite(e)) and np.all(np.isfinite(u)))
@@ -197,13 +217,19 @@ def latin_hypercube(n: int, dims: int, rng: np.random.Generator) -> np.ndarray:
     return qmc.LatinHypercube(d=dims, rng=rng).random(n) if n else np.zeros((0, dims))
 
 
-def minimise(evaluate: Callable[[np.ndarray], Evaluation], dims: int, *,
-             start: np.ndarray | None = None, start_evaluation: Evaluation | None = None,
-             seed: int = 0, n_init: int = 6,
-             max_evaluations: int = 24, initial_step: float = 0.25,
-             min_step: float = 1.0 / 32.0,
-             callback: Callable[[int, np.ndarray, Evaluation], None] | None = None
-             ) -> SearchResult:
+def minimise(
+    evaluate: Callable[[np.ndarray], Evaluation],
+    dims: int,
+    *,
+    start: np.ndarray | None = None,
+    start_evaluation: Evaluation | None = None,
+    seed: int = 0,
+    n_init: int = 6,
+    max_evaluations: int = 24,
+    initial_step: float = 0.25,
+    min_step: float = 1.0 / 32.0,
+    callback: Callable[[int, np.ndarray, Evaluation], None] | None = None,
+) -> SearchResult:
     """Seeded derivative-free minimisation over the unit cube [0, 1]^dims.
 
     `start` (the configured values) is evaluated first, then `n_init` Latin-hypercube
@@ -240,8 +266,12 @@ class _Evaluations:
     """The evaluations of `minimise`: each point of the unit cube (to 9 decimals) run
     once, at most `limit` runs, recorded in order in `result` and passed to `callback`."""
 
-    def __init__(self, evaluate: Callable[[np.ndarray], Evaluation], limit: int,
-                 callback: Callable[[int, np.ndarray, Evaluation], None] | None) -> None:
+    def __init__(
+        self,
+        evaluate: Callable[[np.ndarray], Evaluation],
+        limit: int,
+        callback: Callable[[int, np.ndarray, Evaluation], None] | None,
+    ) -> None:
         self.evaluate = evaluate
         self.limit = limit
         self.callback = callback
@@ -278,8 +308,14 @@ def _better(a: Evaluation, b: Evaluation | None) -> bool:
     return b is None or (not a.feasible, a.cost) < (not b.feasible, b.cost)
 
 
-def _compass_search(run: _Evaluations, best_x: np.ndarray, best_ev: Evaluation, dims: int,
-                    step: float, min_step: float) -> None:
+def _compass_search(
+    run: _Evaluations,
+    best_x: np.ndarray,
+    best_ev: Evaluation,
+    dims: int,
+    step: float,
+    min_step: float,
+) -> None:
     """The compass search of `minimise` from `best_x`: each of the `dims` coordinates
     +/- `step`, move to the first improvement, halve the step when none improves, until
     it is below `min_step` or the runs are exhausted."""
@@ -328,48 +364,65 @@ class TuningResult:
     @property
     def improved(self) -> bool:
         """Feasible and at least 1 % lower J than the configured values."""
-        return self.best.feasible and (not self.default.feasible
-                                       or self.best.cost < 0.99 * self.default.cost)
+        return self.best.feasible and (
+            not self.default.feasible or self.best.cost < 0.99 * self.default.cost
+        )
 
     @property
     def tuned_values(self) -> dict[str, float]:
         return {p.name: self.best.values[p.name] for p in self.parameters}
 
 
-def scenario_terms(controller: str, scenario: Any, values: Mapping[str, float],
-                   objective: Objective, corners: Sequence[Mapping[str, float]],
-                   simulate_fn: Callable[..., Any] | None = None
-                   ) -> tuple[float, float, bool] | str:
+def scenario_terms(
+    controller: str,
+    scenario: Any,
+    values: Mapping[str, float],
+    objective: Objective,
+    corners: Sequence[Mapping[str, float]],
+    simulate_fn: Callable[..., Any] | None = None,
+) -> tuple[float, float, bool] | str:
     """One scenario of a candidate: (worst-rig error fraction, worst-rig TV, feasible), or
     the message of a rejected parameter (e.g. K T > 1 in the discrete law). A task of its
     own (`rollservo_sim.cluster`): picklable arguments, small result."""
     if simulate_fn is None:
         from rollservo_sim.simulator import simulate
+
         simulate_fn = simulate
     try:
-        run_scn = dataclasses.replace(scenario,
-                                      controllers=with_values(scenario.controllers, values))
-        series = simulate_fn(run_scn, controller, plants=robust_plants(scenario.plant,
-                                                                        corners))
+        run_scn = dataclasses.replace(
+            scenario, controllers=with_values(scenario.controllers, values)
+        )
+        series = simulate_fn(run_scn, controller, plants=robust_plants(scenario.plant, corners))
     except (ParameterError, ValueError) as exc:
         return str(exc)
-    amp = error_scale_m(abs(scenario.reference.amplitude_m)
-                        if scenario.reference.kind != "constant" else 0.0)
+    amp = error_scale_m(
+        abs(scenario.reference.amplitude_m) if scenario.reference.kind != "constant" else 0.0
+    )
     worst_err, worst_tv, feasible = 0.0, 0.0, True
     for ts in series:
-        err, tv, ok = objective.rig_terms(ts.t, ts["x"] - ts["x_d"], ts["u"], amp,
-                                          scenario.run.settle_time_s,
-                                          scenario.run.control_period_s)
+        err, tv, ok = objective.rig_terms(
+            ts.t,
+            ts["x"] - ts["x_d"],
+            ts["u"],
+            amp,
+            scenario.run.settle_time_s,
+            scenario.run.control_period_s,
+        )
         worst_err, worst_tv = max(worst_err, err), max(worst_tv, tv)
         feasible = feasible and ok
     return worst_err, worst_tv, feasible
 
 
-def evaluate_candidate(controller: str, scenarios: Sequence[Any], values: Mapping[str, float],
-                       objective: Objective, *, corners: Sequence[Mapping[str, float]] =
-                       ROBUST_CORNERS, simulate_fn: Callable[..., Any] | None = None,
-                       run: Callable[[Callable[..., Any], Sequence[tuple]], list[Any]]
-                       | None = None) -> Evaluation:
+def evaluate_candidate(
+    controller: str,
+    scenarios: Sequence[Any],
+    values: Mapping[str, float],
+    objective: Objective,
+    *,
+    corners: Sequence[Mapping[str, float]] = ROBUST_CORNERS,
+    simulate_fn: Callable[..., Any] | None = None,
+    run: Callable[[Callable[..., Any], Sequence[tuple]], list[Any]] | None = None,
+) -> Evaluation:
     """Run `controller` with `values` on every scenario x robust rig.
 
     ``error_fraction`` and ``control_tv_per_s`` are the scenario means of the worst rig;
@@ -378,10 +431,11 @@ def evaluate_candidate(controller: str, scenarios: Sequence[Any], values: Mappin
     `rollservo_sim.cluster.task_runner`) runs the scenarios, e.g. as parallel Dask tasks;
     default one after the other here.
     """
-    args = [(controller, scn, dict(values), objective, tuple(corners), simulate_fn)
-            for scn in scenarios]
-    terms = run(scenario_terms, args) if run is not None else \
-        [scenario_terms(*a) for a in args]
+    args = [
+        (controller, scn, dict(values), objective, tuple(corners), simulate_fn)
+        for scn in scenarios
+    ]
+    terms = run(scenario_terms, args) if run is not None else [scenario_terms(*a) for a in args]
     rejected = [t for t in terms if isinstance(t, str)]
     if rejected:
         return Evaluation(dict(values), math.inf, False, note=f"rejected: {rejected[0]}")
@@ -390,17 +444,30 @@ def evaluate_candidate(controller: str, scenarios: Sequence[Any], values: Mappin
     tvs = [t[1] for t in scored]
     feasible = all(t[2] for t in scored)
     err, tv = float(np.mean(errs)), float(np.mean(tvs))
-    return Evaluation(dict(values), objective.cost(err, tv, feasible), feasible, err, tv,
-                      note=" ".join(f"{100 * e:.3g}%" for e in errs))
+    return Evaluation(
+        dict(values),
+        objective.cost(err, tv, feasible),
+        feasible,
+        err,
+        tv,
+        note=" ".join(f"{100 * e:.3g}%" for e in errs),
+    )
 
 
-def tune(controller: str, scenarios: Sequence[Any], *, objective: Objective = Objective(),
-         seed: int = 0, n_init: int = 6, max_evaluations: int = 24,
-         parameters: Sequence[TunableParameter] | None = None,
-         corners: Sequence[Mapping[str, float]] = ROBUST_CORNERS,
-         callback: Callable[[int, Evaluation], None] | None = None,
-         simulate_fn: Callable[..., Any] | None = None,
-         scheduler: str | None = None) -> TuningResult:
+def tune(
+    controller: str,
+    scenarios: Sequence[Any],
+    *,
+    objective: Objective = Objective(),
+    seed: int = 0,
+    n_init: int = 6,
+    max_evaluations: int = 24,
+    parameters: Sequence[TunableParameter] | None = None,
+    corners: Sequence[Mapping[str, float]] = ROBUST_CORNERS,
+    callback: Callable[[int, Evaluation], None] | None = None,
+    simulate_fn: Callable[..., Any] | None = None,
+    scheduler: str | None = None,
+) -> TuningResult:
     """Tune `controller`'s `TUNABLE` gains on `scenarios` (their controller config is the
     starting point); see the module docstring for the procedure. With `scheduler` (a Dask
     scheduler address) each candidate's scenarios run as parallel tasks on that cluster;
@@ -413,22 +480,44 @@ def tune(controller: str, scenarios: Sequence[Any], *, objective: Objective = Ob
     start = np.array([p.unit(current[p.name]) for p in params])
     inside = all(p.low <= current[p.name] <= p.high for p in params)
     with task_runner(scheduler) as run:
+
         def evaluate(x: np.ndarray) -> Evaluation:
             values = {p.name: p.value(u) for p, u in zip(params, x)}
-            return evaluate_candidate(controller, scenarios, values, objective,
-                                      corners=corners, simulate_fn=simulate_fn, run=run)
+            return evaluate_candidate(
+                controller,
+                scenarios,
+                values,
+                objective,
+                corners=corners,
+                simulate_fn=simulate_fn,
+                run=run,
+            )
 
         # the configured values are evaluated as they are (even outside the search box)
-        default = evaluate_candidate(controller, scenarios, current, objective,
-                                     corners=corners, simulate_fn=simulate_fn, run=run)
+        default = evaluate_candidate(
+            controller,
+            scenarios,
+            current,
+            objective,
+            corners=corners,
+            simulate_fn=simulate_fn,
+            run=run,
+        )
         default.note = f"configured {default.note}"
         if callback is not None:
             callback(1, default)
-        search = minimise(evaluate, len(params), start=start,
-                          start_evaluation=default if inside else None, seed=seed,
-                          n_init=n_init, max_evaluations=max_evaluations,
-                          callback=None if callback is None else
-                          (lambda i, _x, ev: callback(i + (0 if inside else 1), ev)))
+        search = minimise(
+            evaluate,
+            len(params),
+            start=start,
+            start_evaluation=default if inside else None,
+            seed=seed,
+            n_init=n_init,
+            max_evaluations=max_evaluations,
+            callback=None
+            if callback is None
+            else (lambda i, _x, ev: callback(i + (0 if inside else 1), ev)),
+        )
     best = search.best
     if (default.feasible, -default.cost) > (best.feasible, -best.cost):
         best = default
@@ -451,8 +540,9 @@ def format_value(value: float) -> str:
     return text if "." in text else text + ".0"
 
 
-def update_params_text(text: str, values: Mapping[str, float], *,
-                       root: str = "controllers") -> str:
+def update_params_text(
+    text: str, values: Mapping[str, float], *, root: str = "controllers"
+) -> str:
     """Set ``root.section.key`` values in a params-file text; comments and layout kept
     (a round trip through ruamel.yaml: untouched lines come back byte for byte).
 
@@ -467,8 +557,9 @@ def update_params_text(text: str, values: Mapping[str, float], *,
     yaml.width = 4096  # never re-wrap a long line
     # new values as `format_value` writes them (a float to YAML 1.1 readers too: "2.35e-05"
     # without a dot is a string to PyYAML)
-    yaml.representer.add_representer(float, lambda rep, v: rep.represent_scalar(
-        "tag:yaml.org,2002:float", format_value(v)))
+    yaml.representer.add_representer(
+        float, lambda rep, v: rep.represent_scalar("tag:yaml.org,2002:float", format_value(v))
+    )
     doc = yaml.load(text)
     node = None
     for params in (doc or {}).values():  # "/**" or a node name

@@ -34,8 +34,9 @@ def _domain_id(text: str) -> int:
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="rollservo-bag",
-                                     description="rosbag2-compatible MCAP bags")
+    parser = argparse.ArgumentParser(
+        prog="rollservo-bag", description="rosbag2-compatible MCAP bags"
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     _add_record(sub)
     _add_replay(sub)
@@ -45,45 +46,90 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _add_record(sub: argparse._SubParsersAction) -> None:
-    rec = sub.add_parser("record", help="record every topic of a ROS domain",
-                         description="Record every topic of the domain (also ones appearing "
-                         "later) until SIGINT/SIGTERM. Prints 'READY <bag dir>' when "
-                         "recording and 'SAVED <bag dir> <n> messages' on exit.")
+    rec = sub.add_parser(
+        "record",
+        help="record every topic of a ROS domain",
+        description="Record every topic of the domain (also ones appearing "
+        "later) until SIGINT/SIGTERM. Prints 'READY <bag dir>' when "
+        "recording and 'SAVED <bag dir> <n> messages' on exit.",
+    )
     rec.add_argument("--output", "-o", required=True, help="bag directory to create")
     rec.add_argument("--domain-id", type=_domain_id, help="ROS domain id (default ROS_DOMAIN_ID)")
-    rec.add_argument("--exclude", metavar="REGEX", help="do not record topics matching REGEX "
-                     "(re.search)")
-    rec.add_argument("--compression", choices=["auto", "zstd", "lz4", "none"], default="auto",
-                     help="chunk compression (default: zstd if available)")
-    rec.add_argument("--summary-json", metavar="FILE", type=Path,
-                     help="on exit write bag path, per-topic counts and status to FILE")
-    rec.add_argument("--queue-depth", type=int, default=1000,
-                     help="subscription queue depth in messages (default 1000)")
-    rec.add_argument("--discovery-interval", type=float, default=0.5, metavar="S",
-                     help="graph polling period in s (default 0.5)")
-    rec.add_argument("--rt-priority", type=int, default=0, choices=range(0, 99),
-                     metavar="0..98",
-                     help="SCHED_FIFO priority of the Fast DDS reception threads only "
-                          "(0: normal scheduler; the Python writer thread always is)")
-    rec.add_argument("--use-sim-time", action="store_true",
-                     help="log times from the recorded /clock (simulated time), as "
-                          "rosbag2's --use-sim-time")
-    rec.add_argument("--foxglove-port", type=int, metavar="PORT",
-                     help="also relay every recorded message to a Foxglove WebSocket "
-                          "server on localhost:PORT (0: any free port)")
-    rec.add_argument("--flush-interval", type=float, default=DEFAULT_FLUSH_INTERVAL_S,
-                     metavar="S", help="longest time recorded messages stay in memory only, "
-                          f"s (default {DEFAULT_FLUSH_INTERVAL_S:g}; what a kill -9 can lose "
-                          "on top of the recorder's backlog)")
-    rec.add_argument("--max-file-duration", type=float, default=0.0, metavar="S",
-                     help="split the bag into MCAP files of S s each, as ros2 bag record's "
-                          "--max-bag-duration (default 0: one file; memory then grows by "
-                          "one chunk index entry per flush)")
+    rec.add_argument(
+        "--exclude", metavar="REGEX", help="do not record topics matching REGEX (re.search)"
+    )
+    rec.add_argument(
+        "--compression",
+        choices=["auto", "zstd", "lz4", "none"],
+        default="auto",
+        help="chunk compression (default: zstd if available)",
+    )
+    rec.add_argument(
+        "--summary-json",
+        metavar="FILE",
+        type=Path,
+        help="on exit write bag path, per-topic counts and status to FILE",
+    )
+    rec.add_argument(
+        "--queue-depth",
+        type=int,
+        default=1000,
+        help="subscription queue depth in messages (default 1000)",
+    )
+    rec.add_argument(
+        "--discovery-interval",
+        type=float,
+        default=0.5,
+        metavar="S",
+        help="graph polling period in s (default 0.5)",
+    )
+    rec.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        choices=range(0, 99),
+        metavar="0..98",
+        help="SCHED_FIFO priority of the Fast DDS reception threads only "
+        "(0: normal scheduler; the Python writer thread always is)",
+    )
+    rec.add_argument(
+        "--use-sim-time",
+        action="store_true",
+        help="log times from the recorded /clock (simulated time), as rosbag2's --use-sim-time",
+    )
+    rec.add_argument(
+        "--foxglove-port",
+        type=int,
+        metavar="PORT",
+        help="also relay every recorded message to a Foxglove WebSocket "
+        "server on localhost:PORT (0: any free port)",
+    )
+    rec.add_argument(
+        "--flush-interval",
+        type=float,
+        default=DEFAULT_FLUSH_INTERVAL_S,
+        metavar="S",
+        help="longest time recorded messages stay in memory only, "
+        f"s (default {DEFAULT_FLUSH_INTERVAL_S:g}; what a kill -9 can lose "
+        "on top of the recorder's backlog)",
+    )
+    rec.add_argument(
+        "--max-file-duration",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="split the bag into MCAP files of S s each, as ros2 bag record's "
+        "--max-bag-duration (default 0: one file; memory then grows by "
+        "one chunk index entry per flush)",
+    )
 
 
 def _add_replay(sub: argparse._SubParsersAction) -> None:
-    play = sub.add_parser("replay", help="republish a bag",
-                          description="Republish recorded messages with recorded timing/QoS.")
+    play = sub.add_parser(
+        "replay",
+        help="republish a bag",
+        description="Republish recorded messages with recorded timing/QoS.",
+    )
     play.add_argument("bag", help="bag directory or .mcap file")
     play.add_argument("--rate", type=float, default=1.0, help="speed factor (default 1)")
     play.add_argument("--loop", action="store_true", help="repeat until SIGINT")
@@ -91,10 +137,17 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
     play.add_argument("--clock", action="store_true", help="publish /clock from bag time")
     play.add_argument("--clock-hz", type=float, default=100.0, help="/clock rate (default 100)")
     play.add_argument("--domain-id", type=_domain_id, help="ROS domain id (default ROS_DOMAIN_ID)")
-    play.add_argument("--wait-for-subscribers", action="store_true",
-                      help="start only when every replayed topic (and /clock) has a subscriber")
-    play.add_argument("--queue-depth", type=int, default=1000,
-                      help="publisher queue depth in messages (default 1000)")
+    play.add_argument(
+        "--wait-for-subscribers",
+        action="store_true",
+        help="start only when every replayed topic (and /clock) has a subscriber",
+    )
+    play.add_argument(
+        "--queue-depth",
+        type=int,
+        default=1000,
+        help="publisher queue depth in messages (default 1000)",
+    )
 
 
 def _add_info(sub: argparse._SubParsersAction) -> None:
@@ -103,18 +156,32 @@ def _add_info(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_report(sub: argparse._SubParsersAction) -> None:
-    rep = sub.add_parser("report", help="metrics and figures of a recorded rig run",
-                         description="Metrics of a rig bag (the same conversion and metrics "
-                         "as run_rig.py's live output), message loss per rig topic, loop "
-                         "period and round-trip latency; optional PNG figures.")
+    rep = sub.add_parser(
+        "report",
+        help="metrics and figures of a recorded rig run",
+        description="Metrics of a rig bag (the same conversion and metrics "
+        "as run_rig.py's live output), message loss per rig topic, loop "
+        "period and round-trip latency; optional PNG figures.",
+    )
     rep.add_argument("bag", help="bag directory or .mcap file")
-    rep.add_argument("--plots", metavar="DIR", type=Path,
-                     help="write tracking, error, control, disturbance, loop-period and "
-                          "round-trip PNGs to DIR")
-    rep.add_argument("--metrics-json", metavar="FILE", type=Path,
-                     help="write the metrics as JSON (same keys as run_rig.py)")
-    rep.add_argument("--duration", type=float, metavar="S",
-                     help="only samples before S s (default: the run's duration from run_info)")
+    rep.add_argument(
+        "--plots",
+        metavar="DIR",
+        type=Path,
+        help="write tracking, error, control, disturbance, loop-period and round-trip PNGs to DIR",
+    )
+    rep.add_argument(
+        "--metrics-json",
+        metavar="FILE",
+        type=Path,
+        help="write the metrics as JSON (same keys as run_rig.py)",
+    )
+    rep.add_argument(
+        "--duration",
+        type=float,
+        metavar="S",
+        help="only samples before S s (default: the run's duration from run_info)",
+    )
 
 
 def _size(n: int) -> str:
@@ -155,9 +222,11 @@ def _info(args: argparse.Namespace) -> int:
         lines.append(f"{'Truncated:':<19}yes (read up to the last complete chunk)")
     label = "Topic information:"
     for topic in sorted(bag.topics.values(), key=lambda t: t.name):
-        lines.append(f"{label:<19}Topic: {topic.name} | Type: {topic.type} | "
-                     f"Count: {topic.message_count} | "
-                     f"Serialization Format: {topic.serialization_format}")
+        lines.append(
+            f"{label:<19}Topic: {topic.name} | Type: {topic.type} | "
+            f"Count: {topic.message_count} | "
+            f"Serialization Format: {topic.serialization_format}"
+        )
         label = ""
     if not bag.topics:
         lines.append(label)
@@ -184,15 +253,22 @@ def _record(args: argparse.Namespace) -> int:
         try:
             live = FoxgloveRelay(args.foxglove_port)
         except Exception as err:  # foxglove-sdk raises its own (e.g. port in use)
-            raise BagError(f"cannot start the Foxglove server on port "
-                           f"{args.foxglove_port}: {err}") from None
-    recorder = Recorder(args.output, domain_id=args.domain_id, exclude=args.exclude,
-                        compression=args.compression, queue_depth=args.queue_depth,
-                        discovery_interval_s=args.discovery_interval,
-                        flush_interval_s=args.flush_interval,
-                        max_file_duration_s=args.max_file_duration,
-                        rt_priority=args.rt_priority, use_sim_time=args.use_sim_time,
-                        live=live)
+            raise BagError(
+                f"cannot start the Foxglove server on port {args.foxglove_port}: {err}"
+            ) from None
+    recorder = Recorder(
+        args.output,
+        domain_id=args.domain_id,
+        exclude=args.exclude,
+        compression=args.compression,
+        queue_depth=args.queue_depth,
+        discovery_interval_s=args.discovery_interval,
+        flush_interval_s=args.flush_interval,
+        max_file_duration_s=args.max_file_duration,
+        rt_priority=args.rt_priority,
+        use_sim_time=args.use_sim_time,
+        live=live,
+    )
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, lambda *_: recorder.request_stop())
     die_with_launcher()  # SIGTERM (the bag is closed) when the launcher is gone
@@ -200,8 +276,9 @@ def _record(args: argparse.Namespace) -> int:
     try:
         recorder.run(on_ready=lambda: _say(ready))
     except BagError as err:
-        _write_summary(args.summary_json, {**recorder.summary(), "status": "error",
-                                           "error": str(err)})
+        _write_summary(
+            args.summary_json, {**recorder.summary(), "status": "error", "error": str(err)}
+        )
         raise
     finally:
         if live is not None:
@@ -223,15 +300,23 @@ def _say(line: str) -> None:
 def _replay(args: argparse.Namespace) -> int:
     from rollservo_msgs_util.bag.replay import Player
 
-    player = Player(args.bag, rate=args.rate, loop=args.loop, topics=args.topics,
-                    clock=args.clock, clock_hz=args.clock_hz, domain_id=args.domain_id,
-                    wait_for_subscribers=args.wait_for_subscribers,
-                    queue_depth=args.queue_depth)
+    player = Player(
+        args.bag,
+        rate=args.rate,
+        loop=args.loop,
+        topics=args.topics,
+        clock=args.clock,
+        clock_hz=args.clock_hz,
+        domain_id=args.domain_id,
+        wait_for_subscribers=args.wait_for_subscribers,
+        queue_depth=args.queue_depth,
+    )
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: player.request_stop())
     player.run()
-    print(f"REPLAYED {sum(player.published.values())} messages from {player.reader.path}",
-          flush=True)
+    print(
+        f"REPLAYED {sum(player.published.values())} messages from {player.reader.path}", flush=True
+    )
     return EXIT_OK
 
 
@@ -241,10 +326,11 @@ def _report(args: argparse.Namespace) -> int:
 
     report = build_report(args.bag, duration_s=args.duration, keep_series=bool(args.plots))
     meta = report.meta
-    print(f"bag {report.metrics['bag']}: scenario {meta['scenario']}, controller "
-          f"{meta['controller']}, T = {meta['control_period_s'] * 1e3:g} ms, "
-          f"{report.metrics['samples']} samples"
-          + (" (truncated bag)" if report.truncated else ""))
+    print(
+        f"bag {report.metrics['bag']}: scenario {meta['scenario']}, controller "
+        f"{meta['controller']}, T = {meta['control_period_s'] * 1e3:g} ms, "
+        f"{report.metrics['samples']} samples" + (" (truncated bag)" if report.truncated else "")
+    )
     print(format_table([report.metrics]))
     print("\n".join(summary_lines(report)))
     if args.metrics_json:

@@ -46,10 +46,12 @@ class FoxgloveRelay:
 
     def add_topic(self, topic: str, type_name: str, definition: str) -> None:
         """Advertise `topic` (``pkg/msg/Name`` `type_name`, its ``ros2msg`` `definition`)."""
-        schema = self._foxglove.Schema(name=type_name, encoding="ros2msg",
-                                       data=definition.encode())
-        self._channels[topic] = self._foxglove.Channel(topic, schema=schema,
-                                                       message_encoding="cdr")
+        schema = self._foxglove.Schema(
+            name=type_name, encoding="ros2msg", data=definition.encode()
+        )
+        self._channels[topic] = self._foxglove.Channel(
+            topic, schema=schema, message_encoding="cdr"
+        )
 
     def log(self, topic: str, data: bytes, log_time_ns: int) -> None:
         """Relay one message's raw CDR bytes (a topic not added is ignored)."""

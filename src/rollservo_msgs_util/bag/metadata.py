@@ -30,7 +30,8 @@ UNSET_START_NS = 2**63 - 1
 _PLAIN = re.compile(r"^[A-Za-z0-9_/][A-Za-z0-9_/.\-]*$")
 _YAML_SPECIAL = re.compile(
     r"^(?:~|null|Null|NULL|true|True|TRUE|false|False|FALSE|yes|Yes|YES|no|No|NO|on|On|ON|"
-    r"off|Off|OFF|[-+]?(?:\d[\d_]*)?\.?\d*(?:[eE][-+]?\d+)?)$")
+    r"off|Off|OFF|[-+]?(?:\d[\d_]*)?\.?\d*(?:[eE][-+]?\d+)?)$"
+)
 
 
 def yaml_scalar(text: str) -> str:
@@ -215,8 +216,10 @@ def load_metadata_yaml(path: Path) -> dict[str, Any]:
     except OSError as err:
         raise BagError(f"cannot read {path}: {err.strerror}") from None
     except UnicodeDecodeError as err:
-        raise BagError(f"{path} is not UTF-8 text (byte {err.start}: "
-                       f"{err.object[err.start:err.start + 1]!r})") from None
+        raise BagError(
+            f"{path} is not UTF-8 text (byte {err.start}: "
+            f"{err.object[err.start : err.start + 1]!r})"
+        ) from None
     except yaml.YAMLError as err:
         raise BagError(f"{path} is not YAML: {str(err).splitlines()[0]}") from None
     info = data.get("rosbag2_bagfile_information") if isinstance(data, dict) else None

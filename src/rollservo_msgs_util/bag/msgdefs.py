@@ -26,8 +26,21 @@ DELIMITER = "=" * 80 + "\n"
 
 PRIMITIVE_TYPES = frozenset(
     {
-        "bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16",
-        "int32", "uint32", "int64", "uint64", "string", "wstring",
+        "bool",
+        "byte",
+        "char",
+        "float32",
+        "float64",
+        "int8",
+        "uint8",
+        "int16",
+        "uint16",
+        "int32",
+        "uint32",
+        "int64",
+        "uint64",
+        "string",
+        "wstring",
     }
 )
 
@@ -178,5 +191,6 @@ def get_message_class(type_name: str) -> type:
         module = importlib.import_module(f"{pkg}.{namespace}")
         return getattr(module, name)
     except (ImportError, AttributeError):
-        raise BagError(f"message type {type_name!r} is not installed as Python module "
-                       f"{pkg}.{namespace}") from None
+        raise BagError(
+            f"message type {type_name!r} is not installed as Python module {pkg}.{namespace}"
+        ) from None

@@ -24,12 +24,27 @@ INFINITE_NS = 2**63 - 1
 # rmw enum values, used by bags of metadata version <= 8 that store policies as integers.
 _LEGACY = {
     "history": {0: "system_default", 1: "keep_last", 2: "keep_all", 3: "unknown"},
-    "reliability": {0: "system_default", 1: "reliable", 2: "best_effort", 3: "unknown",
-                    4: "best_available"},
-    "durability": {0: "system_default", 1: "transient_local", 2: "volatile", 3: "unknown",
-                   4: "best_available"},
-    "liveliness": {0: "system_default", 1: "automatic", 3: "manual_by_topic", 4: "unknown",
-                   5: "best_available"},
+    "reliability": {
+        0: "system_default",
+        1: "reliable",
+        2: "best_effort",
+        3: "unknown",
+        4: "best_available",
+    },
+    "durability": {
+        0: "system_default",
+        1: "transient_local",
+        2: "volatile",
+        3: "unknown",
+        4: "best_available",
+    },
+    "liveliness": {
+        0: "system_default",
+        1: "automatic",
+        3: "manual_by_topic",
+        4: "unknown",
+        5: "best_available",
+    },
 }
 
 
@@ -88,10 +103,13 @@ def qos_yaml_lines(profiles: Sequence[QosProfile], indent: int) -> list[str]:
         lines += _duration_lines("deadline", p.deadline_ns, inner)
         lines += _duration_lines("lifespan", p.lifespan_ns, inner)
         lines.append(f"{inner}liveliness: {p.liveliness}")
-        lines += _duration_lines("liveliness_lease_duration", p.liveliness_lease_duration_ns,
-                                 inner)
-        lines.append(f"{inner}avoid_ros_namespace_conventions: "
-                     f"{'true' if p.avoid_ros_namespace_conventions else 'false'}")
+        lines += _duration_lines(
+            "liveliness_lease_duration", p.liveliness_lease_duration_ns, inner
+        )
+        lines.append(
+            f"{inner}avoid_ros_namespace_conventions: "
+            f"{'true' if p.avoid_ros_namespace_conventions else 'false'}"
+        )
     return lines
 
 
@@ -149,7 +167,8 @@ def parse_qos_profiles(value: str | Iterable[dict[str, Any]] | None) -> list[Qos
             liveliness=_policy(item, "liveliness"),
             liveliness_lease_duration_ns=_duration_ns(item, "liveliness_lease_duration"),
             avoid_ros_namespace_conventions=bool(
-                item.get("avoid_ros_namespace_conventions", False)),
+                item.get("avoid_ros_namespace_conventions", False)
+            ),
         )
         for item in items
     ]

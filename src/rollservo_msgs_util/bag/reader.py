@@ -42,8 +42,15 @@ MAGIC = b"\x89MCAP0\r\n"
 _FOOTER_LEN = 1 + 8 + 20  # opcode, record length, summary_start/summary_offset_start/crc
 _KNOWN_OPCODES = frozenset(int(op) for op in Opcode)
 # What mcap's parsers and the chunk decompressors raise on malformed bytes.
-_DECODE_ERRORS = (McapError, ZstdError, struct.error, ValueError, RuntimeError, KeyError,
-                  UnicodeDecodeError)
+_DECODE_ERRORS = (
+    McapError,
+    ZstdError,
+    struct.error,
+    ValueError,
+    RuntimeError,
+    KeyError,
+    UnicodeDecodeError,
+)
 
 
 @dataclass(frozen=True)
@@ -175,8 +182,9 @@ class BagReader:
         """Total size of the MCAP files in bytes."""
         return sum(p.stat().st_size for p in self.files)
 
-    def messages(self, topics: Iterable[str] | None = None, *,
-                 log_time_order: bool = True) -> Iterator[BagMessage]:
+    def messages(
+        self, topics: Iterable[str] | None = None, *, log_time_order: bool = True
+    ) -> Iterator[BagMessage]:
         """Iterate over the messages, file by file (log-time order within complete files).
 
         Parameters
@@ -199,8 +207,10 @@ class BagReader:
             wanted = set(topics)
             missing = sorted(wanted - set(self.topics))
             if missing:
-                raise BagError(f"topic {missing[0]!r} is not in bag {self.path} "
-                               f"(topics: {', '.join(sorted(self.topics)) or 'none'})")
+                raise BagError(
+                    f"topic {missing[0]!r} is not in bag {self.path} "
+                    f"(topics: {', '.join(sorted(self.topics)) or 'none'})"
+                )
         for index in self._index:
             yield from self._file_messages(index, wanted, log_time_order)
 
@@ -229,13 +239,16 @@ class BagReader:
             if storage != "mcap":
                 raise BagError(f"bag {path} uses storage {storage!r}; only mcap is supported")
             if self.metadata.get("compression_format"):
-                raise BagError(f"bag {path} uses file compression "
-                               f"{self.metadata['compression_format']!r}; not supported")
+                raise BagError(
+                    f"bag {path} uses file compression "
+                    f"{self.metadata['compression_format']!r}; not supported"
+                )
             files = [path / str(p) for p in self.metadata["relative_file_paths"]]
             missing = [f for f in files if not f.is_file()]
             if missing:
-                raise BagError(f"bag {path}: {missing[0].name} listed in {METADATA_FILE} "
-                               f"does not exist")
+                raise BagError(
+                    f"bag {path}: {missing[0].name} listed in {METADATA_FILE} does not exist"
+                )
             return files
         files = sorted(path.glob("*.mcap"))
         if not files:
@@ -261,11 +274,16 @@ class BagReader:
                     if summary is not None and summary.statistics is not None:
                         stats = summary.statistics
                         has = stats.message_count > 0
-                        return _FileIndex(path, True, True, dict(summary.schemas),
-                                          dict(summary.channels),
-                                          dict(stats.channel_message_counts),
-                                          stats.message_start_time if has else None,
-                                          stats.message_end_time if has else None)
+                        return _FileIndex(
+                            path,
+                            True,
+                            True,
+                            dict(summary.schemas),
+                            dict(summary.channels),
+                            dict(stats.channel_message_counts),
+                            stats.message_start_time if has else None,
+                            stats.message_end_time if has else None,
+                        )
                 return self._scan_index(path, handle, size, complete)
         except OSError as err:
             raise BagError(f"cannot read {path}: {err.strerror}") from None
@@ -274,8 +292,9 @@ class BagReader:
                 raise
             raise _bag_error(path, err) from None
 
-    def _scan_index(self, path: Path, handle: io.BufferedReader, size: int,
-                    complete: bool) -> _FileIndex:
+    def _scan_index(
+        self, path: Path, handle: io.BufferedReader, size: int, complete: bool
+    ) -> _FileIndex:
         index = _FileIndex(path, complete, False, {}, {}, {}, None, None)
         for record in self._records(index, handle, size):
             if isinstance(record, Message):
@@ -303,8 +322,10 @@ class BagReader:
                     self._warn_truncated(index.path, offset, size)
                 return
             if opcode not in _KNOWN_OPCODES and opcode < 0x80:
-                raise BagError(f"corrupt MCAP file {index.path}: invalid record opcode "
-                               f"{opcode:#04x} at byte {offset}")
+                raise BagError(
+                    f"corrupt MCAP file {index.path}: invalid record opcode "
+                    f"{opcode:#04x} at byte {offset}"
+                )
             if offset + 9 + length > size:
                 self._warn_truncated(index.path, offset, size)
                 return
@@ -337,9 +358,13 @@ class BagReader:
 
     def _warn_truncated(self, path: Path, offset: int, size: int) -> None:
         self.truncated = True
-        warnings.warn(BagTruncatedWarning(
-            f"{path} is truncated (no summary; recorder killed?): reading {offset} of "
-            f"{size} bytes, up to the last complete chunk"), stacklevel=4)
+        warnings.warn(
+            BagTruncatedWarning(
+                f"{path} is truncated (no summary; recorder killed?): reading {offset} of "
+                f"{size} bytes, up to the last complete chunk"
+            ),
+            stacklevel=4,
+        )
 
     def _collect_topics(self) -> dict[str, TopicInfo]:
         topics: dict[str, TopicInfo] = {}
@@ -357,8 +382,9 @@ class BagReader:
                     type=schema.name,
                     message_count=count,
                     serialization_format=channel.message_encoding,
-                    offered_qos_profiles=tuple(parse_qos_profiles(
-                        channel.metadata.get("offered_qos_profiles"))),
+                    offered_qos_profiles=tuple(
+                        parse_qos_profiles(channel.metadata.get("offered_qos_profiles"))
+                    ),
                     type_description_hash=channel.metadata.get("topic_type_hash", ""),
                     message_definition=schema.data.decode("utf-8", errors="replace"),
                 )
@@ -366,15 +392,22 @@ class BagReader:
 
     # -- iteration -------------------------------------------------------------------------
 
-    def _file_messages(self, index: _FileIndex, wanted: set[str] | None,
-                       log_time_order: bool) -> Iterator[BagMessage]:
+    def _file_messages(
+        self, index: _FileIndex, wanted: set[str] | None, log_time_order: bool
+    ) -> Iterator[BagMessage]:
         try:
             with open(index.path, "rb") as handle:
                 if index.indexed and log_time_order:
                     reader = SeekingReader(handle, validate_crcs=True)
                     for schema, channel, msg in reader.iter_messages(topics=wanted):
-                        yield BagMessage(channel.topic, schema.name if schema else "",
-                                         msg.log_time, msg.publish_time, msg.data, msg.sequence)
+                        yield BagMessage(
+                            channel.topic,
+                            schema.name if schema else "",
+                            msg.log_time,
+                            msg.publish_time,
+                            msg.data,
+                            msg.sequence,
+                        )
                     return
                 size = os.fstat(handle.fileno()).st_size
                 with warnings.catch_warnings():
@@ -386,8 +419,14 @@ class BagReader:
                         if wanted is not None and channel.topic not in wanted:
                             continue
                         schema = index.schemas[channel.schema_id]
-                        yield BagMessage(channel.topic, schema.name, record.log_time,
-                                         record.publish_time, record.data, record.sequence)
+                        yield BagMessage(
+                            channel.topic,
+                            schema.name,
+                            record.log_time,
+                            record.publish_time,
+                            record.data,
+                            record.sequence,
+                        )
         except OSError as err:
             raise BagError(f"cannot read {index.path}: {err.strerror}") from None
         except _DECODE_ERRORS as err:

@@ -45,8 +45,11 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 
 from rollservo_msgs_util.bag.errors import BagError
-from rollservo_msgs_util.bag.msgdefs import get_message_class, message_definition, \
-    type_description_hash
+from rollservo_msgs_util.bag.msgdefs import (
+    get_message_class,
+    message_definition,
+    type_description_hash,
+)
 from rollservo_msgs_util.bag.qos import QosProfile
 from rollservo_msgs_util.bag.writer import DEFAULT_FLUSH_INTERVAL_S, Rosbag2McapWriter
 from rollservo_msgs_util.ros.realtime import LoopRealtime, lock_memory
@@ -171,9 +174,12 @@ class Recorder:
             self._exclude = re.compile(exclude) if exclude else None
         except re.error as err:
             raise BagError(f"invalid --exclude regular expression {exclude!r}: {err}") from None
-        self.writer = Rosbag2McapWriter(output, compression=compression,
-                                        flush_interval_s=flush_interval_s,
-                                        max_file_duration_s=max_file_duration_s)
+        self.writer = Rosbag2McapWriter(
+            output,
+            compression=compression,
+            flush_interval_s=flush_interval_s,
+            max_file_duration_s=max_file_duration_s,
+        )
         self._domain_id = domain_id
         self._discovery_interval_s = discovery_interval_s
         self._rt_priority = rt_priority
@@ -212,8 +218,12 @@ class Recorder:
             If the bag cannot be created or written (e.g. disk full).
         """
         context = Context()
-        rclpy.init(args=[], context=context, domain_id=self._domain_id,
-                   signal_handler_options=SignalHandlerOptions.NO)
+        rclpy.init(
+            args=[],
+            context=context,
+            domain_id=self._domain_id,
+            signal_handler_options=SignalHandlerOptions.NO,
+        )
         try:
             self.writer.open()
             self._node = Node(NODE_NAME, context=context, start_parameter_services=False)
@@ -252,8 +262,9 @@ class Recorder:
             "bag": str(self.writer.bag_dir),
             "mcap": [str(path) for path in self.writer.mcap_paths],
             "message_count": self.writer.message_count,
-            "topics": {name: {"type": types[name], "message_count": counts[name]}
-                       for name in counts},
+            "topics": {
+                name: {"type": types[name], "message_count": counts[name]} for name in counts
+            },
         }
 
     # -- internals -------------------------------------------------------------------------
@@ -305,8 +316,9 @@ class Recorder:
                         break
                     data, info = message
                     received = info.get("received_timestamp") or time.time_ns()
-                    batch.append((received, info.get("source_timestamp") or received,
-                                  r.topic, data))
+                    batch.append(
+                        (received, info.get("source_timestamp") or received, r.topic, data)
+                    )
                     taken += 1
             if taken == _TAKE_BATCH:
                 complete_ns = min(complete_ns, batch[-1][0])
@@ -360,45 +372,61 @@ class Recorder:
         try:
             msg_class = get_message_class(type_name)
             graph_hash = endpoints[0].topic_type_hash
-            type_hash = (str(graph_hash) if graph_hash.version >= 0
-                         else type_description_hash(type_name))
+            type_hash = (
+                str(graph_hash) if graph_hash.version >= 0 else type_description_hash(type_name)
+            )
             definition = message_definition(type_name)
         except BagError as err:
             logger.warning(f"not recording {topic}: {err}")
             self._skipped.add(topic)
             return
         offers = [e.qos_profile for e in endpoints]
-        self.writer.add_topic(topic, type_name, [qos_from_rclpy(q) for q in offers],
-                              type_hash=type_hash, message_definition_text=definition)
+        self.writer.add_topic(
+            topic,
+            type_name,
+            [qos_from_rclpy(q) for q in offers],
+            type_hash=type_hash,
+            message_definition_text=definition,
+        )
         if self._live is not None:
             self._live.add_topic(topic, type_name, definition)
         qos = request_for_offers(offers, self._depth)
-        self._recorded[topic] = _Recorded(topic, type_name, msg_class, qos,
-                                          self._subscribe(topic, msg_class, qos))
-        logger.info(f"recording {topic} [{type_name}] {qos.reliability.name.lower()}/"
-                    f"{qos.durability.name.lower()}")
+        self._recorded[topic] = _Recorded(
+            topic, type_name, msg_class, qos, self._subscribe(topic, msg_class, qos)
+        )
+        logger.info(
+            f"recording {topic} [{type_name}] {qos.reliability.name.lower()}/"
+            f"{qos.durability.name.lower()}"
+        )
 
     def _adapt_qos(self, topic: str, recorded: _Recorded, offers: list[QoSProfile]) -> None:
         wanted = request_for_offers(offers, self._depth)
-        weaker_reliability = (recorded.qos.reliability == ReliabilityPolicy.RELIABLE
-                              and wanted.reliability != ReliabilityPolicy.RELIABLE)
-        weaker_durability = (recorded.qos.durability == DurabilityPolicy.TRANSIENT_LOCAL
-                             and wanted.durability != DurabilityPolicy.TRANSIENT_LOCAL)
+        weaker_reliability = (
+            recorded.qos.reliability == ReliabilityPolicy.RELIABLE
+            and wanted.reliability != ReliabilityPolicy.RELIABLE
+        )
+        weaker_durability = (
+            recorded.qos.durability == DurabilityPolicy.TRANSIENT_LOCAL
+            and wanted.durability != DurabilityPolicy.TRANSIENT_LOCAL
+        )
         if not (weaker_reliability or weaker_durability):
             return
         qos = QoSProfile(
-            history=wanted.history, depth=wanted.depth,
+            history=wanted.history,
+            depth=wanted.depth,
             reliability=wanted.reliability if weaker_reliability else recorded.qos.reliability,
             durability=wanted.durability if weaker_durability else recorded.qos.durability,
         )
         self._running_node.get_logger().warning(
             f"a new publisher on {topic} offers weaker QoS; resubscribing "
-            f"{qos.reliability.name.lower()}/{qos.durability.name.lower()}")
+            f"{qos.reliability.name.lower()}/{qos.durability.name.lower()}"
+        )
         self._running_node.destroy_subscription(recorded.subscription)
         recorded.qos = qos
         recorded.subscription = self._subscribe(topic, recorded.msg_class, qos)
 
     def _subscribe(self, topic: str, msg_class: type, qos: QoSProfile) -> Any:
         # taken by `_take_ready`, never by an executor: the callback is not called
-        return self._running_node.create_subscription(msg_class, topic, lambda *_: None, qos,
-                                                      raw=True)
+        return self._running_node.create_subscription(
+            msg_class, topic, lambda *_: None, qos, raw=True
+        )

@@ -38,10 +38,13 @@ from rollservo_msgs_util.bag.qos import QosProfile as BagQos
 from rollservo_msgs_util.bag.reader import BagReader
 
 NODE_NAME = "rollservo_bag_player"
-_POLICY_ENUMS: dict[str, type[ReliabilityPolicy] | type[DurabilityPolicy]
-                    | type[LivelinessPolicy]] = {
-    "reliability": ReliabilityPolicy, "durability": DurabilityPolicy,
-    "liveliness": LivelinessPolicy}
+_POLICY_ENUMS: dict[
+    str, type[ReliabilityPolicy] | type[DurabilityPolicy] | type[LivelinessPolicy]
+] = {
+    "reliability": ReliabilityPolicy,
+    "durability": DurabilityPolicy,
+    "liveliness": LivelinessPolicy,
+}
 
 
 def _policy(kind: str, name: str):
@@ -68,8 +71,10 @@ def publisher_qos(offers: Iterable[BagQos], queue_depth: int) -> QoSProfile:
         KEEP_LAST depth in messages.
     """
     offers = list(offers)
-    keys = {(o.reliability, o.durability, o.deadline_ns, o.liveliness,
-             o.liveliness_lease_duration_ns) for o in offers}
+    keys = {
+        (o.reliability, o.durability, o.deadline_ns, o.liveliness, o.liveliness_lease_duration_ns)
+        for o in offers
+    }
     if len(keys) != 1:
         return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=queue_depth)
     o = offers[0]
@@ -137,8 +142,10 @@ class Player:
         selected = list(self.reader.topics) if topics is None else list(topics)
         missing = [t for t in selected if t not in self.reader.topics]
         if missing:
-            raise BagError(f"topic {missing[0]!r} is not in bag {self.reader.path} "
-                           f"(topics: {', '.join(sorted(self.reader.topics)) or 'none'})")
+            raise BagError(
+                f"topic {missing[0]!r} is not in bag {self.reader.path} "
+                f"(topics: {', '.join(sorted(self.reader.topics)) or 'none'})"
+            )
         if clock:
             selected = [t for t in selected if t != "/clock"]
         self.topics = selected
@@ -165,14 +172,22 @@ class Player:
             Called when the publishers exist (and, if waiting, are matched).
         """
         context = Context()
-        rclpy.init(args=[], context=context, domain_id=self._domain_id,
-                   signal_handler_options=SignalHandlerOptions.NO)
+        rclpy.init(
+            args=[],
+            context=context,
+            domain_id=self._domain_id,
+            signal_handler_options=SignalHandlerOptions.NO,
+        )
         node = Node(NODE_NAME, context=context, start_parameter_services=False)
         try:
             publishers = {
-                t: node.create_publisher(self._classes[t], t, publisher_qos(
-                    self.reader.topics[t].offered_qos_profiles, self._queue_depth))
-                for t in self.topics}
+                t: node.create_publisher(
+                    self._classes[t],
+                    t,
+                    publisher_qos(self.reader.topics[t].offered_qos_profiles, self._queue_depth),
+                )
+                for t in self.topics
+            }
             clock_pub = None
             if self._clock_period_s is not None:
                 clock_pub = node.create_publisher(Clock, "/clock", QoSProfile(depth=1))

@@ -32,9 +32,15 @@ from rollservo_msgs_util.ros import topics
 from rollservo_msgs_util.bag.errors import BagError
 from rollservo_msgs_util.bag.reader import BagReader
 from rollservo_msgs_util.ros.diagnostics import counter, status_values
-from rollservo_msgs_util.bag.series import (REQUIRED_TOPICS, SeriesAligner, TopicData,
-                                        decode_joint_states, paired_commands,
-                                        parse_run_info, sample_loss)
+from rollservo_msgs_util.bag.series import (
+    REQUIRED_TOPICS,
+    SeriesAligner,
+    TopicData,
+    decode_joint_states,
+    paired_commands,
+    parse_run_info,
+    sample_loss,
+)
 
 SAMPLES_PUBLISHED = {
     topics.POSITION: (topics.PLANT_NODE, "published_truth", True),
@@ -55,8 +61,9 @@ class LatencyHistogram:
 
     BIN_NS = 1000
     BINS = 1_000_000
-    counts: np.ndarray = field(default_factory=lambda: np.zeros(
-        LatencyHistogram.BINS, dtype=np.int64))
+    counts: np.ndarray = field(
+        default_factory=lambda: np.zeros(LatencyHistogram.BINS, dtype=np.int64)
+    )
     max_ns: int | None = None
 
     def add(self, values_ns: np.ndarray) -> None:
@@ -79,14 +86,14 @@ class LatencyHistogram:
     def fraction_between(self, low_ns: int, high_ns: int) -> float:
         """Share of the durations in [low_ns, high_ns] (to the bin)."""
         total = len(self)
-        inside = self.counts[low_ns // self.BIN_NS:high_ns // self.BIN_NS + 1].sum()
+        inside = self.counts[low_ns // self.BIN_NS : high_ns // self.BIN_NS + 1].sum()
         return float(inside) / total if total else float("nan")
 
     def binned_ms(self, top_ms: float, bins: int = 200) -> tuple[np.ndarray, np.ndarray]:
         """(edges ms, counts) of `bins` equal bins over [0, top_ms]; longer ones in the last."""
         width = max(1, int(round(top_ms * 1e6 / self.BIN_NS / bins)))
-        kept = self.counts[:width * bins].reshape(bins, width).sum(axis=1)
-        kept[-1] += self.counts[width * bins:].sum()
+        kept = self.counts[: width * bins].reshape(bins, width).sum(axis=1)
+        kept[-1] += self.counts[width * bins :].sum()
         return np.arange(bins + 1) * width * self.BIN_NS / 1e6, kept
 
 
@@ -175,8 +182,11 @@ class _TopicStream:
         counted as ``late`` and dropped."""
         self.decode()
         data = TopicData.concat(self._data)
-        times = np.concatenate(self._time_parts) if self._time_parts else \
-            np.zeros((0, 2), dtype=np.int64)
+        times = (
+            np.concatenate(self._time_parts)
+            if self._time_parts
+            else np.zeros((0, 2), dtype=np.int64)
+        )
         early = data.stamps_ns < start_ns
         self.late += int(np.count_nonzero(early))
         inside = ~early if end_ns is None else ~early & (data.stamps_ns < end_ns)
@@ -185,8 +195,9 @@ class _TopicStream:
         return data.select(inside), times[inside]
 
 
-def _round_trip(pos: TopicData, pos_t: np.ndarray, cmd: TopicData,
-                cmd_t: np.ndarray) -> np.ndarray:
+def _round_trip(
+    pos: TopicData, pos_t: np.ndarray, cmd: TopicData, cmd_t: np.ndarray
+) -> np.ndarray:
     """cmd time - position time for stamps present in both (first occurrence each)."""
     p_st, p_i = np.unique(pos.stamps_ns, return_index=True)
     c_st, c_i = np.unique(cmd.stamps_ns, return_index=True)
@@ -218,8 +229,11 @@ def plant_statuses(reader: BagReader) -> list[tuple[int, dict[str, str]]]:
     for msg in reader.messages([topics.DIAGNOSTICS]):
         array = reader.deserialize(msg)
         stamp_ns = array.header.stamp.sec * 10**9 + array.header.stamp.nanosec
-        out.extend((stamp_ns, status_values(st))
-                   for st in array.status if st.hardware_id == topics.PLANT_NODE)
+        out.extend(
+            (stamp_ns, status_values(st))
+            for st in array.status
+            if st.hardware_id == topics.PLANT_NODE
+        )
     return out
 
 
@@ -238,14 +252,17 @@ def fail_safe_onsets(statuses: list[tuple[int, dict[str, str]]]) -> list[tuple[i
 class _Report:
     """`build_report`'s state while it reads the bag window after window."""
 
-    def __init__(self, infos: list[dict[str, Any]],
-                 duration_s: float | None, keep_series: bool) -> None:
+    def __init__(
+        self, infos: list[dict[str, Any]], duration_s: float | None, keep_series: bool
+    ) -> None:
         self.aligner = SeriesAligner(infos, source="bag", duration_s=duration_s)
         self.metrics = MetricsAccumulator(self.aligner.meta)
         self.pieces: list[TimeSeries] | None = [] if keep_series else None
-        self.periods, self.rt_publish, self.rt_log = (LatencyHistogram(),
-                                                       LatencyHistogram(),
-                                                       LatencyHistogram())
+        self.periods, self.rt_publish, self.rt_log = (
+            LatencyHistogram(),
+            LatencyHistogram(),
+            LatencyHistogram(),
+        )
         self.other_writers = 0
         self.distinct: dict[str, int] = {}
         self.first_stamp: dict[str, int] = {}
@@ -291,13 +308,16 @@ class _Report:
             return None
         pieces = self.pieces or [TimeSeries.from_mapping(np.zeros(0), {}, self.aligner.meta)]
         names = [c for c in pieces[0].columns if all(c in p for p in pieces)]
-        return TimeSeries.from_mapping(np.concatenate([p.t for p in pieces]),
-                                       {c: np.concatenate([p[c] for p in pieces])
-                                        for c in names}, self.aligner.meta)
+        return TimeSeries.from_mapping(
+            np.concatenate([p.t for p in pieces]),
+            {c: np.concatenate([p[c] for p in pieces]) for c in names},
+            self.aligner.meta,
+        )
 
 
-def build_report(bag: str | Path, *, duration_s: float | None = None,
-                 keep_series: bool = False) -> BagReport:
+def build_report(
+    bag: str | Path, *, duration_s: float | None = None, keep_series: bool = False
+) -> BagReport:
     """Read the rig topics of `bag` and compute metrics, loss counts and timing, window of
     `REPORT_WINDOW` samples after window (memory does not grow with the bag's length;
     `keep_series` also keeps the aligned samples, which does).
@@ -319,13 +339,23 @@ def build_report(bag: str | Path, *, duration_s: float | None = None,
         raise BagError(f"bag {reader.path}: no {silent[0]} messages")
     gaps = report.aligner.gaps
     if gaps["samples_aligned"] < 2:
-        raise BagError(f"bag {reader.path}: fewer than 2 aligned samples of "
-                       f"{', '.join(REQUIRED_TOPICS)}")
+        raise BagError(
+            f"bag {reader.path}: fewer than 2 aligned samples of {', '.join(REQUIRED_TOPICS)}"
+        )
     metrics = {**report.metrics.result(), "bag": str(reader.path)}
     loss = _loss(report, streams, counts)
-    return BagReport(report.aligner.meta, metrics, gaps, loss, report.periods,
-                     report.rt_publish, report.rt_log, report.series(), reader.truncated,
-                     infos)
+    return BagReport(
+        report.aligner.meta,
+        metrics,
+        gaps,
+        loss,
+        report.periods,
+        report.rt_publish,
+        report.rt_log,
+        report.series(),
+        reader.truncated,
+        infos,
+    )
 
 
 def _open_rig_bag(bag: str | Path) -> BagReader:
@@ -334,13 +364,16 @@ def _open_rig_bag(bag: str | Path) -> BagReader:
     needed = (*REQUIRED_TOPICS, topics.RUN_INFO)
     missing = [t for t in needed if t not in reader.topics]
     if missing:
-        raise BagError(f"topic {missing[0]!r} is not in bag {reader.path} (not a rig bag? "
-                       f"topics: {', '.join(sorted(reader.topics)) or 'none'})")
+        raise BagError(
+            f"topic {missing[0]!r} is not in bag {reader.path} (not a rig bag? "
+            f"topics: {', '.join(sorted(reader.topics)) or 'none'})"
+        )
     return reader
 
 
-def _read_and_align(reader: BagReader, report: _Report
-                    ) -> tuple[dict[str, _TopicStream], dict[str, dict[str, str]]]:
+def _read_and_align(
+    reader: BagReader, report: _Report
+) -> tuple[dict[str, _TopicStream], dict[str, dict[str, str]]]:
     """Read the bag once in file order, aligning each window into `report` once the bag
     holds positions `REPORT_LAG_S` past it: (the rig topics' streams, node -> its newest
     /diagnostics values)."""
@@ -349,8 +382,11 @@ def _read_and_align(reader: BagReader, report: _Report
     window_ns = REPORT_WINDOW * report.aligner.period_ns
     lag_ns = int(REPORT_LAG_S * 1e9)
     optional = [t for t in (topics.ESTIMATE, topics.DIAGNOSTICS) if t in reader.topics]
-    streams = {t: _TopicStream(report.aligner.origin_ns) for t in (*REQUIRED_TOPICS, *optional)
-               if t != topics.DIAGNOSTICS}
+    streams = {
+        t: _TopicStream(report.aligner.origin_ns)
+        for t in (*REQUIRED_TOPICS, *optional)
+        if t != topics.DIAGNOSTICS
+    }
     position = streams[topics.POSITION]
     counts: dict[str, dict[str, str]] = {}  # node -> its newest /diagnostics values
     read = 0
@@ -373,19 +409,29 @@ def _read_and_align(reader: BagReader, report: _Report
     return streams, counts
 
 
-def _loss(report: _Report, streams: dict[str, _TopicStream],
-          counts: dict[str, dict[str, str]]) -> dict[str, dict[str, int]]:
+def _loss(
+    report: _Report, streams: dict[str, _TopicStream], counts: dict[str, dict[str, str]]
+) -> dict[str, dict[str, int]]:
     """`BagReport.loss`: per rig topic, its samples received against those published."""
     period_ns = report.aligner.period_ns
     loss = {}
     for topic, (node, key, every_sample) in SAMPLES_PUBLISHED.items():
         if topic in streams:
             stream = streams[topic]
-            span = (report.last_stamp[topic] - report.first_stamp[topic]) // period_ns + 1 \
-                if every_sample and topic in report.first_stamp else None
-            loss[topic] = {**sample_loss(stream.received, report.distinct[topic],
-                                         counter(counts.get(node, {}), key), span),
-                           "late": stream.late}
+            span = (
+                (report.last_stamp[topic] - report.first_stamp[topic]) // period_ns + 1
+                if every_sample and topic in report.first_stamp
+                else None
+            )
+            loss[topic] = {
+                **sample_loss(
+                    stream.received,
+                    report.distinct[topic],
+                    counter(counts.get(node, {}), key),
+                    span,
+                ),
+                "late": stream.late,
+            }
     loss[topics.COMMAND]["other_writers"] = report.other_writers
     return loss
 
@@ -394,8 +440,10 @@ def _percentiles_us(hist: LatencyHistogram) -> str:
     if not len(hist):
         return "n/a"
     assert hist.max_ns is not None  # set by the add that counted the first duration
-    return (f"p50 {hist.percentile_us(50):.0f} / p99 {hist.percentile_us(99):.0f} / "
-            f"max {hist.max_ns / 1e3:.0f} us")
+    return (
+        f"p50 {hist.percentile_us(50):.0f} / p99 {hist.percentile_us(99):.0f} / "
+        f"max {hist.max_ns / 1e3:.0f} us"
+    )
 
 
 def plot_timing(report: BagReport, out_dir: str | Path, *, prefix: str) -> list[Path]:
@@ -411,20 +459,34 @@ def plot_timing(report: BagReport, out_dir: str | Path, *, prefix: str) -> list[
     if len(report.periods):
         ax.stairs(*report.periods.binned_ms(5.0 * period_ms)[::-1], color="C0", fill=True)
     ax.axvline(period_ms, color="k", ls="--", lw=1, label=f"T = {period_ms:g} ms")
-    ax.set(xlabel="position publish period [ms] (clipped at 5 T)", ylabel="count",
-           title=f"{prefix}: loop period ({_percentiles_us(report.periods)})", yscale="log")
+    ax.set(
+        xlabel="position publish period [ms] (clipped at 5 T)",
+        ylabel="count",
+        title=f"{prefix}: loop period ({_percentiles_us(report.periods)})",
+        yscale="log",
+    )
     ax.legend()
     ax.grid(alpha=0.3)
     paths.append(save_png(fig, out_dir / f"{prefix}_loop_period.png"))
 
     fig, ax = plt.subplots(figsize=(8, 4))
-    for hist, label in ((report.round_trip_publish, "controller send - plant send"),
-                        (report.round_trip_log, "as received by the recorder")):
+    for hist, label in (
+        (report.round_trip_publish, "controller send - plant send"),
+        (report.round_trip_log, "as received by the recorder"),
+    ):
         if len(hist):
-            ax.stairs(*hist.binned_ms(10.0 * period_ms)[::-1], alpha=0.6, fill=True,
-                      label=f"{label} ({_percentiles_us(hist)})")
-    ax.set(xlabel="position -> command round trip [ms] (clipped at 10 T)", ylabel="count",
-           title=f"{prefix}: round-trip latency", yscale="log")
+            ax.stairs(
+                *hist.binned_ms(10.0 * period_ms)[::-1],
+                alpha=0.6,
+                fill=True,
+                label=f"{label} ({_percentiles_us(hist)})",
+            )
+    ax.set(
+        xlabel="position -> command round trip [ms] (clipped at 10 T)",
+        ylabel="count",
+        title=f"{prefix}: round-trip latency",
+        yscale="log",
+    )
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     paths.append(save_png(fig, out_dir / f"{prefix}_round_trip.png"))
@@ -435,8 +497,10 @@ def summary_lines(report: BagReport) -> list[str]:
     """Human-readable lines: loss per topic, timing percentiles."""
     lines = []
     for topic, c in report.loss.items():
-        lines.append(f"{topic}: {c['received']} messages, publisher count {c['published']}, "
-                     f"lost {c['lost']}, duplicates {c['duplicates']}")
+        lines.append(
+            f"{topic}: {c['received']} messages, publisher count {c['published']}, "
+            f"lost {c['lost']}, duplicates {c['duplicates']}"
+        )
     lines.append(f"loop period: {_percentiles_us(report.periods)}")
     lines.append(f"round trip (send -> send): {_percentiles_us(report.round_trip_publish)}")
     lines.append(f"aligned: {report.gaps}")

@@ -64,8 +64,9 @@ class TopicData:
     def shifted(self, origin_ns: int) -> TopicData:
         """Stamps relative to t0 (sample k at k T); messages stamped before it dropped."""
         keep = self.stamps_ns >= origin_ns
-        return TopicData(self.stamps_ns[keep] - origin_ns, self.values[keep],
-                         self.frame_hashes[keep])
+        return TopicData(
+            self.stamps_ns[keep] - origin_ns, self.values[keep], self.frame_hashes[keep]
+        )
 
     def __len__(self) -> int:
         return len(self.stamps_ns)
@@ -75,17 +76,24 @@ class TopicData:
         """The messages of `parts` one after the other (empty parts left out)."""
         parts = [p for p in parts if len(p)]
         if not parts:
-            return TopicData(np.zeros(0, dtype=np.int64), np.zeros((0, 0)),
-                             np.zeros(0, dtype=np.int64))
-        return TopicData(np.concatenate([p.stamps_ns for p in parts]),
-                         np.concatenate([p.values for p in parts]),
-                         np.concatenate([p.frame_hashes for p in parts]))
+            return TopicData(
+                np.zeros(0, dtype=np.int64), np.zeros((0, 0)), np.zeros(0, dtype=np.int64)
+            )
+        return TopicData(
+            np.concatenate([p.stamps_ns for p in parts]),
+            np.concatenate([p.values for p in parts]),
+            np.concatenate([p.frame_hashes for p in parts]),
+        )
 
 
 @njit(cache=True)
 def _u32(buf: np.ndarray, o: int) -> int:
-    return (np.int64(buf[o]) | (np.int64(buf[o + 1]) << 8) | (np.int64(buf[o + 2]) << 16)
-            | (np.int64(buf[o + 3]) << 24))
+    return (
+        np.int64(buf[o])
+        | (np.int64(buf[o + 1]) << 8)
+        | (np.int64(buf[o + 2]) << 16)
+        | (np.int64(buf[o + 3]) << 24)
+    )
 
 
 _FNV_OFFSET, _FNV_PRIME = -3750763034362895579, 1099511628211  # FNV-1a 64 (as int64)
@@ -129,8 +137,14 @@ def _position_offset(buf: np.ndarray, start: int) -> tuple[int, int, int, int]:
 
 
 @njit(cache=True)
-def _decode(buf: np.ndarray, starts: np.ndarray, width: int, stamps: np.ndarray,
-            values: np.ndarray, hashes: np.ndarray) -> None:
+def _decode(
+    buf: np.ndarray,
+    starts: np.ndarray,
+    width: int,
+    stamps: np.ndarray,
+    values: np.ndarray,
+    hashes: np.ndarray,
+) -> None:
     """Fill the arrays: the first `width` values of each ``position`` (nan where a message
     has fewer)."""
     for i in range(len(starts)):
@@ -138,7 +152,7 @@ def _decode(buf: np.ndarray, starts: np.ndarray, width: int, stamps: np.ndarray,
         stamps[i] = stamp
         hashes[i] = h
         n = min(count, width)
-        values[i, :n] = buf[o:o + 8 * n].view(np.float64)
+        values[i, :n] = buf[o : o + 8 * n].view(np.float64)
         values[i, n:] = np.nan
 
 
@@ -170,9 +184,16 @@ def decode_joint_states(raw: Sequence[bytes], width: int | None = None) -> Topic
 
 # -- run info -----------------------------------------------------------------------------
 
-def run_info(metadata: Mapping[str, Any], *, known_model: Sequence[float],
-             command_token: str = "", valid_from_stamp_ns: int = 0,
-             stamp_origin_ns: int | None = None, revision: int = 0) -> dict[str, Any]:
+
+def run_info(
+    metadata: Mapping[str, Any],
+    *,
+    known_model: Sequence[float],
+    command_token: str = "",
+    valid_from_stamp_ns: int = 0,
+    stamp_origin_ns: int | None = None,
+    revision: int = 0,
+) -> dict[str, Any]:
     """The ``/rollservo/run_info`` document (JSON-ready) of one controller configuration.
 
     Parameters
@@ -192,12 +213,15 @@ def run_info(metadata: Mapping[str, Any], *, known_model: Sequence[float],
     revision : int
         0 at start, +1 per accepted live change.
     """
-    return {"version": RUN_INFO_VERSION, "revision": int(revision),
-            "valid_from_stamp_ns": int(valid_from_stamp_ns),
-            **({"stamp_origin_ns": int(stamp_origin_ns)} if stamp_origin_ns is not None
-               else {}), **metadata,
-            "known_model": [float(v) for v in known_model],
-            "command_frame_id_hash": frame_id_hash(command_token)}
+    return {
+        "version": RUN_INFO_VERSION,
+        "revision": int(revision),
+        "valid_from_stamp_ns": int(valid_from_stamp_ns),
+        **({"stamp_origin_ns": int(stamp_origin_ns)} if stamp_origin_ns is not None else {}),
+        **metadata,
+        "known_model": [float(v) for v in known_model],
+        "command_frame_id_hash": frame_id_hash(command_token),
+    }
 
 
 def parse_run_info(text: str) -> dict[str, Any]:
@@ -206,8 +230,11 @@ def parse_run_info(text: str) -> dict[str, Any]:
         doc = json.loads(text)
     except json.JSONDecodeError as err:
         raise ValueError(f"run_info is not JSON: {err}") from None
-    missing = [k for k in ("scenario", "controller", "control_period_s", "known_model")
-               if not isinstance(doc, dict) or k not in doc]
+    missing = [
+        k
+        for k in ("scenario", "controller", "control_period_s", "known_model")
+        if not isinstance(doc, dict) or k not in doc
+    ]
     if missing:
         raise ValueError(f"run_info lacks {', '.join(missing)}")
     return doc
@@ -216,8 +243,9 @@ def parse_run_info(text: str) -> dict[str, Any]:
 def plant_info(stamp_origin_ns: int, control_period_s: float) -> str:
     """The ``/rollservo/plant_info`` document (JSON text): t0, the stamp of sample 0 (ns,
     ROS clock), and the plant's period T [s]; sample k is stamped t0 + k T."""
-    return json.dumps({"stamp_origin_ns": int(stamp_origin_ns),
-                       "control_period_s": float(control_period_s)})
+    return json.dumps(
+        {"stamp_origin_ns": int(stamp_origin_ns), "control_period_s": float(control_period_s)}
+    )
 
 
 def parse_plant_info(text: str) -> tuple[int, float]:
@@ -230,6 +258,7 @@ def parse_plant_info(text: str) -> tuple[int, float]:
 
 
 # -- conversion ---------------------------------------------------------------------------
+
 
 def _column(data: TopicData, stamps: np.ndarray, index: int) -> np.ndarray:
     order = np.argsort(data.stamps_ns, kind="stable")
@@ -254,14 +283,24 @@ class SeriesAligner:
         here keeps everything).
     """
 
-    def __init__(self, infos: Sequence[Mapping[str, Any]], *, source: str,
-                 duration_s: float | None = None) -> None:
+    def __init__(
+        self, infos: Sequence[Mapping[str, Any]], *, source: str, duration_s: float | None = None
+    ) -> None:
         if not infos:
             raise ValueError("no run_info: cannot tell scenario, controller and model terms")
         self.origin_ns = stamp_origin_ns(infos)
-        self.infos = sorted(({**d, "valid_from_stamp_ns": max(
-            0, int(d.get("valid_from_stamp_ns", 0)) - self.origin_ns)} for d in infos),
-            key=lambda d: d["valid_from_stamp_ns"])
+        self.infos = sorted(
+            (
+                {
+                    **d,
+                    "valid_from_stamp_ns": max(
+                        0, int(d.get("valid_from_stamp_ns", 0)) - self.origin_ns
+                    ),
+                }
+                for d in infos
+            ),
+            key=lambda d: d["valid_from_stamp_ns"],
+        )
         first = self.infos[0]
         self.period_s = float(first["control_period_s"])
         self.period_ns = int(round(self.period_s * 1e9))
@@ -278,14 +317,18 @@ class SeriesAligner:
             if not names or names[-1] != d["controller"]:
                 names.append(str(d["controller"]))
         self.meta = {
-            "scenario": first["scenario"], "controller": "->".join(names), "source": source,
+            "scenario": first["scenario"],
+            "controller": "->".join(names),
+            "source": source,
             "settle_time_s": float(first.get("settle_time_s", 2.0)),
             "control_period_s": self.period_s,
             "reference_kind": first.get("reference_kind", ""),
             "step_time_s": float(first.get("step_time_s", 0.0)),
             "amplitude_m": float(first.get("amplitude_m", 0.0)),
             "load_step_time_s": first.get("load_step_time_s"),
-            "known_model": list(first["known_model"]), "run_info_revisions": len(self.infos)}
+            "known_model": list(first["known_model"]),
+            "run_info_revisions": len(self.infos),
+        }
 
     def add(self, data: Mapping[str, TopicData]) -> TimeSeries:
         """The aligned samples of the next window: `data` (topic -> TopicData, stamps
@@ -312,7 +355,8 @@ class SeriesAligner:
             seen = np.unique(data[name].stamps_ns)
             if len(stamps):
                 self._seen_to_last[name] = self._seen[name] + int(
-                    np.count_nonzero(seen <= stamps[-1]))
+                    np.count_nonzero(seen <= stamps[-1])
+                )
             self._seen[name] += len(seen)
         if len(commands):
             newest = np.argsort(commands.stamps_ns, kind="stable")[-1:]
@@ -322,8 +366,9 @@ class SeriesAligner:
             self.last_stamp_ns = int(stamps[-1])
         return self._series(data, commands, stamps)
 
-    def _series(self, data: Mapping[str, TopicData], commands: TopicData,
-                stamps: np.ndarray) -> TimeSeries:
+    def _series(
+        self, data: Mapping[str, TopicData], commands: TopicData, stamps: np.ndarray
+    ) -> TimeSeries:
         if not len(stamps):
             return TimeSeries.from_mapping(stamps * 0.0, {}, self.meta)
         tr = {f: i for i, f in enumerate(topics.TRUTH_FIELDS)}
@@ -338,17 +383,20 @@ class SeriesAligner:
         for j in range(4):
             cols[f"r{j + 1}"] = _column(reference, stamps, j + 1)
         est = data.get(topics.ESTIMATE)
-        if est is not None and len(est) and np.all(
-                np.isin(stamps, est.stamps_ns)):
+        if est is not None and len(est) and np.all(np.isin(stamps, est.stamps_ns)):
             for j in range(4):
                 cols[f"z{j + 1}"] = _column(est, stamps, j)
-            which = np.clip(np.searchsorted(self._starts, stamps, side="right") - 1, 0,
-                            len(self.infos) - 1)
+            which = np.clip(
+                np.searchsorted(self._starts, stamps, side="right") - 1, 0, len(self.infos) - 1
+            )
             cols["f"] = disturbance_residual(
-                self._models[which].T, jerk=_column(truth, stamps, tr["jerk_m_s3"]),
-                command=_column(truth, stamps, tr["applied_command"]), position=cols["x"],
+                self._models[which].T,
+                jerk=_column(truth, stamps, tr["jerk_m_s3"]),
+                command=_column(truth, stamps, tr["applied_command"]),
+                position=cols["x"],
                 velocity=_column(truth, stamps, tr["velocity_m_s"]),
-                acceleration=_column(truth, stamps, tr["acceleration_m_s2"]))
+                acceleration=_column(truth, stamps, tr["acceleration_m_s2"]),
+            )
         t = sample_time(stamps // self.period_ns, self.period_s)
         return TimeSeries.from_mapping(t, cols, self.meta)
 
@@ -392,13 +440,13 @@ def paired_commands(commands: TopicData, infos: Sequence[Mapping[str, Any]]) -> 
 def stamp_origin_ns(infos: Sequence[Mapping[str, Any]]) -> int:
     """t0 of the run (the newest ``stamp_origin_ns`` the run info announced); 0 if none did:
     a lockstep run, or a bag recorded when stamps were simulated time from 0."""
-    origins = [int(d["stamp_origin_ns"]) for d in infos
-               if d.get("stamp_origin_ns") is not None]
+    origins = [int(d["stamp_origin_ns"]) for d in infos if d.get("stamp_origin_ns") is not None]
     return max(origins, default=0)
 
 
-def sample_loss(received: int, distinct: int, published: int | None,
-                span: int | None = None) -> dict[str, int]:
+def sample_loss(
+    received: int, distinct: int, published: int | None, span: int | None = None
+) -> dict[str, int]:
     """Loss check of one 1 kHz topic: `received` messages carrying `distinct` stamps,
     against `published`, how many distinct samples the publisher reported on its last
     /diagnostics in the bag. Without it (None: the node's diagnostics are not in the bag),
@@ -410,5 +458,9 @@ def sample_loss(received: int, distinct: int, published: int | None,
     count = published or 0
     if published is None and span:
         count = span
-    return {"received": received, "published": count, "lost": max(0, count - distinct),
-            "duplicates": received - distinct}
+    return {
+        "received": received,
+        "published": count,
+        "lost": max(0, count - distinct),
+        "duplicates": received - distinct,
+    }

@@ -46,8 +46,11 @@ from rollservo_msgs_util.bag.metadata import (
     render_serialized_metadata,
     write_metadata_yaml,
 )
-from rollservo_msgs_util.bag.msgdefs import full_type_name, message_definition, \
-    type_description_hash
+from rollservo_msgs_util.bag.msgdefs import (
+    full_type_name,
+    message_definition,
+    type_description_hash,
+)
 from rollservo_msgs_util.bag.qos import QosProfile, dump_qos_profiles
 
 DEFAULT_FLUSH_INTERVAL_S = 0.5
@@ -57,8 +60,11 @@ LIBRARY = f"rollservo_msgs_util.bag; {LIBRARY_IDENTIFIER}"
 
 _R = TypeVar("_R")
 
-_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
-                "none": CompressionType.NONE}
+_COMPRESSION = {
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+    "none": CompressionType.NONE,
+}
 _COMPRESSION_MODULE = {"zstd": "zstandard", "lz4": "lz4"}
 
 
@@ -119,10 +125,14 @@ class Rosbag2McapWriter:
             compression = available_compression()
         if compression not in _COMPRESSION:
             raise BagError(f"unknown compression {compression!r} (zstd, lz4, none, auto)")
-        if compression != "none" and importlib.util.find_spec(
-                _COMPRESSION_MODULE[compression]) is None:
-            raise BagError(f"compression {compression!r} needs the Python package "
-                           f"{_COMPRESSION_MODULE[compression]!r}")
+        if (
+            compression != "none"
+            and importlib.util.find_spec(_COMPRESSION_MODULE[compression]) is None
+        ):
+            raise BagError(
+                f"compression {compression!r} needs the Python package "
+                f"{_COMPRESSION_MODULE[compression]!r}"
+            )
         if not max_file_duration_s >= 0.0:
             raise BagError(f"max_file_duration_s must be >= 0 s, got {max_file_duration_s!r}")
         self.bag_dir = Path(bag_dir).absolute()
@@ -167,10 +177,12 @@ class Rosbag2McapWriter:
             write_metadata_yaml(self.bag_dir, self._metadata())
         except OSError as err:
             self._fail()
-            where = f" ({err.filename})" if err.filename and Path(err.filename) != self.bag_dir \
-                else ""
-            raise BagError(f"cannot create bag {self.bag_dir}: {err.strerror or err}{where}") \
-                from None
+            where = (
+                f" ({err.filename})" if err.filename and Path(err.filename) != self.bag_dir else ""
+            )
+            raise BagError(
+                f"cannot create bag {self.bag_dir}: {err.strerror or err}{where}"
+            ) from None
         self._last_flush = time.monotonic()
         return self
 
@@ -202,8 +214,12 @@ class Rosbag2McapWriter:
     def __enter__(self) -> "Rosbag2McapWriter":
         return self.open()
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
         self.close()
 
     # -- topics and messages ---------------------------------------------------------------
@@ -244,18 +260,24 @@ class Rosbag2McapWriter:
             type_hash = type_description_hash(type_name)
         profiles = tuple(offered_qos_profiles)
         if type_name not in self._schema_texts:
-            text = (message_definition(type_name) if message_definition_text is None
-                    else message_definition_text)
+            text = (
+                message_definition(type_name)
+                if message_definition_text is None
+                else message_definition_text
+            )
             self._schema_texts[type_name] = text.encode("utf-8")
             self._guard(lambda: self._register_schema(type_name))
-        entry = _Topic(TopicMetadata(name, type_name, profiles, type_hash), -1,
-                       {"offered_qos_profiles": dump_qos_profiles(profiles),
-                        "topic_type_hash": type_hash})
+        entry = _Topic(
+            TopicMetadata(name, type_name, profiles, type_hash),
+            -1,
+            {"offered_qos_profiles": dump_qos_profiles(profiles), "topic_type_hash": type_hash},
+        )
         self._guard(lambda: self._register_channel(name, entry))
         self._topics[name] = entry
 
-    def write(self, topic: str, data: bytes, log_time_ns: int,
-              publish_time_ns: int | None = None) -> None:
+    def write(
+        self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None
+    ) -> None:
         """Append one serialized (CDR) message.
 
         Parameters
@@ -278,14 +300,22 @@ class Rosbag2McapWriter:
         entry = self._topics.get(topic)
         if entry is None:
             raise BagError(f"topic {topic!r} was not added to bag {self.bag_dir}")
-        if self._max_file_ns and self._file_count and (
-                log_time_ns - self._file_start_ns >= self._max_file_ns):
+        if (
+            self._max_file_ns
+            and self._file_count
+            and (log_time_ns - self._file_start_ns >= self._max_file_ns)
+        ):
             self._guard(self._next_file)
         entry.count += 1
-        self._guard(lambda: self._writer.add_message(
-            channel_id=entry.channel_id, log_time=log_time_ns, data=data,
-            publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
-            sequence=entry.count % 2**32))
+        self._guard(
+            lambda: self._writer.add_message(
+                channel_id=entry.channel_id,
+                log_time=log_time_ns,
+                data=data,
+                publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
+                sequence=entry.count % 2**32,
+            )
+        )
         self._start_ns = min(self._start_ns, log_time_ns)
         self._end_ns = max(self._end_ns, log_time_ns)
         self._file_start_ns = min(self._file_start_ns, log_time_ns)
@@ -352,18 +382,27 @@ class Rosbag2McapWriter:
 
     def _metadata(self) -> BagMetadata:
         topics = tuple(
-            TopicMetadata(e.meta.name, e.meta.type, e.meta.offered_qos_profiles,
-                          e.meta.type_description_hash, e.count)
-            for e in self._topics.values())
+            TopicMetadata(
+                e.meta.name,
+                e.meta.type,
+                e.meta.offered_qos_profiles,
+                e.meta.type_description_hash,
+                e.count,
+            )
+            for e in self._topics.values()
+        )
         duration = self._end_ns - self._start_ns if self._start_ns != UNSET_START_NS else 0
         files = (*self._finished_files, self._current_file())
         return BagMetadata(files, self._start_ns, duration, topics, self._custom_data)
 
     def _current_file(self) -> FileMetadata:
         started = self._file_start_ns != UNSET_START_NS
-        return FileMetadata(self.mcap_path.name, self._file_start_ns,
-                            self._file_end_ns - self._file_start_ns if started else 0,
-                            self._file_count)
+        return FileMetadata(
+            self.mcap_path.name,
+            self._file_start_ns,
+            self._file_end_ns - self._file_start_ns if started else 0,
+            self._file_count,
+        )
 
     @property
     def _writer(self) -> Writer:
@@ -374,9 +413,12 @@ class Rosbag2McapWriter:
     def _open_file(self) -> None:
         """Create `mcap_path`, write its header and every schema and channel so far."""
         self._file = file = open(self.mcap_path, "xb")
-        self._mcap = mcap = Writer(file, chunk_size=self._chunk_size,
-                                   compression=_COMPRESSION[self.compression],
-                                   index_types=IndexType.ALL)
+        self._mcap = mcap = Writer(
+            file,
+            chunk_size=self._chunk_size,
+            compression=_COMPRESSION[self.compression],
+            index_types=IndexType.ALL,
+        )
         mcap.start(profile="ros2", library=LIBRARY)
         for type_name in self._schema_texts:
             self._register_schema(type_name)
@@ -386,17 +428,22 @@ class Rosbag2McapWriter:
 
     def _register_schema(self, type_name: str) -> None:
         self._schemas[type_name] = self._writer.register_schema(
-            name=type_name, encoding="ros2msg", data=self._schema_texts[type_name])
+            name=type_name, encoding="ros2msg", data=self._schema_texts[type_name]
+        )
 
     def _register_channel(self, name: str, entry: _Topic) -> None:
         entry.channel_id = self._writer.register_channel(
-            topic=name, message_encoding="cdr", schema_id=self._schemas[entry.meta.type],
-            metadata=entry.channel_metadata)
+            topic=name,
+            message_encoding="cdr",
+            schema_id=self._schemas[entry.meta.type],
+            metadata=entry.channel_metadata,
+        )
 
     def _finish_file(self, meta: BagMetadata) -> None:
         """The ``rosbag2`` metadata record (`meta`) and the summary; synced and closed."""
-        self._writer.add_metadata("rosbag2", {"serialized_metadata":
-                                              render_serialized_metadata(meta)})
+        self._writer.add_metadata(
+            "rosbag2", {"serialized_metadata": render_serialized_metadata(meta)}
+        )
         self._writer.finish()
         file = self._file
         assert file is not None, "bag file not open"  # reset only by _close_file / _fail

@@ -51,17 +51,25 @@ from rollservo_controller.setpoint import SetpointEnvelope
 from rollservo_sim.loop import ControllerLoop, run_metadata, sample_time
 from rollservo_core.errors import ParameterError
 from rollservo_msgs_util.ros import topics
-from rollservo_msgs_util.ros.convert import (NamedValuesMessage, float64_from_cdr,
-                                         joint_state_from_cdr)
+from rollservo_msgs_util.ros.convert import (
+    NamedValuesMessage,
+    float64_from_cdr,
+    joint_state_from_cdr,
+)
 from rollservo_msgs_util.ros.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
 from rollservo_msgs_util.ros.lifeline import command_token
 from rollservo_msgs_util.ros.realtime import LoopRealtime
 from rollservo_msgs_util.nodes.node_main import wait_acknowledged
 from rollservo_msgs_util.nodes.first_calls import FirstCallReport
 from rollservo_msgs_util.bag.series import parse_plant_info, run_info
-from rollservo_msgs_util.ros.ros_params import (CONTROLLER_SECTIONS, PLANT_SECTIONS,
-                                            SCENARIO_SECTIONS,
-                                            SectionParameters, rejection, scenario_from)
+from rollservo_msgs_util.ros.ros_params import (
+    CONTROLLER_SECTIONS,
+    PLANT_SECTIONS,
+    SCENARIO_SECTIONS,
+    SectionParameters,
+    rejection,
+    scenario_from,
+)
 
 
 LOCKSTEP_ACK_TIMEOUT_S = 5.0
@@ -85,8 +93,10 @@ class ControllerNode(Node):
         self._create_publishers()
         self._create_subscriptions()
         self._create_timers()
-        self.get_logger().info(f"ready: controller {self.controller_name}, "
-                               f"T = {self.period_s} s, reference {self.scenario.reference.kind}")
+        self.get_logger().info(
+            f"ready: controller {self.controller_name}, "
+            f"T = {self.period_s} s, reference {self.scenario.reference.kind}"
+        )
 
     # -- set-up -------------------------------------------------------------------------
     def _declare_parameters(self) -> None:
@@ -96,24 +106,41 @@ class ControllerNode(Node):
         # scenario.*: timing, reference, the sensor's delay and the faults (as the plant's)
         sections = {**SCENARIO_SECTIONS, **PLANT_SECTIONS, **CONTROLLER_SECTIONS}
         self.sections = SectionParameters(self, sections)
-        self.declare_parameter("controller", DEFAULT_CONTROLLER, ParameterDescriptor(
-            description=f"control law: {', '.join(CONTROLLERS)} (live switch, bumpless)"))
-        self.declare_parameter("resync_gap_s", 0.02, ParameterDescriptor(
-            description="a sample gap longer than this (or time going back) resets the "
-                        "controller at the measured position; a shorter one is predicted "
-                        "across [s]. Default: the plant's command timeout, after which "
-                        "the valve was de-energised, so the controller's own commands no "
-                        "longer tell what the plant did (measured over a 50 ms link "
-                        "outage: predicting across left a 0.69 mm error)"))
-        self.declare_parameter("lockstep", False, ParameterDescriptor(
-            description="true: the rig runs in simulated time; every "
-                        f"{topics.LOCKSTEP_ACK_INTERVAL} samples wait until the reliable "
-                        "readers acknowledged the published ones", read_only=True))
+        self.declare_parameter(
+            "controller",
+            DEFAULT_CONTROLLER,
+            ParameterDescriptor(
+                description=f"control law: {', '.join(CONTROLLERS)} (live switch, bumpless)"
+            ),
+        )
+        self.declare_parameter(
+            "resync_gap_s",
+            0.02,
+            ParameterDescriptor(
+                description="a sample gap longer than this (or time going back) resets the "
+                "controller at the measured position; a shorter one is predicted "
+                "across [s]. Default: the plant's command timeout, after which "
+                "the valve was de-energised, so the controller's own commands no "
+                "longer tell what the plant did (measured over a 50 ms link "
+                "outage: predicting across left a 0.69 mm error)"
+            ),
+        )
+        self.declare_parameter(
+            "lockstep",
+            False,
+            ParameterDescriptor(
+                description="true: the rig runs in simulated time; every "
+                f"{topics.LOCKSTEP_ACK_INTERVAL} samples wait until the reliable "
+                "readers acknowledged the published ones",
+                read_only=True,
+            ),
+        )
         self.lockstep = bool(self.get_parameter("lockstep").value)
         name = self.get_parameter("controller").value
         if name not in CONTROLLERS:
-            raise ParameterError("controller", f"must be one of {', '.join(CONTROLLERS)}, "
-                                 f"got {name!r}")
+            raise ParameterError(
+                "controller", f"must be one of {', '.join(CONTROLLERS)}, got {name!r}"
+            )
         self.controller_name = name
         self._gap_ns = int(self.get_parameter("resync_gap_s").value * 1e9)
         self._pending: dict | None = None
@@ -145,8 +172,7 @@ class ControllerNode(Node):
         self.switches = 0
         self.published_estimates = 0
         self.published_references = 0
-        self._msg_command = NamedValuesMessage(
-            topics.command_names(self._horizon), self._token)
+        self._msg_command = NamedValuesMessage(topics.command_names(self._horizon), self._token)
         self._msg_reference = NamedValuesMessage(topics.REFERENCE_FIELDS)
         self._msg_estimate = NamedValuesMessage(topics.ESTIMATE_FIELDS)
         self.stats = LoopStats(self.period_s)
@@ -155,37 +181,53 @@ class ControllerNode(Node):
     def _create_publishers(self) -> None:
         """The data and /diagnostics publishers, and the latched run info (published
         now, revision 0)."""
-        self.pub_command = self.create_publisher(topics.TYPES[topics.COMMAND], topics.COMMAND,
-                                                 topics.DATA_PUB_QOS)
-        self.pub_reference = self.create_publisher(topics.TYPES[topics.REFERENCE],
-                                                   topics.REFERENCE, topics.DATA_PUB_QOS)
-        self.pub_estimate = self.create_publisher(topics.TYPES[topics.ESTIMATE],
-                                                  topics.ESTIMATE, topics.DATA_PUB_QOS)
-        self.pub_diag = self.create_publisher(topics.TYPES[topics.DIAGNOSTICS],
-                                              topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
-        self.pub_run_info = self.create_publisher(topics.TYPES[topics.RUN_INFO],
-                                                  topics.RUN_INFO, topics.LATCHED_QOS)
+        self.pub_command = self.create_publisher(
+            topics.TYPES[topics.COMMAND], topics.COMMAND, topics.DATA_PUB_QOS
+        )
+        self.pub_reference = self.create_publisher(
+            topics.TYPES[topics.REFERENCE], topics.REFERENCE, topics.DATA_PUB_QOS
+        )
+        self.pub_estimate = self.create_publisher(
+            topics.TYPES[topics.ESTIMATE], topics.ESTIMATE, topics.DATA_PUB_QOS
+        )
+        self.pub_diag = self.create_publisher(
+            topics.TYPES[topics.DIAGNOSTICS], topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS
+        )
+        self.pub_run_info = self.create_publisher(
+            topics.TYPES[topics.RUN_INFO], topics.RUN_INFO, topics.LATCHED_QOS
+        )
         self._run_info_revision = 0
         self._publish_run_info(0)
 
     def _create_subscriptions(self) -> None:
         self.sub_position = self.create_subscription(
-            topics.TYPES[topics.POSITION], topics.POSITION, self._on_sample,
+            topics.TYPES[topics.POSITION],
+            topics.POSITION,
+            self._on_sample,
             topics.LOCKSTEP_SAMPLE_SUB_QOS if self.lockstep else topics.SAMPLE_SUB_QOS,
-            raw=True)
+            raw=True,
+        )
         # raw: a setpoint flood costs the loop's thread a byte read per message, no
         # deserialisation (the rate limit rejects most of them anyway)
         self.sub_setpoint = self.create_subscription(
-            topics.TYPES[topics.SETPOINT], topics.SETPOINT, self._on_setpoint,
-            topics.SETPOINT_QOS, raw=True)
+            topics.TYPES[topics.SETPOINT],
+            topics.SETPOINT,
+            self._on_setpoint,
+            topics.SETPOINT_QOS,
+            raw=True,
+        )
         self.sub_plant_info = self.create_subscription(
-            topics.TYPES[topics.PLANT_INFO], topics.PLANT_INFO, self._on_plant_info,
-            topics.LATCHED_QOS)
+            topics.TYPES[topics.PLANT_INFO],
+            topics.PLANT_INFO,
+            self._on_plant_info,
+            topics.LATCHED_QOS,
+        )
 
     def _create_timers(self) -> None:
         self.first_calls = FirstCallReport(self.get_logger())  # after every warm-up
-        self.diag_timer = self.create_timer(1.0, self._publish_diagnostics,
-                                            clock=topics.wall_clock())
+        self.diag_timer = self.create_timer(
+            1.0, self._publish_diagnostics, clock=topics.wall_clock()
+        )
 
     def _warm_up(self) -> None:
         """Every controller's kernels loaded before announcing readiness (a live switch
@@ -201,13 +243,16 @@ class ControllerNode(Node):
         self.loop.reset(position_m)
         self.ctrl = self.loop.ctrl
         plant = self.scenario.plant
-        envelope = SetpointEnvelope(self.scenario.controllers.setpoint,
-                                    (plant.end_stop_min_m, plant.end_stop_max_m))
+        envelope = SetpointEnvelope(
+            self.scenario.controllers.setpoint, (plant.end_stop_min_m, plant.end_stop_max_m)
+        )
         old = getattr(self, "envelope", None)
         if old is not None:  # a rebuild keeps the counts; a target outside the new window
             envelope.accepted, envelope.rejected = old.accepted, old.rejected  # is dropped
-            if old.target is not None and \
-                    envelope.window_m[0] <= old.target <= envelope.window_m[1]:
+            if (
+                old.target is not None
+                and envelope.window_m[0] <= old.target <= envelope.window_m[1]
+            ):
                 envelope.target = old.target
         self.envelope = envelope
 
@@ -220,16 +265,20 @@ class ControllerNode(Node):
             for p in params:
                 if p.name == "controller":
                     if p.value not in CONTROLLERS:
-                        raise ParameterError("controller", "must be one of "
-                                             f"{', '.join(CONTROLLERS)}, got {p.value!r}")
+                        raise ParameterError(
+                            "controller",
+                            f"must be one of {', '.join(CONTROLLERS)}, got {p.value!r}",
+                        )
                     name = p.value
                 elif p.name == "scenario.command_packet_periods":
-                    raise ParameterError(p.name, "fixed for the run (the length of every "
-                                         "valve command message)")
+                    raise ParameterError(
+                        p.name, "fixed for the run (the length of every valve command message)"
+                    )
                 elif p.name == "resync_gap_s":
                     if not isinstance(p.value, float) or not p.value > 0.0:
-                        raise ParameterError("resync_gap_s", f"must be a float > 0, "
-                                             f"got {p.value!r}")
+                        raise ParameterError(
+                            "resync_gap_s", f"must be a float > 0, got {p.value!r}"
+                        )
                     gap = p.value
                 elif not self.sections.owns(p.name) and p.name != "use_sim_time":
                     raise ParameterError(p.name, "not a parameter of this node")
@@ -237,9 +286,15 @@ class ControllerNode(Node):
         except ValueError as exc:
             self.rejected_parameters += 1
             return rejection(exc)
-        self._pending = {"values": values, "name": name, "gap": gap,
-                         "rebuild": any(not p.name.startswith("scenario.reference.")
-                                        and p.name != "resync_gap_s" for p in params)}
+        self._pending = {
+            "values": values,
+            "name": name,
+            "gap": gap,
+            "rebuild": any(
+                not p.name.startswith("scenario.reference.") and p.name != "resync_gap_s"
+                for p in params
+            ),
+        }
         return SetParametersResult(successful=True)
 
     def _apply_params(self, params) -> None:
@@ -256,21 +311,26 @@ class ControllerNode(Node):
             self.controller_name = pending["name"]
             self._build_controller(self._last_y)  # bumpless: start where the cylinder is
             self.switches += 1
-            self.get_logger().info(f"controller {old} -> {self.controller_name} "
-                                   f"(rebuilt at y = {self._last_y:.6g} m)")
+            self.get_logger().info(
+                f"controller {old} -> {self.controller_name} (rebuilt at y = {self._last_y:.6g} m)"
+            )
         self._run_info_revision += 1
         last = self._last_stamp_ns
-        self._publish_run_info((self.stamp_origin_ns or 0) if last is None
-                               else last + self.period_ns)
+        self._publish_run_info(
+            (self.stamp_origin_ns or 0) if last is None else last + self.period_ns
+        )
 
     def _publish_run_info(self, valid_from_stamp_ns: int) -> None:
         import json
 
-        doc = run_info(run_metadata(self.scenario, self.controller_name),
-                       known_model=getattr(self.ctrl, "known_model", (0.0, 0.0, 0.0, 0.0)),
-                       command_token=self._token, valid_from_stamp_ns=valid_from_stamp_ns,
-                       stamp_origin_ns=self.stamp_origin_ns,
-                       revision=self._run_info_revision)
+        doc = run_info(
+            run_metadata(self.scenario, self.controller_name),
+            known_model=getattr(self.ctrl, "known_model", (0.0, 0.0, 0.0, 0.0)),
+            command_token=self._token,
+            valid_from_stamp_ns=valid_from_stamp_ns,
+            stamp_origin_ns=self.stamp_origin_ns,
+            revision=self._run_info_revision,
+        )
         msg = topics.TYPES[topics.RUN_INFO]()
         msg.data = json.dumps(doc)
         self.pub_run_info.publish(msg)
@@ -283,8 +343,10 @@ class ControllerNode(Node):
             self.get_logger().error(f"{topics.PLANT_INFO}: {exc}")
             return
         if period_s != self.period_s:
-            self.get_logger().error(f"{topics.PLANT_INFO}: the plant runs at T = "
-                                    f"{period_s:g} s, this controller at {self.period_s:g} s")
+            self.get_logger().error(
+                f"{topics.PLANT_INFO}: the plant runs at T = "
+                f"{period_s:g} s, this controller at {self.period_s:g} s"
+            )
         if origin != self.stamp_origin_ns:
             self.stamp_origin_ns = origin
             self._last_stamp_ns = None
@@ -312,18 +374,22 @@ class ControllerNode(Node):
                 self.get_logger().warning(
                     f"setpoint {value!r} m rejected: more than "
                     f"{envelope.params.max_rate_hz:g} setpoints/s "
-                    f"({envelope.rejected[reason]} so far)")
+                    f"({envelope.rejected[reason]} so far)"
+                )
             return
         log = self.get_logger()
         if reason is not None:
             lo, hi = envelope.window_m
-            log.error(f"setpoint {value!r} m rejected ({reason.replace('_', ' ')}): the "
-                      f"accepted window is [{lo:g}, {hi:g}] m (controllers.setpoint.*)")
+            log.error(
+                f"setpoint {value!r} m rejected ({reason.replace('_', ' ')}): the "
+                f"accepted window is [{lo:g}, {hi:g}] m (controllers.setpoint.*)"
+            )
         elif math.isnan(value):
             log.info("setpoint released: back to the scenario reference")
         else:
-            log.info(f"setpoint {value:g} m accepted (ramped at "
-                     f"{envelope.params.max_speed_m_s:g} m/s)")
+            log.info(
+                f"setpoint {value:g} m accepted (ramped at {envelope.params.max_speed_m_s:g} m/s)"
+            )
 
     def _on_sample(self, data: bytes) -> None:
         rx = self._last_rx_ns = time.monotonic_ns()
@@ -336,14 +402,20 @@ class ControllerNode(Node):
         samples.sort(key=lambda s: s[0])
         consecutive = all(b[1] - a[1] == 1 for a, b in zip(samples, samples[1:]))
         last = self._last_stamp_ns
-        if (len(samples) < 2 or not consecutive or samples[0][1] == 0 or last is None
-                or samples[0][0] <= last):  # a run starts, or not one stretch: one by one
+        if (
+            len(samples) < 2
+            or not consecutive
+            or samples[0][1] == 0
+            or last is None
+            or samples[0][0] <= last
+        ):  # a run starts, or not one stretch: one by one
             for stamp, k, position in samples:
                 self._answer(stamp, k, position, rx)
             return
         self._close_gap(samples[0][0], samples[0][1], samples[0][2][0])
-        backlog = [(k, position[0], self._applied(position), self._aim(k))
-                   for _, k, position in samples]
+        backlog = [
+            (k, position[0], self._applied(position), self._aim(k)) for _, k, position in samples
+        ]
         u = self.loop.catch_up(backlog, self._publish_logs)
         self.caught_up_samples += len(samples) - 1
         self.catch_ups += 1
@@ -439,11 +511,14 @@ class ControllerNode(Node):
         self._publish_logs(k, aim)
         self.samples += 1
         if self.lockstep and self.samples % topics.LOCKSTEP_ACK_INTERVAL == 0:
-            slow = wait_acknowledged((self.pub_command, self.pub_reference, self.pub_estimate),
-                                     LOCKSTEP_ACK_TIMEOUT_S)
+            slow = wait_acknowledged(
+                (self.pub_command, self.pub_reference, self.pub_estimate), LOCKSTEP_ACK_TIMEOUT_S
+            )
             if slow is not None:
-                self.get_logger().error(f"lockstep: the reliable readers of {slow} did not "
-                                        f"acknowledge within {LOCKSTEP_ACK_TIMEOUT_S:g} s")
+                self.get_logger().error(
+                    f"lockstep: the reliable readers of {slow} did not "
+                    f"acknowledge within {LOCKSTEP_ACK_TIMEOUT_S:g} s"
+                )
 
     def _publish_logs(self, k: int, aim: float) -> None:
         """Reference (x_d(t_k) and the TD outputs) and estimate of sample k."""
@@ -452,8 +527,9 @@ class ControllerNode(Node):
         stamp = topics.sample_stamp_ns(self.stamp_origin_ns, k, self.period_ns)
         x_d = aim if self.envelope.target is not None else self.loop.reference(k)
         ref = self.ctrl.reference[0]
-        self.pub_reference.publish(self._msg_reference.fill(
-            stamp, (x_d, ref[0], ref[1], ref[2], ref[3])))
+        self.pub_reference.publish(
+            self._msg_reference.fill(stamp, (x_d, ref[0], ref[1], ref[2], ref[3]))
+        )
         self.published_references += 1
         z = self.ctrl.estimate
         if z is not None:
@@ -465,56 +541,72 @@ class ControllerNode(Node):
         now = time.monotonic_ns()
         values: dict[str, Any] = self.stats.window(now)  # + strings, ints and bools
         values.update(self.compute.window("sample_to_command_us", 1e-3))
-        values.update({
-            "controller": self.controller_name, "samples": self.samples,
-            "setpoint_m": (self.envelope.target if self.envelope.target is not None
-                           else "scenario"),
-            "rejected_samples": self.rejected_samples,
-            "samples_before_origin": self.samples_before_origin,
-            "stamp_origin_ns": (self.stamp_origin_ns if self.stamp_origin_ns is not None
-                                else "not announced"),
-            "accepted_setpoints": self.envelope.accepted,
-            "rejected_setpoints": sum(self.envelope.rejected.values()),
-            **{f"rejected_setpoints_{k}": v for k, v in self.envelope.rejected.items()},
-            "rejected_parameters": self.rejected_parameters,
-            "rejected_measurements_core": int(np.sum(self.ctrl.rejected_measurements)),
-            "missed_samples": self.missed_samples, "resyncs": self.resyncs,
-            "injected_missed_samples": self.injected_missed_samples,
-            "repeated_answers": self.repeated_answers,
-            "catch_ups": self.catch_ups, "caught_up_samples": self.caught_up_samples,
-            "frozen_samples": self.frozen_samples,
-            "rebuilds": self.switches,
-            "published_command": self.samples,
-            "published_reference": self.published_references,
-            "published_estimate": self.published_estimates,
-            "rt_demotions": self.realtime.demotions if self.realtime else 0,
-            "final": final,
-            "position_writers_matched": self.sub_position.get_publisher_count(),
-            "command_readers_matched": self.pub_command.get_subscription_count(),
-            "reference_readers_matched": self.pub_reference.get_subscription_count(),
-            "estimate_readers_matched": self.pub_estimate.get_subscription_count(),
-        })
+        values.update(
+            {
+                "controller": self.controller_name,
+                "samples": self.samples,
+                "setpoint_m": (
+                    self.envelope.target if self.envelope.target is not None else "scenario"
+                ),
+                "rejected_samples": self.rejected_samples,
+                "samples_before_origin": self.samples_before_origin,
+                "stamp_origin_ns": (
+                    self.stamp_origin_ns if self.stamp_origin_ns is not None else "not announced"
+                ),
+                "accepted_setpoints": self.envelope.accepted,
+                "rejected_setpoints": sum(self.envelope.rejected.values()),
+                **{f"rejected_setpoints_{k}": v for k, v in self.envelope.rejected.items()},
+                "rejected_parameters": self.rejected_parameters,
+                "rejected_measurements_core": int(np.sum(self.ctrl.rejected_measurements)),
+                "missed_samples": self.missed_samples,
+                "resyncs": self.resyncs,
+                "injected_missed_samples": self.injected_missed_samples,
+                "repeated_answers": self.repeated_answers,
+                "catch_ups": self.catch_ups,
+                "caught_up_samples": self.caught_up_samples,
+                "frozen_samples": self.frozen_samples,
+                "rebuilds": self.switches,
+                "published_command": self.samples,
+                "published_reference": self.published_references,
+                "published_estimate": self.published_estimates,
+                "rt_demotions": self.realtime.demotions if self.realtime else 0,
+                "final": final,
+                "position_writers_matched": self.sub_position.get_publisher_count(),
+                "command_readers_matched": self.pub_command.get_subscription_count(),
+                "reference_readers_matched": self.pub_reference.get_subscription_count(),
+                "estimate_readers_matched": self.pub_estimate.get_subscription_count(),
+            }
+        )
         values.update(self.first_calls.values())
         silent_s = (now - self._last_rx_ns) * 1e-9
         if self._last_stamp_ns is None:
             level, text = WARN, "waiting for position samples"
         elif silent_s > PEER_SILENCE_S:
-            level, text = ERROR, (f"no position sample for {silent_s:.1f} s: the plant stopped "
-                                  f"or is gone ({values['position_writers_matched']} writers "
-                                  f"matched); idle")
+            level, text = (
+                ERROR,
+                (
+                    f"no position sample for {silent_s:.1f} s: the plant stopped "
+                    f"or is gone ({values['position_writers_matched']} writers "
+                    f"matched); idle"
+                ),
+            )
         else:
             level, text = OK, "running"
         if level == ERROR and not self._peer_gone_logged:
             self.get_logger().error(text)
         self._peer_gone_logged = level == ERROR
-        msg = array(self.get_clock().now().to_msg(),
-                    [status(f"{topics.CONTROLLER_NODE}: loop", topics.CONTROLLER_NODE, level,
-                            text, values)])
+        msg = array(
+            self.get_clock().now().to_msg(),
+            [
+                status(
+                    f"{topics.CONTROLLER_NODE}: loop", topics.CONTROLLER_NODE, level, text, values
+                )
+            ],
+        )
         self.pub_diag.publish(msg)
 
     def on_shutdown(self) -> None:
         # final counters, then let reliable readers (launcher, recorder) receive the last
         # samples first (bounded)
         self._publish_diagnostics(final=True)
-        wait_acknowledged((self.pub_command, self.pub_reference, self.pub_estimate,
-                           self.pub_diag))
+        wait_acknowledged((self.pub_command, self.pub_reference, self.pub_estimate, self.pub_diag))

@@ -23,8 +23,9 @@ class FirstCallReport:
         for name in names:
             if name not in self._logged:
                 self._logged.add(name)
-                self._logger.error(f"kernel {name} called with a new signature after the "
-                                   "node was ready: loaded or compiled inside the loop (its "
-                                   "path is missing from the warm-up)")
-        return {"kernel_first_calls": len(names),
-                "kernel_first_called": " ".join(names) or "none"}
+                self._logger.error(
+                    f"kernel {name} called with a new signature after the "
+                    "node was ready: loaded or compiled inside the loop (its "
+                    "path is missing from the warm-up)"
+                )
+        return {"kernel_first_calls": len(names), "kernel_first_called": " ".join(names) or "none"}

@@ -63,13 +63,15 @@ class _StopFlag:
             raise KeyboardInterrupt
 
 
-def wait_acknowledged(publishers: Iterable[Publisher],
-                      timeout_s: float = SHUTDOWN_ACK_BUDGET_S) -> str | None:
+def wait_acknowledged(
+    publishers: Iterable[Publisher], timeout_s: float = SHUTDOWN_ACK_BUDGET_S
+) -> str | None:
     """Wait until the reliable readers of `publishers` acknowledged all they were sent,
     within one shared `timeout_s` (lockstep pacing; at shutdown, so the last samples reach
     the launcher and the recorder before the writers go away); None, or the topic whose
     readers did not."""
     from rclpy.duration import Duration
+
     deadline = time.monotonic() + timeout_s
     for pub in publishers:
         left = max(0.0, deadline - time.monotonic())
@@ -106,6 +108,7 @@ def spin_until_stopped(executor, flag: _StopFlag, node: Node) -> None:
 def make_executor(kind: str):
     if kind == "events":
         from rclpy.experimental import EventsExecutor
+
         return EventsExecutor()
     if kind == "single":
         return SingleThreadedExecutor()
@@ -117,11 +120,16 @@ def parse_node_args(prog: str, args: Sequence[str] | None) -> argparse.Namespace
     argv = remove_ros_args(list(sys.argv if args is None else args))[1:]
     parser = argparse.ArgumentParser(prog=prog)
     parser.add_argument("--executor", choices=EXECUTORS, default=DEFAULT_EXECUTOR)
-    parser.add_argument("--rt-priority", type=int, default=0, choices=range(0, 99),
-                        metavar="0..98",
-                        help="SCHED_FIFO priority of the loop threads only (the executor's; "
-                             "needs CAP_SYS_NICE; rollservo_msgs_util.ros.realtime); 0 keeps the "
-                             "normal scheduler")
+    parser.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        choices=range(0, 99),
+        metavar="0..98",
+        help="SCHED_FIFO priority of the loop threads only (the executor's; "
+        "needs CAP_SYS_NICE; rollservo_msgs_util.ros.realtime); 0 keeps the "
+        "normal scheduler",
+    )
     return parser.parse_args(argv)
 
 
@@ -131,8 +139,9 @@ def run_node(prog: str, factory: Callable[[], Node], args: Sequence[str] | None)
     # rclpy's own handlers raise KeyboardInterrupt at arbitrary points (even inside the
     # clean-up); a flag checked between spin_once calls gives an orderly stop instead.
     die_with_launcher()
-    rclpy.init(args=None if args is None else list(args),
-               signal_handler_options=SignalHandlerOptions.NO)
+    rclpy.init(
+        args=None if args is None else list(args), signal_handler_options=SignalHandlerOptions.NO
+    )
     flag = _StopFlag()
     node = None
     executor = None

@@ -65,24 +65,37 @@ from rclpy.node import Node
 from rcl_interfaces.msg import SetParametersResult
 
 from rollservo_msgs_util.ros import topics
-from rollservo_msgs_util.ros.convert import (NamedValuesMessage, joint_state_from_cdr,
-                                         stamp_from_ns)
+from rollservo_msgs_util.ros.convert import NamedValuesMessage, joint_state_from_cdr, stamp_from_ns
 from rollservo_msgs_util.ros.diagnostics import ERROR, OK, WARN, LoopStats, Samples, array, status
 from rollservo_msgs_util.ros.lifeline import command_token
 from rollservo_msgs_util.ros.realtime import LoopRealtime
 from rollservo_msgs_util.nodes.node_main import wait_acknowledged
 from rollservo_msgs_util.nodes.first_calls import FirstCallReport
 from rollservo_msgs_util.bag.series import plant_info
-from rollservo_msgs_util.ros.ros_params import (PLANT_SECTIONS, SCENARIO_SECTIONS,
-                                            SectionParameters, rejection, scenario_from)
+from rollservo_msgs_util.ros.ros_params import (
+    PLANT_SECTIONS,
+    SCENARIO_SECTIONS,
+    SectionParameters,
+    rejection,
+    scenario_from,
+)
 from rollservo_core.params import spec
 from rollservo_sim.loop import PlantLoop
 from rollservo_plant.model import ServoCylinder
 
 _RING = 4096  # publish wall times kept for round-trip measurement (4 s at 1 kHz)
-_TRUTH_PUBLISHED = tuple(ServoCylinder.TRUTH_ROWS.index(name) for name in (
-    "position_m", "velocity_m_s", "acceleration_m_s2", "jerk_m_s3", "load_pressure_pa",
-    "disturbance_m_s3", "command"))
+_TRUTH_PUBLISHED = tuple(
+    ServoCylinder.TRUTH_ROWS.index(name)
+    for name in (
+        "position_m",
+        "velocity_m_s",
+        "acceleration_m_s2",
+        "jerk_m_s3",
+        "load_pressure_pa",
+        "disturbance_m_s3",
+        "command",
+    )
+)
 """Truth rows in `topics.TRUTH_FIELDS` order (then the loop's ``command_age``)."""
 MAX_CATCH_UP_TICKS = 250
 """Longest stall (periods) made up by catching up the missed ticks."""
@@ -103,30 +116,57 @@ class PlantNodeParams:
     names; those in `FIXED_PARAMETERS` are read-only."""
 
     command_timeout_s: float = spec(
-        0.020, "s", low=0.0, low_open=True, high=10.0, high_open=True,
+        0.020,
+        "s",
+        low=0.0,
+        low_open=True,
+        high=10.0,
+        high_open=True,
         doc="valve de-energised (fail-safe fault raised) when no valid command arrived "
-            "for this long of wall time; until then the newest command is held")
-    running: bool = spec(True, doc="false: idle; setting true starts (or restarts) the "
-                                   "run at t = 0")
+        "for this long of wall time; until then the newest command is held",
+    )
+    running: bool = spec(
+        True, doc="false: idle; setting true starts (or restarts) the run at t = 0"
+    )
     start_min_position_subscribers: int = spec(
-        1, "1", low=0, doc="setting running:=true is refused until the position topic "
-                           "has this many matched readers and the command topic a "
-                           "matched writer")
+        1,
+        "1",
+        low=0,
+        doc="setting running:=true is refused until the position topic "
+        "has this many matched readers and the command topic a "
+        "matched writer",
+    )
     start_min_truth_subscribers: int = spec(
-        0, "1", low=0, doc="setting running:=true is also refused until the truth topic "
-                           "has this many matched readers (a recorder that must see "
-                           "tick 0)")
-    timing_dump: str = spec("", doc="if set, write tick periods and round trips (npz) "
-                                    "here at exit")
+        0,
+        "1",
+        low=0,
+        doc="setting running:=true is also refused until the truth topic "
+        "has this many matched readers (a recorder that must see "
+        "tick 0)",
+    )
+    timing_dump: str = spec(
+        "", doc="if set, write tick periods and round trips (npz) here at exit"
+    )
     run_duration_s: float = spec(
-        0.0, "s", low=0.0, doc="> 0: stop after this much simulated time and report "
-                               "complete on /diagnostics; 0: run until stopped")
-    lockstep: bool = spec(False, doc="true: tick k runs when the answer to sample k-1 is "
-                                     "here (simulated time as fast as the loop allows, "
-                                     "/clock published); false: real time")
+        0.0,
+        "s",
+        low=0.0,
+        doc="> 0: stop after this much simulated time and report "
+        "complete on /diagnostics; 0: run until stopped",
+    )
+    lockstep: bool = spec(
+        False,
+        doc="true: tick k runs when the answer to sample k-1 is "
+        "here (simulated time as fast as the loop allows, "
+        "/clock published); false: real time",
+    )
     lockstep_answer_timeout_s: float = spec(
-        10.0, "s", low=0.0, low_open=True, doc="lockstep: longest wait (wall time) for "
-                                               "the answer to a sample before the run fails")
+        10.0,
+        "s",
+        low=0.0,
+        low_open=True,
+        doc="lockstep: longest wait (wall time) for the answer to a sample before the run fails",
+    )
 
 
 NODE_SECTIONS: dict[str, type] = {"": PlantNodeParams}
@@ -151,7 +191,8 @@ class PlantNode(Node):
             f"ready: {'lockstep' if self.lockstep else 'real time'}, "
             f"scenario {run.name!r}, model {run.plant_model}, T = {self.period_s} s, "
             f"{run.plant_substeps} sub-steps, core tick {self._tick_cost * 1e6:.0f} us, "
-            f"{'running' if self._running else 'idle until running:=true'}")
+            f"{'running' if self._running else 'idle until running:=true'}"
+        )
 
     # -- set-up -------------------------------------------------------------------------
     @property
@@ -162,8 +203,9 @@ class PlantNode(Node):
     def _declare_parameters(self) -> None:
         """The scenario (read-only sections) and the node's own `PlantNodeParams`;
         invalid values raise `ParameterError` naming the parameter."""
-        self.sections = SectionParameters(self, {**SCENARIO_SECTIONS, **PLANT_SECTIONS},
-                                          read_only=True)
+        self.sections = SectionParameters(
+            self, {**SCENARIO_SECTIONS, **PLANT_SECTIONS}, read_only=True
+        )
         self.scenario = scenario_from(self.sections.values, "ros parameters")
         self.node_params = SectionParameters(self, NODE_SECTIONS, read_only=FIXED_PARAMETERS)
         params = self.params
@@ -208,28 +250,39 @@ class PlantNode(Node):
         self._foreign_reported = 0
 
     def _create_publishers(self) -> None:
-        self.pub_position = self.create_publisher(topics.TYPES[topics.POSITION],
-                                                  topics.POSITION, topics.DATA_PUB_QOS)
-        self.pub_truth = self.create_publisher(topics.TYPES[topics.TRUTH], topics.TRUTH,
-                                               topics.DATA_PUB_QOS)
-        self.pub_diag = self.create_publisher(topics.TYPES[topics.DIAGNOSTICS],
-                                              topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
-        self.pub_plant_info = self.create_publisher(topics.TYPES[topics.PLANT_INFO],
-                                                    topics.PLANT_INFO, topics.LATCHED_QOS)
-        self.pub_clock = self.create_publisher(topics.TYPES[topics.CLOCK], topics.CLOCK,
-                                               topics.CLOCK_QOS) if self.lockstep else None
+        self.pub_position = self.create_publisher(
+            topics.TYPES[topics.POSITION], topics.POSITION, topics.DATA_PUB_QOS
+        )
+        self.pub_truth = self.create_publisher(
+            topics.TYPES[topics.TRUTH], topics.TRUTH, topics.DATA_PUB_QOS
+        )
+        self.pub_diag = self.create_publisher(
+            topics.TYPES[topics.DIAGNOSTICS], topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS
+        )
+        self.pub_plant_info = self.create_publisher(
+            topics.TYPES[topics.PLANT_INFO], topics.PLANT_INFO, topics.LATCHED_QOS
+        )
+        self.pub_clock = (
+            self.create_publisher(topics.TYPES[topics.CLOCK], topics.CLOCK, topics.CLOCK_QOS)
+            if self.lockstep
+            else None
+        )
         self._msg_clock = topics.TYPES[topics.CLOCK]()
 
     def _create_subscriptions(self) -> None:
         self.sub_command = self.create_subscription(
-            topics.TYPES[topics.COMMAND], topics.COMMAND, self._on_command,
+            topics.TYPES[topics.COMMAND],
+            topics.COMMAND,
+            self._on_command,
             topics.LOCKSTEP_CONTROL_SUB_QOS if self.lockstep else topics.CONTROL_SUB_QOS,
-            raw=True)
+            raw=True,
+        )
 
     def _create_timers(self) -> None:
         self.first_calls = FirstCallReport(self.get_logger())  # after every warm-up
-        self.diag_timer = self.create_timer(1.0, self._on_diagnostics_timer,
-                                            clock=topics.wall_clock())
+        self.diag_timer = self.create_timer(
+            1.0, self._on_diagnostics_timer, clock=topics.wall_clock()
+        )
 
     def _reset_run(self) -> None:
         self.k = 0
@@ -274,8 +327,10 @@ class PlantNode(Node):
         truth = self.pub_truth.get_subscription_count()
         writers = self.sub_command.get_publisher_count()
         if readers < need or truth < need_truth or writers < 1:
-            return (f"not matched yet: {readers}/{need} position readers, "
-                    f"{truth}/{need_truth} truth readers, {writers}/1 command writers")
+            return (
+                f"not matched yet: {readers}/{need} position readers, "
+                f"{truth}/{need_truth} truth readers, {writers}/1 command writers"
+            )
         return None
 
     def _apply_params(self, params) -> None:
@@ -340,8 +395,10 @@ class PlantNode(Node):
             last = k - 1
             if self.loop.has_answer(last) or not self.loop.expects_answer(last):
                 return 0
-            return min(self._pub_wall[last % _RING] + self._answer_timeout_ns,
-                       self._last_publish_ns + LOCKSTEP_RESEND_NS)
+            return min(
+                self._pub_wall[last % _RING] + self._answer_timeout_ns,
+                self._last_publish_ns + LOCKSTEP_RESEND_NS,
+            )
         assert self._origin_ns is not None  # chosen for tick 0 (k > 0 here)
         due = self._origin_ns + k * self.period_ns
         if self.loop.next_command_ready():
@@ -390,11 +447,13 @@ class PlantNode(Node):
                 self.resent_samples += 1
                 return
             if waiting:
-                self._fail(f"lockstep: no answer to sample {last} (t = "
-                           f"{last * self.period_s:.3f} s) within "
-                           f"{self._answer_timeout_ns * 1e-9:g} s: the controller stalled, "
-                           f"or is gone ({self.sub_command.get_publisher_count()} command "
-                           f"writers matched)")
+                self._fail(
+                    f"lockstep: no answer to sample {last} (t = "
+                    f"{last * self.period_s:.3f} s) within "
+                    f"{self._answer_timeout_ns * 1e-9:g} s: the controller stalled, "
+                    f"or is gone ({self.sub_command.get_publisher_count()} command "
+                    f"writers matched)"
+                )
                 return
             if k == self.run_ticks:  # the last sample is answered: its command is recorded
                 self._complete()
@@ -402,16 +461,19 @@ class PlantNode(Node):
             self.loop.advance()
         if k and k % topics.LOCKSTEP_ACK_INTERVAL == 0:
             # /clock has a publisher in lockstep only (always here)
-            slow = wait_acknowledged([p for p in (self.pub_position, self.pub_truth,
-                                                  self.pub_clock) if p is not None],
-                                     self._answer_timeout_ns * 1e-9)
+            slow = wait_acknowledged(
+                [p for p in (self.pub_position, self.pub_truth, self.pub_clock) if p is not None],
+                self._answer_timeout_ns * 1e-9,
+            )
             if slow is not None:
-                self._fail(f"lockstep: the reliable readers of {slow} did not acknowledge "
-                           f"the samples before {k} within "
-                           f"{self._answer_timeout_ns * 1e-9:g} s: a stalled or dead "
-                           f"controller, recorder or echo "
-                           f"({self.sub_command.get_publisher_count()} command writers "
-                           f"matched)")
+                self._fail(
+                    f"lockstep: the reliable readers of {slow} did not acknowledge "
+                    f"the samples before {k} within "
+                    f"{self._answer_timeout_ns * 1e-9:g} s: a stalled or dead "
+                    f"controller, recorder or echo "
+                    f"({self.sub_command.get_publisher_count()} command writers "
+                    f"matched)"
+                )
                 return
         self._last_tick_ns = now
         self._publish_sample()
@@ -450,8 +512,9 @@ class PlantNode(Node):
             t0 = -(-(now + START_LEAD_NS) // self.period_ns) * self.period_ns
             self.stamp_origin_ns, self._origin_ns = t0, mono + (t0 - now)
             self._start_ns = self._origin_ns  # the command watchdog's grace starts at tick 0
-        self.pub_plant_info.publish(topics.TYPES[topics.PLANT_INFO](
-            data=plant_info(self.stamp_origin_ns, self.period_s)))
+        self.pub_plant_info.publish(
+            topics.TYPES[topics.PLANT_INFO](data=plant_info(self.stamp_origin_ns, self.period_s))
+        )
 
     def _fail(self, reason: str) -> None:
         """End the run with an error: logged, ERROR on /diagnostics, the node exits 1."""
@@ -466,8 +529,7 @@ class PlantNode(Node):
         k = self.k
         t_ns = topics.sample_stamp_ns(self.stamp_origin_ns, k, self.period_ns)
         truth, y = self.loop.measure()
-        values = (*(float(truth[i, 0]) for i in _TRUTH_PUBLISHED),
-                  float(self.loop.command_age))
+        values = (*(float(truth[i, 0]) for i in _TRUTH_PUBLISHED), float(self.loop.command_age))
         self._pub_wall[k % _RING] = self._last_publish_ns = time.monotonic_ns()
         if self._first_tick_ns is None:
             self._first_tick_ns = self._last_publish_ns
@@ -483,8 +545,9 @@ class PlantNode(Node):
     def _complete(self) -> None:
         self.complete = True
         self._running = False
-        self.get_logger().info(f"run complete: {self.k} ticks "
-                               f"({self.k * self.period_s:g} s simulated)")
+        self.get_logger().info(
+            f"run complete: {self.k} ticks ({self.k * self.period_s:g} s simulated)"
+        )
         self._publish_diagnostics()
 
     def _watchdog(self, now: int) -> bool:
@@ -493,8 +556,9 @@ class PlantNode(Node):
         age = math.inf if rx is None else now - rx
         if rx is not None:
             self.cmd_age.add(age)
-        timed_out = (age > self._timeout_ns + self._stall_ns
-                     and now - self._start_ns > self._timeout_ns)
+        timed_out = (
+            age > self._timeout_ns + self._stall_ns and now - self._start_ns > self._timeout_ns
+        )
         if timed_out:
             if not self.fail_safe:
                 self.fail_safe = True
@@ -514,34 +578,46 @@ class PlantNode(Node):
         values.update(self.cmd_age.window("command_age_us", 1e-3))
         values.update(self.rtt.window("round_trip_us", 1e-3))
         rx = self._cmd_rx_ns
-        values.update({
-            "tick": self.k, "sim_time_s": self.k * self.period_s,
-            "stamp_origin_ns": self.stamp_origin_ns,
-            "run_wall_time_s": ((self._last_publish_ns - self._first_tick_ns) * 1e-9
-                                if self._first_tick_ns is not None else 0.0),
-            "running": self._running, "complete": self.complete,
-            "run_ticks": self.run_ticks,
-            "published_position": self.k + self.resent_samples, "published_truth": self.k,
-            "late_ticks": self.late_ticks, "clock_slips": self.clock_slips,
-            "sim_time_behind_s": (self.wall_behind_ns + self._last_lateness_ns) * 1e-9,
-            "max_tick_lateness_ms": self.max_lateness_ns * 1e-6,
-            "rt_demotions": self.realtime.demotions if self.realtime else 0,
-            "command_age_now_ms": (now - rx) * 1e-6 if rx is not None else math.inf,
-            "command_timeout_ms": self._timeout_ns * 1e-6,
-            "rejected_commands": self.rejected_commands,
-            "foreign_commands": self.foreign_commands,
-            "command_writers": self.sub_command.get_publisher_count(),
-            "stale_commands": self.loop.stale_commands, "lockstep": self.lockstep,
-            "refused_old_commands": self.loop.refused_old_commands,
-            "timed_out_periods": self.loop.timed_out_periods,
-            "packet_commands": self.loop.packet_commands,
-            "rejected_packets": self.rejected_packets,
-            "injected_late_commands": self.loop.injected_late_commands,
-            "resent_samples": self.resent_samples,
-            "fail_safe": self.fail_safe, "fail_safe_events": self.fail_safe_events,
-            "fail_safe_detect_age_ms": self._fault_latency_ms,
-            "core_tick_us": self._tick_cost * 1e6, "final": final,
-        })
+        values.update(
+            {
+                "tick": self.k,
+                "sim_time_s": self.k * self.period_s,
+                "stamp_origin_ns": self.stamp_origin_ns,
+                "run_wall_time_s": (
+                    (self._last_publish_ns - self._first_tick_ns) * 1e-9
+                    if self._first_tick_ns is not None
+                    else 0.0
+                ),
+                "running": self._running,
+                "complete": self.complete,
+                "run_ticks": self.run_ticks,
+                "published_position": self.k + self.resent_samples,
+                "published_truth": self.k,
+                "late_ticks": self.late_ticks,
+                "clock_slips": self.clock_slips,
+                "sim_time_behind_s": (self.wall_behind_ns + self._last_lateness_ns) * 1e-9,
+                "max_tick_lateness_ms": self.max_lateness_ns * 1e-6,
+                "rt_demotions": self.realtime.demotions if self.realtime else 0,
+                "command_age_now_ms": (now - rx) * 1e-6 if rx is not None else math.inf,
+                "command_timeout_ms": self._timeout_ns * 1e-6,
+                "rejected_commands": self.rejected_commands,
+                "foreign_commands": self.foreign_commands,
+                "command_writers": self.sub_command.get_publisher_count(),
+                "stale_commands": self.loop.stale_commands,
+                "lockstep": self.lockstep,
+                "refused_old_commands": self.loop.refused_old_commands,
+                "timed_out_periods": self.loop.timed_out_periods,
+                "packet_commands": self.loop.packet_commands,
+                "rejected_packets": self.rejected_packets,
+                "injected_late_commands": self.loop.injected_late_commands,
+                "resent_samples": self.resent_samples,
+                "fail_safe": self.fail_safe,
+                "fail_safe_events": self.fail_safe_events,
+                "fail_safe_detect_age_ms": self._fault_latency_ms,
+                "core_tick_us": self._tick_cost * 1e6,
+                "final": final,
+            }
+        )
         values.update(self.first_calls.values())
         intruders = self.foreign_commands - self._foreign_reported
         self._foreign_reported = self.foreign_commands
@@ -550,21 +626,30 @@ class PlantNode(Node):
         elif self.fail_safe:
             level, text = ERROR, "valve commands timed out: valve de-energised (spool at null)"
         elif intruders or values["command_writers"] > 1:
-            writers = ", ".join(sorted(
-                f"{i.node_namespace.rstrip('/')}/{i.node_name}"
-                for i in self.get_publishers_info_by_topic(topics.COMMAND)))
-            level, text = ERROR, (f"{intruders} valve command(s) without this run's token "
-                                  f"rejected since the last report; command writers: "
-                                  f"{writers}")
+            writers = ", ".join(
+                sorted(
+                    f"{i.node_namespace.rstrip('/')}/{i.node_name}"
+                    for i in self.get_publishers_info_by_topic(topics.COMMAND)
+                )
+            )
+            level, text = (
+                ERROR,
+                (
+                    f"{intruders} valve command(s) without this run's token "
+                    f"rejected since the last report; command writers: "
+                    f"{writers}"
+                ),
+            )
         elif self.complete:
             level, text = OK, "complete"
         elif not self._running:
             level, text = WARN, "idle (running = false)"
         else:
             level, text = OK, "running"
-        msg = array(self.get_clock().now().to_msg(),
-                    [status(f"{topics.PLANT_NODE}: loop", topics.PLANT_NODE, level, text,
-                            values)])
+        msg = array(
+            self.get_clock().now().to_msg(),
+            [status(f"{topics.PLANT_NODE}: loop", topics.PLANT_NODE, level, text, values)],
+        )
         self.pub_diag.publish(msg)
 
     def on_shutdown(self) -> None:
@@ -573,6 +658,11 @@ class PlantNode(Node):
         self._publish_diagnostics(final=True)
         wait_acknowledged((self.pub_position, self.pub_truth, self.pub_diag))
         if self._dump:
-            np.savez(self._dump, periods_ns=self.stats.all_periods_ns(),
-                     round_trip_ns=self.rtt.all_values(), late_ticks=self.late_ticks,
-                     ticks=self.k, stale_commands=self.loop.stale_commands)
+            np.savez(
+                self._dump,
+                periods_ns=self.stats.all_periods_ns(),
+                round_trip_ns=self.rtt.all_values(),
+                late_ticks=self.late_ticks,
+                ticks=self.k,
+                stale_commands=self.loop.stale_commands,
+            )

@@ -8,16 +8,21 @@ from collections.abc import Mapping, Sequence
 from typing import IO
 
 
-def spawn_child(argv: Sequence[str], *, env: Mapping[str, str],
-                stdout: int | IO | None = None,
-                stderr: int | IO | None = None) -> subprocess.Popen:
+def spawn_child(
+    argv: Sequence[str],
+    *,
+    env: Mapping[str, str],
+    stdout: int | IO | None = None,
+    stderr: int | IO | None = None,
+) -> subprocess.Popen:
     """Start `argv` in its own session.
 
     Own session: a terminal Ctrl-C reaches only the launcher, which stops the children in
     order (nodes first, recorder last).
     """
-    return subprocess.Popen(list(argv), env=env, stdout=stdout, stderr=stderr,
-                            start_new_session=True)
+    return subprocess.Popen(
+        list(argv), env=env, stdout=stdout, stderr=stderr, start_new_session=True
+    )
 
 
 def stop_child(proc: subprocess.Popen | None, sig: int, timeout_s: float) -> int | None:
@@ -33,4 +38,3 @@ def stop_child(proc: subprocess.Popen | None, sig: int, timeout_s: float) -> int
             proc.kill()
             proc.wait()
     return proc.returncode
-

@@ -62,10 +62,15 @@ def _count(values: Mapping[str, Any], key: str) -> int:
     return counter(values, key) or 0
 
 
-def assess_run(*, expected_ticks: int, plant: Mapping[str, Any],
-               controller: Mapping[str, Any], bag_counts: Mapping[str, int] | None,
-               stopped_by: str | None = None, limits: HealthLimits = HealthLimits(),
-               ) -> tuple[dict[str, Any], list[str]]:
+def assess_run(
+    *,
+    expected_ticks: int,
+    plant: Mapping[str, Any],
+    controller: Mapping[str, Any],
+    bag_counts: Mapping[str, int] | None,
+    stopped_by: str | None = None,
+    limits: HealthLimits = HealthLimits(),
+) -> tuple[dict[str, Any], list[str]]:
     """Counts of one run and the reasons it is not trustworthy (empty list: it is).
 
     Parameters
@@ -80,19 +85,29 @@ def assess_run(*, expected_ticks: int, plant: Mapping[str, Any],
         Why the launcher ended the run early (``"SIGINT"``, ``"the wall-clock limit"``, ...).
     """
     health = _health(expected_ticks, plant, controller, bag_counts, stopped_by)
-    problems = [*_completeness_problems(health, plant, controller),
-                *_command_problems(health, limits),
-                *_timing_problems(health, limits)]
+    problems = [
+        *_completeness_problems(health, plant, controller),
+        *_command_problems(health, limits),
+        *_timing_problems(health, limits),
+    ]
     return health, problems
 
 
-def _health(expected_ticks: int, plant: Mapping[str, Any], controller: Mapping[str, Any],
-            bag_counts: Mapping[str, int] | None, stopped_by: str | None) -> dict[str, Any]:
+def _health(
+    expected_ticks: int,
+    plant: Mapping[str, Any],
+    controller: Mapping[str, Any],
+    bag_counts: Mapping[str, int] | None,
+    stopped_by: str | None,
+) -> dict[str, Any]:
     """The counts of the run that go into the metrics JSON (``health``)."""
-    published = {t: _count(plant if node == topics.PLANT_NODE else controller, key)
-                 for t, (node, key) in PUBLISHED_KEYS.items()}
+    published = {
+        t: _count(plant if node == topics.PLANT_NODE else controller, key)
+        for t, (node, key) in PUBLISHED_KEYS.items()
+    }
     return {
-        "expected_ticks": int(expected_ticks), "ticks": _count(plant, "tick"),
+        "expected_ticks": int(expected_ticks),
+        "ticks": _count(plant, "tick"),
         "stopped_by": stopped_by,
         "published": published,
         "recorded": dict(bag_counts) if bag_counts is not None else None,
@@ -110,15 +125,17 @@ def _health(expected_ticks: int, plant: Mapping[str, Any], controller: Mapping[s
         "injected_missed_samples": _count(controller, "injected_missed_samples"),
         "controller_resyncs": _count(controller, "resyncs"),
         "rt_demotions": _count(plant, "rt_demotions") + _count(controller, "rt_demotions"),
-        "kernel_first_calls": {node: values.get("kernel_first_called", "none")
-                               for node, values in ((topics.PLANT_NODE, plant),
-                                                    (topics.CONTROLLER_NODE, controller))
-                               if _count(values, "kernel_first_calls")},
+        "kernel_first_calls": {
+            node: values.get("kernel_first_called", "none")
+            for node, values in ((topics.PLANT_NODE, plant), (topics.CONTROLLER_NODE, controller))
+            if _count(values, "kernel_first_calls")
+        },
     }
 
 
-def _completeness_problems(health: Mapping[str, Any], plant: Mapping[str, Any],
-                           controller: Mapping[str, Any]) -> list[str]:
+def _completeness_problems(
+    health: Mapping[str, Any], plant: Mapping[str, Any], controller: Mapping[str, Any]
+) -> list[str]:
     """Is all of the run there: the final counters, every tick, every published message
     in the bag?"""
     problems = []
@@ -138,8 +155,10 @@ def _completeness_problems(health: Mapping[str, Any], plant: Mapping[str, Any],
         for topic, n in health["published"].items():
             got = int(bag_counts.get(topic, 0))
             if got < n:
-                problems.append(f"bag incomplete: {topic} holds {got} of {n} published "
-                                f"messages ({n - got} lost)")
+                problems.append(
+                    f"bag incomplete: {topic} holds {got} of {n} published "
+                    f"messages ({n - got} lost)"
+                )
     return problems
 
 
@@ -147,12 +166,16 @@ def _command_problems(health: Mapping[str, Any], limits: HealthLimits) -> list[s
     """Did the plant get the paired controller's valid commands, in time?"""
     problems = []
     if health["foreign_commands"]:
-        problems.append(f"{health['foreign_commands']} valve command(s) from a writer other "
-                        f"than the paired controller (no run token): rejected, but someone "
-                        f"else published on {topics.COMMAND}")
+        problems.append(
+            f"{health['foreign_commands']} valve command(s) from a writer other "
+            f"than the paired controller (no run token): rejected, but someone "
+            f"else published on {topics.COMMAND}"
+        )
     if health["fail_safe_events"]:
-        problems.append(f"{health['fail_safe_events']} fail-safe event(s): the valve was "
-                        "de-energised for lack of commands")
+        problems.append(
+            f"{health['fail_safe_events']} fail-safe event(s): the valve was "
+            "de-energised for lack of commands"
+        )
     ticks = health["ticks"]
     stale = health["stale_commands"] - health["injected_late_commands"]
     missed = health["controller_missed_samples"] - health["injected_missed_samples"]
@@ -163,10 +186,12 @@ def _command_problems(health: Mapping[str, Any], limits: HealthLimits) -> list[s
             f"loop faults beyond the bound: {stale} stale commands + {missed} samples the "
             f"controller missed = {faults} > {allowed:.0f} "
             f"({limits.max_loop_fault_fraction:.2%} of {ticks} ticks; the scenario's own "
-            "timing faults not counted)")
+            "timing faults not counted)"
+        )
     if health["rejected_commands"]:
-        problems.append(f"{health['rejected_commands']} invalid valve command(s) rejected "
-                        "by the plant")
+        problems.append(
+            f"{health['rejected_commands']} invalid valve command(s) rejected by the plant"
+        )
     return problems
 
 
@@ -175,23 +200,32 @@ def _timing_problems(health: Mapping[str, Any], limits: HealthLimits) -> list[st
     demoted real-time thread, no kernel compiled inside the loop?"""
     problems = []
     if health["clock_slips"]:
-        problems.append(f"{health['clock_slips']} clock slip(s): the plant stalled for more "
-                        "than it could catch up")
+        problems.append(
+            f"{health['clock_slips']} clock slip(s): the plant stalled for more "
+            "than it could catch up"
+        )
     behind = health["sim_time_behind_s"]
     if math.isfinite(behind) and behind > limits.max_sim_time_behind_s:
-        problems.append(f"simulated time {behind * 1e3:.1f} ms behind the wall clock "
-                        f"(bound {limits.max_sim_time_behind_s * 1e3:g} ms)")
+        problems.append(
+            f"simulated time {behind * 1e3:.1f} ms behind the wall clock "
+            f"(bound {limits.max_sim_time_behind_s * 1e3:g} ms)"
+        )
     if health["rt_demotions"]:
-        problems.append(f"{health['rt_demotions']} real-time thread(s) spun and were demoted "
-                        "by the watchdog (see the node logs)")
+        problems.append(
+            f"{health['rt_demotions']} real-time thread(s) spun and were demoted "
+            "by the watchdog (see the node logs)"
+        )
     for node, names in health["kernel_first_calls"].items():
-        problems.append(f"{node} called kernel(s) with a new signature while running ({names}): "
-                        "loaded or compiled inside the loop, which the warm-up should have done")
+        problems.append(
+            f"{node} called kernel(s) with a new signature while running ({names}): "
+            "loaded or compiled inside the loop, which the warm-up should have done"
+        )
     return problems
 
 
-def exit_code(*, recording_ok: bool, node_codes: Mapping[str, int | None],
-              problems: Sequence[str]) -> int:
+def exit_code(
+    *, recording_ok: bool, node_codes: Mapping[str, int | None], problems: Sequence[str]
+) -> int:
     """The launcher's exit code of a run whose bag holds data: `EXIT_RECORDING_FAILED` if
     the recorder failed, else `EXIT_NODE_FAILED` if a node exited with an error (or its
     code is unknown), else `EXIT_UNTRUSTWORTHY` if `assess_run` found problems, else

@@ -20,64 +20,136 @@ from rollservo_sim.scenario import DEFAULT_SCENARIO, MAX_DURATION_S
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="run_rig.py", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scenario", default=DEFAULT_SCENARIO,
-                        help="name in config/scenarios/ or path to a scenario YAML "
-                             f"(default {DEFAULT_SCENARIO})")
-    parser.add_argument("--controller", default=DEFAULT_CONTROLLER,
-                        help=f"one of {', '.join(CONTROLLERS)}, or 'all' (offline only)")
-    parser.add_argument("--duration", type=float, default=None, metavar="S",
-                        help="override the scenario duration, s")
+    parser = argparse.ArgumentParser(
+        prog="run_rig.py",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument(
+        "--scenario",
+        default=DEFAULT_SCENARIO,
+        help=f"name in config/scenarios/ or path to a scenario YAML (default {DEFAULT_SCENARIO})",
+    )
+    parser.add_argument(
+        "--controller",
+        default=DEFAULT_CONTROLLER,
+        help=f"one of {', '.join(CONTROLLERS)}, or 'all' (offline only)",
+    )
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="override the scenario duration, s",
+    )
     parser.add_argument("--metrics-json", metavar="FILE", help="write the metrics as JSON")
-    parser.add_argument("--offline", action="store_true",
-                        help="run the core without ROS (simulated time, as fast as possible)")
+    parser.add_argument(
+        "--offline",
+        action="store_true",
+        help="run the core without ROS (simulated time, as fast as possible)",
+    )
     parser.add_argument("--plots", metavar="DIR", help="offline: write PNG figures to DIR")
-    parser.add_argument("--sweep", type=int, metavar="N",
-                        help="offline: Monte-Carlo robustness sweep over N seeded draws of "
-                             "plant uncertainty (rollservo_sim.sweep); summary JSON via "
-                             "--metrics-json, error-distribution PNGs via --plots")
-    parser.add_argument("--sweep-seed", type=int, default=0, metavar="SEED",
-                        help="seed of the sweep's plant draws (default 0)")
-    parser.add_argument("--sweep-chunk", type=int, default=50, metavar="K",
-                        help="rigs simulated per batch in the sweep (memory; default 50)")
-    parser.add_argument("--sweep-workers", type=int, default=None, metavar="W",
-                        help="worker processes of the sweep (default: usable CPUs, max 4)")
-    parser.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                        help="offline sweep: run its chunks on the Dask distributed scheduler "
-                             "at ADDRESS (e.g. tcp://host:8786) instead of local processes")
+    parser.add_argument(
+        "--sweep",
+        type=int,
+        metavar="N",
+        help="offline: Monte-Carlo robustness sweep over N seeded draws of "
+        "plant uncertainty (rollservo_sim.sweep); summary JSON via "
+        "--metrics-json, error-distribution PNGs via --plots",
+    )
+    parser.add_argument(
+        "--sweep-seed",
+        type=int,
+        default=0,
+        metavar="SEED",
+        help="seed of the sweep's plant draws (default 0)",
+    )
+    parser.add_argument(
+        "--sweep-chunk",
+        type=int,
+        default=50,
+        metavar="K",
+        help="rigs simulated per batch in the sweep (memory; default 50)",
+    )
+    parser.add_argument(
+        "--sweep-workers",
+        type=int,
+        default=None,
+        metavar="W",
+        help="worker processes of the sweep (default: usable CPUs, max 4)",
+    )
+    parser.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="offline sweep: run its chunks on the Dask distributed scheduler "
+        "at ADDRESS (e.g. tcp://host:8786) instead of local processes",
+    )
     rig = parser.add_argument_group("ROS 2 rig (without --offline)")
-    rig.add_argument("--domain-id", type=int, default=int(os.environ.get("ROS_DOMAIN_ID", 0)),
-                     help="ROS_DOMAIN_ID of the rig's processes (isolates concurrent rigs)")
-    rig.add_argument("--lockstep", action="store_true",
-                     help="simulated time over ROS: the plant waits for each answer, /clock "
-                          "and use_sim_time on every node; as fast as the loop allows, and "
-                          "the metrics equal --offline")
-    rig.add_argument("--executor", choices=EXECUTORS, default=DEFAULT_EXECUTOR,
-                     help="rclpy executor of the nodes (docs/guide/rig.md: why events)")
-    rig.add_argument("--rt-priority", type=int, default=20, choices=range(0, 99),
-                     metavar="0..98",
-                     help="SCHED_FIFO priority of the loop threads of plant and controller "
-                          "(0: normal scheduler; falls back to it with a warning when not "
-                          "permitted; a watchdog demotes a thread that spins)")
-    rig.add_argument("--foxglove", type=int, nargs="?", const=8765, default=None,
-                     metavar="PORT",
-                     help="live view: relay every rig topic to a Foxglove WebSocket server "
-                          "on localhost:PORT (default 8765; 0: any free port); in "
-                          "Foxglove: Open connection > Foxglove WebSocket, then import "
-                          "docs/foxglove_layout.json")
+    rig.add_argument(
+        "--domain-id",
+        type=int,
+        default=int(os.environ.get("ROS_DOMAIN_ID", 0)),
+        help="ROS_DOMAIN_ID of the rig's processes (isolates concurrent rigs)",
+    )
+    rig.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="simulated time over ROS: the plant waits for each answer, /clock "
+        "and use_sim_time on every node; as fast as the loop allows, and "
+        "the metrics equal --offline",
+    )
+    rig.add_argument(
+        "--executor",
+        choices=EXECUTORS,
+        default=DEFAULT_EXECUTOR,
+        help="rclpy executor of the nodes (docs/guide/rig.md: why events)",
+    )
+    rig.add_argument(
+        "--rt-priority",
+        type=int,
+        default=20,
+        choices=range(0, 99),
+        metavar="0..98",
+        help="SCHED_FIFO priority of the loop threads of plant and controller "
+        "(0: normal scheduler; falls back to it with a warning when not "
+        "permitted; a watchdog demotes a thread that spins)",
+    )
+    rig.add_argument(
+        "--foxglove",
+        type=int,
+        nargs="?",
+        const=8765,
+        default=None,
+        metavar="PORT",
+        help="live view: relay every rig topic to a Foxglove WebSocket server "
+        "on localhost:PORT (default 8765; 0: any free port); in "
+        "Foxglove: Open connection > Foxglove WebSocket, then import "
+        "docs/foxglove_layout.json",
+    )
     rig.add_argument("--log-dir", help="write node logs here instead of the terminal")
-    rig.add_argument("--bag-dir", default="bags", metavar="DIR",
-                     help="record every topic to DIR/<scenario>-<timestamp>/ (rosbag2 MCAP; "
-                          "default bags/); a failed recording exits 3")
-    rig.add_argument("--no-record", action="store_true",
-                     help="keep no bag (the run is recorded to a temporary directory for "
-                          "the metrics and deleted at exit)")
-    rig.add_argument("--max-loop-faults", type=float,
-                     default=HealthLimits.max_loop_fault_fraction, metavar="FRACTION",
-                     help="stale commands + samples the controller missed, as a fraction "
-                          "of the plant ticks, above which the run is untrustworthy "
-                          f"(exit 4; default {HealthLimits.max_loop_fault_fraction:g})")
+    rig.add_argument(
+        "--bag-dir",
+        default="bags",
+        metavar="DIR",
+        help="record every topic to DIR/<scenario>-<timestamp>/ (rosbag2 MCAP; "
+        "default bags/); a failed recording exits 3",
+    )
+    rig.add_argument(
+        "--no-record",
+        action="store_true",
+        help="keep no bag (the run is recorded to a temporary directory for "
+        "the metrics and deleted at exit)",
+    )
+    rig.add_argument(
+        "--max-loop-faults",
+        type=float,
+        default=HealthLimits.max_loop_fault_fraction,
+        metavar="FRACTION",
+        help="stale commands + samples the controller missed, as a fraction "
+        "of the plant ticks, above which the run is untrustworthy "
+        f"(exit 4; default {HealthLimits.max_loop_fault_fraction:g})",
+    )
     return parser
 
 
@@ -91,15 +163,24 @@ def run_offline(args: argparse.Namespace) -> int:
     if args.sweep is not None:
         from rollservo_sim.sweep import main_sweep
 
-        return main_sweep(scenario, names, draws=args.sweep, seed=args.sweep_seed,
-                          chunk=args.sweep_chunk, duration_s=args.duration,
-                          workers=args.sweep_workers,
-                          scheduler=args.scheduler,
-                          metrics_json=args.metrics_json, plots=args.plots)
+        return main_sweep(
+            scenario,
+            names,
+            draws=args.sweep,
+            seed=args.sweep_seed,
+            chunk=args.sweep_chunk,
+            duration_s=args.duration,
+            workers=args.sweep_workers,
+            scheduler=args.scheduler,
+            metrics_json=args.metrics_json,
+            plots=args.plots,
+        )
     series = [simulate(scenario, name, duration_s=args.duration)[0] for name in names]
     rows = [compute_metrics(ts) for ts in series]
-    print(f"scenario {scenario.name} ({scenario.run.description}), offline, "
-          f"T = {scenario.run.control_period_s * 1e3:g} ms")
+    print(
+        f"scenario {scenario.name} ({scenario.run.description}), offline, "
+        f"T = {scenario.run.control_period_s * 1e3:g} ms"
+    )
     print(format_table(rows))
     if args.metrics_json:
         write_metrics_json(rows[0] if len(rows) == 1 else rows, args.metrics_json)
@@ -114,11 +195,14 @@ def run_offline(args: argparse.Namespace) -> int:
 def argument_problem(args: argparse.Namespace) -> str | None:
     """What is wrong with the numeric arguments (checked before anything starts), or None."""
     if args.duration is not None and not 0.0 < args.duration <= MAX_DURATION_S:
-        return (f"--duration {args.duration!r}: must be a number of seconds in "
-                f"(0, {MAX_DURATION_S:g}]")
+        return (
+            f"--duration {args.duration!r}: must be a number of seconds in (0, {MAX_DURATION_S:g}]"
+        )
     if not 0 <= args.domain_id <= MAX_DOMAIN_ID:
-        return (f"--domain-id {args.domain_id}: must be 0..{MAX_DOMAIN_ID} (ROS_DOMAIN_ID "
-                f"range of Fast DDS's default ports)")
+        return (
+            f"--domain-id {args.domain_id}: must be 0..{MAX_DOMAIN_ID} (ROS_DOMAIN_ID "
+            f"range of Fast DDS's default ports)"
+        )
     if args.foxglove is not None and not 0 <= args.foxglove <= 65535:
         return f"--foxglove {args.foxglove}: must be a TCP port 0..65535"
     if not 0.0 <= args.max_loop_faults <= 1.0:
@@ -132,34 +216,45 @@ def announce_realtime(priority: int) -> None:
     from rollservo_msgs_util.ros.realtime import REALTIME_HELP, fifo_refusal
 
     if priority <= 0:
-        print("rollservo-rig: --rt-priority 0: the loops run on the normal scheduler; a "
-              "busy host delays answers (the plant holds, the controller catches up; see "
-              "docs/realtime.md)", file=sys.stderr, flush=True)
+        print(
+            "rollservo-rig: --rt-priority 0: the loops run on the normal scheduler; a "
+            "busy host delays answers (the plant holds, the controller catches up; see "
+            "docs/realtime.md)",
+            file=sys.stderr,
+            flush=True,
+        )
         return
     refusal = fifo_refusal(priority)
     if refusal is not None:
-        print(f"rollservo-rig: real-time priority {priority} is not granted here "
-              f"({refusal}): the loops run on the normal scheduler and a busy host delays "
-              f"answers. To {REALTIME_HELP}. --rt-priority 0 silences this.",
-              file=sys.stderr, flush=True)
+        print(
+            f"rollservo-rig: real-time priority {priority} is not granted here "
+            f"({refusal}): the loops run on the normal scheduler and a busy host delays "
+            f"answers. To {REALTIME_HELP}. --rt-priority 0 silences this.",
+            file=sys.stderr,
+            flush=True,
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.controller != "all" and args.controller not in CONTROLLERS:
-        print(f"error: unknown controller {args.controller!r}; choose one of "
-              f"{', '.join(CONTROLLERS)}", file=sys.stderr)
+        print(
+            f"error: unknown controller {args.controller!r}; choose one of "
+            f"{', '.join(CONTROLLERS)}",
+            file=sys.stderr,
+        )
         return 2
     if args.lockstep and args.offline:
-        print("error: --lockstep runs the ROS rig; it does not go with --offline",
-              file=sys.stderr)
+        print("error: --lockstep runs the ROS rig; it does not go with --offline", file=sys.stderr)
         return 2
     if args.sweep is not None and not args.offline:
         print("error: --sweep needs --offline", file=sys.stderr)
         return 2
     if args.scheduler is not None and args.sweep is None:
-        print("error: --scheduler runs a sweep's chunks; it needs --offline --sweep N",
-              file=sys.stderr)
+        print(
+            "error: --scheduler runs a sweep's chunks; it needs --offline --sweep N",
+            file=sys.stderr,
+        )
         return 2
     problem = argument_problem(args)
     if problem:

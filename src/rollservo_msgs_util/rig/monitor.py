@@ -30,20 +30,29 @@ class RigMonitor:
         from rclpy.signals import SignalHandlerOptions
 
         self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id,
-                   signal_handler_options=SignalHandlerOptions.NO)
+        rclpy.init(
+            context=self.context,
+            domain_id=domain_id,
+            signal_handler_options=SignalHandlerOptions.NO,
+        )
         self.node = Node(LAUNCHER_NODE, context=self.context)
         self.diagnostics: dict[str, Any] = {}
         self.final: dict[str, dict[str, str]] = {}
         self.sub_diag = self.node.create_subscription(
-            topics.TYPES[topics.DIAGNOSTICS], topics.DIAGNOSTICS, self._on_diag,
-            topics.DIAGNOSTICS_QOS)
+            topics.TYPES[topics.DIAGNOSTICS],
+            topics.DIAGNOSTICS,
+            self._on_diag,
+            topics.DIAGNOSTICS_QOS,
+        )
         from rcl_interfaces.srv import SetParameters
+
         self._param_clients = {
             n: self.node.create_client(SetParameters, f"/{n}/set_parameters")
-            for n in (topics.PLANT_NODE, topics.CONTROLLER_NODE)}
+            for n in (topics.PLANT_NODE, topics.CONTROLLER_NODE)
+        }
         self._stop = threading.Event()
         from rclpy.executors import SingleThreadedExecutor
+
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self._thread = threading.Thread(target=self._spin, name="rig-monitor", daemon=True)
@@ -51,6 +60,7 @@ class RigMonitor:
 
     def _on_diag(self, msg) -> None:
         from rollservo_msgs_util.ros.diagnostics import status_values
+
         for st in msg.status:
             values = status_values(st)
             self.diagnostics[st.hardware_id] = (st.level, st.message, values)
@@ -71,11 +81,13 @@ class RigMonitor:
         names = [n for n, _ in self.node.get_node_names_and_namespaces()]
         return {n: names.count(n) for n in RIG_NODE_NAMES if n in names}
 
-    def set_parameters(self, node_name: str, values: dict[str, Any],
-                       timeout_s: float = 2.0) -> list[tuple[bool, str]]:
+    def set_parameters(
+        self, node_name: str, values: dict[str, Any], timeout_s: float = 2.0
+    ) -> list[tuple[bool, str]]:
         """SetParameters service call; [(successful, reason)] per value."""
         from rcl_interfaces.srv import SetParameters
         from rclpy.parameter import Parameter
+
         client = self._param_clients[node_name]
         if not client.wait_for_service(timeout_sec=timeout_s):
             return [(False, "service not available")] * len(values)
@@ -90,6 +102,7 @@ class RigMonitor:
 
     def close(self) -> None:
         import rclpy
+
         self._stop.set()
         self._thread.join(2.0)
         self.executor.shutdown()

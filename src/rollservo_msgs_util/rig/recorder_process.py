@@ -107,11 +107,21 @@ class RecorderProcess:
         Its outcome, once `finish` ran.
     """
 
-    def __init__(self, record_dir: Path, *, domain_id: int, env: Mapping[str, str],
-                 log_path: Path, summary_path: Path, rt_priority: int = 0,
-                 use_sim_time: bool = False, foxglove_port: int | None = None,
-                 stop_timeout_s: float, ready_timeout_s: float = RECORDER_READY_TIMEOUT_S,
-                 catch_up_s: float = RECORDER_CATCH_UP_S) -> None:
+    def __init__(
+        self,
+        record_dir: Path,
+        *,
+        domain_id: int,
+        env: Mapping[str, str],
+        log_path: Path,
+        summary_path: Path,
+        rt_priority: int = 0,
+        use_sim_time: bool = False,
+        foxglove_port: int | None = None,
+        stop_timeout_s: float,
+        ready_timeout_s: float = RECORDER_READY_TIMEOUT_S,
+        catch_up_s: float = RECORDER_CATCH_UP_S,
+    ) -> None:
         self.record_dir = Path(record_dir)
         self.domain_id = int(domain_id)
         self.env = env
@@ -131,13 +141,26 @@ class RecorderProcess:
 
     def command(self) -> list[str]:
         """argv of the recorder process."""
-        argv = [sys.executable, "-m", "rollservo_msgs_util", "record", "--output",
-                str(self.record_dir), "--domain-id", str(self.domain_id),
-                "--summary-json", str(self.summary_path),
-                "--queue-depth", str(RECORDER_QUEUE_DEPTH),
-                "--flush-interval", str(RECORDER_FLUSH_INTERVAL_S),
-                "--max-file-duration", str(RECORDER_FILE_DURATION_S),
-                "--rt-priority", str(self.rt_priority)]
+        argv = [
+            sys.executable,
+            "-m",
+            "rollservo_msgs_util",
+            "record",
+            "--output",
+            str(self.record_dir),
+            "--domain-id",
+            str(self.domain_id),
+            "--summary-json",
+            str(self.summary_path),
+            "--queue-depth",
+            str(RECORDER_QUEUE_DEPTH),
+            "--flush-interval",
+            str(RECORDER_FLUSH_INTERVAL_S),
+            "--max-file-duration",
+            str(RECORDER_FILE_DURATION_S),
+            "--rt-priority",
+            str(self.rt_priority),
+        ]
         if self.use_sim_time:
             argv.append("--use-sim-time")
         if self.foxglove_port is not None:
@@ -153,8 +176,12 @@ class RecorderProcess:
         # kept sending into the old port for the rest of the run (a 2.5 s stop: 0 of 6000
         # plant messages in the bag, 2 of 6 trials). Over UDP a frozen reader only drops
         # datagrams, which reliable repairs. The loop's own traffic stays on shared memory.
-        env = {**self.env, "FASTDDS_BUILTIN_TRANSPORTS": self.env.get(
-            "FASTDDS_BUILTIN_TRANSPORTS", topics.UDP_ONLY_TRANSPORTS)}
+        env = {
+            **self.env,
+            "FASTDDS_BUILTIN_TRANSPORTS": self.env.get(
+                "FASTDDS_BUILTIN_TRANSPORTS", topics.UDP_ONLY_TRANSPORTS
+            ),
+        }
         with open(self.log_path, "ab") as log:  # the child keeps its own descriptor
             proc = spawn_child(self.command(), env=env, stdout=subprocess.PIPE, stderr=log)
         self.proc = proc
@@ -168,6 +195,7 @@ class RecorderProcess:
                 if text.startswith("READY"):
                     self._ready.set()
             self._ready.set()  # EOF: exited (READY or not)
+
         threading.Thread(target=read, name="recorder-stdout", daemon=True).start()
 
     def wait_ready(self, timeout_s: float) -> bool:
@@ -188,11 +216,9 @@ class RecorderProcess:
         `wait_ready`); it is then finished (`result`)."""
         proc = self.proc
         assert proc is not None, "check_ready before start"
-        if not any(x.startswith("READY") for x in self._lines) or \
-                proc.poll() is not None:
+        if not any(x.startswith("READY") for x in self._lines) or proc.poll() is not None:
             if proc.poll() is None:
-                self._failure = (f"no READY from the recorder within "
-                                 f"{self.ready_timeout_s:g} s")
+                self._failure = f"no READY from the recorder within {self.ready_timeout_s:g} s"
             self.finish({})  # before READY nothing is published: nothing to wait for
             assert self.result is not None  # set by finish (proc started)
             raise RecordingError(self.result.error)
@@ -200,8 +226,11 @@ class RecorderProcess:
     def error(self) -> str | None:
         """The recorder's last ``error:`` line, or what went wrong starting it."""
         try:
-            lines = self.log_path.read_text(errors="replace").splitlines() \
-                if self.proc is not None else []
+            lines = (
+                self.log_path.read_text(errors="replace").splitlines()
+                if self.proc is not None
+                else []
+            )
         except OSError:
             lines = []
         errors = [x for x in lines if x.startswith("error:")]
@@ -218,6 +247,7 @@ class RecorderProcess:
     def _recorded_counts(self) -> dict[str, int]:
         """Per-topic counts the recorder has flushed (its ``metadata.yaml``)."""
         from rollservo_msgs_util.bag.metadata import METADATA_FILE, load_metadata_yaml
+
         try:
             info = load_metadata_yaml(self.record_dir / METADATA_FILE)
         except Exception:  # noqa: BLE001 - absent or being replaced: nothing known yet
@@ -261,6 +291,10 @@ class RecorderProcess:
         if not ok and error is None:
             error = f"recorder exited with code {code}"
         self.result = RecorderResult(
-            bag=self.record_dir, ok=ok, error=error,
+            bag=self.record_dir,
+            ok=ok,
+            error=error,
             message_count=int(summary.get("message_count", 0) or 0),
-            topics=dict(summary.get("topics", {}) or {}), returncode=code)
+            topics=dict(summary.get("topics", {}) or {}),
+            returncode=code,
+        )

@@ -45,9 +45,16 @@ from rollservo_core.config import CONFIG_DIR
 from rollservo_core.timeseries import TimeSeries
 from rollservo_msgs_util import DEFAULT_EXECUTOR
 from rollservo_msgs_util.rig.children import spawn_child, stop_child
-from rollservo_msgs_util.rig.health import (EXIT_DOMAIN_IN_USE, EXIT_NODE_FAILED,
-                                            EXIT_RECORDING_FAILED, EXIT_USAGE, PUBLISHED_KEYS,
-                                            HealthLimits, assess_run, exit_code)
+from rollservo_msgs_util.rig.health import (
+    EXIT_DOMAIN_IN_USE,
+    EXIT_NODE_FAILED,
+    EXIT_RECORDING_FAILED,
+    EXIT_USAGE,
+    PUBLISHED_KEYS,
+    HealthLimits,
+    assess_run,
+    exit_code,
+)
 from rollservo_msgs_util.rig.monitor import LAUNCHER_NODE, RigMonitor
 from rollservo_msgs_util.rig.recorder_process import RecorderProcess, RecordingError
 from rollservo_msgs_util.ros import topics
@@ -72,11 +79,25 @@ WALL_LIMIT_FACTOR, WALL_LIMIT_EXTRA_S = 1.5, 10.0
 (and reported cut short)."""
 
 
-def node_command(package: str, scenario: str | Path, *, executor: str = DEFAULT_EXECUTOR,
-                 params: dict[str, Any] | None = None, rt_priority: int = 0) -> list[str]:
+def node_command(
+    package: str,
+    scenario: str | Path,
+    *,
+    executor: str = DEFAULT_EXECUTOR,
+    params: dict[str, Any] | None = None,
+    rt_priority: int = 0,
+) -> list[str]:
     """argv that starts ``python -m <package>`` with the scenario's params files."""
-    argv = [sys.executable, "-m", package, "--executor", executor,
-            "--rt-priority", str(rt_priority), "--ros-args"]
+    argv = [
+        sys.executable,
+        "-m",
+        package,
+        "--executor",
+        executor,
+        "--rt-priority",
+        str(rt_priority),
+        "--ros-args",
+    ]
     for path in params_files(scenario):
         argv += ["--params-file", str(path)]
     stem = resolve_scenario_path(scenario).stem
@@ -138,15 +159,23 @@ class Rig:
         The other processes by name: ``plant``, ``controller``, ``extra<i>``.
     """
 
-    def __init__(self, scenario: str, controller: str, domain_id: int, *,
-                 executor: str = DEFAULT_EXECUTOR, rt_priority: int = 0,
-                 extra_commands: Sequence[Sequence[str]] = (),
-                 log_dir: str | Path | None = None,
-                 plant_params: dict[str, Any] | None = None,
-                 controller_params: dict[str, Any] | None = None,
-                 record_dir: str | Path | None = None,
-                 duration_s: float | None = None, lockstep: bool = False,
-                 foxglove_port: int | None = None) -> None:
+    def __init__(
+        self,
+        scenario: str,
+        controller: str,
+        domain_id: int,
+        *,
+        executor: str = DEFAULT_EXECUTOR,
+        rt_priority: int = 0,
+        extra_commands: Sequence[Sequence[str]] = (),
+        log_dir: str | Path | None = None,
+        plant_params: dict[str, Any] | None = None,
+        controller_params: dict[str, Any] | None = None,
+        record_dir: str | Path | None = None,
+        duration_s: float | None = None,
+        lockstep: bool = False,
+        foxglove_port: int | None = None,
+    ) -> None:
         self.scenario_name = scenario
         self.scenario = load_scenario(scenario)
         self.controller = controller
@@ -158,15 +187,20 @@ class Rig:
         self.duration_s = duration_s
         self.lockstep = bool(lockstep)
         sim_time = {"use_sim_time": True, "lockstep": True} if lockstep else {}
-        self.plant_params = {"running": False, "start_min_position_subscribers": 2,
-                             "start_min_truth_subscribers": 1, **sim_time,
-                             **(plant_params or {})}
+        self.plant_params = {
+            "running": False,
+            "start_min_position_subscribers": 2,
+            "start_min_truth_subscribers": 1,
+            **sim_time,
+            **(plant_params or {}),
+        }
         if duration_s is not None:
             self.plant_params.setdefault("run_duration_s", float(duration_s))
-        self.controller_params = {"controller": controller,
-                                  **({"use_sim_time": True, "lockstep": True}
-                                     if lockstep else {}),
-                                  **(controller_params or {})}
+        self.controller_params = {
+            "controller": controller,
+            **({"use_sim_time": True, "lockstep": True} if lockstep else {}),
+            **(controller_params or {}),
+        }
         self.started_at: float | None = None  # monotonic time the plant accepted running
         self.finished_at: float | None = None
         if duration_s is not None:
@@ -185,12 +219,16 @@ class Rig:
             env.setdefault("FASTDDS_BUILTIN_TRANSPORTS", topics.UDP_ONLY_TRANSPORTS)
         self.env = launcher_env(env)
         self.recorder = RecorderProcess(
-            self.record_dir, domain_id=self.domain_id, env=self.env,
+            self.record_dir,
+            domain_id=self.domain_id,
+            env=self.env,
             log_path=(self.log_dir or self._tmp) / "recorder.log",
             summary_path=self._tmp / "summary.json",
             rt_priority=max(self.rt_priority - 1, 0),  # below the loop
-            use_sim_time=self.lockstep, foxglove_port=foxglove_port,
-            stop_timeout_s=STOP_TIMEOUT_S)
+            use_sim_time=self.lockstep,
+            foxglove_port=foxglove_port,
+            stop_timeout_s=STOP_TIMEOUT_S,
+        )
         self.procs: dict[str, subprocess.Popen] = {}
         self.monitor: RigMonitor | None = None
         self._logs: list[IO[bytes]] = []  # the children's log files, closed in stop
@@ -206,8 +244,9 @@ class Rig:
             self.log_dir.mkdir(parents=True, exist_ok=True)
             out = open(self.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - closed in stop
             self._logs.append(out)
-        proc = spawn_child(argv, env=self.env, stdout=out,
-                           stderr=subprocess.STDOUT if out else None)
+        proc = spawn_child(
+            argv, env=self.env, stdout=out, stderr=subprocess.STDOUT if out else None
+        )
         self.procs[name] = proc
         return proc
 
@@ -215,19 +254,29 @@ class Rig:
         """Messages each rig topic's publisher reported, final if the node has stopped."""
         out = {}
         for topic, (node, key) in PUBLISHED_KEYS.items():
-            values = (self.monitor.final.get(node) or self.monitor.values(node)
-                      if self.monitor else {})
+            values = (
+                self.monitor.final.get(node) or self.monitor.values(node) if self.monitor else {}
+            )
             out[topic] = int(float(values.get(key, 0)))
         return out
 
     def plant_command(self) -> list[str]:
-        return node_command("rollservo_plant", self.scenario_name, executor=self.executor,
-                            params=self.plant_params, rt_priority=self.rt_priority)
+        return node_command(
+            "rollservo_plant",
+            self.scenario_name,
+            executor=self.executor,
+            params=self.plant_params,
+            rt_priority=self.rt_priority,
+        )
 
     def controller_command(self) -> list[str]:
-        return node_command("rollservo_controller", self.scenario_name,
-                            executor=self.executor, params=self.controller_params,
-                            rt_priority=self.rt_priority)
+        return node_command(
+            "rollservo_controller",
+            self.scenario_name,
+            executor=self.executor,
+            params=self.controller_params,
+            rt_priority=self.rt_priority,
+        )
 
     # -- start --------------------------------------------------------------------------
     def foreign_rig_nodes(self) -> list[str]:
@@ -235,8 +284,10 @@ class Rig:
         assert self.monitor is not None  # from start
         counts = self.monitor.rig_nodes()
         ours = {LAUNCHER_NODE: 1}
-        for proc_name, node in (("plant", topics.PLANT_NODE),
-                                ("controller", topics.CONTROLLER_NODE)):
+        for proc_name, node in (
+            ("plant", topics.PLANT_NODE),
+            ("controller", topics.CONTROLLER_NODE),
+        ):
             if proc_name in self.procs:  # a node that just exited may linger in the graph
                 ours[node] = 1
         return sorted(n for n, c in counts.items() if c > ours.get(n, 0))
@@ -247,7 +298,8 @@ class Rig:
         if foreign:
             raise DomainInUseError(
                 f"another rig is running on ROS_DOMAIN_ID={self.domain_id} (nodes "
-                f"{', '.join(foreign)}); choose another --domain-id")
+                f"{', '.join(foreign)}); choose another --domain-id"
+            )
 
     def start(self) -> None:
         """Monitor, domain check, recorder, extra commands, then plant and controller.
@@ -261,8 +313,9 @@ class Rig:
         window_end = time.monotonic() + DOMAIN_CHECK_WINDOW_S
         ready_by = time.monotonic() + self.recorder.ready_timeout_s
         seen: set[str] = set()
-        while time.monotonic() < window_end or (not self.recorder.wait_ready(0)
-                                                and time.monotonic() < ready_by):
+        while time.monotonic() < window_end or (
+            not self.recorder.wait_ready(0) and time.monotonic() < ready_by
+        ):
             seen.update(self.foreign_rig_nodes())
             self.recorder.wait_ready(0.05)
         try:
@@ -293,10 +346,15 @@ class Rig:
         while time.monotonic() < deadline:
             self.check_running()
             values = self.monitor.values(topics.CONTROLLER_NODE)
-            want = {"position_writers_matched": 1, "command_readers_matched": 2,
-                    "reference_readers_matched": 1, "estimate_readers_matched": 1}
-            short = [f"{k} {values.get(k, 0)}/{n}" for k, n in want.items()
-                     if int(values.get(k, 0)) < n]
+            want = {
+                "position_writers_matched": 1,
+                "command_readers_matched": 2,
+                "reference_readers_matched": 1,
+                "estimate_readers_matched": 1,
+            }
+            short = [
+                f"{k} {values.get(k, 0)}/{n}" for k, n in want.items() if int(values.get(k, 0)) < n
+            ]
             if short:
                 reason = "controller not matched yet: " + ", ".join(short)
             else:
@@ -319,19 +377,24 @@ class Rig:
         self.check_domain_free()
 
     # -- run ----------------------------------------------------------------------------
-    def run_for(self, duration_s: float | None = None,
-                stop: threading.Event | None = None) -> str | None:
+    def run_for(
+        self, duration_s: float | None = None, stop: threading.Event | None = None
+    ) -> str | None:
         """Until the plant has run `duration_s` of simulated time (default: its
         ``run_duration_s``, reported complete), `stop` is set or the wall-clock limit
         passes. Returns None, or what stopped the run early."""
         assert self.monitor is not None
         if duration_s is None:
-            duration_s = self.duration_s if self.duration_s is not None \
-                else self.scenario.run.duration_s
+            duration_s = (
+                self.duration_s if self.duration_s is not None else self.scenario.run.duration_s
+            )
         n = int(round(duration_s / self.period_s))
         # lockstep: no wall-clock bound (the plant fails a run whose answers stop coming)
-        wall_limit = math.inf if self.lockstep else \
-            time.monotonic() + WALL_LIMIT_FACTOR * duration_s + WALL_LIMIT_EXTRA_S
+        wall_limit = (
+            math.inf
+            if self.lockstep
+            else time.monotonic() + WALL_LIMIT_FACTOR * duration_s + WALL_LIMIT_EXTRA_S
+        )
         while True:
             values = self.monitor.values(topics.PLANT_NODE)
             # tick n - 1 published is not enough: its answer may still be on the way
@@ -341,8 +404,10 @@ class Rig:
             if stop is not None and stop.is_set():
                 return getattr(stop, "reason", "a stop request")
             if time.monotonic() > wall_limit:
-                return (f"the wall-clock limit ({WALL_LIMIT_FACTOR:g} x {duration_s:g} s + "
-                        f"{WALL_LIMIT_EXTRA_S:g} s)")
+                return (
+                    f"the wall-clock limit ({WALL_LIMIT_FACTOR:g} x {duration_s:g} s + "
+                    f"{WALL_LIMIT_EXTRA_S:g} s)"
+                )
             self.check_running()
             time.sleep(0.1)
 
@@ -350,7 +415,8 @@ class Rig:
         assert self.monitor is not None  # stop calls it only with one
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline and not all(
-                n in self.monitor.final for n in (topics.PLANT_NODE, topics.CONTROLLER_NODE)):
+            n in self.monitor.final for n in (topics.PLANT_NODE, topics.CONTROLLER_NODE)
+        ):
             time.sleep(0.02)
 
     def stop(self) -> dict[str, int | None]:
@@ -376,15 +442,18 @@ class Rig:
         `keep_series` it holds the aligned samples (memory grows with the run: a long
         run's report is made without)."""
         from rollservo_msgs_util.bag.report import build_report
+
         if self._report is None or (keep_series and self._report.series is None):
             self.stop()
-            self._report = build_report(self.record_dir, duration_s=self.duration_s,
-                                        keep_series=keep_series)
+            self._report = build_report(
+                self.record_dir, duration_s=self.duration_s, keep_series=keep_series
+            )
         return self._report
 
     def timeseries(self, duration_s: float | None = None) -> tuple[TimeSeries, dict[str, int]]:
         """Aligned samples of the finished run from its bag, t < `duration_s`."""
         from rollservo_msgs_util.bag.report import build_report
+
         if duration_s is None or duration_s == self.duration_s:
             report = self.report()
         else:
@@ -392,20 +461,26 @@ class Rig:
             report = build_report(self.record_dir, duration_s=duration_s, keep_series=True)
         return report.series, report.gaps
 
-    def assess(self, *, stopped_by: str | None = None,
-               limits: HealthLimits = HealthLimits()) -> tuple[dict[str, Any], list[str]]:
+    def assess(
+        self, *, stopped_by: str | None = None, limits: HealthLimits = HealthLimits()
+    ) -> tuple[dict[str, Any], list[str]]:
         """`health.assess_run` of the stopped run: (health counts, problems)."""
         assert self.monitor is not None  # a started run's (kept until close)
-        duration = self.duration_s if self.duration_s is not None \
-            else self.scenario.run.duration_s
+        duration = self.duration_s if self.duration_s is not None else self.scenario.run.duration_s
         result = self.recorder.result
-        bag = None if result is None or not result.topics else \
-            {t: int(v.get("message_count", 0)) for t, v in result.topics.items()}
+        bag = (
+            None
+            if result is None or not result.topics
+            else {t: int(v.get("message_count", 0)) for t, v in result.topics.items()}
+        )
         return assess_run(
             expected_ticks=int(round(duration / self.period_s)),
             plant=self.monitor.final.get(topics.PLANT_NODE, {}),
             controller=self.monitor.final.get(topics.CONTROLLER_NODE, {}),
-            bag_counts=bag, stopped_by=stopped_by, limits=limits)
+            bag_counts=bag,
+            stopped_by=stopped_by,
+            limits=limits,
+        )
 
     def close(self) -> None:
         for name in list(self.procs):
@@ -446,8 +521,7 @@ class _StopRequest(threading.Event):
         self.set()
 
 
-def _start_and_run(rig: Rig, duration: float, stop: _StopRequest
-                   ) -> tuple[int | None, str | None]:
+def _start_and_run(rig: Rig, duration: float, stop: _StopRequest) -> tuple[int | None, str | None]:
     """Start the rig and run it: (exit code if it must end now, what stopped it early)."""
     try:
         rig.start()
@@ -455,32 +529,41 @@ def _start_and_run(rig: Rig, duration: float, stop: _StopRequest
         print(f"run_rig.py: {exc}", file=sys.stderr)
         return EXIT_DOMAIN_IN_USE, None
     except RecordingError as exc:  # nothing ran: nothing lost
-        print(f"run_rig.py: recording failed, bag {rig.record_dir} not written, rig not "
-              f"started: {exc}", file=sys.stderr)
+        print(
+            f"run_rig.py: recording failed, bag {rig.record_dir} not written, rig not "
+            f"started: {exc}",
+            file=sys.stderr,
+        )
         return EXIT_RECORDING_FAILED, None
     try:
         rig.wait_ready()
-        print(f"rig ready on ROS_DOMAIN_ID={rig.domain_id}: scenario {rig.scenario.name}, "
-              f"controller {rig.controller}, {duration} s"
-              + (f", recording {rig.record_dir}" if rig.keep_bag else "")
-              + (f", Foxglove live view on {rig.recorder.foxglove_url}"
-                 if rig.recorder.foxglove_url else ""),
-              file=sys.stderr)
+        print(
+            f"rig ready on ROS_DOMAIN_ID={rig.domain_id}: scenario {rig.scenario.name}, "
+            f"controller {rig.controller}, {duration} s"
+            + (f", recording {rig.record_dir}" if rig.keep_bag else "")
+            + (
+                f", Foxglove live view on {rig.recorder.foxglove_url}"
+                if rig.recorder.foxglove_url
+                else ""
+            ),
+            file=sys.stderr,
+        )
         return None, rig.run_for(duration, stop)
     except DomainInUseError as exc:
         print(f"run_rig.py: {exc}: run stopped", file=sys.stderr)
         return EXIT_DOMAIN_IN_USE, None
     except RecordingError as exc:
-        print(f"run_rig.py: recording failed, bag {rig.record_dir} incomplete: {exc}",
-              file=sys.stderr)
+        print(
+            f"run_rig.py: recording failed, bag {rig.record_dir} incomplete: {exc}",
+            file=sys.stderr,
+        )
         return None, "the recorder failing"
     except (RuntimeError, TimeoutError) as exc:
         print(f"run_rig.py: {exc}", file=sys.stderr)
         return EXIT_NODE_FAILED, None
 
 
-def run_rig(args: argparse.Namespace, *,
-            extra_commands: Sequence[Sequence[str]] = ()) -> int:
+def run_rig(args: argparse.Namespace, *, extra_commands: Sequence[Sequence[str]] = ()) -> int:
     """``run_rig.py`` without ``--offline`` (its parsed arguments); returns the exit code.
 
     `extra_commands` (argv lists) are started before the nodes and stopped after them.
@@ -495,8 +578,9 @@ def run_rig(args: argparse.Namespace, *,
         print(f"run_rig.py: {exc}", file=sys.stderr)
         return EXIT_USAGE
     stop = _StopRequest()
-    previous = {s: signal.signal(s, stop.handler)
-                for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    previous = {
+        s: signal.signal(s, stop.handler) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+    }
     try:
         code, stopped_by = _start_and_run(rig, duration, stop)
         if code is not None:
@@ -505,7 +589,8 @@ def run_rig(args: argparse.Namespace, *,
         report = build_report_or_none(rig)
         health, problems = rig.assess(
             stopped_by=stopped_by,
-            limits=HealthLimits(max_loop_fault_fraction=args.max_loop_faults))
+            limits=HealthLimits(max_loop_fault_fraction=args.max_loop_faults),
+        )
         assert rig.monitor is not None  # started: kept until close
         plant_final = dict(rig.monitor.final.get(topics.PLANT_NODE, {}))
     finally:
@@ -515,8 +600,9 @@ def run_rig(args: argparse.Namespace, *,
     return _report_run(rig, args, codes, report, health, problems, plant_final)
 
 
-def _rig_of(args: argparse.Namespace,
-            extra_commands: Sequence[Sequence[str]]) -> tuple[Rig, float]:
+def _rig_of(
+    args: argparse.Namespace, extra_commands: Sequence[Sequence[str]]
+) -> tuple[Rig, float]:
     """The `Rig` of ``run_rig.py``'s arguments and the run's duration (s); ValueError if
     the scenario or the arguments are invalid."""
     scenario = load_scenario(args.scenario)
@@ -525,27 +611,43 @@ def _rig_of(args: argparse.Namespace,
         record_dir = bag_dir_for(getattr(args, "bag_dir", None) or "bags", scenario.name)
     duration = args.duration if args.duration is not None else scenario.run.duration_s
     lockstep = bool(getattr(args, "lockstep", False))
-    rig = Rig(args.scenario, args.controller, args.domain_id, executor=args.executor,
-              rt_priority=0 if lockstep else args.rt_priority,
-              extra_commands=extra_commands, log_dir=args.log_dir,
-              record_dir=record_dir, duration_s=duration, lockstep=lockstep,
-              foxglove_port=getattr(args, "foxglove", None))
+    rig = Rig(
+        args.scenario,
+        args.controller,
+        args.domain_id,
+        executor=args.executor,
+        rt_priority=0 if lockstep else args.rt_priority,
+        extra_commands=extra_commands,
+        log_dir=args.log_dir,
+        record_dir=record_dir,
+        duration_s=duration,
+        lockstep=lockstep,
+        foxglove_port=getattr(args, "foxglove", None),
+    )
     return rig, duration
 
 
-def _report_run(rig: Rig, args: argparse.Namespace, codes: dict[str, int | None], report,
-                health: dict[str, Any], problems: list[str],
-                plant_final: dict[str, Any]) -> int:
+def _report_run(
+    rig: Rig,
+    args: argparse.Namespace,
+    codes: dict[str, int | None],
+    report,
+    health: dict[str, Any],
+    problems: list[str],
+    plant_final: dict[str, Any],
+) -> int:
     """Print the stopped run's metrics, health, problems and bag (and write the metrics
     JSON); returns the exit code."""
     result = rig.recorder.result
     recording_ok = result is None or result.ok
     if result is not None and not result.ok:  # not recording_ok
-        print(f"run_rig.py: recording failed, bag {result.bag} incomplete or missing: "
-              f"{result.error}", file=sys.stderr)
+        print(
+            f"run_rig.py: recording failed, bag {result.bag} incomplete or missing: "
+            f"{result.error}",
+            file=sys.stderr,
+        )
     if report is None:
-        print("run_rig.py: no data in the bag: nothing to compute metrics from",
-              file=sys.stderr)
+        print("run_rig.py: no data in the bag: nothing to compute metrics from", file=sys.stderr)
         return EXIT_NODE_FAILED if recording_ok else EXIT_RECORDING_FAILED
     metrics = {**report.metrics, "health": health, "problems": problems}
     if not rig.keep_bag:
@@ -557,32 +659,45 @@ def _report_run(rig: Rig, args: argparse.Namespace, codes: dict[str, int | None]
     for line in problems:
         print(f"run_rig.py: untrustworthy run: {line}", file=sys.stderr)
     if rig.keep_bag:
-        complete = result is not None and result.ok and not any(
-            p.startswith("bag incomplete") for p in problems)
-        print(f"bag: {rig.record_dir} ({result.message_count if result else 0} messages"
-              f"{'' if complete else ', INCOMPLETE'})")
+        complete = (
+            result is not None
+            and result.ok
+            and not any(p.startswith("bag incomplete") for p in problems)
+        )
+        print(
+            f"bag: {rig.record_dir} ({result.message_count if result else 0} messages"
+            f"{'' if complete else ', INCOMPLETE'})"
+        )
     return exit_code(recording_ok=recording_ok, node_codes=codes, problems=problems)
 
 
-def _print_health(rig: Rig, health: dict[str, Any], codes: dict[str, int | None],
-                  plant_final: dict[str, Any]) -> None:
+def _print_health(
+    rig: Rig, health: dict[str, Any], codes: dict[str, int | None], plant_final: dict[str, Any]
+) -> None:
     """The run's health summary on stderr (and the lockstep speed)."""
-    print(f"plant ticks {health['ticks']}/{health['expected_ticks']}, late ticks "
-          f"{health['late_ticks']}, stale commands {health['stale_commands']}, controller "
-          f"missed samples {health['controller_missed_samples']}, fail-safe events "
-          f"{health['fail_safe_events']}, sim time behind "
-          f"{health['sim_time_behind_s'] * 1e3:.2f} ms; exit codes {codes}", file=sys.stderr)
+    print(
+        f"plant ticks {health['ticks']}/{health['expected_ticks']}, late ticks "
+        f"{health['late_ticks']}, stale commands {health['stale_commands']}, controller "
+        f"missed samples {health['controller_missed_samples']}, fail-safe events "
+        f"{health['fail_safe_events']}, sim time behind "
+        f"{health['sim_time_behind_s'] * 1e3:.2f} ms; exit codes {codes}",
+        file=sys.stderr,
+    )
     if rig.lockstep:
         wall = float(plant_final.get("run_wall_time_s", "nan"))
         sim = float(plant_final.get("sim_time_s", "nan"))
-        print(f"lockstep: {sim:g} s simulated in {wall:.2f} s wall time "
-              f"({sim / wall:.2f}x real time)", file=sys.stderr)
+        print(
+            f"lockstep: {sim:g} s simulated in {wall:.2f} s wall time "
+            f"({sim / wall:.2f}x real time)",
+            file=sys.stderr,
+        )
 
 
 def build_report_or_none(rig: Rig):
     """The run's `BagReport` (metrics and counts, not the samples), or None if the bag
     holds no aligned samples."""
     from rollservo_msgs_util.bag.errors import BagError
+
     try:
         return rig.report(keep_series=False)
     except BagError:

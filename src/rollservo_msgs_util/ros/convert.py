@@ -31,8 +31,9 @@ def _put_string(out: bytearray, text: str) -> None:
     out += _U32.pack(len(data)) + data
 
 
-def joint_state_cdr(stamp_ns: int, frame_id: str, names: Sequence[str],
-                    position: Sequence[float]) -> tuple[bytes, int]:
+def joint_state_cdr(
+    stamp_ns: int, frame_id: str, names: Sequence[str], position: Sequence[float]
+) -> tuple[bytes, int]:
     """A sensor_msgs/JointState (empty velocity and effort) serialised as Fast DDS does
     (XCDR1, little endian; byte-equal on every message of a rig bag), and the offset of
     ``position[0]`` in it."""
@@ -77,7 +78,7 @@ def joint_state_from_cdr(data: bytes) -> tuple[int, str, tuple[float, ...]]:
         n, at = count(12)
         if n < 1:
             raise ValueError("not a JointState: a string without its terminator")
-        frame_id = data[at:at + n - 1].decode()
+        frame_id = data[at : at + n - 1].decode()
         at += n
         names, at = count(at)
         for _ in range(names):

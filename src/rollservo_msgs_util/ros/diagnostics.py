@@ -26,8 +26,9 @@ class LoopStats:
     ``keep_all=True`` every period is also kept for a dump (benchmarks).
     """
 
-    def __init__(self, nominal_period_s: float, *, capacity: int = 8192,
-                 keep_all: bool = False) -> None:
+    def __init__(
+        self, nominal_period_s: float, *, capacity: int = 8192, keep_all: bool = False
+    ) -> None:
         self.nominal_ns = int(round(nominal_period_s * 1e9))
         self._buf = np.zeros(capacity, dtype=np.int64)
         self._n = 0
@@ -46,7 +47,7 @@ class LoopStats:
         self.total_ticks += 1
 
     def window(self, now_ns: int) -> dict[str, float]:
-        periods = self._buf[:self._n].copy()
+        periods = self._buf[: self._n].copy()
         span = (now_ns - self._window_start_ns) * 1e-9 if self._window_start_ns else 0.0
         self._n = 0
         self._window_start_ns = self._last_ns
@@ -62,15 +63,17 @@ class LoopStats:
         return {
             "rate_hz": len(periods) / span if span > 0 else 0.0,
             "ticks": int(len(periods)),
-            "period_p50_us": float(p50), "period_p99_us": float(p99),
+            "period_p50_us": float(p50),
+            "period_p99_us": float(p99),
             "period_max_us": float(us.max()),
-            "jitter_p50_us": float(j50), "jitter_p99_us": float(j99),
+            "jitter_p50_us": float(j50),
+            "jitter_p99_us": float(j99),
             "jitter_max_us": float(dev.max()),
         }
 
     def all_periods_ns(self) -> np.ndarray:
         """Every period seen so far (``keep_all=True`` only), ns."""
-        parts = list(self._all or []) + [self._buf[:self._n].copy()]
+        parts = list(self._all or []) + [self._buf[: self._n].copy()]
         return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
 
 
@@ -88,18 +91,21 @@ class Samples:
             self._n += 1
 
     def window(self, prefix: str, scale: float = 1.0) -> dict[str, float]:
-        values = self._buf[:self._n].copy()
+        values = self._buf[: self._n].copy()
         self._n = 0
         if self._all is not None and len(values):
             self._all.append(values)
         if not len(values):
             return {}
         p50, p99 = np.percentile(values, (50, 99)) * scale
-        return {f"{prefix}_p50": float(p50), f"{prefix}_p99": float(p99),
-                f"{prefix}_max": float(values.max() * scale)}
+        return {
+            f"{prefix}_p50": float(p50),
+            f"{prefix}_p99": float(p99),
+            f"{prefix}_max": float(values.max() * scale),
+        }
 
     def all_values(self) -> np.ndarray:
-        parts = list(self._all or []) + [self._buf[:self._n].copy()]
+        parts = list(self._all or []) + [self._buf[: self._n].copy()]
         return np.concatenate(parts) if parts else np.zeros(0)
 
 
@@ -111,8 +117,9 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
-def status(name: str, hardware_id: str, level: int, message: str,
-           values: Mapping[str, Any]) -> DiagnosticStatus:
+def status(
+    name: str, hardware_id: str, level: int, message: str, values: Mapping[str, Any]
+) -> DiagnosticStatus:
     """One DiagnosticStatus; `values` become KeyValue pairs (floats with 6 digits)."""
     st = DiagnosticStatus()
     st.level = level

@@ -75,8 +75,8 @@ def thread_stats() -> list[ThreadStat]:
                 text = f.read()
         except OSError:
             continue
-        name = text[text.index("(") + 1:text.rindex(")")]
-        fields = text[text.rindex(")") + 2:].split()
+        name = text[text.index("(") + 1 : text.rindex(")")]
+        fields = text[text.rindex(")") + 2 :].split()
         # fields[0] is field 3 (state): utime = 14, stime = 15, policy = 41
         cpu = (int(fields[11]) + int(fields[12])) / _CLOCK_TICKS
         stats.append(ThreadStat(tid, name, cpu, int(fields[38])))
@@ -96,8 +96,12 @@ def lock_memory(prog: str) -> bool:
     libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
     if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
         err = ctypes.get_errno()
-        print(f"{prog}: warning: mlockall failed ({os.strerror(err)}); pages may be paged "
-              "out under memory pressure", file=sys.stderr, flush=True)
+        print(
+            f"{prog}: warning: mlockall failed ({os.strerror(err)}); pages may be paged "
+            "out under memory pressure",
+            file=sys.stderr,
+            flush=True,
+        )
         return False
     return True
 
@@ -122,10 +126,12 @@ def fifo_refusal(priority: int) -> str | None:
     return result[0]
 
 
-REALTIME_HELP = ("grant it with an rtprio limit (/etc/security/limits.d: '@realtime - rtprio "
-                 "98', then join the group and log in again; check 'ulimit -r'), "
-                 "CAP_SYS_NICE (setcap, or a container's --cap-add=SYS_NICE and --ulimit "
-                 "rtprio=98), or run as root; see docs/realtime.md")
+REALTIME_HELP = (
+    "grant it with an rtprio limit (/etc/security/limits.d: '@realtime - rtprio "
+    "98', then join the group and log in again; check 'ulimit -r'), "
+    "CAP_SYS_NICE (setcap, or a container's --cap-add=SYS_NICE and --ulimit "
+    "rtprio=98), or run as root; see docs/realtime.md"
+)
 """What a user without real-time rights can do (printed by the launcher)."""
 
 
@@ -161,8 +167,9 @@ class LoopRealtime:
         watchdog. Returns False (and prints why) if SCHED_FIFO is not permitted here."""
         if self.priority <= 0:
             return False
-        wanted = set(threads) | {s.tid for s in thread_stats()
-                                 if LOOP_DDS_THREAD.fullmatch(s.name)}
+        wanted = set(threads) | {
+            s.tid for s in thread_stats() if LOOP_DDS_THREAD.fullmatch(s.name)
+        }
         try:
             for tid in sorted(wanted):
                 _set_fifo(tid, self.priority)
@@ -172,8 +179,12 @@ class LoopRealtime:
                     _set_normal(tid)
                 except OSError:
                     pass
-            print(f"{self.prog}: real-time priority {self.priority} not available ({exc}); "
-                  "running with the normal scheduler", file=sys.stderr, flush=True)
+            print(
+                f"{self.prog}: real-time priority {self.priority} not available ({exc}); "
+                "running with the normal scheduler",
+                file=sys.stderr,
+                flush=True,
+            )
             return False
         self.promoted = wanted
         self._thread = threading.Thread(target=self._watch, name="rt-watchdog", daemon=True)
@@ -185,8 +196,11 @@ class LoopRealtime:
         since `threads_before_executor` (`thread_ids()` taken before the executor was
         made) that are not Fast DDS's."""
         loop = threading.get_native_id()
-        started = {s.tid for s in thread_stats()
-                   if s.tid not in threads_before_executor and not s.name.startswith("dds.")}
+        started = {
+            s.tid
+            for s in thread_stats()
+            if s.tid not in threads_before_executor and not s.name.startswith("dds.")
+        }
         return self.promote({loop} | started)
 
     def stop(self) -> None:
@@ -219,8 +233,9 @@ class LoopRealtime:
                     share = (st.cpu_s - h[0][1]) / span
                     if share > SPIN_LIMIT:
                         self.demotions += 1
-                        self._demote(st, f"used {share:.0%} of a core for {span:.1f} s",
-                                     error=True)
+                        self._demote(
+                            st, f"used {share:.0%} of a core for {span:.1f} s", error=True
+                        )
                         history.pop(st.tid, None)
 
     def _demote(self, st: ThreadStat, why: str, *, error: bool = False) -> None:
@@ -230,6 +245,9 @@ class LoopRealtime:
             return  # exited meanwhile
         self.promoted.discard(st.tid)
         kind = "error" if error else "warning"
-        print(f"{self.prog}: {kind}: real-time watchdog: thread {st.name!r} (tid {st.tid}) "
-              f"{why} at SCHED_FIFO {self.priority}: moved to the normal scheduler",
-              file=sys.stderr, flush=True)
+        print(
+            f"{self.prog}: {kind}: real-time watchdog: thread {st.name!r} (tid {st.tid}) "
+            f"{why} at SCHED_FIFO {self.priority}: moved to the normal scheduler",
+            file=sys.stderr,
+            flush=True,
+        )

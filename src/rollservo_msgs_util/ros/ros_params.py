@@ -40,15 +40,20 @@ SCENARIO_SECTIONS: dict[str, type] = {
 }
 PLANT_SECTIONS: dict[str, type] = {"plant.": PlantParams}
 CONTROLLER_SECTIONS: dict[str, type] = {
-    f"controllers.{name}.": kind for name, kind in ControllerConfig.SECTIONS.items()}
+    f"controllers.{name}.": kind for name, kind in ControllerConfig.SECTIONS.items()
+}
 
 
 def params_files(scenario: str | Path) -> list[Path]:
     """The params files a node needs for `scenario`, in override order."""
     from rollservo_core.config import CONFIG_DIR
     from rollservo_sim.scenario import resolve_scenario_path
-    return [CONFIG_DIR / "plant.yaml", CONFIG_DIR / "controllers.yaml",
-            resolve_scenario_path(scenario)]
+
+    return [
+        CONFIG_DIR / "plant.yaml",
+        CONFIG_DIR / "controllers.yaml",
+        resolve_scenario_path(scenario),
+    ]
 
 
 class SectionParameters:
@@ -65,8 +70,13 @@ class SectionParameters:
         only the parameters of these (full) names.
     """
 
-    def __init__(self, node: Node, sections: Mapping[str, type], *,
-                 read_only: bool | Collection[str] = False) -> None:
+    def __init__(
+        self,
+        node: Node,
+        sections: Mapping[str, type],
+        *,
+        read_only: bool | Collection[str] = False,
+    ) -> None:
         self.node = node
         self.sections = dict(sections)
         self._fields: dict[str, tuple[str, str]] = {}
@@ -76,15 +86,21 @@ class SectionParameters:
                 self._fields[full] = (prefix, name)
                 text = f"{doc} [{unit}]" if unit else doc
                 fixed = read_only if isinstance(read_only, bool) else full in read_only
-                node.declare_parameter(full, default, ParameterDescriptor(
-                    name=full, description=text.strip(), dynamic_typing=True,
-                    read_only=fixed))
+                node.declare_parameter(
+                    full,
+                    default,
+                    ParameterDescriptor(
+                        name=full, description=text.strip(), dynamic_typing=True, read_only=fixed
+                    ),
+                )
         self.values: dict[str, Any] = {}
         for prefix, cls in self.sections.items():
-            raw = {name: node.get_parameter(prefix + name).value
-                   for name, _, _, _ in describe(cls)}
-            self.values[prefix] = build(cls, _explicit(cls, raw),
-                                        source=f"node {node.get_name()}", prefix=prefix)
+            raw = {
+                name: node.get_parameter(prefix + name).value for name, _, _, _ in describe(cls)
+            }
+            self.values[prefix] = build(
+                cls, _explicit(cls, raw), source=f"node {node.get_name()}", prefix=prefix
+            )
 
     def owns(self, name: str) -> bool:
         return name in self._fields
@@ -132,11 +148,19 @@ def rejection(exc: Exception) -> SetParametersResult:
 
 def scenario_from(values: Mapping[str, Any], source: str) -> Scenario:
     """A core `Scenario` from validated section objects (missing parts take defaults)."""
-    controllers = ControllerConfig(**{
-        name: values.get(f"controllers.{name}.", getattr(ControllerConfig(), name))
-        for name in ControllerConfig.SECTIONS})
-    return Scenario(values["scenario."], values["scenario.reference."],
-                    values.get("scenario.load.", LoadParams()),
-                    values.get("scenario.sensor.", SensorParams()),
-                    values.get("plant.", PlantParams()), controllers, source,
-                    values.get("scenario.timing.", TimingFaultParams()))
+    controllers = ControllerConfig(
+        **{
+            name: values.get(f"controllers.{name}.", getattr(ControllerConfig(), name))
+            for name in ControllerConfig.SECTIONS
+        }
+    )
+    return Scenario(
+        values["scenario."],
+        values["scenario.reference."],
+        values.get("scenario.load.", LoadParams()),
+        values.get("scenario.sensor.", SensorParams()),
+        values.get("plant.", PlantParams()),
+        controllers,
+        source,
+        values.get("scenario.timing.", TimingFaultParams()),
+    )

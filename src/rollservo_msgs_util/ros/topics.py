@@ -88,56 +88,96 @@ def command_names(horizon: int) -> tuple[str, ...]:
     """The names of a valve command with a packet of `horizon` predicted commands."""
     return (VALVE_JOINT, *(PACKET_JOINT.format(m) for m in range(1, horizon + 1)))
 
+
 # "Named values" messages: JointState.name lists the quantities (unit in the name) and
 # JointState.position holds their values in the same order.
-TRUTH_FIELDS = ("true_position_m", "velocity_m_s", "acceleration_m_s2", "jerk_m_s3",
-                "load_pressure_pa", "disturbance_m_s3", "applied_command",
-                "command_age_periods")
+TRUTH_FIELDS = (
+    "true_position_m",
+    "velocity_m_s",
+    "acceleration_m_s2",
+    "jerk_m_s3",
+    "load_pressure_pa",
+    "disturbance_m_s3",
+    "applied_command",
+    "command_age_periods",
+)
 REFERENCE_FIELDS = ("x_d_m", "r1_m", "r2_m_s", "r3_m_s2", "r4_m_s3")
 ESTIMATE_FIELDS = ("z1_m", "z2_m_s", "z3_m_s2", "z4_m_s3")
 
-TYPES = {POSITION: JointState, COMMAND: JointState, TRUTH: JointState,
-         REFERENCE: JointState, ESTIMATE: JointState, SETPOINT: Float64,
-         RUN_INFO: String, PLANT_INFO: String, DIAGNOSTICS: DiagnosticArray, CLOCK: ClockMessage}
+TYPES = {
+    POSITION: JointState,
+    COMMAND: JointState,
+    TRUTH: JointState,
+    REFERENCE: JointState,
+    ESTIMATE: JointState,
+    SETPOINT: Float64,
+    RUN_INFO: String,
+    PLANT_INFO: String,
+    DIAGNOSTICS: DiagnosticArray,
+    CLOCK: ClockMessage,
+}
 
-DATA_PUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
-                          reliability=ReliabilityPolicy.RELIABLE,
-                          durability=DurabilityPolicy.VOLATILE)
+DATA_PUB_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1000,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
 """Writers of the 1 kHz topics."""
-CONTROL_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=20,
-                             reliability=ReliabilityPolicy.BEST_EFFORT,
-                             durability=DurabilityPolicy.VOLATILE)
+CONTROL_SUB_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=20,
+    reliability=ReliabilityPolicy.BEST_EFFORT,
+    durability=DurabilityPolicy.VOLATILE,
+)
 """Control-loop readers (controller on position, plant on command)."""
-SAMPLE_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
-                            reliability=ReliabilityPolicy.BEST_EFFORT,
-                            durability=DurabilityPolicy.VOLATILE)
+SAMPLE_SUB_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1000,
+    reliability=ReliabilityPolicy.BEST_EFFORT,
+    durability=DurabilityPolicy.VOLATILE,
+)
 """The real-time controller on position: best effort as `CONTROL_SUB_QOS`, but a second of
 samples kept, so a controller that was stalled finds its whole backlog and catches up
 through it (`rollservo_sim.loop.ControllerLoop.catch_up`) instead of resetting."""
-LOCKSTEP_CONTROL_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                                      reliability=ReliabilityPolicy.RELIABLE,
-                                      durability=DurabilityPolicy.VOLATILE)
+LOCKSTEP_CONTROL_SUB_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
 """Control-loop readers in lockstep: reliable, because each sample and each answer is
 waited for (a best-effort sample dropped on a busy host, e.g. under a setpoint flood,
 would stop the loop; reliable repairs it within a heartbeat)."""
-LOCKSTEP_SAMPLE_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_ALL,
-                                     reliability=ReliabilityPolicy.RELIABLE,
-                                     durability=DurabilityPolicy.VOLATILE)
+LOCKSTEP_SAMPLE_SUB_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_ALL,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
 """The lockstep controller on position: as `LOCKSTEP_CONTROL_SUB_QOS`, but every sample
 kept: through a freeze fault the plant does not wait for answers and runs ahead, and a
 depth of 10 lost 16 of a 100 ms freeze's samples before the catch-up (the plant's
 acknowledgement pacing bounds how far ahead it gets)."""
-RECORD_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10000,
-                            reliability=ReliabilityPolicy.RELIABLE,
-                            durability=DurabilityPolicy.VOLATILE)
+RECORD_SUB_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10000,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
 """Analysis readers (tests' outside clients): reliable, 10 s deep, so a reader starved for
 a while on a busy host still gets every sample."""
-SETPOINT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                          reliability=ReliabilityPolicy.RELIABLE,
-                          durability=DurabilityPolicy.VOLATILE)
-LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                          reliability=ReliabilityPolicy.RELIABLE,
-                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+SETPOINT_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+LATCHED_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
 LOCKSTEP_ACK_INTERVAL = 500
 """Lockstep: every this many samples a node waits until the reliable readers of its 1 kHz
 topics (the recorder, a ``ros2 topic echo``) have acknowledged what it published, so no
@@ -150,12 +190,18 @@ process in lockstep and on two hosts): socket buffers of 4 MiB (this host's ``rm
 instead of the kernel's 208 KiB, which hold ~160 datagrams, 0.03 s of the rig. Measured:
 a recorder stopped for 0.3 s dropped 1337 datagrams, for 1 s ~4840 and its bag lost up to
 179 messages (3 of 4 trials); with 4 MiB none was dropped or lost (4 trials)."""
-CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
-                       reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.VOLATILE)
-DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                             reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.VOLATILE)
+CLOCK_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1000,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+DIAGNOSTICS_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
 
 PLANT_NODE = "rollservo_plant"
 CONTROLLER_NODE = "rollservo_controller"
@@ -184,5 +230,6 @@ def reaches_node(node, publisher, topic: str, node_name: str) -> bool:
     one it is meant for: the rig's recorder reads every topic too (``ros2 topic pub
     --once`` waits for one match)."""
     readers = node.get_subscriptions_info_by_topic(topic)
-    return any(r.node_name == node_name for r in readers) and \
-        publisher.get_subscription_count() >= len(readers)
+    return any(
+        r.node_name == node_name for r in readers
+    ) and publisher.get_subscription_count() >= len(readers)
