@@ -19,16 +19,20 @@ import numpy as np
 
 from rollservo_core.batch import as_batch
 
+from rollservo_controller import plugins
 from rollservo_controller.errors import ControllerError
 from rollservo_controller.eso import EsoKernel, EsoParams, ExtendedStateObserver, eso_row
 from rollservo_controller.kernels import (
     KernelController,
     accept_measurement,
     coast_batch,
+    engage_batch,
+    observe_batch,
     register_row,
     saturate,
 )
 from rollservo_controller.ladrc import LadrcParams, LinearAdrc
+from rollservo_controller.plugins import PluginController
 from rollservo_controller.discrete_ntsmc import DiscreteNtsmcParams
 from rollservo_controller.ntsmc_adrc import ModelAssistedNtsmcAdrc, ModelNtsmcAdrcConfig
 from rollservo_controller.model_eso import ModelEsoParams
@@ -82,6 +86,9 @@ class ControllerConfig:
     pid_ff: PidFfParams = field(default_factory=PidFfParams)
     ladrc: LadrcParams = field(default_factory=LadrcParams)
     setpoint: SetpointParams = field(default_factory=SetpointParams)
+    plugins: tuple[tuple[str, Any], ...] = ()
+    """Sections of installed controller plugins given in the config, (name, params) in
+    name order (`rollservo_controller.plugins`); a plugin not listed takes its defaults."""
 
     SECTIONS = {
         "td": TdParams,
@@ -96,29 +103,56 @@ class ControllerConfig:
     }
 
     @classmethod
+    def sections(cls) -> dict[str, type]:
+        """Every section: the built-in ones, then one per installed plugin (its name)."""
+        found = plugins.working(CONTROLLERS)
+        return {**cls.SECTIONS, **{name: p.params for name, p in found.items()}}
+
+    def section(self, name: str) -> Any:
+        """The parameters of section `name` (a plugin's: as given, or its defaults)."""
+        if name in self.SECTIONS:
+            return getattr(self, name)
+        given = dict(self.plugins)
+        if name in given:
+            return given[name]
+        kind = self.sections().get(name)
+        if kind is None:
+            raise ControllerError(f"no controller section {name!r}")
+        return kind()
+
+    def replace_sections(self, changes: Mapping[str, Any]) -> ControllerConfig:
+        """A copy with the sections in `changes` (name -> parameters) replaced."""
+        builtin = {k: v for k, v in changes.items() if k in self.SECTIONS}
+        given = {**dict(self.plugins), **{k: v for k, v in changes.items() if k not in builtin}}
+        return dataclasses.replace(self, **builtin, plugins=tuple(sorted(given.items())))
+
+    @classmethod
     def from_mapping(
         cls, values: Mapping[str, Any], *, source: str | None = None, prefix: str = ""
     ) -> ControllerConfig:
         """Validated config from a nested mapping; errors name ``prefix`` + key and `source`."""
         from rollservo_core.errors import ParameterError
 
-        unknown = set(values) - set(cls.SECTIONS)
+        sections = cls.sections()
+        unknown = set(values) - set(sections)
         if unknown:
             key = sorted(unknown)[0]
             raise ParameterError(
-                prefix + key, "unknown key; known keys: " + ", ".join(cls.SECTIONS), source
+                prefix + key, "unknown key; known keys: " + ", ".join(sections), source
             )
         defaults = cls()
         parts: dict[str, Any] = {}
-        for name, kind in cls.SECTIONS.items():
-            base = getattr(defaults, name).__dict__
+        for name, kind in sections.items():
+            if name not in cls.SECTIONS and name not in values:
+                continue  # a plugin's section not given: its defaults
+            base = defaults.section(name).__dict__
             parts[name] = build(
                 kind,
                 {**base, **dict(values.get(name, {}) or {})},
                 source=source,
                 prefix=f"{prefix}{name}.",
             )
-        return cls(**parts)
+        return cls().replace_sections(parts)
 
 
 class Controller(Protocol):
@@ -138,7 +172,7 @@ class Controller(Protocol):
     reference_lead_s: float
 
     @property
-    def kernel(self) -> tuple: ...
+    def kernel(self) -> tuple | None: ...
 
     def reset(self, position_m: float | np.ndarray = 0.0) -> None: ...
 
@@ -158,9 +192,31 @@ class Controller(Protocol):
 
 def coast(ctrl: Controller, x_d: np.ndarray | float) -> None:
     """Advance `ctrl` over a sample that never arrived: the plant held the last command
-    (`rollservo_controller.kernels.coast_row`). The next real sample then finds the
-    observer where the plant is, not one period behind."""
-    coast_batch(ctrl.kernel, as_batch(x_d, ctrl.u.shape[0]))
+    (`rollservo_controller.kernels.coast_row`; a plugin: its laws' ``coast``). The next
+    real sample then finds the observer where the plant is, not one period behind."""
+    if isinstance(ctrl, PluginController):
+        ctrl.coast(x_d)
+    else:
+        coast_batch(ctrl.kernel, as_batch(x_d, ctrl.u.shape[0]))
+
+
+def observe(
+    ctrl: Controller, y: np.ndarray, x_d: np.ndarray, applied: np.ndarray, next_input: np.ndarray
+) -> None:
+    """Step `ctrl` through a sample of a backlog it will not answer, with the command the
+    plant applied; it then holds `next_input` (`rollservo_controller.kernels.observe_row`)."""
+    if isinstance(ctrl, PluginController):
+        ctrl.observe(y, x_d, applied, next_input)
+    else:
+        observe_batch(ctrl.kernel, y, x_d, applied, next_input)
+
+
+def engage(ctrl: Controller, y: np.ndarray) -> None:
+    """Bumpless re-engagement after a stall (`rollservo_controller.kernels.engage_row`)."""
+    if isinstance(ctrl, PluginController):
+        ctrl.engage(y)
+    else:
+        engage_batch(ctrl.kernel, y)
 
 
 class PaperNtsmcAdrcKernel(NamedTuple):
@@ -362,8 +418,14 @@ class PidFeedForward(_TdController):
 
 
 CONTROLLERS = ("ntsmc_adrc", "ntsmc_adrc_paper", "ntsmc", "pid_ff", "ladrc")
+"""The built-in controllers."""
 DEFAULT_CONTROLLER = "ntsmc_adrc"
 """What a rig runs unless told otherwise (`--controller`, the node's ``controller``)."""
+
+
+def available_controllers() -> tuple[str, ...]:
+    """The built-in controllers, then the installed plugins that can be used (by name)."""
+    return CONTROLLERS + tuple(plugins.working(CONTROLLERS))
 
 
 def make_controller(
@@ -398,32 +460,29 @@ def make_controller(
                 config.model_eso, sensor_delay_samples=int(loop_delay_samples)
             ),
         )
-    if name == "ntsmc_adrc":
-        model = ModelNtsmcAdrcConfig(td=config.td, eso=config.model_eso, law=config.discrete_ntsmc)
-        return ModelAssistedNtsmcAdrc(
-            model,
+    if name in ("ntsmc_adrc", "ntsmc"):  # one observer and law; ntsmc with its own gains
+        law = config.discrete_ntsmc if name == "ntsmc_adrc" else config.ntsmc
+        ctrl = ModelAssistedNtsmcAdrc(
+            ModelNtsmcAdrcConfig(td=config.td, eso=config.model_eso, law=law),
             plant or PlantParams(),
             period_s,
             batch,
             command_delay_periods=command_delay_periods,
             sensor_error_std_m=sensor_error_std_m,
         )
+        ctrl.name = name
+        return ctrl
     if name == "ntsmc_adrc_paper":
         return NtsmcAdrc(config, period_s, batch)
-    if name == "ntsmc":
-        model = ModelNtsmcAdrcConfig(td=config.td, eso=config.model_eso, law=config.ntsmc)
-        ctrl = ModelAssistedNtsmcAdrc(
-            model,
-            plant or PlantParams(),
-            period_s,
-            batch,
-            command_delay_periods=command_delay_periods,
-            sensor_error_std_m=sensor_error_std_m,
-        )
-        ctrl.name = "ntsmc"
-        return ctrl
     if name == "pid_ff":
         return PidFeedForward(config, period_s, batch)
     if name == "ladrc":
         return LinearAdrc(config.ladrc, config.td, plant or PlantParams(), period_s, batch)
-    raise ControllerError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
+    plugin = plugins.find(name, CONTROLLERS)
+    if plugin is not None:
+        return PluginController(
+            plugin, config.section(name), period_s, batch, plant or PlantParams()
+        )
+    raise ControllerError(
+        f"unknown controller {name!r}; choose one of {', '.join(available_controllers())}"
+    )

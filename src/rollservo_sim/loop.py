@@ -46,8 +46,8 @@ import numba
 import numpy as np
 from numba.core.dispatcher import Dispatcher
 
-from rollservo_controller.controllers import Controller, coast, make_controller
-from rollservo_controller.kernels import engage_batch, observe_batch, predict_batch
+from rollservo_controller.controllers import Controller, coast, engage, make_controller, observe
+from rollservo_controller.kernels import predict_batch
 from rollservo_controller.reference import ReferenceParams, reference_position
 from rollservo_core.batch import as_batch
 from rollservo_sim.faults import TimingFaults
@@ -363,7 +363,7 @@ class ControllerLoop:
     scenario : Scenario
         Reference, timing, faults, gains and the nominal plant model.
     controller : str
-        One of `rollservo_controller.controllers.CONTROLLERS`.
+        One of `rollservo_controller.controllers.available_controllers` (a plugin too).
     batch : int
         Rigs controlled at once (one controller state each).
     """
@@ -504,8 +504,8 @@ class ControllerLoop:
             else:
                 nxt = backlog[min(idx + 1 + self.delay, n - 1)][2]
                 batch = self.ctrl.u.shape[0]
-                observe_batch(
-                    self.ctrl.kernel,
+                observe(
+                    self.ctrl,
                     as_batch(y, batch),
                     as_batch(aim, batch),
                     as_batch(applied, batch),
@@ -515,7 +515,7 @@ class ControllerLoop:
                 observed(j, aim)
         j, y, applied, aim = backlog[-1]
         if reengages(n - 1, self.horizon):
-            engage_batch(self.ctrl.kernel, as_batch(y, self.ctrl.u.shape[0]))
+            engage(self.ctrl, as_batch(y, self.ctrl.u.shape[0]))
         return self._sent_answer(j, self.ctrl.step(y, aim, applied), applied)
 
     def packet(self, k: int, aim: float | None = None) -> np.ndarray | None:

@@ -423,6 +423,8 @@ def simulate(
     plant = PlantLoop(scenario, plants)
     loop = ControllerLoop(scenario, controller, plant.batch)
     ctrl = loop.ctrl
+    if ctrl.kernel is None:  # a plugin: no compiled kernel, the halves in Python
+        return _run_halves(plant, loop, n)
     log = _run_log(plant.batch, n, plant.horizon, ctrl.estimate is not None)
     x_d = np.empty(n)
     rigs = _rig_state(plant, ctrl.predicts)
@@ -430,7 +432,66 @@ def simulate(
     _aims(T, reference_data(scenario.reference), aim_offset, log.aim)
     _run_blocks(scenario, plant, ctrl.kernel, rigs, log, x_d, threads)
     meta = {**run_metadata(scenario, controller, duration_s=n * T), "source": "offline"}
-    return _series(log, x_d, ctrl, rigs, T, meta)
+    counters = {
+        "stale_commands": rigs.stale_commands,
+        "refused_old_commands": rigs.refused_commands,
+        "timed_out_periods": rigs.timed_out_periods,
+        "packet_commands": rigs.packet_commands,
+        "rejected_commands": rigs.rejected_commands,
+    }
+    return _series(log, x_d, ctrl, counters, T, meta)
+
+
+def simulate_halves(
+    scenario: Scenario,
+    controller: str,
+    *,
+    duration_s: float | None = None,
+    plants: Sequence[PlantParams] | None = None,
+) -> list[TimeSeries]:
+    """`simulate` with the two halves of the loop connected in Python, sample by sample,
+    as the lockstep nodes run them (for any controller; what `simulate` runs for a
+    controller plugin, which has no compiled kernel). Slower than the compiled loop and
+    equal to it to the bit (`tests/test_plugins.py`)."""
+    run = scenario.run
+    n = int(
+        round((duration_s if duration_s is not None else run.duration_s) / run.control_period_s)
+    )
+    plant = PlantLoop(scenario, plants)
+    return _run_halves(plant, ControllerLoop(scenario, controller, plant.batch), n)
+
+
+def _run_halves(plant: PlantLoop, loop: ControllerLoop, n: int) -> list[TimeSeries]:
+    """n samples of `PlantLoop` and `ControllerLoop` connected directly (module docstring,
+    steps 1-3); `simulate`'s columns and counters."""
+    ctrl, batch, T = loop.ctrl, plant.batch, plant.period_s
+    log = _run_log(batch, n, plant.horizon, ctrl.estimate is not None)
+    x_d = np.array([loop.reference(k) for k in range(n)])
+
+    def observed(j: int, aim: float) -> None:  # a caught-up sample's controller state
+        log.reference[:, :, j] = ctrl.reference
+        if ctrl.estimate is not None:
+            log.estimate[:, :, j] = ctrl.estimate[:, :4]
+
+    for k in range(n):
+        truth, y = plant.measure()
+        log.truth[:, :, k] = truth.T
+        u = loop.answer(k, y, truth[COMMAND_ROW], observed=observed)
+        if u is not None:
+            plant.deliver(k, u, loop.packet(k))
+        log.u[:, k] = ctrl.u if u is None else u  # the answer, or the command held
+        log.y[:, k] = y
+        observed(k, 0.0)
+        plant.advance()
+    counters = {
+        "stale_commands": np.full(batch, plant.stale_commands),
+        "refused_old_commands": np.full(batch, plant.refused_old_commands),
+        "timed_out_periods": np.full(batch, plant.timed_out_periods),
+        "packet_commands": np.full(batch, plant.packet_commands),
+        "rejected_commands": plant.model.rejected_commands,
+    }
+    meta = {**run_metadata(plant.scenario, loop.name, duration_s=n * T), "source": "offline"}
+    return _series(log, x_d, ctrl, counters, T, meta)
 
 
 def _run_log(batch: int, n: int, horizon: int, has_eso: bool) -> RunLog:
@@ -529,7 +590,12 @@ def _block_inputs(
 
 
 def _series(
-    log: RunLog, x_d: np.ndarray, ctrl, rigs: RigState, period_s: float, meta: dict
+    log: RunLog,
+    x_d: np.ndarray,
+    ctrl,
+    counters: dict[str, np.ndarray],
+    period_s: float,
+    meta: dict,
 ) -> list[TimeSeries]:
     """One `TimeSeries` per rig from the logs (`simulate`'s columns) and its counters."""
     rows = {name: log.truth[:, j] for j, name in enumerate(ServoCylinder.TRUTH_ROWS)}
@@ -552,15 +618,7 @@ def _series(
         TimeSeries(
             t_k,
             {"x_d": x_d, **{k: v[i] for k, v in out.items()}},
-            {
-                **meta,
-                "rig": i,
-                "stale_commands": int(rigs.stale_commands[i]),
-                "refused_old_commands": int(rigs.refused_commands[i]),
-                "timed_out_periods": int(rigs.timed_out_periods[i]),
-                "packet_commands": int(rigs.packet_commands[i]),
-                "rejected_commands": int(rigs.rejected_commands[i]),
-            },
+            {**meta, "rig": i, **{name: int(c[i]) for name, c in counters.items()}},
         )
-        for i in range(len(rigs.stale_commands))
+        for i in range(len(log.y))
     ]

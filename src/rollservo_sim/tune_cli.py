@@ -25,14 +25,14 @@ import tempfile
 import time
 from pathlib import Path
 
-from rollservo_controller.controllers import CONTROLLERS
+from rollservo_controller.controllers import available_controllers
 from rollservo_core.config import CONFIG_DIR
 from rollservo_core.errors import ConfigError, ParameterError
 from rollservo_sim.metrics import compute_metrics, error_scale_m, write_metrics_json
 from rollservo_sim.scenario import load_scenario
 from rollservo_sim.simulator import simulate
 from rollservo_sim.tuning import (
-    TUNABLE,
+    tunable_parameters,
     TUNING_SCENARIOS,
     Evaluation,
     Objective,
@@ -78,7 +78,9 @@ def _parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument(
-        "--controller", default="all", help=f"one of {', '.join(CONTROLLERS)}, or all (default)"
+        "--controller",
+        default="all",
+        help="a controller (built-in or an installed plugin), or all (default)",
     )
     parser.add_argument(
         "--config",
@@ -117,18 +119,19 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _controllers(choice: str) -> list[str] | None:
-    """The controllers `--controller` names; None (said why on stderr) if one of them has
-    no tuning parameters."""
-    names = list(CONTROLLERS) if choice == "all" else [choice]
-    for name in names:
-        if name not in TUNABLE:
-            print(
-                f"error: no tuning parameters for controller {name!r}; choose one of "
-                f"{', '.join(TUNABLE)}",
-                file=sys.stderr,
-            )
-            return None
-    return names
+    """The controllers `--controller` names (``all``: every available one that names
+    tuning parameters); None (said why on stderr) if the one named has none."""
+    if choice == "all":
+        return [name for name in available_controllers() if tunable_parameters(name)]
+    if not tunable_parameters(choice):
+        known = [name for name in available_controllers() if tunable_parameters(name)]
+        print(
+            f"error: no tuning parameters for controller {choice!r}; choose one of "
+            f"{', '.join(known)}",
+            file=sys.stderr,
+        )
+        return None
+    return [choice]
 
 
 def _show(i: int, ev: Evaluation) -> None:
@@ -162,7 +165,8 @@ def _tune_one(
     print(
         f"\n== {name}: "
         + ", ".join(
-            f"{p.name} in [{format_value(p.low)}, {format_value(p.high)}]" for p in TUNABLE[name]
+            f"{p.name} in [{format_value(p.low)}, {format_value(p.high)}]"
+            for p in tunable_parameters(name)
         )
         + f"  (tuning scenarios {', '.join(TUNING_SCENARIOS)}, "
         f"5 rigs each, seed {args.seed})",

@@ -118,6 +118,23 @@ TUNABLE: dict[str, tuple[TunableParameter, ...]] = {
     ),
 }
 
+
+def tunable_parameters(controller: str) -> tuple[TunableParameter, ...]:
+    """What ``rollservo-tune`` searches for `controller`: `TUNABLE`, or an installed
+    plugin's ``tunable`` (in its own section); empty if it names none."""
+    if controller in TUNABLE:
+        return TUNABLE[controller]
+    from rollservo_controller.controllers import CONTROLLERS
+    from rollservo_controller.plugins import find
+
+    plugin = find(controller, CONTROLLERS)
+    if plugin is None:
+        return ()
+    return tuple(
+        TunableParameter(controller, key, low, high) for key, (low, high) in plugin.tunable.items()
+    )
+
+
 TUNING_SCENARIOS = ("tuning_no_load", "tuning_load", "tuning_mill")
 """Tuning scenarios in ``config/scenarios/`` (never used for the evaluation tables)."""
 
@@ -347,8 +364,8 @@ def with_values(config: Any, values: Mapping[str, float]) -> Any:
             continue
         section, key = name.split(".", 1)
         sections.setdefault(section, {})[key] = value
-    changes = {s: replace_params(getattr(config, s), **kv) for s, kv in sections.items()}
-    return dataclasses.replace(config, **changes)
+    changes = {s: replace_params(config.section(s), **kv) for s, kv in sections.items()}
+    return config.replace_sections(changes)
 
 
 @dataclass
@@ -474,7 +491,7 @@ def tune(
     the search and its result are the same."""
     from rollservo_sim.cluster import task_runner
 
-    params = tuple(parameters if parameters is not None else TUNABLE[controller])
+    params = tuple(parameters if parameters is not None else tunable_parameters(controller))
     base = scenarios[0].controllers
     current = {p.name: float(getattr(getattr(base, p.section), p.key)) for p in params}
     start = np.array([p.unit(current[p.name]) for p in params])

@@ -33,7 +33,7 @@ Every gain and scenario value is a ROS parameter (same dotted names as ``config/
 ``ros2 param set`` is validated by the core and, when accepted, rebuilds the controller
 bumplessly: the new one starts from the last measured position with u = 0 and its TD
 re-converges to the reference, so the position never jumps. ``controller`` switches to any
-of `rollservo_controller.controllers.CONTROLLERS` the same way.
+of `rollservo_controller.controllers.available_controllers` the same way (plugins too).
 """
 
 from __future__ import annotations
@@ -46,7 +46,12 @@ import numpy as np
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 
-from rollservo_controller.controllers import CONTROLLERS, DEFAULT_CONTROLLER
+from rollservo_controller.controllers import (
+    CONTROLLERS,
+    DEFAULT_CONTROLLER,
+    available_controllers,
+)
+from rollservo_controller.plugins import PluginController, PluginError
 from rollservo_controller.setpoint import SetpointEnvelope
 from rollservo_sim.loop import ControllerLoop, run_metadata, sample_time
 from rollservo_core.errors import ParameterError
@@ -63,10 +68,10 @@ from rollservo_msgs_util.nodes.node_main import wait_acknowledged
 from rollservo_msgs_util.nodes.first_calls import FirstCallReport
 from rollservo_msgs_util.bag.series import parse_plant_info, run_info
 from rollservo_msgs_util.ros.ros_params import (
-    CONTROLLER_SECTIONS,
     PLANT_SECTIONS,
     SCENARIO_SECTIONS,
     SectionParameters,
+    controller_sections,
     rejection,
     scenario_from,
 )
@@ -77,6 +82,9 @@ LOCKSTEP_ACK_TIMEOUT_S = 5.0
 plant fails the run if its own readers stall)."""
 PEER_SILENCE_S = 1.0
 """No position sample for this long after the first: /diagnostics ERROR (plant gone)."""
+SLOW_PLUGIN_STEPS = 50
+"""Steps in a row longer than the control period after which a plugin fails a real-time
+run (50 ms of a 1 ms loop: not a scheduling hiccup)."""
 
 
 class ControllerNode(Node):
@@ -104,13 +112,14 @@ class ControllerNode(Node):
         parameters; invalid values raise `ParameterError` naming the parameter."""
         # plant.*: the nominal model of the model-assisted controllers (the scenario's plant)
         # scenario.*: timing, reference, the sensor's delay and the faults (as the plant's)
-        sections = {**SCENARIO_SECTIONS, **PLANT_SECTIONS, **CONTROLLER_SECTIONS}
+        sections = {**SCENARIO_SECTIONS, **PLANT_SECTIONS, **controller_sections()}
         self.sections = SectionParameters(self, sections)
         self.declare_parameter(
             "controller",
             DEFAULT_CONTROLLER,
             ParameterDescriptor(
-                description=f"control law: {', '.join(CONTROLLERS)} (live switch, bumpless)"
+                description=f"control law: {', '.join(available_controllers())} "
+                "(live switch, bumpless)"
             ),
         )
         self.declare_parameter(
@@ -137,9 +146,9 @@ class ControllerNode(Node):
         )
         self.lockstep = bool(self.get_parameter("lockstep").value)
         name = self.get_parameter("controller").value
-        if name not in CONTROLLERS:
+        if name not in available_controllers():
             raise ParameterError(
-                "controller", f"must be one of {', '.join(CONTROLLERS)}, got {name!r}"
+                "controller", f"must be one of {', '.join(available_controllers())}, got {name!r}"
             )
         self.controller_name = name
         self._gap_ns = int(self.get_parameter("resync_gap_s").value * 1e9)
@@ -167,6 +176,7 @@ class ControllerNode(Node):
         self.catch_ups = 0
         self.frozen_samples = 0
         self._last_answer: bytes | None = None  # the newest command sent (a repeat's answer)
+        self._slow_steps = 0  # a plugin's steps in a row longer than the period
         self.injected_missed_samples = 0
         self.resyncs = 0
         self.switches = 0
@@ -230,9 +240,10 @@ class ControllerNode(Node):
         )
 
     def _warm_up(self) -> None:
-        """Every controller's kernels loaded before announcing readiness (a live switch
-        takes any of them), each path a run can take (`ControllerLoop.warm_up`)."""
-        for name in CONTROLLERS:
+        """Every built-in controller's kernels loaded before announcing readiness (a live
+        switch takes any of them), each path a run can take (`ControllerLoop.warm_up`);
+        and the controller of the run, which may be a plugin (Python: nothing to compile)."""
+        for name in dict.fromkeys((*CONTROLLERS, self.controller_name)):
             ControllerLoop(self.scenario, name).warm_up()
 
     def _build_controller(self, position_m: float) -> None:
@@ -264,10 +275,11 @@ class ControllerNode(Node):
             gap = None
             for p in params:
                 if p.name == "controller":
-                    if p.value not in CONTROLLERS:
+                    if p.value not in available_controllers():
                         raise ParameterError(
                             "controller",
-                            f"must be one of {', '.join(CONTROLLERS)}, got {p.value!r}",
+                            f"must be one of {', '.join(available_controllers())}, "
+                            f"got {p.value!r}",
                         )
                     name = p.value
                 elif p.name == "scenario.command_packet_periods":
@@ -394,10 +406,16 @@ class ControllerNode(Node):
     def _on_sample(self, data: bytes) -> None:
         rx = self._last_rx_ns = time.monotonic_ns()
         self.stats.tick(rx)
+        handled = max(self._handle_samples(data, rx), 1)
+        self._check_plugin_pace((time.monotonic_ns() - rx) // handled, handled)
+
+    def _handle_samples(self, data: bytes, rx: int) -> int:
+        """Answer `data` and every sample waiting behind it (a backlog: caught up);
+        returns how many samples were handled."""
         waiting = [] if self.lockstep else self._take_waiting()
         if not waiting:
             self._on_one_sample(data, rx)
-            return
+            return 1
         samples = [s for s in (self._parse(d) for d in [data, *waiting]) if s is not None]
         samples.sort(key=lambda s: s[0])
         consecutive = all(b[1] - a[1] == 1 for a, b in zip(samples, samples[1:]))
@@ -411,7 +429,7 @@ class ControllerNode(Node):
         ):  # a run starts, or not one stretch: one by one
             for stamp, k, position in samples:
                 self._answer(stamp, k, position, rx)
-            return
+            return len(samples)
         self._close_gap(samples[0][0], samples[0][1], samples[0][2][0])
         backlog = [
             (k, position[0], self._applied(position), self._aim(k)) for _, k, position in samples
@@ -423,6 +441,7 @@ class ControllerNode(Node):
         self._last_stamp_ns = stamp
         self._last_y = position[0]
         self._publish_answer(stamp, k, backlog[-1][3], u, rx)
+        return len(samples)
 
     def _take_waiting(self) -> list[bytes]:
         """Every sample that has arrived but not been handed to a callback yet."""
@@ -501,6 +520,22 @@ class ControllerNode(Node):
         if caught_up:
             self.catch_ups += 1
         self._publish_answer(stamp, k, aim, u, rx)
+
+    def _check_plugin_pace(self, step_ns: int, steps: int) -> None:
+        """A plugin whose steps take longer than the control period (`step_ns`: the time
+        per sample of the last callback, which handled `steps` samples),
+        `SLOW_PLUGIN_STEPS` in a row, cannot run in real time: the run fails with a
+        `PluginError` naming it (lockstep waits for it)."""
+        if self.lockstep or not isinstance(self.loop.ctrl, PluginController):
+            return
+        self._slow_steps = self._slow_steps + steps if step_ns > self.period_ns else 0
+        if self._slow_steps >= SLOW_PLUGIN_STEPS:
+            raise PluginError(
+                f"controller plugin {self.loop.name!r} takes {step_ns * 1e-6:.1f} ms per "
+                f"step, more than the {self.period_s * 1e3:g} ms control period "
+                f"({SLOW_PLUGIN_STEPS} steps in a row): too slow for the real-time rig "
+                "(--offline and --lockstep run it at its own pace)"
+            )
 
     def _publish_answer(self, stamp: int, k: int, aim: float, u, rx: int) -> None:
         packet = self.loop.packet(k, aim if self.envelope.target is not None else None)

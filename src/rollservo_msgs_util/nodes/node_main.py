@@ -17,6 +17,7 @@ from rclpy.publisher import Publisher
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
+from rollservo_controller.plugins import PluginError
 from rollservo_msgs_util import DEFAULT_EXECUTOR, EXECUTORS
 from rollservo_msgs_util.ros.lifeline import die_with_launcher
 from rollservo_msgs_util.ros.realtime import LoopRealtime, lock_memory, thread_ids
@@ -168,6 +169,9 @@ def run_node(prog: str, factory: Callable[[], Node], args: Sequence[str] | None)
             code = 1
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except PluginError as exc:  # a controller plugin failed in a step: the run fails
+        print(f"{prog}: {exc}", file=sys.stderr)
+        code = 1
     except ValueError as exc:  # configuration errors (ParameterError, ConfigError)
         print(f"{prog}: {exc}", file=sys.stderr)
         code = 2

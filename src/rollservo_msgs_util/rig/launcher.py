@@ -3,7 +3,9 @@
 ``rollservo-rig`` starts the ROS 2 plant and controller nodes as processes, runs the
 default scenario in real time and prints the metrics of what the nodes published.
 ``--offline`` runs the same plant and controller code without middleware, in simulated
-time, as fast as possible.
+time, as fast as possible. ``--controller external`` runs the rig without a controller of
+ours: an outside node (any language) answers the position samples
+(docs/guide/external_controller.md).
 """
 
 from __future__ import annotations
@@ -12,9 +14,15 @@ import argparse
 import os
 import sys
 
-from rollservo_controller.controllers import CONTROLLERS, DEFAULT_CONTROLLER
+from rollservo_controller.controllers import DEFAULT_CONTROLLER, available_controllers
 from rollservo_core.errors import ConfigError, ParameterError
 from rollservo_msgs_util import DEFAULT_EXECUTOR, EXECUTORS, MAX_DOMAIN_ID
+from rollservo_msgs_util.rig.external import (
+    DEFAULT_EXTERNAL_TIMEOUT_S,
+    EXTERNAL_CONTROLLER,
+    MAX_EXTERNAL_TIMEOUT_S,
+    token_problem,
+)
 from rollservo_msgs_util.rig.health import HealthLimits
 from rollservo_sim.scenario import DEFAULT_SCENARIO, MAX_DURATION_S
 
@@ -33,7 +41,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--controller",
         default=DEFAULT_CONTROLLER,
-        help=f"one of {', '.join(CONTROLLERS)}, or 'all' (offline only)",
+        help="a built-in controller or an installed plugin (--list-controllers), or 'all' "
+        "(offline only), or 'external' (the ROS rig without a controller of ours: an "
+        "outside node answers the position samples; needs ROLLSERVO_COMMAND_TOKEN, see "
+        "docs/guide/external_controller.md)",
+    )
+    parser.add_argument(
+        "--list-controllers",
+        action="store_true",
+        help="list the controllers, built-in and installed plugins, with where they come from",
     )
     parser.add_argument(
         "--duration",
@@ -127,6 +143,16 @@ def build_parser() -> argparse.ArgumentParser:
         "Foxglove: Open connection > Foxglove WebSocket, then import "
         "docs/foxglove_layout.json",
     )
+    rig.add_argument(
+        "--external-timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help=f"--controller {EXTERNAL_CONTROLLER}: how long to wait, once the rig's nodes "
+        "are ready, for an outside node that subscribes /rollservo/position and "
+        "publishes /rollservo/valve_command (else exit 1; default "
+        f"{DEFAULT_EXTERNAL_TIMEOUT_S:g} s)",
+    )
     rig.add_argument("--log-dir", help="write node logs here instead of the terminal")
     rig.add_argument(
         "--bag-dir",
@@ -159,7 +185,7 @@ def run_offline(args: argparse.Namespace) -> int:
     from rollservo_sim.simulator import simulate
 
     scenario = load_scenario(args.scenario)
-    names = list(CONTROLLERS) if args.controller == "all" else [args.controller]
+    names = list(available_controllers()) if args.controller == "all" else [args.controller]
     if args.sweep is not None:
         from rollservo_sim.sweep import main_sweep
 
@@ -192,6 +218,34 @@ def run_offline(args: argparse.Namespace) -> int:
     return 0
 
 
+def controller_listing() -> str:
+    """One line per controller: its name and where it comes from (a plugin that cannot be
+    used, and why)."""
+    from rollservo_controller import plugins
+    from rollservo_controller.controllers import CONTROLLERS
+
+    lines = [f"{name:18s} built-in" for name in CONTROLLERS]
+    for entry in plugins.installed(CONTROLLERS):
+        description = entry.plugin.description if entry.plugin is not None else ""
+        state = (
+            f"plugin from {entry.origin}" if entry.error is None else f"NOT USABLE, {entry.error}"
+        )
+        lines.append(f"{entry.name:18s} {state}" + (f": {description}" if description else ""))
+    return "\n".join(lines)
+
+
+def unknown_controller(name: str) -> str:
+    """Why `name` is not a controller: a plugin that cannot be used says why."""
+    from rollservo_controller import plugins
+    from rollservo_controller.controllers import CONTROLLERS
+
+    try:
+        plugins.find(name, CONTROLLERS)
+    except plugins.PluginError as exc:
+        return str(exc)
+    return f"unknown controller {name!r}; choose one of {', '.join(available_controllers())}"
+
+
 def argument_problem(args: argparse.Namespace) -> str | None:
     """What is wrong with the numeric arguments (checked before anything starts), or None."""
     if args.duration is not None and not 0.0 < args.duration <= MAX_DURATION_S:
@@ -207,7 +261,30 @@ def argument_problem(args: argparse.Namespace) -> str | None:
         return f"--foxglove {args.foxglove}: must be a TCP port 0..65535"
     if not 0.0 <= args.max_loop_faults <= 1.0:
         return f"--max-loop-faults {args.max_loop_faults!r}: must be a fraction in [0, 1]"
+    timeout = getattr(args, "external_timeout", None)
+    if timeout is not None:
+        if args.controller != EXTERNAL_CONTROLLER:
+            return f"--external-timeout needs --controller {EXTERNAL_CONTROLLER}"
+        if not 0.0 < timeout <= MAX_EXTERNAL_TIMEOUT_S:
+            return (
+                f"--external-timeout {timeout!r}: must be a number of seconds in "
+                f"(0, {MAX_EXTERNAL_TIMEOUT_S:g}]"
+            )
     return None
+
+
+def external_problem(args: argparse.Namespace, environ) -> str | None:
+    """What stops ``--controller external`` (checked before anything starts), or None:
+    the offline runner has no outside node to talk to, and the outside node needs the
+    command token from the environment (`rollservo_msgs_util.rig.external.token_problem`)."""
+    if args.controller != EXTERNAL_CONTROLLER:
+        return None
+    if args.offline:
+        return (
+            f"--controller {EXTERNAL_CONTROLLER} runs the ROS rig with an outside node over "
+            "DDS; it does not go with --offline"
+        )
+    return token_problem(environ)
 
 
 def announce_realtime(priority: int) -> None:
@@ -237,12 +314,17 @@ def announce_realtime(priority: int) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.controller != "all" and args.controller not in CONTROLLERS:
-        print(
-            f"error: unknown controller {args.controller!r}; choose one of "
-            f"{', '.join(CONTROLLERS)}",
-            file=sys.stderr,
-        )
+    if args.list_controllers:
+        print(controller_listing())
+        return 0
+    if args.controller not in ("all", EXTERNAL_CONTROLLER) and (
+        args.controller not in available_controllers()
+    ):
+        print(f"error: {unknown_controller(args.controller)}", file=sys.stderr)
+        return 2
+    problem = external_problem(args, os.environ)
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
         return 2
     if args.lockstep and args.offline:
         print("error: --lockstep runs the ROS rig; it does not go with --offline", file=sys.stderr)

@@ -7,12 +7,14 @@ from __future__ import annotations
 import threading
 from typing import Any
 
+from rollservo_msgs_util.rig.external import STAND_IN_NODE
 from rollservo_msgs_util.ros import topics
 
 
 LAUNCHER_NODE = "rollservo_rig_launcher"
-RIG_NODE_NAMES = (topics.PLANT_NODE, topics.CONTROLLER_NODE, LAUNCHER_NODE)
-"""Nodes that belong to a rig: one of each per domain."""
+RIG_NODE_NAMES = (topics.PLANT_NODE, topics.CONTROLLER_NODE, STAND_IN_NODE, LAUNCHER_NODE)
+"""Nodes that belong to a rig: one of each per domain (the stand-in replaces the controller
+in an external run, `rollservo_msgs_util.rig.stand_in`)."""
 
 
 class RigMonitor:
@@ -80,6 +82,16 @@ class RigMonitor:
         """How many nodes of each rig name are in the graph (this launcher counts too)."""
         names = [n for n, _ in self.node.get_node_names_and_namespaces()]
         return {n: names.count(n) for n in RIG_NODE_NAMES if n in names}
+
+    def endpoints(self, topic: str, *, publishers: bool) -> list[tuple[str, str]]:
+        """(node name, reliability: ``reliable`` or ``best_effort``) of every publisher
+        (or subscription) the graph shows on `topic`."""
+        info = (
+            self.node.get_publishers_info_by_topic(topic)
+            if publishers
+            else self.node.get_subscriptions_info_by_topic(topic)
+        )
+        return [(i.node_name, i.qos_profile.reliability.name.lower()) for i in info]
 
     def set_parameters(
         self, node_name: str, values: dict[str, Any], timeout_s: float = 2.0

@@ -17,6 +17,12 @@ counters on /diagnostics), the recorder once the bag holds every published messa
 metrics are computed from the bag by `rollservo_msgs_util.bag.report` — the same code as
 ``report`` on a recorded bag. Nothing the launcher holds grows with the run.
 
+An external run (``--controller external``, `rollservo_msgs_util.rig.external`) starts the
+stand-in (`rollservo_msgs_util.rig.stand_in`: run_info, reference, the controller's
+counters) in place of our controller and waits, up to ``external_timeout_s`` once its own
+nodes are ready, for an outside node that reads the position and writes valve commands;
+the rest is the same.
+
 `rollservo_msgs_util.rig.health.assess_run` judges the run from the final counters and the bag;
 ``run_rig.py`` exits non-zero with one line per reason when it cannot be trusted.
 
@@ -45,6 +51,17 @@ from rollservo_core.config import CONFIG_DIR
 from rollservo_core.timeseries import TimeSeries
 from rollservo_msgs_util import DEFAULT_EXECUTOR
 from rollservo_msgs_util.rig.children import spawn_child, stop_child
+from rollservo_msgs_util.rig.external import (
+    DEFAULT_EXTERNAL_TIMEOUT_S,
+    EXTERNAL_CONTROLLER,
+    EXTERNAL_SETTLE_S,
+    STAND_IN_MODULE,
+    STAND_IN_NODE,
+    STAND_IN_READER,
+    NoExternalControllerError,
+    missing_endpoints,
+    token_problem,
+)
 from rollservo_msgs_util.rig.health import (
     EXIT_DOMAIN_IN_USE,
     EXIT_NODE_FAILED,
@@ -124,7 +141,9 @@ class Rig:
     Parameters
     ----------
     scenario, controller : str
-        Scenario name/path and controller type.
+        Scenario name/path and controller type; ``external``: no controller of ours, an
+        outside node controls (the stand-in runs instead; ``ROLLSERVO_COMMAND_TOKEN``
+        must be set, else ValueError).
     domain_id : int
         ROS_DOMAIN_ID of every process.
     extra_commands : sequence of argv lists
@@ -150,13 +169,17 @@ class Rig:
         Relay every recorded topic live to a Foxglove WebSocket server on this localhost
         port (`rollservo_msgs_util.bag.foxglove_live`; 0: any free port, see
         ``recorder.foxglove_url``).
+    external_timeout_s : float
+        External run: how long `wait_ready` waits for the outside node once the rig's own
+        nodes are ready (then `NoExternalControllerError`).
 
     Attributes
     ----------
     recorder : RecorderProcess
         The bag recorder process (its outcome: ``recorder.result``).
     procs : dict
-        The other processes by name: ``plant``, ``controller``, ``extra<i>``.
+        The other processes by name: ``plant``, ``controller`` (external run:
+        ``stand_in``), ``extra<i>``.
     """
 
     def __init__(
@@ -175,7 +198,12 @@ class Rig:
         duration_s: float | None = None,
         lockstep: bool = False,
         foxglove_port: int | None = None,
+        external_timeout_s: float = DEFAULT_EXTERNAL_TIMEOUT_S,
     ) -> None:
+        self.external = controller == EXTERNAL_CONTROLLER
+        if self.external and (problem := token_problem(os.environ)):
+            raise ValueError(problem)
+        self.external_timeout_s = float(external_timeout_s)
         self.scenario_name = scenario
         self.scenario = load_scenario(scenario)
         self.controller = controller
@@ -189,7 +217,8 @@ class Rig:
         sim_time = {"use_sim_time": True, "lockstep": True} if lockstep else {}
         self.plant_params = {
             "running": False,
-            "start_min_position_subscribers": 2,
+            # controller (or the outside node and the stand-in) and recorder
+            "start_min_position_subscribers": 3 if self.external else 2,
             "start_min_truth_subscribers": 1,
             **sim_time,
             **(plant_params or {}),
@@ -250,6 +279,20 @@ class Rig:
         self.procs[name] = proc
         return proc
 
+    def _last_words(self, name: str) -> str | None:
+        """The last line a process wrote to its log (with ``log_dir``; else its output
+        went to the launcher's terminal), e.g. why it exited."""
+        if self.log_dir is None:
+            return None
+        try:
+            with open(self.log_dir / f"{name}.log", "rb") as log:
+                log.seek(max(0, log.seek(0, os.SEEK_END) - 4096))
+                lines = log.read().decode(errors="replace").splitlines()
+        except OSError:
+            return None
+        said = [line.strip() for line in lines if line.strip()]
+        return said[-1] if said else None
+
     def published_counts(self) -> dict[str, int]:
         """Messages each rig topic's publisher reported, final if the node has stopped."""
         out = {}
@@ -269,6 +312,27 @@ class Rig:
             rt_priority=self.rt_priority,
         )
 
+    @property
+    def node_procs(self) -> tuple[str, str]:
+        """Names in `procs` of the two rig nodes: plant and controller (or stand-in)."""
+        return ("plant", "stand_in") if self.external else ("plant", "controller")
+
+    def stand_in_command(self) -> list[str]:
+        """argv of the stand-in of an external run (`rollservo_msgs_util.rig.stand_in`)."""
+        duration = self.duration_s if self.duration_s is not None else self.scenario.run.duration_s
+        return [
+            sys.executable,
+            "-m",
+            STAND_IN_MODULE,
+            "--scenario",
+            str(self.scenario_name),
+            "--duration",
+            repr(float(duration)),
+            "--executor",
+            self.executor,
+            *(["--lockstep"] if self.lockstep else []),
+        ]
+
     def controller_command(self) -> list[str]:
         return node_command(
             "rollservo_controller",
@@ -287,6 +351,7 @@ class Rig:
         for proc_name, node in (
             ("plant", topics.PLANT_NODE),
             ("controller", topics.CONTROLLER_NODE),
+            ("stand_in", STAND_IN_NODE),
         ):
             if proc_name in self.procs:  # a node that just exited may linger in the graph
                 ours[node] = 1
@@ -328,7 +393,10 @@ class Rig:
         for i, argv in enumerate(self.extra_commands):
             self._spawn(f"extra{i}", argv)
         self._spawn("plant", self.plant_command())
-        self._spawn("controller", self.controller_command())
+        if self.external:
+            self._spawn("stand_in", self.stand_in_command())
+        else:
+            self._spawn("controller", self.controller_command())
 
     def start_controller(self) -> subprocess.Popen:
         """(Re)start only the controller process (fail-safe tests)."""
@@ -339,8 +407,14 @@ class Rig:
         return stop_child(self.procs.get(name), sig, STOP_TIMEOUT_S)
 
     def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> None:
-        """Wait for discovery and matching, then start the plant (sim time 0)."""
+        """Wait for discovery and matching, then start the plant (sim time 0). External
+        run: `NoExternalControllerError` if no outside node comes within
+        `external_timeout_s` of the rig's own nodes being ready."""
         assert self.monitor is not None
+        if self.external:
+            self._wait_stand_in(timeout_s)
+            self._wait_external()
+            return
         deadline = time.monotonic() + timeout_s
         reason = "controller diagnostics not received yet"
         while time.monotonic() < deadline:
@@ -366,12 +440,106 @@ class Rig:
             time.sleep(0.05)
         raise TimeoutError(f"rig not ready after {timeout_s} s: {reason}")
 
+    def _wait_stand_in(self, timeout_s: float) -> None:
+        """External run: until the plant is up and the stand-in has matched the position
+        writer and the recorder on the reference."""
+        assert self.monitor is not None
+        deadline = time.monotonic() + timeout_s
+        reason = "stand-in diagnostics not received yet"
+        while time.monotonic() < deadline:
+            self.check_running()
+            values = self.monitor.values(topics.CONTROLLER_NODE)
+            want = {"position_writers_matched": 1, "reference_readers_matched": 1}
+            short = [
+                f"{k} {values.get(k, 0)}/{n}" for k, n in want.items() if int(values.get(k, 0)) < n
+            ]
+            if not self.monitor.values(topics.PLANT_NODE):
+                reason = "plant diagnostics not received yet"
+            elif values and short:
+                reason = "stand-in not matched yet: " + ", ".join(short)
+            elif values:
+                return
+            time.sleep(0.05)
+        raise TimeoutError(f"rig not ready after {timeout_s} s: {reason}")
+
+    def external_missing(self) -> str | None:
+        """What an external run still waits for (None: the outside node is there), from
+        the ROS graph and the stand-in's matched command writers."""
+        assert self.monitor is not None
+        from rollservo_msgs_util.bag.recorder import NODE_NAME as RECORDER_NODE
+
+        ours = {topics.PLANT_NODE, STAND_IN_NODE, STAND_IN_READER, RECORDER_NODE, LAUNCHER_NODE}
+        readers = [
+            n
+            for n, _ in self.monitor.endpoints(topics.POSITION, publishers=False)
+            if n not in ours
+        ]
+        writers = [
+            (n, r)
+            for n, r in self.monitor.endpoints(topics.COMMAND, publishers=True)
+            if n not in ours
+        ]
+        recorder = any(
+            n == RECORDER_NODE for n, _ in self.monitor.endpoints(topics.COMMAND, publishers=False)
+        )
+        matched = int(
+            self.monitor.values(topics.CONTROLLER_NODE).get("command_writers_matched", 0)
+        )
+        return missing_endpoints(
+            readers=readers,
+            writers=[n for n, _ in writers],
+            best_effort_writers=[n for n, r in writers if r != "reliable"],
+            stand_in_matched=matched >= 1,
+            recorder_subscribed=recorder,
+        )
+
+    def _wait_external(self) -> None:
+        """External run: until an outside node reads the position and writes commands
+        that the stand-in and the recorder read, for `EXTERNAL_SETTLE_S`, then start the
+        plant (which also checks it has matched them); else NoExternalControllerError."""
+        assert self.monitor is not None
+        timeout_s = self.external_timeout_s
+        print(
+            f"rig waiting up to {timeout_s:g} s for an external controller on "
+            f"ROS_DOMAIN_ID={self.domain_id}: a node that subscribes {topics.POSITION} "
+            f"and publishes {topics.COMMAND} (docs/guide/external_controller.md)",
+            file=sys.stderr,
+            flush=True,
+        )
+        deadline = time.monotonic() + timeout_s
+        seen_since: float | None = None
+        while True:
+            self.check_running()
+            missing = self.external_missing()
+            now = time.monotonic()
+            if missing is not None:
+                seen_since = None
+            elif seen_since is None:
+                seen_since = now
+            elif now - seen_since >= EXTERNAL_SETTLE_S:
+                ok, reason = self.monitor.set_parameters(topics.PLANT_NODE, {"running": True})[0]
+                if ok:
+                    self.started_at = time.monotonic()
+                    return
+                missing = f"the plant did not start: {reason}"
+            if now > deadline and missing is not None:  # (seen: settle first)
+                raise NoExternalControllerError(
+                    f"no external controller: {missing} within "
+                    f"{timeout_s:g} s (ROS_DOMAIN_ID={self.domain_id}; see "
+                    f"docs/guide/external_controller.md)"
+                )
+            time.sleep(0.05)
+
     def check_running(self) -> None:
         """Raise if a node died, the recorder stopped, or another rig joined the domain."""
-        for name in ("plant", "controller"):
+        for name in self.node_procs:
             proc = self.procs.get(name)
             if proc is not None and proc.poll() is not None:
-                raise RuntimeError(f"{name} exited early with code {proc.returncode}")
+                said = self._last_words(name)
+                raise RuntimeError(
+                    f"{name} exited early with code {proc.returncode}"
+                    + (f": {said}" if said else "")
+                )
         if not self.recorder.alive():
             raise RecordingError(self.recorder.error() or "the recorder exited")
         self.check_domain_free()
@@ -424,7 +592,7 @@ class Rig:
         fail-safe), the extra commands, then the recorder once it holds what was
         published."""
         codes = {}
-        for name in ("plant", "controller"):
+        for name in self.node_procs:
             codes[name] = self.stop_process(name)
         if self.monitor is not None:
             self._wait_final_diagnostics()
@@ -535,6 +703,7 @@ def _start_and_run(rig: Rig, duration: float, stop: _StopRequest) -> tuple[int |
             file=sys.stderr,
         )
         return EXIT_RECORDING_FAILED, None
+    started = False
     try:
         rig.wait_ready()
         print(
@@ -548,6 +717,7 @@ def _start_and_run(rig: Rig, duration: float, stop: _StopRequest) -> tuple[int |
             ),
             file=sys.stderr,
         )
+        started = True
         return None, rig.run_for(duration, stop)
     except DomainInUseError as exc:
         print(f"run_rig.py: {exc}: run stopped", file=sys.stderr)
@@ -560,6 +730,8 @@ def _start_and_run(rig: Rig, duration: float, stop: _StopRequest) -> tuple[int |
         return None, "the recorder failing"
     except (RuntimeError, TimeoutError) as exc:
         print(f"run_rig.py: {exc}", file=sys.stderr)
+        if started and isinstance(exc, RuntimeError):  # a node died mid-run: stop the
+            return None, str(exc)  # others, judge the bag, report what ran
         return EXIT_NODE_FAILED, None
 
 
@@ -623,6 +795,7 @@ def _rig_of(
         duration_s=duration,
         lockstep=lockstep,
         foxglove_port=getattr(args, "foxglove", None),
+        external_timeout_s=getattr(args, "external_timeout", None) or DEFAULT_EXTERNAL_TIMEOUT_S,
     )
     return rig, duration
 

@@ -39,9 +39,12 @@ SCENARIO_SECTIONS: dict[str, type] = {
     "scenario.timing.": TimingFaultParams,
 }
 PLANT_SECTIONS: dict[str, type] = {"plant.": PlantParams}
-CONTROLLER_SECTIONS: dict[str, type] = {
-    f"controllers.{name}.": kind for name, kind in ControllerConfig.SECTIONS.items()
-}
+
+
+def controller_sections() -> dict[str, type]:
+    """``controllers.<section>.`` -> dataclass, the built-in sections and those of the
+    installed controller plugins (`ControllerConfig.sections`)."""
+    return {f"controllers.{name}.": kind for name, kind in ControllerConfig.sections().items()}
 
 
 def params_files(scenario: str | Path) -> list[Path]:
@@ -148,12 +151,12 @@ def rejection(exc: Exception) -> SetParametersResult:
 
 def scenario_from(values: Mapping[str, Any], source: str) -> Scenario:
     """A core `Scenario` from validated section objects (missing parts take defaults)."""
-    controllers = ControllerConfig(
-        **{
-            name: values.get(f"controllers.{name}.", getattr(ControllerConfig(), name))
-            for name in ControllerConfig.SECTIONS
-        }
-    )
+    given = {
+        name: values[f"controllers.{name}."]
+        for name in ControllerConfig.sections()
+        if f"controllers.{name}." in values
+    }
+    controllers = ControllerConfig().replace_sections(given)
     return Scenario(
         values["scenario."],
         values["scenario.reference."],

@@ -64,7 +64,8 @@ RUN_INFO = f"{NAMESPACE}/run_info"
 """std_msgs/String, latched: JSON run metadata published by the controller at start and on
 every accepted live change (`rollservo_msgs_util.bag.series.run_info`): scenario, controller,
 control period, settle time, duration, reference kind/step time/amplitude, known_model
-(a1, a2, a3, b0), valid_from_stamp_ns."""
+(a1, a2, a3, b0), valid_from_stamp_ns. In an external run (``--controller external``) the
+launcher's stand-in publishes it (`rollservo_msgs_util.rig.external.external_run_info`)."""
 DIAGNOSTICS = "/diagnostics"
 """diagnostic_msgs/DiagnosticArray, 1 Hz of wall time (and on every fault transition);
 header.stamp on the node's ROS clock (simulated time in lockstep)."""

@@ -1,0 +1,171 @@
+"""Controller plugins on the ROS rig: a plugin runs in lockstep equal to offline to the bit,
+and a plugin that fails (raises, or is too slow for real time) fails the run with a reason
+that names it, the bag complete."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from rollservo_controller import plugins
+from rollservo_msgs_util.rig.rig import Rig
+from rollservo_msgs_util.ros import topics
+
+from conftest import reserve_domain
+from plugin_helpers import register, register_example
+from test_lockstep import _differences, _lockstep, _offline
+
+ROOT = Path(__file__).resolve().parents[1]
+RT = 20  # SCHED_FIFO priority of the loops; the normal scheduler where not permitted
+FAILING_LAWS = """
+import time
+from dataclasses import dataclass
+from rollservo_controller.plugins import ControllerPlugin
+
+STEPS = [0]  # every law of the process: a resync builds new ones
+
+@dataclass(frozen=True)
+class NoParams:
+    pass
+
+class Law:
+    def __init__(self, params, period_s, plant):
+        pass
+    def reset(self, position_m):
+        pass
+
+class RaisesLater(Law):
+    def step(self, sample):
+        STEPS[0] += 1
+        if STEPS[0] > 1500:  # well into the run, after the warm-up's steps
+            raise RuntimeError("the law broke")
+        return 0.0
+
+class Slow(Law):
+    def step(self, sample):
+        STEPS[0] += 1
+        if STEPS[0] > 1000:
+            time.sleep(0.005)
+        return 0.0
+
+RAISES_LATER = ControllerPlugin("raises_later", NoParams, RaisesLater)
+SLOW = ControllerPlugin("slow", NoParams, Slow)
+"""
+
+
+@pytest.fixture
+def pd(monkeypatch, tmp_path):
+    register_example(monkeypatch, tmp_path / "site")
+    yield "pd"
+    plugins.forget_installed()
+
+
+@pytest.fixture
+def failing(monkeypatch, tmp_path):
+    register(
+        monkeypatch,
+        tmp_path / "failing",
+        {"raises_later": "failing_laws:RAISES_LATER", "slow": "failing_laws:SLOW"},
+        code={"failing_laws": FAILING_LAWS},
+    )
+    yield
+    plugins.forget_installed()
+
+
+def _rig(tmp: Path, controller: str, *extra: str, duration: float = 3.0):
+    out = tmp / "m.json"
+    with reserve_domain() as domain:
+        proc = subprocess.run(
+            [
+                sys.executable,
+                str(ROOT / "run_rig.py"),
+                "--controller",
+                controller,
+                "--duration",
+                str(duration),
+                "--domain-id",
+                str(domain),
+                "--bag-dir",
+                str(tmp / "bags"),
+                "--log-dir",
+                str(tmp / "logs"),
+                "--metrics-json",
+                str(out),
+                *extra,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+    return proc, (json.loads(out.read_text()) if out.exists() else None)
+
+
+def test_a_plugin_in_lockstep_gives_its_offline_metrics_to_the_bit(pd, tmp_path):
+    lockstep, _ = _lockstep(tmp_path, "timing_faults", "pd")
+    assert not _differences(_offline(tmp_path, "timing_faults", "pd"), lockstep)
+
+
+def test_a_plugin_that_raises_mid_run_fails_the_run_naming_it_with_the_bag_complete(
+    failing, tmp_path
+):
+    proc, metrics = _rig(tmp_path, "raises_later", "--lockstep")
+    assert proc.returncode == 1, proc.stderr[-3000:]
+    assert "controller plugin 'raises_later': step raised RuntimeError: the law broke" in (
+        proc.stderr
+    )
+    health = metrics["health"]
+    for topic, n in health["published"].items():
+        assert health["recorded"].get(topic, 0) >= n, topic
+
+
+@pytest.mark.realtime
+def test_a_plugin_too_slow_for_the_period_fails_a_real_time_run_naming_it(failing, tmp_path):
+    proc, metrics = _rig(tmp_path, "slow", "--rt-priority", str(RT))
+    assert proc.returncode == 1, proc.stderr[-3000:]
+    assert "controller plugin 'slow' takes " in proc.stderr  # 5 ms + its overhead
+    assert "ms per step, more than the 1 ms control period (50 steps in a row)" in proc.stderr
+    health = metrics["health"]
+    for topic, n in health["published"].items():
+        assert health["recorded"].get(topic, 0) >= n, topic
+
+
+@pytest.mark.realtime
+def test_a_plugin_runs_on_the_real_time_rig_within_its_offline_error(pd, tmp_path):
+    proc, metrics = _rig(
+        tmp_path,
+        "pd",
+        "--scenario",
+        "no_load_sine",
+        "--rt-priority",
+        str(RT),
+        "--no-record",
+        duration=4.0,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    offline = _offline(tmp_path, "no_load_sine", "pd")  # 2.5 s: the same error pattern
+    assert metrics["max_abs_error_after_settle_m"] <= 1.2 * offline["max_abs_error_after_settle_m"]
+
+
+def test_a_plugin_parameter_is_live_settable_and_a_bad_value_is_refused_naming_it(
+    pd, tmp_path, domains
+):
+    rig = Rig("no_load_sine", "pd", domains(), log_dir=tmp_path, lockstep=True, duration_s=2.0)
+    try:
+        rig.start()
+        rig.wait_ready()
+        name = "controllers.pd.bandwidth_rad_s"
+        set_ = rig.monitor.set_parameters
+        assert set_(topics.CONTROLLER_NODE, {name: 150.0}) == [(True, "")]
+        ((ok, reason),) = set_(topics.CONTROLLER_NODE, {name: -1.0})
+        assert not ok and reason.startswith(f"{name}: must be > 0.0, got -1.0"), reason
+        rig.run_for()
+        codes = rig.stop()
+        final = rig.monitor.final[topics.CONTROLLER_NODE]
+    finally:
+        rig.close()
+    assert codes == {"plant": 0, "controller": 0}, codes
+    assert int(final["rebuilds"]) == 1 and final["controller"] == "pd", final

@@ -1,0 +1,179 @@
+"""Controller plugins (`rollservo_controller.plugins`): a law from another distribution,
+registered by entry point, runs through the same loop halves as the built-in controllers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from rollservo_controller import plugins
+from rollservo_controller.controllers import (
+    CONTROLLERS,
+    ControllerConfig,
+    available_controllers,
+    make_controller,
+)
+from rollservo_controller.errors import ControllerError
+from rollservo_core.errors import ParameterError
+from rollservo_sim.metrics import compute_metrics
+from rollservo_sim.scenario import load_scenario
+from rollservo_sim.simulator import simulate, simulate_halves
+
+from plugin_helpers import register, register_example
+
+BAD_LAWS = """
+import math
+from dataclasses import dataclass
+from rollservo_controller.plugins import ControllerPlugin
+
+@dataclass(frozen=True)
+class NoParams:
+    pass
+
+class Law:
+    def __init__(self, params, period_s, plant):
+        pass
+    def reset(self, position_m):
+        pass
+
+class Raises(Law):
+    def step(self, sample):
+        raise ZeroDivisionError("a bug in the law")
+
+class Nan(Law):
+    def step(self, sample):
+        return math.nan
+
+class TooBig(Law):
+    def step(self, sample):
+        return 1.5
+
+RAISES = ControllerPlugin("raises", NoParams, Raises)
+NAN = ControllerPlugin("nan", NoParams, Nan)
+TOO_BIG = ControllerPlugin("too_big", NoParams, TooBig)
+CLASH = ControllerPlugin("pid_ff", NoParams, TooBig)
+"""
+
+
+@pytest.fixture
+def pd(monkeypatch, tmp_path):
+    register_example(monkeypatch, tmp_path / "site")
+    yield "pd"
+    plugins.forget_installed()
+
+
+@pytest.fixture
+def bad(monkeypatch, tmp_path):
+    register(
+        monkeypatch,
+        tmp_path / "bad",
+        {
+            "raises": "bad_laws:RAISES",
+            "nan": "bad_laws:NAN",
+            "too_big": "bad_laws:TOO_BIG",
+            "pid_ff": "bad_laws:CLASH",
+            "broken": "no_such_module:PLUGIN",
+        },
+        code={"bad_laws": BAD_LAWS},
+    )
+    yield
+    plugins.forget_installed()
+
+
+def _scenario(name="no_load_sine", **run):
+    s = load_scenario(name)
+    return dataclasses.replace(s, run=dataclasses.replace(s.run, **run)) if run else s
+
+
+def test_an_installed_plugin_is_a_controller_by_its_entry_point_name(pd):
+    assert available_controllers() == (*CONTROLLERS, "pd")
+    (entry,) = plugins.installed(CONTROLLERS)
+    assert entry.origin == "rollservo-pd-controller 0.1.0 (pd = pd_controller:PLUGIN)"
+    assert make_controller("pd", ControllerConfig(), 1e-3).name == "pd"
+
+
+def test_without_plugins_only_the_built_in_controllers_are_available(monkeypatch):
+    monkeypatch.setattr(plugins.metadata, "entry_points", lambda group: [])
+    plugins.forget_installed()
+    try:
+        assert available_controllers() == CONTROLLERS
+    finally:
+        plugins.forget_installed()
+
+
+def test_the_example_pd_law_tracks_the_sine_offline(pd):
+    m = compute_metrics(simulate(_scenario(), "pd", duration_s=3.0)[0])  # settled after 2 s
+    assert m["max_abs_error_after_settle_m"] < 5e-6  # of a 1 mm sine; 10 s: 0.96 um
+
+
+@pytest.mark.parametrize("controller", CONTROLLERS)
+def test_the_halves_in_python_equal_the_compiled_loop_to_the_bit(controller):
+    # timing faults: late commands, missed samples (coast), stale periods and packets
+    s = _scenario("timing_faults")
+    compiled = simulate(s, controller, duration_s=0.4)[0]
+    python = simulate_halves(s, controller, duration_s=0.4)[0]
+    assert python.columns.keys() == compiled.columns.keys()
+    for name in compiled.columns:
+        assert np.array_equal(python[name], compiled[name], equal_nan=True), name
+    assert python.meta == compiled.meta
+
+
+def test_a_plugin_takes_its_parameters_from_its_section_of_the_config(pd):
+    config = ControllerConfig.from_mapping({"pd": {"bandwidth_rad_s": 50.0}}, source="c.yaml")
+    assert config.section("pd").bandwidth_rad_s == 50.0
+    assert ControllerConfig().section("pd").bandwidth_rad_s == 200.0  # packaged default
+    assert make_controller("pd", config, 1e-3).laws[0].gain == 50.0 / 0.02567
+
+
+def test_a_bad_plugin_parameter_names_the_key_and_the_file(pd):
+    with pytest.raises(ParameterError, match=r"controllers\.pd\.bandwidth_rad_s.*c\.yaml"):
+        ControllerConfig.from_mapping(
+            {"pd": {"bandwidth_rad_s": -1.0}}, source="c.yaml", prefix="controllers."
+        )
+
+
+def test_a_plugin_whose_step_raises_is_an_error_naming_it(bad):
+    ctrl = make_controller("raises", ControllerConfig(), 1e-3)
+    with pytest.raises(plugins.PluginError, match="'raises': step raised ZeroDivisionError"):
+        ctrl.step(0.0, 1e-4)
+
+
+@pytest.mark.parametrize("name, shown", [("nan", "nan"), ("too_big", "1.5")])
+def test_a_plugin_command_that_is_not_finite_or_out_of_range_is_an_error(bad, name, shown):
+    ctrl = make_controller(name, ControllerConfig(), 1e-3)
+    with pytest.raises(plugins.PluginError, match=f"plugin '{name}': step returned {shown}"):
+        ctrl.step(0.0, 1e-4)
+
+
+def test_a_plugin_that_does_not_import_is_an_error_naming_it_and_its_distribution(bad):
+    with pytest.raises(plugins.PluginError) as err:
+        make_controller("broken", ControllerConfig(), 1e-3)
+    assert str(err.value) == (
+        "controller plugin 'broken' from rollservo-test-plugins 0.1.0 "
+        "(broken = no_such_module:PLUGIN): does not import: "
+        "ModuleNotFoundError: No module named 'no_such_module'"
+    )
+    assert "broken" not in available_controllers()
+
+
+def test_a_plugin_named_like_a_built_in_controller_is_refused(bad):
+    refused = {p.name: p.error for p in plugins.installed(CONTROLLERS)}["pid_ff"]
+    assert refused.startswith("refused: the name of a built-in controller")
+    assert make_controller("pid_ff", ControllerConfig(), 1e-3).name == "pid_ff"  # ours
+
+
+def test_a_non_finite_measurement_is_rejected_and_the_law_coasts(pd):
+    ctrl = make_controller("pd", ControllerConfig(), 1e-3)
+    ctrl.reset(0.0)
+    u = ctrl.step(0.0, 1e-5)
+    assert ctrl.step(math.nan, 2e-5)[0] == u[0]  # held
+    assert ctrl.rejected_measurements[0] == 1
+
+
+def test_an_unknown_controller_lists_the_plugins_too(pd):
+    with pytest.raises(ControllerError, match="choose one of ntsmc_adrc, .*, ladrc, pd"):
+        make_controller("nope", ControllerConfig(), 1e-3)
