@@ -177,3 +177,13 @@ def test_a_non_finite_measurement_is_rejected_and_the_law_coasts(pd):
 def test_an_unknown_controller_lists_the_plugins_too(pd):
     with pytest.raises(ControllerError, match="choose one of ntsmc_adrc, .*, ladrc, pd"):
         make_controller("nope", ControllerConfig(), 1e-3)
+
+
+def test_rollservo_tune_searches_a_plugins_tunable_parameters(pd, capsys):
+    from rollservo_sim.tune_cli import main
+
+    args = ["--controller", "pd", "--max-evals", "2", "--n-init", "1", "--dry-run"]
+    assert main([*args, "--no-evaluate"]) == 0
+    out = capsys.readouterr().out
+    assert "== pd: pd.bandwidth_rad_s in [20.0, 2000.0]" in out
+    assert "pd.bandwidth_rad_s=200.0" in out  # the packaged default, evaluated first

@@ -493,7 +493,7 @@ def tune(
 
     params = tuple(parameters if parameters is not None else tunable_parameters(controller))
     base = scenarios[0].controllers
-    current = {p.name: float(getattr(getattr(base, p.section), p.key)) for p in params}
+    current = {p.name: float(getattr(base.section(p.section), p.key)) for p in params}
     start = np.array([p.unit(current[p.name]) for p in params])
     inside = all(p.low <= current[p.name] <= p.high for p in params)
     with task_runner(scheduler) as run:
