@@ -9,6 +9,10 @@ holds it for as long as the test (or module) needs it, across every pytest proce
 host: a domain d is reserved by binding TCP port ``32768 + d`` (the convention of ROS 2's
 ``domain_coordinator``, so its users and ours do not collide). Only 1..101: Fast DDS's
 ports of domains 102..232 overlap the ephemeral port range.
+
+The example plugin's modules (examples/pd_controller) can be imported in every session,
+registered or not: numba's cache index of the compiled loops names its kernel type once a
+test has compiled it (`rollservo_controller.kernels`).
 """
 
 from __future__ import annotations
@@ -16,11 +20,15 @@ from __future__ import annotations
 import contextlib
 import random
 import socket
+import sys
 from collections.abc import Iterator
 
 import pytest
 
+from plugin_helpers import EXAMPLE_SRC
 from realtime_retry import RealtimeRetry
+
+sys.path.append(str(EXAMPLE_SRC))
 
 pytest_plugins = ["pytester"]  # tests/test_realtime_retry.py runs pytest inside pytest
 

@@ -5,6 +5,7 @@ and, through PYTHONPATH, in the rig's processes)."""
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import pytest
@@ -31,6 +32,7 @@ def register(
     site.mkdir(parents=True, exist_ok=True)
     for module, source in (code or {}).items():
         (site / f"{module}.py").write_text(source, encoding="utf-8")
+        monkeypatch.delitem(sys.modules, module, raising=False)  # another test's: import anew
     info = site / f"{dist.replace('-', '_')}-0.1.0.dist-info"
     info.mkdir()
     (info / "METADATA").write_text(
@@ -50,12 +52,44 @@ def register(
     return site
 
 
+TUNED = """
+from pathlib import Path
+from pd_controller import PdFeedForward, PdParams
+from rollservo_controller.plugins import ControllerPlugin
+
+PLUGIN = ControllerPlugin(
+    "pd_tuned", PdParams, PdFeedForward, params_file=Path(__file__).with_name("tuned.yaml")
+)
+"""
+"""A plugin of the example's law with its own packaged params file (`register_tuned`)."""
+
+
+def register_tuned(monkeypatch: pytest.MonkeyPatch, site: Path, params: str) -> Path:
+    """The plugin ``pd_tuned``: the example's law, its packaged params file
+    ``tuned.yaml`` holding the section ``controllers.pd_tuned`` `params` (YAML lines of
+    key: value); returns that file."""
+    register(
+        monkeypatch,
+        site,
+        {"pd_tuned": "pd_tuned:PLUGIN"},
+        code={"pd_tuned": TUNED},
+        paths=(EXAMPLE_SRC,),
+    )
+    body = "".join(f"        {line.strip()}\n" for line in params.strip().splitlines())
+    path = site / "tuned.yaml"
+    path.write_text(
+        f"/**:\n  ros__parameters:\n    controllers:\n      pd_tuned:\n{body}", encoding="utf-8"
+    )
+    return path
+
+
 def register_example(monkeypatch: pytest.MonkeyPatch, site: Path) -> Path:
-    """The example ``pd`` plugin (examples/pd_controller), as its pyproject registers it."""
+    """The example plugins ``pd`` and ``pd_compiled`` (examples/pd_controller), as its
+    pyproject registers them."""
     return register(
         monkeypatch,
         site,
-        {"pd": "pd_controller:PLUGIN"},
+        {"pd": "pd_controller:PLUGIN", "pd_compiled": "pd_controller.compiled:PLUGIN"},
         dist="rollservo-pd-controller",
         paths=(EXAMPLE_SRC,),
     )

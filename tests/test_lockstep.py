@@ -61,7 +61,7 @@ def _lockstep(tmp: Path, scenario: str, controller: str, *extra: str) -> tuple[d
     return json.loads(out.read_text()), proc.stderr
 
 
-def _offline(tmp: Path, scenario: str, controller: str) -> dict:
+def _offline(tmp: Path, scenario: str, controller: str, duration_s: float = DURATION_S) -> dict:
     out = tmp / f"{Path(scenario).stem}-{controller}-offline.json"
     proc = subprocess.run(
         [
@@ -73,7 +73,7 @@ def _offline(tmp: Path, scenario: str, controller: str) -> dict:
             "--controller",
             controller,
             "--duration",
-            str(DURATION_S),
+            str(duration_s),
             "--metrics-json",
             str(out),
         ],

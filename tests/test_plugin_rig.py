@@ -16,7 +16,7 @@ from rollservo_msgs_util.rig.rig import Rig
 from rollservo_msgs_util.ros import topics
 
 from conftest import reserve_domain
-from plugin_helpers import register, register_example
+from plugin_helpers import register, register_example, register_tuned
 from test_lockstep import _differences, _lockstep, _offline
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -104,9 +104,22 @@ def _rig(tmp: Path, controller: str, *extra: str, duration: float = 3.0):
     return proc, (json.loads(out.read_text()) if out.exists() else None)
 
 
-def test_a_plugin_in_lockstep_gives_its_offline_metrics_to_the_bit(pd, tmp_path):
-    lockstep, _ = _lockstep(tmp_path, "timing_faults", "pd")
-    assert not _differences(_offline(tmp_path, "timing_faults", "pd"), lockstep)
+@pytest.mark.parametrize("controller", ["pd", "pd_compiled"])
+def test_a_plugin_in_lockstep_gives_its_offline_metrics_to_the_bit(pd, tmp_path, controller):
+    lockstep, _ = _lockstep(tmp_path, "timing_faults", controller)
+    assert not _differences(_offline(tmp_path, "timing_faults", controller), lockstep)
+
+
+def test_a_plugins_packaged_parameters_reach_the_controller_node(pd, monkeypatch, tmp_path):
+    register_tuned(monkeypatch, tmp_path / "tuned", "bandwidth_rad_s: 120.0")
+    try:
+        lockstep, _ = _lockstep(tmp_path, "no_load_sine", "pd_tuned", "--no-record")
+        offline = _offline(tmp_path, "no_load_sine", "pd_tuned")
+    finally:
+        plugins.forget_installed()
+    assert not _differences(offline, lockstep)  # the node took 120 rad/s, as offline did
+    default = _offline(tmp_path, "no_load_sine", "pd")  # the same law at 200 rad/s
+    assert offline["rms_error_m"] != default["rms_error_m"]
 
 
 def test_a_plugin_that_raises_mid_run_fails_the_run_naming_it_with_the_bag_complete(
@@ -146,7 +159,7 @@ def test_a_plugin_runs_on_the_real_time_rig_within_its_offline_error(pd, tmp_pat
         duration=4.0,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    offline = _offline(tmp_path, "no_load_sine", "pd")  # 2.5 s: the same error pattern
+    offline = _offline(tmp_path, "no_load_sine", "pd", duration_s=4.0)
     assert metrics["max_abs_error_after_settle_m"] <= 1.2 * offline["max_abs_error_after_settle_m"]
 
 

@@ -21,9 +21,11 @@ from rollservo_controller.errors import ControllerError
 from rollservo_core.errors import ParameterError
 from rollservo_sim.metrics import compute_metrics
 from rollservo_sim.scenario import load_scenario
+from rollservo_core import compiled_cache_dir, plugin_modules
+from rollservo_sim import simulator
 from rollservo_sim.simulator import simulate, simulate_halves
 
-from plugin_helpers import register, register_example
+from plugin_helpers import register, register_example, register_tuned
 
 BAD_LAWS = """
 import math
@@ -56,6 +58,7 @@ RAISES = ControllerPlugin("raises", NoParams, Raises)
 NAN = ControllerPlugin("nan", NoParams, Nan)
 TOO_BIG = ControllerPlugin("too_big", NoParams, TooBig)
 CLASH = ControllerPlugin("pid_ff", NoParams, TooBig)
+NEITHER = ControllerPlugin("neither", NoParams)
 """
 
 
@@ -77,6 +80,10 @@ def bad(monkeypatch, tmp_path):
             "too_big": "bad_laws:TOO_BIG",
             "pid_ff": "bad_laws:CLASH",
             "broken": "no_such_module:PLUGIN",
+            "neither": "bad_laws:NEITHER",
+            "no_estimate": "plugin_kernels:NO_ESTIMATE",
+            "unregistered": "plugin_kernels:UNREGISTERED",
+            "nan_row": "plugin_kernels:NAN_ROW",
         },
         code={"bad_laws": BAD_LAWS},
     )
@@ -90,8 +97,8 @@ def _scenario(name="no_load_sine", **run):
 
 
 def test_an_installed_plugin_is_a_controller_by_its_entry_point_name(pd):
-    assert available_controllers() == (*CONTROLLERS, "pd")
-    (entry,) = plugins.installed(CONTROLLERS)
+    assert available_controllers() == (*CONTROLLERS, "pd", "pd_compiled")
+    entry = plugins.installed(CONTROLLERS)[0]
     assert entry.origin == "rollservo-pd-controller 0.1.0 (pd = pd_controller:PLUGIN)"
     assert make_controller("pd", ControllerConfig(), 1e-3).name == "pd"
 
@@ -122,11 +129,59 @@ def test_the_halves_in_python_equal_the_compiled_loop_to_the_bit(controller):
     assert python.meta == compiled.meta
 
 
+def test_a_compiled_plugin_runs_in_the_compiled_loop_and_equals_its_python_law(pd, monkeypatch):
+    s = _scenario("timing_faults")  # missed samples, a freeze: coast, catch-up, re-engage
+    python = simulate(s, "pd", duration_s=0.4)[0]
+    monkeypatch.setattr(simulator, "_run_halves", None)  # the compiled loop or nothing
+    compiled = simulate(s, "pd_compiled", duration_s=0.4)[0]
+    assert python.columns.keys() == compiled.columns.keys()
+    for name in compiled.columns:
+        assert np.array_equal(python[name], compiled[name], equal_nan=True), name
+
+
+def test_a_compiled_plugin_in_the_python_halves_equals_the_compiled_loop(pd):
+    s = _scenario("timing_faults")
+    compiled = simulate(s, "pd_compiled", duration_s=0.4)[0]
+    python = simulate_halves(s, "pd_compiled", duration_s=0.4)[0]
+    for name in compiled.columns:
+        assert np.array_equal(python[name], compiled[name], equal_nan=True), name
+
+
 def test_a_plugin_takes_its_parameters_from_its_section_of_the_config(pd):
     config = ControllerConfig.from_mapping({"pd": {"bandwidth_rad_s": 50.0}}, source="c.yaml")
     assert config.section("pd").bandwidth_rad_s == 50.0
     assert ControllerConfig().section("pd").bandwidth_rad_s == 200.0  # packaged default
     assert make_controller("pd", config, 1e-3).laws[0].gain == 50.0 / 0.02567
+
+
+def test_a_plugin_starts_at_its_packaged_params_file_and_a_users_file_overrides_it(
+    monkeypatch, tmp_path
+):
+    register_tuned(monkeypatch, tmp_path / "site", "bandwidth_rad_s: 150.0")
+    try:
+        assert ControllerConfig().section("pd_tuned").bandwidth_rad_s == 150.0
+        given = {"pd_tuned": {"derivative_time_s": 0.001}}
+        config = ControllerConfig.from_mapping(given, source="mine.yaml")
+        assert config.section("pd_tuned") == dataclasses.replace(
+            ControllerConfig().section("pd_tuned"), derivative_time_s=0.001
+        )  # the user's key over the packaged ones
+        given = {"pd_tuned": {"bandwidth_rad_s": 90.0}}
+        assert ControllerConfig.from_mapping(given).section("pd_tuned").bandwidth_rad_s == 90.0
+    finally:
+        plugins.forget_installed()
+
+
+def test_a_bad_value_in_a_plugins_packaged_params_file_names_the_key_and_the_file(
+    monkeypatch, tmp_path
+):
+    path = register_tuned(monkeypatch, tmp_path / "site", "bandwidth_rad_s: -5.0")
+    try:
+        with pytest.raises(ParameterError) as err:
+            make_controller("pd_tuned", ControllerConfig(), 1e-3)
+        assert "controllers.pd_tuned.bandwidth_rad_s" in str(err.value)
+        assert str(path) in str(err.value)
+    finally:
+        plugins.forget_installed()
 
 
 def test_a_bad_plugin_parameter_names_the_key_and_the_file(pd):
@@ -158,6 +213,43 @@ def test_a_plugin_that_does_not_import_is_an_error_naming_it_and_its_distributio
         "ModuleNotFoundError: No module named 'no_such_module'"
     )
     assert "broken" not in available_controllers()
+
+
+@pytest.mark.parametrize(
+    "name, why",
+    [
+        ("no_estimate", "its kernel needs a field 'estimate': a 2-D float64 array"),
+        ("unregistered", "its kernel type Unregistered has no row function"),
+    ],
+)
+def test_a_compiled_plugin_with_a_bad_kernel_is_an_error_naming_it(bad, name, why):
+    with pytest.raises(plugins.PluginError, match=f"controller plugin '{name}': {why}"):
+        make_controller(name, ControllerConfig(), 1e-3)
+
+
+def test_a_compiled_plugin_row_giving_a_bad_command_is_an_error_naming_it(bad):
+    with pytest.raises(plugins.PluginError, match="'nan_row': step returned nan"):
+        make_controller("nan_row", ControllerConfig(), 1e-3).step(0.0, 1e-4)
+    with pytest.raises(
+        plugins.PluginError, match=r"'nan_row': its row gave nan \(rig 0, sample 0\)"
+    ):
+        simulate(_scenario(), "nan_row", duration_s=0.01)
+
+
+def test_a_plugin_with_neither_a_law_nor_a_kernel_is_refused(bad):
+    refused = {p.name: p.error for p in plugins.installed(CONTROLLERS)}["neither"]
+    assert refused == "its ControllerPlugin has neither make nor kernel"
+
+
+def test_the_compiled_cache_is_keyed_by_the_plugins_source_too(monkeypatch, tmp_path):
+    site = register(
+        monkeypatch, tmp_path / "site", {"law": "my_law:PLUGIN"}, code={"my_law": "X = 1\n"}
+    )
+    before = compiled_cache_dir()
+    assert "my_law" in plugin_modules()
+    (site / "my_law.py").write_text("X = 2\n")  # a researcher edits the row
+    assert compiled_cache_dir() != before
+    plugins.forget_installed()
 
 
 def test_a_plugin_named_like_a_built_in_controller_is_refused(bad):

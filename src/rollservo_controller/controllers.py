@@ -32,7 +32,7 @@ from rollservo_controller.kernels import (
     saturate,
 )
 from rollservo_controller.ladrc import LadrcParams, LinearAdrc
-from rollservo_controller.plugins import PluginController
+from rollservo_controller.plugins import KernelPluginController, PluginController
 from rollservo_controller.discrete_ntsmc import DiscreteNtsmcParams
 from rollservo_controller.ntsmc_adrc import ModelAssistedNtsmcAdrc, ModelNtsmcAdrcConfig
 from rollservo_controller.model_eso import ModelEsoParams
@@ -88,7 +88,8 @@ class ControllerConfig:
     setpoint: SetpointParams = field(default_factory=SetpointParams)
     plugins: tuple[tuple[str, Any], ...] = ()
     """Sections of installed controller plugins given in the config, (name, params) in
-    name order (`rollservo_controller.plugins`); a plugin not listed takes its defaults."""
+    name order (`rollservo_controller.plugins`); a plugin not listed takes its packaged
+    parameters (`rollservo_controller.plugins.packaged_params`)."""
 
     SECTIONS = {
         "td": TdParams,
@@ -115,10 +116,10 @@ class ControllerConfig:
         given = dict(self.plugins)
         if name in given:
             return given[name]
-        kind = self.sections().get(name)
-        if kind is None:
+        plugin = plugins.working(CONTROLLERS).get(name)
+        if plugin is None:
             raise ControllerError(f"no controller section {name!r}")
-        return kind()
+        return plugins.packaged_params(plugin)
 
     def replace_sections(self, changes: Mapping[str, Any]) -> ControllerConfig:
         """A copy with the sections in `changes` (name -> parameters) replaced."""
@@ -190,11 +191,15 @@ class Controller(Protocol):
     def estimate(self) -> np.ndarray | None: ...
 
 
+PLUGIN_CONTROLLERS = (PluginController, KernelPluginController)
+"""A plugin's controller: it coasts, observes and re-engages through its own methods."""
+
+
 def coast(ctrl: Controller, x_d: np.ndarray | float) -> None:
     """Advance `ctrl` over a sample that never arrived: the plant held the last command
     (`rollservo_controller.kernels.coast_row`; a plugin: its laws' ``coast``). The next
     real sample then finds the observer where the plant is, not one period behind."""
-    if isinstance(ctrl, PluginController):
+    if isinstance(ctrl, PLUGIN_CONTROLLERS):
         ctrl.coast(x_d)
     else:
         coast_batch(ctrl.kernel, as_batch(x_d, ctrl.u.shape[0]))
@@ -205,7 +210,7 @@ def observe(
 ) -> None:
     """Step `ctrl` through a sample of a backlog it will not answer, with the command the
     plant applied; it then holds `next_input` (`rollservo_controller.kernels.observe_row`)."""
-    if isinstance(ctrl, PluginController):
+    if isinstance(ctrl, PLUGIN_CONTROLLERS):
         ctrl.observe(y, x_d, applied, next_input)
     else:
         observe_batch(ctrl.kernel, y, x_d, applied, next_input)
@@ -213,7 +218,7 @@ def observe(
 
 def engage(ctrl: Controller, y: np.ndarray) -> None:
     """Bumpless re-engagement after a stall (`rollservo_controller.kernels.engage_row`)."""
-    if isinstance(ctrl, PluginController):
+    if isinstance(ctrl, PLUGIN_CONTROLLERS):
         ctrl.engage(y)
     else:
         engage_batch(ctrl.kernel, y)
@@ -480,9 +485,8 @@ def make_controller(
         return LinearAdrc(config.ladrc, config.td, plant or PlantParams(), period_s, batch)
     plugin = plugins.find(name, CONTROLLERS)
     if plugin is not None:
-        return PluginController(
-            plugin, config.section(name), period_s, batch, plant or PlantParams()
-        )
+        kind = PluginController if plugin.kernel is None else KernelPluginController
+        return kind(plugin, config.section(name), period_s, batch, plant or PlantParams())
     raise ControllerError(
         f"unknown controller {name!r}; choose one of {', '.join(available_controllers())}"
     )

@@ -21,6 +21,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numba
+import numba.core.caching
 import numpy as np
 from numba.extending import overload
 
@@ -28,6 +29,35 @@ from rollservo_controller.td import engage_td_row
 from rollservo_core.batch import as_batch
 
 _ROWS: dict[type, Callable[..., Any]] = {}
+
+
+def _tolerate_unimportable_cache_entries() -> None:
+    """Make numba read a cache index that names a type which no longer imports as empty.
+
+    The functions here are compiled for every kernel type they meet, a plugin's among
+    them, and numba keeps one index of those per function. The cache directory is keyed
+    by the installed plugins (`rollservo_core.compiled_cache_dir`), but a plugin put on
+    the path after rollservo was imported (a test, a notebook), or a ``NUMBA_CACHE_DIR``
+    of the user's, can leave an index naming a plugin's type that is gone; numba would
+    then fail to unpickle it on every call, for our controllers too. Instead the
+    function is compiled again and its index rewritten. Left alone if numba's cache
+    internals change."""
+    index = getattr(getattr(numba.core, "caching", None), "IndexDataCacheFile", None)
+    load = getattr(index, "_load_index", None)
+    if index is None or load is None or getattr(load, "tolerant", False):
+        return
+
+    def tolerant_load(self):
+        try:
+            return load(self)
+        except (ImportError, AttributeError):  # a type of a module that is gone
+            return {}
+
+    tolerant_load.tolerant = True  # type: ignore[attr-defined]
+    index._load_index = tolerant_load
+
+
+_tolerate_unimportable_cache_entries()
 
 
 def register_row(kernel_type: type):
@@ -38,6 +68,11 @@ def register_row(kernel_type: type):
         return row
 
     return register
+
+
+def has_row(kernel_type: type) -> bool:
+    """Whether a row function is registered for `kernel_type`."""
+    return kernel_type in _ROWS
 
 
 def controller_row(kernel, i, y, x_d, applied, use_applied):
@@ -81,15 +116,55 @@ def observe_row(kernel, i, y, x_d, applied, next_input):
     kernel.u[i] = next_input
 
 
-@numba.njit(cache=True)
 def engage_row(kernel, i, y):
     """Bumpless re-engagement of rig `i` after a stall: the TD's position output restarts
     at the observer's estimate z1 (without an observer: the measured position `y`) and
-    rejoins the reference smoothly (`rollservo_controller.td.engage_td_row`),
-    so the error accumulated in the stall is not a step for the law."""
-    out = kernel.td.out[i]
-    position = kernel.estimate[i, 0] if kernel.estimate.shape[1] else y
-    engage_td_row(kernel.td, i, position, out[1], out[2])
+    rejoins the reference smoothly (`rollservo_controller.td.engage_td_row`), so the
+    error accumulated in the stall is not a step for the law. A kernel without a ``td``
+    field has no smoother to restart (compiled code only)."""
+    raise TypeError("engage_row runs inside compiled code; use engage_batch")
+
+
+@overload(engage_row)
+def _engage_row_impl(kernel, i, y):
+    if "td" not in kernel.fields:
+
+        def no_smoother(kernel, i, y):
+            pass
+
+        return no_smoother
+
+    def impl(kernel, i, y):
+        out = kernel.td.out[i]
+        position = kernel.estimate[i, 0] if kernel.estimate.shape[1] else y
+        engage_td_row(kernel.td, i, position, out[1], out[2])
+
+    return impl
+
+
+def reference_row(kernel, i, aim, out):
+    """Rig `i`'s reference into out (4,): the TD output x_d, x_d', x_d'', x_d''' (m, m/s,
+    m/s^2, m/s^3); for a kernel without a ``td`` field, `aim` (m) and zeros (compiled
+    code only)."""
+    raise TypeError("reference_row runs inside compiled code")
+
+
+@overload(reference_row)
+def _reference_row_impl(kernel, i, aim, out):
+    if "td" not in kernel.fields:
+
+        def aim_only(kernel, i, aim, out):
+            out[0] = aim
+            for q in range(1, 4):
+                out[q] = 0.0
+
+        return aim_only
+
+    def impl(kernel, i, aim, out):
+        for q in range(4):
+            out[q] = kernel.td.out[i, q]
+
+    return impl
 
 
 def predict_row(kernel, i, aims, out):

@@ -3,15 +3,17 @@
 helpers (`discrete`). Imports no other rollservo package.
 
 Importing it also points numba's on-disk cache of compiled kernels at a directory named
-after the source of the rollservo packages (`compiled_cache_dir`): numba keys a cached
-function by its own file only, while the compiled loops inline kernels from other
-files, so an edit there would otherwise run stale machine code. A ``NUMBA_CACHE_DIR``
-set by the user is left alone.
+after the source of the rollservo packages and of the installed controller plugins
+(`compiled_cache_dir`): numba keys a cached function by its own file only, while the
+compiled loops inline kernels from other files (a plugin's row among them), so an edit
+there would otherwise run stale machine code. A ``NUMBA_CACHE_DIR`` set by the user is
+left alone.
 """
 
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import os
 import sys
 from pathlib import Path
@@ -25,13 +27,61 @@ PACKAGES = (
 )
 
 
+PLUGIN_GROUP = "rollservo.controllers"
+"""The entry-point group of controller plugins (`rollservo_controller.plugins`)."""
+
+
+def plugin_modules() -> list[str]:
+    """Top-level modules the installed entry points of `PLUGIN_GROUP` name, read from the
+    ``entry_points.txt`` of every distribution on ``sys.path`` (a scan ten times faster
+    than `importlib.metadata`, for every process's start)."""
+    header = f"[{PLUGIN_GROUP}]"
+    found: set[str] = set()
+    for entry in sys.path:
+        try:
+            listing = list(os.scandir(entry or "."))
+        except OSError:
+            continue
+        for dist in listing:
+            if not dist.name.endswith((".dist-info", ".egg-info")):
+                continue
+            try:
+                text = Path(dist.path, "entry_points.txt").read_text()
+            except OSError:
+                continue
+            if header not in text:
+                continue
+            section = text.split(header, 1)[1].split("\n[", 1)[0]
+            for line in section.splitlines():
+                if "=" in line:
+                    found.add(line.split("=", 1)[1].strip().split(":")[0].split(".")[0])
+    return sorted(found)
+
+
+def _module_files(name: str) -> list[Path]:
+    """The source files of top-level module `name` (a package: all of it), not imported."""
+    try:
+        spec = importlib.util.find_spec(name)
+    except (ImportError, ValueError):
+        return []
+    if spec is None:
+        return []
+    if spec.submodule_search_locations:
+        return sorted(p for d in spec.submodule_search_locations for p in Path(d).rglob("*.py"))
+    return [Path(spec.origin)] if spec.origin and spec.origin.endswith(".py") else []
+
+
 def compiled_cache_dir() -> Path:
-    """``$XDG_CACHE_HOME/rollservo/numba/<hash of every rollservo source file>``."""
+    """``$XDG_CACHE_HOME/rollservo/numba/<hash of every rollservo and plugin source file>``."""
     root = Path(__file__).resolve().parent.parent
     digest = hashlib.sha256()
     for package in PACKAGES:
         for path in sorted((root / package).rglob("*.py")):
             digest.update(str(path.relative_to(root)).encode())
+            digest.update(path.read_bytes())
+    for module in plugin_modules():
+        for path in _module_files(module):
+            digest.update(str(path).encode())
             digest.update(path.read_bytes())
     base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
     return base / "rollservo" / "numba" / digest.hexdigest()[:16]

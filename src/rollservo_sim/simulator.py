@@ -36,7 +36,9 @@ from rollservo_controller.kernels import (
     engage_row,
     observe_row,
     predict_row,
+    reference_row,
 )
+from rollservo_controller.plugins import KernelPluginController, check_commands
 from rollservo_controller.reference import reference_at, reference_data
 from rollservo_core.timeseries import TimeSeries
 from rollservo_plant.loading import after_step
@@ -201,8 +203,7 @@ def _prepare(
 
 @numba.njit(cache=True, inline="always")
 def _log_controller(ctrl, log, i, k, has_estimate):
-    for q in range(4):
-        log.reference[i, q, k] = ctrl.td.out[i, q]
+    reference_row(ctrl, i, log.aim[k], log.reference[i, :, k])
     if has_estimate:
         for q in range(4):
             log.estimate[i, q, k] = ctrl.estimate[i, q]
@@ -423,7 +424,7 @@ def simulate(
     plant = PlantLoop(scenario, plants)
     loop = ControllerLoop(scenario, controller, plant.batch)
     ctrl = loop.ctrl
-    if ctrl.kernel is None:  # a plugin: no compiled kernel, the halves in Python
+    if ctrl.kernel is None:  # a plugin's laws in Python: the halves in Python
         return _run_halves(plant, loop, n)
     log = _run_log(plant.batch, n, plant.horizon, ctrl.estimate is not None)
     x_d = np.empty(n)
@@ -431,6 +432,8 @@ def simulate(
     aim_offset = np.array([plant.delay * T, ctrl.reference_lead_s])
     _aims(T, reference_data(scenario.reference), aim_offset, log.aim)
     _run_blocks(scenario, plant, ctrl.kernel, rigs, log, x_d, threads)
+    if isinstance(ctrl, KernelPluginController):  # its row's commands, checked once
+        check_commands(ctrl.name, log.u, "its row gave")
     meta = {**run_metadata(scenario, controller, duration_s=n * T), "source": "offline"}
     counters = {
         "stale_commands": rigs.stale_commands,

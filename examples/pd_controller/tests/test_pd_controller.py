@@ -7,7 +7,8 @@ import math
 import pytest
 
 from pd_controller import PLUGIN, PdFeedForward, PdParams
-from rollservo_controller.plugins import Sample
+from pd_controller.compiled import PLUGIN as COMPILED
+from rollservo_controller.plugins import Sample, packaged_params
 from rollservo_core.errors import ParameterError
 from rollservo_core.params import build
 
@@ -55,3 +56,9 @@ def test_it_is_registered_as_the_controller_pd():
 
     assert PLUGIN.name == "pd"
     assert "pd" in available_controllers()
+
+
+@pytest.mark.parametrize("plugin", [PLUGIN, COMPILED], ids=lambda p: p.name)
+def test_the_packaged_params_file_gives_each_plugin_the_dataclass_defaults(plugin):
+    # pd.yaml is what users read and copy: it must not drift from the code
+    assert packaged_params(plugin) == PdParams()

@@ -49,9 +49,10 @@ from rclpy.node import Node
 from rollservo_controller.controllers import (
     CONTROLLERS,
     DEFAULT_CONTROLLER,
+    PLUGIN_CONTROLLERS,
     available_controllers,
 )
-from rollservo_controller.plugins import PluginController, PluginError
+from rollservo_controller.plugins import PluginError
 from rollservo_controller.setpoint import SetpointEnvelope
 from rollservo_sim.loop import ControllerLoop, run_metadata, sample_time
 from rollservo_core.errors import ParameterError
@@ -72,6 +73,7 @@ from rollservo_msgs_util.ros.ros_params import (
     SCENARIO_SECTIONS,
     SectionParameters,
     controller_sections,
+    packaged_plugin_sections,
     rejection,
     scenario_from,
 )
@@ -113,7 +115,7 @@ class ControllerNode(Node):
         # plant.*: the nominal model of the model-assisted controllers (the scenario's plant)
         # scenario.*: timing, reference, the sensor's delay and the faults (as the plant's)
         sections = {**SCENARIO_SECTIONS, **PLANT_SECTIONS, **controller_sections()}
-        self.sections = SectionParameters(self, sections)
+        self.sections = SectionParameters(self, sections, initial=packaged_plugin_sections())
         self.declare_parameter(
             "controller",
             DEFAULT_CONTROLLER,
@@ -526,7 +528,7 @@ class ControllerNode(Node):
         per sample of the last callback, which handled `steps` samples),
         `SLOW_PLUGIN_STEPS` in a row, cannot run in real time: the run fails with a
         `PluginError` naming it (lockstep waits for it)."""
-        if self.lockstep or not isinstance(self.loop.ctrl, PluginController):
+        if self.lockstep or not isinstance(self.loop.ctrl, PLUGIN_CONTROLLERS):
             return
         self._slow_steps = self._slow_steps + steps if step_ns > self.period_ns else 0
         if self._slow_steps >= SLOW_PLUGIN_STEPS:

@@ -47,6 +47,17 @@ def controller_sections() -> dict[str, type]:
     return {f"controllers.{name}.": kind for name, kind in ControllerConfig.sections().items()}
 
 
+def packaged_plugin_sections() -> dict[str, Any]:
+    """``controllers.<plugin>.`` -> the installed plugins' packaged parameters
+    (`rollservo_controller.plugins.packaged_params`): what their parameters start at on a
+    node, before the params files."""
+    return {
+        f"controllers.{name}.": ControllerConfig().section(name)
+        for name in ControllerConfig.sections()
+        if name not in ControllerConfig.SECTIONS
+    }
+
+
 def params_files(scenario: str | Path) -> list[Path]:
     """The params files a node needs for `scenario`, in override order."""
     from rollservo_core.config import CONFIG_DIR
@@ -71,6 +82,9 @@ class SectionParameters:
     read_only : bool or collection of str
         Declare read-only (the plant: physics does not change mid-run); a collection:
         only the parameters of these (full) names.
+    initial : mapping of prefix -> section object, optional
+        Declare these sections at its values rather than the dataclass defaults (a
+        controller plugin's packaged parameters); params files override both.
     """
 
     def __init__(
@@ -79,12 +93,16 @@ class SectionParameters:
         sections: Mapping[str, type],
         *,
         read_only: bool | Collection[str] = False,
+        initial: Mapping[str, Any] | None = None,
     ) -> None:
         self.node = node
         self.sections = dict(sections)
         self._fields: dict[str, tuple[str, str]] = {}
         for prefix, cls in self.sections.items():
+            start = (initial or {}).get(prefix)
             for name, default, unit, doc in describe(cls):
+                if start is not None:
+                    default = getattr(start, name)
                 full = prefix + name
                 self._fields[full] = (prefix, name)
                 text = f"{doc} [{unit}]" if unit else doc

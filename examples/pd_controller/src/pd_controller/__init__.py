@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 from rollservo_controller.plugins import ControllerPlugin, Sample
 from rollservo_core.params import spec
@@ -66,10 +67,14 @@ class PdFeedForward:
         self.last_aim = sample.aim
 
 
+PARAMS_FILE = Path(__file__).with_name("pd.yaml")
+"""The packaged parameters of ``pd`` and ``pd_compiled``."""
+
 PLUGIN = ControllerPlugin(
     name="pd",
     params=PdParams,
     make=PdFeedForward,
+    params_file=PARAMS_FILE,
     tunable={"bandwidth_rad_s": (20.0, 2000.0)},
     description="PD + velocity feed-forward in plain Python (examples/pd_controller)",
 )
