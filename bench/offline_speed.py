@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
 """Offline simulator speed: simulated seconds per wall second, single rig and batch.
 
-Prints measured figures (no pass/fail): one 10 s scenario per controller (after a first
-run that compiles or loads the kernels), a batch of N rigs on one thread and on every
+Prints measured figures (no pass/fail): one 10 s scenario per controller, installed
+controller plugins included (after a first run that compiles or loads the kernels; a
+plugin without a compiled form runs in a Python loop), a batch of N rigs on one thread and on every
 usable CPU, the robustness sweep of every controller (``--sweep``), and a breakdown of one
 control period of the compiled loop (``ntsmc_adrc``): the plant's RK4 sub-steps, the
 controller's row kernel, the inputs prepared per block, and the rest (truth, sensor,
@@ -18,7 +19,8 @@ import time
 import numba
 import numpy as np
 
-from rollservo_controller.controllers import CONTROLLERS
+from rollservo_controller.controllers import CONTROLLERS, available_controllers
+from rollservo_controller import plugins
 from rollservo_controller.kernels import controller_row
 from rollservo_controller.reference import reference_data
 from rollservo_plant.model import integrate_rig, stage_forces
@@ -109,12 +111,20 @@ def breakdown(scenario, controller: str, periods: int) -> dict[str, float]:
     }
 
 
+def _kind(name: str) -> str:
+    """What a controller is, for the table: built-in, or a plugin and how it runs."""
+    if name in CONTROLLERS:
+        return ""
+    plugin = plugins.find(name, CONTROLLERS)
+    return " (plugin, compiled)" if plugin and plugin.kernel else " (plugin, Python loop)"
+
+
 def render(args, scenario, startup_s, single, batch, sweep, parts) -> str:
     """The figures printed above as the page's section (`_page`)."""
     T_ms = scenario.run.control_period_s * 1e3
     rows = [
         [
-            f"single rig, `{name}`",
+            f"single rig, `{name}`" + _kind(name),
             f"{wall:.3f}",
             f"{args.duration / wall:.0f}× real time, "
             f"{wall / args.duration * 1e3:.2f} µs per control period",
@@ -175,7 +185,8 @@ def main() -> int:
     args.steal0 = _page.steal_s()
     scenario = load_scenario(args.scenario)
     start = time.perf_counter()
-    for name in CONTROLLERS:  # compile or load every kernel once
+    controllers = available_controllers()
+    for name in controllers:  # compile or load every kernel once
         simulate(scenario, name, duration_s=0.01, plants=[scenario.plant] * 2)
     startup_s = time.perf_counter() - start
     print(f"startup (compile or load the kernels): {startup_s:.1f} s")
@@ -185,12 +196,12 @@ def main() -> int:
         f"sub-steps per period, best of {args.runs}"
     )
     single, batch, sweep = [], [], None
-    for name in CONTROLLERS:
+    for name in controllers:
         wall = best_of(args.runs, lambda: simulate(scenario, name, duration_s=args.duration))
         single.append((name, wall))
         print(
             f"single rig  {name:16s} {wall:7.3f} s wall  {args.duration / wall:7.0f}x "
-            f"real time  {wall / args.duration * 1e3:5.2f} us per control period"
+            f"real time  {wall / args.duration * 1e3:5.2f} us per control period{_kind(name)}"
         )
     plants = [scenario.plant] * args.batch
     for threads in sorted({1, usable_cpus()}):

@@ -25,7 +25,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from plugin_helpers import EXAMPLE_SRC
+from plugin_helpers import EXAMPLE_SRC, register_example
 from realtime_retry import RealtimeRetry
 
 sys.path.append(str(EXAMPLE_SRC))
@@ -78,3 +78,13 @@ def pytest_configure(config) -> None:
         "timing); a failure is run once more after the rest of the suite",
     )
     config.pluginmanager.register(RealtimeRetry(), "realtime_retry")
+
+
+@pytest.fixture
+def pd(monkeypatch: pytest.MonkeyPatch, tmp_path) -> Iterator[str]:
+    """The example plugins ``pd`` and ``pd_compiled`` registered (examples/pd_controller)."""
+    from rollservo_controller import plugins
+
+    register_example(monkeypatch, tmp_path / "site")
+    yield "pd"
+    plugins.forget_installed()

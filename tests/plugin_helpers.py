@@ -15,6 +15,8 @@ from rollservo_controller import plugins
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE_SRC = ROOT / "examples" / "pd_controller" / "src"
 """The example plugin's source (``pip install ./examples/pd_controller`` installs it)."""
+FIXTURES = ROOT / "tests"
+"""Where `plugin_fixtures`, the misbehaving plugins, is."""
 
 
 def register(

@@ -24,7 +24,8 @@ import pytest
 
 from rollservo_msgs_util.bag.reader import BagReader
 from rollservo_msgs_util.bag.report import build_report
-from rollservo_msgs_util.bag.series import decode_joint_states, frame_id_hash
+from rollservo_msgs_util.bag.series import decode_joint_states
+from rollservo_msgs_util.ros.run_info import frame_id_hash
 from rollservo_msgs_util.rig.external import (
     STAND_IN_NODE,
     external_run_info,

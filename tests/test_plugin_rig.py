@@ -16,52 +16,11 @@ from rollservo_msgs_util.rig.rig import Rig
 from rollservo_msgs_util.ros import topics
 
 from conftest import reserve_domain
-from plugin_helpers import register, register_example, register_tuned
+from plugin_helpers import FIXTURES, register, register_tuned
 from test_lockstep import _differences, _lockstep, _offline
 
 ROOT = Path(__file__).resolve().parents[1]
 RT = 20  # SCHED_FIFO priority of the loops; the normal scheduler where not permitted
-FAILING_LAWS = """
-import time
-from dataclasses import dataclass
-from rollservo_controller.plugins import ControllerPlugin
-
-STEPS = [0]  # every law of the process: a resync builds new ones
-
-@dataclass(frozen=True)
-class NoParams:
-    pass
-
-class Law:
-    def __init__(self, params, period_s, plant):
-        pass
-    def reset(self, position_m):
-        pass
-
-class RaisesLater(Law):
-    def step(self, sample):
-        STEPS[0] += 1
-        if STEPS[0] > 1500:  # well into the run, after the warm-up's steps
-            raise RuntimeError("the law broke")
-        return 0.0
-
-class Slow(Law):
-    def step(self, sample):
-        STEPS[0] += 1
-        if STEPS[0] > 1000:
-            time.sleep(0.005)
-        return 0.0
-
-RAISES_LATER = ControllerPlugin("raises_later", NoParams, RaisesLater)
-SLOW = ControllerPlugin("slow", NoParams, Slow)
-"""
-
-
-@pytest.fixture
-def pd(monkeypatch, tmp_path):
-    register_example(monkeypatch, tmp_path / "site")
-    yield "pd"
-    plugins.forget_installed()
 
 
 @pytest.fixture
@@ -69,8 +28,8 @@ def failing(monkeypatch, tmp_path):
     register(
         monkeypatch,
         tmp_path / "failing",
-        {"raises_later": "failing_laws:RAISES_LATER", "slow": "failing_laws:SLOW"},
-        code={"failing_laws": FAILING_LAWS},
+        {"raises_later": "plugin_fixtures:RAISES_LATER", "slow": "plugin_fixtures:SLOW"},
+        paths=(FIXTURES,),
     )
     yield
     plugins.forget_installed()

@@ -25,48 +25,7 @@ from rollservo_core import compiled_cache_dir, plugin_modules
 from rollservo_sim import simulator
 from rollservo_sim.simulator import simulate, simulate_halves
 
-from plugin_helpers import register, register_example, register_tuned
-
-BAD_LAWS = """
-import math
-from dataclasses import dataclass
-from rollservo_controller.plugins import ControllerPlugin
-
-@dataclass(frozen=True)
-class NoParams:
-    pass
-
-class Law:
-    def __init__(self, params, period_s, plant):
-        pass
-    def reset(self, position_m):
-        pass
-
-class Raises(Law):
-    def step(self, sample):
-        raise ZeroDivisionError("a bug in the law")
-
-class Nan(Law):
-    def step(self, sample):
-        return math.nan
-
-class TooBig(Law):
-    def step(self, sample):
-        return 1.5
-
-RAISES = ControllerPlugin("raises", NoParams, Raises)
-NAN = ControllerPlugin("nan", NoParams, Nan)
-TOO_BIG = ControllerPlugin("too_big", NoParams, TooBig)
-CLASH = ControllerPlugin("pid_ff", NoParams, TooBig)
-NEITHER = ControllerPlugin("neither", NoParams)
-"""
-
-
-@pytest.fixture
-def pd(monkeypatch, tmp_path):
-    register_example(monkeypatch, tmp_path / "site")
-    yield "pd"
-    plugins.forget_installed()
+from plugin_helpers import FIXTURES, register, register_tuned
 
 
 @pytest.fixture
@@ -75,17 +34,17 @@ def bad(monkeypatch, tmp_path):
         monkeypatch,
         tmp_path / "bad",
         {
-            "raises": "bad_laws:RAISES",
-            "nan": "bad_laws:NAN",
-            "too_big": "bad_laws:TOO_BIG",
-            "pid_ff": "bad_laws:CLASH",
+            "raises": "plugin_fixtures:RAISES",
+            "nan": "plugin_fixtures:NAN",
+            "too_big": "plugin_fixtures:TOO_BIG",
+            "pid_ff": "plugin_fixtures:CLASH",
             "broken": "no_such_module:PLUGIN",
-            "neither": "bad_laws:NEITHER",
-            "no_estimate": "plugin_kernels:NO_ESTIMATE",
-            "unregistered": "plugin_kernels:UNREGISTERED",
-            "nan_row": "plugin_kernels:NAN_ROW",
+            "neither": "plugin_fixtures:NEITHER",
+            "no_estimate": "plugin_fixtures:NO_ESTIMATE",
+            "unregistered": "plugin_fixtures:UNREGISTERED",
+            "nan_row": "plugin_fixtures:NAN_ROW",
         },
-        code={"bad_laws": BAD_LAWS},
+        paths=(FIXTURES,),
     )
     yield
     plugins.forget_installed()
@@ -241,13 +200,15 @@ def test_a_plugin_with_neither_a_law_nor_a_kernel_is_refused(bad):
     assert refused == "its ControllerPlugin has neither make nor kernel"
 
 
-def test_the_compiled_cache_is_keyed_by_the_plugins_source_too(monkeypatch, tmp_path):
-    site = register(
-        monkeypatch, tmp_path / "site", {"law": "my_law:PLUGIN"}, code={"my_law": "X = 1\n"}
-    )
+def test_the_compiled_cache_is_keyed_by_a_compiled_plugins_source_too(monkeypatch, tmp_path):
+    code = {"my_row": "import numba\nX = 1\n", "my_law": "X = 1\n"}
+    entry_points = {"row": "my_row:PLUGIN", "law": "my_law:PLUGIN"}
+    site = register(monkeypatch, tmp_path / "site", entry_points, code=code)
     before = compiled_cache_dir()
-    assert "my_law" in plugin_modules()
-    (site / "my_law.py").write_text("X = 2\n")  # a researcher edits the row
+    assert {"my_row", "my_law"} <= set(plugin_modules())
+    (site / "my_law.py").write_text("X = 2\n")  # a law in plain Python: not compiled
+    assert compiled_cache_dir() == before
+    (site / "my_row.py").write_text("import numba\nX = 2\n")  # a researcher edits a row
     assert compiled_cache_dir() != before
     plugins.forget_installed()
 

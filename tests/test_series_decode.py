@@ -21,7 +21,7 @@ def _message(k: int, values, frame_id: str, names=("a", "bb", "ccc")) -> bytes:
 
 @pytest.mark.parametrize("frame_id", ["", "7", "cylinder_frame"])
 def test_stamps_values_and_frame_ids_equal_the_messages(frame_id):
-    from rollservo_msgs_util.bag.series import frame_id_hash
+    from rollservo_msgs_util.ros.run_info import frame_id_hash
 
     rng = np.random.default_rng(1)
     values = rng.normal(size=(50, 3)) * 1e-3
@@ -86,7 +86,8 @@ def test_float64_from_cdr_reads_what_rclpy_serialised(value):
 
 
 def test_only_the_commands_carrying_the_runs_token_count_as_the_controllers():
-    from rollservo_msgs_util.bag.series import frame_id_hash, paired_commands
+    from rollservo_msgs_util.bag.series import paired_commands
+    from rollservo_msgs_util.ros.run_info import frame_id_hash
 
     token = "9f2c61d0a4b84e1e8d0c7a55b3e1f4aa"
     ids = [token, "", "rogue", token, token[:-1], "7"]
@@ -98,7 +99,7 @@ def test_only_the_commands_carrying_the_runs_token_count_as_the_controllers():
 
 
 def test_plant_info_reads_back_and_anything_else_is_a_value_error():
-    from rollservo_msgs_util.bag.series import parse_plant_info, plant_info
+    from rollservo_msgs_util.ros.run_info import parse_plant_info, plant_info
 
     assert parse_plant_info(plant_info(1_797_472_651_000_000_000, 1e-3)) == (
         1_797_472_651_000_000_000,

@@ -233,7 +233,26 @@ def find(name: str, reserved: Collection[str]) -> ControllerPlugin | None:
     return None
 
 
-class PluginController:
+class _OfPlugin:
+    """What both forms of a plugin's controller know of it, and how they call its code."""
+
+    def __init__(self, plugin: ControllerPlugin, period_s: float, batch: int) -> None:
+        self.plugin = plugin
+        self.name = plugin.name
+        self.reference_lead_s = float(plugin.reference_lead_s)
+        self.period_s = float(period_s)
+        self.batch = int(batch)
+
+    def _call(self, what: str, fn: Callable[..., Any], *args: Any) -> Any:
+        try:
+            return fn(*args)
+        except Exception as exc:  # someone else's code: name it, keep the cause
+            raise PluginError(
+                f"controller plugin {self.name!r}: {what} raised {type(exc).__name__}: {exc}"
+            ) from exc
+
+
+class PluginController(_OfPlugin):
     """The laws of a plugin for a batch of rigs, on the built-in controllers' interface.
 
     A non-finite measurement is rejected (counted in ``rejected_measurements``) and the
@@ -249,25 +268,13 @@ class PluginController:
     def __init__(
         self, plugin: ControllerPlugin, params: Any, period_s: float, batch: int, plant: Any
     ) -> None:
-        self.plugin = plugin
-        self.name = plugin.name
-        self.reference_lead_s = float(plugin.reference_lead_s)
-        self.period_s = float(period_s)
-        self.batch = int(batch)
+        super().__init__(plugin, period_s, batch)
         make = plugin.make
         assert make is not None  # (PluginController: the plugins with a law)
         self.laws = [self._call("make", make, params, period_s, plant) for _ in range(batch)]
         self.u = np.zeros(self.batch)
         self.rejected_measurements = np.zeros(self.batch, dtype=np.int64)
         self._aim = np.zeros(self.batch)
-
-    def _call(self, what: str, fn: Callable[..., Any], *args: Any) -> Any:
-        try:
-            return fn(*args)
-        except Exception as exc:  # someone else's code: name it, keep the cause
-            raise PluginError(
-                f"controller plugin {self.name!r}: {what} raised {type(exc).__name__}: {exc}"
-            ) from exc
 
     def _command(self, u: Any, i: int) -> float:
         try:
@@ -347,7 +354,7 @@ class PluginController:
         return out
 
 
-class KernelPluginController(KernelController):
+class KernelPluginController(_OfPlugin, KernelController):
     """A plugin's compiled form (``ControllerPlugin.kernel``) on the built-in controllers'
     interface: stepped by the same compiled kernels as ours (`rollservo_controller.kernels`),
     offline inside the compiled loop. A kernel of the wrong shape, a row that is not
@@ -359,12 +366,8 @@ class KernelPluginController(KernelController):
     def __init__(
         self, plugin: ControllerPlugin, params: Any, period_s: float, batch: int, plant: Any
     ) -> None:
-        self.plugin = plugin
-        self.name = plugin.name
+        super().__init__(plugin, period_s, batch)
         self.predicts = bool(plugin.predicts)
-        self.reference_lead_s = float(plugin.reference_lead_s)
-        self.period_s = float(period_s)
-        self.batch = int(batch)
         self._design = (params, self.period_s, plant)
         self.reset()
 
@@ -373,12 +376,7 @@ class KernelPluginController(KernelController):
         positions = as_batch(position_m, self.batch).astype(float)
         make_kernel: Callable[..., Any] | None = self.plugin.kernel
         assert make_kernel is not None  # (KernelPluginController: the compiled plugins)
-        try:
-            kernel = make_kernel(*self._design, positions.copy())
-        except Exception as exc:  # someone else's code: name it, keep the cause
-            raise PluginError(
-                f"controller plugin {self.name!r}: kernel raised {type(exc).__name__}: {exc}"
-            ) from exc
+        kernel = self._call("kernel", make_kernel, *self._design, positions.copy())
         self._check(kernel)
         self.kernel = kernel
         self.u = kernel.u
@@ -419,12 +417,7 @@ class KernelPluginController(KernelController):
         applied: np.ndarray | float | None = None,
     ) -> np.ndarray:
         """`KernelController.step`, its commands checked."""
-        try:
-            u = super().step(y, x_d, applied)
-        except Exception as exc:  # an error its compiled row raised
-            raise PluginError(
-                f"controller plugin {self.name!r}: step raised {type(exc).__name__}: {exc}"
-            ) from exc
+        u = self._call("step", super().step, y, x_d, applied)
         check_commands(self.name, u)
         self._aim[:] = as_batch(x_d, self.batch)
         return u

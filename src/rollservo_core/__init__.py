@@ -72,7 +72,9 @@ def _module_files(name: str) -> list[Path]:
 
 
 def compiled_cache_dir() -> Path:
-    """``$XDG_CACHE_HOME/rollservo/numba/<hash of every rollservo and plugin source file>``."""
+    """``$XDG_CACHE_HOME/rollservo/numba/<hash of the source files>``: every rollservo
+    file, and every file of each installed plugin whose source mentions numba (one in plain
+    Python compiles nothing: editing it recompiles nothing)."""
     root = Path(__file__).resolve().parent.parent
     digest = hashlib.sha256()
     for package in PACKAGES:
@@ -80,9 +82,12 @@ def compiled_cache_dir() -> Path:
             digest.update(str(path.relative_to(root)).encode())
             digest.update(path.read_bytes())
     for module in plugin_modules():
-        for path in _module_files(module):
+        sources = {path: path.read_bytes() for path in _module_files(module)}
+        if not any(b"numba" in text for text in sources.values()):
+            continue  # a law in plain Python: nothing of it is compiled
+        for path, text in sources.items():
             digest.update(str(path).encode())
-            digest.update(path.read_bytes())
+            digest.update(text)
     base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
     return base / "rollservo" / "numba" / digest.hexdigest()[:16]
 

@@ -38,9 +38,9 @@ from rollservo_msgs_util.bag.series import (
     TopicData,
     decode_joint_states,
     paired_commands,
-    parse_run_info,
     sample_loss,
 )
+from rollservo_msgs_util.ros.run_info import parse_run_info
 
 SAMPLES_PUBLISHED = {
     topics.POSITION: (topics.PLANT_NODE, "published_truth", True),

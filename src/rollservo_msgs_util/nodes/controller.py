@@ -23,7 +23,7 @@ controller restarts at the scenario's start position, as the plant does. Until i
 (real time: the plant publishes it 50 ms before tick 0; lockstep: 0) a sample names no
 index and is rejected.
 
-``/rollservo/run_info`` (latched JSON, `rollservo_msgs_util.bag.series.run_info`) carries the
+``/rollservo/run_info`` (latched JSON, `rollservo_msgs_util.ros.run_info.run_info`) carries the
 run metadata a report of a bag needs (scenario, controller, timing, reference, the model
 terms the controller knows, t0 as ``stamp_origin_ns``); it is republished when t0 is
 announced and on every accepted live change, with the stamp of the first sample the new
@@ -67,7 +67,7 @@ from rollservo_msgs_util.ros.lifeline import command_token
 from rollservo_msgs_util.ros.realtime import LoopRealtime
 from rollservo_msgs_util.nodes.node_main import wait_acknowledged
 from rollservo_msgs_util.nodes.first_calls import FirstCallReport
-from rollservo_msgs_util.bag.series import parse_plant_info, run_info
+from rollservo_msgs_util.ros.run_info import read_plant_info, run_info
 from rollservo_msgs_util.ros.ros_params import (
     PLANT_SECTIONS,
     SCENARIO_SECTIONS,
@@ -193,27 +193,17 @@ class ControllerNode(Node):
     def _create_publishers(self) -> None:
         """The data and /diagnostics publishers, and the latched run info (published
         now, revision 0)."""
-        self.pub_command = self.create_publisher(
-            topics.TYPES[topics.COMMAND], topics.COMMAND, topics.DATA_PUB_QOS
-        )
-        self.pub_reference = self.create_publisher(
-            topics.TYPES[topics.REFERENCE], topics.REFERENCE, topics.DATA_PUB_QOS
-        )
-        self.pub_estimate = self.create_publisher(
-            topics.TYPES[topics.ESTIMATE], topics.ESTIMATE, topics.DATA_PUB_QOS
-        )
-        self.pub_diag = self.create_publisher(
-            topics.TYPES[topics.DIAGNOSTICS], topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS
-        )
-        self.pub_run_info = self.create_publisher(
-            topics.TYPES[topics.RUN_INFO], topics.RUN_INFO, topics.LATCHED_QOS
-        )
+        self.pub_command = topics.publisher(self, topics.COMMAND, topics.DATA_PUB_QOS)
+        self.pub_reference = topics.publisher(self, topics.REFERENCE, topics.DATA_PUB_QOS)
+        self.pub_estimate = topics.publisher(self, topics.ESTIMATE, topics.DATA_PUB_QOS)
+        self.pub_diag = topics.publisher(self, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
+        self.pub_run_info = topics.publisher(self, topics.RUN_INFO, topics.LATCHED_QOS)
         self._run_info_revision = 0
         self._publish_run_info(0)
 
     def _create_subscriptions(self) -> None:
-        self.sub_position = self.create_subscription(
-            topics.TYPES[topics.POSITION],
+        self.sub_position = topics.subscription(
+            self,
             topics.POSITION,
             self._on_sample,
             topics.LOCKSTEP_SAMPLE_SUB_QOS if self.lockstep else topics.SAMPLE_SUB_QOS,
@@ -221,18 +211,11 @@ class ControllerNode(Node):
         )
         # raw: a setpoint flood costs the loop's thread a byte read per message, no
         # deserialisation (the rate limit rejects most of them anyway)
-        self.sub_setpoint = self.create_subscription(
-            topics.TYPES[topics.SETPOINT],
-            topics.SETPOINT,
-            self._on_setpoint,
-            topics.SETPOINT_QOS,
-            raw=True,
+        self.sub_setpoint = topics.subscription(
+            self, topics.SETPOINT, self._on_setpoint, topics.SETPOINT_QOS, raw=True
         )
-        self.sub_plant_info = self.create_subscription(
-            topics.TYPES[topics.PLANT_INFO],
-            topics.PLANT_INFO,
-            self._on_plant_info,
-            topics.LATCHED_QOS,
+        self.sub_plant_info = topics.subscription(
+            self, topics.PLANT_INFO, self._on_plant_info, topics.LATCHED_QOS
         )
 
     def _create_timers(self) -> None:
@@ -351,17 +334,8 @@ class ControllerNode(Node):
 
     def _on_plant_info(self, msg) -> None:
         """t0 of the plant's run: the stamp of sample 0 (announced before tick 0)."""
-        try:
-            origin, period_s = parse_plant_info(msg.data)
-        except ValueError as exc:
-            self.get_logger().error(f"{topics.PLANT_INFO}: {exc}")
-            return
-        if period_s != self.period_s:
-            self.get_logger().error(
-                f"{topics.PLANT_INFO}: the plant runs at T = "
-                f"{period_s:g} s, this controller at {self.period_s:g} s"
-            )
-        if origin != self.stamp_origin_ns:
+        origin = read_plant_info(self.get_logger(), msg.data, self.period_s)
+        if origin is not None and origin != self.stamp_origin_ns:
             self.stamp_origin_ns = origin
             self._last_stamp_ns = None
             self._run_info_revision += 1

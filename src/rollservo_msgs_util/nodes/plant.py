@@ -71,7 +71,7 @@ from rollservo_msgs_util.ros.lifeline import command_token
 from rollservo_msgs_util.ros.realtime import LoopRealtime
 from rollservo_msgs_util.nodes.node_main import wait_acknowledged
 from rollservo_msgs_util.nodes.first_calls import FirstCallReport
-from rollservo_msgs_util.bag.series import plant_info
+from rollservo_msgs_util.ros.run_info import plant_info
 from rollservo_msgs_util.ros.ros_params import (
     PLANT_SECTIONS,
     SCENARIO_SECTIONS,
@@ -250,28 +250,18 @@ class PlantNode(Node):
         self._foreign_reported = 0
 
     def _create_publishers(self) -> None:
-        self.pub_position = self.create_publisher(
-            topics.TYPES[topics.POSITION], topics.POSITION, topics.DATA_PUB_QOS
-        )
-        self.pub_truth = self.create_publisher(
-            topics.TYPES[topics.TRUTH], topics.TRUTH, topics.DATA_PUB_QOS
-        )
-        self.pub_diag = self.create_publisher(
-            topics.TYPES[topics.DIAGNOSTICS], topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS
-        )
-        self.pub_plant_info = self.create_publisher(
-            topics.TYPES[topics.PLANT_INFO], topics.PLANT_INFO, topics.LATCHED_QOS
-        )
+        self.pub_position = topics.publisher(self, topics.POSITION, topics.DATA_PUB_QOS)
+        self.pub_truth = topics.publisher(self, topics.TRUTH, topics.DATA_PUB_QOS)
+        self.pub_diag = topics.publisher(self, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
+        self.pub_plant_info = topics.publisher(self, topics.PLANT_INFO, topics.LATCHED_QOS)
         self.pub_clock = (
-            self.create_publisher(topics.TYPES[topics.CLOCK], topics.CLOCK, topics.CLOCK_QOS)
-            if self.lockstep
-            else None
+            topics.publisher(self, topics.CLOCK, topics.CLOCK_QOS) if self.lockstep else None
         )
         self._msg_clock = topics.TYPES[topics.CLOCK]()
 
     def _create_subscriptions(self) -> None:
-        self.sub_command = self.create_subscription(
-            topics.TYPES[topics.COMMAND],
+        self.sub_command = topics.subscription(
+            self,
             topics.COMMAND,
             self._on_command,
             topics.LOCKSTEP_CONTROL_SUB_QOS if self.lockstep else topics.CONTROL_SUB_QOS,

@@ -119,11 +119,11 @@ def external_run_info(
     revision: int = 0,
 ) -> dict[str, Any]:
     """The /rollservo/run_info document of an external run: the fields our controller
-    node publishes (`rollservo_msgs_util.bag.series.run_info` of
+    node publishes (`rollservo_msgs_util.ros.run_info.run_info` of
     `rollservo_sim.loop.run_metadata`), ``controller`` = ``external``, ``known_model`` =
     `nominal_model`, plus ``reference`` (`reference_document`), from which an outside
     node computes x_d(t) without reading the scenario file."""
-    from rollservo_msgs_util.bag.series import run_info
+    from rollservo_msgs_util.ros.run_info import run_info
     from rollservo_sim.loop import run_metadata
 
     doc = run_info(

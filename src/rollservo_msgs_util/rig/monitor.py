@@ -40,11 +40,8 @@ class RigMonitor:
         self.node = Node(LAUNCHER_NODE, context=self.context)
         self.diagnostics: dict[str, Any] = {}
         self.final: dict[str, dict[str, str]] = {}
-        self.sub_diag = self.node.create_subscription(
-            topics.TYPES[topics.DIAGNOSTICS],
-            topics.DIAGNOSTICS,
-            self._on_diag,
-            topics.DIAGNOSTICS_QOS,
+        self.sub_diag = topics.subscription(
+            self.node, topics.DIAGNOSTICS, self._on_diag, topics.DIAGNOSTICS_QOS
         )
         from rcl_interfaces.srv import SetParameters
 

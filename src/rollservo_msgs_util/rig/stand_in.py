@@ -44,7 +44,6 @@ from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 
 from rollservo_msgs_util import DEFAULT_EXECUTOR, EXECUTORS
-from rollservo_msgs_util.bag.series import parse_plant_info
 from rollservo_msgs_util.rig.external import (
     EXTERNAL_CONTROLLER,
     STAND_IN_MODULE,
@@ -57,6 +56,7 @@ from rollservo_msgs_util.ros import topics
 from rollservo_msgs_util.ros.convert import NamedValuesMessage
 from rollservo_msgs_util.ros.diagnostics import ERROR, OK, WARN, array, status
 from rollservo_msgs_util.ros.lifeline import command_token, die_with_launcher
+from rollservo_msgs_util.ros.run_info import read_plant_info
 from rollservo_sim.loop import sample_time
 from rollservo_sim.scenario import Scenario, load_scenario
 
@@ -124,34 +124,17 @@ class StandInNode(Node):
             start_parameter_services=False,
             enable_rosout=False,
         )
-        self.pub_reference = self.create_publisher(
-            topics.TYPES[topics.REFERENCE], topics.REFERENCE, topics.DATA_PUB_QOS
+        self.pub_reference = topics.publisher(self, topics.REFERENCE, topics.DATA_PUB_QOS)
+        self.pub_run_info = topics.publisher(self, topics.RUN_INFO, topics.LATCHED_QOS)
+        self.pub_diag = topics.publisher(self, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
+        self.sub_position = topics.subscription(
+            self._reader, topics.POSITION, self._on_sample, topics.RECORD_SUB_QOS, raw=True
         )
-        self.pub_run_info = self.create_publisher(
-            topics.TYPES[topics.RUN_INFO], topics.RUN_INFO, topics.LATCHED_QOS
+        self.sub_command = topics.subscription(
+            self._reader, topics.COMMAND, self._on_command, topics.RECORD_SUB_QOS, raw=True
         )
-        self.pub_diag = self.create_publisher(
-            topics.TYPES[topics.DIAGNOSTICS], topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS
-        )
-        self.sub_position = self._reader.create_subscription(
-            topics.TYPES[topics.POSITION],
-            topics.POSITION,
-            self._on_sample,
-            topics.RECORD_SUB_QOS,
-            raw=True,
-        )
-        self.sub_command = self._reader.create_subscription(
-            topics.TYPES[topics.COMMAND],
-            topics.COMMAND,
-            self._on_command,
-            topics.RECORD_SUB_QOS,
-            raw=True,
-        )
-        self.sub_plant_info = self.create_subscription(
-            topics.TYPES[topics.PLANT_INFO],
-            topics.PLANT_INFO,
-            self._on_plant_info,
-            topics.LATCHED_QOS,
+        self.sub_plant_info = topics.subscription(
+            self, topics.PLANT_INFO, self._on_plant_info, topics.LATCHED_QOS
         )
         clock = topics.wall_clock()
         self.create_timer(DRAIN_PERIOD_S, self._drain, clock=clock)
@@ -171,17 +154,8 @@ class StandInNode(Node):
         self.pub_run_info.publish(topics.TYPES[topics.RUN_INFO](data=json.dumps(doc)))
 
     def _on_plant_info(self, msg) -> None:
-        try:
-            origin, period_s = parse_plant_info(msg.data)
-        except ValueError as exc:
-            self.get_logger().error(f"{topics.PLANT_INFO}: {exc}")
-            return
-        if period_s != self.period_s:
-            self.get_logger().error(
-                f"{topics.PLANT_INFO}: the plant runs at T = {period_s:g} s, the scenario "
-                f"says {self.period_s:g} s"
-            )
-        if origin != self.stamp_origin_ns:
+        origin = read_plant_info(self.get_logger(), msg.data, self.period_s)
+        if origin is not None and origin != self.stamp_origin_ns:
             self.stamp_origin_ns = origin
             self._revision += 1
             self._publish_run_info(origin)

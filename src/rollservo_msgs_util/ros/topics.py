@@ -62,7 +62,7 @@ SETPOINT = f"{NAMESPACE}/setpoint"
 (`rollservo_controller.setpoint`), TD-smoothed; NaN releases it to the scenario reference."""
 RUN_INFO = f"{NAMESPACE}/run_info"
 """std_msgs/String, latched: JSON run metadata published by the controller at start and on
-every accepted live change (`rollservo_msgs_util.bag.series.run_info`): scenario, controller,
+every accepted live change (`rollservo_msgs_util.ros.run_info.run_info`): scenario, controller,
 control period, settle time, duration, reference kind/step time/amplitude, known_model
 (a1, a2, a3, b0), valid_from_stamp_ns. In an external run (``--controller external``) the
 launcher's stand-in publishes it (`rollservo_msgs_util.rig.external.external_run_info`)."""
@@ -234,3 +234,14 @@ def reaches_node(node, publisher, topic: str, node_name: str) -> bool:
     return any(
         r.node_name == node_name for r in readers
     ) and publisher.get_subscription_count() >= len(readers)
+
+
+def publisher(node, topic: str, qos: QoSProfile):
+    """`node`'s publisher of `topic`, of its type in `TYPES`."""
+    return node.create_publisher(TYPES[topic], topic, qos)
+
+
+def subscription(node, topic: str, callback, qos: QoSProfile, *, raw: bool = False):
+    """`node`'s subscription to `topic`, of its type in `TYPES` (`raw`: serialised bytes
+    to `callback`)."""
+    return node.create_subscription(TYPES[topic], topic, callback, qos, raw=raw)
