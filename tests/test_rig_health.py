@@ -215,7 +215,8 @@ def test_a_second_rig_on_the_same_domain_refuses_to_start_and_the_first_runs_on(
         assert len(errors) == 1, second.stderr[-3000:]
         assert f"another rig is running on ROS_DOMAIN_ID={domain}" in errors[0]
         assert "(nodes rollservo_" in errors[0]  # whichever were discovered first
-        assert not (tmp_path / "second" / "plant.log").exists()  # no node was started
+        for node in ("plant", "controller"):  # started, held at the gate, never joined
+            assert (tmp_path / "second" / f"{node}.log").read_text() == "", node
         first.run_for(3.0)
         first.stop()
         health, problems = first.assess(stopped_by=None)

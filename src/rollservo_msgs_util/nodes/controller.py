@@ -84,6 +84,8 @@ LOCKSTEP_ACK_TIMEOUT_S = 5.0
 plant fails the run if its own readers stall)."""
 PEER_SILENCE_S = 1.0
 """No position sample for this long after the first: /diagnostics ERROR (plant gone)."""
+DIAGNOSTICS_PERIOD_S = 1.0
+"""Period of the node's /diagnostics once samples come (wall time, s)."""
 SLOW_PLUGIN_STEPS = 50
 """Steps in a row longer than the control period after which a plugin fails a real-time
 run (50 ms of a 1 ms loop: not a scheduling hiccup)."""
@@ -220,9 +222,17 @@ class ControllerNode(Node):
 
     def _create_timers(self) -> None:
         self.first_calls = FirstCallReport(self.get_logger())  # after every warm-up
+        self._diagnostics_ticks = 0
         self.diag_timer = self.create_timer(
-            1.0, self._publish_diagnostics, clock=topics.wall_clock()
+            DIAGNOSTICS_PERIOD_S / 10, self._on_diagnostics_timer, clock=topics.wall_clock()
         )
+
+    def _on_diagnostics_timer(self) -> None:
+        """/diagnostics every `DIAGNOSTICS_PERIOD_S`; ten times as often until the first
+        sample, so that a launcher waiting for the matches sees them within 0.1 s."""
+        self._diagnostics_ticks += 1
+        if self.samples == 0 or self._diagnostics_ticks % 10 == 0:
+            self._publish_diagnostics()
 
     def _warm_up(self) -> None:
         """Every built-in controller's kernels loaded before announcing readiness (a live

@@ -19,7 +19,7 @@ from rclpy.utilities import remove_ros_args
 
 from rollservo_controller.plugins import PluginError
 from rollservo_msgs_util import DEFAULT_EXECUTOR, EXECUTORS
-from rollservo_msgs_util.ros.lifeline import die_with_launcher
+from rollservo_msgs_util.ros.lifeline import die_with_launcher, pass_start_gate
 from rollservo_msgs_util.ros.realtime import LoopRealtime, lock_memory, thread_ids
 
 SPIN_TIMEOUT_S = 0.05
@@ -140,6 +140,8 @@ def run_node(prog: str, factory: Callable[[], Node], args: Sequence[str] | None)
     # rclpy's own handlers raise KeyboardInterrupt at arbitrary points (even inside the
     # clean-up); a flag checked between spin_once calls gives an orderly stop instead.
     die_with_launcher()
+    if not pass_start_gate():  # the launcher will not start this rig
+        return 0
     rclpy.init(
         args=None if args is None else list(args), signal_handler_options=SignalHandlerOptions.NO
     )

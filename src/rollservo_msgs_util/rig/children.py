@@ -14,6 +14,7 @@ def spawn_child(
     env: Mapping[str, str],
     stdout: int | IO | None = None,
     stderr: int | IO | None = None,
+    stdin: int | IO | None = None,
 ) -> subprocess.Popen:
     """Start `argv` in its own session.
 
@@ -21,7 +22,7 @@ def spawn_child(
     order (nodes first, recorder last).
     """
     return subprocess.Popen(
-        list(argv), env=env, stdout=stdout, stderr=stderr, start_new_session=True
+        list(argv), env=env, stdin=stdin, stdout=stdout, stderr=stderr, start_new_session=True
     )
 
 

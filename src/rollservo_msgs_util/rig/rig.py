@@ -75,7 +75,7 @@ from rollservo_msgs_util.rig.health import (
 from rollservo_msgs_util.rig.monitor import LAUNCHER_NODE, RigMonitor
 from rollservo_msgs_util.rig.recorder_process import RecorderProcess, RecordingError
 from rollservo_msgs_util.ros import topics
-from rollservo_msgs_util.ros.lifeline import launcher_env
+from rollservo_msgs_util.ros.lifeline import START_GATE_ENV, launcher_env
 from rollservo_msgs_util.ros.ros_params import params_files
 from rollservo_sim.metrics import format_table, write_metrics_json
 from rollservo_sim.scenario import load_scenario, resolve_scenario_path
@@ -267,14 +267,19 @@ class Rig:
         return self.scenario.run.control_period_s
 
     # -- processes ----------------------------------------------------------------------
-    def _spawn(self, name: str, argv: Sequence[str]) -> subprocess.Popen:
+    def _spawn(self, name: str, argv: Sequence[str], *, gated: bool = False) -> subprocess.Popen:
+        """Start process `name`; `gated`: held at its start gate until `_open_gates`."""
         out = None
         if self.log_dir is not None:
             self.log_dir.mkdir(parents=True, exist_ok=True)
             out = open(self.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - closed in stop
             self._logs.append(out)
         proc = spawn_child(
-            argv, env=self.env, stdout=out, stderr=subprocess.STDOUT if out else None
+            argv,
+            env={**self.env, START_GATE_ENV: "1"} if gated else self.env,
+            stdin=subprocess.PIPE if gated else None,
+            stdout=out,
+            stderr=subprocess.STDOUT if out else None,
         )
         self.procs[name] = proc
         return proc
@@ -369,9 +374,40 @@ class Rig:
     def start(self) -> None:
         """Monitor, domain check, recorder, extra commands, then plant and controller.
 
-        Raises DomainInUseError (nothing of this rig started) or RecordingError.
+        The plant and controller processes start first, held at their start gate
+        (`rollservo_msgs_util.ros.lifeline.pass_start_gate`): their imports overlap the
+        domain check, and they join the graph only once it passed. Raises
+        DomainInUseError (nothing of this rig joined the graph) or RecordingError.
         """
         self.monitor = RigMonitor(self.domain_id)
+        self._spawn("plant", self.plant_command(), gated=True)
+        if self.external:
+            self._spawn("stand_in", self.stand_in_command(), gated=True)
+        else:
+            self._spawn("controller", self.controller_command(), gated=True)
+        try:
+            self._check_domain_and_recorder()
+        except BaseException:
+            self._open_gates(go=False)  # they exit without joining the graph
+            raise
+        for i, argv in enumerate(self.extra_commands):
+            self._spawn(f"extra{i}", argv)
+        self._open_gates(go=True)
+
+    def _open_gates(self, *, go: bool) -> None:
+        """Tell the nodes held at their start gate to start (`go`) or to exit."""
+        for proc in self.procs.values():
+            if proc.stdin is None:
+                continue
+            try:
+                if go:
+                    proc.stdin.write(b"go\n")
+                proc.stdin.close()
+            except OSError:  # it died meanwhile: `check_running` reports it
+                pass
+            proc.stdin = None
+
+    def _check_domain_and_recorder(self) -> None:
         self.recorder.start()
         # another rig's participants answer a new one within discovery: watch the graph for
         # a fixed window while the recorder starts (what is looked for may not exist)
@@ -390,13 +426,6 @@ class Rig:
             shutil.rmtree(self.record_dir, ignore_errors=True)
             raise
         self.recorder.check_ready()
-        for i, argv in enumerate(self.extra_commands):
-            self._spawn(f"extra{i}", argv)
-        self._spawn("plant", self.plant_command())
-        if self.external:
-            self._spawn("stand_in", self.stand_in_command())
-        else:
-            self._spawn("controller", self.controller_command())
 
     def start_controller(self) -> subprocess.Popen:
         """(Re)start only the controller process (fail-safe tests)."""

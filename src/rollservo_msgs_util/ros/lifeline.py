@@ -19,6 +19,7 @@ import ctypes
 import os
 import secrets
 import signal
+import sys
 
 LAUNCHER_PID_ENV = "ROLLSERVO_LAUNCHER_PID"
 COMMAND_TOKEN_ENV = "ROLLSERVO_COMMAND_TOKEN"
@@ -34,6 +35,24 @@ def launcher_env(env: dict[str, str]) -> dict[str, str]:
 def command_token() -> str:
     """This run's command token; empty if none was given (any writer's commands apply)."""
     return os.environ.get(COMMAND_TOKEN_ENV, "")
+
+
+START_GATE_ENV = "ROLLSERVO_START_GATE"
+"""Set (to 1) by the launcher for a node it starts early: the node imports its code, then
+waits for ``go`` on its stdin before it joins the ROS graph (`pass_start_gate`)."""
+
+
+def pass_start_gate() -> bool:
+    """With `START_GATE_ENV` set: block until the launcher writes ``go`` on stdin; False
+    if it closes stdin instead (it will not start this rig: the node should exit). The
+    launcher spawns its nodes before its domain check so that their start-up (the
+    interpreter and imports, about 1 s) overlaps the check's discovery window."""
+    if os.environ.pop(START_GATE_ENV, None) != "1":
+        return True
+    try:
+        return sys.stdin.readline().strip() == "go"
+    except KeyboardInterrupt:
+        return False
 
 
 def die_with_launcher(sig: int = signal.SIGTERM) -> bool:
