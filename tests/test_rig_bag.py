@@ -444,7 +444,8 @@ def test_unwritable_bag_dir_refuses_to_start_the_rig_with_one_error_line(tmp_pat
     assert len(errors) == 1 and "recording failed" in errors[0], proc.stderr[-2000:]
     assert "error: cannot create bag" in errors[0] and "Not a directory" in errors[0]
     assert "rig not started" in errors[0]
-    assert not (tmp_path / "logs" / "plant.log").exists()  # nothing ran, nothing lost
+    for node in ("plant", "controller"):  # held at the start gate: never joined, silent
+        assert (tmp_path / "logs" / f"{node}.log").read_text() == "", node
 
 
 def test_a_lockstep_bag_has_one_time_line_stamps_clock_and_log_times(run):
