@@ -50,9 +50,12 @@ def pass_start_gate() -> bool:
     if os.environ.pop(START_GATE_ENV, None) != "1":
         return True
     try:
-        return sys.stdin.readline().strip() == "go"
+        go = sys.stdin.readline().strip() == "go"
     except KeyboardInterrupt:
-        return False
+        go = False
+    if not go:  # exiting: the launcher's SIGINT may follow at once, mid interpreter exit
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    return go
 
 
 def die_with_launcher(sig: int = signal.SIGTERM) -> bool:
