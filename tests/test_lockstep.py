@@ -1,30 +1,40 @@
 """Lockstep rig (``run_rig.py --lockstep``) against the offline simulator: the same loop
 over ROS topics in simulated time gives the same metrics, number for number.
 
-Every shipped scenario x controller runs as a user would run it (a ``run_rig.py``
-subprocess each, recording included); lockstep does not depend on the wall clock, so the
-runs go two at a time on their own domains without changing a digit. `DURATION_S`
-covers the settle time and the load steps of every scenario (full-length runs of all of
-them: ``python bench/lockstep_speed.py --all``).
+Every shipped scenario x controller is a test of its own (``-k load_noise-pid_ff``), each a
+case of one persistent lockstep rig (`rollservo_msgs_util.rig.session`, recording
+included) that this module starts once; the offline side runs in this process
+(``run_rig.py --offline``'s own ``main``). `DURATION_S` covers the settle time and the load
+steps of every scenario (full-length runs of all of them: ``python bench/lockstep_speed.py
+--all``). The command-line paths (one run, several cases, Ctrl-C) run ``run_rig.py`` as a
+user does.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import signal
 import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
+import time
 from pathlib import Path
 
+import pytest
+
 from rollservo_controller.controllers import CONTROLLERS
+from rollservo_msgs_util.rig.launcher import build_parser
+from rollservo_msgs_util.rig.launcher import main as run_rig_main
+from rollservo_msgs_util.rig.rig import StopRequest, run_case
+from rollservo_msgs_util.rig.session import LockstepSession
+from rollservo_sim.metrics import write_metrics_json
 from rollservo_sim.scenario import list_scenarios
 
 from conftest import reserve_domain
 
 ROOT = Path(__file__).resolve().parents[1]
 DURATION_S = 2.5
-PARALLEL_RUNS = 2
+CASES = [(s, c) for s in list_scenarios() for c in CONTROLLERS]
 
 
 def _lockstep(tmp: Path, scenario: str, controller: str, *extra: str) -> tuple[dict, str]:
@@ -62,26 +72,11 @@ def _lockstep(tmp: Path, scenario: str, controller: str, *extra: str) -> tuple[d
 
 
 def _offline(tmp: Path, scenario: str, controller: str, duration_s: float = DURATION_S) -> dict:
+    """``run_rig.py --offline`` (in this process) of one case: its metrics."""
     out = tmp / f"{Path(scenario).stem}-{controller}-offline.json"
-    proc = subprocess.run(
-        [
-            sys.executable,
-            str(ROOT / "run_rig.py"),
-            "--offline",
-            "--scenario",
-            scenario,
-            "--controller",
-            controller,
-            "--duration",
-            str(duration_s),
-            "--metrics-json",
-            str(out),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    argv = ["--offline", "--scenario", scenario, "--controller", controller]
+    code = run_rig_main([*argv, "--duration", str(duration_s), "--metrics-json", str(out)])
+    assert code == 0, f"offline {scenario}/{controller}: exit {code}"
     return json.loads(out.read_text())
 
 
@@ -100,19 +95,39 @@ def _differences(offline: dict, lockstep: dict) -> dict:
     }
 
 
-def test_every_scenario_and_controller_gives_the_offline_metrics_in_lockstep(tmp_path):
-    cases = [(s, c) for s in list_scenarios() for c in CONTROLLERS]
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    """One persistent lockstep rig for the module's cases."""
+    logs = tmp_path_factory.mktemp("session-logs")
+    with reserve_domain() as domain, LockstepSession(domain, log_dir=logs) as rig:
+        rig.start()
+        yield rig
 
-    def compare(case):
-        scenario, controller = case
-        lockstep, _ = _lockstep(tmp_path, scenario, controller, "--no-record")
-        return case, _differences(_offline(tmp_path, scenario, controller), lockstep)
 
-    with ThreadPoolExecutor(PARALLEL_RUNS) as pool:
-        results = list(pool.map(compare, cases))
-    unequal = {f"{s}/{c}": d for (s, c), d in results if d}
-    assert not unequal, json.dumps(unequal, indent=1)
-    assert len(results) == len(list_scenarios()) * len(CONTROLLERS) >= 50
+def _case(session: LockstepSession, tmp: Path, scenario: str, controller: str) -> dict:
+    """One case of `session` as ``run_rig.py --lockstep`` runs it: its metrics."""
+    args = build_parser().parse_args(["--lockstep", "--no-record"])
+    rig = session.case(scenario, controller, duration_s=DURATION_S)
+    code, metrics = run_case(rig, args, DURATION_S, StopRequest())
+    assert code == 0 and metrics is not None, (
+        f"{scenario}/{controller}: exit {code}; see the logs in {session.log_dir}"
+    )
+    out = tmp / "lockstep.json"
+    write_metrics_json(metrics, out)  # as run_rig.py writes it (nan as null)
+    return json.loads(out.read_text())
+
+
+@pytest.mark.parametrize(("scenario", "controller"), CASES, ids=[f"{s}-{c}" for s, c in CASES])
+def test_a_case_of_the_persistent_lockstep_rig_gives_its_offline_metrics(
+    session, tmp_path, scenario, controller
+):
+    lockstep = _case(session, tmp_path, scenario, controller)
+    assert not _differences(_offline(tmp_path, scenario, controller), lockstep)
+    assert not lockstep["problems"]
+
+
+def test_every_shipped_scenario_and_controller_is_a_case():
+    assert len(CASES) == len(list_scenarios()) * len(CONTROLLERS) >= 50
 
 
 def test_a_controller_freeze_and_a_latency_burst_give_the_offline_metrics_in_lockstep(tmp_path):
@@ -123,3 +138,105 @@ def test_a_controller_freeze_and_a_latency_burst_give_the_offline_metrics_in_loc
     lockstep, stderr = _lockstep(tmp_path, scenario, "ntsmc_adrc", "--no-record")
     assert not _differences(_offline(tmp_path, scenario, "ntsmc_adrc"), lockstep)
     assert "untrustworthy" not in stderr  # the freeze's stale periods are the scenario's
+
+
+def _children(pid: int) -> list[int]:
+    """Pids of the processes `pid` started."""
+    out = subprocess.run(["ps", "-eo", "pid,ppid"], capture_output=True, text=True).stdout
+    return [int(p) for p, pp in (line.split() for line in out.splitlines()[1:]) if int(pp) == pid]
+
+
+def _alive(pids: list[int], within_s: float = 2.0) -> list[int]:
+    """Those of `pids` still running `within_s` from now."""
+    deadline = time.monotonic() + within_s
+    while (alive := [p for p in pids if Path(f"/proc/{p}").exists()]) and (
+        time.monotonic() < deadline
+    ):
+        time.sleep(0.05)
+    return alive
+
+
+def test_several_cases_run_in_one_session_with_a_bag_each(tmp_path):
+    out = tmp_path / "cases.json"
+    with reserve_domain() as domain:
+        proc = subprocess.run(
+            [
+                sys.executable,
+                str(ROOT / "run_rig.py"),
+                "--lockstep",
+                "--scenario",
+                "no_load_sine,load_noise",
+                "--controller",
+                "pid_ff",
+                "--duration",
+                "0.5",
+                "--domain-id",
+                str(domain),
+                "--bag-dir",
+                str(tmp_path / "bags"),
+                "--metrics-json",
+                str(out),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = json.loads(out.read_text())
+    assert [(r["scenario"], r["controller"]) for r in rows] == [
+        ("no_load_sine", "pid_ff"),
+        ("load_noise", "pid_ff"),
+    ]
+    bags = sorted(p.name.rsplit("-", 2)[0] for p in (tmp_path / "bags").iterdir())
+    assert bags == ["load_noise-pid_ff", "no_load_sine-pid_ff"]
+    assert proc.stderr.count("rig ready on") == 2
+    assert proc.stdout.count("no_load_sine") == 2  # its own row, then the table of both
+
+
+def test_ctrl_c_ends_a_session_within_its_case_and_leaves_nothing(tmp_path):
+    out = tmp_path / "cases.json"
+    with reserve_domain() as domain:
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                str(ROOT / "run_rig.py"),
+                "--lockstep",
+                "--scenario",
+                "all",
+                "--controller",
+                "all",
+                "--duration",
+                "1",
+                "--domain-id",
+                str(domain),
+                "--no-record",
+                "--metrics-json",
+                str(out),
+            ],
+            stderr=subprocess.PIPE,
+            stdout=subprocess.DEVNULL,
+            text=True,
+        )
+        try:
+            assert proc.stderr is not None
+            ready = 0
+            for line in proc.stderr:  # the second case is running
+                ready += line.startswith("rig ready on")
+                if ready == 2:
+                    break
+            children = _children(proc.pid)
+            proc.send_signal(signal.SIGINT)
+            started = time.monotonic()
+            stderr = proc.stderr.read()
+            code = proc.wait(30)
+            took = time.monotonic() - started
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    assert len(children) == 3, children  # plant, controller, recorder
+    assert code != 0 and took < 15, (code, took, stderr[-2000:])
+    assert "SIGINT: cases left out" in stderr
+    rows = json.loads(out.read_text())
+    assert [r["controller"] for r in rows][:1] == [CONTROLLERS[0]]  # the cases that ran
+    assert len(rows) <= 2
+    assert not _alive(children)

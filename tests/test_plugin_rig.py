@@ -94,6 +94,17 @@ def test_a_plugin_that_raises_mid_run_fails_the_run_naming_it_with_the_bag_compl
         assert health["recorded"].get(topic, 0) >= n, topic
 
 
+def test_a_case_whose_plugin_raises_fails_alone_and_the_session_runs_the_next(failing, tmp_path):
+    proc, rows = _rig(
+        tmp_path, "raises_later,pid_ff", "--lockstep", "--scenario", "no_load_sine", duration=2.0
+    )
+    assert proc.returncode == 1, proc.stderr[-3000:]  # the first failed case's code
+    assert "controller plugin 'raises_later': step raised RuntimeError" in proc.stderr
+    assert [r["controller"] for r in rows] == ["raises_later", "pid_ff"]
+    assert rows[0]["health"]["ticks"] < 2000  # cut short where the law broke
+    assert rows[1]["health"]["ticks"] == 2000 and not rows[1]["problems"]
+
+
 @pytest.mark.realtime
 def test_a_plugin_too_slow_for_the_period_fails_a_real_time_run_naming_it(failing, tmp_path):
     proc, metrics = _rig(tmp_path, "slow", "--rt-priority", str(RT))

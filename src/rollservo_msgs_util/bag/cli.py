@@ -8,10 +8,12 @@ stderr, no traceback; argparse usage errors also exit 2).
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import os
 import signal
 import sys
+import threading
 import warnings
 from datetime import datetime
 from pathlib import Path
@@ -53,7 +55,14 @@ def _add_record(sub: argparse._SubParsersAction) -> None:
         "later) until SIGINT/SIGTERM. Prints 'READY <bag dir>' when "
         "recording and 'SAVED <bag dir> <n> messages' on exit.",
     )
-    rec.add_argument("--output", "-o", required=True, help="bag directory to create")
+    target = rec.add_mutually_exclusive_group(required=True)
+    target.add_argument("--output", "-o", help="bag directory to create")
+    target.add_argument(
+        "--cases",
+        action="store_true",
+        help="a bag per case of a launcher: 'bag <dir> <summary JSON>' on stdin opens "
+        "one (READY), 'end' closes it (SAVED, its summary written); end of stdin: exit",
+    )
     rec.add_argument("--domain-id", type=_domain_id, help="ROS domain id (default ROS_DOMAIN_ID)")
     rec.add_argument(
         "--exclude", metavar="REGEX", help="do not record topics matching REGEX (re.search)"
@@ -272,21 +281,53 @@ def _record(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, lambda *_: recorder.request_stop())
     die_with_launcher()  # SIGTERM (the bag is closed) when the launcher is gone
-    ready = f"READY {recorder.bag_dir}" + (f" FOXGLOVE {live.port}" if live else "")
+    # the summary file of each bag: --summary-json, or with --cases the one its "bag"
+    # line named (bags open in the order they were asked for)
+    summaries: collections.deque[Path | None] = collections.deque([args.summary_json])
+    saved_writers: list = []
+
+    def ready() -> None:
+        if args.cases:
+            summaries.popleft()
+        _say(f"READY {recorder.bag_dir}" + (f" FOXGLOVE {live.port}" if live else ""))
+
+    def saved() -> None:
+        saved_writers.append(recorder.writer)
+        summary = recorder.summary()
+        _write_summary(summaries[0], {**summary, "status": "ok", "error": None})
+        _say(f"SAVED {summary['bag']} {summary['message_count']} messages")
+
+    if args.cases:
+        threading.Thread(
+            target=_read_cases, args=(recorder, summaries), name="cases", daemon=True
+        ).start()
     try:
-        recorder.run(on_ready=lambda: _say(ready))
+        recorder.run(on_ready=ready, on_closed=saved)
     except BagError as err:
-        _write_summary(
-            args.summary_json, {**recorder.summary(), "status": "error", "error": str(err)}
-        )
+        if recorder.writer is not None:
+            _write_summary(
+                summaries[0], {**recorder.summary(), "status": "error", "error": str(err)}
+            )
         raise
     finally:
         if live is not None:
             live.close()
-    summary = recorder.summary()
-    _write_summary(args.summary_json, {**summary, "status": "ok", "error": None})
-    _say(f"SAVED {summary['bag']} {summary['message_count']} messages")
+    if recorder.writer is not None and recorder.writer not in saved_writers:
+        saved()  # closed by the stop
     return EXIT_OK
+
+
+def _read_cases(recorder, summaries: collections.deque[Path | None]) -> None:
+    """``record --cases``: the launcher's stdin lines to `Recorder.request_bag`."""
+    for line in sys.stdin:
+        word, *rest = line.split()
+        if word == "bag" and len(rest) == 2:
+            summaries.append(Path(rest[1]))
+            recorder.request_bag(rest[0])
+        elif word == "end":
+            recorder.request_bag(None)
+    recorder.request_bag(None)
+    recorder.request_stop()
 
 
 def _say(line: str) -> None:

@@ -28,7 +28,9 @@ Design (measured on this 2-core machine, see ``docs/guide/bags.md``, "Recorder b
 from __future__ import annotations
 
 import bisect
+import functools
 import os
+import queue
 import re
 import struct
 import time
@@ -114,6 +116,7 @@ class _Recorded:
     msg_class: type
     qos: QoSProfile
     subscription: Any
+    add_to: Callable[[Rosbag2McapWriter], None]  # its `add_topic` (into each new bag too)
 
 
 class Recorder:
@@ -157,7 +160,7 @@ class Recorder:
 
     def __init__(
         self,
-        output: str | os.PathLike[str],
+        output: str | os.PathLike[str] | None,
         *,
         domain_id: int | None = None,
         exclude: str | None = None,
@@ -174,12 +177,17 @@ class Recorder:
             self._exclude = re.compile(exclude) if exclude else None
         except re.error as err:
             raise BagError(f"invalid --exclude regular expression {exclude!r}: {err}") from None
-        self.writer = Rosbag2McapWriter(
-            output,
+        self._new_writer = functools.partial(
+            Rosbag2McapWriter,
             compression=compression,
             flush_interval_s=flush_interval_s,
             max_file_duration_s=max_file_duration_s,
         )
+        self.writer: Rosbag2McapWriter | None = (
+            None if output is None else self._new_writer(output)
+        )
+        self._bag_requests: queue.SimpleQueue[str | os.PathLike[str] | None] = queue.SimpleQueue()
+        self.between_bags = 0  # messages that arrived while no bag was open (dropped)
         self._domain_id = domain_id
         self._discovery_interval_s = discovery_interval_s
         self._rt_priority = rt_priority
@@ -197,20 +205,39 @@ class Recorder:
 
     @property
     def bag_dir(self) -> Path:
-        """The bag directory (absolute)."""
-        return self.writer.bag_dir
+        """The bag directory (absolute) being written."""
+        return self._open_writer.bag_dir
+
+    @property
+    def _open_writer(self) -> Rosbag2McapWriter:
+        assert self.writer is not None, "no bag open"
+        return self.writer
+
+    def request_bag(self, output: str | os.PathLike[str] | None) -> None:
+        """Ask :meth:`run` to close the bag it writes (``on_closed``) and, unless `output`
+        is None, open a new one there with every recorded topic (``on_ready``); the
+        subscriptions stay. Thread-safe: a launcher runs many cases, a bag each, through
+        one recorder."""
+        self._bag_requests.put(output)
 
     def request_stop(self) -> None:
         """Ask :meth:`run` to drain, close the bag and return. Safe in a signal handler."""
         self._stop = True
 
-    def run(self, on_ready: Callable[[], None] | None = None) -> None:
+    def run(
+        self,
+        on_ready: Callable[[], None] | None = None,
+        on_closed: Callable[[], None] | None = None,
+    ) -> None:
         """Record until :meth:`request_stop`; the bag is closed on return.
 
         Parameters
         ----------
         on_ready : callable, optional
-            Called once the bag is open and the topics present now are subscribed.
+            Called once the bag is open and the topics present now are subscribed (and
+            after each bag `request_bag` opens).
+        on_closed : callable, optional
+            Called after a bag `request_bag` closed (:meth:`summary` is its summary).
 
         Raises
         ------
@@ -225,27 +252,32 @@ class Recorder:
             signal_handler_options=SignalHandlerOptions.NO,
         )
         try:
-            self.writer.open()
+            if self.writer is not None:
+                self.writer.open()
             self._node = Node(NODE_NAME, context=context, start_parameter_services=False)
             self._context = context
             self._poll_graph()
             lock_memory(NODE_NAME)
             realtime = LoopRealtime(self._rt_priority, NODE_NAME)
             realtime.promote(set())
-            if on_ready is not None:
+            if on_ready is not None and self.writer is not None:
                 on_ready()
             next_poll = time.monotonic() + self._discovery_interval_s
             while not self._stop:
                 self._take_ready(0.1)
-                self.writer.flush_if_due()
+                if self.writer is not None:
+                    self.writer.flush_if_due()
                 if time.monotonic() >= next_poll:
                     self._poll_graph()
                     next_poll = time.monotonic() + self._discovery_interval_s
+                self._serve_bag_requests(on_ready, on_closed)
+            self._serve_bag_requests(on_ready, on_closed)  # asked for with the stop
             self._drain()
-            self.writer.close()
+            if self.writer is not None:
+                self.writer.close()
             realtime.stop()
         finally:
-            if self.writer.is_open:
+            if self.writer is not None and self.writer.is_open:
                 try:
                     self.writer.close()
                 except BagError:
@@ -255,19 +287,41 @@ class Recorder:
             context.try_shutdown()
 
     def summary(self) -> dict[str, Any]:
-        """Bag path and per-topic message counts (JSON-serialisable)."""
-        counts = self.writer.message_counts
-        types = self.writer.topic_types
+        """Bag path and per-topic message counts (JSON-serialisable) of the newest bag."""
+        writer = self._open_writer
+        counts = writer.message_counts
+        types = writer.topic_types
         return {
-            "bag": str(self.writer.bag_dir),
-            "mcap": [str(path) for path in self.writer.mcap_paths],
-            "message_count": self.writer.message_count,
+            "bag": str(writer.bag_dir),
+            "mcap": [str(path) for path in writer.mcap_paths],
+            "message_count": writer.message_count,
             "topics": {
                 name: {"type": types[name], "message_count": counts[name]} for name in counts
             },
         }
 
     # -- internals -------------------------------------------------------------------------
+
+    def _serve_bag_requests(
+        self, on_ready: Callable[[], None] | None, on_closed: Callable[[], None] | None
+    ) -> None:
+        """Close the bag and open the next one, as `request_bag` asked."""
+        while not self._bag_requests.empty():
+            output = self._bag_requests.get()
+            if self.writer is not None and self.writer.is_open:
+                self._drain()
+                self.writer.close()
+                if on_closed is not None:
+                    on_closed()
+            if output is None:
+                continue
+            self.writer = self._new_writer(output)
+            self.writer.open()
+            for r in self._recorded.values():
+                r.add_to(self.writer)
+            self._sim_time_ns = 0
+            if on_ready is not None:
+                on_ready()
 
     def _drain(self) -> None:
         deadline = time.monotonic() + _DRAIN_MAX_S
@@ -331,6 +385,9 @@ class Recorder:
 
     def _write(self, batch: list[tuple[int, int, str, bytes]]) -> None:
         """Write `batch` (receive time, send time, topic, data), in order, into the bag."""
+        if self.writer is None or not self.writer.is_open:
+            self.between_bags += len(batch)
+            return
         for received, sent, topic, data in batch:
             if self._use_sim_time:
                 if topic == "/clock":
@@ -381,18 +438,24 @@ class Recorder:
             self._skipped.add(topic)
             return
         offers = [e.qos_profile for e in endpoints]
-        self.writer.add_topic(
-            topic,
-            type_name,
-            [qos_from_rclpy(q) for q in offers],
-            type_hash=type_hash,
-            message_definition_text=definition,
-        )
+        qos_offered = [qos_from_rclpy(q) for q in offers]
+
+        def add_to(writer: Rosbag2McapWriter) -> None:
+            writer.add_topic(
+                topic,
+                type_name,
+                qos_offered,
+                type_hash=type_hash,
+                message_definition_text=definition,
+            )
+
+        if self.writer is not None and self.writer.is_open:
+            add_to(self.writer)
         if self._live is not None:
             self._live.add_topic(topic, type_name, definition)
         qos = request_for_offers(offers, self._depth)
         self._recorded[topic] = _Recorded(
-            topic, type_name, msg_class, qos, self._subscribe(topic, msg_class, qos)
+            topic, type_name, msg_class, qos, self._subscribe(topic, msg_class, qos), add_to
         )
         logger.info(
             f"recording {topic} [{type_name}] {qos.reliability.name.lower()}/"

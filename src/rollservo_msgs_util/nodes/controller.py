@@ -94,8 +94,8 @@ run (50 ms of a 1 ms loop: not a scheduling hiccup)."""
 class ControllerNode(Node):
     """Node ``rollservo_controller``: see the module docstring."""
 
-    def __init__(self) -> None:
-        super().__init__(topics.CONTROLLER_NODE)
+    def __init__(self, cli_args: list[str] | None = None) -> None:
+        super().__init__(topics.CONTROLLER_NODE, cli_args=cli_args)
         self._declare_parameters()
         self.scenario = scenario_from(self.sections.values, "ros parameters")
         self._horizon = self.scenario.run.command_packet_periods  # fixed: the message's size

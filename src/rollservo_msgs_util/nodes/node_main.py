@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import queue
 import signal
 import sys
 import time
@@ -19,7 +20,12 @@ from rclpy.utilities import remove_ros_args
 
 from rollservo_controller.plugins import PluginError
 from rollservo_msgs_util import DEFAULT_EXECUTOR, EXECUTORS
-from rollservo_msgs_util.ros.lifeline import die_with_launcher, pass_start_gate
+from rollservo_msgs_util.ros.lifeline import (
+    CASES_WORD,
+    CaseChannel,
+    die_with_launcher,
+    pass_start_gate,
+)
 from rollservo_msgs_util.ros.realtime import LoopRealtime, lock_memory, thread_ids
 
 SPIN_TIMEOUT_S = 0.05
@@ -81,8 +87,11 @@ def wait_acknowledged(
     return None
 
 
-def spin_until_stopped(executor, flag: _StopFlag, node: Node) -> None:
-    """Spin until a signal or until the node sets ``failure`` (a reason: the run failed);
+def spin_until_stopped(
+    executor, flag: _StopFlag, node: Node, until: Callable[[], bool] | None = None
+) -> None:
+    """Spin until a signal, until the node sets ``failure`` (a reason: the run failed) or
+    until `until()` (the launcher ended a case);
     a node with ``next_deadline_ns()`` (monotonic ns or None) has ``on_deadline(now_ns)``
     called when it passes, from this same thread.
 
@@ -93,7 +102,12 @@ def spin_until_stopped(executor, flag: _StopFlag, node: Node) -> None:
     """
     deadline_of = getattr(node, "next_deadline_ns", None)
     deadline_node = cast(DeadlineHooks, node)  # typing only: on_deadline when deadline_of
-    while not flag.stop and rclpy.ok() and not getattr(node, "failure", None):
+    while (
+        not flag.stop
+        and rclpy.ok()
+        and not getattr(node, "failure", None)
+        and not (until is not None and until())
+    ):
         deadline = deadline_of() if deadline_of is not None else None
         if deadline is None:
             executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
@@ -134,24 +148,75 @@ def parse_node_args(prog: str, args: Sequence[str] | None) -> argparse.Namespace
     return parser.parse_args(argv)
 
 
-def run_node(prog: str, factory: Callable[[], Node], args: Sequence[str] | None) -> int:
-    """Init rclpy, spin the node from `factory` until SIGINT/SIGTERM, clean up; exit code."""
+def run_node(
+    prog: str, factory: Callable[[list[str] | None], Node], args: Sequence[str] | None
+) -> int:
+    """Init rclpy, spin the node from `factory` until SIGINT/SIGTERM, clean up; exit code.
+
+    Started by a launcher for many cases (its start gate says
+    `rollservo_msgs_util.ros.lifeline.CASES_WORD`), the process builds one node per case
+    from the case's ROS arguments (``factory(cli_args)``) and runs it until the launcher
+    ends the case: the interpreter, the imports, the compiled kernels and the DDS
+    participant are paid for once.
+    """
     options = parse_node_args(prog, args)
     # rclpy's own handlers raise KeyboardInterrupt at arbitrary points (even inside the
     # clean-up); a flag checked between spin_once calls gives an orderly stop instead.
     die_with_launcher()
-    if not pass_start_gate():  # the launcher will not start this rig
+    word = pass_start_gate()
+    if word is None:  # the launcher will not start this rig
         return 0
     rclpy.init(
         args=None if args is None else list(args), signal_handler_options=SignalHandlerOptions.NO
     )
     flag = _StopFlag()
+    try:
+        if word == CASES_WORD:
+            return _serve_cases(prog, factory, options, flag)
+        return _run_one(prog, lambda: factory(None), options, flag)
+    finally:
+        rclpy.try_shutdown()
+
+
+def _serve_cases(
+    prog: str,
+    factory: Callable[[list[str] | None], Node],
+    options: argparse.Namespace,
+    flag: _StopFlag,
+) -> int:
+    """One node per case the launcher sends (`CaseChannel`), until it closes stdin."""
+    channel = CaseChannel()
+    while not flag.stop:
+        try:
+            cli_args = channel.next_case(SPIN_TIMEOUT_S)
+        except queue.Empty:
+            continue
+        except KeyboardInterrupt:
+            break
+        if cli_args is None:
+            break
+        # the launcher's "end" (or EOF) ends the case; the next `next_case` skips it
+        code = _run_one(prog, lambda: factory(cli_args), options, flag, until=channel.pending)
+        channel.done(code)
+    return 0
+
+
+def _run_one(
+    prog: str,
+    make_node: Callable[[], Node],
+    options: argparse.Namespace,
+    flag: _StopFlag,
+    *,
+    until: Callable[[], bool] | None = None,
+) -> int:
+    """Build a node, spin it until a signal, a failure or `until()`; its exit code."""
     node = None
     executor = None
     realtime = None
     code = 0
+    flag.spinning = False
     try:
-        node = factory()
+        node = make_node()
         before = thread_ids()
         executor = make_executor(options.executor)
         executor.add_node(node)
@@ -164,18 +229,18 @@ def run_node(prog: str, factory: Callable[[], Node], args: Sequence[str] | None)
         realtime.promote_loop(before)
         flag.spinning = True
         if not flag.stop:
-            spin_until_stopped(executor, flag, node)
+            spin_until_stopped(executor, flag, node, until)
         failure = getattr(node, "failure", None)
         if failure:
-            print(f"{prog}: {failure}", file=sys.stderr)
+            print(f"{prog}: {failure}", file=sys.stderr, flush=True)
             code = 1
     except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        flag.stop = True
     except PluginError as exc:  # a controller plugin failed in a step: the run fails
-        print(f"{prog}: {exc}", file=sys.stderr)
+        print(f"{prog}: {exc}", file=sys.stderr, flush=True)
         code = 1
     except ValueError as exc:  # configuration errors (ParameterError, ConfigError)
-        print(f"{prog}: {exc}", file=sys.stderr)
+        print(f"{prog}: {exc}", file=sys.stderr, flush=True)
         code = 2
     finally:
         if realtime is not None:
@@ -190,5 +255,4 @@ def run_node(prog: str, factory: Callable[[], Node], args: Sequence[str] | None)
             executor.shutdown()
         if node is not None:
             node.destroy_node()
-        rclpy.try_shutdown()
     return code

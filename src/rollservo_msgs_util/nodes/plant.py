@@ -178,8 +178,8 @@ FIXED_PARAMETERS = ("run_duration_s", "lockstep", "lockstep_answer_timeout_s")
 class PlantNode(Node):
     """Node ``rollservo_plant``: see the module docstring."""
 
-    def __init__(self) -> None:
-        super().__init__(topics.PLANT_NODE)
+    def __init__(self, cli_args: list[str] | None = None) -> None:
+        super().__init__(topics.PLANT_NODE, cli_args=cli_args)
         self._declare_parameters()
         self._set_up_loop()
         self._set_up_state()

@@ -15,6 +15,7 @@ def spawn_child(
     stdout: int | IO | None = None,
     stderr: int | IO | None = None,
     stdin: int | IO | None = None,
+    pass_fds: Sequence[int] = (),
 ) -> subprocess.Popen:
     """Start `argv` in its own session.
 
@@ -22,7 +23,13 @@ def spawn_child(
     order (nodes first, recorder last).
     """
     return subprocess.Popen(
-        list(argv), env=env, stdin=stdin, stdout=stdout, stderr=stderr, start_new_session=True
+        list(argv),
+        env=env,
+        stdin=stdin,
+        stdout=stdout,
+        stderr=stderr,
+        pass_fds=tuple(pass_fds),
+        start_new_session=True,
     )
 
 

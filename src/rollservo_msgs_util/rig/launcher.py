@@ -36,15 +36,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--scenario",
         default=DEFAULT_SCENARIO,
-        help=f"name in config/scenarios/ or path to a scenario YAML (default {DEFAULT_SCENARIO})",
+        help=f"name in config/scenarios/ or path to a scenario YAML (default "
+        f"{DEFAULT_SCENARIO}); with --lockstep also several separated by commas, or 'all'",
     )
     parser.add_argument(
         "--controller",
         default=DEFAULT_CONTROLLER,
-        help="a built-in controller or an installed plugin (--list-controllers), or 'all' "
-        "(offline only), or 'external' (the ROS rig without a controller of ours: an "
-        "outside node answers the position samples; needs ROLLSERVO_COMMAND_TOKEN, see "
-        "docs/guide/external_controller.md)",
+        help="a built-in controller or an installed plugin (--list-controllers); several "
+        "separated by commas, or 'all', offline and in lockstep; or 'external' (the ROS rig "
+        "without a controller of ours: an outside node answers the position samples; "
+        "needs ROLLSERVO_COMMAND_TOKEN, see docs/guide/external_controller.md)",
     )
     parser.add_argument(
         "--list-controllers",
@@ -185,7 +186,9 @@ def run_offline(args: argparse.Namespace) -> int:
     from rollservo_sim.simulator import simulate
 
     scenario = load_scenario(args.scenario)
-    names = list(available_controllers()) if args.controller == "all" else [args.controller]
+    names = (
+        list(available_controllers()) if args.controller == "all" else args.controller.split(",")
+    )
     if args.sweep is not None:
         from rollservo_sim.sweep import main_sweep
 
@@ -317,11 +320,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.list_controllers:
         print(controller_listing())
         return 0
-    if args.controller not in ("all", EXTERNAL_CONTROLLER) and (
-        args.controller not in available_controllers()
-    ):
-        print(f"error: {unknown_controller(args.controller)}", file=sys.stderr)
-        return 2
+    for name in args.controller.split(","):
+        if name not in ("all", EXTERNAL_CONTROLLER) and name not in available_controllers():
+            print(f"error: {unknown_controller(name)}", file=sys.stderr)
+            return 2
     problem = external_problem(args, os.environ)
     if problem:
         print(f"error: {problem}", file=sys.stderr)
@@ -345,9 +347,22 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.offline:
             return run_offline(args)
-        if args.controller == "all":
-            print("error: --controller all needs --offline", file=sys.stderr)
+        several = (
+            "all" in (args.controller, args.scenario) or "," in args.scenario + args.controller
+        )
+        if several and not args.lockstep:
+            print(
+                "error: --controller all and several scenarios need --offline or --lockstep",
+                file=sys.stderr,
+            )
             return 2
+        if several:
+            if EXTERNAL_CONTROLLER in args.controller.split(","):
+                print("error: several cases run our controllers, not 'external'", file=sys.stderr)
+                return 2
+            from rollservo_msgs_util.rig.session import lockstep_cases, run_cases
+
+            return run_cases(args, lockstep_cases(args.scenario, args.controller))
         from rollservo_msgs_util.rig.rig import run_rig
 
         if not args.lockstep:

@@ -66,6 +66,11 @@ class RigMonitor:
             if values.get("final") == "true":
                 self.final[st.hardware_id] = values
 
+    def forget(self) -> None:
+        """Drop what the nodes reported so far (a new case of a session begins)."""
+        self.diagnostics.clear()
+        self.final.clear()
+
     def values(self, node_name: str) -> dict[str, str]:
         """Newest /diagnostics values of a node ({} if none yet)."""
         entry = self.diagnostics.get(node_name)

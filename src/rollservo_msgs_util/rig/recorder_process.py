@@ -98,6 +98,10 @@ class RecorderProcess:
         How long it gets to print READY (`check_ready`).
     catch_up_s : float
         Longest wait in `finish` for it to write what it has queued.
+    cases : bool
+        One process for many bags (``record --cases``, a persistent lockstep rig): each
+        case's bag is opened by `begin_case` and closed by `finish`; `close` ends the
+        process. `record_dir` and `summary_path` are then the current case's.
 
     Attributes
     ----------
@@ -121,7 +125,9 @@ class RecorderProcess:
         stop_timeout_s: float,
         ready_timeout_s: float = RECORDER_READY_TIMEOUT_S,
         catch_up_s: float = RECORDER_CATCH_UP_S,
+        cases: bool = False,
     ) -> None:
+        self.cases = bool(cases)
         self.record_dir = Path(record_dir)
         self.domain_id = int(domain_id)
         self.env = env
@@ -137,6 +143,7 @@ class RecorderProcess:
         self.result: RecorderResult | None = None
         self._lines: list[str] = []
         self._ready = threading.Event()  # READY printed, or the process exited
+        self._saved = threading.Event()  # SAVED printed (a case's bag closed), or exited
         self._failure: str | None = None
 
     def command(self) -> list[str]:
@@ -146,12 +153,13 @@ class RecorderProcess:
             "-m",
             "rollservo_msgs_util",
             "record",
-            "--output",
-            str(self.record_dir),
+            *(
+                ["--cases"]
+                if self.cases
+                else ["--output", str(self.record_dir), "--summary-json", str(self.summary_path)]
+            ),
             "--domain-id",
             str(self.domain_id),
-            "--summary-json",
-            str(self.summary_path),
             "--queue-depth",
             str(RECORDER_QUEUE_DEPTH),
             "--flush-interval",
@@ -183,7 +191,13 @@ class RecorderProcess:
             ),
         }
         with open(self.log_path, "ab") as log:  # the child keeps its own descriptor
-            proc = spawn_child(self.command(), env=env, stdout=subprocess.PIPE, stderr=log)
+            proc = spawn_child(
+                self.command(),
+                env=env,
+                stdin=subprocess.PIPE if self.cases else None,
+                stdout=subprocess.PIPE,
+                stderr=log,
+            )
         self.proc = proc
         stdout = proc.stdout
         assert stdout is not None  # stdout=PIPE
@@ -194,9 +208,46 @@ class RecorderProcess:
                 self._lines.append(text)
                 if text.startswith("READY"):
                     self._ready.set()
+                elif text.startswith("SAVED"):
+                    self._saved.set()
             self._ready.set()  # EOF: exited (READY or not)
+            self._saved.set()
 
         threading.Thread(target=read, name="recorder-stdout", daemon=True).start()
+
+    def begin_case(self, record_dir: Path, summary_path: Path) -> None:
+        """With `cases`: open the next case's bag (then `wait_ready`, `check_ready`)."""
+        assert self.cases and self.proc is not None and self.proc.stdin is not None
+        self.record_dir, self.summary_path = Path(record_dir), Path(summary_path)
+        self.result, self._failure = None, None
+        self._lines.clear()
+        self._ready.clear()
+        self._saved.clear()
+        self._tell(f"bag {self.record_dir} {self.summary_path}")
+
+    def _tell(self, line: str) -> None:
+        """A line on the (case) recorder's stdin; nothing if it is gone (`alive`)."""
+        assert self.proc is not None and self.proc.stdin is not None
+        try:
+            self.proc.stdin.write(f"{line}\n".encode())
+            self.proc.stdin.flush()
+        except OSError:
+            pass
+
+    def close(self) -> int | None:
+        """With `cases`: end the process (the open bag is closed first); its exit code."""
+        if self.proc is None:
+            return None
+        if self.proc.stdin is not None:
+            try:
+                self.proc.stdin.close()
+            except OSError:
+                pass
+            try:
+                self.proc.wait(self.stop_timeout_s)
+            except subprocess.TimeoutExpired:
+                pass
+        return self.stop()
 
     def wait_ready(self, timeout_s: float) -> bool:
         """Wait up to `timeout_s` for READY or the recorder's exit; True once either."""
@@ -280,7 +331,13 @@ class RecorderProcess:
         if self.proc is None or self.result is not None:
             return
         self._wait_caught_up(published)
-        code = self.stop()
+        if self.cases:  # its bag closes, the process stays for the next case
+            self._tell("end")
+            if any(x.startswith("READY") for x in self._lines):  # a bag to close
+                self._saved.wait(self.stop_timeout_s + self.catch_up_s)
+            code = 0 if self.alive() else self.proc.returncode
+        else:
+            code = self.stop()
         summary: dict[str, Any] = {}
         try:
             summary = json.loads(self.summary_path.read_text())

@@ -34,6 +34,7 @@ is a `rollservo_msgs_util.rig.recorder_process.RecorderProcess` the rig holds
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import shutil
@@ -43,7 +44,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
@@ -82,6 +83,7 @@ from rollservo_sim.scenario import load_scenario, resolve_scenario_path
 
 if TYPE_CHECKING:  # imported where used: only reports need it
     from rollservo_msgs_util.bag.report import BagReport
+    from rollservo_msgs_util.rig.session import LockstepSession
 
 
 LOCKSTEP_DDS_PROFILE = CONFIG_DIR / "dds" / "lockstep_fastdds.xml"
@@ -122,6 +124,19 @@ def node_command(
         text = str(value).lower() if isinstance(value, bool) else str(value)
         argv += ["-p", f"{key}:={text}"]
     return argv
+
+
+def rig_env(domain_id: int, *, lockstep: bool) -> dict[str, str]:
+    """The environment of a rig's processes: this one's, the domain, the lifeline and the
+    command token; in lockstep the DDS profile and transports of `Rig`."""
+    env = {**os.environ, "ROS_DOMAIN_ID": str(int(domain_id))}
+    if lockstep:  # heartbeats that make the lockstep acknowledgement wait short
+        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(LOCKSTEP_DDS_PROFILE)
+        # no shared memory at all (see RecorderProcess: in lockstep the loop waits
+        # for a stopped recorder, so its peers' ports matter too); lockstep does not
+        # care about latency
+        env.setdefault("FASTDDS_BUILTIN_TRANSPORTS", topics.UDP_ONLY_TRANSPORTS)
+    return launcher_env(env)
 
 
 class DomainInUseError(RuntimeError):
@@ -172,6 +187,10 @@ class Rig:
     external_timeout_s : float
         External run: how long `wait_ready` waits for the outside node once the rig's own
         nodes are ready (then `NoExternalControllerError`).
+    session : LockstepSession, optional
+        Run as one case of this persistent lockstep rig (`rollservo_msgs_util.rig.session`):
+        its processes, monitor and recorder; `start` begins the case, `stop` ends it and
+        `close` leaves them running.
 
     Attributes
     ----------
@@ -199,8 +218,11 @@ class Rig:
         lockstep: bool = False,
         foxglove_port: int | None = None,
         external_timeout_s: float = DEFAULT_EXTERNAL_TIMEOUT_S,
+        session: LockstepSession | None = None,
     ) -> None:
         self.external = controller == EXTERNAL_CONTROLLER
+        if session is not None and (self.external or not lockstep):
+            raise ValueError("a lockstep session runs lockstep cases of our controllers")
         if self.external and (problem := token_problem(os.environ)):
             raise ValueError(problem)
         self.external_timeout_s = float(external_timeout_s)
@@ -238,15 +260,15 @@ class Rig:
         self.keep_bag = record_dir is not None
         self.record_dir = Path(record_dir).absolute() if record_dir else self._tmp / "bag"
         self._report: BagReport | None = None
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.monitor: RigMonitor | None = None
+        self._logs: list[IO[bytes]] = []  # the children's log files, closed in stop
+        self.session = session
+        if session is not None:  # its processes, monitor and recorder run this case
+            self.env, self.procs, self.recorder = session.env, session.procs, session.recorder
+            return
         # children get SIGTERM when this process ends, however it ends (lifeline)
-        env = {**os.environ, "ROS_DOMAIN_ID": str(self.domain_id)}
-        if lockstep:  # heartbeats that make the lockstep acknowledgement wait short
-            env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(LOCKSTEP_DDS_PROFILE)
-            # no shared memory at all (see RecorderProcess: in lockstep the loop waits
-            # for a stopped recorder, so its peers' ports matter too); lockstep does not
-            # care about latency
-            env.setdefault("FASTDDS_BUILTIN_TRANSPORTS", topics.UDP_ONLY_TRANSPORTS)
-        self.env = launcher_env(env)
+        self.env = rig_env(self.domain_id, lockstep=self.lockstep)
         self.recorder = RecorderProcess(
             self.record_dir,
             domain_id=self.domain_id,
@@ -258,9 +280,6 @@ class Rig:
             foxglove_port=foxglove_port,
             stop_timeout_s=STOP_TIMEOUT_S,
         )
-        self.procs: dict[str, subprocess.Popen] = {}
-        self.monitor: RigMonitor | None = None
-        self._logs: list[IO[bytes]] = []  # the children's log files, closed in stop
 
     @property
     def period_s(self) -> float:
@@ -378,7 +397,12 @@ class Rig:
         (`rollservo_msgs_util.ros.lifeline.pass_start_gate`): their imports overlap the
         domain check, and they join the graph only once it passed. Raises
         DomainInUseError (nothing of this rig joined the graph) or RecordingError.
+        A case of a session: its bag is opened and its nodes built (`LockstepSession`).
         """
+        if self.session is not None:
+            self.monitor = self.session.monitor
+            self.session.begin_case(self)
+            return
         self.monitor = RigMonitor(self.domain_id)
         self._spawn("plant", self.plant_command(), gated=True)
         if self.external:
@@ -563,6 +587,12 @@ class Rig:
         """Raise if a node died, the recorder stopped, or another rig joined the domain."""
         for name in self.node_procs:
             proc = self.procs.get(name)
+            ended = self.session.ended_early(name) if self.session is not None else None
+            if ended is not None:
+                said = self._last_words(name)
+                raise RuntimeError(
+                    f"{name} ended the case with code {ended}" + (f": {said}" if said else "")
+                )
             if proc is not None and proc.poll() is not None:
                 said = self._last_words(name)
                 raise RuntimeError(
@@ -622,7 +652,10 @@ class Rig:
         published."""
         codes = {}
         for name in self.node_procs:
-            codes[name] = self.stop_process(name)
+            if self.session is not None:
+                codes[name] = self.session.end_case(name)
+            else:
+                codes[name] = self.stop_process(name)
         if self.monitor is not None:
             self._wait_final_diagnostics()
         for name in sorted(n for n in self.procs if n.startswith("extra")):
@@ -680,10 +713,13 @@ class Rig:
         )
 
     def close(self) -> None:
-        for name in list(self.procs):
-            self.stop_process(name)
-        self.stop()
-        if self.monitor is not None:
+        if self.session is not None:
+            self.stop()
+        else:
+            for name in list(self.procs):
+                self.stop_process(name)
+            self.stop()
+        if self.monitor is not None and self.session is None:
             self.monitor.close()
             self.monitor = None
         if not self.keep_bag:
@@ -708,7 +744,7 @@ def bag_dir_for(root: str | Path, scenario_name: str, when: float | None = None)
     return path
 
 
-class _StopRequest(threading.Event):
+class StopRequest(threading.Event):
     """Set by SIGINT/SIGTERM/SIGHUP (a closed terminal); remembers which signal."""
 
     reason = "a stop request"
@@ -717,8 +753,19 @@ class _StopRequest(threading.Event):
         self.reason = signal.Signals(signum).name
         self.set()
 
+    @contextlib.contextmanager
+    def installed(self) -> Iterator[None]:
+        """This request as the handler of SIGINT, SIGTERM and SIGHUP, inside the block."""
+        stop_signals = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+        previous = {s: signal.signal(s, self.handler) for s in stop_signals}
+        try:
+            yield
+        finally:
+            for s, h in previous.items():
+                signal.signal(s, h)
 
-def _start_and_run(rig: Rig, duration: float, stop: _StopRequest) -> tuple[int | None, str | None]:
+
+def _start_and_run(rig: Rig, duration: float, stop: StopRequest) -> tuple[int | None, str | None]:
     """Start the rig and run it: (exit code if it must end now, what stopped it early)."""
     try:
         rig.start()
@@ -774,18 +821,27 @@ def run_rig(args: argparse.Namespace, *, extra_commands: Sequence[Sequence[str]]
     3 recording failed, 4 run not trustworthy, 5 another rig on the domain).
     """
     try:
-        rig, duration = _rig_of(args, extra_commands)
+        rig, duration = rig_of(args, extra_commands)
     except ValueError as exc:
         print(f"run_rig.py: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    stop = _StopRequest()
-    previous = {
-        s: signal.signal(s, stop.handler) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
-    }
+    stop = StopRequest()
+    with stop.installed():
+        code, metrics = run_case(rig, args, duration, stop)
+    if args.metrics_json and metrics is not None:
+        write_metrics_json(metrics, args.metrics_json)
+    return code
+
+
+def run_case(
+    rig: Rig, args: argparse.Namespace, duration: float, stop: StopRequest
+) -> tuple[int, dict[str, Any] | None]:
+    """Start, run, stop, judge and report one rig (closed after): the exit code and the
+    metrics (None: none could be computed)."""
     try:
         code, stopped_by = _start_and_run(rig, duration, stop)
         if code is not None:
-            return code
+            return code, None
         codes = rig.stop()
         report = build_report_or_none(rig)
         health, problems = rig.assess(
@@ -795,26 +851,33 @@ def run_rig(args: argparse.Namespace, *, extra_commands: Sequence[Sequence[str]]
         assert rig.monitor is not None  # started: kept until close
         plant_final = dict(rig.monitor.final.get(topics.PLANT_NODE, {}))
     finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
         rig.close()
-    return _report_run(rig, args, codes, report, health, problems, plant_final)
+    return _report_run(rig, codes, report, health, problems, plant_final)
 
 
-def _rig_of(
-    args: argparse.Namespace, extra_commands: Sequence[Sequence[str]]
+def rig_of(
+    args: argparse.Namespace,
+    extra_commands: Sequence[Sequence[str]] = (),
+    *,
+    scenario_name: str | None = None,
+    controller: str | None = None,
+    session: LockstepSession | None = None,
 ) -> tuple[Rig, float]:
-    """The `Rig` of ``run_rig.py``'s arguments and the run's duration (s); ValueError if
-    the scenario or the arguments are invalid."""
-    scenario = load_scenario(args.scenario)
+    """The `Rig` of ``run_rig.py``'s arguments (or of one case: `scenario_name`,
+    `controller`, a case of `session`) and the run's duration (s); ValueError if the
+    scenario or the arguments are invalid."""
+    scenario_name = scenario_name or args.scenario
+    scenario = load_scenario(scenario_name)
     record_dir = None
     if not getattr(args, "no_record", False):
-        record_dir = bag_dir_for(getattr(args, "bag_dir", None) or "bags", scenario.name)
+        # a case of a session: its controller in the name too (bags of one scenario)
+        name = scenario.name if session is None else f"{scenario.name}-{controller}"
+        record_dir = bag_dir_for(getattr(args, "bag_dir", None) or "bags", name)
     duration = args.duration if args.duration is not None else scenario.run.duration_s
     lockstep = bool(getattr(args, "lockstep", False))
     rig = Rig(
-        args.scenario,
-        args.controller,
+        scenario_name,
+        controller or args.controller,
         args.domain_id,
         executor=args.executor,
         rt_priority=0 if lockstep else args.rt_priority,
@@ -825,21 +888,21 @@ def _rig_of(
         lockstep=lockstep,
         foxglove_port=getattr(args, "foxglove", None),
         external_timeout_s=getattr(args, "external_timeout", None) or DEFAULT_EXTERNAL_TIMEOUT_S,
+        session=session,
     )
     return rig, duration
 
 
 def _report_run(
     rig: Rig,
-    args: argparse.Namespace,
     codes: dict[str, int | None],
     report,
     health: dict[str, Any],
     problems: list[str],
     plant_final: dict[str, Any],
-) -> int:
-    """Print the stopped run's metrics, health, problems and bag (and write the metrics
-    JSON); returns the exit code."""
+) -> tuple[int, dict[str, Any] | None]:
+    """Print the stopped run's metrics, health, problems and bag; returns the exit code
+    and the metrics."""
     result = rig.recorder.result
     recording_ok = result is None or result.ok
     if result is not None and not result.ok:  # not recording_ok
@@ -850,14 +913,12 @@ def _report_run(
         )
     if report is None:
         print("run_rig.py: no data in the bag: nothing to compute metrics from", file=sys.stderr)
-        return EXIT_NODE_FAILED if recording_ok else EXIT_RECORDING_FAILED
+        return (EXIT_NODE_FAILED if recording_ok else EXIT_RECORDING_FAILED), None
     metrics = {**report.metrics, "health": health, "problems": problems}
     if not rig.keep_bag:
         metrics.pop("bag", None)
     print(format_table([metrics]))
     _print_health(rig, health, codes, plant_final)
-    if args.metrics_json:
-        write_metrics_json(metrics, args.metrics_json)
     for line in problems:
         print(f"run_rig.py: untrustworthy run: {line}", file=sys.stderr)
     if rig.keep_bag:
@@ -870,7 +931,7 @@ def _report_run(
             f"bag: {rig.record_dir} ({result.message_count if result else 0} messages"
             f"{'' if complete else ', INCOMPLETE'})"
         )
-    return exit_code(recording_ok=recording_ok, node_codes=codes, problems=problems)
+    return exit_code(recording_ok=recording_ok, node_codes=codes, problems=problems), metrics
 
 
 def _print_health(

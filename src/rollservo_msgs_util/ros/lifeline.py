@@ -16,10 +16,13 @@ the plant applies only commands that carry it (`rollservo_msgs_util.nodes.plant`
 from __future__ import annotations
 
 import ctypes
+import json
 import os
+import queue
 import secrets
 import signal
 import sys
+import threading
 
 LAUNCHER_PID_ENV = "ROLLSERVO_LAUNCHER_PID"
 COMMAND_TOKEN_ENV = "ROLLSERVO_COMMAND_TOKEN"
@@ -39,23 +42,73 @@ def command_token() -> str:
 
 START_GATE_ENV = "ROLLSERVO_START_GATE"
 """Set (to 1) by the launcher for a node it starts early: the node imports its code, then
-waits for ``go`` on its stdin before it joins the ROS graph (`pass_start_gate`)."""
+waits on its stdin for the launcher's word before it joins the ROS graph
+(`pass_start_gate`)."""
+CASES_WORD = "cases"
+"""The start-gate word of a node that serves cases (`CaseChannel`), not one run."""
+STATUS_FD_ENV = "ROLLSERVO_STATUS_FD"
+"""File descriptor (inherited) on which a case-serving node reports each case's end."""
 
 
-def pass_start_gate() -> bool:
-    """With `START_GATE_ENV` set: block until the launcher writes ``go`` on stdin; False
-    if it closes stdin instead (it will not start this rig: the node should exit). The
-    launcher spawns its nodes before its domain check so that their start-up (the
-    interpreter and imports, about 1 s) overlaps the check's discovery window."""
+def pass_start_gate() -> str | None:
+    """With `START_GATE_ENV` set: block until the launcher writes its word on stdin and
+    return it: ``go`` (run once), `CASES_WORD` (serve cases, `CaseChannel`), or None if it
+    closes stdin instead (it will not start this rig: the node should exit). Without the
+    variable (a node started by hand): ``go`` at once. The launcher spawns its nodes
+    before its domain check so that their start-up (the interpreter and imports, about
+    1 s) overlaps the check's discovery window."""
     if os.environ.pop(START_GATE_ENV, None) != "1":
-        return True
+        return "go"
     try:
-        go = sys.stdin.readline().strip() == "go"
+        word = sys.stdin.readline().strip()
     except KeyboardInterrupt:
-        go = False
-    if not go:  # exiting: the launcher's SIGINT may follow at once, mid interpreter exit
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-    return go
+        word = ""
+    if word in ("go", CASES_WORD):
+        return word
+    # exiting: the launcher's SIGINT may follow at once, mid interpreter exit
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    return None
+
+
+class CaseChannel:
+    """A case-serving node's side of its launcher's pipes: ``case <JSON list of ROS
+    arguments>`` then ``end`` on stdin for each case (read by a thread, so a node can
+    spin while waiting), ``done <exit code>`` back on `STATUS_FD_ENV` after it. End of
+    stdin: no more cases."""
+
+    def __init__(self) -> None:
+        self._lines: queue.Queue[str | None] = queue.Queue()
+        self._status = os.fdopen(int(os.environ[STATUS_FD_ENV]), "w", buffering=1)
+        threading.Thread(target=self._read, name="case-channel", daemon=True).start()
+
+    def _read(self) -> None:
+        for line in sys.stdin:
+            self._lines.put(line.strip())
+        self._lines.put(None)
+
+    def pending(self) -> bool:
+        """True once the launcher has said something (``end`` of the case, or EOF)."""
+        return not self._lines.empty()
+
+    def next_case(self, timeout_s: float) -> list[str] | None:
+        """The ROS arguments of the next case; None at the end of stdin. Raises
+        `queue.Empty` after `timeout_s` without a line (so signals are seen)."""
+        while True:
+            line = self._lines.get(timeout=timeout_s)
+            if line is None:
+                return None
+            word, _, rest = line.partition(" ")
+            if word == "case":
+                return [str(a) for a in json.loads(rest)]
+            # an "end" with no case running: nothing to end
+
+    def done(self, code: int) -> None:
+        """Report that the case ended (the launcher ended it, or it failed: then at once),
+        with the code a one-run node would have exited with."""
+        try:
+            self._status.write(f"done {code}\n")
+        except OSError:  # the launcher is gone: the lifeline ends this process
+            pass
 
 
 def die_with_launcher(sig: int = signal.SIGTERM) -> bool:
