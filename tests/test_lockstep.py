@@ -234,8 +234,10 @@ def test_ctrl_c_ends_a_session_within_its_case_and_leaves_nothing(tmp_path):
             if proc.poll() is None:
                 proc.kill()
     assert len(children) == 3, children  # plant, controller, recorder
-    assert code != 0 and took < 15, (code, took, stderr[-2000:])
+    assert code == 4 and took < 15, (code, took, stderr[-2000:])  # as a one-run rig's
+    assert "run cut short (stopped by SIGINT)" in stderr
     assert "SIGINT: cases left out" in stderr
+    assert "Traceback" not in stderr
     rows = json.loads(out.read_text())
     assert [r["controller"] for r in rows][:1] == [CONTROLLERS[0]]  # the cases that ran
     assert len(rows) <= 2

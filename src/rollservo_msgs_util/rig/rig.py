@@ -779,6 +779,9 @@ def _start_and_run(rig: Rig, duration: float, stop: StopRequest) -> tuple[int | 
             file=sys.stderr,
         )
         return EXIT_RECORDING_FAILED, None
+    except RuntimeError as exc:  # a session whose node process is gone
+        print(f"run_rig.py: {exc}", file=sys.stderr)
+        return EXIT_NODE_FAILED, None
     started = False
     try:
         rig.wait_ready()

@@ -34,8 +34,8 @@ from rollservo_msgs_util.rig.children import spawn_child, stop_child
 from rollservo_msgs_util.rig.monitor import LAUNCHER_NODE, RigMonitor
 from rollservo_msgs_util.rig.health import (
     EXIT_DOMAIN_IN_USE,
-    EXIT_NODE_FAILED,
     EXIT_RECORDING_FAILED,
+    EXIT_UNTRUSTWORTHY,
 )
 from rollservo_msgs_util.rig.recorder_process import RecorderProcess, RecordingError
 from rollservo_msgs_util.rig.rig import (
@@ -296,7 +296,8 @@ def run_cases(args: argparse.Namespace, cases: list[tuple[str, str]]) -> int:
     """``run_rig.py --lockstep`` with several cases: one session runs them in sequence,
     each reported as a one-run rig reports it (a bag each under ``--bag-dir``), then the
     table of every case; ``--metrics-json`` gets the list. Exit code: the first case's
-    that is not 0 (0 if all are), or the session's own failure to start."""
+    that is not 0 (0 if all are; a stop request that leaves cases out is `EXIT_UNTRUSTWORTHY`,
+    as for a run it cuts short), or the session's own failure to start."""
     for scenario, _ in cases:
         load_scenario(scenario)  # a bad name is a usage error before anything starts
     stop = StopRequest()
@@ -317,7 +318,7 @@ def run_cases(args: argparse.Namespace, cases: list[tuple[str, str]]) -> int:
         for scenario, controller in cases:
             if stop.is_set():
                 print(f"run_rig.py: {stop.reason}: cases left out", file=sys.stderr)
-                first_failure = first_failure or EXIT_NODE_FAILED
+                first_failure = first_failure or EXIT_UNTRUSTWORTHY  # as a cut-short run
                 break
             rig, duration = rig_of(
                 args, scenario_name=scenario, controller=controller, session=session
