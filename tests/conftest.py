@@ -2,7 +2,8 @@
 
 A ``realtime`` test judges the wall clock; one that fails is run once more after the rest
 of the suite, and its result is the re-run's (`realtime_retry`). Every other test passes
-or fails as written.
+or fails as written. The suite runs on two pytest-xdist workers; a module with a realtime
+test has the machine to itself (`machine_share`).
 
 Domain ids: every test that starts ROS processes takes one from `reserve_domain`, which
 holds it for as long as the test (or module) needs it, across every pytest process on this
@@ -26,6 +27,7 @@ from collections.abc import Iterator
 import pytest
 
 from plugin_helpers import EXAMPLE_SRC, register_example
+from machine_share import MachineShare
 from realtime_retry import RealtimeRetry
 
 sys.path.append(str(EXAMPLE_SRC))
@@ -78,6 +80,7 @@ def pytest_configure(config) -> None:
         "timing); a failure is run once more after the rest of the suite",
     )
     config.pluginmanager.register(RealtimeRetry(), "realtime_retry")
+    config.pluginmanager.register(MachineShare(), "machine_share")
 
 
 @pytest.fixture

@@ -41,6 +41,16 @@ def host_steal_s() -> float:
     return int(fields[8]) / os.sysconf("SC_CLK_TCK")
 
 
+def _xdist_worker(session: pytest.Session):
+    """The pytest-xdist worker's interactor of this process (None if not a worker)."""
+    if not hasattr(session.config, "workerinput"):
+        return None
+    return next(
+        (p for p in session.config.pluginmanager.get_plugins() if hasattr(p, "item_index")),
+        None,
+    )
+
+
 @dataclass
 class Attempt:
     """One run of a realtime test: its outcome and the host steal while it ran."""
@@ -59,6 +69,7 @@ class Record:
 
 
 _START = pytest.StashKey[tuple[float, float]]()
+_ATTEMPT = "realtime_attempt"  # user property: (host steal s/s, first failure line)
 
 
 class RealtimeRetry:
@@ -83,7 +94,7 @@ class RealtimeRetry:
         if item.get_closest_marker("realtime") is not None:
             item.stash[_START] = (time.monotonic(), self.steal_s())
 
-    # -- verdicts -------------------------------------------------------------------------
+    # -- verdicts (where the test runs: a pytest-xdist worker, or this process) -----------
     @pytest.hookimpl(wrapper=True)
     def pytest_runtest_makereport(self, item: pytest.Item, call: pytest.CallInfo):
         report = yield
@@ -93,16 +104,34 @@ class RealtimeRetry:
         failure = call.excinfo.exconly().splitlines()[0][:300] if report.failed else ""
         if not self.rerunning:
             if report.failed:
-                self.records[item.nodeid] = Record(item.nodeid, [Attempt("failed", rate, failure)])
                 self.pending.append(item)
                 report.outcome = "rerun"
-            return report
-        record = self.records[item.nodeid]
-        record.attempts.append(Attempt(report.outcome, rate, failure))
-        if report.failed and rate > CONTENDED_STEAL_S_PER_S:
+        elif report.failed and rate > CONTENDED_STEAL_S_PER_S:
             report.outcome = "unjudged"
-            self.unjudged.append(item.nodeid)
+        # what the summary needs, in the report (it travels from a worker to the controller)
+        report.user_properties.append((_ATTEMPT, (rate, failure)))
         return report
+
+    # -- the record (where the reports are logged: the controller under pytest-xdist) ------
+    def pytest_runtest_logreport(self, report) -> None:
+        attempt = dict(report.user_properties).get(_ATTEMPT) if report.when == "call" else None
+        if attempt is None:
+            return
+        rate, failure = attempt
+        if report.outcome == "rerun":
+            self.records[report.nodeid] = Record(report.nodeid)
+        record = self.records.get(report.nodeid)
+        if record is None:  # passed the first time: nothing to record
+            return
+        record.attempts.append(
+            Attempt(
+                "failed" if report.outcome in ("rerun", "unjudged") else report.outcome,
+                rate,
+                failure,
+            )
+        )
+        if report.outcome == "unjudged":
+            self.unjudged.append(report.nodeid)
 
     def pytest_report_teststatus(self, report):
         if report.when == "call" and report.outcome == "rerun":
@@ -118,8 +147,11 @@ class RealtimeRetry:
         if self.pending and not session.shouldstop:
             self.rerunning = True
             items = self.pending
+            worker = _xdist_worker(session)
             for item, next_item in zip(items, [*items[1:], None]):
                 item._initrequest()  # fresh fixtures: the first run's were torn down
+                if worker is not None:  # it sends reports as those of the item it ran last
+                    worker.item_index = session.items.index(item)
                 item.ihook.pytest_runtest_protocol(item=item, nextitem=next_item)
         return result
 

@@ -7,8 +7,12 @@ fake steal counter: `steal(s)` inside an inner test makes the host steal s secon
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import pytest
 
+TESTS = Path(__file__).resolve().parent
 CONFTEST = """
 import os
 import pytest
@@ -179,3 +183,39 @@ def test_logic(log):
     assert result.ret == pytest.ExitCode.TESTS_FAILED
     assert result.parseoutcomes() == dict(failed=1)
     assert _order(suite) == ["logic"]
+
+
+def test_on_two_workers_a_contended_rerun_is_unjudged_in_the_last_line(suite, monkeypatch):
+    # the inner run's processes import the plugin from here
+    monkeypatch.setenv(
+        "PYTHONPATH",
+        os.pathsep.join([str(TESTS), *os.environ.get("PYTHONPATH", "").split(os.pathsep)]),
+    )
+    suite.makepyfile(
+        test_inner="""
+import pytest
+from conftest import steal
+
+@pytest.mark.realtime
+def test_contended():
+    steal(0.5)
+    assert False
+
+RUNS = []
+
+@pytest.mark.realtime
+def test_flaky():
+    RUNS.append(1)
+    assert len(RUNS) > 1
+
+def test_plain():
+    pass
+"""
+    )
+    result = suite.runpytest_subprocess(
+        "-n", "2", "-p", "no:cacheprovider", f"--basetemp={suite.path.parent / 'basetemp'}"
+    )
+    assert result.ret == pytest.ExitCode.OK
+    assert "2 passed, 2 rerun, 1 unjudged" in result.stdout.lines[-1]
+    result.stdout.fnmatch_lines(["*test_contended: first: failed*re-run: failed*"])
+    result.stdout.fnmatch_lines(["*test_flaky: first: failed*re-run: passed*"])
