@@ -37,22 +37,35 @@ DURATION_S = 2.5
 CASES = [(s, c) for s in list_scenarios() for c in CONTROLLERS]
 
 
+def _lockstep_argv(
+    scenario: str, controller: str, duration_s: float, domain: int, *extra: str
+) -> list[str]:
+    """``run_rig.py --lockstep`` of `scenario` x `controller` (each may name several)."""
+    return [
+        sys.executable,
+        str(ROOT / "run_rig.py"),
+        "--lockstep",
+        "--scenario",
+        scenario,
+        "--controller",
+        controller,
+        "--duration",
+        str(duration_s),
+        "--domain-id",
+        str(domain),
+        *extra,
+    ]
+
+
 def _lockstep(tmp: Path, scenario: str, controller: str, *extra: str) -> tuple[dict, str]:
     out = tmp / f"{Path(scenario).stem}-{controller}.json"  # (a name, or a file's path)
     with reserve_domain() as domain:
         proc = subprocess.run(
-            [
-                sys.executable,
-                str(ROOT / "run_rig.py"),
-                "--lockstep",
-                "--scenario",
+            _lockstep_argv(
                 scenario,
-                "--controller",
                 controller,
-                "--duration",
-                str(DURATION_S),
-                "--domain-id",
-                str(domain),
+                DURATION_S,
+                domain,
                 "--bag-dir",
                 str(tmp / "bags"),
                 "--log-dir",
@@ -60,7 +73,7 @@ def _lockstep(tmp: Path, scenario: str, controller: str, *extra: str) -> tuple[d
                 "--metrics-json",
                 str(out),
                 *extra,
-            ],
+            ),
             capture_output=True,
             text=True,
             timeout=600,
@@ -160,23 +173,16 @@ def test_several_cases_run_in_one_session_with_a_bag_each(tmp_path):
     out = tmp_path / "cases.json"
     with reserve_domain() as domain:
         proc = subprocess.run(
-            [
-                sys.executable,
-                str(ROOT / "run_rig.py"),
-                "--lockstep",
-                "--scenario",
+            _lockstep_argv(
                 "no_load_sine,load_noise",
-                "--controller",
                 "pid_ff",
-                "--duration",
-                "0.5",
-                "--domain-id",
-                str(domain),
+                0.5,
+                domain,
                 "--bag-dir",
                 str(tmp_path / "bags"),
                 "--metrics-json",
                 str(out),
-            ],
+            ),
             capture_output=True,
             text=True,
             timeout=300,
@@ -197,22 +203,7 @@ def test_ctrl_c_ends_a_session_within_its_case_and_leaves_nothing(tmp_path):
     out = tmp_path / "cases.json"
     with reserve_domain() as domain:
         proc = subprocess.Popen(
-            [
-                sys.executable,
-                str(ROOT / "run_rig.py"),
-                "--lockstep",
-                "--scenario",
-                "all",
-                "--controller",
-                "all",
-                "--duration",
-                "1",
-                "--domain-id",
-                str(domain),
-                "--no-record",
-                "--metrics-json",
-                str(out),
-            ],
+            _lockstep_argv("all", "all", 1, domain, "--no-record", "--metrics-json", str(out)),
             stderr=subprocess.PIPE,
             stdout=subprocess.DEVNULL,
             text=True,
