@@ -33,6 +33,17 @@ def spawn_child(
     )
 
 
+def tell_child(proc: subprocess.Popen, line: str) -> None:
+    """Write `line` to the stdin pipe of `proc`; nothing if it is gone (its exit is seen
+    where the launcher polls it)."""
+    assert proc.stdin is not None, "spawned without a stdin pipe"
+    try:
+        proc.stdin.write(f"{line}\n".encode())
+        proc.stdin.flush()
+    except OSError:
+        pass
+
+
 def stop_child(proc: subprocess.Popen | None, sig: int, timeout_s: float) -> int | None:
     """Send `sig` to `proc` if it still runs, kill it if it has not exited `timeout_s`
     later; its exit code (None: no process)."""

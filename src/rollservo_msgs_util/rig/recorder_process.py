@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from rollservo_msgs_util.rig.children import spawn_child, stop_child
+from rollservo_msgs_util.rig.children import spawn_child, stop_child, tell_child
 from rollservo_msgs_util.ros import topics
 
 
@@ -223,16 +223,7 @@ class RecorderProcess:
         self._lines.clear()
         self._ready.clear()
         self._saved.clear()
-        self._tell(f"bag {self.record_dir} {self.summary_path}")
-
-    def _tell(self, line: str) -> None:
-        """A line on the (case) recorder's stdin; nothing if it is gone (`alive`)."""
-        assert self.proc is not None and self.proc.stdin is not None
-        try:
-            self.proc.stdin.write(f"{line}\n".encode())
-            self.proc.stdin.flush()
-        except OSError:
-            pass
+        tell_child(self.proc, f"bag {self.record_dir} {self.summary_path}")
 
     def close(self) -> int | None:
         """With `cases`: end the process (the open bag is closed first); its exit code."""
@@ -332,7 +323,7 @@ class RecorderProcess:
             return
         self._wait_caught_up(published)
         if self.cases:  # its bag closes, the process stays for the next case
-            self._tell("end")
+            tell_child(self.proc, "end")
             if any(x.startswith("READY") for x in self._lines):  # a bag to close
                 self._saved.wait(self.stop_timeout_s + self.catch_up_s)
             code = 0 if self.alive() else self.proc.returncode

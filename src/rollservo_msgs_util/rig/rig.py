@@ -713,12 +713,10 @@ class Rig:
         )
 
     def close(self) -> None:
-        if self.session is not None:
-            self.stop()
-        else:
+        if self.session is None:  # (a session's processes and monitor outlive its cases)
             for name in list(self.procs):
                 self.stop_process(name)
-            self.stop()
+        self.stop()
         if self.monitor is not None and self.session is None:
             self.monitor.close()
             self.monitor = None

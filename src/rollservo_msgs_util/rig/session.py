@@ -30,7 +30,7 @@ from typing import IO, Any
 
 from rollservo_controller.controllers import available_controllers
 from rollservo_msgs_util import DEFAULT_EXECUTOR
-from rollservo_msgs_util.rig.children import spawn_child, stop_child
+from rollservo_msgs_util.rig.children import spawn_child, stop_child, tell_child
 from rollservo_msgs_util.rig.monitor import LAUNCHER_NODE, RigMonitor
 from rollservo_msgs_util.rig.health import (
     EXIT_DOMAIN_IN_USE,
@@ -134,15 +134,6 @@ class LockstepSession:
             target=_read_status, args=(os.fdopen(read_fd, "r"), done), daemon=True
         ).start()
 
-    def _tell(self, name: str, line: str) -> None:
-        stdin = self.procs[name].stdin
-        assert stdin is not None  # spawned with a pipe
-        try:
-            stdin.write(f"{line}\n".encode())
-            stdin.flush()
-        except OSError:  # it died: `Rig.check_running` says so
-            pass
-
     def start(self) -> None:
         """Spawn the processes, check the domain, start the recorder, open the gates.
         Raises DomainInUseError or RecordingError (then nothing is left running)."""
@@ -167,7 +158,7 @@ class LockstepSession:
             self.close()
             raise
         for name in NODE_PACKAGES:
-            self._tell(name, CASES_WORD)
+            tell_child(self.procs[name], CASES_WORD)
 
     # -- cases --------------------------------------------------------------------------
     def case(
@@ -212,7 +203,7 @@ class LockstepSession:
             ("plant", rig.plant_command()),
             ("controller", rig.controller_command()),
         ):
-            self._tell(name, "case " + json.dumps(argv[argv.index("--ros-args") :]))
+            tell_child(self.procs[name], "case " + json.dumps(argv[argv.index("--ros-args") :]))
         self.cases_run += 1
 
     def ended_early(self, name: str) -> int | None:
@@ -229,7 +220,7 @@ class LockstepSession:
         one-run node would have exited with (None: it did not answer, it is stopped)."""
         if name in self._codes:
             return self._codes[name]
-        self._tell(name, "end")
+        tell_child(self.procs[name], "end")
         try:
             code = self._done[name].get(timeout=CASE_END_TIMEOUT_S)
         except queue.Empty:
