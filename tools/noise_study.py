@@ -8,7 +8,7 @@ controllers, nominal plant and the robustness sweep's plant draws (`rollservo_si
 Also prints the linear noise budget of ntsmc_adrc's reaching gain (`noise_budget`).
 Writes docs/<scenario>_noise_study.json, docs/figures/<scenario>_noise_study.png and the
 table between the ``<!-- noise-study:begin -->`` / ``<!-- noise-study:end -->`` markers of
-README.md (``--no-readme`` leaves README.md alone).
+docs/control/noise_study.md (``--no-page`` leaves the page alone).
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
         help="plant draws of the robustness sweep per sigma (0: nominal only)",
     )
     ap.add_argument("--seed", type=int, default=0, help="sweep seed")
-    ap.add_argument("--no-readme", action="store_true")
+    ap.add_argument("--no-page", action="store_true", help="do not rewrite the docs page")
     args = ap.parse_args(argv)
     scenario = load_scenario(args.scenario)
     sigmas = [float(s) * 1e-6 for s in args.sigmas_um.split(",")]
@@ -70,15 +70,15 @@ def main(argv: list[str] | None = None) -> int:
         f"for reaching gains K, observer designed for each sigma:\n\n{budget}"
     )
     print(table)
-    if not args.no_readme:
-        readme = ROOT / "README.md"
-        text = readme.read_text(encoding="utf-8")
+    if not args.no_page:
+        page = ROOT / "docs" / "control" / "noise_study.md"
+        text = page.read_text(encoding="utf-8")
         if BEGIN not in text:
-            print(f"README.md has no {BEGIN} marker; table not written", file=sys.stderr)
+            print(f"{page} has no {BEGIN} marker; table not written", file=sys.stderr)
             return 1
         head, rest = text.split(BEGIN, 1)
         _, tail = rest.split(END, 1)
-        readme.write_text(f"{head}{BEGIN}\n{table}\n{END}{tail}", encoding="utf-8")
+        page.write_text(f"{head}{BEGIN}\n{table}\n{END}{tail}", encoding="utf-8")
     return 0
 
 
