@@ -3,6 +3,7 @@ if it does not exit in time."""
 
 from __future__ import annotations
 
+import signal
 import subprocess
 from collections.abc import Mapping, Sequence
 from typing import IO
@@ -42,6 +43,22 @@ def tell_child(proc: subprocess.Popen, line: str) -> None:
         proc.stdin.flush()
     except OSError:
         pass
+
+
+def end_child(proc: subprocess.Popen, timeout_s: float) -> int | None:
+    """Close the stdin pipe of `proc` (its word to exit by itself), wait up to `timeout_s`,
+    then `stop_child` it; its exit code."""
+    if proc.stdin is not None:
+        try:
+            proc.stdin.close()
+        except OSError:
+            pass
+        proc.stdin = None
+    try:
+        proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        pass
+    return stop_child(proc, signal.SIGINT, timeout_s)
 
 
 def stop_child(proc: subprocess.Popen | None, sig: int, timeout_s: float) -> int | None:

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from rollservo_msgs_util.rig.children import spawn_child, stop_child, tell_child
+from rollservo_msgs_util.rig.children import end_child, spawn_child, stop_child, tell_child
 from rollservo_msgs_util.ros import topics
 
 
@@ -229,16 +229,9 @@ class RecorderProcess:
         """With `cases`: end the process (the open bag is closed first); its exit code."""
         if self.proc is None:
             return None
-        if self.proc.stdin is not None:
-            try:
-                self.proc.stdin.close()
-            except OSError:
-                pass
-            try:
-                self.proc.wait(self.stop_timeout_s)
-            except subprocess.TimeoutExpired:
-                pass
-        return self.stop()
+        if self.proc.stdin is None:
+            return self.stop()
+        return end_child(self.proc, self.stop_timeout_s)
 
     def wait_ready(self, timeout_s: float) -> bool:
         """Wait up to `timeout_s` for READY or the recorder's exit; True once either."""

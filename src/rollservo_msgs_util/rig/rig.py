@@ -51,7 +51,7 @@ from typing import IO, TYPE_CHECKING, Any
 from rollservo_core.config import CONFIG_DIR
 from rollservo_core.timeseries import TimeSeries
 from rollservo_msgs_util import DEFAULT_EXECUTOR
-from rollservo_msgs_util.rig.children import spawn_child, stop_child
+from rollservo_msgs_util.rig.children import end_child, spawn_child, stop_child, tell_child
 from rollservo_msgs_util.rig.external import (
     DEFAULT_EXTERNAL_TIMEOUT_S,
     EXTERNAL_CONTROLLER,
@@ -419,17 +419,19 @@ class Rig:
         self._open_gates(go=True)
 
     def _open_gates(self, *, go: bool) -> None:
-        """Tell the nodes held at their start gate to start (`go`) or to exit."""
-        for proc in self.procs.values():
-            if proc.stdin is None:
-                continue
-            try:
-                if go:
-                    proc.stdin.write(b"go\n")
-                proc.stdin.close()
-            except OSError:  # it died meanwhile: `check_running` reports it
-                pass
-            proc.stdin = None
+        """Tell the nodes held at their start gate to start (`go`) or to exit. Refused,
+        they are waited for: one still importing would take a stop signal mid import
+        and die with a traceback in its log."""
+        gated = [proc for proc in self.procs.values() if proc.stdin is not None]
+        for proc in gated:
+            if go:
+                tell_child(proc, "go")
+            else:
+                end_child(proc, STOP_TIMEOUT_S)
+            if proc.stdin is not None:
+                with contextlib.suppress(OSError):  # died meanwhile: `check_running` says
+                    proc.stdin.close()
+                proc.stdin = None
 
     def _check_domain_and_recorder(self) -> None:
         self.recorder.start()

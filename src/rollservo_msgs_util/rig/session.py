@@ -30,7 +30,7 @@ from typing import IO, Any
 
 from rollservo_controller.controllers import available_controllers
 from rollservo_msgs_util import DEFAULT_EXECUTOR
-from rollservo_msgs_util.rig.children import spawn_child, stop_child, tell_child
+from rollservo_msgs_util.rig.children import end_child, spawn_child, stop_child, tell_child
 from rollservo_msgs_util.rig.monitor import LAUNCHER_NODE, RigMonitor
 from rollservo_msgs_util.rig.health import (
     EXIT_DOMAIN_IN_USE,
@@ -233,18 +233,8 @@ class LockstepSession:
     # -- end ----------------------------------------------------------------------------
     def close(self) -> None:
         """End the node processes (end of their stdin), the recorder and the monitor."""
-        for name, proc in self.procs.items():
-            if proc.stdin is not None:
-                try:
-                    proc.stdin.close()
-                except OSError:
-                    pass
-                proc.stdin = None
         for proc in self.procs.values():
-            try:
-                proc.wait(STOP_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                stop_child(proc, signal.SIGINT, STOP_TIMEOUT_S)
+            end_child(proc, STOP_TIMEOUT_S)
         self.recorder.close()
         if self.monitor is not None:
             self.monitor.close()

@@ -63,11 +63,7 @@ def pass_start_gate() -> str | None:
         word = sys.stdin.readline().strip()
     except KeyboardInterrupt:
         word = ""
-    if word in ("go", CASES_WORD):
-        return word
-    # exiting: the launcher's SIGINT may follow at once, mid interpreter exit
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    return None
+    return word if word in ("go", CASES_WORD) else None
 
 
 class CaseChannel:
