@@ -23,7 +23,7 @@ from rollservo_controller.controllers import CONTROLLERS, available_controllers
 from rollservo_controller import plugins
 from rollservo_controller.kernels import controller_row
 from rollservo_controller.reference import reference_data
-from rollservo_plant.model import integrate_rig, stage_forces
+from rollservo_plant.model import integrate_rigs, stage_forces
 from rollservo_sim import simulator
 from rollservo_sim.loop import ControllerLoop, PlantLoop
 from rollservo_sim.scenario import load_scenario
@@ -33,9 +33,9 @@ import _page
 
 
 @numba.njit
-def _plant_periods(n, variant, coeffs, state, f, fr, spring, h, substeps):
+def _plant_periods(n, variant, coeffs, state, command, f, fr, spring, h, substeps):
     for k in range(n):
-        integrate_rig(variant, coeffs, state, 0.0, f, fr, spring, h, substeps)
+        integrate_rigs(variant, coeffs, state, command, f, fr, spring, h, substeps, 0, 1)
 
 
 @numba.njit
@@ -63,8 +63,9 @@ def breakdown(scenario, controller: str, periods: int) -> dict[str, float]:
     f = np.zeros((substeps, 3))
     fr = np.zeros((substeps, 3))
     stage_forces(0.0, T / substeps, substeps, 0.0, *model.harmonics, f, fr)
-    state = model.state[0].copy()
-    args = (model.variant_id, model.coeffs[0], state, f, fr, 0.0, T / substeps, substeps)
+    state = model.state[:, :1].copy()
+    command, spring = np.zeros(1), np.zeros(1)
+    args = (model.variant_id, model.coeffs, state, command, f, fr, spring, T / substeps, substeps)
     _plant_periods(2, *args)
     plant_s = best_of(3, lambda: _plant_periods(periods, *args))
     loop = ControllerLoop(scenario, controller)

@@ -23,7 +23,7 @@ def test_constant_command_gives_the_valve_flow_velocity():
 
 def test_loaded_run_starts_in_force_equilibrium():
     plant = ServoCylinder(PlantParams(), LoadParams(force_n=2e6))
-    assert plant.state[0, 2] == pytest.approx(2e6 / 0.1256)
+    assert plant.state[2, 0] == pytest.approx(2e6 / 0.1256)
     for _ in range(100):
         plant.step(0.0, 1e-3)
     assert abs(plant.position_m[0]) < 1e-8  # only leakage moves it
@@ -54,7 +54,7 @@ def test_load_pressure_never_leaves_the_supply_range():
     plant = ServoCylinder(PlantParams(), LoadParams(force_n=2e6))
     for _ in range(500):
         plant.step(1.0, 1e-3)
-    assert abs(plant.state[0, 2]) <= PlantParams().supply_pressure_pa
+    assert abs(plant.state[2, 0]) <= PlantParams().supply_pressure_pa
 
 
 def test_batch_rigs_follow_their_own_parameters():

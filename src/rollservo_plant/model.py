@@ -1,8 +1,9 @@
 """Hydraulic servo cylinder of the rolling mill: eq. 1–4 (physical) and eq. 5 (third order).
 
 Both variants are integrated with fixed-step RK4 over ``substeps`` sub-steps per control
-period, with the valve command held constant over the period (zero-order hold). Every array
-has a leading batch dimension, so N rigs with different parameters are stepped at once.
+period, with the valve command held constant over the period (zero-order hold). N rigs with
+different parameters are stepped at once: the state and the coefficients are (rows, N)
+arrays, one column per rig, so one RK4 sub-step of all rigs runs as SIMD instructions.
 
 State per rig: ``(x, x', p_l, x_v, x_v')`` for the physical model (``p_l`` is replaced by
 ``x''`` in the third-order model). The spool states are used only with second-order valve
@@ -71,7 +72,37 @@ _COEFF_FIELDS = (
 ) = range(len(_COEFF_FIELDS))
 
 
-@numba.njit(cache=True, inline="always")
+# The kernels take one rig's coefficients as a tuple of scalars (`_rig_coeffs`) and use
+# no branch that loads memory, so that `integrate_rigs`'s loop over the rigs compiles to
+# SIMD instructions (4 rigs per AVX2 instruction). ``error_model="numpy"``: a division
+# compiles without Python's zero check (every divisor is a validated positive parameter).
+
+
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _rig_coeffs(coeffs, i):
+    """Rig `i`'s column of the (F, N) coefficient matrix as a tuple."""
+    return (
+        coeffs[0, i],
+        coeffs[1, i],
+        coeffs[2, i],
+        coeffs[3, i],
+        coeffs[4, i],
+        coeffs[5, i],
+        coeffs[6, i],
+        coeffs[7, i],
+        coeffs[8, i],
+        coeffs[9, i],
+        coeffs[10, i],
+        coeffs[11, i],
+        coeffs[12, i],
+        coeffs[13, i],
+        coeffs[14, i],
+        coeffs[15, i],
+        coeffs[16, i],
+    )
+
+
+@numba.njit(cache=True, inline="always", error_model="numpy")
 def _spool(c, s3, u):
     """Spool position x_v (m): the valve state s3, or u x_v,max for an ideal valve;
     limited."""
@@ -80,18 +111,17 @@ def _spool(c, s3, u):
     return lim if x_v > lim else (-lim if x_v < -lim else x_v)
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, inline="always", error_model="numpy")
 def _load_flow(c, x_v, p_l):
     """Eq. 1: Q_l = C_d w x_v sqrt((p_s - p_l sgn x_v) / rho), root argument clamped at 0,
     minus the valve's null leakage K_null p_l."""
     sgn = 1.0 if x_v > 0.0 else (-1.0 if x_v < 0.0 else 0.0)
     drop = c[_PS] - p_l * sgn
-    if drop < 0.0:
-        drop = 0.0
+    drop = drop if drop > 0.0 else 0.0
     return c[_CD] * c[_W] * x_v * math.sqrt(drop / c[_RHO]) - c[_KNULL] * p_l
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, inline="always", error_model="numpy")
 def _derivative(variant, c, s0, s1, s2, s3, s4, u, force, force_rate, spring):
     """State derivative of one rig (see the module docstring for the state), as scalars
     in and out (they stay in registers through the RK4 stages)."""
@@ -110,30 +140,26 @@ def _derivative(variant, c, s0, s1, s2, s3, s4, u, force, force_rate, spring):
         d1 = s2
         d2 = a1 * s0 + a2 * s1 + a3 * s2 + k4 * ap / m * _load_flow(c, x_v, p_l) + d  # eq. 5
     wv = c[_WV]
-    if wv > 0.0:  # second-order servo valve
-        return s1, d1, d2, s4, wv * wv * (u * c[_XVMAX] - s3) - 2.0 * c[_ZV] * wv * s4
-    return s1, d1, d2, 0.0, 0.0
+    valve = wv > 0.0  # second-order servo valve
+    d4 = wv * wv * (u * c[_XVMAX] - s3) - 2.0 * c[_ZV] * wv * s4
+    return s1, d1, d2, s4 if valve else 0.0, d4 if valve else 0.0
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, inline="always", error_model="numpy")
 def _constrain(variant, c, s0, s1, s2, s3, s4):
     """Projections after a sub-step: |p_l| <= p_s, spool stroke, cylinder end stops."""
     if variant != PHYSICAL:
         return s0, s1, s2, s3, s4
     ps = c[_PS]
-    if s2 > ps:
-        s2 = ps
-    elif s2 < -ps:
-        s2 = -ps
+    s2 = ps if s2 > ps else (-ps if s2 < -ps else s2)
     lim = c[_XVLIM]
-    if s3 > lim:
-        s3, s4 = lim, min(s4, 0.0)
-    elif s3 < -lim:
-        s3, s4 = -lim, max(s4, 0.0)
-    if s0 < c[_XMIN]:  # inelastic end stop
-        s0, s1 = c[_XMIN], max(s1, 0.0)
-    elif s0 > c[_XMAX]:
-        s0, s1 = c[_XMAX], min(s1, 0.0)
+    open_end, closed_end = s3 > lim, s3 < -lim
+    s4 = min(s4, 0.0) if open_end else (max(s4, 0.0) if closed_end else s4)
+    s3 = lim if open_end else (-lim if closed_end else s3)
+    x_min, x_max = c[_XMIN], c[_XMAX]
+    below, above = s0 < x_min, s0 > x_max  # inelastic end stops
+    s1 = max(s1, 0.0) if below else (min(s1, 0.0) if above else s1)
+    s0 = x_min if below else (x_max if above else s0)
     return s0, s1, s2, s3, s4
 
 
@@ -163,64 +189,70 @@ def accept_command(requested, command, rejected, i):
         rejected[i] += 1
 
 
-@numba.njit(cache=True)
-def integrate_rig(variant, c, s, u, f, fr, spring, h, substeps):
-    """Advance one rig's state `s` (in place) by `substeps` RK4 sub-steps of `h` with the
-    command `u` held and the forces `f`, `fr` of `stage_forces`."""
-    s0, s1, s2, s3, s4 = s[0], s[1], s[2], s[3], s[4]
+@numba.njit(cache=True, error_model="numpy")
+def integrate_rigs(variant, coeffs, state, command, f, fr, spring, h, substeps, first, stop):
+    """Advance rigs first .. stop - 1 (columns of the (5, N) `state`, in place) by
+    `substeps` RK4 sub-steps of `h`, each with its `command` held, the forces `f`, `fr`
+    of `stage_forces` and its `spring` (N,). One sub-step of all rigs at a time: the
+    loop over rigs is vectorised (SIMD), with the same operations in the same order as
+    one rig alone, so the results do not depend on the batch."""
     for j in range(substeps):
-        a0, a1, a2, a3, a4 = _derivative(
-            variant, c, s0, s1, s2, s3, s4, u, f[j, 0], fr[j, 0], spring
-        )
-        b0, b1, b2, b3, b4 = _derivative(
-            variant,
-            c,
-            s0 + 0.5 * h * a0,
-            s1 + 0.5 * h * a1,
-            s2 + 0.5 * h * a2,
-            s3 + 0.5 * h * a3,
-            s4 + 0.5 * h * a4,
-            u,
-            f[j, 1],
-            fr[j, 1],
-            spring,
-        )
-        c0, c1, c2, c3, c4 = _derivative(
-            variant,
-            c,
-            s0 + 0.5 * h * b0,
-            s1 + 0.5 * h * b1,
-            s2 + 0.5 * h * b2,
-            s3 + 0.5 * h * b3,
-            s4 + 0.5 * h * b4,
-            u,
-            f[j, 1],
-            fr[j, 1],
-            spring,
-        )
-        d0, d1, d2, d3, d4 = _derivative(
-            variant,
-            c,
-            s0 + h * c0,
-            s1 + h * c1,
-            s2 + h * c2,
-            s3 + h * c3,
-            s4 + h * c4,
-            u,
-            f[j, 2],
-            fr[j, 2],
-            spring,
-        )
-        s0, s1, s2, s3, s4 = _constrain(
-            variant,
-            c,
-            s0 + h / 6.0 * (a0 + 2.0 * b0 + 2.0 * c0 + d0),
-            s1 + h / 6.0 * (a1 + 2.0 * b1 + 2.0 * c1 + d1),
-            s2 + h / 6.0 * (a2 + 2.0 * b2 + 2.0 * c2 + d2),
-            s3 + h / 6.0 * (a3 + 2.0 * b3 + 2.0 * c3 + d3),
-            s4 + h / 6.0 * (a4 + 2.0 * b4 + 2.0 * c4 + d4),
-        )
-    s[0], s[1], s[2], s[3], s[4] = s0, s1, s2, s3, s4
+        f0, f1, f2, r0, r1, r2 = f[j, 0], f[j, 1], f[j, 2], fr[j, 0], fr[j, 1], fr[j, 2]
+        # unsigned: indexing compiles without the negative-index wrap that stops SIMD
+        for i in range(numba.uint64(first), numba.uint64(stop)):
+            c = _rig_coeffs(coeffs, i)
+            u, k = command[i], spring[i]
+            s0, s1, s2, s3, s4 = state[0, i], state[1, i], state[2, i], state[3, i], state[4, i]
+            a0, a1, a2, a3, a4 = _derivative(variant, c, s0, s1, s2, s3, s4, u, f0, r0, k)
+            b0, b1, b2, b3, b4 = _derivative(
+                variant,
+                c,
+                s0 + 0.5 * h * a0,
+                s1 + 0.5 * h * a1,
+                s2 + 0.5 * h * a2,
+                s3 + 0.5 * h * a3,
+                s4 + 0.5 * h * a4,
+                u,
+                f1,
+                r1,
+                k,
+            )
+            c0, c1, c2, c3, c4 = _derivative(
+                variant,
+                c,
+                s0 + 0.5 * h * b0,
+                s1 + 0.5 * h * b1,
+                s2 + 0.5 * h * b2,
+                s3 + 0.5 * h * b3,
+                s4 + 0.5 * h * b4,
+                u,
+                f1,
+                r1,
+                k,
+            )
+            d0, d1, d2, d3, d4 = _derivative(
+                variant,
+                c,
+                s0 + h * c0,
+                s1 + h * c1,
+                s2 + h * c2,
+                s3 + h * c3,
+                s4 + h * c4,
+                u,
+                f2,
+                r2,
+                k,
+            )
+            s0, s1, s2, s3, s4 = _constrain(
+                variant,
+                c,
+                s0 + h / 6.0 * (a0 + 2.0 * b0 + 2.0 * c0 + d0),
+                s1 + h / 6.0 * (a1 + 2.0 * b1 + 2.0 * c1 + d1),
+                s2 + h / 6.0 * (a2 + 2.0 * b2 + 2.0 * c2 + d2),
+                s3 + h / 6.0 * (a3 + 2.0 * b3 + 2.0 * c3 + d3),
+                s4 + h / 6.0 * (a4 + 2.0 * b4 + 2.0 * c4 + d4),
+            )
+            state[0, i], state[1, i], state[2, i], state[3, i], state[4, i] = s0, s1, s2, s3, s4
 
 
 @numba.njit(cache=True)
@@ -245,42 +277,41 @@ def _integrate(
     A requested command that is not finite or outside [-1, 1] is counted in `rejected` and
     the previous `command` is held.
     """
-    n = state.shape[0]
+    n = state.shape[1]
     for i in range(n):
         accept_command(requested[i], command, rejected, i)
     h = dt / substeps
     f = np.empty((substeps, 3))
     fr = np.empty((substeps, 3))
     stage_forces(t0, h, substeps, load_force, amps, omegas, phases, f, fr)
-    for i in range(n):
-        integrate_rig(variant, coeffs[i], state[i], command[i], f, fr, spring[i], h, substeps)
+    integrate_rigs(variant, coeffs, state, command, f, fr, spring, h, substeps, 0, n)
 
 
-@numba.njit(cache=True)
-def truth_rig(variant, c, s, u, force, force_rate, spring, out, i):
-    """Column `i` of `out` (rows in `ServoCylinder.TRUTH_ROWS` order) from one rig's state
-    `s` and command `u`."""
-    _, d1, d2, _, _ = _derivative(
-        variant, c, s[0], s[1], s[2], s[3], s[4], u, force, force_rate, spring
-    )
+@numba.njit(cache=True, error_model="numpy")
+def truth_rig(variant, coeffs, state, u, force, force_rate, spring, out, i, k):
+    """Column `k` of `out` (rows in `ServoCylinder.TRUTH_ROWS` order) from rig `i`'s
+    state (column of the (5, N) `state`) and command `u`."""
+    c = _rig_coeffs(coeffs, i)
+    s0, s1, s2, s3, s4 = state[0, i], state[1, i], state[2, i], state[3, i], state[4, i]
+    _, d1, d2, _, _ = _derivative(variant, c, s0, s1, s2, s3, s4, u, force, force_rate, spring)
     m, bp, ap = c[_M], c[_BP], c[_AP]
     if variant == PHYSICAL:
-        out[0, i], out[1, i], out[3, i] = s[1], d1, s[2]
-        out[2, i] = (ap * d2 - bp * d1 - spring * s[1] - force_rate) / m
+        out[0, k], out[1, k], out[3, k] = s1, d1, s2
+        out[2, k] = (ap * d2 - bp * d1 - spring * s1 - force_rate) / m
     else:
-        out[0, i], out[1, i], out[2, i] = s[1], s[2], d2
-        out[3, i] = (m * s[2] + bp * s[1] + spring * s[0] + force) / ap
-    out[4, i] = -force_rate / m - 4.0 * c[_BETA] / c[_VOL] * c[_CT] * force / m
-    out[5, i] = s[0]
-    out[6, i] = u
-    out[7, i] = _spool(c, s[3], u)
+        out[0, k], out[1, k], out[2, k] = s1, s2, d2
+        out[3, k] = (m * s2 + bp * s1 + spring * s0 + force) / ap
+    out[4, k] = -force_rate / m - 4.0 * c[_BETA] / c[_VOL] * c[_CT] * force / m
+    out[5, k] = s0
+    out[6, k] = u
+    out[7, k] = _spool(c, s3, u)
 
 
 @numba.njit(cache=True)
 def _truth(variant, coeffs, state, u, force, force_rate, spring, out):
     """Rows of `out` in `ServoCylinder.TRUTH_ROWS` order."""
-    for i in range(state.shape[0]):
-        truth_rig(variant, coeffs[i], state[i], u[i], force, force_rate, spring[i], out, i)
+    for i in range(state.shape[1]):
+        truth_rig(variant, coeffs, state, u[i], force, force_rate, spring[i], out, i, i)
 
 
 @dataclass
@@ -336,7 +367,8 @@ class ServoCylinder:
         self.variant = variant
         self.substeps = int(substeps)
         self.variant_id = MODEL_VARIANTS[variant]
-        self.coeffs = np.array([[getattr(p, f) for f in _COEFF_FIELDS] for p in self.params])
+        self.coeffs = np.array([[getattr(p, f) for p in self.params] for f in _COEFF_FIELDS])
+        """(F, N): one row per `_COEFF_FIELDS` entry, one column per rig."""
         self.schedule = LoadSchedule(load, [p.spring_stiffness_n_per_m for p in self.params])
         if variant == "third_order":
             if self.schedule.has_step:
@@ -356,12 +388,13 @@ class ServoCylinder:
     def reset(self, position_m: float = 0.0, t: float = 0.0) -> None:
         """Rest at `position_m`, in force equilibrium: p_l = (F(t) + k x) / A_p."""
         self.t = t
-        self.state = np.zeros((self.batch, STATES))
-        self.state[:, 0] = position_m
+        self.state = np.zeros((STATES, self.batch))
+        """(5, N): one row per state (module docstring), one column per rig."""
+        self.state[0] = position_m
         if self.variant_id == PHYSICAL:
             force = self.schedule.load_force(t) + self.schedule.disturbance_force(t)
             spring = self.schedule.spring(t)
-            self.state[:, 2] = (force + spring * position_m) / self.coeffs[:, _AP]
+            self.state[2] = (force + spring * position_m) / self.coeffs[_AP]
         self.command = np.zeros(self.batch)
         self.rejected_commands = np.zeros(self.batch, dtype=np.int64)
 
@@ -386,7 +419,7 @@ class ServoCylinder:
     @property
     def position_m(self) -> np.ndarray:
         """True cylinder position x per rig, m."""
-        return self.state[:, 0]
+        return self.state[0]
 
     TRUTH_ROWS = (
         "velocity_m_s",

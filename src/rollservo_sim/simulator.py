@@ -12,12 +12,12 @@ Per sample k and rig, in this order (the loop the ROS nodes run over topics, whe
    (it arrives ``late[k]`` periods later; refused if `answer_too_old`);
 3. `PlantLoop.advance`: `choose_command` (held over a stale period, or
    `extrapolated_command`; u = 0 past the command timeout), `accept_command`,
-   `integrate_rig`.
+   `integrate_rigs` (the plants of all rigs at once, vectorised).
 
 Everything that does not depend on the loop's state — the reference, the aim, the sensor
 noise, the timing faults, the load forces at every RK4 stage — is computed per block of
-`BLOCK` periods before the block runs; the rigs of a batch are independent and run one
-after the other through each block.
+`BLOCK` periods before the block runs; the rigs of a batch are independent and run side
+by side through each block.
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ from rollservo_plant.loading import after_step
 from rollservo_plant.model import (
     ServoCylinder,
     accept_command,
-    integrate_rig,
+    integrate_rigs,
     stage_forces,
     truth_rig,
 )
@@ -70,6 +70,9 @@ from rollservo_sim.scenario import Scenario
 
 BLOCK = 4096
 """Periods prepared and run per call of the compiled loop."""
+RIG_GROUP = 16
+"""Rigs run side by side through a block: enough for `integrate_rigs`'s SIMD lanes, few
+enough that the log rows they write every period stay in the caches and the TLB."""
 
 
 class RigState(NamedTuple):
@@ -82,6 +85,8 @@ class RigState(NamedTuple):
     rejected_commands: np.ndarray
     spring_before: np.ndarray
     spring_after: np.ndarray
+    spring: np.ndarray
+    """(N,) the spring stiffness of the period running, N/m."""
     quantisation: float
     sensor_delay: np.ndarray
     """(D, N) the transducer's delay ring."""
@@ -246,99 +251,112 @@ def _expect_applied(ctrl, rigs, i, k, applied):
 
 @numba.njit(cache=True, nogil=True)
 def _run_block(ctrl, rigs, inputs, log, first, stop):
-    """Periods k0 .. k0 + n - 1 of rigs first .. stop - 1 (module docstring, steps 1-3);
-    runs without the GIL, so rigs can be split across threads."""
+    """Periods k0 .. k0 + n - 1 of rigs first .. stop - 1 (module docstring, steps 1-3):
+    per period, steps 1-2 and the command choice rig by rig, then the plants of all rigs
+    at once (`integrate_rigs`, vectorised). Runs without the GIL, so rigs can be split
+    across threads."""
     n = inputs.aim.shape[0]
     h = rigs.period / rigs.substeps
     has_estimate = ctrl.estimate.shape[1] >= 4
     d = rigs.command_delay
-    for i in range(first, stop):
-        s = rigs.state[i]
-        c = rigs.coeffs[i]
-        samples = rigs.answer_samples[i]
-        arrivals = rigs.answer_arrivals[i]
-        values = rigs.answer_values[i]
+    for group in range(first, stop, RIG_GROUP):
+        group_stop = min(group + RIG_GROUP, stop)
         for j in range(n):
             k = inputs.k0 + j
-            spring = rigs.spring_after[i] if inputs.spring_after[j] else rigs.spring_before[i]
-            truth_rig(
-                rigs.variant,
-                c,
-                s,
-                rigs.command[i],
-                inputs.force[j, 0, 0],
-                inputs.force_rate[j, 0, 0],
-                spring,
-                log.truth[i],
-                k,
-            )
-            y = sense_row(s[0], inputs.noise[i, j], rigs.quantisation, rigs.sensor_delay, k, i)
-            answered = False
-            applied = rigs.command[i]  # over [t_(k-1), t_k]
-            if inputs.frozen[j]:
-                if rigs.freeze_start[i] < 0:
-                    rigs.freeze_start[i] = k
-            elif rigs.freeze_start[i] >= 0:
-                _catch_up(ctrl, rigs, log, i, k, y, inputs.aim[j], has_estimate)
-                answered = True
-            elif inputs.missed[j]:
-                coast_row(ctrl, i, inputs.aim[j])
-            else:
-                controller_row(ctrl, i, y, inputs.aim[j], rigs.command[i], True)
-                answered = True
-            log.u[i, k] = ctrl.u[i]  # the answer (or the held command)
-            if answered:
-                _expect_applied(ctrl, rigs, i, k, applied)
-                if answer_too_old(k, inputs.late[j], k, d, rigs.max_age):
-                    rigs.refused_commands[i] += 1
+            for i in range(group, group_stop):
+                samples = rigs.answer_samples[i]
+                arrivals = rigs.answer_arrivals[i]
+                values = rigs.answer_values[i]
+                spring = rigs.spring_after[i] if inputs.spring_after[j] else rigs.spring_before[i]
+                rigs.spring[i] = spring
+                truth_rig(
+                    rigs.variant,
+                    rigs.coeffs,
+                    rigs.state,
+                    rigs.command[i],
+                    inputs.force[j, 0, 0],
+                    inputs.force_rate[j, 0, 0],
+                    spring,
+                    log.truth[i],
+                    i,
+                    k,
+                )
+                y = sense_row(
+                    rigs.state[0, i],
+                    inputs.noise[i, j],
+                    rigs.quantisation,
+                    rigs.sensor_delay,
+                    k,
+                    i,
+                )
+                answered = False
+                applied = rigs.command[i]  # over [t_(k-1), t_k]
+                if inputs.frozen[j]:
+                    if rigs.freeze_start[i] < 0:
+                        rigs.freeze_start[i] = k
+                elif rigs.freeze_start[i] >= 0:
+                    _catch_up(ctrl, rigs, log, i, k, y, inputs.aim[j], has_estimate)
+                    answered = True
+                elif inputs.missed[j]:
+                    coast_row(ctrl, i, inputs.aim[j])
                 else:
-                    slot = keep_answer(samples, arrivals, k, inputs.late[j])
-                    values[slot] = log.u[i, k]
-                    rigs.packet_lengths[i, slot] = 0
-                    if rigs.horizon and inputs.needs_packet[j]:
-                        if rigs.predicts:
-                            predict_row(
-                                ctrl,
-                                i,
-                                log.aim[k + 1 : k + 1 + rigs.horizon],
-                                rigs.answer_packets[i, slot],
-                            )
-                        else:  # `ControllerLoop.packet`: its answer, held
-                            rigs.answer_packets[i, slot, :] = log.u[i, k]
-                        rigs.packet_lengths[i, slot] = rigs.horizon
-            log.y[i, k] = y
-            _log_controller(ctrl, log, i, k, has_estimate)
-            wanted = k - d
-            held, stale, _ = choose_command(wanted, rigs.held_sample[i], samples, arrivals)
-            if held != rigs.held_sample[i]:
-                rigs.held_sample[i] = held
-                rigs.held_u[i] = values[held % ANSWERS_KEPT]
-            rigs.stale_commands[i] += stale
-            u = rigs.held_u[i]
-            if wanted >= 0 and wanted - held > rigs.timeout:
-                u = 0.0
-                rigs.timed_out_periods[i] += 1
-            elif stale and held >= 0:
-                slot = held % ANSWERS_KEPT
-                length = rigs.packet_lengths[i, slot]
-                if rigs.stale_fit >= 2:
-                    u = extrapolated_command(
-                        values, samples, arrivals, held, wanted, rigs.stale_fit
-                    )
-                elif length:
-                    u = rigs.answer_packets[i, slot, min(wanted - held, length) - 1]
-                    rigs.packet_commands[i] += 1
-            accept_command(u, rigs.command, rigs.rejected_commands, i)
-            integrate_rig(
+                    controller_row(ctrl, i, y, inputs.aim[j], rigs.command[i], True)
+                    answered = True
+                log.u[i, k] = ctrl.u[i]  # the answer (or the held command)
+                if answered:
+                    _expect_applied(ctrl, rigs, i, k, applied)
+                    if answer_too_old(k, inputs.late[j], k, d, rigs.max_age):
+                        rigs.refused_commands[i] += 1
+                    else:
+                        slot = keep_answer(samples, arrivals, k, inputs.late[j])
+                        values[slot] = log.u[i, k]
+                        rigs.packet_lengths[i, slot] = 0
+                        if rigs.horizon and inputs.needs_packet[j]:
+                            if rigs.predicts:
+                                predict_row(
+                                    ctrl,
+                                    i,
+                                    log.aim[k + 1 : k + 1 + rigs.horizon],
+                                    rigs.answer_packets[i, slot],
+                                )
+                            else:  # `ControllerLoop.packet`: its answer, held
+                                rigs.answer_packets[i, slot, :] = log.u[i, k]
+                            rigs.packet_lengths[i, slot] = rigs.horizon
+                log.y[i, k] = y
+                _log_controller(ctrl, log, i, k, has_estimate)
+                wanted = k - d
+                held, stale, _ = choose_command(wanted, rigs.held_sample[i], samples, arrivals)
+                if held != rigs.held_sample[i]:
+                    rigs.held_sample[i] = held
+                    rigs.held_u[i] = values[held % ANSWERS_KEPT]
+                rigs.stale_commands[i] += stale
+                u = rigs.held_u[i]
+                if wanted >= 0 and wanted - held > rigs.timeout:
+                    u = 0.0
+                    rigs.timed_out_periods[i] += 1
+                elif stale and held >= 0:
+                    slot = held % ANSWERS_KEPT
+                    length = rigs.packet_lengths[i, slot]
+                    if rigs.stale_fit >= 2:
+                        u = extrapolated_command(
+                            values, samples, arrivals, held, wanted, rigs.stale_fit
+                        )
+                    elif length:
+                        u = rigs.answer_packets[i, slot, min(wanted - held, length) - 1]
+                        rigs.packet_commands[i] += 1
+                accept_command(u, rigs.command, rigs.rejected_commands, i)
+            integrate_rigs(
                 rigs.variant,
-                c,
-                s,
-                rigs.command[i],
+                rigs.coeffs,
+                rigs.state,
+                rigs.command,
                 inputs.force[j],
                 inputs.force_rate[j],
-                spring,
+                rigs.spring,
                 h,
                 rigs.substeps,
+                group,
+                group_stop,
             )
 
 
@@ -364,6 +382,7 @@ def _rig_state(plant: PlantLoop, predicts: bool) -> RigState:
         model.rejected_commands,
         np.ascontiguousarray(before, dtype=float),
         np.ascontiguousarray(after, dtype=float),
+        np.zeros(batch),
         float(plant.sensor.params.quantisation_m),
         plant.sensor.delay_ring(batch),
         np.full((batch, ANSWERS_KEPT), -1, dtype=np.int64),
