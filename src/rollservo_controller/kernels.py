@@ -142,27 +142,26 @@ def _engage_row_impl(kernel, i, y):
     return impl
 
 
-def reference_row(kernel, i, aim, out):
-    """Rig `i`'s reference into out (4,): the TD output x_d, x_d', x_d'', x_d''' (m, m/s,
-    m/s^2, m/s^3); for a kernel without a ``td`` field, `aim` (m) and zeros (compiled
-    code only)."""
+def reference_row(kernel, i, aim):
+    """Rig `i`'s reference: the TD output (x_d, x_d', x_d'', x_d''') (m, m/s, m/s^2,
+    m/s^3); for a kernel without a ``td`` field, (`aim`, 0, 0, 0) (m; compiled code
+    only). A tuple, not a row written through an array view: in the compiled loop a
+    view per sample costs more than the copy."""
     raise TypeError("reference_row runs inside compiled code")
 
 
 @overload(reference_row)
-def _reference_row_impl(kernel, i, aim, out):
+def _reference_row_impl(kernel, i, aim):
     if "td" not in kernel.fields:
 
-        def aim_only(kernel, i, aim, out):
-            out[0] = aim
-            for q in range(1, 4):
-                out[q] = 0.0
+        def aim_only(kernel, i, aim):
+            return aim, 0.0, 0.0, 0.0
 
         return aim_only
 
-    def impl(kernel, i, aim, out):
-        for q in range(4):
-            out[q] = kernel.td.out[i, q]
+    def impl(kernel, i, aim):
+        out = kernel.td.out
+        return out[i, 0], out[i, 1], out[i, 2], out[i, 3]
 
     return impl
 

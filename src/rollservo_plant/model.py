@@ -288,30 +288,30 @@ def _integrate(
 
 
 @numba.njit(cache=True, error_model="numpy")
-def truth_rig(variant, coeffs, state, u, force, force_rate, spring, out, i, k):
-    """Column `k` of `out` (rows in `ServoCylinder.TRUTH_ROWS` order) from rig `i`'s
-    state (column of the (5, N) `state`) and command `u`."""
+def truth_rig(variant, coeffs, state, u, force, force_rate, spring, i):
+    """Rig `i`'s true signals, a tuple in `ServoCylinder.TRUTH_ROWS` order, from its state
+    (column of the (5, N) `state`) and command `u`."""
     c = _rig_coeffs(coeffs, i)
     s0, s1, s2, s3, s4 = state[0, i], state[1, i], state[2, i], state[3, i], state[4, i]
     _, d1, d2, _, _ = _derivative(variant, c, s0, s1, s2, s3, s4, u, force, force_rate, spring)
     m, bp, ap = c[_M], c[_BP], c[_AP]
     if variant == PHYSICAL:
-        out[0, k], out[1, k], out[3, k] = s1, d1, s2
-        out[2, k] = (ap * d2 - bp * d1 - spring * s1 - force_rate) / m
+        velocity, acceleration, pressure = s1, d1, s2
+        jerk = (ap * d2 - bp * d1 - spring * s1 - force_rate) / m
     else:
-        out[0, k], out[1, k], out[2, k] = s1, s2, d2
-        out[3, k] = (m * s2 + bp * s1 + spring * s0 + force) / ap
-    out[4, k] = -force_rate / m - 4.0 * c[_BETA] / c[_VOL] * c[_CT] * force / m
-    out[5, k] = s0
-    out[6, k] = u
-    out[7, k] = _spool(c, s3, u)
+        velocity, acceleration, jerk = s1, s2, d2
+        pressure = (m * s2 + bp * s1 + spring * s0 + force) / ap
+    disturbance = -force_rate / m - 4.0 * c[_BETA] / c[_VOL] * c[_CT] * force / m
+    return velocity, acceleration, jerk, pressure, disturbance, s0, u, _spool(c, s3, u)
 
 
 @numba.njit(cache=True)
 def _truth(variant, coeffs, state, u, force, force_rate, spring, out):
     """Rows of `out` in `ServoCylinder.TRUTH_ROWS` order."""
     for i in range(state.shape[1]):
-        truth_rig(variant, coeffs, state, u[i], force, force_rate, spring[i], out, i, i)
+        truth = truth_rig(variant, coeffs, state, u[i], force, force_rate, spring[i], i)
+        for row in range(len(truth)):
+            out[row, i] = truth[row]
 
 
 @dataclass

@@ -207,8 +207,17 @@ def _prepare(
 
 
 @numba.njit(cache=True, inline="always")
+def _log_truth(out, i, k, truth):
+    """Rig `i`'s `truth_rig` tuple into ``out[i, :, k]`` (stores unrolled: no view)."""
+    out[i, 0, k], out[i, 1, k], out[i, 2, k], out[i, 3, k] = truth[0], truth[1], truth[2], truth[3]
+    out[i, 4, k], out[i, 5, k], out[i, 6, k], out[i, 7, k] = truth[4], truth[5], truth[6], truth[7]
+
+
+@numba.njit(cache=True, inline="always")
 def _log_controller(ctrl, log, i, k, has_estimate):
-    reference_row(ctrl, i, log.aim[k], log.reference[i, :, k])
+    r = reference_row(ctrl, i, log.aim[k])
+    log.reference[i, 0, k], log.reference[i, 1, k] = r[0], r[1]
+    log.reference[i, 2, k], log.reference[i, 3, k] = r[2], r[3]
     if has_estimate:
         for q in range(4):
             log.estimate[i, q, k] = ctrl.estimate[i, q]
@@ -269,7 +278,7 @@ def _run_block(ctrl, rigs, inputs, log, first, stop):
                 values = rigs.answer_values[i]
                 spring = rigs.spring_after[i] if inputs.spring_after[j] else rigs.spring_before[i]
                 rigs.spring[i] = spring
-                truth_rig(
+                truth = truth_rig(
                     rigs.variant,
                     rigs.coeffs,
                     rigs.state,
@@ -277,10 +286,9 @@ def _run_block(ctrl, rigs, inputs, log, first, stop):
                     inputs.force[j, 0, 0],
                     inputs.force_rate[j, 0, 0],
                     spring,
-                    log.truth[i],
                     i,
-                    k,
                 )
+                _log_truth(log.truth, i, k, truth)
                 y = sense_row(
                     rigs.state[0, i],
                     inputs.noise[i, j],
