@@ -134,7 +134,7 @@ def render(args, scenario, startup_s, single, batch, sweep, parts) -> str:
         for name, wall in single
     ]
     for i, (threads, wall) in enumerate(batch):  # the target: on every CPU
-        target = "1000 rig-s per wall s (200 rigs)" if i == len(batch) - 1 else ""
+        target = "1500 rig-s per wall s (200 rigs)" if i == len(batch) - 1 else ""
         rows.append(
             [
                 f"batch of {args.batch} rigs, `ntsmc_adrc`, {threads} thread(s)",
