@@ -11,6 +11,12 @@ host: a domain d is reserved by binding TCP port ``32768 + d`` (the convention o
 ``domain_coordinator``, so its users and ours do not collide). Only 1..101: Fast DDS's
 ports of domains 102..232 overlap the ephemeral port range.
 
+A run of the whole suite (no paths given) first fills the numba kernel cache: both parts
+of ``python -m rollservo_sim.warm`` side by side, ~80 s on a cold cache here, ~2 s on a warm
+one (`pytest_sessionstart`). Otherwise the first test to meet a kernel compiles it, inside
+its own time: a realtime test then has the machine to itself while it compiles, and two
+workers compile the same kernel.
+
 The example plugin's modules (examples/pd_controller) can be imported in every session,
 registered or not: numba's cache index of the compiled loops names its kernel type once a
 test has compiled it (`rollservo_controller.kernels`).
@@ -21,7 +27,9 @@ from __future__ import annotations
 import contextlib
 import random
 import socket
+import subprocess
 import sys
+import time
 from collections.abc import Iterator
 
 import pytest
@@ -71,6 +79,37 @@ def domains() -> Iterator[callable]:
     """Factory of reserved domain ids (several per test), released after the test."""
     with contextlib.ExitStack() as stack:
         yield lambda: stack.enter_context(reserve_domain())
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Warm the kernel cache before a run of the whole suite (module docstring); in the
+    xdist controller, or the only process with ``-n 0``."""
+    config = session.config
+    if (
+        hasattr(config, "workerinput")
+        or config.args_source != pytest.Config.ArgsSource.TESTPATHS
+        or config.option.collectonly
+    ):
+        return
+    from rollservo_sim.warm import PARTS
+
+    start = time.monotonic()
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "rollservo_sim.warm", part],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for part in PARTS
+    ]
+    outputs = [proc.communicate()[0] for proc in procs]
+    reporter = config.pluginmanager.get_plugin("terminalreporter")
+    failed = [out for proc, out in zip(procs, outputs) if proc.returncode != 0]
+    for out in failed:  # the tests that need those kernels report it too
+        reporter.write_line(f"kernel cache warm-up failed:\n{out[-3000:]}", red=True)
+    if not failed:
+        reporter.write_line(f"kernel cache warmed in {time.monotonic() - start:.0f} s")
 
 
 def pytest_configure(config) -> None:

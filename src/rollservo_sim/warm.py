@@ -1,0 +1,60 @@
+"""Compile (or load) every kernel of the shipped scenarios and the available controllers
+into the numba disk cache ahead of use (`rollservo_core.compiled_cache_dir`).
+
+``python -m rollservo_sim.warm [offline|nodes ...]``: ``offline`` is the compiled closed
+loop (`rollservo_sim.simulator.simulate`, one short run of each scenario and controller),
+``nodes`` the halves the ROS nodes step (`PlantLoop.warm_up`, `ControllerLoop.warm_up`).
+On a cold cache each part takes a minute or more of one core; the two run well side by
+side (the test suite starts both at once, ``tests/conftest.py``). On a warm cache it only
+loads. Prints each part's time; exit 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+
+from rollservo_controller.controllers import available_controllers
+from rollservo_sim.scenario import list_scenarios, load_scenario
+
+PARTS = ("offline", "nodes")
+
+
+def warm_offline(controllers: Sequence[str]) -> None:
+    """A two-rig run of 10 periods of every scenario with every controller."""
+    from rollservo_sim.simulator import simulate
+
+    for name in list_scenarios():
+        scenario = load_scenario(name)
+        for controller in controllers:
+            duration = 10 * scenario.run.control_period_s
+            simulate(scenario, controller, duration_s=duration, plants=[scenario.plant] * 2)
+
+
+def warm_nodes(controllers: Sequence[str]) -> None:
+    """The warm-up a plant and a controller node run before they announce readiness."""
+    from rollservo_sim.loop import ControllerLoop, PlantLoop
+
+    for name in list_scenarios():
+        scenario = load_scenario(name)
+        PlantLoop(scenario).warm_up()
+        for controller in controllers:
+            ControllerLoop(scenario, controller).warm_up()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m rollservo_sim.warm", description=__doc__)
+    parser.add_argument("parts", nargs="*", choices=PARTS, default=list(PARTS))
+    args = parser.parse_args(argv)
+    controllers = available_controllers()
+    for part in args.parts:
+        start = time.perf_counter()
+        (warm_offline if part == "offline" else warm_nodes)(controllers)
+        print(f"warm {part}: {len(controllers)} controllers, {time.perf_counter() - start:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
