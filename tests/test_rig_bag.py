@@ -134,7 +134,9 @@ def test_foxglove_decoder_reads_every_message_to_the_values_rosbags_reads(run):
             ).iter_decoded_messages(log_time_order=True)
         ]
     assert len(got) == len(want) > 5000
-    assert sorted(got, key=repr) == sorted(want, key=repr)
+    # as repr: a NaN parameter (in /parameter_events when the recorder matched it early)
+    # is not equal to itself
+    assert sorted(map(repr, got)) == sorted(map(repr, want))
     position = next(m for topic, _, m in got if topic == topics.POSITION)
     assert position["name"][0] == topics.POSITION_JOINT and len(position["position"]) == 2
 
