@@ -2,8 +2,8 @@
 
 A ``realtime`` test judges the wall clock; one that fails is run once more after the rest
 of the suite, and its result is the re-run's (`realtime_retry`). Every other test passes
-or fails as written. The suite runs on two pytest-xdist workers; a module with a realtime
-test has the machine to itself (`machine_share`).
+or fails as written. The suite runs on two pytest-xdist workers; a realtime test, and one
+that shares a module or class fixture with it, has the machine to itself (`machine_share`).
 
 Domain ids: every test that starts ROS processes takes one from `reserve_domain`, which
 holds it for as long as the test (or module) needs it, across every pytest process on this
