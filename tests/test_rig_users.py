@@ -96,6 +96,14 @@ def _start_and_wait_ready(tmp: Path, domain: int, duration: float = 60.0) -> sub
     raise AssertionError("run_rig.py never got ready:\n" + "".join(lines))
 
 
+def _log_tails(tmp: Path, lines: int = 40) -> str:
+    """The last `lines` of each rig process's log (a stuck one's stacks end up there)."""
+    return "\n".join(
+        f"--- {log.name}\n" + "\n".join(log.read_text(errors="replace").splitlines()[-lines:])
+        for log in sorted((tmp / "logs").rglob("*.log"))
+    )
+
+
 def _bag_dir(tmp: Path) -> Path:
     (bag,) = (tmp / "bags").iterdir()
     return bag
@@ -105,7 +113,7 @@ def _bag_dir(tmp: Path) -> Path:
 def killed_launcher(request, tmp_path_factory):
     """run_rig.py killed (or hung up) 1 s into its run, its rig waited for (at most 30 s),
     then the launcher: (the rig's pids, those still running then, s from the signal until
-    none ran, bag dir)."""
+    none ran, bag dir, the tails of the rig's logs)."""
     tmp = tmp_path_factory.mktemp("killed_launcher")
     with reserve_domain() as domain:
         proc = _start_and_wait_ready(tmp, domain)
@@ -117,13 +125,13 @@ def killed_launcher(request, tmp_path_factory):
             time.sleep(0.01)
         gone_after_s, running = time.monotonic() - t0, _alive(rig)
         proc.wait(timeout=30)
-        return rig, running, gone_after_s, _bag_dir(tmp)
+        return rig, running, gone_after_s, _bag_dir(tmp), _log_tails(tmp)
 
 
 def test_no_rig_process_outlives_a_killed_or_hung_up_launcher(killed_launcher):
-    rig, running, _, bag = killed_launcher
+    rig, running, _, bag, logs = killed_launcher
     assert len(rig) >= 3, rig  # recorder, plant, controller
-    assert running == [], running
+    assert running == [], f"{running}\n{logs}"
     # the recorder closed the bag on the way out: it reads to the end
     reader = BagReader(bag)
     assert not reader.truncated
@@ -132,11 +140,11 @@ def test_no_rig_process_outlives_a_killed_or_hung_up_launcher(killed_launcher):
 
 @pytest.mark.realtime
 def test_the_rig_of_a_killed_or_hung_up_launcher_is_gone_within_2_s(killed_launcher):
-    """Measured here: 0.7 s after SIGKILL, 0.9-1.1 s after SIGHUP (the launcher itself,
+    """Measured here: 0.3 s after SIGKILL, 0.9-1.0 s after SIGHUP (the launcher itself,
     stopping the run in order and reporting it, exits after 1.8-2.3 s)."""
-    _, running, gone_after_s, _ = killed_launcher
+    _, running, gone_after_s, _, logs = killed_launcher
     print(f"every rig process gone {gone_after_s:.2f} s after the signal")
-    assert gone_after_s <= 2.0, running
+    assert gone_after_s <= 2.0, f"{running}\n{logs}"
 
 
 def test_a_closed_terminal_stops_the_run_loudly_not_silently(tmp_path, domain_id):

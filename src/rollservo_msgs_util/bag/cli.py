@@ -22,10 +22,14 @@ from typing import Any
 from rollservo_msgs_util import MAX_DOMAIN_ID
 from rollservo_msgs_util.bag.errors import BagError
 from rollservo_msgs_util.bag.writer import DEFAULT_FLUSH_INTERVAL_S
-from rollservo_msgs_util.ros.lifeline import die_with_launcher
+from rollservo_msgs_util.ros.lifeline import die_with_launcher, exit_by_deadline
 
 EXIT_OK = 0
 EXIT_ERROR = 2
+RECORDER_EXIT_DEADLINE_S = 10.0
+"""``record`` still running this long after its first stop signal is ended by force, its
+stacks on stderr (`exit_by_deadline`): a stuck close cannot outlive the rig (closing
+writes the last chunk and the index only)."""
 
 
 def _domain_id(text: str) -> int:
@@ -278,8 +282,14 @@ def _record(args: argparse.Namespace) -> int:
         use_sim_time=args.use_sim_time,
         live=live,
     )
+
+    def stop(signum, frame) -> None:  # noqa: ARG001 - signal API
+        if not recorder.stop_requested:
+            exit_by_deadline(RECORDER_EXIT_DEADLINE_S)
+        recorder.request_stop()
+
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-        signal.signal(sig, lambda *_: recorder.request_stop())
+        signal.signal(sig, stop)
     die_with_launcher()  # SIGTERM (the bag is closed) when the launcher is gone
     # the summary file of each bag: --summary-json, or with --cases the one its "bag"
     # line named (bags open in the order they were asked for)

@@ -224,6 +224,11 @@ class Recorder:
         """Ask :meth:`run` to drain, close the bag and return. Safe in a signal handler."""
         self._stop = True
 
+    @property
+    def stop_requested(self) -> bool:
+        """True once :meth:`request_stop` was called."""
+        return self._stop
+
     def run(
         self,
         on_ready: Callable[[], None] | None = None,

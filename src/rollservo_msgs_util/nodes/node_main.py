@@ -23,6 +23,7 @@ from rollservo_msgs_util import DEFAULT_EXECUTOR, EXECUTORS
 from rollservo_msgs_util.ros.lifeline import (
     CASES_WORD,
     CaseChannel,
+    StopFlag,
     die_with_launcher,
     pass_start_gate,
 )
@@ -33,7 +34,6 @@ SPIN_TIMEOUT_S = 0.05
 SHUTDOWN_ACK_BUDGET_S = 0.5
 """Longest wait at shutdown for reliable readers to acknowledge the last messages (all
 publishers together): a node exits within 1 s of SIGINT/SIGTERM, whoever is still reading."""
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 class RigNodeHooks(Protocol):
@@ -54,22 +54,6 @@ class DeadlineHooks(Protocol):
     def on_deadline(self, now: int) -> None: ...
 
 
-class _StopFlag:
-    """SIGINT/SIGTERM/SIGHUP set this flag; the spin loop ends within `SPIN_TIMEOUT_S`.
-    Before the loop runs (start-up: parameters, numba kernels) a signal interrupts at once."""
-
-    def __init__(self) -> None:
-        self.stop = False
-        self.spinning = False
-        for sig in STOP_SIGNALS:
-            signal.signal(sig, self._handler)
-
-    def _handler(self, signum, frame) -> None:  # noqa: ARG002 - signal API
-        self.stop = True
-        if not self.spinning:
-            raise KeyboardInterrupt
-
-
 def wait_acknowledged(
     publishers: Iterable[Publisher], timeout_s: float = SHUTDOWN_ACK_BUDGET_S
 ) -> str | None:
@@ -88,7 +72,7 @@ def wait_acknowledged(
 
 
 def spin_until_stopped(
-    executor, flag: _StopFlag, node: Node, until: Callable[[], bool] | None = None
+    executor, flag: StopFlag, node: Node, until: Callable[[], bool] | None = None
 ) -> None:
     """Spin until a signal, until the node sets ``failure`` (a reason: the run failed) or
     until `until()` (the launcher ended a case);
@@ -162,14 +146,14 @@ def run_node(
     options = parse_node_args(prog, args)
     # rclpy's own handlers raise KeyboardInterrupt at arbitrary points (even inside the
     # clean-up); a flag checked between spin_once calls gives an orderly stop instead.
-    die_with_launcher()
+    die_with_launcher(signal.SIGKILL)  # nothing to save once the launcher is gone
     word = pass_start_gate()
     if word is None:  # the launcher will not start this rig
         return 0
     rclpy.init(
         args=None if args is None else list(args), signal_handler_options=SignalHandlerOptions.NO
     )
-    flag = _StopFlag()
+    flag = StopFlag()
     try:
         if word == CASES_WORD:
             return _serve_cases(prog, factory, options, flag)
@@ -182,7 +166,7 @@ def _serve_cases(
     prog: str,
     factory: Callable[[list[str] | None], Node],
     options: argparse.Namespace,
-    flag: _StopFlag,
+    flag: StopFlag,
 ) -> int:
     """One node per case the launcher sends (`CaseChannel`), until it closes stdin."""
     channel = CaseChannel()
@@ -205,7 +189,7 @@ def _run_one(
     prog: str,
     make_node: Callable[[], Node],
     options: argparse.Namespace,
-    flag: _StopFlag,
+    flag: StopFlag,
     *,
     until: Callable[[], bool] | None = None,
 ) -> int:

@@ -55,7 +55,7 @@ from rollservo_msgs_util.rig.external import (
 from rollservo_msgs_util.ros import topics
 from rollservo_msgs_util.ros.convert import NamedValuesMessage
 from rollservo_msgs_util.ros.diagnostics import ERROR, OK, WARN, array, status
-from rollservo_msgs_util.ros.lifeline import command_token, die_with_launcher
+from rollservo_msgs_util.ros.lifeline import StopFlag, command_token, die_with_launcher
 from rollservo_msgs_util.ros.run_info import read_plant_info
 from rollservo_sim.loop import sample_time
 from rollservo_sim.scenario import Scenario, load_scenario
@@ -321,21 +321,6 @@ class StandInNode(Node):
         super().destroy_node()
 
 
-class _Stop:
-    """SIGINT/SIGTERM/SIGHUP: end the spin loop; before it runs, interrupt at once."""
-
-    def __init__(self) -> None:
-        self.stop = False
-        self.spinning = False
-        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-            signal.signal(sig, self._handler)
-
-    def _handler(self, signum, frame) -> None:  # noqa: ARG002 - signal API
-        self.stop = True
-        if not self.spinning:
-            raise KeyboardInterrupt
-
-
 def _executor(kind: str):
     if kind == "events":
         from rclpy.experimental import EventsExecutor
@@ -353,8 +338,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--lockstep", action="store_true")
     parser.add_argument("--executor", choices=EXECUTORS, default=DEFAULT_EXECUTOR)
     args = parser.parse_args(argv)
-    die_with_launcher()
-    stop = _Stop()
+    die_with_launcher(signal.SIGKILL)  # nothing to save once the launcher is gone
+    stop = StopFlag()
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     node = executor = None
     try:

@@ -3,10 +3,12 @@ parent-death signal) and the run's command token (only the paired controller's v
 commands are applied).
 
 The launcher puts its pid in ``ROLLSERVO_LAUNCHER_PID`` of every child it starts; each child
-calls `die_with_launcher` first thing. The kernel then sends the child SIGTERM when the
-launcher ends for any reason — SIGKILL, a closed terminal, a crash — and the child stops as
-it does on a user's SIGTERM (the recorder closes its bag first). A node started by hand
-(no variable set) is not tied to anything.
+calls `die_with_launcher` first thing. The kernel then signals the child when the
+launcher ends for any reason — SIGKILL, a crash — however busy the child is: the recorder
+gets SIGTERM and closes its bag; the plant and the controller get SIGKILL (nothing of
+theirs is left to save once the launcher is gone, and no clean-up can hang). A node
+started by hand (no variable set) is not tied to anything. A stop signal (`StopFlag`)
+also arms a deadline for the process's exit (`exit_by_deadline`).
 
 ``ROLLSERVO_COMMAND_TOKEN`` (a random hex string per run, in the environment only, not on
 the ROS graph) is written by the controller in ``header.frame_id`` of every valve command;
@@ -16,7 +18,9 @@ the plant applies only commands that carry it (`rollservo_msgs_util.nodes.plant`
 from __future__ import annotations
 
 import ctypes
+import faulthandler
 import json
+import math
 import os
 import queue
 import secrets
@@ -121,3 +125,39 @@ def die_with_launcher(sig: int = signal.SIGTERM) -> bool:
     if os.getppid() != int(launcher):
         os.kill(os.getpid(), sig)
     return True
+
+
+def exit_by_deadline(seconds: float) -> None:
+    """Make sure this process ends within `seconds` (plus 2 s) from now, however its
+    clean-up goes: at `seconds` `faulthandler` writes every thread's stack to stderr (the
+    process's log) and exits with code 1, from a C thread that needs no GIL; SIGALRM
+    (default action: terminate) backs it up for a hang after the interpreter's own
+    finalization (native destructors of the middleware). Arming again restarts both."""
+    faulthandler.dump_traceback_later(seconds, exit=True)
+    signal.alarm(math.ceil(seconds) + 2)
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+EXIT_DEADLINE_S = 3.0
+"""A node still running this long after its first stop signal is ended by force, its
+threads' stacks in its log (`exit_by_deadline`); an orderly stop takes 0.7-1.1 s."""
+
+
+class StopFlag:
+    """SIGINT/SIGTERM/SIGHUP set this flag (a node's spin loop checks it between waits);
+    before the loop runs (``spinning`` False: start-up, parameters, numba kernels) a signal
+    also interrupts at once. The first signal arms `exit_by_deadline` (`EXIT_DEADLINE_S`):
+    a shutdown stuck in the middleware cannot keep the process past its launcher."""
+
+    def __init__(self) -> None:
+        self.stop = False
+        self.spinning = False
+        for sig in STOP_SIGNALS:
+            signal.signal(sig, self._handler)
+
+    def _handler(self, signum, frame) -> None:  # noqa: ARG002 - signal API
+        if not self.stop:
+            exit_by_deadline(EXIT_DEADLINE_S)
+        self.stop = True
+        if not self.spinning:
+            raise KeyboardInterrupt
