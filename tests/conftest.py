@@ -1,4 +1,4 @@
-"""Shared fixtures of the test suite: ROS domain ids, the ``realtime`` marker.
+"""Shared fixtures of the test suite: ROS domain ids, the ``ros`` and ``realtime`` markers.
 
 A ``realtime`` test judges the wall clock; one that fails is run once more after the rest
 of the suite, and its result is the re-run's (`realtime_retry`). Every other test passes
@@ -9,7 +9,9 @@ Domain ids: every test that starts ROS processes takes one from `reserve_domain`
 holds it for as long as the test (or module) needs it, across every pytest process on this
 host: a domain d is reserved by binding TCP port ``32768 + d`` (the convention of ROS 2's
 ``domain_coordinator``, so its users and ours do not collide). Only 1..101: Fast DDS's
-ports of domains 102..232 overlap the ephemeral port range.
+ports of domains 102..232 overlap the ephemeral port range. Such a test is marked ``ros``
+(its module's ``pytestmark``), and `reserve_domain` refuses a test that is not: so
+``-m "not ros"`` is the quick check that starts no ROS process, and it stays that.
 
 A run of the whole suite (no paths given) first fills the numba kernel cache: both parts
 of ``python -m rollservo_sim.warm`` side by side, ~80 s on a cold cache here, ~2 s on a warm
@@ -46,9 +48,28 @@ DOMAIN_IDS = range(1, 102)
 PORT_BASE = 32768
 
 
+_running: list[pytest.Item] = []
+"""The test being run (setup, call and teardown, module fixtures included)."""
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem):  # noqa: ARG001 - hook API
+    _running.append(item)
+    try:
+        return (yield)
+    finally:
+        _running.pop()
+
+
 @contextlib.contextmanager
 def reserve_domain() -> Iterator[int]:
-    """A ROS domain id no other test on this host uses until the block ends."""
+    """A ROS domain id no other test on this host uses until the block ends; only for a
+    test marked ``ros`` (RuntimeError otherwise)."""
+    if _running and _running[-1].get_closest_marker("ros") is None:
+        raise RuntimeError(
+            f"{_running[-1].nodeid} starts ROS processes but is not marked ros: "
+            "add pytestmark = pytest.mark.ros to its module"
+        )
     for domain in random.sample(DOMAIN_IDS, len(DOMAIN_IDS)):
         sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         try:
@@ -113,6 +134,11 @@ def pytest_sessionstart(session: pytest.Session) -> None:
 
 
 def pytest_configure(config) -> None:
+    config.addinivalue_line(
+        "markers",
+        "ros: starts ROS processes or nodes (takes a domain id from reserve_domain); "
+        '-m "not ros" is the quick check',
+    )
     config.addinivalue_line(
         "markers",
         "realtime: judges the wall clock (rates, latencies, the watchdog's real "

@@ -24,6 +24,8 @@ from rosbags.highlevel import AnyReader
 from rollservo_msgs_util.bag import BagReader, BagTruncatedWarning
 from rollservo_msgs_util.bag.msgdefs import type_description_hash
 
+pytestmark = pytest.mark.ros  # starts ROS processes (tests/conftest.py)
+
 PUBLISHER = r'''
 """Publish JointState at RATE Hz for DURATION s once a subscriber matched; a topic
 /late_value (Float64, every 10th tick) appears after a third of the run."""

@@ -22,6 +22,8 @@ from rollservo_msgs_util.bag import Rosbag2McapWriter
 from rollservo_msgs_util.bag.replay import publisher_qos
 from ros_helpers import RawSubscriber
 
+pytestmark = pytest.mark.ros  # starts ROS processes (tests/conftest.py)
+
 T0 = 1_700_000_000_000_000_000  # ns
 N = 1500
 PERIOD_NS = 1_000_000  # 1 kHz

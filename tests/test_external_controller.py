@@ -38,6 +38,8 @@ from rollservo_msgs_util.ros.lifeline import COMMAND_TOKEN_ENV, LAUNCHER_PID_ENV
 from rollservo_msgs_util.ros.realtime import fifo_refusal
 from rollservo_sim.scenario import load_scenario
 
+pytestmark = pytest.mark.ros  # starts ROS processes (tests/conftest.py)
+
 ROOT = Path(__file__).resolve().parents[1]
 GUIDE = ROOT / "docs" / "guide" / "external_controller.md"
 TOKEN = "5eed0f00c0ffee42"

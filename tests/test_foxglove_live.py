@@ -26,6 +26,8 @@ from rollservo_msgs_util.ros import topics
 from rollservo_msgs_util.bag.msgdefs import message_definition
 from rollservo_msgs_util.bag.foxglove_live import SUBPROTOCOL
 
+pytestmark = pytest.mark.ros  # starts ROS processes (tests/conftest.py)
+
 ROOT = Path(__file__).resolve().parents[1]
 RIG_TOPICS = (topics.POSITION, topics.TRUTH, topics.REFERENCE, topics.COMMAND, topics.ESTIMATE)
 MESSAGE_DATA = 0x01

@@ -32,6 +32,8 @@ from rollservo_sim.scenario import list_scenarios
 
 from conftest import reserve_domain
 
+pytestmark = pytest.mark.ros  # starts ROS processes (tests/conftest.py)
+
 ROOT = Path(__file__).resolve().parents[1]
 DURATION_S = 2.5
 CASES = [(s, c) for s in list_scenarios() for c in CONTROLLERS]

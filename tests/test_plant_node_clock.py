@@ -22,6 +22,8 @@ from rollservo_msgs_util.ros.lifeline import COMMAND_TOKEN_ENV
 from rollservo_msgs_util.nodes import plant as plant_module
 from rollservo_msgs_util.rig.rig import node_command
 
+pytestmark = pytest.mark.ros  # starts ROS processes (tests/conftest.py)
+
 TOKEN = "0123456789abcdef"
 T_NS = 1_000_000  # the scenario's control period
 TIMEOUT_MS = 20.0  # the node's command_timeout_s

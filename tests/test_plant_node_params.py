@@ -20,6 +20,8 @@ from rollservo_msgs_util.nodes import plant as plant_module
 from rollservo_msgs_util.nodes.plant import FIXED_PARAMETERS, PlantNodeParams
 from rollservo_msgs_util.rig.rig import node_command
 
+pytestmark = pytest.mark.ros  # starts ROS processes (tests/conftest.py)
+
 BEFORE = {
     "command_timeout_s": 0.020,
     "running": True,

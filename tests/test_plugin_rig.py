@@ -19,6 +19,8 @@ from conftest import reserve_domain
 from plugin_helpers import FIXTURES, register, register_tuned
 from test_lockstep import _differences, _lockstep, _offline
 
+pytestmark = pytest.mark.ros  # starts ROS processes (tests/conftest.py)
+
 ROOT = Path(__file__).resolve().parents[1]
 RT = 20  # SCHED_FIFO priority of the loops; the normal scheduler where not permitted
 

@@ -33,6 +33,8 @@ from rollservo_msgs_util.bag.report import build_report
 from conftest import reserve_domain
 from ros_helpers import RawSubscriber
 
+pytestmark = pytest.mark.ros  # starts ROS processes (tests/conftest.py)
+
 ROOT = Path(__file__).resolve().parents[1]
 DURATION_S = 5.0
 RUN_TOKEN = "0123456789abcdef"

@@ -33,6 +33,8 @@ from rollservo_msgs_util.bag.report import build_report, plant_statuses
 from rollservo_msgs_util.rig.rig import Rig
 from rollservo_msgs_util.bag.series import decode_joint_states
 
+pytestmark = pytest.mark.ros  # starts ROS processes (tests/conftest.py)
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

@@ -25,6 +25,8 @@ from rollservo_sim.simulator import simulate
 from rollservo_msgs_util.ros import topics
 from rollservo_msgs_util.rig.rig import Rig
 
+pytestmark = pytest.mark.ros  # starts ROS processes (tests/conftest.py)
+
 RT = 20  # SCHED_FIFO priority; falls back to the normal scheduler when not permitted
 
 

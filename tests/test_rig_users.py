@@ -31,6 +31,8 @@ from rollservo_msgs_util.rig.rig import Rig
 from rollservo_msgs_util.bag.series import decode_joint_states
 from conftest import reserve_domain
 
+pytestmark = pytest.mark.ros  # starts ROS processes (tests/conftest.py)
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

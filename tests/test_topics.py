@@ -5,11 +5,14 @@ from __future__ import annotations
 
 import time
 
+import pytest
 import rclpy
 from rclpy.context import Context
 from std_msgs.msg import Float64
 
 from rollservo_msgs_util.ros import topics
+
+pytestmark = pytest.mark.ros  # starts ROS processes (tests/conftest.py)
 
 
 def _participant(domain: int, name: str):

@@ -19,6 +19,8 @@ import pytest
 
 from conftest import reserve_domain
 
+pytestmark = pytest.mark.ros  # starts ROS processes (tests/conftest.py)
+
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "bench" / "two_hosts.py"
 FAULTS = (0.05, 0.5, 5.0)
