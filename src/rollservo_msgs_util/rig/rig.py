@@ -420,18 +420,20 @@ class Rig:
 
     def _open_gates(self, *, go: bool) -> None:
         """Tell the nodes held at their start gate to start (`go`) or to exit. Refused,
-        they are waited for: one still importing would take a stop signal mid import
-        and die with a traceback in its log."""
+        they are waited for, all within one `STOP_TIMEOUT_S`: one still importing would
+        take a stop signal mid import and die with a traceback in its log."""
         gated = [proc for proc in self.procs.values() if proc.stdin is not None]
         for proc in gated:
             if go:
                 tell_child(proc, "go")
-            else:
-                end_child(proc, STOP_TIMEOUT_S)
-            if proc.stdin is not None:
+            if proc.stdin is not None:  # closed unread: the word to exit
                 with contextlib.suppress(OSError):  # died meanwhile: `check_running` says
                     proc.stdin.close()
                 proc.stdin = None
+        if not go:
+            deadline = time.monotonic() + STOP_TIMEOUT_S
+            for proc in gated:
+                end_child(proc, max(0.0, deadline - time.monotonic()))
 
     def _check_domain_and_recorder(self) -> None:
         self.recorder.start()
