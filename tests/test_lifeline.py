@@ -28,36 +28,33 @@ def _run(script: str, timeout_s: float = 30.0) -> tuple[subprocess.CompletedProc
     return proc, time.monotonic() - t0
 
 
+STOPPED = """
+import os, signal, time
+from rollservo_msgs_util.ros.lifeline import StopFlag
+flag = StopFlag()
+flag.spinning = True  # as in a node's spin loop
+os.kill(os.getpid(), signal.SIGTERM)
+assert flag.stop
+"""
+"""The start of a script: a process with a node's stop flag takes SIGTERM."""
+
+
 def test_a_clean_up_that_hangs_holding_the_gil_is_ended_with_its_stacks_after_a_stop():
-    proc, elapsed = _run(
-        f"""
-        import os, signal
-        from rollservo_msgs_util.ros.lifeline import StopFlag
-        flag = StopFlag()
-        flag.spinning = True
-        os.kill(os.getpid(), signal.SIGTERM)
-        assert flag.stop
-        {HANG_HOLDING_THE_GIL}
-        """
-    )
+    script = STOPPED + HANG_HOLDING_THE_GIL
+    proc, elapsed = _run(script)
     assert proc.returncode == 1, proc.stderr
     assert "Timeout" in proc.stderr, proc.stderr
-    assert '"<string>", line 8' in proc.stderr, proc.stderr  # the hang
+    hang_line = script.splitlines().index(HANG_HOLDING_THE_GIL) + 1
+    assert f'"<string>", line {hang_line}' in proc.stderr, proc.stderr
     assert EXIT_DEADLINE_S - 0.1 <= elapsed < EXIT_DEADLINE_S + 10.0
 
 
 def test_a_second_stop_signal_does_not_postpone_the_deadline():
     proc, elapsed = _run(
-        f"""
-        import os, signal, time
-        from rollservo_msgs_util.ros.lifeline import StopFlag
-        flag = StopFlag()
-        flag.spinning = True
-        os.kill(os.getpid(), signal.SIGTERM)
-        time.sleep({EXIT_DEADLINE_S} - 0.5)
-        os.kill(os.getpid(), signal.SIGINT)
-        {HANG_HOLDING_THE_GIL}
-        """
+        STOPPED
+        + f"time.sleep({EXIT_DEADLINE_S} - 0.5)\n"
+        + "os.kill(os.getpid(), signal.SIGINT)\n"
+        + HANG_HOLDING_THE_GIL
     )
     assert proc.returncode == 1, proc.stderr
     # one deadline from the first signal (about 3.2 s), not from the second (5.7 s)
