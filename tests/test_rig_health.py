@@ -111,12 +111,11 @@ def test_ctrl_c_mid_run_exits_4_and_says_the_run_was_cut_short(tmp_path, domain_
     health = json.loads((tmp_path / "m.json").read_text())["health"]
     assert 0 < health["ticks"] < 30000
     assert health["stopped_by"] == "SIGINT"
-    # every message published before the stop is in the bag
-    assert (
-        health["recorded"]["/rollservo/position"]
-        == health["published"]["/rollservo/position"]
-        == health["ticks"]
-    )
+    # every message published before the stop is in the bag; a sample whose answer was
+    # late (a loaded host) was sent again and counts in both, the truth once per tick
+    recorded, published = health["recorded"], health["published"]
+    assert recorded[topics.POSITION] == published[topics.POSITION] >= health["ticks"]
+    assert recorded[topics.TRUTH] == published[topics.TRUTH] == health["ticks"]
 
 
 def test_a_bag_holding_fewer_messages_than_published_makes_the_launcher_exit_4(tmp_path):
