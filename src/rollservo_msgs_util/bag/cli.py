@@ -22,7 +22,7 @@ from typing import Any
 from rollservo_msgs_util import MAX_DOMAIN_ID
 from rollservo_msgs_util.bag.errors import BagError
 from rollservo_msgs_util.bag.writer import DEFAULT_FLUSH_INTERVAL_S
-from rollservo_msgs_util.ros.lifeline import die_with_launcher, exit_by_deadline
+from rollservo_msgs_util.ros.lifeline import STOP_SIGNALS, die_with_launcher, exit_by_deadline
 
 EXIT_OK = 0
 EXIT_ERROR = 2
@@ -288,7 +288,7 @@ def _record(args: argparse.Namespace) -> int:
             exit_by_deadline(RECORDER_EXIT_DEADLINE_S)
         recorder.request_stop()
 
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+    for sig in STOP_SIGNALS:
         signal.signal(sig, stop)
     die_with_launcher()  # SIGTERM (the bag is closed) when the launcher is gone
     # the summary file of each bag: --summary-json, or with --cases the one its "bag"

@@ -426,7 +426,7 @@ class Rig:
         for proc in gated:
             if go:
                 tell_child(proc, "go")
-            if proc.stdin is not None:  # closed unread: the word to exit
+            if proc.stdin is not None:  # after `go`; unread, the word to exit
                 with contextlib.suppress(OSError):  # died meanwhile: `check_running` says
                     proc.stdin.close()
                 proc.stdin = None
