@@ -93,7 +93,8 @@ def test_a_node_names_a_kernel_first_called_after_ready_and_logs_it_once():
     from rollservo_controller.reference import reference_at
     from rollservo_msgs_util.nodes.first_calls import FirstCallReport
 
-    args = (np.int16(0), *np.zeros(5, dtype=np.float32))  # a signature no run uses
+    zeros = np.zeros(5, dtype=np.float32)  # a signature no run uses
+    args = (np.int16(0), *zeros[:4], np.zeros((3, 0), dtype=np.float32), zeros[4])
     assert tuple(map(numba.typeof, args)) not in reference_at.signatures
     logger = _Logger()
     report = FirstCallReport(logger)

@@ -40,6 +40,11 @@ class LoadParams:
         (), "N", doc="A_k of F_e = sum_k A_k cos(2 pi k f_r t + phi_k), k = 1, 2, ..."
     )
     eccentricity_phases_rad: tuple[float, ...] = spec((), "rad", doc="phi_k (default 0)")
+    line_frequencies_hz: tuple[float, ...] = spec(
+        (), "Hz", doc="excitation lines: F_x = sum_k A_k cos(2 pi f_k t + phi_k)"
+    )
+    line_amplitudes_n: tuple[float, ...] = spec((), "N", doc="A_k of the excitation lines")
+    line_phases_rad: tuple[float, ...] = spec((), "rad", doc="phi_k of the lines (default 0)")
 
     def validate(self) -> None:
         """Harmonic phases, when given, match the amplitudes (nan marks 'no step')."""
@@ -49,6 +54,11 @@ class LoadParams:
             raise ParameterError(
                 "eccentricity_phases_rad", "needs one phase per entry of eccentricity_amplitudes_n"
             )
+        n = len(self.line_frequencies_hz)
+        if len(self.line_amplitudes_n) != n:
+            raise ParameterError("line_amplitudes_n", "needs one entry per line frequency")
+        if self.line_phases_rad and len(self.line_phases_rad) != n:
+            raise ParameterError("line_phases_rad", "needs one entry per line frequency")
 
 
 @numba.njit(cache=True, inline="always")
@@ -111,17 +121,21 @@ class LoadSchedule:
         return after_step(t, self.load.step_time_s, self.load.force_n, self._force_after)
 
     def harmonics(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(amplitudes N, angular frequencies rad/s, phases rad) of every cosine in F_d."""
+        """(amplitudes N, angular frequencies rad/s, phases rad) of every cosine in F_d:
+        the paper's disturbance, the roll eccentricity, the excitation lines."""
         p = self.load
-        amps = [p.disturbance_amplitude_n, *p.eccentricity_amplitudes_n]
+        lines = len(p.line_frequencies_hz)
+        amps = [p.disturbance_amplitude_n, *p.eccentricity_amplitudes_n, *p.line_amplitudes_n]
         w_r = 2.0 * math.pi * p.eccentricity_frequency_hz
         omegas = [
             p.disturbance_angular_frequency_rad_s,
             *(w_r * (k + 1) for k in range(len(p.eccentricity_amplitudes_n))),
+            *(2.0 * math.pi * f for f in p.line_frequencies_hz),
         ]
         phases = [
             p.disturbance_phase_rad,
             *(p.eccentricity_phases_rad or [0.0] * len(p.eccentricity_amplitudes_n)),
+            *(p.line_phases_rad or [0.0] * lines),
         ]
         return np.array(amps, float), np.array(omegas, float), np.array(phases, float)
 

@@ -156,10 +156,16 @@ class RunLog(NamedTuple):
 @numba.njit(cache=True)
 def _aims(period, reference, aim_offset, aim):
     """The aim of every sample k: x_d(t_k + d T + lead) (`ControllerLoop.aim`)."""
-    kind, offset, amplitude, omega, ref_step = reference
+    kind, offset, amplitude, omega, ref_step, lines = reference
     for k in range(aim.shape[0]):
         aim[k] = reference_at(
-            kind, offset, amplitude, omega, ref_step, k * period + aim_offset[0] + aim_offset[1]
+            kind,
+            offset,
+            amplitude,
+            omega,
+            ref_step,
+            lines,
+            k * period + aim_offset[0] + aim_offset[1],
         )
 
 
@@ -184,12 +190,12 @@ def _prepare(
 ):
     """Plant time t_k (accumulated as `ServoCylinder.step` does), x_d(t_k) and the stage
     forces of n periods from t0; returns the time after them."""
-    kind, offset, amplitude, omega, ref_step = reference
+    kind, offset, amplitude, omega, ref_step, lines = reference
     h = period / substeps
     t = t0
     for j in range(n):
         tk = (k0 + j) * period
-        x_d[j] = reference_at(kind, offset, amplitude, omega, ref_step, tk)
+        x_d[j] = reference_at(kind, offset, amplitude, omega, ref_step, lines, tk)
         spring_after[j] = after_step(t, step_time, False, True)
         stage_forces(
             t,

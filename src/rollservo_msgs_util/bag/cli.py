@@ -48,6 +48,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_replay(sub)
     _add_info(sub)
     _add_report(sub)
+    _add_freqresp(sub)
     return parser
 
 
@@ -195,6 +196,23 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
         metavar="S",
         help="only samples before S s (default: the run's duration from run_info)",
     )
+
+
+def _add_freqresp(sub: argparse._SubParsersAction) -> None:
+    fr = sub.add_parser(
+        "freqresp",
+        help="measured closed-loop frequency responses of a rig bag against the prediction",
+        description="H1 estimates (with coherence) of x / x_d, u / x_d and x / F_L at the "
+        "excitation lines of the bag's scenario (config/scenarios/identification.yaml), "
+        "set against the linearised loop (rollservo-analyze).",
+    )
+    fr.add_argument("bag", help="bag directory or .mcap file")
+    fr.add_argument(
+        "--scenario", help="scenario name or YAML path (default: the one the bag names)"
+    )
+    fr.add_argument("--json", type=Path, metavar="FILE", help="write every line as JSON")
+    fr.add_argument("--plot", type=Path, metavar="PNG", help="measured over predicted")
+    fr.add_argument("--min-coherence", type=float, default=0.9)
 
 
 def _size(n: int) -> str:
@@ -404,6 +422,31 @@ def _report(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _freqresp(args: argparse.Namespace) -> int:
+    from rollservo_core.errors import ConfigError, ParameterError
+    from rollservo_msgs_util.bag.report import build_report
+    from rollservo_sim.analyze_cli import write_check
+    from rollservo_sim.freqresp import ExcitationError, check
+    from rollservo_sim.linear import NotLinearisable
+    from rollservo_sim.scenario import load_scenario
+
+    report = build_report(args.bag, keep_series=True)
+    series, meta = report.series, report.meta
+    assert series is not None  # keep_series=True
+    controller = str(meta["controller"])
+    if "->" in controller:
+        raise BagError(f"the controller changed during the run ({controller}): one per bag")
+    try:
+        scenario = load_scenario(args.scenario or str(meta["scenario"]))
+        result = check(series, scenario, controller, min_coherence=args.min_coherence)
+        write_check(result, args.json, args.plot)
+    except (ConfigError, ParameterError, ExcitationError, NotLinearisable) as err:
+        raise BagError(str(err)) from None
+    except OSError as err:
+        raise BagError(f"{err.filename}: {err.strerror}") from None
+    return EXIT_OK
+
+
 def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
     print(f"warning: {message}", file=sys.stderr)
 
@@ -412,7 +455,13 @@ def main(argv: list[str] | None = None) -> int:
     """Run the CLI; return the exit code."""
     args = _parser().parse_args(argv)
     warnings.showwarning = _one_line_warning
-    handlers = {"record": _record, "replay": _replay, "info": _info, "report": _report}
+    handlers = {
+        "record": _record,
+        "replay": _replay,
+        "info": _info,
+        "report": _report,
+        "freqresp": _freqresp,
+    }
     try:
         return handlers[args.command](args)
     except BagError as err:
