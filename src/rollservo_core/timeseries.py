@@ -13,6 +13,7 @@ COLUMNS = {
     "x": "true cylinder position, m",
     "y": "measured position, m",
     "u": "valve command, 1",
+    "u_applied": "valve command the plant applied over [t_(k-1), t_k], 1",
     "r1": "TD position, m",
     "r2": "TD velocity, m/s",
     "r3": "TD acceleration, m/s^2",

@@ -545,7 +545,7 @@ def _controller_model(
     return sys, cmap
 
 
-def _plant_model(
+def plant_model(
     plant_scenario: Scenario, state0: np.ndarray, u0: float
 ) -> tuple[control.StateSpace, _ForceInput]:
     """One period of the plant (`ServoCylinder.step`), linearised, with the transducer
@@ -650,7 +650,7 @@ def _linearise(scenario: Scenario, controller: str, settle_s: float) -> LinearLo
     ctrl_sys, _ = _controller_model(
         ctrl_side, controller, state, np.array([float(y[0]), loop.aim(n), applied])
     )
-    plant_sys, force_input = _plant_model(plant_side, plant.model.state[:, 0].copy(), applied)
+    plant_sys, force_input = plant_model(plant_side, plant.model.state[:, 0].copy(), applied)
     op = OperatingPoint(
         position_m=position,
         load_force_n=plant_side.load.force_n,

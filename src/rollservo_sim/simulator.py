@@ -635,7 +635,13 @@ def _series(
 ) -> list[TimeSeries]:
     """One `TimeSeries` per rig from the logs (`simulate`'s columns) and its counters."""
     rows = {name: log.truth[:, j] for j, name in enumerate(ServoCylinder.TRUTH_ROWS)}
-    out = {"x": rows["position_m"], "y": log.y, "u": log.u, "p_l": rows["load_pressure_pa"]}
+    out = {
+        "x": rows["position_m"],
+        "y": log.y,
+        "u": log.u,
+        "u_applied": rows["command"],
+        "p_l": rows["load_pressure_pa"],
+    }
     for j in range(4):
         out[f"r{j + 1}"] = log.reference[:, j]
     if log.estimate.shape[1]:

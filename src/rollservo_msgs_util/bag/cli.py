@@ -49,6 +49,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_info(sub)
     _add_report(sub)
     _add_freqresp(sub)
+    _add_identify(sub)
     return parser
 
 
@@ -213,6 +214,38 @@ def _add_freqresp(sub: argparse._SubParsersAction) -> None:
     fr.add_argument("--json", type=Path, metavar="FILE", help="write every line as JSON")
     fr.add_argument("--plot", type=Path, metavar="PNG", help="measured over predicted")
     fr.add_argument("--min-coherence", type=float, default=0.9)
+
+
+def _add_identify(sub: argparse._SubParsersAction) -> None:
+    ident = sub.add_parser(
+        "identify",
+        help="fit the cylinder's physical parameters to a bag or CSV of an identification run",
+        description="Fit C_d (flow gain), beta_e, C_t, m and B_p of eq. 1-4 to a run with "
+        "multisine excitation (config/scenarios/identification.yaml), from a rig bag or a "
+        "CSV (time_s, command, position_m [, load_pressure_pa]); 95 %% intervals, the "
+        "parameters the data cannot identify kept nominal; optionally the fit of a held-out "
+        "run (NRMSE of its position) and a plant params file for run_rig.py --plant-file.",
+    )
+    ident.add_argument("data", help="bag directory, .mcap file or .csv file")
+    ident.add_argument(
+        "--scenario",
+        help="the run's scenario, name or YAML (default: the bag's; a CSV: identification)",
+    )
+    ident.add_argument(
+        "--with-pressure", action="store_true", help="fit the load pressure too (bag: p_l)"
+    )
+    ident.add_argument("--held-out", metavar="DATA", help="a run to check the fit on")
+    ident.add_argument(
+        "--held-out-scenario", metavar="S", help="its scenario (default: the bag's)"
+    )
+    ident.add_argument("--json", type=Path, metavar="FILE", help="write the fit as JSON")
+    ident.add_argument("--write-plant", type=Path, metavar="YAML", help="write the plant file")
+    ident.add_argument(
+        "--plant-file",
+        type=Path,
+        metavar="YAML",
+        help="the nominal plant's params file (default config/plant.yaml)",
+    )
 
 
 def _size(n: int) -> str:
@@ -447,6 +480,73 @@ def _freqresp(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _identification_data(path: str, scenario_name: str | None, plant_file, with_pressure):
+    """(data, scenario) of a bag or a CSV."""
+    from rollservo_msgs_util.bag.report import build_report
+    from rollservo_sim import identify
+    from rollservo_sim.scenario import load_scenario
+
+    if path.endswith(".csv"):
+        scenario = load_scenario(scenario_name or "identification", plant_file=plant_file)
+        data = identify.read_csv(path)
+        if with_pressure and data.pressure is None:
+            raise BagError(f"{path}: --with-pressure needs a {identify.PRESSURE_COLUMN} column")
+        return data, scenario
+    report = build_report(path, keep_series=True)
+    assert report.series is not None  # keep_series=True
+    scenario = load_scenario(scenario_name or str(report.meta["scenario"]), plant_file=plant_file)
+    return identify.series_data(report.series, source=path, with_pressure=with_pressure), scenario
+
+
+def _identify(args: argparse.Namespace) -> int:
+    from rollservo_core.config import CONFIG_DIR
+    from rollservo_core.errors import ConfigError, ParameterError
+    from rollservo_sim import identify
+    from rollservo_sim.metrics import write_metrics_json
+
+    try:
+        data, scenario = _identification_data(
+            args.data, args.scenario, args.plant_file, args.with_pressure
+        )
+        result = identify.identify(data, scenario)
+        doc = result.as_dict()
+        print(
+            f"{data.source}: scenario {scenario.name}, {result.segments} segments, "
+            f"lines NRMSE {result.lines_nrmse:.4f}"
+            + (", with pressure" if result.used_pressure else "")
+        )
+        for e in result.estimates:
+            if e.identifiable:
+                print(
+                    f"  {e.name:<28} {e.value:.6g}  95 % [{e.low:.6g}, {e.high:.6g}]"
+                    f"  ({e.value / e.nominal - 1.0:+.1%} of nominal)"
+                )
+            else:
+                print(f"  {e.name:<28} not identifiable from these data: kept {e.value:.6g}")
+        if args.held_out:
+            held, held_scenario = _identification_data(
+                args.held_out, args.held_out_scenario, args.plant_file, False
+            )
+            plant = identify.identified_plant(result, held_scenario)
+            predicted = identify.simulate_open_loop([plant], held_scenario, held)[0][0]
+            doc["held_out"] = {
+                "source": held.source,
+                "scenario": held_scenario.name,
+                "nrmse": identify.nrmse(predicted, held.position),
+            }
+            print(f"held-out {held.source}: position NRMSE {doc['held_out']['nrmse']:.4f}")
+        if args.json:
+            write_metrics_json(doc, args.json)
+        if args.write_plant:
+            base = args.plant_file or CONFIG_DIR / "plant.yaml"
+            print(f"wrote {identify.write_plant_file(result, args.write_plant, base)}")
+    except (ConfigError, ParameterError, identify.IdentificationError) as err:
+        raise BagError(str(err)) from None
+    except OSError as err:
+        raise BagError(f"{err.filename}: {err.strerror}") from None
+    return EXIT_OK
+
+
 def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
     print(f"warning: {message}", file=sys.stderr)
 
@@ -461,6 +561,7 @@ def main(argv: list[str] | None = None) -> int:
         "info": _info,
         "report": _report,
         "freqresp": _freqresp,
+        "identify": _identify,
     }
     try:
         return handlers[args.command](args)

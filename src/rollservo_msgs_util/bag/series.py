@@ -288,6 +288,7 @@ class SeriesAligner:
             "x": _column(truth, stamps, tr["true_position_m"]),
             "y": _column(data[topics.POSITION], stamps, 0),
             "u": _held(commands, stamps),
+            "u_applied": _column(truth, stamps, tr["applied_command"]),
             "p_l": _column(truth, stamps, tr["load_pressure_pa"]),
         }
         for j in range(4):

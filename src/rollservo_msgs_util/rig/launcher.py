@@ -48,6 +48,13 @@ def build_parser() -> argparse.ArgumentParser:
         "needs ROLLSERVO_COMMAND_TOKEN, see docs/guide/external_controller.md)",
     )
     parser.add_argument(
+        "--plant-file",
+        metavar="YAML",
+        help="the plant's params file instead of config/plant.yaml (every mode), e.g. one "
+        "written by rollservo-bag identify --write-plant; the scenario's plant overrides apply "
+        "on top",
+    )
+    parser.add_argument(
         "--list-controllers",
         action="store_true",
         help="list the controllers, built-in and installed plugins, with where they come from",
@@ -185,7 +192,7 @@ def run_offline(args: argparse.Namespace) -> int:
     from rollservo_sim.scenario import load_scenario
     from rollservo_sim.simulator import simulate
 
-    scenario = load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario, plant_file=args.plant_file)
     names = (
         list(available_controllers()) if args.controller == "all" else args.controller.split(",")
     )

@@ -105,8 +105,10 @@ def node_command(
     executor: str = DEFAULT_EXECUTOR,
     params: dict[str, Any] | None = None,
     rt_priority: int = 0,
+    plant_file: str | Path | None = None,
 ) -> list[str]:
-    """argv that starts ``python -m <package>`` with the scenario's params files."""
+    """argv that starts ``python -m <package>`` with the scenario's params files (the plant
+    from `plant_file` instead of config/plant.yaml, if given)."""
     argv = [
         sys.executable,
         "-m",
@@ -117,7 +119,7 @@ def node_command(
         str(rt_priority),
         "--ros-args",
     ]
-    for path in params_files(scenario):
+    for path in params_files(scenario, plant_file):
         argv += ["--params-file", str(path)]
     stem = resolve_scenario_path(scenario).stem
     for key, value in {"scenario.name": stem, **(params or {})}.items():
@@ -219,6 +221,7 @@ class Rig:
         foxglove_port: int | None = None,
         external_timeout_s: float = DEFAULT_EXTERNAL_TIMEOUT_S,
         session: LockstepSession | None = None,
+        plant_file: str | Path | None = None,
     ) -> None:
         self.external = controller == EXTERNAL_CONTROLLER
         if session is not None and (self.external or not lockstep):
@@ -227,7 +230,8 @@ class Rig:
             raise ValueError(problem)
         self.external_timeout_s = float(external_timeout_s)
         self.scenario_name = scenario
-        self.scenario = load_scenario(scenario)
+        self.plant_file = plant_file
+        self.scenario = load_scenario(scenario, plant_file=plant_file)
         self.controller = controller
         self.domain_id = int(domain_id)
         self.executor = executor
@@ -334,6 +338,7 @@ class Rig:
             executor=self.executor,
             params=self.plant_params,
             rt_priority=self.rt_priority,
+            plant_file=self.plant_file,
         )
 
     @property
@@ -364,6 +369,7 @@ class Rig:
             executor=self.executor,
             params=self.controller_params,
             rt_priority=self.rt_priority,
+            plant_file=self.plant_file,
         )
 
     # -- start --------------------------------------------------------------------------
@@ -872,7 +878,8 @@ def rig_of(
     `controller`, a case of `session`) and the run's duration (s); ValueError if the
     scenario or the arguments are invalid."""
     scenario_name = scenario_name or args.scenario
-    scenario = load_scenario(scenario_name)
+    plant_file = getattr(args, "plant_file", None)
+    scenario = load_scenario(scenario_name, plant_file=plant_file)
     record_dir = None
     if not getattr(args, "no_record", False):
         # a case of a session: its controller in the name too (bags of one scenario)
@@ -894,6 +901,7 @@ def rig_of(
         foxglove_port=getattr(args, "foxglove", None),
         external_timeout_s=getattr(args, "external_timeout", None) or DEFAULT_EXTERNAL_TIMEOUT_S,
         session=session,
+        plant_file=plant_file,
     )
     return rig, duration
 

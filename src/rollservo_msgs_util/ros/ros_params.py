@@ -58,13 +58,14 @@ def packaged_plugin_sections() -> dict[str, Any]:
     }
 
 
-def params_files(scenario: str | Path) -> list[Path]:
-    """The params files a node needs for `scenario`, in override order."""
+def params_files(scenario: str | Path, plant_file: str | Path | None = None) -> list[Path]:
+    """The params files a node needs for `scenario`, in override order; `plant_file`
+    replaces config/plant.yaml (an identified plant, ``rollservo-bag identify``)."""
     from rollservo_core.config import CONFIG_DIR
     from rollservo_sim.scenario import resolve_scenario_path
 
     return [
-        CONFIG_DIR / "plant.yaml",
+        Path(plant_file).resolve() if plant_file else CONFIG_DIR / "plant.yaml",
         CONFIG_DIR / "controllers.yaml",
         resolve_scenario_path(scenario),
     ]
