@@ -1,6 +1,8 @@
 """``rollservo-analyze``: margins, plots, the offline frequency-response check."""
 
 import json
+import math
+from pathlib import Path
 
 import pytest
 
@@ -66,3 +68,20 @@ def test_freqresp_offline_prints_the_agreement_and_writes_json_and_plot(tmp_path
 def test_a_bad_argument_exits_2_naming_it(args, message, capsys):
     assert main(args) == 2
     assert message in capsys.readouterr().err
+
+
+def test_a_plant_file_with_twice_the_flow_gain_takes_6_db_off_the_gain_margin(tmp_path):
+    """The loop is cut at the valve: a valve k times stronger makes the loop gain k L (the
+    controller is built on the same file's plant, so only pid_ff, which has no model of
+    it, keeps its own gains)."""
+    plant = tmp_path / "plant.yaml"
+    text = (Path(__file__).resolve().parents[1] / "config" / "plant.yaml").read_text()
+    plant.write_text(text.replace("discharge_coefficient: 0.61", "discharge_coefficient: 1.22"))
+    rows = {}
+    for name, extra in (("nominal", []), ("strong", ["--plant-file", str(plant)])):
+        out = tmp_path / f"{name}.json"
+        args = ["margins", "--scenario", "no_load_step", "--controller", "pid_ff"]
+        assert main(args + extra + ["--json", str(out)]) == 0
+        (rows[name],) = json.loads(out.read_text())
+    drop = rows["nominal"]["gain_margin_db"] - rows["strong"]["gain_margin_db"]
+    assert drop == pytest.approx(20.0 * math.log10(2.0), abs=1e-3)

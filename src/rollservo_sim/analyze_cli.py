@@ -37,8 +37,17 @@ def _parser() -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument(
+        "--plant-file",
+        type=Path,
+        metavar="YAML",
+        help="the plant's params file instead of config/plant.yaml (rollservo-bag identify)",
+    )
     sub = parser.add_subparsers(dest="command", required=True)
-    mar = sub.add_parser("margins", help="stability margins of every loop, as a table")
+    mar = sub.add_parser(
+        "margins", parents=[common], help="stability margins of every loop, as a table"
+    )
     mar.add_argument(
         "--scenario",
         action="append",
@@ -47,12 +56,16 @@ def _parser() -> argparse.ArgumentParser:
     mar.add_argument("--controller", default="all", help="a controller, or all (default)")
     mar.add_argument("--json", type=Path, metavar="FILE", help="write the margins as JSON")
     mar.add_argument("--markdown", action="store_true", help="print a Markdown table")
-    plot = sub.add_parser("plot", help="Bode (L, S, T) and Nyquist figures of the loops")
+    plot = sub.add_parser(
+        "plot", parents=[common], help="Bode (L, S, T) and Nyquist figures of the loops"
+    )
     plot.add_argument("--scenario", required=True, help="scenario name or YAML path")
     plot.add_argument("--controller", default="all", help="a controller, or all (default)")
     plot.add_argument("--out", type=Path, required=True, metavar="DIR", help="PNG directory")
     fr = sub.add_parser(
-        "freqresp", help="measured (offline run) against predicted closed-loop responses"
+        "freqresp",
+        parents=[common],
+        help="measured (offline run) against predicted closed-loop responses",
     )
     fr.add_argument("--scenario", default=IDENTIFICATION, help="default: identification")
     fr.add_argument("--controller", required=True, help="a controller")
@@ -132,7 +145,8 @@ def format_margins(rows: list[dict[str, Any]], *, markdown: bool = False) -> str
 
 
 def _margins(args: argparse.Namespace) -> int:
-    scenarios = [load_scenario(s) for s in (args.scenario or list_scenarios())]
+    names = args.scenario or list_scenarios()
+    scenarios = [load_scenario(s, plant_file=args.plant_file) for s in names]
     rows = margin_rows(scenarios, _controllers(args.controller))
     print(format_margins(rows, markdown=args.markdown))
     if args.json:
@@ -143,7 +157,7 @@ def _margins(args: argparse.Namespace) -> int:
 def _plot(args: argparse.Namespace) -> int:
     from rollservo_sim.loop_plots import plot_bode, plot_nyquist
 
-    scenario = load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario, plant_file=args.plant_file)
     f = frequency_grid(scenario.run.control_period_s, 800)
     responses = {}
     for name in _controllers(args.controller):
@@ -186,7 +200,7 @@ def _freqresp(args: argparse.Namespace) -> int:
     from rollservo_sim.freqresp import check
     from rollservo_sim.simulator import simulate
 
-    scenario = load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario, plant_file=args.plant_file)
     name = _controllers(args.controller)[0]
     result = check(simulate(scenario, name)[0], scenario, name, min_coherence=args.min_coherence)
     write_check(result, args.json, args.plot)

@@ -309,6 +309,10 @@ class Identification:
     plant: PlantParams
     lines_nrmse: float
     """||predicted - measured|| / ||measured|| of the lines' position phasors."""
+    fit_nrmse: float
+    """`nrmse` of the identified plant's open-loop position against the measured one
+    over the fitted samples (the sensor noise included: a 0.1 um noise on the 5 um
+    multisine is 2 % by itself)."""
     segments: int
     used_pressure: bool
     source: str
@@ -320,6 +324,7 @@ class Identification:
             "segments": self.segments,
             "used_pressure": self.used_pressure,
             "lines_nrmse": self.lines_nrmse,
+            "fit_nrmse": self.fit_nrmse,
             "parameters": [dataclasses.asdict(e) for e in self.estimates],
         }
 
@@ -359,10 +364,13 @@ def identify(
             estimates.append(Estimate(p, nom, nom, math.nan, math.nan, False))
     measured = model.measured.position
     predicted = model.predict([plant])[0][0]
+    first = model.segments.first
+    position = simulate_open_loop([plant], scenario, data)[0][0]
     return Identification(
         tuple(estimates),
         plant,
         float(np.linalg.norm(predicted - measured) / np.linalg.norm(measured)),
+        nrmse(position[first:], data.position[first:]),
         model.measured.segments,
         model.measured.pressure is not None,
         data.source,

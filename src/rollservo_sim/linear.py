@@ -498,7 +498,7 @@ def _live(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
 
 def _controller_model(
     scenario: Scenario, name: str, ctrl_state: dict[str, np.ndarray], inputs0: np.ndarray
-) -> tuple[control.StateSpace, _ControllerMap]:
+) -> control.StateSpace:
     """The controller's step, linearised: inputs (y, aim, applied) -> u."""
     probe = _ControllerMap(scenario, name, ctrl_state, 1)
     n = probe.x0.size
@@ -542,10 +542,10 @@ def _controller_model(
         inputs=["y_meas", "aim", "applied"],
         outputs=["u"],
     )
-    return sys, cmap
+    return sys
 
 
-def plant_model(
+def _plant_model(
     plant_scenario: Scenario, state0: np.ndarray, u0: float
 ) -> tuple[control.StateSpace, _ForceInput]:
     """One period of the plant (`ServoCylinder.step`), linearised, with the transducer
@@ -647,10 +647,10 @@ def _linearise(scenario: Scenario, controller: str, settle_s: float) -> LinearLo
     applied = float(truth[COMMAND_ROW][0])
     state = {p: a[:1].copy() for p, a in _state_arrays(loop.ctrl, 1).items()}
     position = float(plant.model.position_m[0])
-    ctrl_sys, _ = _controller_model(
+    ctrl_sys = _controller_model(
         ctrl_side, controller, state, np.array([float(y[0]), loop.aim(n), applied])
     )
-    plant_sys, force_input = plant_model(plant_side, plant.model.state[:, 0].copy(), applied)
+    plant_sys, force_input = _plant_model(plant_side, plant.model.state[:, 0].copy(), applied)
     op = OperatingPoint(
         position_m=position,
         load_force_n=plant_side.load.force_n,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import json
 import os
 import signal
@@ -491,7 +492,7 @@ def _identification_data(path: str, scenario_name: str | None, plant_file, with_
         data = identify.read_csv(path)
         if with_pressure and data.pressure is None:
             raise BagError(f"{path}: --with-pressure needs a {identify.PRESSURE_COLUMN} column")
-        return data, scenario
+        return (data if with_pressure else dataclasses.replace(data, pressure=None)), scenario
     report = build_report(path, keep_series=True)
     assert report.series is not None  # keep_series=True
     scenario = load_scenario(scenario_name or str(report.meta["scenario"]), plant_file=plant_file)
@@ -512,7 +513,7 @@ def _identify(args: argparse.Namespace) -> int:
         doc = result.as_dict()
         print(
             f"{data.source}: scenario {scenario.name}, {result.segments} segments, "
-            f"lines NRMSE {result.lines_nrmse:.4f}"
+            f"lines NRMSE {result.lines_nrmse:.4f}, position NRMSE {result.fit_nrmse:.4f}"
             + (", with pressure" if result.used_pressure else "")
         )
         for e in result.estimates:
