@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+from rollservo_msgs_util.ros.lifeline import COMMAND_TOKEN_ENV
 
 
 class RawSubscriber:
@@ -56,3 +62,31 @@ class RawSubscriber:
         self._thread.join(5)
         self.node.destroy_node()
         self.context.try_shutdown()
+
+
+ROOT = Path(__file__).resolve().parents[1]
+RUN_TOKEN = "0123456789abcdef"
+"""The command token of the rigs `run_rig` starts (`rollservo_msgs_util.ros.lifeline`)."""
+
+
+def run_rig(
+    tmp: Path, domain: int, *args: str, cwd: Path | None = None
+) -> subprocess.CompletedProcess:
+    """``run_rig.py --domain-id <domain> --log-dir <tmp>/logs <args>`` to its end (5 min at
+    most), output captured, with `RUN_TOKEN` as its command token."""
+    return subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "run_rig.py"),
+            "--domain-id",
+            str(domain),
+            "--log-dir",
+            str(tmp / "logs"),
+            *args,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=cwd,
+        env={**os.environ, COMMAND_TOKEN_ENV: RUN_TOKEN},
+    )

@@ -2,17 +2,15 @@
 plant file in the rig's modes."""
 
 import json
-import os
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from rollservo_msgs_util.bag.cli import main as bag_main
-from rollservo_msgs_util.ros.lifeline import COMMAND_TOKEN_ENV
 from rollservo_sim.scenario import load_scenario
 from conftest import reserve_domain
+from ros_helpers import run_rig
 
 pytestmark = pytest.mark.ros  # starts ROS processes (tests/conftest.py)
 
@@ -21,21 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _run_rig(tmp: Path, *args: str) -> subprocess.CompletedProcess:
     with reserve_domain() as domain:
-        proc = subprocess.run(
-            [
-                sys.executable,
-                str(ROOT / "run_rig.py"),
-                "--domain-id",
-                str(domain),
-                "--log-dir",
-                str(tmp / "logs"),
-                *args,
-            ],
-            capture_output=True,
-            text=True,
-            timeout=300,
-            env={**os.environ, COMMAND_TOKEN_ENV: "0123456789abcdef"},
-        )
+        proc = run_rig(tmp, domain, *args)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     return proc
 

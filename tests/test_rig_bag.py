@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import subprocess
 import sys
 import time
@@ -27,41 +26,19 @@ from rosbags.highlevel import AnyReader
 from rollservo_msgs_util.ros import topics
 from rollservo_msgs_util.bag import BagReader, BagTruncatedWarning
 from rollservo_msgs_util.rig.health import EXIT_RECORDING_FAILED
-from rollservo_msgs_util.ros.lifeline import COMMAND_TOKEN_ENV
 from rollservo_msgs_util.rig.rig import Rig
 from rollservo_msgs_util.bag.report import build_report
 from conftest import reserve_domain
-from ros_helpers import RawSubscriber
+from ros_helpers import RUN_TOKEN, RawSubscriber, run_rig
 
 pytestmark = pytest.mark.ros  # starts ROS processes (tests/conftest.py)
 
-ROOT = Path(__file__).resolve().parents[1]
 DURATION_S = 5.0
-RUN_TOKEN = "0123456789abcdef"
-"""The command token of the rigs `_run_rig` starts (`rollservo_msgs_util.ros.lifeline`)."""
 RIG_TOPICS = (topics.POSITION, topics.TRUTH, topics.REFERENCE, topics.COMMAND, topics.ESTIMATE)
 
 
 def _run_rig(tmp: Path, domain: int, *extra: str, duration: float = DURATION_S):
-    return subprocess.run(
-        [
-            sys.executable,
-            str(ROOT / "run_rig.py"),
-            "--lockstep",
-            "--duration",
-            str(duration),
-            "--domain-id",
-            str(domain),
-            "--log-dir",
-            str(tmp / "logs"),
-            *extra,
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=tmp,
-        env={**os.environ, COMMAND_TOKEN_ENV: RUN_TOKEN},
-    )
+    return run_rig(tmp, domain, "--lockstep", "--duration", str(duration), *extra, cwd=tmp)
 
 
 @pytest.fixture(scope="module")
