@@ -363,9 +363,10 @@ def identify(
         else:
             estimates.append(Estimate(p, nom, nom, math.nan, math.nan, False))
     measured = model.measured.position
-    predicted = model.predict([plant])[0][0]
+    simulated, _ = simulate_open_loop([plant], scenario, data)
+    predicted = model.segments.dft(simulated).mean(axis=-2)[0]
     first = model.segments.first
-    position = simulate_open_loop([plant], scenario, data)[0][0]
+    position = simulated[0]
     return Identification(
         tuple(estimates),
         plant,

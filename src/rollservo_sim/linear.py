@@ -27,6 +27,7 @@ complementary sensitivity T = L/(1 + L), reference -> position and load force ->
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -152,6 +153,17 @@ class LinearLoop:
         d): the loop cut at the valve, L = -open_loop. The plant's report of the command it
         applied stays connected (it is the amplifier's number, before the valve): a valve
         gain k times the nominal makes the loop gain k L."""
+        return self._open_loop
+
+    def closed_loop(self) -> control.StateSpace:
+        """Inputs (aim, m; load force, N; command disturbance at the valve, 1;
+        measurement error, m) -> outputs (true position, m; command u, 1; applied
+        command, 1; measured position, m)."""
+        return self._closed_loop
+
+    @functools.cached_property
+    def _open_loop(self) -> control.StateSpace:
+        """`open_loop`, interconnected once (a loop's blocks never change)."""
         return control.interconnect(
             self._blocks("u_delayed")
             + [control.summing_junction(["y"], "y_meas", dt=self.period_s)],
@@ -160,10 +172,9 @@ class LinearLoop:
             check_unused=False,
         )
 
-    def closed_loop(self) -> control.StateSpace:
-        """Inputs (aim, m; load force, N; command disturbance at the valve, 1;
-        measurement error, m) -> outputs (true position, m; command u, 1; applied
-        command, 1; measured position, m)."""
+    @functools.cached_property
+    def _closed_loop(self) -> control.StateSpace:
+        """`closed_loop`, interconnected once."""
         t = self.period_s
         return control.interconnect(
             self._blocks("ua")
