@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import tempfile
 
 import pytest
 
@@ -92,3 +93,16 @@ def test_an_improvement_is_written_into_the_params_file(capsys, config):
     out = capsys.readouterr().out
     assert f"wrote {config.resolve()}" in out and "evaluation scenarios" not in out
     assert SLOW not in config.read_text(encoding="utf-8")
+
+
+def test_a_run_and_a_failed_run_leave_nothing_in_the_temp_directory(monkeypatch, tmp_path, config):
+    temp = tmp_path / "temp"
+    temp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(temp))
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(
+        config.read_text(encoding="utf-8").replace(SLOW, "bandwidth_rad_s: -1.0"), encoding="utf-8"
+    )
+    assert _tune(bad) == 2
+    assert _tune(config, "--dry-run") == 0
+    assert not list(temp.iterdir())

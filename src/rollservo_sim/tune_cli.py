@@ -285,15 +285,17 @@ def main(argv: list[str] | None = None) -> int:
     if not config_file.is_file():
         print(f"error: --config {args.config}: no such file", file=sys.stderr)
         return 2
-    before = Path(tempfile.mkdtemp(prefix="rollservo_tune_")) / "controllers_before.yaml"
-    shutil.copyfile(config_file, before)
-    try:
-        report = _tune_all(names, config_file, objective, args)
-        if not args.no_evaluate:
-            _compare(names, before, _tuned_file(config_file, before, report, args.dry_run), report)
-    except (ConfigError, ParameterError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    with tempfile.TemporaryDirectory(prefix="rollservo_tune_") as tmp:
+        before = Path(tmp) / "controllers_before.yaml"
+        shutil.copyfile(config_file, before)
+        try:
+            report = _tune_all(names, config_file, objective, args)
+            if not args.no_evaluate:
+                tuned = _tuned_file(config_file, before, report, args.dry_run)
+                _compare(names, before, tuned, report)
+        except (ConfigError, ParameterError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
     if args.report_json:
         write_metrics_json(report, args.report_json)
     return 0
