@@ -14,7 +14,7 @@ ports of domains 102..232 overlap the ephemeral port range. Such a test is marke
 ``-m "not ros"`` is the quick check that starts no ROS process, and it stays that.
 
 A run of the whole suite (no paths given) first fills the numba kernel cache: both parts
-of ``python -m rollservo_sim.warm`` side by side, ~80 s on a cold cache here, ~2 s on a warm
+of ``python -m rollservo_sim.warm`` side by side, ~110 s on a cold cache here, ~3 s on a warm
 one (`pytest_sessionstart`). Otherwise the first test to meet a kernel compiles it, inside
 its own time: a realtime test then has the machine to itself while it compiles, and two
 workers compile the same kernel.

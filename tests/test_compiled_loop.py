@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -13,6 +14,7 @@ import numpy as np
 import pytest
 
 from rollservo_controller.controllers import CONTROLLERS
+from rollservo_core import compiled_cache_dir
 from rollservo_sim import simulator
 from rollservo_sim.loop import COMMAND_ROW, ControllerLoop, PlantLoop
 from rollservo_sim.scenario import load_scenario
@@ -155,3 +157,25 @@ def test_compiled_kernels_are_cached_under_a_hash_of_the_source_unless_the_user_
     assert _cache_dir(env) == str(rollservo_core.compiled_cache_dir())
     assert Path(_cache_dir(env)).parent.name == "numba"
     assert _cache_dir({**env, "NUMBA_CACHE_DIR": "/tmp/mine"}) == "/tmp/mine"
+
+
+@pytest.mark.parametrize(
+    ("edited", "recompiles"),
+    [
+        ("rollservo_core/params.py", True),  # no numba in it; the kernels import it
+        ("rollservo_controller/td.py", True),
+        ("rollservo_msgs_util/rig/rig.py", False),  # a ROS shell
+        ("rollservo_sim/tune_cli.py", False),  # a command line
+        ("rollservo_sim/identify.py", False),  # an analysis that calls the loops
+    ],
+)
+def test_an_edit_changes_the_cache_only_where_compiled_code_can_depend_on_it(
+    tmp_path, edited, recompiles
+):
+    src = tmp_path / "src"
+    shutil.copytree(ROOT / "src", src, ignore=shutil.ignore_patterns("__pycache__", "*-info"))
+    before = compiled_cache_dir(src)
+    assert before == compiled_cache_dir()  # named after the source, not where it lies
+    with open(src / edited, "a", encoding="utf-8") as file:
+        file.write("\nEDITED = 1\n")
+    assert (compiled_cache_dir(src) != before) == recompiles
