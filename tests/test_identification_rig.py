@@ -25,13 +25,24 @@ def _run_rig(tmp: Path, *args: str) -> subprocess.CompletedProcess:
 
 
 @pytest.fixture(scope="module")
-def rig_bag(tmp_path_factory):
+def real_time_run(tmp_path_factory) -> tuple[subprocess.CompletedProcess, Path]:
     """8 s of `identification` with ladrc at 1 kHz wall clock (6 segments after the
-    settle time): its bag."""
+    settle time): the finished ``run_rig.py`` and its bag. Whether the run was
+    trustworthy depends on the host: the realtime tests judge it (`rig_bag`), so a run the
+    host disturbed fails them and is re-run, not a setup error that never is."""
     tmp = tmp_path_factory.mktemp("identification_rig")
     args = ("--scenario", "identification", "--controller", "ladrc", "--duration", "8")
-    _run_rig(tmp, *args, "--bag-dir", str(tmp / "bags"))
+    with reserve_domain() as domain:
+        proc = run_rig(tmp, domain, *args, "--bag-dir", str(tmp / "bags"))
     (bag,) = (tmp / "bags").iterdir()
+    return proc, bag
+
+
+@pytest.fixture
+def rig_bag(real_time_run) -> Path:
+    """The bag of `real_time_run`, once the run is seen to be trustworthy (exit 0)."""
+    proc, bag = real_time_run
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     return bag
 
 
