@@ -18,6 +18,7 @@ import textwrap
 import pytest
 
 from rollservo_sim.scenario import list_scenarios
+from rollservo_sim.warm import parse_parts
 
 SCRIPT = textwrap.dedent("""
     import json, sys
@@ -104,3 +105,15 @@ def test_a_node_names_a_kernel_first_called_after_ready_and_logs_it_once():
     assert report.values() == {"kernel_first_calls": 1, "kernel_first_called": name}
     report.values()
     assert len(logger.errors) == 1 and name in logger.errors[0], logger.errors
+
+
+def test_the_warm_command_without_arguments_warms_both_parts():
+    assert parse_parts([]) == ("offline", "nodes")
+    assert parse_parts(["nodes"]) == ("nodes",)
+
+
+def test_the_warm_command_rejects_an_unknown_part_naming_the_choices(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        parse_parts(["offline", "plant"])
+    assert exit_info.value.code == 2
+    assert "unknown part 'plant' (choose from offline, nodes)" in capsys.readouterr().err

@@ -44,12 +44,21 @@ def warm_nodes(controllers: Sequence[str]) -> None:
             ControllerLoop(scenario, controller).warm_up()
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def parse_parts(argv: Sequence[str] | None = None) -> tuple[str, ...]:
+    """The parts named on the command line, in order; all of them if none is named."""
     parser = argparse.ArgumentParser(prog="python -m rollservo_sim.warm", description=__doc__)
-    parser.add_argument("parts", nargs="*", choices=PARTS, default=list(PARTS))
-    args = parser.parse_args(argv)
+    # not `choices=`: Python 3.11's argparse checks an empty list against the choices and fails
+    parser.add_argument("parts", nargs="*", metavar="{offline,nodes}", help="default: both")
+    parts = parser.parse_args(argv).parts
+    unknown = [part for part in parts if part not in PARTS]
+    if unknown:
+        parser.error(f"unknown part {unknown[0]!r} (choose from {', '.join(PARTS)})")
+    return tuple(parts) or PARTS
+
+
+def main(argv: Sequence[str] | None = None) -> int:
     controllers = available_controllers()
-    for part in args.parts:
+    for part in parse_parts(argv):
         start = time.perf_counter()
         (warm_offline if part == "offline" else warm_nodes)(controllers)
         print(f"warm {part}: {len(controllers)} controllers, {time.perf_counter() - start:.1f} s")
