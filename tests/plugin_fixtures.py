@@ -96,6 +96,19 @@ def nan_row(c, i, y, x_d, applied, use_applied):
     c.u[i] = math.nan
 
 
+class AllocatingRow(NamedTuple):
+    u: np.ndarray
+    rejected_measurements: np.ndarray
+    estimate: np.ndarray
+
+
+@register_row(AllocatingRow)
+@numba.njit(inline="always")
+def allocating_row(c, i, y, x_d, applied, use_applied):
+    work = np.zeros(2)  # a row may not allocate: the compiled loop has no reference counts
+    c.u[i] = work[0]
+
+
 def arrays(n):
     return np.zeros(n), np.zeros(n, dtype=np.int64), np.zeros((n, 0))
 
@@ -105,6 +118,9 @@ NO_ESTIMATE = ControllerPlugin(
 )
 UNREGISTERED = ControllerPlugin(
     "unregistered", NoParams, kernel=lambda p, t, plant, x: Unregistered(*arrays(len(x)))
+)
+ALLOCATING_ROW = ControllerPlugin(
+    "allocating_row", NoParams, kernel=lambda p, t, plant, x: AllocatingRow(*arrays(len(x)))
 )
 NAN_ROW = ControllerPlugin(
     "nan_row", NoParams, kernel=lambda p, t, plant, x: NanRow(*arrays(len(x)))

@@ -43,6 +43,7 @@ def bad(monkeypatch, tmp_path):
             "no_estimate": "plugin_fixtures:NO_ESTIMATE",
             "unregistered": "plugin_fixtures:UNREGISTERED",
             "nan_row": "plugin_fixtures:NAN_ROW",
+            "allocating_row": "plugin_fixtures:ALLOCATING_ROW",
         },
         paths=(FIXTURES,),
     )
@@ -193,6 +194,17 @@ def test_a_compiled_plugin_row_giving_a_bad_command_is_an_error_naming_it(bad):
         plugins.PluginError, match=r"'nan_row': its row gave nan \(rig 0, sample 0\)"
     ):
         simulate(_scenario(), "nan_row", duration_s=0.01)
+
+
+def test_a_compiled_plugin_row_that_allocates_is_an_error_naming_it_offline(bad):
+    assert make_controller("allocating_row", ControllerConfig(), 1e-3).step(0.0, 1e-4) == 0.0
+    with pytest.raises(
+        plugins.PluginError,
+        match=r"'allocating_row': its row does not compile in the offline loop, which runs "
+        r"without reference counts: a row may not allocate an array \(np.zeros, np.empty, ...\); "
+        r"numba: Only accept returning of array passed into the function as argument",
+    ):
+        simulate(_scenario(), "allocating_row", duration_s=0.01)
 
 
 def test_a_plugin_with_neither_a_law_nor_a_kernel_is_refused(bad):

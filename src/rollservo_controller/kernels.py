@@ -166,11 +166,12 @@ def _reference_row_impl(kernel, i, aim):
     return impl
 
 
-def predict_row(kernel, i, aims, out):
+def predict_row(kernel, i, aims, out, scratch):
     """The commands rig `i` would send over the next ``len(aims)`` samples if no
     measurement came: the row kernel stepped with no measurement (the observer's time
     update), no valve feedback and aims[m] as the aim of sample k + 1 + m, into out[m];
-    then every per-rig array of the kernel is put back as it was (compiled code only)."""
+    then every per-rig array of the kernel is put back as it was, from the rig's rows
+    saved in `scratch` (float64, `PREDICT_SCRATCH` long; compiled code only)."""
     raise TypeError("predict_row runs inside compiled code; use predict_batch")
 
 
@@ -185,7 +186,7 @@ def _array_paths(kernel_type, prefix: str = "kernel"):
 
 
 @overload(predict_row)
-def _predict_row_impl(kernel, i, aims, out):
+def _predict_row_impl(kernel, i, aims, out, scratch):
     # generated per kernel type: save row i of every array whose first axis is the rigs'
     # (every per-rig state is rig-major; a design array that happens to be N long is saved
     # and written back unchanged), step, put them back. Rows only: rig i's part and nothing
@@ -193,9 +194,9 @@ def _predict_row_impl(kernel, i, aims, out):
     # the tuple once (reading it at every use tripled the compile time)
     paths = list(_array_paths(kernel))
     lines = [
-        "def impl(kernel, i, aims, out):",
+        "def impl(kernel, i, aims, out, scratch):",
         "    n = kernel.u.shape[0]",
-        "    buf = np.empty(_SAVE_CAPACITY)",
+        "    buf = scratch",
         "    p = 0",
     ]
     lines += [f"    a{j} = {path}" for j, (path, _) in enumerate(paths)]
@@ -208,12 +209,7 @@ def _predict_row_impl(kernel, i, aims, out):
         "    p = 0",
     ]
     lines += [f"    p = _restore_row_{kind[j]}(a{j}, i, n, buf, p)" for j in range(len(paths))]
-    scope = {
-        "np": np,
-        "math": math,
-        "controller_row": controller_row,
-        "_SAVE_CAPACITY": _SAVE_CAPACITY,
-    }
+    scope = {"math": math, "controller_row": controller_row}
     scope.update(
         {
             name: globals()[name]
@@ -262,15 +258,16 @@ def _restore_row_nd(a, i, n, buf, p):
     return p + row.shape[0]
 
 
-_SAVE_CAPACITY = 4096
+PREDICT_SCRATCH = 4096
 """Floats `predict_row` can save for one rig (every kernel here needs well under 200)."""
 
 
 @numba.njit(cache=True)
 def predict_batch(kernel, aims, out):
     """`predict_row` for every rig: aims (H,) shared, out (N, H)."""
+    scratch = np.empty(PREDICT_SCRATCH)
     for i in range(out.shape[0]):
-        predict_row(kernel, i, aims, out[i])
+        predict_row(kernel, i, aims, out[i], scratch)
 
 
 @numba.njit(cache=True)

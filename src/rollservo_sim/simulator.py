@@ -23,6 +23,7 @@ by side through each block.
 from __future__ import annotations
 
 import os
+import re
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
@@ -35,10 +36,11 @@ from rollservo_controller.kernels import (
     controller_row,
     engage_row,
     observe_row,
+    PREDICT_SCRATCH,
     predict_row,
     reference_row,
 )
-from rollservo_controller.plugins import KernelPluginController, check_commands
+from rollservo_controller.plugins import KernelPluginController, PluginError, check_commands
 from rollservo_controller.reference import reference_at, reference_data
 from rollservo_core.timeseries import TimeSeries
 from rollservo_plant.loading import after_step
@@ -264,12 +266,20 @@ def _expect_applied(ctrl, rigs, i, k, applied):
             ctrl.u[i] = applied
 
 
-@numba.njit(cache=True, nogil=True)
-def _run_block(ctrl, rigs, inputs, log, first, stop):
+@numba.njit(cache=True, nogil=True, _nrt=False)
+def _run_block(ctrl, rigs, inputs, log, first, stop, scratch):
     """Periods k0 .. k0 + n - 1 of rigs first .. stop - 1 (module docstring, steps 1-3):
     per period, steps 1-2 and the command choice rig by rig, then the plants of all rigs
     at once (`integrate_rigs`, vectorised). Runs without the GIL, so rigs can be split
-    across threads."""
+    across threads; `scratch` is the thread's own `predict_row` work array.
+
+    Compiled without numba's reference counting (``_nrt=False``): every tuple field read
+    in a branch, array view and array argument of an inlined function otherwise counts a
+    reference with an atomic increment and decrement (~5 ns each here, ~140 pairs per
+    rig-period with `ntsmc_adrc`, most of the period's time). Nothing here, in the rows
+    it inlines (`controller_row`) or in `predict_row` allocates an array, and every
+    array it touches is owned by the caller for the whole call, so no count is needed.
+    A controller row that allocates fails to compile here, naming the allocation."""
     n = inputs.aim.shape[0]
     h = rigs.period / rigs.substeps
     has_estimate = ctrl.estimate.shape[1] >= 4
@@ -332,6 +342,7 @@ def _run_block(ctrl, rigs, inputs, log, first, stop):
                                     i,
                                     log.aim[k + 1 : k + 1 + rigs.horizon],
                                     rigs.answer_packets[i, slot],
+                                    scratch,
                                 )
                             else:  # `ControllerLoop.packet`: its answer, held
                                 rigs.answer_packets[i, slot, :] = log.u[i, k]
@@ -464,9 +475,18 @@ def simulate(
     rigs = _rig_state(plant, ctrl.predicts)
     aim_offset = np.array([plant.delay * T, ctrl.reference_lead_s])
     _aims(T, reference_data(scenario.reference), aim_offset, log.aim)
-    _run_blocks(scenario, plant, ctrl.kernel, rigs, log, x_d, threads)
-    if isinstance(ctrl, KernelPluginController):  # its row's commands, checked once
-        check_commands(ctrl.name, log.u, "its row gave")
+    if isinstance(ctrl, KernelPluginController):
+        try:
+            _run_blocks(scenario, plant, ctrl.kernel, rigs, log, x_d, threads)
+        except numba.core.errors.TypingError as e:
+            raise PluginError(
+                f"controller plugin {ctrl.name!r}: its row does not compile in the offline "
+                "loop, which runs without reference counts: a row may not allocate an "
+                f"array (np.zeros, np.empty, ...); numba: {_numba_reason(e)}"
+            ) from None
+        check_commands(ctrl.name, log.u, "its row gave")  # its row's commands, checked once
+    else:
+        _run_blocks(scenario, plant, ctrl.kernel, rigs, log, x_d, threads)
     meta = {**run_metadata(scenario, controller, duration_s=n * T), "source": "offline"}
     counters = {
         "stale_commands": rigs.stale_commands,
@@ -476,6 +496,22 @@ def simulate(
         "rejected_commands": rigs.rejected_commands,
     }
     return _series(log, x_d, ctrl, counters, T, meta)
+
+
+def _numba_reason(error: Exception) -> str:
+    """The innermost line of a numba typing error that says what failed (not where: its
+    frames, and the source it quotes from each ``File`` line to the ``^`` under it)."""
+    frames = ("Failed in", "During:", "Rejected as", "With argument", "raised from")
+    reasons, quoting = [], False
+    for line in str(error).splitlines():
+        text = line.strip()
+        if text.startswith("File "):
+            quoting = True
+        elif quoting:
+            quoting = "^" not in text
+        elif text and not re.sub(r"^\w+Error: ", "", text).startswith(frames):
+            reasons.append((len(line) - len(line.lstrip()), text))
+    return max(reasons, key=lambda r: r[0])[1] if reasons else str(error).splitlines()[0]
 
 
 def simulate_halves(
@@ -557,18 +593,20 @@ def _run_blocks(
     parts = min(batch, usable_cpus() if threads is None else max(1, int(threads)))
     bounds = np.linspace(0, batch, parts + 1).round().astype(int)
     t = plant.model.t
+    scratch = np.empty((parts, PREDICT_SCRATCH))
     with ThreadPoolExecutor(parts) as pool:
         for k0 in range(0, len(x_d), BLOCK):
             m = min(BLOCK, len(x_d) - k0)
             inputs, t = _block_inputs(scenario, plant, rigs, log.aim, x_d, k0, m, t)
             if parts == 1:
-                _run_block(kernel, rigs, inputs, log, 0, batch)
+                _run_block(kernel, rigs, inputs, log, 0, batch, scratch[0])
             else:
                 list(
                     pool.map(
-                        lambda lo, hi: _run_block(kernel, rigs, inputs, log, lo, hi),
+                        lambda lo, hi, work: _run_block(kernel, rigs, inputs, log, lo, hi, work),
                         bounds[:-1],
                         bounds[1:],
+                        scratch,
                     )
                 )
 
