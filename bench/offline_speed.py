@@ -32,13 +32,13 @@ from rollservo_sim.simulator import simulate, usable_cpus
 import _page
 
 
-@numba.njit
+@numba.njit(_nrt=False)  # as the compiled loop runs it (`simulator._run_block`)
 def _plant_periods(n, variant, coeffs, state, command, f, fr, spring, h, substeps):
     for k in range(n):
         integrate_rigs(variant, coeffs, state, command, f, fr, spring, h, substeps, 0, 1)
 
 
-@numba.njit
+@numba.njit(_nrt=False)
 def _controller_periods(n, kernel, y, x_d):
     for k in range(n):
         controller_row(kernel, 0, y[k], x_d[k], 0.0, True)
