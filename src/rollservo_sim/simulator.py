@@ -266,7 +266,7 @@ def _expect_applied(ctrl, rigs, i, k, applied):
             ctrl.u[i] = applied
 
 
-@numba.njit(cache=True, nogil=True, _nrt=False)
+@numba.njit(cache=True, nogil=True, _nrt=False)  # type: ignore[call-overload]  # not in the stubs
 def _run_block(ctrl, rigs, inputs, log, first, stop, scratch):
     """Periods k0 .. k0 + n - 1 of rigs first .. stop - 1 (module docstring, steps 1-3):
     per period, steps 1-2 and the command choice rig by rig, then the plants of all rigs
