@@ -196,19 +196,18 @@ def _predict_row_impl(kernel, i, aims, out, scratch):
     lines = [
         "def impl(kernel, i, aims, out, scratch):",
         "    n = kernel.u.shape[0]",
-        "    buf = scratch",
         "    p = 0",
     ]
     lines += [f"    a{j} = {path}" for j, (path, _) in enumerate(paths)]
     kind = ["1d" if ndim == 1 else "nd" for _, ndim in paths]
-    lines += [f"    p = _save_row_{kind[j]}(a{j}, i, n, buf, p)" for j in range(len(paths))]
+    lines += [f"    p = _save_row_{kind[j]}(a{j}, i, n, scratch, p)" for j in range(len(paths))]
     lines += [
         "    for m in range(aims.shape[0]):",
         "        controller_row(kernel, i, math.nan, aims[m], 0.0, False)",
         "        out[m] = kernel.u[i]",
         "    p = 0",
     ]
-    lines += [f"    p = _restore_row_{kind[j]}(a{j}, i, n, buf, p)" for j in range(len(paths))]
+    lines += [f"    p = _restore_row_{kind[j]}(a{j}, i, n, scratch, p)" for j in range(len(paths))]
     scope = {"math": math, "controller_row": controller_row}
     scope.update(
         {

@@ -475,18 +475,19 @@ def simulate(
     rigs = _rig_state(plant, ctrl.predicts)
     aim_offset = np.array([plant.delay * T, ctrl.reference_lead_s])
     _aims(T, reference_data(scenario.reference), aim_offset, log.aim)
-    if isinstance(ctrl, KernelPluginController):
-        try:
-            _run_blocks(scenario, plant, ctrl.kernel, rigs, log, x_d, threads)
-        except numba.core.errors.TypingError as e:
-            raise PluginError(
-                f"controller plugin {ctrl.name!r}: its row does not compile in the offline "
-                "loop, which runs without reference counts: a row may not allocate an "
-                f"array (np.zeros, np.empty, ...); numba: {_numba_reason(e)}"
-            ) from None
-        check_commands(ctrl.name, log.u, "its row gave")  # its row's commands, checked once
-    else:
+    plugin = isinstance(ctrl, KernelPluginController)
+    try:
         _run_blocks(scenario, plant, ctrl.kernel, rigs, log, x_d, threads)
+    except numba.core.errors.TypingError as e:
+        if not plugin:
+            raise
+        raise PluginError(
+            f"controller plugin {ctrl.name!r}: its row does not compile in the offline "
+            "loop, which runs without reference counts: a row may not allocate an "
+            f"array (np.zeros, np.empty, ...); numba: {_numba_reason(e)}"
+        ) from None
+    if plugin:  # its row's commands, checked once
+        check_commands(ctrl.name, log.u, "its row gave")
     meta = {**run_metadata(scenario, controller, duration_s=n * T), "source": "offline"}
     counters = {
         "stale_commands": rigs.stale_commands,
